@@ -1,0 +1,5 @@
+import sys
+
+from needled.cli import main
+
+sys.exit(main())

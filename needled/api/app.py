@@ -1,0 +1,61 @@
+"""FastAPI application factory. Routes are thin: they read daemon state or submit requests."""
+
+from __future__ import annotations
+
+import logging
+import time
+import uuid
+from collections.abc import Awaitable, Callable
+from typing import TYPE_CHECKING
+
+from fastapi import FastAPI, Request, Response
+from fastapi.responses import JSONResponse
+
+from needled import __version__
+from needled.api.routes import system
+
+if TYPE_CHECKING:
+    from needled.daemon import Daemon
+
+log = logging.getLogger("needled.api")
+
+
+def create_app(daemon: Daemon) -> FastAPI:
+    app = FastAPI(
+        title="needled",
+        version=__version__,
+        summary="Control API of the MRI-compatible needle-positioning robot",
+        docs_url="/docs",
+        openapi_url="/openapi.json",
+    )
+    app.state.daemon = daemon
+    app.include_router(system.router)
+
+    @app.middleware("http")
+    async def log_requests(
+        request: Request, call_next: Callable[[Request], Awaitable[Response]]
+    ) -> Response:
+        start = time.perf_counter()
+        try:
+            response = await call_next(request)
+        except Exception:
+            error_id = uuid.uuid4().hex[:12]
+            log.exception(
+                "request failed",
+                extra={"method": request.method, "path": request.url.path, "error_id": error_id},
+            )
+            response = JSONResponse(
+                {"detail": "internal error", "error_id": error_id}, status_code=500
+            )
+        log.info(
+            "request",
+            extra={
+                "method": request.method,
+                "path": request.url.path,
+                "status": response.status_code,
+                "duration_ms": round((time.perf_counter() - start) * 1000.0, 2),
+            },
+        )
+        return response
+
+    return app

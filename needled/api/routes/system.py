@@ -1,0 +1,44 @@
+"""Health, status and metrics: read-only views of the daemon."""
+
+from __future__ import annotations
+
+from dataclasses import asdict
+
+from fastapi import APIRouter, Request
+from fastapi.responses import PlainTextResponse
+
+from needled import __version__
+from needled.api.schemas import FaultInfo, Health, Status
+
+router = APIRouter()
+
+
+@router.get("/api/v1/health", response_model=Health, tags=["system"])
+async def health(request: Request) -> Health:
+    """200 while the process serves requests (also in FAULT: the process is alive)."""
+    return Health(status="ok", state=request.app.state.daemon.state)
+
+
+@router.get("/api/v1/status", response_model=Status, tags=["system"])
+async def status(request: Request) -> Status:
+    daemon = request.app.state.daemon
+    faults = [FaultInfo(**asdict(f)) for f in daemon.faults]
+    return Status(
+        name=daemon.cfg.daemon.name,
+        version=__version__,
+        state=daemon.state,
+        mode="simulation" if daemon.cfg.sim.enabled else "hardware",
+        uptime_s=round(daemon.uptime_s, 3),
+        loop_lag=daemon.lag_probe.snapshot(),
+        fault_reason=f"{faults[0].source}: {faults[0].reason}" if faults else None,
+        faults=faults,
+        components=daemon.component_health(),
+    )
+
+
+@router.get("/metrics", response_class=PlainTextResponse, tags=["system"])
+async def metrics(request: Request) -> PlainTextResponse:
+    """Prometheus text exposition format."""
+    return PlainTextResponse(
+        request.app.state.daemon.metrics.render(), media_type="text/plain; version=0.0.4"
+    )

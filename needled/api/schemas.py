@@ -1,0 +1,51 @@
+"""Response and request models of the REST API (units and frames in field names)."""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict
+
+
+class ApiModel(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class Health(ApiModel):
+    status: Literal["ok"]
+    state: str
+
+
+class LoopLag(ApiModel):
+    last_ms: float
+    p50_ms: float
+    p99_ms: float
+    max_ms: float
+
+
+class FaultInfo(ApiModel):
+    source: str
+    reason: str
+    time_unix_s: float
+
+
+class ComponentHealth(ApiModel):
+    model_config = ConfigDict(extra="allow")
+    ok: bool
+    detail: str | None = None
+
+
+class Status(ApiModel):
+    name: str
+    version: str
+    state: str
+    mode: Literal["simulation", "hardware"]
+    uptime_s: float
+    loop_lag: LoopLag
+    fault_reason: str | None
+    faults: list[FaultInfo]
+    components: dict[str, ComponentHealth]
+
+
+class ErrorBody(ApiModel):
+    detail: Any

@@ -1,0 +1,144 @@
+"""The daemon's configuration: one TOML file validated by strict pydantic models.
+
+Every section forbids unknown keys and bounds every number, so a typo or an out-of-range value
+stops the daemon before anything moves. Errors name the file, the dotted key and the bad value.
+"""
+
+from __future__ import annotations
+
+import os
+import tomllib
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import Field, ValidationError, field_validator
+
+from needled.kinematics.settings import KinematicsConfig
+from needled.motion.settings import MotionConfig
+from needled.settings_base import Section
+from needled.sim.settings import SimConfig
+from needled.vision.settings import VisionConfig
+
+ENV_VAR = "NEEDLED_CONFIG"
+DEFAULT_PATH = Path("config.toml")
+
+Role = Literal["planner", "clinician", "service"]
+LogLevel = Literal["DEBUG", "INFO", "WARNING", "ERROR"]
+
+
+class DaemonConfig(Section):
+    name: str = Field(default="needled", min_length=1, max_length=64)
+    loop_lag_probe_interval_ms: float = Field(default=50.0, ge=5.0, le=1000.0)
+    shutdown_timeout_s: float = Field(default=4.0, gt=0.0, le=30.0)
+    log_level: LogLevel = "INFO"
+
+
+class ApiConfig(Section):
+    host: str = Field(default="127.0.0.1", min_length=1)
+    port: int = Field(default=8470, ge=0, le=65535)
+
+
+class ViewConfig(Section):
+    enabled: bool = True
+    host: str = Field(default="127.0.0.1", min_length=1)
+    port: int = Field(default=8471, ge=0, le=65535)
+
+
+class JournalConfig(Section):
+    path: Path = Path("var/journal.sqlite3")
+
+
+class TokenConfig(Section):
+    role: Role
+    sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
+
+
+class AuthConfig(Section):
+    tokens: tuple[TokenConfig, ...] = ()
+
+    @field_validator("tokens")
+    @classmethod
+    def _unique_hashes(cls, tokens: tuple[TokenConfig, ...]) -> tuple[TokenConfig, ...]:
+        seen = [t.sha256 for t in tokens]
+        if len(seen) != len(set(seen)):
+            raise ValueError("the same token hash is listed twice")
+        return tokens
+
+
+class Config(Section):
+    daemon: DaemonConfig = DaemonConfig()
+    api: ApiConfig = ApiConfig()
+    view: ViewConfig = ViewConfig()
+    journal: JournalConfig = JournalConfig()
+    auth: AuthConfig = AuthConfig()
+    kinematics: KinematicsConfig = KinematicsConfig()
+    motion: MotionConfig = MotionConfig()
+    vision: VisionConfig = VisionConfig()
+    sim: SimConfig = SimConfig()
+
+
+class ConfigError(Exception):
+    """A configuration file that cannot be used; the message names file, key and value."""
+
+
+def _format_errors(path: Path, exc: ValidationError) -> str:
+    lines = [f"{path}: {exc.error_count()} invalid setting(s)"]
+    for err in exc.errors():
+        key = ".".join(str(p) for p in err["loc"]) or "(root)"
+        if err["type"] == "extra_forbidden":
+            lines.append(f"  {key}: unknown key (value {err['input']!r})")
+        else:
+            lines.append(f"  {key} = {err['input']!r}: {err['msg']}")
+    return "\n".join(lines)
+
+
+def resolve_path(explicit: str | os.PathLike[str] | None = None) -> Path:
+    """The config file to use: --config, else $NEEDLED_CONFIG, else ./config.toml."""
+    if explicit is not None:
+        return Path(explicit)
+    env = os.environ.get(ENV_VAR)
+    return Path(env) if env else DEFAULT_PATH
+
+
+def parse(data: dict[str, Any], path: Path = Path("<memory>")) -> Config:
+    """Validate already-parsed TOML data; relative paths are made relative to ``path``'s folder."""
+    try:
+        cfg = Config.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(_format_errors(path, exc)) from None
+    base = path.parent if path.name != "<memory>" else Path.cwd()
+    journal = cfg.journal.path
+    if not journal.is_absolute():
+        cfg = cfg.model_copy(update={"journal": JournalConfig(path=(base / journal).resolve())})
+    return cfg
+
+
+def load(path: str | os.PathLike[str] | None = None) -> tuple[Config, Path]:
+    """Read and validate the config file; returns the config and the file it came from."""
+    file = resolve_path(path)
+    try:
+        raw = file.read_bytes()
+    except OSError as exc:
+        raise ConfigError(f"{file}: cannot read configuration: {exc.strerror}") from None
+    try:
+        data = tomllib.loads(raw.decode("utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{file}: not valid TOML: {exc}") from None
+    return parse(data, file.resolve()), file.resolve()
+
+
+def summary(cfg: Config, path: Path) -> str:
+    """A short human summary for `needled check-config`."""
+    roles = sorted({t.role for t in cfg.auth.tokens})
+    mode = "simulation" if cfg.sim.enabled else "hardware"
+    view = f"{cfg.view.host}:{cfg.view.port}" if cfg.view.enabled else "off"
+    return "\n".join(
+        [
+            f"config OK: {path}",
+            f"  mode: {mode} (seed {cfg.sim.seed})",
+            f"  api: http://{cfg.api.host}:{cfg.api.port}/api/v1",
+            f"  view: {view}",
+            f"  journal: {cfg.journal.path}",
+            f"  auth: {len(cfg.auth.tokens)} token(s), roles {', '.join(roles) or 'none'}",
+        ]
+    )

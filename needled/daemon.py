@@ -1,0 +1,207 @@
+"""The needled daemon: builds the components from config, starts them in a fixed order, stops
+them in reverse, supervises every background task and latches into FAULT when one fails.
+
+Start order: journal → components (devices, then consumers) → loop-lag probe and systemd
+watchdog → API. The API comes last so nobody can send a request to a half-built daemon, and goes
+first on stop so no request arrives while devices shut down.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import signal
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Literal, Protocol
+
+from needled import __version__
+from needled.config import Config
+from needled.events import EventBus, Topic
+from needled.journal import Journal
+from needled.lagprobe import LoopLagProbe
+from needled.metrics import MetricsRegistry, Sample
+from needled.sdnotify import SystemdNotifier
+from needled.supervisor import Supervisor
+
+log = logging.getLogger(__name__)
+
+DaemonState = Literal["STARTING", "RUNNING", "FAULT", "STOPPING", "STOPPED"]
+
+
+class Component(Protocol):
+    """What the daemon needs of a component: a name, an async start and stop."""
+
+    name: str
+
+    async def start(self) -> None: ...
+
+    async def stop(self) -> None: ...
+
+
+@dataclass(frozen=True)
+class Fault:
+    """A latched fault: which task or component, why, and when (Unix seconds)."""
+
+    source: str
+    reason: str
+    time_unix_s: float
+
+
+FAULT_TOPIC = Topic("daemon.fault", Fault)
+
+
+class Daemon:
+    def __init__(
+        self,
+        cfg: Config,
+        config_path: Path | None = None,
+        extra_components: Sequence[Component] = (),
+    ) -> None:
+        self.cfg = cfg
+        self.config_path = config_path
+        self.bus = EventBus()
+        self.metrics = MetricsRegistry()
+        self.supervisor = Supervisor(self._on_fault)
+        self.journal = Journal(cfg.journal.path)
+        self.lag_probe = LoopLagProbe(cfg.daemon.loop_lag_probe_interval_ms)
+        self.notifier = SystemdNotifier()
+        self.state: DaemonState = "STOPPED"
+        self.faults: list[Fault] = []
+        self.components: list[Component] = list(extra_components)
+        self.api: Any = None
+        self._started: list[Component] = []
+        self._start_monotonic_s = time.monotonic()
+        self._stop_requested = asyncio.Event()
+        self.metrics.register(self._collect)
+
+    # ----------------------------------------------------------------- lifecycle
+    async def start(self) -> None:
+        from needled.api.app import create_app
+        from needled.api.server import ApiServer
+
+        self.state = "STARTING"
+        self._start_monotonic_s = time.monotonic()
+        await self.journal.start()
+        await self.journal.append(
+            "daemon.start",
+            {"version": __version__, "config": str(self.config_path), "sim": self.cfg.sim.enabled},
+        )
+        for component in self.components:
+            log.info("starting component", extra={"component": component.name})
+            await component.start()
+            self._started.append(component)
+        self.supervisor.spawn("loop_lag_probe", self.lag_probe.run())
+        self.supervisor.spawn("systemd_watchdog", self.notifier.watchdog_loop())
+        self.api = ApiServer(
+            create_app(self), self.cfg.api.host, self.cfg.api.port, self.supervisor
+        )
+        await self.api.start()
+        if self.state == "STARTING":
+            self.state = "RUNNING"
+        self.notifier.notify("READY=1")
+        log.info(
+            "needled ready",
+            extra={"api": f"http://{self.cfg.api.host}:{self.api.port}", "state": self.state},
+        )
+
+    async def stop(self) -> None:
+        if self.state in ("STOPPING", "STOPPED"):
+            return
+        self.state = "STOPPING"
+        self.notifier.notify("STOPPING=1")
+        timeout_s = self.cfg.daemon.shutdown_timeout_s
+        if self.api is not None:
+            await self.api.stop()
+        for component in reversed(self._started):
+            try:
+                await asyncio.wait_for(component.stop(), timeout=timeout_s / 2)
+            except Exception as exc:  # keep stopping the others: a stop must not stall
+                log.error(
+                    "component stop failed",
+                    extra={"component": component.name, "reason": repr(exc)},
+                )
+        self._started.clear()
+        await self.supervisor.stop(timeout_s / 2)
+        try:
+            await self.journal.append("daemon.stop", {"faults": len(self.faults)})
+        finally:
+            await self.journal.stop()
+        self.state = "STOPPED"
+
+    def request_stop(self) -> None:
+        self._stop_requested.set()
+
+    async def run_until_stopped(self) -> None:
+        """Start, serve until SIGINT/SIGTERM (or ``request_stop``), then stop cleanly."""
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, self.request_stop)
+        try:
+            await self.start()
+            await self._stop_requested.wait()
+            log.info("stop requested")
+        finally:
+            await self.stop()
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                loop.remove_signal_handler(sig)
+
+    # ----------------------------------------------------------------- faults
+    def _on_fault(self, source: str, reason: str) -> None:
+        fault = Fault(source=source, reason=reason, time_unix_s=time.time())
+        self.faults.append(fault)
+        if self.state in ("STARTING", "RUNNING"):
+            self.state = "FAULT"
+        log.error("FAULT latched", extra={"source": source, "reason": reason})
+        self.bus.publish(FAULT_TOPIC, fault)
+        if self.state != "STOPPING":
+            self.supervisor.spawn(
+                "journal_fault", self.journal.append("daemon.fault", asdict(fault)), forever=False
+            )
+
+    def raise_fault(self, source: str, reason: str) -> None:
+        """Latch FAULT on behalf of a component (for faults that are not task crashes)."""
+        self._on_fault(source, reason)
+
+    # ----------------------------------------------------------------- read side
+    @property
+    def uptime_s(self) -> float:
+        return time.monotonic() - self._start_monotonic_s
+
+    def component_health(self) -> dict[str, dict[str, Any]]:
+        health: dict[str, dict[str, Any]] = {
+            "journal": {"ok": True, "detail": f"{self.journal.appended} records appended"},
+        }
+        for component in [*self.components, *([self.api] if self.api else [])]:
+            probe = getattr(component, "health", None)
+            entry = probe() if callable(probe) else {"ok": component in self._started}
+            failed = [f for f in self.faults if f.source.split(".")[0] == component.name]
+            if failed:
+                entry = {**entry, "ok": False, "detail": failed[-1].reason}
+            health[component.name] = entry
+        return health
+
+    def _collect(self) -> list[Sample]:
+        lag = self.lag_probe.snapshot()
+        return [
+            Sample("needled_up", 1.0, "1 while the daemon serves"),
+            Sample("needled_uptime_seconds", self.uptime_s, "seconds since start"),
+            Sample("needled_fault_latched", 1.0 if self.state == "FAULT" else 0.0, "1 when FAULT"),
+            Sample("needled_loop_lag_p99_ms", lag["p99_ms"], "event-loop lag p99 (recent)"),
+            Sample("needled_loop_lag_max_ms", lag["max_ms"], "event-loop lag max since start"),
+            Sample("needled_events_published_total", self.bus.published_total, "events", "counter"),
+            Sample(
+                "needled_events_dropped_total",
+                self.bus.dropped_total,
+                "events dropped by slow subscribers",
+                "counter",
+            ),
+            Sample(
+                "needled_journal_records_appended_total",
+                self.journal.appended,
+                "journal records appended since start",
+                "counter",
+            ),
+        ]

@@ -1,0 +1,45 @@
+"""Shared fixtures, staged like the daemon's lifecycle: config → started daemon → HTTP client."""
+
+from __future__ import annotations
+
+from collections.abc import AsyncIterator
+from pathlib import Path
+
+import httpx
+import pytest
+import pytest_asyncio
+
+from needled import config
+from needled.daemon import Daemon
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture
+def test_config(tmp_path: Path) -> config.Config:
+    """The shipped default config, with a private journal, a free API port and no 3D view."""
+    cfg, _ = config.load(REPO / "config.toml")
+    return cfg.model_copy(
+        update={
+            "journal": config.JournalConfig(path=tmp_path / "journal.sqlite3"),
+            "api": config.ApiConfig(host="127.0.0.1", port=0),
+            "view": config.ViewConfig(enabled=False),
+        }
+    )
+
+
+@pytest_asyncio.fixture
+async def daemon(test_config: config.Config) -> AsyncIterator[Daemon]:
+    d = Daemon(test_config)
+    await d.start()
+    try:
+        yield d
+    finally:
+        await d.stop()
+
+
+@pytest_asyncio.fixture
+async def client(daemon: Daemon) -> AsyncIterator[httpx.AsyncClient]:
+    base = f"http://127.0.0.1:{daemon.api.port}"
+    async with httpx.AsyncClient(base_url=base, timeout=5.0) as c:
+        yield c

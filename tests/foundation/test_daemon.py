@@ -1,0 +1,195 @@
+from __future__ import annotations
+
+import asyncio
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+
+from needled import config
+from needled.daemon import FAULT_TOPIC, Daemon
+from needled.journal import JournalStore
+from needled.supervisor import Supervisor
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+class CrashingComponent:
+    """A component whose background task fails after a moment, like a broken device reader."""
+
+    name = "crasher"
+
+    def __init__(self, supervisor: Supervisor, delay_s: float = 0.05) -> None:
+        self._supervisor = supervisor
+        self._delay_s = delay_s
+        self.stopped = False
+
+    async def start(self) -> None:
+        self._supervisor.spawn("crasher.reader", self._read())
+
+    async def _read(self) -> None:
+        await asyncio.sleep(self._delay_s)
+        raise OSError("device vanished")
+
+    async def stop(self) -> None:
+        self.stopped = True
+
+
+@pytest.mark.asyncio
+async def test_health_and_status(client: httpx.AsyncClient) -> None:
+    health = (await client.get("/api/v1/health")).json()
+    assert health == {"status": "ok", "state": "RUNNING"}
+    status = (await client.get("/api/v1/status")).json()
+    assert status["state"] == "RUNNING" and status["mode"] == "simulation"
+    assert status["fault_reason"] is None
+    assert status["components"]["api"]["ok"] and status["components"]["journal"]["ok"]
+    assert set(status["loop_lag"]) == {"last_ms", "p50_ms", "p99_ms", "max_ms"}
+    assert (await client.get("/docs")).status_code == 200
+    assert "/api/v1/status" in (await client.get("/openapi.json")).json()["paths"]
+
+
+@pytest.mark.asyncio
+async def test_loop_lag_probe_sees_a_blocked_loop(
+    daemon: Daemon, client: httpx.AsyncClient
+) -> None:
+    await asyncio.sleep(0.15)
+    time.sleep(0.12)  # noqa: ASYNC251 - block the loop on purpose; the probe must see it
+    await asyncio.sleep(0.15)
+    lag = (await client.get("/api/v1/status")).json()["loop_lag"]
+    assert lag["max_ms"] >= 60.0
+    metrics = (await client.get("/metrics")).text
+    assert "needled_loop_lag_max_ms" in metrics and "needled_up 1.0" in metrics
+
+
+@pytest.mark.asyncio
+async def test_crashing_task_latches_fault_and_daemon_keeps_serving(
+    test_config: config.Config,
+) -> None:
+    d = Daemon(test_config)
+    crasher = CrashingComponent(d.supervisor)
+    d.components.append(crasher)
+    faults = d.bus.subscribe(FAULT_TOPIC.name)
+    await d.start()
+    try:
+        event = await asyncio.wait_for(faults.get(), 2.0)
+        assert event.payload.source == "crasher.reader"
+        async with httpx.AsyncClient(base_url=f"http://127.0.0.1:{d.api.port}") as c:
+            status = (await c.get("/api/v1/status")).json()
+            assert status["state"] == "FAULT"
+            assert status["fault_reason"] == "crasher.reader: OSError: device vanished"
+            assert status["components"]["crasher"]["ok"] is False
+            # latched: still FAULT a moment later, and still serving
+            await asyncio.sleep(0.1)
+            assert (await c.get("/api/v1/health")).json()["state"] == "FAULT"
+            metrics = (await c.get("/metrics")).text
+            assert "needled_fault_latched 1.0" in metrics
+    finally:
+        await d.stop()
+    assert crasher.stopped
+    store = JournalStore(test_config.journal.path)
+    store.open()
+    kinds = [r.kind for r in store.iter_all()]
+    assert kinds == ["daemon.start", "daemon.fault", "daemon.stop"]
+    store.close()
+
+
+@pytest.mark.asyncio
+async def test_task_that_returns_early_is_a_fault_too(test_config: config.Config) -> None:
+    d = Daemon(test_config)
+    await d.start()
+    try:
+
+        async def quits() -> None:
+            await asyncio.sleep(0)
+
+        d.supervisor.spawn("quitter", quits())
+        await asyncio.sleep(0.05)
+        assert d.state == "FAULT"
+        assert d.faults[0].reason == "task exited unexpectedly"
+    finally:
+        await d.stop()
+
+
+@pytest.mark.asyncio
+async def test_failed_start_component_is_not_stopped_and_start_raises(
+    test_config: config.Config,
+) -> None:
+    class Broken:
+        name = "broken"
+
+        async def start(self) -> None:
+            raise RuntimeError("no camera")
+
+        async def stop(self) -> None:
+            raise AssertionError("never started, must not be stopped")
+
+    d = Daemon(test_config, extra_components=[Broken()])
+    with pytest.raises(RuntimeError, match="no camera"):
+        await d.start()
+    await d.stop()
+    assert d.state == "STOPPED"
+
+
+@pytest.mark.asyncio
+async def test_busy_port_fails_start_clearly(test_config: config.Config) -> None:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        sock.listen()
+        port = sock.getsockname()[1]
+        cfg = test_config.model_copy(update={"api": config.ApiConfig(port=port)})
+        d = Daemon(cfg)
+        with pytest.raises(RuntimeError, match=f"cannot listen on 127.0.0.1:{port}"):
+            await d.start()
+        await d.stop()
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_run_serves_health_quickly_and_exits_0_on_signal(tmp_path: Path, sig: int) -> None:
+    port = _free_port()
+    cfg_file = tmp_path / "c.toml"
+    # Every section has safe defaults, so a file naming only what differs is a full config.
+    cfg_file.write_text(
+        f"[api]\nport = {port}\n[view]\nenabled = false\n"
+        f'[journal]\npath = "{tmp_path / "j.sqlite3"}"\n'
+    )
+    start = time.monotonic()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "needled", "--config", str(cfg_file), "run"],
+        cwd=REPO,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "PYTHONPATH": str(REPO)},
+    )
+    try:
+        while True:
+            assert time.monotonic() - start < 10.0, "health not up within 10 s"
+            try:
+                r = httpx.get(f"http://127.0.0.1:{port}/api/v1/health", timeout=0.5)
+                if r.status_code == 200:
+                    break
+            except httpx.TransportError:
+                time.sleep(0.1)
+        proc.send_signal(sig)
+        t_sig = time.monotonic()
+        rc = proc.wait(timeout=10)
+        stop_s = time.monotonic() - t_sig
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.stderr is not None
+    err = proc.stderr.read()
+    assert rc == 0, err
+    assert stop_s < 5.0
+    assert "needled ready" in err and "stop requested" in err

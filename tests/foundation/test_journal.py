@@ -1,0 +1,119 @@
+from __future__ import annotations
+
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from needled.journal import Journal, JournalError, JournalStore
+
+CHILD = r"""
+import sys
+from needled.journal import JournalStore
+store = JournalStore(sys.argv[1]); store.open()
+n = 0
+while True:  # append forever; each printed id is an acknowledgement to the parent
+    rid = store.append("command.test", {"n": n, "pad": "x" * 200}, source="child")
+    print(rid, flush=True)
+    n += 1
+"""
+
+
+def test_append_query_by_kind_prefix_and_time(tmp_path: Path) -> None:
+    store = JournalStore(tmp_path / "j.sqlite3")
+    store.open()
+    t0 = time.time()
+    a = store.append("procedure.transition", {"to": "READY"})
+    store.append("procedure_other", {"x": 1})  # not under the "procedure." prefix
+    b = store.append("fault", {"reason": "x"}, durable=False)
+    assert [r.id for r in store.query(kind="procedure")] == [a]
+    assert [r.id for r in store.query(kind="fault")] == [b]
+    assert store.query(kind="procedure.transition")[0].payload == {"to": "READY"}
+    assert len(store.query(since_unix_s=t0 - 1, until_unix_s=time.time() + 1)) == 3
+    assert store.query(since_unix_s=time.time() + 100) == []
+    assert [r.id for r in store.query(after_id=a, limit=1)] == [a + 1]
+    assert [r.id for r in store.iter_all(batch=2)] == [1, 2, 3]
+    store.close()
+
+
+def test_journal_is_append_only_at_database_level(tmp_path: Path) -> None:
+    store = JournalStore(tmp_path / "j.sqlite3")
+    store.open()
+    store.append("command.x", {})
+    with pytest.raises(sqlite3.IntegrityError, match="append-only"):
+        store.conn.execute("UPDATE records SET kind='y'")
+    with pytest.raises(sqlite3.IntegrityError, match="append-only"):
+        store.conn.execute("DELETE FROM records")
+    assert store.count() == 1
+
+
+def test_bad_kind_and_nan_payload_refused_and_nothing_written(tmp_path: Path) -> None:
+    store = JournalStore(tmp_path / "j.sqlite3")
+    store.open()
+    with pytest.raises(ValueError, match="dotted lower-case"):
+        store.append("Bad Kind", {})
+    with pytest.raises(ValueError):
+        store.append("command.x", {"depth_mm": float("nan")})
+    assert store.count() == 0
+
+
+def test_wal_mode_and_schema_version_checked(tmp_path: Path) -> None:
+    path = tmp_path / "j.sqlite3"
+    store = JournalStore(path)
+    store.open()
+    assert store.conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+    store.conn.execute("DROP TRIGGER records_no_update")  # simulate an old/foreign file
+    store.conn.execute("INSERT OR REPLACE INTO meta VALUES ('schema_version', '99')")
+    store.close()
+    with pytest.raises(JournalError, match="schema version 99"):
+        JournalStore(path).open()
+
+
+@pytest.mark.asyncio
+async def test_async_journal_round_trip(tmp_path: Path) -> None:
+    journal = Journal(tmp_path / "sub" / "j.sqlite3")  # parent folder is created
+    await journal.start()
+    ids = [await journal.append("command.move", {"i": i}) for i in range(5)]
+    assert ids == [1, 2, 3, 4, 5]
+    records = await journal.query(kind="command")
+    assert [r.payload["i"] for r in records] == list(range(5))
+    assert await journal.count() == 5
+    await journal.stop()
+    with pytest.raises(JournalError):
+        await journal.append("command.move", {})
+
+
+def test_acknowledged_records_survive_sigkill(tmp_path: Path) -> None:
+    """A writer killed with SIGKILL mid-stream loses nothing it had acknowledged."""
+    path = tmp_path / "j.sqlite3"
+    repo = Path(__file__).resolve().parents[2]
+    child = subprocess.Popen(
+        [sys.executable, "-c", CHILD, str(path)],
+        stdout=subprocess.PIPE,
+        text=True,
+        cwd=repo,
+        env={**os.environ, "PYTHONPATH": str(repo)},
+    )
+    assert child.stdout is not None
+    acked: list[int] = []
+    try:
+        while len(acked) < 300:
+            line = child.stdout.readline()
+            assert line, "child died before acknowledging 300 records"
+            acked.append(int(line))
+    finally:
+        os.kill(child.pid, signal.SIGKILL)  # mid-stream: the child is inside a write
+        child.wait(10)
+    assert child.returncode == -signal.SIGKILL
+    store = JournalStore(path)
+    store.open()
+    assert store.integrity_ok()
+    present = {r.id for r in store.iter_all()}
+    assert set(acked) <= present
+    assert acked == list(range(1, len(acked) + 1))  # acknowledged in order, no gaps
+    store.close()
