@@ -23,12 +23,13 @@ from needled.events import EventBus, Topic
 from needled.journal import Journal
 from needled.lagprobe import LoopLagProbe
 from needled.metrics import MetricsRegistry, Sample
+from needled.procedure.machine import ProcedureMachine, State
 from needled.sdnotify import SystemdNotifier
 from needled.supervisor import Supervisor
 
 log = logging.getLogger(__name__)
 
-DaemonState = Literal["STARTING", "RUNNING", "FAULT", "STOPPING", "STOPPED"]
+Lifecycle = Literal["STARTING", "RUNNING", "STOPPING", "STOPPED"]
 
 
 class Component(Protocol):
@@ -68,7 +69,8 @@ class Daemon:
         self.journal = Journal(cfg.journal.path)
         self.lag_probe = LoopLagProbe(cfg.daemon.loop_lag_probe_interval_ms)
         self.notifier = SystemdNotifier()
-        self.state: DaemonState = "STOPPED"
+        self.lifecycle: Lifecycle = "STOPPED"
+        self.procedure = ProcedureMachine(self.journal, self.bus)
         self.faults: list[Fault] = []
         self.components: list[Component] = list(extra_components)
         self.api: Any = None
@@ -82,7 +84,7 @@ class Daemon:
         from needled.api.app import create_app
         from needled.api.server import ApiServer
 
-        self.state = "STARTING"
+        self.lifecycle = "STARTING"
         self._start_monotonic_s = time.monotonic()
         await self.journal.start()
         await self.journal.append(
@@ -99,8 +101,7 @@ class Daemon:
             create_app(self), self.cfg.api.host, self.cfg.api.port, self.supervisor
         )
         await self.api.start()
-        if self.state == "STARTING":
-            self.state = "RUNNING"
+        self.lifecycle = "RUNNING"
         self.notifier.notify("READY=1")
         log.info(
             "needled ready",
@@ -108,9 +109,9 @@ class Daemon:
         )
 
     async def stop(self) -> None:
-        if self.state in ("STOPPING", "STOPPED"):
+        if self.lifecycle in ("STOPPING", "STOPPED"):
             return
-        self.state = "STOPPING"
+        self.lifecycle = "STOPPING"
         self.notifier.notify("STOPPING=1")
         timeout_s = self.cfg.daemon.shutdown_timeout_s
         if self.api is not None:
@@ -126,10 +127,11 @@ class Daemon:
         self._started.clear()
         await self.supervisor.stop(timeout_s / 2)
         try:
+            await self.procedure.flush()
             await self.journal.append("daemon.stop", {"faults": len(self.faults)})
         finally:
             await self.journal.stop()
-        self.state = "STOPPED"
+        self.lifecycle = "STOPPED"
 
     def request_stop(self) -> None:
         self._stop_requested.set()
@@ -152,20 +154,31 @@ class Daemon:
     def _on_fault(self, source: str, reason: str) -> None:
         fault = Fault(source=source, reason=reason, time_unix_s=time.time())
         self.faults.append(fault)
-        if self.state in ("STARTING", "RUNNING"):
-            self.state = "FAULT"
         log.error("FAULT latched", extra={"source": source, "reason": reason})
         self.bus.publish(FAULT_TOPIC, fault)
-        if self.state != "STOPPING":
+        if self.lifecycle in ("STARTING", "RUNNING"):
+            self.procedure.latch_now("fault", f"{source}: {reason}", "daemon")
             self.supervisor.spawn(
                 "journal_fault", self.journal.append("daemon.fault", asdict(fault)), forever=False
             )
+
+    async def emergency_stop(self, reason: str, actor: str) -> None:
+        """STOP: latch ESTOP at once, then halt motion. Never refused, never waits on a disk
+        before the state has changed."""
+        self.procedure.latch_now("estop", reason, actor)
+        log.warning("ESTOP", extra={"reason": reason, "actor": actor})
+        await self.procedure.flush()
 
     def raise_fault(self, source: str, reason: str) -> None:
         """Latch FAULT on behalf of a component (for faults that are not task crashes)."""
         self._on_fault(source, reason)
 
     # ----------------------------------------------------------------- read side
+    @property
+    def state(self) -> State:
+        """The one state clients see: the procedure's (FAULT included)."""
+        return self.procedure.state
+
     @property
     def uptime_s(self) -> float:
         return time.monotonic() - self._start_monotonic_s
@@ -188,7 +201,9 @@ class Daemon:
         return [
             Sample("needled_up", 1.0, "1 while the daemon serves"),
             Sample("needled_uptime_seconds", self.uptime_s, "seconds since start"),
-            Sample("needled_fault_latched", 1.0 if self.state == "FAULT" else 0.0, "1 when FAULT"),
+            Sample(
+                "needled_fault_latched", 1.0 if self.state == State.FAULT else 0.0, "1 in FAULT"
+            ),
             Sample("needled_loop_lag_p99_ms", lag["p99_ms"], "event-loop lag p99 (recent)"),
             Sample("needled_loop_lag_max_ms", lag["max_ms"], "event-loop lag max since start"),
             Sample("needled_events_published_total", self.bus.published_total, "events", "counter"),

@@ -12,7 +12,9 @@ from fastapi import FastAPI, Request, Response
 from fastapi.responses import JSONResponse
 
 from needled import __version__
-from needled.api.routes import system
+from needled.api.auth import TokenAuth
+from needled.api.routes import events, journal, procedure, system
+from needled.procedure.machine import WrongState
 
 if TYPE_CHECKING:
     from needled.daemon import Daemon
@@ -29,7 +31,13 @@ def create_app(daemon: Daemon) -> FastAPI:
         openapi_url="/openapi.json",
     )
     app.state.daemon = daemon
-    app.include_router(system.router)
+    app.state.auth = TokenAuth(daemon.cfg.auth.tokens)
+    for module in (system, procedure, journal, events):
+        app.include_router(module.router)
+
+    @app.exception_handler(WrongState)
+    async def wrong_state(_: Request, exc: WrongState) -> JSONResponse:
+        return JSONResponse({"detail": str(exc), "state": exc.state.value}, status_code=409)
 
     @app.middleware("http")
     async def log_requests(

@@ -39,6 +39,8 @@ class Status(ApiModel):
     name: str
     version: str
     state: str
+    lifecycle: str
+    position_known: bool
     mode: Literal["simulation", "hardware"]
     uptime_s: float
     loop_lag: LoopLag

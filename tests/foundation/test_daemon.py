@@ -44,9 +44,10 @@ class CrashingComponent:
 @pytest.mark.asyncio
 async def test_health_and_status(client: httpx.AsyncClient) -> None:
     health = (await client.get("/api/v1/health")).json()
-    assert health == {"status": "ok", "state": "RUNNING"}
+    assert health == {"status": "ok", "state": "UNCALIBRATED"}
     status = (await client.get("/api/v1/status")).json()
-    assert status["state"] == "RUNNING" and status["mode"] == "simulation"
+    assert status["state"] == "UNCALIBRATED" and status["mode"] == "simulation"
+    assert status["lifecycle"] == "RUNNING" and status["position_known"] is False
     assert status["fault_reason"] is None
     assert status["components"]["api"]["ok"] and status["components"]["journal"]["ok"]
     assert set(status["loop_lag"]) == {"last_ms", "p50_ms", "p99_ms", "max_ms"}
@@ -95,7 +96,7 @@ async def test_crashing_task_latches_fault_and_daemon_keeps_serving(
     store = JournalStore(test_config.journal.path)
     store.open()
     kinds = [r.kind for r in store.iter_all()]
-    assert kinds == ["daemon.start", "daemon.fault", "daemon.stop"]
+    assert kinds == ["daemon.start", "procedure.transition", "daemon.fault", "daemon.stop"]
     store.close()
 
 
@@ -110,7 +111,7 @@ async def test_task_that_returns_early_is_a_fault_too(test_config: config.Config
 
         d.supervisor.spawn("quitter", quits())
         await asyncio.sleep(0.05)
-        assert d.state == "FAULT"
+        assert d.state == "FAULT" and d.lifecycle == "RUNNING"
         assert d.faults[0].reason == "task exited unexpectedly"
     finally:
         await d.stop()
@@ -133,7 +134,7 @@ async def test_failed_start_component_is_not_stopped_and_start_raises(
     with pytest.raises(RuntimeError, match="no camera"):
         await d.start()
     await d.stop()
-    assert d.state == "STOPPED"
+    assert d.lifecycle == "STOPPED"
 
 
 @pytest.mark.asyncio

@@ -27,10 +27,12 @@ async def status(request: Request) -> Status:
         name=daemon.cfg.daemon.name,
         version=__version__,
         state=daemon.state,
+        lifecycle=daemon.lifecycle,
+        position_known=daemon.procedure.position_known,
         mode="simulation" if daemon.cfg.sim.enabled else "hardware",
         uptime_s=round(daemon.uptime_s, 3),
         loop_lag=daemon.lag_probe.snapshot(),
-        fault_reason=f"{faults[0].source}: {faults[0].reason}" if faults else None,
+        fault_reason=daemon.procedure.latched_reason if daemon.state == "FAULT" else None,
         faults=faults,
         components=daemon.component_health(),
     )

@@ -1,0 +1,72 @@
+"""Server-sent events: everything published on the daemon's event bus, as it happens.
+
+Browsers' EventSource cannot send headers, so the token may also come as ``?token=``; request
+logs record paths only, never query strings.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import json
+from collections.abc import AsyncIterator
+from typing import Any
+
+from fastapi import APIRouter, Query, Request
+from fastapi.responses import StreamingResponse
+
+from needled.events import Event
+
+router = APIRouter(prefix="/api/v1", tags=["events"])
+
+KEEPALIVE_S = 15.0
+
+
+def _jsonable(payload: Any) -> Any:
+    if dataclasses.is_dataclass(payload) and not isinstance(payload, type):
+        return dataclasses.asdict(payload)
+    if hasattr(payload, "model_dump"):
+        return payload.model_dump(mode="json")
+    return payload
+
+
+def encode_sse(event: Event[Any]) -> bytes:
+    data = json.dumps(
+        {"topic": event.topic, "payload": _jsonable(event.payload)},
+        separators=(",", ":"),
+        default=str,
+    )
+    return f"event: {event.topic}\ndata: {data}\n\n".encode()
+
+
+@router.get("/events")
+async def events(
+    request: Request,
+    topic: str = Query("", pattern=r"^[a-z0-9_.]*$", max_length=64),
+    token: str | None = Query(None, max_length=256),
+) -> StreamingResponse:
+    """SSE stream of bus events under ``topic`` (all when empty). Needs any valid token."""
+    header = request.headers.get("authorization", "")
+    presented = header[7:] if header.lower().startswith("bearer ") else token
+    request.app.state.auth.authenticate(presented)
+    bus = request.app.state.daemon.bus
+    sub = bus.subscribe(topic, maxsize=512)
+
+    async def stream() -> AsyncIterator[bytes]:
+        try:
+            yield b": connected\n\n"
+            while True:
+                try:
+                    event = await asyncio.wait_for(sub.get(), KEEPALIVE_S)
+                except TimeoutError:
+                    yield b": keepalive\n\n"
+                    continue
+                yield encode_sse(event)
+        finally:
+            sub.close()
+
+    return StreamingResponse(
+        stream(),
+        media_type="text/event-stream",
+        headers={"Cache-Control": "no-store", "X-Accel-Buffering": "no"},
+    )

@@ -1,0 +1,78 @@
+"""The journal, readable and exportable (NDJSON) by any authenticated role."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import AsyncIterator
+from typing import Any
+
+from fastapi import APIRouter, Query, Request
+from fastapi.responses import StreamingResponse
+
+from needled.api.auth import Planner
+from needled.api.schemas import ApiModel
+
+router = APIRouter(prefix="/api/v1/journal", tags=["journal"])
+
+
+class JournalRecord(ApiModel):
+    id: int
+    time_unix_s: float
+    kind: str
+    source: str
+    payload: dict[str, Any]
+
+
+class JournalPage(ApiModel):
+    records: list[JournalRecord]
+    # Pass as ``after_id`` to get the next page; null when this page was the last.
+    next_after_id: int | None
+
+
+@router.get("", response_model=JournalPage)
+async def query(
+    request: Request,
+    _: Planner,
+    since_unix_s: float | None = Query(None, ge=0, allow_inf_nan=False),
+    until_unix_s: float | None = Query(None, ge=0, allow_inf_nan=False),
+    kind: str | None = Query(None, pattern=r"^[a-z][a-z0-9_.]*$", max_length=64),
+    after_id: int = Query(0, ge=0),
+    limit: int = Query(200, ge=1, le=1000),
+) -> JournalPage:
+    journal = request.app.state.daemon.journal
+    rows = await journal.query(
+        since_unix_s=since_unix_s,
+        until_unix_s=until_unix_s,
+        kind=kind,
+        after_id=after_id,
+        limit=limit,
+    )
+    return JournalPage(
+        records=[JournalRecord(**r.as_dict()) for r in rows],
+        next_after_id=rows[-1].id if len(rows) == limit else None,
+    )
+
+
+@router.get("/export")
+async def export(
+    request: Request,
+    _: Planner,
+) -> StreamingResponse:
+    """Every record, one JSON object per line, streamed in pages so memory stays flat."""
+    journal = request.app.state.daemon.journal
+
+    async def lines() -> AsyncIterator[bytes]:
+        after = 0
+        while True:
+            rows = await journal.query(after_id=after, limit=1000)
+            if not rows:
+                return
+            for r in rows:
+                yield (json.dumps(r.as_dict(), separators=(",", ":")) + "\n").encode()
+            after = rows[-1].id
+
+    return StreamingResponse(
+        lines(),
+        media_type="application/x-ndjson",
+        headers={"Content-Disposition": "attachment; filename=needled-journal.ndjson"},
+    )

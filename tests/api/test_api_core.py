@@ -1,0 +1,118 @@
+from __future__ import annotations
+
+import asyncio
+import json
+
+import httpx
+import pytest
+
+from needled.daemon import Daemon
+
+PLANNER = {"Authorization": "Bearer planner-dev"}
+CLINICIAN = {"Authorization": "Bearer clinician-dev"}
+SERVICE = {"Authorization": "Bearer service-dev"}
+
+
+@pytest.mark.asyncio
+async def test_missing_and_unknown_tokens_are_401(client: httpx.AsyncClient) -> None:
+    r = await client.get("/api/v1/procedure")
+    assert r.status_code == 401 and r.json()["detail"] == "missing bearer token"
+    r = await client.get("/api/v1/procedure", headers={"Authorization": "Bearer nope"})
+    assert r.status_code == 401 and r.json()["detail"] == "unknown bearer token"
+    assert r.headers["www-authenticate"] == "Bearer"
+
+
+@pytest.mark.asyncio
+async def test_allowed_actions_follow_the_role(client: httpx.AsyncClient) -> None:
+    planner = (await client.get("/api/v1/procedure", headers=PLANNER)).json()
+    clinician = (await client.get("/api/v1/procedure", headers=CLINICIAN)).json()
+    assert planner["state"] == "UNCALIBRATED"
+    assert "calibrate" not in planner["allowed_actions"]
+    assert "calibrate" in clinician["allowed_actions"]
+    assert "estop" in planner["allowed_actions"]
+
+
+@pytest.mark.asyncio
+async def test_stop_from_any_role_latches_and_only_clinician_resets(
+    daemon: Daemon, client: httpx.AsyncClient
+) -> None:
+    r = await client.post("/api/v1/stop", headers=PLANNER, json={"reason": "patient moved"})
+    assert r.status_code == 200 and r.json()["state"] == "ESTOP"
+    assert "patient moved" in r.json()["latched_reason"]
+    r = await client.post("/api/v1/reset", headers=PLANNER)
+    assert r.status_code == 403 and "clinician role" in r.json()["detail"]
+    assert daemon.state == "ESTOP"  # a refused request changes nothing
+    r = await client.post("/api/v1/reset", headers=CLINICIAN)
+    assert r.status_code == 200 and r.json()["state"] == "UNCALIBRATED"
+    r = await client.post("/api/v1/reset", headers=CLINICIAN)
+    assert r.status_code == 409
+    assert r.json() == {
+        "detail": "cannot reset in state UNCALIBRATED; allowed here: calibrate, estop",
+        "state": "UNCALIBRATED",
+    }
+    records = (await client.get("/api/v1/journal?kind=procedure", headers=PLANNER)).json()
+    assert [x["payload"]["trigger"] for x in records["records"]] == [
+        "estop",
+        "reset_uncalibrated",
+    ]
+
+
+@pytest.mark.asyncio
+async def test_stop_body_is_validated(client: httpx.AsyncClient) -> None:
+    r = await client.post("/api/v1/stop", headers=PLANNER, json={"reason": 5, "extra": 1})
+    assert r.status_code == 422
+    fields = {tuple(e["loc"]) for e in r.json()["detail"]}
+    assert ("body", "reason") in fields and ("body", "extra") in fields
+
+
+@pytest.mark.asyncio
+async def test_journal_query_validation_paging_and_export(
+    daemon: Daemon, client: httpx.AsyncClient
+) -> None:
+    for i in range(5):
+        await daemon.journal.append("command.test", {"i": i})
+    r = await client.get("/api/v1/journal?kind=command&limit=2", headers=PLANNER)
+    page = r.json()
+    assert [x["payload"]["i"] for x in page["records"]] == [0, 1]
+    r = await client.get(
+        f"/api/v1/journal?kind=command&limit=2&after_id={page['next_after_id']}", headers=PLANNER
+    )
+    assert [x["payload"]["i"] for x in r.json()["records"]] == [2, 3]
+    assert (await client.get("/api/v1/journal?limit=0", headers=PLANNER)).status_code == 422
+    bad = await client.get("/api/v1/journal?kind=DROP%20TABLE", headers=PLANNER)
+    assert bad.status_code == 422
+    nan = await client.get("/api/v1/journal?since_unix_s=nan", headers=PLANNER)
+    assert nan.status_code == 422
+    export = await client.get("/api/v1/journal/export", headers=PLANNER)
+    lines = [json.loads(x) for x in export.text.splitlines()]
+    assert lines[0]["kind"] == "daemon.start"
+    assert [x["payload"]["i"] for x in lines if x["kind"] == "command.test"] == list(range(5))
+
+
+@pytest.mark.asyncio
+async def test_transition_table_is_served(client: httpx.AsyncClient) -> None:
+    table = (await client.get("/api/v1/procedure/table", headers=PLANNER)).json()
+    assert "ESTOP" in table["states"]
+    assert any(t["trigger"] == "approve" for t in table["transitions"])
+
+
+@pytest.mark.asyncio
+async def test_sse_streams_state_changes(daemon: Daemon, client: httpx.AsyncClient) -> None:
+    r = await client.get("/api/v1/events")
+    assert r.status_code == 401
+    got: list[dict[str, object]] = []
+
+    async def listen() -> None:
+        async with client.stream("GET", "/api/v1/events?topic=procedure&token=planner-dev") as s:
+            assert s.status_code == 200
+            async for line in s.aiter_lines():
+                if line.startswith("data: "):
+                    got.append(json.loads(line[6:]))
+                    return
+
+    task = asyncio.create_task(listen())
+    await asyncio.sleep(0.2)
+    await client.post("/api/v1/stop", headers=SERVICE)
+    await asyncio.wait_for(task, 5.0)
+    assert got[0]["topic"] == "procedure.state"
+    assert got[0]["payload"]["state"] == "ESTOP"  # type: ignore[index]

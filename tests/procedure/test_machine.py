@@ -1,0 +1,143 @@
+from __future__ import annotations
+
+import asyncio
+import json
+from collections.abc import AsyncIterator
+from pathlib import Path
+
+import pytest
+import pytest_asyncio
+
+from needled.events import EventBus
+from needled.journal import Journal
+from needled.procedure.machine import (
+    ALL,
+    LATCHED,
+    MOVING,
+    NEEDLE_IN,
+    STATE_TOPIC,
+    TABLE,
+    ProcedureMachine,
+    State,
+    WrongState,
+    allowed_triggers,
+    table_json,
+)
+
+
+@pytest_asyncio.fixture
+async def journal(tmp_path: Path) -> AsyncIterator[Journal]:
+    j = Journal(tmp_path / "j.sqlite3")
+    await j.start()
+    yield j
+    await j.stop()
+
+
+def test_every_state_is_reachable_and_can_always_stop() -> None:
+    targets = {t.target for t in TABLE} | {State.UNCALIBRATED}
+    assert targets == set(ALL)
+    for state in ALL:
+        assert "estop" in allowed_triggers(state)
+        if state != State.FAULT:
+            assert "fault" in allowed_triggers(state)
+
+
+def test_nothing_moves_the_robot_with_a_needle_in_the_patient() -> None:
+    for t in TABLE:
+        if t.target in MOVING:
+            assert not (t.sources & NEEDLE_IN), t.trigger
+            assert not (t.sources & LATCHED), t.trigger
+
+
+def test_only_clinicians_start_motion_and_latches_are_left_only_by_reset() -> None:
+    for t in TABLE:
+        if t.target in MOVING:
+            assert "planner" not in t.roles and "clinician" in t.roles
+        if t.sources & LATCHED and t.target not in LATCHED:
+            assert t.trigger.startswith("reset_")
+
+
+def test_table_json_is_the_table() -> None:
+    doc = json.loads(table_json())
+    assert [t["trigger"] for t in doc["transitions"]] == [t.trigger for t in TABLE]
+    assert set(doc["states"]) == {s.value for s in State}
+
+
+@pytest.mark.asyncio
+async def test_happy_path_is_journaled_and_published(journal: Journal) -> None:
+    bus = EventBus()
+    sub = bus.subscribe("procedure")
+    m = ProcedureMachine(journal, bus)
+    for trigger in [
+        "calibrate",
+        "calibration_done",
+        "plan",
+        "approve",
+        "positioning_done",
+        "insert",
+        "insertion_complete",
+        "retract",
+        "retraction_done",
+    ]:
+        await m.fire(trigger, cause="test", actor="clinician")
+    assert m.state == State.READY and m.position_known
+    records = await journal.query(kind="procedure.transition")
+    assert [r.payload["trigger"] for r in records][:2] == ["calibrate", "calibration_done"]
+    assert len(records) == 9 and sub.pending() == 9
+    assert (await sub.get()).topic == STATE_TOPIC.name
+
+
+@pytest.mark.asyncio
+async def test_wrong_state_changes_nothing_and_says_why(journal: Journal) -> None:
+    m = ProcedureMachine(journal, EventBus())
+    with pytest.raises(WrongState, match="cannot approve in state UNCALIBRATED"):
+        await m.fire("approve", "test")
+    assert m.state == State.UNCALIBRATED
+    assert await journal.count() == 0
+
+
+@pytest.mark.asyncio
+async def test_estop_latches_and_reset_depends_on_position(journal: Journal) -> None:
+    m = ProcedureMachine(journal, EventBus())
+    await m.fire("calibrate", "t")
+    await m.fire("calibration_done", "t")
+    await m.fire("estop", "STOP pressed", actor="planner")
+    assert m.state == State.ESTOP and m.latched_reason == "STOP pressed"
+    with pytest.raises(WrongState):
+        await m.fire("calibrate", "t")
+    await m.reset("clinician")
+    assert m.state == State.READY  # zero still known
+    await m.fire("fault", "link lost")
+    await m.lose_position("link lost during motion")
+    assert m.state == State.FAULT  # stays latched
+    await m.reset("clinician")
+    assert m.state == State.UNCALIBRATED
+
+
+@pytest.mark.asyncio
+async def test_position_lost_from_anywhere_requires_recalibration(journal: Journal) -> None:
+    m = ProcedureMachine(journal, EventBus())
+    await m.fire("calibrate", "t")
+    await m.fire("calibration_done", "t")
+    await m.fire("plan", "t")
+    await m.fire("approve", "t")
+    await m.lose_position("MCU reset")
+    assert m.state == State.UNCALIBRATED and not m.position_known
+
+
+@pytest.mark.asyncio
+async def test_estop_during_a_pending_transition_wins(journal: Journal) -> None:
+    m = ProcedureMachine(journal, EventBus())
+    await m.fire("calibrate", "t")
+    await m.fire("calibration_done", "t")
+    pending = asyncio.create_task(m.fire("plan", "t"))
+    await asyncio.sleep(0)  # plan is now waiting on the journal
+    m.latch_now("estop", "STOP", "clinician")
+    with pytest.raises(WrongState):
+        await pending
+    assert m.state == State.ESTOP
+    await m.flush()
+    kinds = [r.kind for r in await journal.query(kind="procedure")]
+    assert "procedure.superseded" in kinds
+    last = (await journal.query(kind="procedure.transition"))[-1]
+    assert last.payload["trigger"] == "estop"
