@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 # Debian packages the tests need: the AVR toolchain and simavr for the firmware, chromium for the
 # clinician-panel browser tests.
 DEBIAN_PACKAGES := gcc-avr avr-libc binutils-avr simavr libsimavr-dev libsimavrparts1 libelf-dev \
-                   make gcc
+                   make gcc chromium
 
 .PHONY: run test lint debian-deps venv clean
 

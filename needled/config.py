@@ -36,6 +36,7 @@ class DaemonConfig(Section):
 class ApiConfig(Section):
     host: str = Field(default="127.0.0.1", min_length=1)
     port: int = Field(default=8470, ge=0, le=65535)
+    static_dir: Path = Path("static")
 
 
 class ViewConfig(Section):

@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING
 
 from fastapi import FastAPI, Request, Response
 from fastapi.responses import JSONResponse
+from fastapi.staticfiles import StaticFiles
 
 from needled import __version__
 from needled.api.auth import TokenAuth
@@ -66,4 +67,10 @@ def create_app(daemon: Daemon) -> FastAPI:
         )
         return response
 
+    static = daemon.cfg.api.static_dir
+    if static.is_dir():
+        # Mounted last so it never shadows an API route.
+        app.mount("/", StaticFiles(directory=static, html=True), name="panel")
+    else:
+        log.warning("clinician panel not found", extra={"static_dir": str(static)})
     return app

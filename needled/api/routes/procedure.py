@@ -15,6 +15,7 @@ router = APIRouter(prefix="/api/v1", tags=["procedure"])
 
 
 class ProcedureView(ApiModel):
+    role: str
     state: str
     position_known: bool
     latched_reason: str | None
@@ -32,6 +33,7 @@ def _view(request: Request, principal: Principal) -> ProcedureView:
     if m.state.value in ("FAULT", "ESTOP") and principal.at_least("clinician"):
         actions.append("reset")
     return ProcedureView(
+        role=principal.role,
         state=m.state.value,
         position_known=m.position_known,
         latched_reason=m.latched_reason,

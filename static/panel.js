@@ -1,0 +1,160 @@
+// needled clinician panel: plain JS, no build step, no network beyond the daemon itself.
+"use strict";
+
+const API = "/api/v1";
+const ACTIONS = {
+  calibrate: () => post("/calibration"),
+  approve: () => plan ? post(`/plans/${plan.plan_id}/approve`) : say("no plan to approve", true),
+  cancel_plan: () => plan ? post(`/plans/${plan.plan_id}/cancel`) : say("no plan", true),
+  insert: () => post("/insertion/start"),
+  insertion_complete: () => post("/insertion/complete"),
+  retract: () => post("/insertion/retract"),
+  retraction_done: () => post("/insertion/retracted"),
+  reset: () => post("/reset"),
+};
+
+let token = sessionStorage.getItem("needled-token") || "";
+let plan = null;          // the plan on screen: approval always names this exact plan
+let allowed = [];
+let events = null;
+
+const $ = (sel) => document.querySelector(sel);
+
+function say(text, error = false) {
+  const m = $("#message");
+  m.textContent = text;
+  m.className = error ? "error" : "";
+}
+
+async function call(method, path, body) {
+  const headers = { Authorization: `Bearer ${token}` };
+  if (body !== undefined) headers["Content-Type"] = "application/json";
+  const r = await fetch(API + path, {
+    method, headers, body: body === undefined ? undefined : JSON.stringify(body),
+  });
+  let data = null;
+  try { data = await r.json(); } catch (_) { /* empty body */ }
+  if (r.status === 401) { showLogin(true); }
+  if (!r.ok) {
+    const detail = data && data.detail;
+    const text = Array.isArray(detail)
+      ? detail.map((e) => `${e.loc.join(".")}: ${e.msg}`).join("; ")
+      : (detail || r.statusText);
+    throw new Error(`${r.status}: ${text}`);
+  }
+  return data;
+}
+
+async function post(path, body) {
+  try {
+    const data = await call("POST", path, body);
+    say(`${path.split("/").pop()}: ok`);
+    await refresh();
+    return data;
+  } catch (e) {
+    say(e.message, true);
+    return null;
+  }
+}
+
+function showLogin(show) {
+  $("#login").hidden = !show;
+}
+
+function render(proc, status) {
+  $("#state").textContent = proc.state;
+  $("#state").dataset.state = proc.state;
+  const latched = $("#latched");
+  latched.hidden = !proc.latched_reason || !["FAULT", "ESTOP"].includes(proc.state);
+  latched.textContent = proc.latched_reason ? `Reason: ${proc.latched_reason}` : "";
+  allowed = proc.allowed_actions;
+  for (const b of document.querySelectorAll("[data-action]")) {
+    b.disabled = !allowed.includes(b.dataset.action);
+  }
+  $("#mode").textContent = status.mode;
+  $("#role").textContent = proc.role;
+  $("#conn").textContent = "online";
+  $("#conn").className = "pill on";
+  $("#guidance").hidden = !["POSITIONED", "INSERTING", "INSERTED"].includes(proc.state);
+}
+
+function renderPlan(p) {
+  plan = p && p.reachable ? p : null;
+  const el = $("#plan");
+  if (!p) { el.textContent = ""; return; }
+  if (!p.reachable) {
+    el.innerHTML = "";
+    const div = document.createElement("div");
+    div.className = "unreachable";
+    div.textContent = `Unreachable: ${p.reason}`;
+    el.append(div);
+    return;
+  }
+  const rows = Object.entries(p.joints).map(([k, v]) => `<tr><th>${k}</th><td>${v}</td></tr>`);
+  el.innerHTML = `<table><tr><th>plan</th><td>${p.plan_id}</td></tr>${rows.join("")}
+    <tr><th>insertion depth</th><td>${p.insertion_depth_mm.toFixed(1)} mm</td></tr>
+    <tr><th>predicted tip error</th><td>${p.predicted_tip_error_mm.toFixed(3)} mm</td></tr>
+    </table>`;
+  $("#depth").textContent = `${p.insertion_depth_mm.toFixed(1)} mm`;
+}
+
+async function refresh() {
+  if (!token) { showLogin(true); return; }
+  try {
+    const [proc, status] = await Promise.all([call("GET", "/procedure"), call("GET", "/status")]);
+    render(proc, status);
+    if (!events) openEvents();
+  } catch (e) {
+    $("#conn").textContent = "offline";
+    $("#conn").className = "pill off";
+  }
+}
+
+function openEvents() {
+  events = new EventSource(`${API}/events?token=${encodeURIComponent(token)}`);
+  events.onmessage = () => {};
+  events.addEventListener("procedure.state", (ev) => {
+    const e = JSON.parse(ev.data).payload;
+    const li = document.createElement("li");
+    li.textContent = `${new Date(e.time_unix_s * 1000).toLocaleTimeString()} `
+      + `${e.previous} → ${e.state} (${e.trigger}: ${e.cause})`;
+    $("#log").prepend(li);
+    refresh();
+  });
+  events.onerror = () => { events.close(); events = null; };
+}
+
+function num(form, name) {
+  const v = form.elements[name].value;
+  return v === "" ? null : Number(v);
+}
+
+$("#stop").addEventListener("click", async () => {
+  // STOP first, questions later: no confirmation dialog.
+  if (!token) { say("sign in to use STOP from this panel", true); showLogin(true); return; }
+  await post("/stop", { reason: "STOP pressed on the clinician panel" });
+});
+
+for (const b of document.querySelectorAll("#actions [data-action]")) {
+  b.addEventListener("click", () => ACTIONS[b.dataset.action]());
+}
+
+$("#target-form").addEventListener("submit", async (ev) => {
+  ev.preventDefault();
+  const f = ev.target;
+  const body = { frame: "robot", target_mm: [num(f, "tx"), num(f, "ty"), num(f, "tz")] };
+  const entry = [num(f, "ex"), num(f, "ey"), num(f, "ez")];
+  if (entry.some((v) => v !== null)) body.entry_mm = entry;
+  renderPlan(await post("/targets", body));
+});
+
+$("#login-form").addEventListener("submit", async (ev) => {
+  ev.preventDefault();
+  token = $("#token").value.trim();
+  sessionStorage.setItem("needled-token", token);
+  showLogin(false);
+  await refresh();
+});
+
+refresh();
+setInterval(refresh, 1000);
