@@ -1,0 +1,107 @@
+from __future__ import annotations
+
+import asyncio
+from pathlib import Path
+
+import pytest
+
+from needled.events import EventBus
+from needled.journal import Journal
+from needled.lagprobe import LoopLagProbe
+from needled.procedure.machine import ProcedureMachine, State
+from needled.procedure.safety import (
+    FreshnessMonitor,
+    LoopLagMonitor,
+    SafetySupervisor,
+    ThresholdMonitor,
+)
+
+
+async def _moving_machine(tmp_path: Path) -> tuple[Journal, ProcedureMachine]:
+    journal = Journal(tmp_path / "j.sqlite3")
+    await journal.start()
+    m = ProcedureMachine(journal, EventBus())
+    await m.fire("calibrate", "test")  # CALIBRATING: a moving state
+    return journal, m
+
+
+@pytest.mark.asyncio
+async def test_stale_feed_during_motion_halts_then_latches_fault(tmp_path: Path) -> None:
+    journal, m = await _moving_machine(tmp_path)
+    halted: list[str] = []
+
+    async def halt(reason: str) -> None:
+        assert m.state == State.CALIBRATING  # motors halted before the state changes
+        halted.append(reason)
+
+    last = [0.0]
+    mon = FreshnessMonitor("camera", lambda: last[0], max_age_ms=100, what="camera frame")
+    safety = SafetySupervisor(m, halt, [mon], period_ms=5)
+    assert safety.check_once(0.05) is None
+    tripped = safety.check_once(0.25)
+    assert tripped == ("camera", "camera frame is 250 ms old (limit 100 ms)")
+    await safety.shutdown(tripped[1], tripped[0])
+    assert halted == ["camera frame is 250 ms old (limit 100 ms)"]
+    assert m.state == State.FAULT and m.latched_reason == "camera: " + halted[0]
+    records = await journal.query(kind="procedure.transition")
+    assert records[-1].payload["to"] == "FAULT"
+    await journal.stop()
+
+
+@pytest.mark.asyncio
+async def test_monitors_only_apply_in_their_states(tmp_path: Path) -> None:
+    journal = Journal(tmp_path / "j.sqlite3")
+    await journal.start()
+    m = ProcedureMachine(journal, EventBus())  # UNCALIBRATED: nothing moves
+
+    async def halt(reason: str) -> None:
+        raise AssertionError("must not halt")
+
+    mon = FreshnessMonitor("camera", lambda: None, max_age_ms=100, what="camera frame")
+    assert SafetySupervisor(m, halt, [mon]).check_once(10.0) is None
+    await journal.stop()
+
+
+@pytest.mark.asyncio
+async def test_failed_halt_still_latches_fault(tmp_path: Path) -> None:
+    journal, m = await _moving_machine(tmp_path)
+
+    async def halt(reason: str) -> None:
+        raise ConnectionError("serial link down")
+
+    safety = SafetySupervisor(m, halt)
+    with pytest.raises(ConnectionError):
+        await safety.shutdown("link lost", "link")
+    assert m.state == State.FAULT
+    await journal.stop()
+
+
+@pytest.mark.asyncio
+async def test_run_loop_trips_on_threshold_and_lag(tmp_path: Path) -> None:
+    journal, m = await _moving_machine(tmp_path)
+    halts: list[str] = []
+
+    async def halt(reason: str) -> None:
+        halts.append(reason)
+
+    error = [0.1]
+    follow = ThresholdMonitor("following", lambda: error[0], 0.5, "following error", "mm")
+    probe = LoopLagProbe(interval_ms=10)
+    lag = LoopLagMonitor(probe, limit_ms=50)
+    safety = SafetySupervisor(m, halt, [lag, follow], period_ms=5)
+    task = asyncio.create_task(safety.run())
+    await asyncio.sleep(0.03)
+    assert halts == []
+    error[0] = 0.8
+    await asyncio.sleep(0.05)
+    task.cancel()
+    assert halts == ["following error 0.800 mm exceeds 0.500 mm"]
+    assert m.state == State.FAULT
+    probe.record(80.0)
+    m2 = ProcedureMachine(journal, EventBus())
+    await m2.fire("calibrate", "t")
+    assert SafetySupervisor(m2, halt, [lag]).check_once(0.0) == (
+        "loop_lag",
+        "event-loop lag 80.0 ms exceeds 50.0 ms during motion",
+    )
+    await journal.stop()
