@@ -1,0 +1,190 @@
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import struct
+from collections.abc import AsyncIterator
+
+import numpy as np
+import pytest
+import pytest_asyncio
+from hypothesis import given
+from hypothesis import strategies as st
+
+from needled.igtl import codec
+from needled.igtl.server import IgtlServer, Reply
+
+
+def test_crc64_check_value() -> None:
+    # The catalogued check value of CRC-64/ECMA-182 (as used by OpenIGTLink).
+    assert codec.crc64(b"123456789") == 0x6C40DF5F0B497347
+
+
+def test_transform_wire_order_is_column_major() -> None:
+    m = np.eye(4)
+    m[:3, :3] = [[0, -1, 0], [1, 0, 0], [0, 0, 1]]
+    m[:3, 3] = [10.5, -2.0, 30.0]
+    raw = codec.encode_transform(m)
+    assert struct.unpack(">12f", raw)[:3] == (0.0, 1.0, 0.0)  # first column
+    assert np.allclose(codec.decode_transform(raw), m)
+
+
+def test_nan_transform_refused() -> None:
+    raw = struct.pack(">12f", *([float("nan")] + [0.0] * 11))
+    with pytest.raises(codec.CodecError, match="NaN"):
+        codec.decode_transform(raw)
+
+
+@given(st.text(max_size=200))
+def test_string_round_trip(text: str) -> None:
+    assert codec.decode_string(codec.encode_string(text)) == text
+
+
+@given(st.binary(min_size=codec.HEADER_SIZE, max_size=codec.HEADER_SIZE))
+def test_garbage_headers_never_crash_the_decoder(raw: bytes) -> None:
+    with contextlib.suppress(codec.CodecError):
+        codec.decode_header(raw)
+
+
+def test_header_round_trip_and_version_2_content() -> None:
+    msg = codec.encode("STRING", "CMD_001", codec.encode_string("START_UP"), 12.5)
+    h = codec.decode_header(msg[: codec.HEADER_SIZE])
+    assert (h.version, h.type, h.device, h.timestamp_s) == (1, "STRING", "CMD_001", 12.5)
+    assert h.crc == codec.crc64(msg[codec.HEADER_SIZE :])
+    content = codec.encode_string("X")
+    body = codec.EXT_HEADER.pack(12, 0, 0, 7) + content
+    h2 = codec.Header(2, "STRING", "CMD_1", 0.0, len(body), codec.crc64(body))
+    assert codec.content_of(h2, body) == content
+
+
+class FakeRobot:
+    def __init__(self) -> None:
+        self.commands: list[str] = []
+        self.registered: np.ndarray | None = None
+
+    async def command(self, workphase: str) -> Reply:
+        self.commands.append(workphase)
+        if workphase == "MOVE_TO_TARGET":
+            return Reply(codec.STATUS_ACCESS_DENIED, "APPROVAL", "approve at the panel")
+        return Reply()
+
+    async def registration(self, T_scanner_robot_mm: np.ndarray) -> Reply:
+        self.registered = T_scanner_robot_mm
+        return Reply()
+
+    async def target(self, T: np.ndarray) -> tuple[np.ndarray | None, Reply]:
+        if T[2, 3] > 0:
+            return None, Reply(codec.STATUS_CONFIG_ERROR, "UNREACHABLE", "above the skin")
+        return T, Reply()
+
+    def current_position(self) -> np.ndarray | None:
+        return np.eye(4)
+
+
+@pytest_asyncio.fixture
+async def server() -> AsyncIterator[tuple[IgtlServer, FakeRobot]]:
+    robot = FakeRobot()
+    srv = IgtlServer(robot, port=0)
+    await srv.start()
+    yield srv, robot
+    await srv.stop()
+
+
+async def _read(reader: asyncio.StreamReader) -> tuple[codec.Header, bytes]:
+    h = codec.decode_header(await reader.readexactly(codec.HEADER_SIZE))
+    return h, await reader.readexactly(h.body_size)
+
+
+@pytest.mark.asyncio
+async def test_burst_of_commands_every_one_acknowledged_in_order(
+    server: tuple[IgtlServer, FakeRobot],
+) -> None:
+    srv, robot = server
+    reader, writer = await asyncio.open_connection("127.0.0.1", srv.port)
+    phases = ["START_UP", "PLANNING", "CALIBRATION", "TARGETING", "STOP"] * 40
+    writer.write(
+        b"".join(
+            codec.encode("STRING", f"CMD_{i:04d}", codec.encode_string(p))
+            for i, p in enumerate(phases)
+        )
+    )
+    await writer.drain()
+    acks = []
+    for _ in range(len(phases)):
+        h, body = await _read(reader)
+        assert h.type == "STRING"
+        acks.append((h.device, codec.decode_string(body)))
+        h, body = await _read(reader)
+        assert h.type == "STATUS" and codec.decode_status(body).code == codec.STATUS_OK
+    assert acks == [(f"ACK_{i:04d}", p) for i, p in enumerate(phases)]
+    assert robot.commands == phases
+    writer.close()
+
+
+@pytest.mark.asyncio
+async def test_registration_target_and_position(server: tuple[IgtlServer, FakeRobot]) -> None:
+    srv, robot = server
+    reader, writer = await asyncio.open_connection("127.0.0.1", srv.port)
+    reg = np.eye(4)
+    reg[:3, 3] = [1, 2, 3]
+    writer.write(codec.encode("TRANSFORM", "CLB_1", codec.encode_transform(reg)))
+    h, body = await _read(reader)
+    assert h.device == "ACK_1" and np.allclose(codec.decode_transform(body), reg)
+    h, body = await _read(reader)
+    assert codec.decode_status(body).code == codec.STATUS_OK
+    assert robot.registered is not None and np.allclose(robot.registered, reg)
+
+    tgt = np.eye(4)
+    tgt[:3, 3] = [0, 0, -40]
+    writer.write(codec.encode("TRANSFORM", "TGT_2", codec.encode_transform(tgt)))
+    assert (await _read(reader))[0].device == "ACK_2"
+    h, body = await _read(reader)
+    assert h.device == "REACHABLE_TARGET" and np.allclose(codec.decode_transform(body), tgt)
+    assert codec.decode_status((await _read(reader))[1]).code == codec.STATUS_OK
+
+    bad = tgt.copy()
+    bad[2, 3] = 5.0
+    writer.write(codec.encode("TRANSFORM", "TGT_3", codec.encode_transform(bad)))
+    assert (await _read(reader))[0].device == "ACK_3"
+    status = codec.decode_status((await _read(reader))[1])
+    assert status.error_name == "UNREACHABLE" and "skin" in status.message
+
+    writer.write(codec.encode("GET_TRANS", "CURRENT_POSITION", b""))
+    h, body = await _read(reader)
+    assert h.device == "CURRENT_POSITION" and np.allclose(codec.decode_transform(body), np.eye(4))
+    srv.push_position()
+    assert (await _read(reader))[0].device == "CURRENT_POSITION"
+    writer.close()
+
+
+@pytest.mark.asyncio
+async def test_corrupt_body_is_reported_not_executed(server: tuple[IgtlServer, FakeRobot]) -> None:
+    srv, robot = server
+    reader, writer = await asyncio.open_connection("127.0.0.1", srv.port)
+    msg = bytearray(codec.encode("STRING", "CMD_9", codec.encode_string("EMERGENCY")))
+    msg[-1] ^= 0xFF
+    writer.write(bytes(msg) + codec.encode("STRING", "CMD_10", codec.encode_string("STOP")))
+    status = codec.decode_status((await _read(reader))[1])
+    assert status.code == codec.STATUS_CHECKSUM_ERROR
+    h, _body = await _read(reader)  # the next, intact message is still served
+    assert h.device == "ACK_10"
+    await _read(reader)
+    assert robot.commands == ["STOP"]
+    writer.close()
+
+
+@pytest.mark.asyncio
+async def test_garbage_header_closes_that_connection_only(
+    server: tuple[IgtlServer, FakeRobot],
+) -> None:
+    srv, _robot = server
+    reader, writer = await asyncio.open_connection("127.0.0.1", srv.port)
+    writer.write(b"\xff" * codec.HEADER_SIZE)
+    status = codec.decode_status((await _read(reader))[1])
+    assert status.error_name == "BAD_HEADER"
+    assert await reader.read() == b""  # closed
+    reader2, writer2 = await asyncio.open_connection("127.0.0.1", srv.port)
+    writer2.write(codec.encode("STRING", "CMD_1", codec.encode_string("START_UP")))
+    assert (await _read(reader2))[0].device == "ACK_1"
+    writer2.close()
+    assert srv.errors == 1
