@@ -5,6 +5,7 @@ from __future__ import annotations
 from pydantic import Field
 
 from needled.motion.settings import SimMotorsConfig
+from needled.sim.needle import SimNeedleConfig
 from needled.settings_base import Section
 from needled.vision.settings import SimCameraConfig
 
@@ -16,3 +17,4 @@ class SimConfig(Section):
     seed: int = Field(default=1, ge=0, le=2**32 - 1)
     motors: SimMotorsConfig = SimMotorsConfig()
     camera: SimCameraConfig = SimCameraConfig()
+    needle: SimNeedleConfig = SimNeedleConfig()
