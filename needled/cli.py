@@ -102,8 +102,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    args_list = list(sys.argv[1:] if argv is None else argv)
+    # argparse will not pass a leading option (``workspace --depths-mm``) into REMAINDER, so
+    # delegated commands get their arguments untouched.
+    if args_list and args_list[0] in DELEGATED:
+        return _run_module(DELEGATED[args_list[0]], args_list[1:])
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(args_list)
     return int(args.func(args))
 
 

@@ -1,0 +1,110 @@
+"""The kinematics component for the daemon: robot model, solvers and step model in one place.
+
+``__init__`` does no I/O; :meth:`start` loads the URDF and derives every constant. The
+solvers own scratch buffers (``pin.Data``) and are not thread-safe, so every call runs on
+this component's single worker thread: the event loop never blocks on a numerical solve
+and two requests never share buffers. Inputs in mm (robot frame); joints in URDF units.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Any, TypeVar
+
+from needled.kinematics.geometry import UnsupportedGeometry
+from needled.kinematics.ik import ClosedFormIK, IkResult, PointMm
+from needled.kinematics.model import DEFAULT_URDF, RobotModel
+from needled.kinematics.numik import NumericalIK
+from needled.kinematics.settings import KinematicsConfig
+from needled.kinematics.stepplan import StepPlan, StepPlanner
+from needled.kinematics.steps import StepModel
+from needled.kinematics.targetonly import TargetOnlyPlanner
+
+T = TypeVar("T")
+
+
+def resolve_urdf(cfg: KinematicsConfig, base_dir: Path | None) -> Path:
+    """``urdf_path`` relative to the config file's folder; the shipped URDF as fallback
+    only for the default value (a custom path that does not exist is an error)."""
+    p = Path(cfg.urdf_path)
+    if p.is_absolute():
+        return p
+    candidate = (base_dir or Path.cwd()) / p
+    if candidate.exists() or cfg.urdf_path != KinematicsConfig().urdf_path:
+        return candidate
+    return DEFAULT_URDF
+
+
+class Kinematics:
+    """Model + closed-form IK + target-only + step-aware planning + numerical fallback."""
+
+    def __init__(self, cfg: KinematicsConfig, base_dir: Path | None = None) -> None:
+        self.cfg = cfg
+        self.base_dir = base_dir
+        self._pool: ThreadPoolExecutor | None = None
+        self.model: RobotModel | None = None
+        self.ik: ClosedFormIK | None = None
+        self.steps: StepModel | None = None
+        self.planner: StepPlanner | None = None
+        self.numeric: NumericalIK | None = None
+        self.closed_form_unsupported = ""
+
+    async def start(self) -> None:
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="kinematics")
+        await self._run(self._build)
+
+    async def stop(self) -> None:
+        pool, self._pool = self._pool, None
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
+
+    def _build(self) -> None:
+        model = RobotModel.load(resolve_urdf(self.cfg, self.base_dir))
+        steps = StepModel.from_config(self.cfg, model)
+        self.model, self.steps = model, steps
+        self.numeric = NumericalIK(model, self.cfg)
+        try:
+            ik = ClosedFormIK(model, self.cfg)
+        except UnsupportedGeometry as exc:
+            # A design outside the closed form's family: only the numerical solver applies.
+            self.closed_form_unsupported = str(exc)
+            return
+        self.ik = ik
+        self.planner = StepPlanner(ik, steps, TargetOnlyPlanner(ik))
+
+    async def _run(self, fn: Any, *args: Any) -> Any:
+        if self._pool is None:
+            raise RuntimeError("kinematics component not started")
+        return await asyncio.get_running_loop().run_in_executor(self._pool, fn, *args)
+
+    def _ready(self) -> StepPlanner:
+        if self.planner is None:
+            if self.closed_form_unsupported:
+                raise RuntimeError(
+                    "no closed form for this URDF (" + self.closed_form_unsupported + "): "
+                    "use solve_line_numeric"
+                )
+            raise RuntimeError("kinematics component not started")
+        return self.planner
+
+    async def plan_line(
+        self, target_mm: PointMm, entry_mm: PointMm, current: dict[str, float] | None = None
+    ) -> StepPlan:
+        """Whole-step plan for the needle line entry → target."""
+        return await self._run(self._ready().plan_line, target_mm, entry_mm, current)
+
+    async def plan_target(
+        self, target_mm: PointMm, current: dict[str, float] | None = None, rule: str | None = None
+    ) -> StepPlan:
+        """Whole-step plan for a target-only request (line chosen by ``rule``)."""
+        return await self._run(self._ready().plan_target, target_mm, current, rule)
+
+    async def solve_line_numeric(
+        self, target_mm: PointMm, entry_mm: PointMm, current: dict[str, float] | None = None
+    ) -> IkResult:
+        """The generic numerical solver (designs without a closed form, cross-checks)."""
+        if self.numeric is None:
+            raise RuntimeError("kinematics component not started")
+        return await self._run(self.numeric.solve_line, target_mm, entry_mm, current)

@@ -1,0 +1,265 @@
+"""Step-aware planning: the motors stop on whole steps only.
+
+The continuous solution is rounded to the integer step combination that minimises the
+needle-tip error, with the insertion depth left continuous (the needle is pushed by hand, so
+the tip can be anywhere along the held line):
+
+- line requests (entry + target): the 3^4 neighbours of the continuous solution;
+- target-only requests: also along the redundant family. Joint_0 over
+  ``step_search_window_steps`` either side of the continuous solution; for each, the middle
+  motor's two steps nearest the target's cross-line coordinate, the bottom side motor over
+  its whole range and the top side motor's two steps nearest the line through the target
+  (a top step moves the line at the target least, as it pivots about the nearer bottom
+  guide). Tip errors below ``step_tie_tolerance_mm`` count as equal; among those the
+  configured rule (least tilt / least motion) decides.
+
+The chosen combination is checked against every limit and by Pinocchio FK of both chains
+and the collision model; the result reports the residual tip error, the deviation of the
+held line from the entry point, and what naive per-joint rounding would have given.
+Inputs in mm (robot frame); joint values in URDF units.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import pinocchio as pin
+
+from needled.kinematics.ik import ORDER, ClosedFormIK, IkResult, PointMm
+from needled.kinematics.steps import StepModel
+from needled.kinematics.targetonly import TargetOnlyPlanner
+
+_ACT = ("Joint_0", "Joint_1_1", "Joint_1_2", "Joint_3_1")
+
+
+@dataclass(frozen=True)
+class StepPlan:
+    """Result of step-aware planning (errors in mm, joints in URDF units)."""
+
+    reachable: bool
+    reason: str = ""
+    steps: dict[int, int] = field(default_factory=dict)
+    joints: dict[str, float] = field(default_factory=dict)
+    tip_error_mm: float = float("nan")
+    entry_deviation_mm: float = float("nan")
+    naive_tip_error_mm: float = float("nan")
+    insertion_depth_mm: float = float("nan")
+    continuous: IkResult | None = None
+
+
+class StepPlanner:
+    """Whole-step plans for line and target-only requests."""
+
+    def __init__(self, ik: ClosedFormIK, steps: StepModel, target_only: TargetOnlyPlanner) -> None:
+        missing = [j for j in _ACT if j not in steps.joint_channels]
+        if missing:
+            raise ValueError(f"no motor drives {missing}")
+        self.ik, self.sm, self.to = ik, steps, target_only
+        self.window = ik.cfg.step_search_window_steps
+        self.tie_m = ik.cfg.step_tie_tolerance_mm / 1000.0
+        self._spec = {j: steps.channels[steps.joint_channels[j][0]] for j in _ACT}
+        self._data = ik.model.new_data()
+        self._gdata = ik.collision.new_data()
+
+    # ------------------------------------------------------------------ helpers
+    def _val(self, joint: str, n: np.ndarray) -> np.ndarray:
+        s = self._spec[joint]
+        return s.sign * (n - s.zero_offset_steps) * s.step
+
+    def _frac(self, joint: str, value: float) -> float:
+        return self._spec[joint].to_steps_float(value)
+
+    def _lim(self, joint: str) -> tuple[int, int]:
+        s = self._spec[joint]
+        return s.lower_steps, s.upper_steps
+
+    def _evaluate(self, n: Any, t: Any, e: Any) -> Any:
+        """Vectorised: tip error, entry deviation, feasibility and full joints (m, rad)."""
+        g, lo, hi = self.ik.geo, self.ik.geo.lower, self.ik.geo.upper
+        n0, n1, n2, n3 = n
+        phi, x1 = self._val("Joint_0", n0), self._val("Joint_1_1", n1)
+        x2, y3 = self._val("Joint_1_2", n2), self._val("Joint_3_1", n3)
+        psi = g.s_rot * phi
+        gam = g.u_angle0_rad + psi
+        c, s = np.cos(gam), np.sin(gam)
+        ut, ub = g.top_u0_m + x1, g.bot_u0_m + g.s_x_bot * x2
+        v = g.top_v0_m + g.s_y_top * y3
+        hgt = g.top_height_m - g.bot_height_m
+        du = ub - ut
+        ln = np.hypot(du, hgt)
+
+        def dist(p: Any) -> Any:
+            rx, ry = p[0] - g.centre_xy_m[0], p[1] - g.centre_xy_m[1]
+            pu, pv = rx * c + ry * s, ry * c - rx * s
+            cross = ((pu - ut) * -hgt - (p[2] - g.top_height_m) * du) / ln
+            along = ((pu - ut) * du + (p[2] - g.top_height_m) * -hgt) / ln
+            return np.hypot(pv - v, cross), along
+
+        err, along = dist(t)
+        dev = dist(e)[0] if e is not None else np.zeros_like(err)
+        alpha = np.arctan2(-du, hgt)
+        depth = along - g.top_height_m * ln / hgt
+        q = {
+            "Joint_0": phi + 0 * err,
+            "Joint_1_1": x1 + 0 * err,
+            "Joint_2_1": g.s_tilt_top * alpha,
+            "Joint_3_1": y3 + 0 * err,
+            "Joint_4_1": g.s_ins_top * (along - g.tip_dist_top_m),
+            "Joint_1_2": x2 + 0 * err,
+            "Joint_2_2": g.s_tilt_bot * alpha,
+            "Joint_3_2": g.s_y_bot * (v - g.bot_v0_m) + 0 * err,
+            "Joint_4_2": g.s_ins_bot * (along - ln - g.tip_dist_bot_m),
+        }
+        ok = (depth <= self.ik.max_depth_m + 1e-12) & (along <= g.needle_length_m)
+        for name, val in q.items():
+            ok &= (val >= lo[name] - 1e-12) & (val <= hi[name] + 1e-12)
+        return err, dev, ok, q, depth, alpha
+
+    def _finish(
+        self,
+        order: Any,
+        err: Any,
+        dev: Any,
+        q: Any,
+        depth: Any,
+        n: Any,
+        t: Any,
+        e: Any,
+        cont: IkResult,
+        naive: float,
+    ) -> StepPlan:
+        """Verify candidates in ``order`` by FK (+ collision); first that passes wins."""
+        pm, data = self.ik.model.model, self._data
+        fids = self.ik.frame_ids
+        for k in order[:20]:
+            joints = {name: float(q[name][k]) for name in ORDER}
+            qv = self.ik.model.q_from_joints(joints)
+            pin.forwardKinematics(pm, data, qv)
+            a, b, t1, t2 = (pin.updateFramePlacement(pm, data, f).translation.copy() for f in fids)
+            tip_err = float(np.linalg.norm(t1 - np.asarray(t)))
+            chains = float(np.linalg.norm(t1 - t2))
+            if chains > self.ik.tol_m or abs(tip_err - float(err[k])) > self.ik.tol_m:
+                continue  # FK disagrees with the closed form: never report it
+            if self.ik.cfg.collision_check and self.ik.collision.check(data, self._gdata):
+                continue
+            entry_dev = 0.0
+            if e is not None:
+                u = (b - a) / np.linalg.norm(b - a)
+                w = np.asarray(e) - a
+                entry_dev = float(np.linalg.norm(w - (w @ u) * u))
+            steps = self.sm.joints_to_steps({j: joints[j] for j in _ACT})
+            for j, nj in zip(_ACT, n, strict=True):  # exact grid indices, not re-rounded
+                for ch in self.sm.joint_channels[j]:
+                    steps[ch] = int(nj[k])
+            return StepPlan(
+                True,
+                steps=steps,
+                joints=joints,
+                tip_error_mm=tip_err * 1e3,
+                entry_deviation_mm=entry_dev * 1e3,
+                naive_tip_error_mm=naive,
+                insertion_depth_mm=float(depth[k]) * 1e3,
+                continuous=cont,
+            )
+        return StepPlan(
+            False,
+            "no whole-step combination passes limits, FK and collision",
+            continuous=cont,
+            naive_tip_error_mm=naive,
+        )
+
+    def _naive(self, cont: IkResult, t: Any, e: Any) -> float:
+        n = [np.array([float(round(self._frac(j, cont.joints[j])))]) for j in _ACT]
+        return float(self._evaluate(n, t, e)[0][0]) * 1e3
+
+    # ------------------------------------------------------------------ requests
+    def plan_line(
+        self,
+        target_mm: PointMm,
+        entry_mm: PointMm,
+        current: dict[str, float] | None = None,
+    ) -> StepPlan:
+        """Whole steps for the needle line entry → target (both mm, robot frame)."""
+        cont = self.ik.solve_line(target_mm, entry_mm, current)
+        if not cont.reachable:
+            return StepPlan(False, cont.reason, continuous=cont)
+        t = tuple(x * 1e-3 for x in target_mm)
+        e = tuple(x * 1e-3 for x in entry_mm)
+        axes = []
+        for j in _ACT:
+            r = round(self._frac(j, cont.joints[j]))
+            lo, hi = self._lim(j)
+            axes.append(np.arange(max(lo, r - 1), min(hi, r + 1) + 1, dtype=float))
+        n = [a.ravel() for a in np.meshgrid(*axes, indexing="ij")]
+        err, dev, ok, q, depth, _ = self._evaluate(n, t, e)
+        score = np.where(ok, err, np.inf)
+        order = [int(k) for k in np.argsort(score) if np.isfinite(score[k])]
+        return self._finish(order, err, dev, q, depth, n, t, e, cont, self._naive(cont, t, e))
+
+    def plan_target(
+        self,
+        target_mm: PointMm,
+        current: dict[str, float] | None = None,
+        rule: str | None = None,
+    ) -> StepPlan:
+        """Whole steps for a target-only request: the redundant family is searched too."""
+        rule = rule or self.ik.cfg.target_only_rule
+        cont = self.to.solve(target_mm, current, rule)
+        if not cont.reachable:
+            return StepPlan(False, cont.reason, continuous=cont)
+        g = self.ik.geo
+        t = tuple(x * 1e-3 for x in target_mm)
+        # Entry reference: where the continuous line crosses the skin.
+        a = self.ik.model.needle_points_m(self.ik.model.q_from_joints(cont.joints))
+        top, tip = a["top_guide"], np.asarray(t)
+        e = tuple(top + (tip - top) * (top[2] / (top[2] - tip[2]))) if tip[2] < 0 else t
+        w0 = self.window
+        lo0, hi0 = self._lim("Joint_0")
+        c0 = round(self._frac("Joint_0", cont.joints["Joint_0"]))
+        n0 = np.arange(max(lo0, c0 - w0), min(hi0, c0 + w0) + 1, dtype=float)
+        psi = g.s_rot * self._val("Joint_0", n0)
+        gam = g.u_angle0_rad + psi
+        c, s = np.cos(gam), np.sin(gam)
+        rx, ry = t[0] - g.centre_xy_m[0], t[1] - g.centre_xy_m[1]
+        pu, pv = rx * c + ry * s, ry * c - rx * s
+        n3f = self._spec["Joint_3_1"].to_steps_float(g.s_y_top * (pv - g.top_v0_m))
+        a_top, a_bot = g.top_height_m - t[2], g.bot_height_m - t[2]
+        # Broadcast: (n0, n3 choice, n2 over its whole range, n1 choice). The bottom side
+        # motor is enumerated and the top one rounded, because a top-side step moves the
+        # line at the target less (it pivots about the nearer bottom guide).
+        lo2, hi2 = self._lim("Joint_1_2")
+        k2 = np.arange(lo2, hi2 + 1, dtype=float)
+        N0 = n0[:, None, None, None]
+        N3 = np.floor(n3f)[:, None, None, None] + np.array([0.0, 1.0])[None, :, None, None]
+        N2 = k2[None, None, :, None]
+        ub = g.bot_u0_m + g.s_x_bot * self._val("Joint_1_2", N2)
+        pu4 = pu[:, None, None, None]
+        ut = pu4 + (ub - pu4) * a_top / a_bot  # top guide of the line through the target
+        N1 = np.floor(self._spec["Joint_1_1"].to_steps_float(ut - g.top_u0_m)) + np.array(
+            [0.0, 1.0]
+        )
+        shape = np.broadcast_shapes(N0.shape, N3.shape, N1.shape, N2.shape)
+        n = [np.broadcast_to(x, shape).ravel() for x in (N0, N1, N2, N3)]
+        inside = np.ones(n[0].size, dtype=bool)
+        for j, nj in zip(_ACT, n, strict=True):
+            lo, hi = self._lim(j)
+            inside &= (nj >= lo) & (nj <= hi)
+        n = [x[inside] for x in n]
+        err, dev, ok, q, depth, alpha = self._evaluate(n, t, None)
+        if rule == "least_tilt":
+            pref = np.abs(alpha)
+        else:
+            cur = current or {}
+            pref = sum(abs(q[j] - cur.get(j, 0.0)) / self.ik.joint_range[j] for j in _ACT)
+        err_ok = np.where(ok, err, np.inf)
+        best = float(err_ok.min()) if err_ok.size else math.inf
+        if not math.isfinite(best):
+            return StepPlan(False, "no whole-step combination within limits", continuous=cont)
+        tied = err_ok <= max(best, self.tie_m) + 1e-12
+        # Tied candidates by rule preference first, then the rest by tip error.
+        order = [int(k) for k in np.lexsort((pref, ~tied))][: int(tied.sum())]
+        order += [int(k) for k in np.argsort(err_ok) if not tied[k] and np.isfinite(err_ok[k])]
+        return self._finish(order, err, dev, q, depth, n, t, e, cont, self._naive(cont, t, e))

@@ -1,0 +1,145 @@
+"""Joints ↔ steps, coupled and decoupled pairs, and step-aware planning."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from pydantic import ValidationError
+
+from needled.kinematics.ik import ClosedFormIK
+from needled.kinematics.model import RobotModel
+from needled.kinematics.settings import KinematicsConfig, MotorConfig
+from needled.kinematics.stepplan import StepPlanner
+from needled.kinematics.steps import StepModel
+from needled.kinematics.targetonly import TargetOnlyPlanner
+
+from .helpers import random_line
+
+
+def test_default_channels_and_limits(model: RobotModel, cfg: KinematicsConfig) -> None:
+    sm = StepModel.from_config(cfg, model)
+    assert sm.channel_limits_steps == {0: (-170, 170), 1: (-56, 56), 2: (-56, 56), 3: (-50, 50)}
+    assert sm.channels[1].motors == ("top_side_a", "top_side_b")
+    steps = sm.joints_to_steps(
+        {"Joint_0": 0.1, "Joint_1_1": 0.010, "Joint_1_2": -0.0031, "Joint_3_1": 0.0}
+    )
+    assert steps == {0: 13, 1: 16, 2: -5, 3: 0}
+    back = sm.steps_to_joints(steps)
+    assert back["Joint_1_1"] == pytest.approx(0.010)
+    assert back["Joint_0"] == pytest.approx(13 * 2.68 / 340)
+    assert (
+        sm.joints_to_steps({"Joint_0": 9.0, "Joint_1_1": 1, "Joint_1_2": -1, "Joint_3_1": 0})[0]
+        == 170
+    )
+
+
+def test_offset_and_invert(model: RobotModel) -> None:
+    cfg = KinematicsConfig(
+        motors=[
+            MotorConfig(
+                name="r",
+                channel=0,
+                joint="Joint_0",
+                step_rad=0.01,
+                zero_offset_steps=200,
+                invert=True,
+            ),
+        ]
+    )
+    sm = StepModel.from_config(cfg, model)
+    assert sm.joints_to_steps({"Joint_0": 0.1}) == {0: 190}
+    assert sm.steps_to_joints({0: 190})["Joint_0"] == pytest.approx(0.1)
+    assert sm.channel_limits_steps[0] == (66, 334)
+
+
+def test_decoupled_pair_gets_two_channels(model: RobotModel) -> None:
+    motors = [m for m in KinematicsConfig().motors if m.name != "top_side_b"]
+    motors.append(MotorConfig(name="top_side_b", channel=4, joint="Joint_1_1", step_mm=0.625))
+    sm = StepModel.from_config(KinematicsConfig(motors=motors), model)
+    assert sm.joint_channels["Joint_1_1"] == (1, 4)
+    s = sm.joints_to_steps({"Joint_0": 0, "Joint_1_1": 0.005, "Joint_1_2": 0, "Joint_3_1": 0})
+    assert s[1] == s[4] == 8
+    assert sm.steps_to_joints({0: 0, 1: 8, 4: 10, 2: 0, 3: 0})["Joint_1_1"] == pytest.approx(
+        0.005625
+    )
+
+
+def test_coupled_motors_must_agree(model: RobotModel) -> None:
+    motors = list(KinematicsConfig().motors)
+    motors[2] = MotorConfig(name="top_side_b", channel=1, joint="Joint_1_1", step_mm=0.5)
+    with pytest.raises(ValueError, match="coupled"):
+        StepModel.from_config(KinematicsConfig(motors=motors), model)
+    with pytest.raises(ValidationError):
+        MotorConfig(name="x", channel=0, joint="Joint_0", step_mm=1.0, step_rad=0.1)
+    twice = MotorConfig(name="x", channel=0, joint="Joint_0", step_rad=0.01)
+    with pytest.raises(ValidationError, match="duplicate"):
+        KinematicsConfig(motors=[twice, twice])
+    bad = [MotorConfig(name="x", channel=0, joint="Joint_0", step_mm=1.0)]
+    with pytest.raises(ValueError, match="step_rad"):
+        StepModel.from_config(KinematicsConfig(motors=bad), model)
+
+
+@pytest.fixture()
+def planner(ik: ClosedFormIK, cfg: KinematicsConfig, model: RobotModel) -> StepPlanner:
+    return StepPlanner(ik, StepModel.from_config(cfg, model), TargetOnlyPlanner(ik))
+
+
+def test_target_only_step_plan_beats_naive_rounding(planner: StepPlanner) -> None:
+    rng = np.random.default_rng(8)
+    tips, naive = [], []
+    for _ in range(40):
+        _, _, target = random_line(planner.ik, rng)
+        p = planner.plan_target(target)
+        assert p.reachable, p.reason
+        # Steps are whole and inside the channel limits; FK of the held pose agrees.
+        for ch, n in p.steps.items():
+            lo, hi = planner.sm.channel_limits_steps[ch]
+            assert lo <= n <= hi
+        q = planner.ik.model.q_from_joints(p.joints)
+        tip = planner.ik.model.needle_points_m(q)["needle_tip_1"] * 1e3
+        assert np.linalg.norm(tip - target) == pytest.approx(p.tip_error_mm, abs=1e-6)
+        held = planner.sm.steps_to_joints(p.steps)
+        for j, v in held.items():
+            assert p.joints[j] == pytest.approx(v, abs=1e-12)
+        tips.append(p.tip_error_mm)
+        naive.append(p.naive_tip_error_mm)
+    assert np.percentile(tips, 95) <= 0.05
+    assert np.percentile(naive, 95) > 3 * np.percentile(tips, 95)
+
+
+def test_line_step_plan_reports_entry_deviation(planner: StepPlanner) -> None:
+    p = planner.plan_line((10.0, 5.0, -30.0), (2.0, 1.0, 0.0))
+    assert p.reachable
+    assert p.tip_error_mm <= p.naive_tip_error_mm + 1e-9
+    assert 0.0 <= p.entry_deviation_mm < 1.0
+
+
+def test_target_only_rules(ik: ClosedFormIK) -> None:
+    tp = TargetOnlyPlanner(ik)
+    r = tp.solve((20.0, 10.0, -40.0), {"Joint_0": 0.3}, "least_tilt")
+    assert r.reachable and r.tilt_rad == pytest.approx(0.0, abs=1e-9)
+    m = tp.solve((20.0, 10.0, -40.0), {"Joint_0": 0.3}, "least_motion")
+    assert m.reachable and abs(m.tilt_rad) > 0.01
+    assert (
+        ik.motion_cost([m.joints[k] for k in ik_order()], {"Joint_0": 0.3})
+        <= ik.motion_cost([r.joints[k] for k in ik_order()], {"Joint_0": 0.3}) + 1e-9
+    )
+    far = tp.solve((0.0, 0.0, -75.0))
+    assert not far.reachable and "insertion_depth" in far.reason
+    assert not tp.solve((0.0, 0.0, 3.0)).reachable
+
+
+def ik_order() -> tuple[str, ...]:
+    from needled.kinematics.ik import ORDER
+
+    return ORDER
+
+
+def test_target_only_finds_collision_free_line_when_optimum_collides(ik: ClosedFormIK) -> None:
+    # The most vertical line through this target hits the base window edge.
+    target = (7.26606909, -53.76326229, -18.10154315)
+    r = TargetOnlyPlanner(ik).solve(target)
+    assert r.reachable, r.reason
+    q = ik.model.q_from_joints(r.joints)
+    data, gdata = ik.model.new_data(), ik.collision.new_data()
+    assert ik.collision.check_q(q, data, gdata) is None

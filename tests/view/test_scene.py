@@ -1,0 +1,62 @@
+"""The Viser view starts on a free port, follows updates, hands callbacks to the loop."""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+import urllib.request
+
+import numpy as np
+import pytest
+
+from needled.kinematics.model import RobotModel
+from needled.kinematics.settings import KinematicsConfig
+from needled.view.scene import RobotScene
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.mark.asyncio
+async def test_scene_lifecycle_and_updates() -> None:
+    model = RobotModel.load()
+    got: list[tuple[str, dict]] = []
+    port = _free_port()
+    view = RobotScene(
+        KinematicsConfig(), model, port=port, on_request=lambda n, a: got.append((n, a))
+    )
+    assert not view.running  # __init__ did no I/O
+    await view.start()
+    try:
+        assert view.running
+        loop = asyncio.get_running_loop()
+        status = await loop.run_in_executor(
+            None, lambda: urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=5).status
+        )
+        assert status == 200
+        joints = {"Joint_0": 0.4, "Joint_1_1": 0.01, "Joint_3_1": -0.005}
+        poses = view.set_measured_joints(joints)
+        needle = view._handles["robot"]["needle_1_0"]
+        fk = model.needle_points_m(model.q_from_joints(joints))["top_guide"]
+        np.testing.assert_allclose(needle.position, fk, atol=1e-9)  # needle centre at the guide
+        np.testing.assert_allclose(poses["needle_1_0"][0], fk, atol=1e-9)
+        view.set_commanded_joints({"Joint_0": -0.2})
+        assert all(h.visible for h in view._handles["ghost"].values())
+        view.set_plan(
+            (10.0, 0.0, -30.0), (0.0, 0.0, 0.0), ((0.0, 0.0, 100.0), (10.0, 0.0, -30.0)), 30.0
+        )
+        assert set(view._handles["plan"]) == {"target", "entry", "line", "insertion", "depth"}
+        # A GUI callback (viser thread) reaches the daemon loop only via call_soon_threadsafe.
+        await loop.run_in_executor(None, view._forward, "stop", {})
+        await asyncio.sleep(0.05)
+        assert got == [("stop", {})]
+        view.set_plan(None)
+        assert view._handles["plan"] == {}
+        view.set_commanded_joints(None)
+        assert not any(h.visible for h in view._handles["ghost"].values())
+    finally:
+        await view.stop()
+    assert not view.running
