@@ -21,6 +21,7 @@ from needled import __version__
 from needled.config import Config
 from needled.events import EventBus, Topic
 from needled.journal import Journal
+from needled.kinematics.service import Kinematics
 from needled.lagprobe import LoopLagProbe
 from needled.metrics import MetricsRegistry, Sample
 from needled.procedure.machine import ProcedureMachine, State
@@ -72,7 +73,16 @@ class Daemon:
         self.lifecycle: Lifecycle = "STOPPED"
         self.procedure = ProcedureMachine(self.journal, self.bus)
         self.faults: list[Fault] = []
-        self.components: list[Component] = list(extra_components)
+        base_dir = config_path.parent if config_path is not None else None
+        self.kinematics = Kinematics(cfg.kinematics, base_dir=base_dir)
+        self.components: list[Component] = [self.kinematics]
+        if cfg.view.enabled:
+            from needled.view.component import ViewComponent
+
+            self.components.append(
+                ViewComponent(self.kinematics, cfg.view.host, cfg.view.port, self._view_request)
+            )
+        self.components.extend(extra_components)
         self.api: Any = None
         self._started: list[Component] = []
         self._start_monotonic_s = time.monotonic()
@@ -168,6 +178,17 @@ class Daemon:
         self.procedure.latch_now("estop", reason, actor)
         log.warning("ESTOP", extra={"reason": reason, "actor": actor})
         await self.procedure.flush()
+
+    def _view_request(self, name: str, args: dict[str, Any]) -> None:
+        """A click in the 3D view (handed over from viser's thread by the view)."""
+        if name == "stop":
+            self.supervisor.spawn(
+                "view_stop",
+                self.emergency_stop("STOP pressed in the 3D view", "view"),
+                forever=False,
+            )
+        else:
+            log.warning("unknown 3D-view request", extra={"request": name})
 
     def raise_fault(self, source: str, reason: str) -> None:
         """Latch FAULT on behalf of a component (for faults that are not task crashes)."""

@@ -40,6 +40,8 @@ def resolve_urdf(cfg: KinematicsConfig, base_dir: Path | None) -> Path:
 class Kinematics:
     """Model + closed-form IK + target-only + step-aware planning + numerical fallback."""
 
+    name = "kinematics"
+
     def __init__(self, cfg: KinematicsConfig, base_dir: Path | None = None) -> None:
         self.cfg = cfg
         self.base_dir = base_dir
@@ -59,6 +61,11 @@ class Kinematics:
         pool, self._pool = self._pool, None
         if pool is not None:
             pool.shutdown(wait=True, cancel_futures=True)
+
+    def health(self) -> dict[str, Any]:
+        if self.model is None:
+            return {"ok": False, "detail": "model not loaded"}
+        return {"ok": True, "detail": str(self.model.urdf_path)}
 
     def _build(self) -> None:
         model = RobotModel.load(resolve_urdf(self.cfg, self.base_dir))

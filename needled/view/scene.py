@@ -75,6 +75,9 @@ class RobotScene:
         server = viser.ViserServer(host=self.host, port=self.port, verbose=False)
         scene = server.scene
         scene.set_up_direction("+z")
+        # Start close to the robot (it is 0.26 m wide): viser's default camera sits metres away.
+        server.initial_camera.position = (0.35, -0.45, 0.40)
+        server.initial_camera.look_at = (0.0, 0.0, 0.04)
         for layer, opacity in (("robot", None), ("ghost", 0.25)):
             for obj in self.model.visual_model.geometryObjects:
                 self._handles[layer][obj.name] = self._add_geometry(

@@ -194,3 +194,21 @@ def test_run_serves_health_quickly_and_exits_0_on_signal(tmp_path: Path, sig: in
     assert rc == 0, err
     assert stop_s < 5.0
     assert "needled ready" in err and "stop requested" in err
+
+
+@pytest.mark.asyncio
+async def test_daemon_serves_the_3d_view_from_the_urdf(test_config: config.Config) -> None:
+    port = _free_port()
+    cfg = test_config.model_copy(update={"view": config.ViewConfig(enabled=True, port=port)})
+    d = Daemon(cfg)
+    await d.start()
+    try:
+        health = d.component_health()
+        assert health["kinematics"]["ok"] and health["view"]["ok"]
+        async with httpx.AsyncClient() as c:
+            assert (await c.get(f"http://127.0.0.1:{port}/")).status_code == 200
+        d._view_request("stop", {})  # the view's STOP button, as handed over from viser
+        await asyncio.sleep(0.05)
+        assert d.state == "ESTOP"
+    finally:
+        await d.stop()
