@@ -9,13 +9,18 @@ STAMP := $(VENV)/.installed
 DEBIAN_PACKAGES := gcc-avr avr-libc binutils-avr simavr libsimavr-dev libsimavrparts1 libelf-dev \
                    make gcc chromium
 
-.PHONY: run test lint debian-deps venv clean
+.PHONY: run test lint debian-deps venv firmware clean
 
 run: $(STAMP)
 	$(BIN)/needled run
 
-test: debian-deps $(STAMP)
+# The firmware is built first so a broken AVR, host or simavr build fails the run loudly
+# instead of leaving its tests to skip.
+test: debian-deps $(STAMP) firmware
 	$(BIN)/pytest
+
+firmware:
+	$(MAKE) -C firmware all host simavr
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -5,8 +5,8 @@ from __future__ import annotations
 from pydantic import Field
 
 from needled.motion.settings import SimMotorsConfig
-from needled.sim.needle import SimNeedleConfig
 from needled.settings_base import Section
+from needled.sim.needle import SimNeedleConfig
 from needled.vision.settings import SimCameraConfig
 
 

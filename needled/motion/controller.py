@@ -1,0 +1,304 @@
+"""Motion controller: joint targets → channel step setpoints → MCU, with completion.
+
+Frames and units: joint values in URDF units (m, rad) keyed by joint name; step counts
+per channel (0 rotation, 1 top side pair, 2 bottom side pair, 3 middle) in the firmware's
+coordinate, mapped by the kinematics step model (:mod:`needled.kinematics.steps`). A
+coupled pair is one channel (one valve pair moves both motors); a decoupled pair is two
+channels given the same count by the step model.
+
+Safety rules kept here:
+- a move is refused unless connected, fault-free and (for joint moves) calibrated;
+- channels are rate-limited to ``max_step_rate_hz`` and scaled so all arrive together;
+- :meth:`halt` (STOP) always goes out first, pre-empting anything queued;
+- link loss or an MCU reset while moving → FAULT with ``position_lost`` (the MCU counted
+  steps no one can now trust: recalibration required); an MCU reset at any time loses the
+  position; faults stay latched until :meth:`reset_fault`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+from dataclasses import dataclass
+from typing import Any
+
+from needled.events import EventBus
+from needled.kinematics.steps import StepModel
+from needled.motion import events as ev
+from needled.motion import protocol_table as T
+from needled.motion.link import CommandAborted, CommandRefused, LinkDown, McuLink
+from needled.motion.protocol import Message
+from needled.motion.settings import MotionConfig
+
+
+class MotionError(Exception):
+    """A move was refused or did not complete; ``reason`` says why."""
+
+
+class MoveStopped(MotionError):
+    """The move ended early by STOP (the robot holds where it stopped)."""
+
+
+@dataclass(frozen=True)
+class MoveResult:
+    commanded_steps: dict[int, int]
+    reported_steps: dict[int, int]
+    duration_s: float
+
+
+@dataclass(frozen=True)
+class MotionStatus:
+    """Snapshot for the API/view: what was commanded vs what the MCU reports."""
+
+    connected: bool
+    moving: bool
+    calibrated: bool
+    position_lost: bool
+    fault: str | None
+    commanded_steps: dict[int, int]
+    reported_steps: dict[int, int] | None
+    mcu_faults: tuple[str, ...]
+
+
+class MotionController:
+    """Owns motion through one :class:`McuLink`. Only the event loop touches it."""
+
+    def __init__(
+        self,
+        config: MotionConfig,
+        link: McuLink,
+        step_model: StepModel,
+        bus: EventBus | None = None,
+    ) -> None:
+        self.cfg = config
+        self.link = link
+        self.steps = step_model
+        self._bus = bus
+        self.channels = tuple(sorted(step_model.channels))
+        self.calibrated = False
+        self.position_lost = True  # no encoder: unknown until calibrated
+        self.fault: str | None = None
+        self.commanded_steps: dict[int, int] = dict.fromkeys(self.channels, 0)
+        self._moving = False
+        self._interrupt: asyncio.Future[str] | None = None
+        self._tasks: set[asyncio.Task[None]] = set()
+        self._session_seen = 0
+
+    # --- lifecycle ------------------------------------------------------------------
+    async def start(self) -> None:
+        self.link.listeners.append(self._on_link)
+        t = asyncio.create_task(self._configure_on_connect(), name="motion.configure")
+        self._tasks.add(t)
+
+    async def stop(self) -> None:
+        with contextlib.suppress(ValueError):
+            self.link.listeners.remove(self._on_link)
+        tasks = list(self._tasks)
+        for t in tasks:
+            t.cancel()
+        for r in await asyncio.gather(*tasks, return_exceptions=True):
+            if isinstance(r, Exception):
+                raise r  # a crashed background task must not vanish
+        self._tasks.clear()
+
+    # --- status ---------------------------------------------------------------------
+    @property
+    def reported_steps(self) -> dict[int, int] | None:
+        st = self.link.state
+        if st is None:
+            return None
+        return {c: st.position_steps[c] for c in self.channels}
+
+    def status(self) -> MotionStatus:
+        st = self.link.state
+        return MotionStatus(
+            connected=self.link.connected.is_set(),
+            moving=self._moving or bool(st and st.moving),
+            calibrated=self.calibrated,
+            position_lost=self.position_lost,
+            fault=self.fault,
+            commanded_steps=dict(self.commanded_steps),
+            reported_steps=self.reported_steps,
+            mcu_faults=st.faults if st else (),
+        )
+
+    def reported_joints(self) -> dict[str, float] | None:
+        """Joint values of the reported steps (meaningful only when calibrated)."""
+        rep = self.reported_steps
+        return None if rep is None else self.steps.steps_to_joints(dict(rep))
+
+    # --- commands -------------------------------------------------------------------
+    async def move_to_joints(
+        self, joints: dict[str, float], rate_hz: float | None = None
+    ) -> MoveResult:
+        """Move the actuated joints to ``joints`` (URDF units); returns when all stopped."""
+        if not self.calibrated or self.position_lost:
+            raise MotionError("not calibrated: joint moves need a known position")
+        exact = self.steps.joints_to_steps_float(joints)
+        for c, s in exact.items():
+            lo, hi = self.steps.channel_limits_steps[c]
+            if not lo - 0.5 <= s <= hi + 0.5:
+                raise MotionError(f"channel {c} target {s:.1f} steps outside [{lo}, {hi}]")
+        return await self.move_steps(self.steps.joints_to_steps(joints), rate_hz)
+
+    async def move_steps(self, targets: dict[int, int], rate_hz: float | None = None) -> MoveResult:
+        """Move channels to step targets (also before calibration, e.g. while calibrating)."""
+        if self.fault is not None:
+            raise MotionError(f"motion fault latched: {self.fault}")
+        if self._moving:
+            raise MotionError("a move is already running")
+        if not self.link.connected.is_set() or self.link.state is None:
+            raise MotionError("MCU not connected")
+        rate = min(rate_hz or self.cfg.default_step_rate_hz, self.cfg.max_step_rate_hz)
+        start = dict(self.reported_steps or {})
+        deltas = {c: abs(t - start[c]) for c, t in targets.items()}
+        longest = max(deltas.values(), default=0)
+        loop = asyncio.get_running_loop()
+        t0 = loop.time()
+        self._moving = True
+        self._interrupt = loop.create_future()
+        try:
+            last_seq = None
+            try:
+                for c, target in targets.items():
+                    # Scale each channel so all finish together (straight in step space).
+                    r = rate * deltas[c] / longest if longest else rate
+                    rate_chz = max(1, min(round(r * 100), T.MAX_RATE_CHZ))
+                    ack = await self._send(
+                        "MOVE", channel=c, target_steps=target, rate_chz=rate_chz
+                    )
+                    self.commanded_steps[c] = target
+                    last_seq = ack.seq
+            except MotionError:
+                # Some channels may already be moving: never leave half a move running.
+                with contextlib.suppress(LinkDown, CommandRefused, CommandAborted):
+                    await self.link.stop_motion(0xFF)
+                raise
+            timeout = longest / rate + self.cfg.move_timeout_margin_ms / 1000.0
+            await self._wait_stopped(last_seq, timeout)
+        finally:
+            self._moving = False
+            self._interrupt = None
+        reported = self.reported_steps or {}
+        if any(reported.get(c) != t for c, t in targets.items()):
+            st = self.link.state
+            reason = st.stop_reason if st else "unknown"
+            if st is not None and st.faults:
+                self._latch(f"MCU fault during move: {', '.join(st.faults)}", position_lost=False)
+                raise MotionError(self.fault or "")
+            raise MoveStopped(f"move ended early ({reason}) at {reported}")
+        return MoveResult(dict(targets), {c: reported[c] for c in targets}, loop.time() - t0)
+
+    async def halt(self) -> None:
+        """STOP all channels now. Works in any state while the link is up."""
+        if self._interrupt is not None and not self._interrupt.done():
+            self._interrupt.set_result("STOP")
+        try:
+            await self.link.stop_motion(0xFF)
+        except LinkDown as exc:
+            # Undeliverable; the MCU's own watchdog stops everything within 500 ms of
+            # the host's last frame.
+            raise MotionError(f"STOP not delivered ({exc}); MCU watchdog stops motion") from exc
+
+    async def declare_position(self, steps: dict[int, int]) -> None:
+        """Calibration result: the current position of each channel is ``steps``."""
+        for c, s in steps.items():
+            await self._send("SET_ZERO", channel=c, position_steps=s)
+            self.commanded_steps[c] = s
+        if set(steps) == set(self.channels):
+            self.calibrated = True
+            self.position_lost = False
+            await self._send_limits()
+
+    async def reset_fault(self) -> None:
+        """Clinician reset: clear latched faults here and on the MCU (position stays lost)."""
+        await self._send("CLEAR_FAULTS")
+        self.fault = None
+        await self._send_limits()  # the window depends on whether we are still calibrated
+
+    # --- internals ------------------------------------------------------------------
+    async def _send(self, name: str, **fields: int) -> Message:
+        try:
+            return await self.link.command(name, **fields)
+        except CommandAborted as exc:
+            raise MoveStopped(str(exc)) from exc
+        except CommandRefused as exc:
+            raise MotionError(str(exc)) from exc
+        except LinkDown as exc:
+            raise MotionError(f"link down: {exc}") from exc
+
+    async def _wait_stopped(self, after_seq: int | None, timeout_s: float) -> None:
+        assert self._interrupt is not None
+        waiter = asyncio.ensure_future(
+            self.link.wait_state(lambda s: not s.moving, timeout_s, after_seq=after_seq)
+        )
+        futs: set[asyncio.Future[Any]] = {waiter, self._interrupt}
+        done, _ = await asyncio.wait(futs, return_when=asyncio.FIRST_COMPLETED)
+        if self._interrupt in done and self._interrupt.result() != "STOP":
+            waiter.cancel()
+            raise MotionError(self.fault or self._interrupt.result())
+        if self._interrupt in done:
+            # STOP: wait for the report that shows the channels holding.
+            with contextlib.suppress(asyncio.TimeoutError):
+                await waiter
+            return
+        try:
+            waiter.result()
+        except TimeoutError:
+            with contextlib.suppress(MotionError, LinkDown):
+                await self.link.stop_motion(0xFF)
+            self._latch(f"move did not complete within {timeout_s:.1f} s", position_lost=True)
+            raise MotionError(self.fault or "") from None
+
+    def _latch(self, reason: str, *, position_lost: bool) -> None:
+        if self.fault is None:
+            self.fault = reason
+        if position_lost:
+            self.position_lost = True
+            self.calibrated = False
+        if self._bus is not None:
+            self._bus.publish(ev.FAULT, ev.MotionFault(reason, self.position_lost))
+        if self._interrupt is not None and not self._interrupt.done():
+            self._interrupt.set_result(reason)
+
+    def _on_link(self, event: ev.LinkEvent) -> None:
+        if event.kind == "mcu_reset":
+            self._latch(f"MCU reset: {event.reason}", position_lost=True)
+        elif event.kind == "lost" and self._moving:
+            self._latch(f"link lost during motion: {event.reason}", position_lost=True)
+        elif event.kind == "fault":
+            self._latch(f"link fault: {event.reason}", position_lost=True)
+        elif event.kind == "connected":
+            t = asyncio.get_running_loop().create_task(
+                self._configure(), name="motion.configure_session"
+            )
+            self._tasks.add(t)
+            t.add_done_callback(self._tasks.discard)
+
+    async def _configure_on_connect(self) -> None:
+        await self.link.connected.wait()
+        if self.link.session != self._session_seen:
+            await self._configure()
+
+    async def _configure(self) -> None:
+        """A new session: push the limits; a session after a reset starts uncalibrated."""
+        if self._session_seen == self.link.session:
+            return
+        self._session_seen = self.link.session
+        with contextlib.suppress(asyncio.TimeoutError):
+            await self.link.wait_state(lambda s: True, 1.0)
+        with contextlib.suppress(MotionError):
+            await self._send_limits()
+
+    async def _send_limits(self) -> None:
+        max_chz = min(math.floor(self.cfg.max_step_rate_hz * 100), T.MAX_RATE_CHZ)
+        for c in self.channels:
+            lo, hi = self.steps.channel_limits_steps[c]
+            if not self.calibrated:
+                # Before calibration the position is relative to an unknown power-up
+                # point: allow any move that stays within one full travel of it.
+                lo, hi = lo - hi, hi - lo
+            await self._send(
+                "SET_LIMITS", channel=c, min_steps=lo, max_steps=hi, max_rate_chz=max_chz
+            )

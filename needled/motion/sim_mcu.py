@@ -1,0 +1,208 @@
+"""A simulated valve MCU speaking the firmware's protocol over a pty (or in memory).
+
+:class:`SimMcu` runs :class:`~needled.motion.mcu_logic.McuLogic` (the firmware core's
+rules) on the event loop at a 1 kHz firmware clock, drives the simulated motors
+(:mod:`needled.sim.motors`, the robot's truth) with its valve phases, and paces its output
+to the configured baud rate like a real UART. Fault injection for tests and the sim API:
+byte drop/corrupt/duplicate/delay on either direction (:attr:`rx_faults`,
+:attr:`tx_faults`), :meth:`reset` (MCU reset: session lost, valves to phase 0),
+:meth:`set_estop`.
+
+``start()`` opens a pseudo-terminal: connect to :attr:`port_path` exactly as to
+/dev/ttyACM0. Unit tests use :meth:`open_in_memory` instead (no pty, no thread).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import os
+import tty
+from collections.abc import Callable
+
+import numpy as np
+
+from needled.motion import protocol_table as T
+from needled.motion.mcu_logic import McuLogic
+from needled.motion.settings import SimMotorsConfig
+from needled.sim.faults import ByteFaults
+from needled.sim.motors import SimMotors
+
+_TICK_S = 0.002  # how often the loop catches the firmware clock up (2 ms)
+
+
+class _MemoryWriter:
+    """The writer half of an in-memory link: bytes go straight into the sim MCU."""
+
+    def __init__(self, mcu: SimMcu) -> None:
+        self._mcu = mcu
+        self._closed = False
+
+    def write(self, data: bytes) -> None:
+        if not self._closed:
+            self._mcu._receive(bytes(data))
+
+    async def drain(self) -> None:
+        await asyncio.sleep(0)
+
+    def close(self) -> None:
+        self._closed = True
+        self._mcu._memory_reader = None
+
+    def is_closing(self) -> bool:
+        return self._closed
+
+    async def wait_closed(self) -> None:
+        return None
+
+
+class SimMcu:
+    """Simulated Arduino Mega valve controller. Only the event loop touches it."""
+
+    def __init__(
+        self, config: SimMotorsConfig, rng: np.random.Generator, motors: SimMotors
+    ) -> None:
+        self._cfg = config
+        self._rng = rng
+        self.motors = motors
+        self.rx_faults = ByteFaults(
+            rng,
+            drop_probability=config.link_drop_byte_probability,
+            corrupt_probability=config.link_corrupt_byte_probability,
+        )
+        self.tx_faults = ByteFaults(
+            rng,
+            drop_probability=config.link_drop_byte_probability,
+            corrupt_probability=config.link_corrupt_byte_probability,
+        )
+        self.logic = McuLogic(T.RESET_CAUSES["POWER_ON"], self._on_phase)
+        self.port_path: str | None = None
+        self.resets = 0
+        #: Called with (uptime ms, valve byte) on every valve change (tests, the sim API).
+        self.valve_listeners: list[Callable[[int, int], None]] = []
+        self._estop = False
+        self._master: int | None = None
+        self._slave: int | None = None
+        self._memory_reader: asyncio.StreamReader | None = None
+        self._tasks: set[asyncio.Task[None]] = set()
+        self._t0 = 0.0
+        self._done_ms = 0
+        self._tx_credit = 0.0
+        self._tx_pending = bytearray()
+        self._last_tick = 0.0
+
+    # --- lifecycle ------------------------------------------------------------------
+    async def start(self, *, pty: bool = True) -> None:
+        loop = asyncio.get_running_loop()
+        self._t0 = self._last_tick = loop.time()
+        if pty:
+            self._master, self._slave = os.openpty()
+            tty.setraw(self._slave)
+            os.set_blocking(self._master, False)
+            self.port_path = os.ttyname(self._slave)
+            loop.add_reader(self._master, self._on_readable)
+        task = asyncio.create_task(self._run(), name="sim_mcu.clock")
+        self._tasks.add(task)
+
+    async def stop(self) -> None:
+        tasks = list(self._tasks)
+        for t in tasks:
+            t.cancel()
+        for r in await asyncio.gather(*tasks, return_exceptions=True):
+            if isinstance(r, Exception):
+                raise r  # a crashed background task must not vanish
+        self._tasks.clear()
+        if self._master is not None:
+            asyncio.get_running_loop().remove_reader(self._master)
+            os.close(self._master)
+            self._master = None
+        if self._slave is not None:
+            os.close(self._slave)
+            self._slave = None
+
+    def open_in_memory(self) -> tuple[asyncio.StreamReader, _MemoryWriter]:
+        """A (reader, writer) pair connected to this MCU, for the link without a pty."""
+        self._memory_reader = asyncio.StreamReader()
+        return self._memory_reader, _MemoryWriter(self)
+
+    # --- fault injection ------------------------------------------------------------
+    def reset(self) -> None:
+        """MCU reset (brown-out, watchdog): session and positions lost, valves to phase 0."""
+        self.resets += 1
+        self.logic = McuLogic(T.RESET_CAUSES["EXTERNAL"], self._on_phase)
+        for ch in range(T.CHANNELS):
+            self.motors.apply_phase(ch, 0, 0.0)
+        self._t0 = asyncio.get_running_loop().time()
+        self._done_ms = 0
+        self._tx_pending.clear()
+
+    def set_estop(self, pressed: bool) -> None:
+        """Press (input low) or release the e-stop button."""
+        self._estop = pressed
+
+    @property
+    def uptime_ms(self) -> int:
+        return self._done_ms
+
+    # --- internals ------------------------------------------------------------------
+    def _on_phase(self, channel: int, phase: int, rate_hz: float) -> None:
+        self.motors.apply_phase(channel, phase, rate_hz)
+        for listener in self.valve_listeners:
+            listener(self._done_ms, self.logic.valves())
+
+    def _on_readable(self) -> None:
+        assert self._master is not None
+        try:
+            data = os.read(self._master, 4096)
+        except BlockingIOError:
+            return
+        except OSError:
+            return  # the client closed the slave side; keep listening (a reopen works)
+        self._receive(data)
+
+    def _receive(self, data: bytes) -> None:
+        data = self.rx_faults.apply(data)
+        if not data:
+            return
+        if self.rx_faults.delay_s > 0:
+            asyncio.get_running_loop().call_later(self.rx_faults.delay_s, self.logic.rx, data)
+        else:
+            self.logic.rx(data)
+
+    def _emit(self, data: bytes) -> None:
+        if self._memory_reader is not None:
+            self._memory_reader.feed_data(data)
+        elif self._master is not None:
+            # A full pty buffer means nobody reads: those bytes are lost, as on a UART.
+            with contextlib.suppress(BlockingIOError, OSError):
+                os.write(self._master, data)
+
+    def _advance(self, now: float) -> None:
+        now_ms = int((now - self._t0) * 1000.0)
+        while self._done_ms < now_ms:
+            self._done_ms += 1
+            self.logic.tick(self._done_ms, self._estop)
+        while self.logic.tx:
+            self._tx_pending += self.logic.tx.popleft()
+        # UART pacing: 10 bits per byte (8N1).
+        self._tx_credit = min(
+            self._tx_credit + (now - self._last_tick) * self._cfg.link_baud / 10.0, 512.0
+        )
+        self._last_tick = now
+        n = min(int(self._tx_credit), len(self._tx_pending))
+        if n:
+            chunk = bytes(self._tx_pending[:n])
+            del self._tx_pending[:n]
+            self._tx_credit -= n
+            out = self.tx_faults.apply(chunk)
+            if out:
+                if self.tx_faults.delay_s > 0:
+                    asyncio.get_running_loop().call_later(self.tx_faults.delay_s, self._emit, out)
+                else:
+                    self._emit(out)
+
+    async def _run(self) -> None:
+        loop = asyncio.get_running_loop()
+        while True:
+            await asyncio.sleep(_TICK_S)
+            self._advance(loop.time())

@@ -1,0 +1,195 @@
+"""The simulated robot's truth: where the T-26 motors really are.
+
+The simulated MCU tells :class:`SimMotors` every valve-phase change; the motors follow it
+the way a real pneumatic stepper does, with the errors that make the real robot hard:
+
+- an unknown power-up position per motor (no encoder: the host only ever knows steps
+  relative to power-up until it calibrates);
+- coupled pairs (channels 1 and 2 drive two motors on one valve pair) that start apart
+  and drift apart, since each motor loses steps on its own;
+- lost steps when stepped faster than a threshold, and against the mechanical end stops;
+- the valve phase itself (a reset that drops the valves to phase 0 can move a motor).
+
+Read-only accessor for other simulators (vision renders markers at the TRUE joints):
+:meth:`SimMotors.truth` returns one :class:`MotorTruth` per motor, and
+:meth:`SimMotors.joint_positions` the true value of each channel's joint, both in SI units
+(metres for the translations, radians for the rotation) = true steps × step size.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from needled.motion.settings import SimMotorsConfig
+
+if TYPE_CHECKING:
+    from needled.kinematics.steps import StepModel
+
+#: Channel layout from SPEC §1: joint driven, motors on the valve pair, SI step size and
+#: half travel in steps. The daemon may pass the kinematics step model's values instead.
+CHANNEL_JOINTS: tuple[str, ...] = ("Joint_0", "Joint_1_1", "Joint_1_2", "Joint_3_1")
+MOTORS_PER_CHANNEL: tuple[int, ...] = (1, 2, 2, 1)
+STEP_SIZE_SI: tuple[float, ...] = (2.68 / 340, 0.625e-3, 0.625e-3, 0.625e-3)
+UNITS: tuple[str, ...] = ("rad", "m", "m", "m")
+HALF_TRAVEL_STEPS: tuple[int, ...] = (170, 56, 56, 50)
+_REVOLUTE = {"Joint_0"}
+ZERO_OFFSET_STEPS: tuple[int, ...] = (0, 0, 0, 0)
+SIGNS: tuple[int, ...] = (1, 1, 1, 1)
+
+
+@dataclass(frozen=True)
+class MotorTruth:
+    """One motor's true state. ``position`` is in ``unit`` ("m" or "rad") from joint zero."""
+
+    channel: int
+    motor: int
+    joint: str
+    steps: int  # true rack position in firmware steps (what a perfect calibration reads)
+    position: float
+    unit: str
+    lost_steps: int
+
+
+class SimMotors:
+    """True positions of every motor, driven by valve phases. Event-loop owned, no I/O."""
+
+    def __init__(
+        self,
+        config: SimMotorsConfig,
+        rng: np.random.Generator,
+        *,
+        motors_per_channel: Sequence[int] = MOTORS_PER_CHANNEL,
+        step_size_si: Sequence[float] = STEP_SIZE_SI,
+        travel_steps: Sequence[tuple[int, int]] | None = None,
+        joints: Sequence[str] = CHANNEL_JOINTS,
+        units: Sequence[str] = UNITS,
+        zero_offset_steps: Sequence[int] = ZERO_OFFSET_STEPS,
+        signs: Sequence[int] = SIGNS,
+    ) -> None:
+        """Per-channel sequences: motors on the channel, SI step size, the (lower, upper)
+        travel in firmware steps (joint limits), the joint, its SI unit, and the step
+        model's zero offset and sign (joint = sign * (steps - zero_offset) * step)."""
+        n = len(motors_per_channel)
+        if travel_steps is None:
+            travel_steps = [(-h, h) for h in HALF_TRAVEL_STEPS]
+        lengths = {
+            len(x) for x in (step_size_si, travel_steps, joints, units, zero_offset_steps, signs)
+        }
+        if lengths != {n}:
+            raise ValueError("per-channel sequences must all have one entry per channel")
+        self._zero = tuple(zero_offset_steps)
+        self._sign = tuple(signs)
+        self._cfg = config
+        self._rng = rng
+        self._motors = tuple(motors_per_channel)
+        self._step = tuple(step_size_si)
+        self._travel = tuple((int(a), int(b)) for a, b in travel_steps)
+        self._joints = tuple(joints)
+        self._units = tuple(units)
+        self._steps: list[list[int]] = [[0] * m for m in self._motors]
+        self._mech_phase: list[list[int]] = [[0] * m for m in self._motors]
+        self._lost: list[list[int]] = [[0] * m for m in self._motors]
+        self.power_up()
+
+    @property
+    def channels(self) -> int:
+        return len(self._motors)
+
+    def power_up(self) -> None:
+        """Place every motor at a new unknown position; the valves start in phase 0."""
+        c = self._cfg
+        for ch, count in enumerate(self._motors):
+            k = c.power_up_offset_max_steps
+            lo, hi = self._travel[ch]
+            base = self._zero[ch] + int(self._rng.integers(-k, k + 1))
+            for m in range(count):
+                off = 0
+                if m > 0 and c.coupled_mismatch_max_steps > 0:
+                    j = c.coupled_mismatch_max_steps
+                    off = int(self._rng.integers(-j, j + 1))
+                self._steps[ch][m] = int(np.clip(base + off, lo, hi))
+                self._mech_phase[ch][m] = 0
+                self._lost[ch][m] = 0
+
+    def apply_phase(self, channel: int, phase: int, rate_hz: float) -> None:
+        """The valves of ``channel`` now show Gray phase ``phase`` (0..3), stepped at rate_hz.
+
+        A motor one phase behind steps forward, one ahead steps back; two apart is
+        undefined for a T-26 and it stays. A step is lost (the motor stays but re-engages
+        the rack in the new phase) above the rate threshold with the configured
+        probability, or into an end stop.
+        """
+        lo = self._travel[channel][0] - self._cfg.end_stop_margin_steps
+        hi = self._travel[channel][1] + self._cfg.end_stop_margin_steps
+        for m in range(self._motors[channel]):
+            diff = (phase - self._mech_phase[channel][m]) % 4
+            self._mech_phase[channel][m] = phase % 4
+            if diff not in (1, 3):
+                continue
+            delta = 1 if diff == 1 else -1
+            new = self._steps[channel][m] + delta
+            lost = not lo <= new <= hi
+            if (
+                not lost
+                and rate_hz > self._cfg.lost_step_rate_threshold_hz
+                and self._cfg.lost_step_probability > 0.0
+            ):
+                lost = bool(self._rng.random() < self._cfg.lost_step_probability)
+            if lost:
+                self._lost[channel][m] += 1
+            else:
+                self._steps[channel][m] = new
+
+    def truth(self) -> list[MotorTruth]:
+        """Every motor's true state (read-only snapshot)."""
+        return [
+            MotorTruth(
+                ch,
+                m,
+                self._joints[ch],
+                self._steps[ch][m],
+                self._to_joint(ch, self._steps[ch][m]),
+                self._units[ch],
+                self._lost[ch][m],
+            )
+            for ch in range(self.channels)
+            for m in range(self._motors[ch])
+        ]
+
+    def joint_positions(self) -> dict[str, float]:
+        """True joint value per channel's joint (SI): the mean of a coupled pair's motors."""
+        return {
+            self._joints[ch]: self._to_joint(ch, float(np.mean(self._steps[ch])))
+            for ch in range(self.channels)
+        }
+
+    def _to_joint(self, ch: int, steps: float) -> float:
+        return self._sign[ch] * (steps - self._zero[ch]) * self._step[ch]
+
+    @classmethod
+    def from_step_model(
+        cls, config: SimMotorsConfig, rng: np.random.Generator, step_model: StepModel
+    ) -> SimMotors:
+        """Motors laid out as the kinematics step model says (channels 0..n-1)."""
+        specs = [step_model.channels[c] for c in sorted(step_model.channels)]
+        if [s.channel for s in specs] != list(range(len(specs))):
+            raise ValueError("step model channels must be 0..n-1")
+        return cls(
+            config,
+            rng,
+            motors_per_channel=[len(s.motors) for s in specs],
+            step_size_si=[s.step for s in specs],
+            travel_steps=[(s.lower_steps, s.upper_steps) for s in specs],
+            joints=[s.joint for s in specs],
+            units=["rad" if s.joint in _REVOLUTE else "m" for s in specs],
+            zero_offset_steps=[s.zero_offset_steps for s in specs],
+            signs=[s.sign for s in specs],
+        )
+
+    def true_steps(self, channel: int) -> tuple[int, ...]:
+        """True rack positions (steps from joint zero) of the motors on ``channel``."""
+        return tuple(self._steps[channel])

@@ -1,0 +1,14 @@
+"""The protocol conformance suite against the simulated MCU (over a real pty)."""
+
+from __future__ import annotations
+
+import pytest
+
+from needled.motion.conformance import SCENARIOS, run_scenario
+from needled.motion.targets import SimTarget
+
+
+@pytest.mark.asyncio
+@pytest.mark.parametrize("scenario", sorted(SCENARIOS))
+async def test_conformance_sim_mcu(scenario: str) -> None:
+    await run_scenario(scenario, SimTarget(seed=3))

@@ -1,0 +1,61 @@
+"""The simulated motors: unknown power-up, coupled mismatch, lost steps, end stops."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from needled.motion.settings import SimMotorsConfig
+from needled.sim.motors import SimMotors
+
+from .helpers import step_model
+
+
+def motors(seed: int = 0, **kw: object) -> SimMotors:
+    cfg = SimMotorsConfig(**kw)  # type: ignore[arg-type]
+    return SimMotors.from_step_model(cfg, np.random.default_rng(seed), step_model())
+
+
+def drive(m: SimMotors, channel: int, steps: int, rate_hz: float, phase: int = 0) -> int:
+    """Step the valves ``steps`` times from ``phase`` (power-up = 0); returns the phase."""
+    for _ in range(abs(steps)):
+        phase = (phase + (1 if steps > 0 else 3)) % 4
+        m.apply_phase(channel, phase, rate_hz)
+    return phase
+
+
+def test_power_up_positions_are_unknown_and_bounded() -> None:
+    a, b = motors(1), motors(2)
+    sa = [t.steps for t in a.truth()]
+    assert sa != [t.steps for t in b.truth()]
+    assert all(abs(s) <= 20 + 3 for s in sa)
+    pair = a.true_steps(1)
+    assert len(pair) == 2 and abs(pair[0] - pair[1]) <= 3
+
+
+def test_steps_follow_the_valves_below_threshold() -> None:
+    m = motors(3, lost_step_probability=0.5)
+    before = m.true_steps(1)
+    phase = drive(m, 1, 10, rate_hz=8.0)
+    assert [x - y for x, y in zip(m.true_steps(1), before, strict=True)] == [10, 10]
+    drive(m, 1, -4, rate_hz=8.0, phase=phase)
+    assert [x - y for x, y in zip(m.true_steps(1), before, strict=True)] == [6, 6]
+
+
+def test_lost_steps_above_threshold_drift_a_coupled_pair_apart() -> None:
+    m = motors(4, lost_step_probability=0.2, coupled_mismatch_max_steps=0)
+    start = m.true_steps(2)
+    drive(m, 2, 40, rate_hz=25.0)
+    moved = [x - y for x, y in zip(m.true_steps(2), start, strict=True)]
+    lost = [t.lost_steps for t in m.truth() if t.channel == 2]
+    assert all(d < 40 for d in moved) and [40 - d for d in moved] == lost
+    assert sum(lost) > 0
+
+
+def test_end_stop_and_truth_units() -> None:
+    m = motors(5, power_up_offset_max_steps=0, coupled_mismatch_max_steps=0)
+    drive(m, 3, 80, rate_hz=5.0)  # middle travel is ±50 steps, end stop 2 beyond
+    assert m.true_steps(3) == (52,)
+    j = m.joint_positions()
+    assert abs(j["Joint_3_1"] - 52 * 0.625e-3) < 1e-12
+    rot = next(t for t in m.truth() if t.channel == 0)
+    assert rot.unit == "rad" and rot.joint == "Joint_0"
