@@ -24,6 +24,7 @@ from needled.journal import Journal
 from needled.kinematics.service import Kinematics
 from needled.lagprobe import LoopLagProbe
 from needled.metrics import MetricsRegistry, Sample
+from needled.motion.component import MotionComponent
 from needled.procedure.machine import ProcedureMachine, State
 from needled.sdnotify import SystemdNotifier
 from needled.supervisor import Supervisor
@@ -75,7 +76,15 @@ class Daemon:
         self.faults: list[Fault] = []
         base_dir = config_path.parent if config_path is not None else None
         self.kinematics = Kinematics(cfg.kinematics, base_dir=base_dir)
-        self.components: list[Component] = [self.kinematics]
+        self.motion = MotionComponent(
+            cfg.motion,
+            cfg.sim.motors if cfg.sim.enabled else None,
+            cfg.sim.seed,
+            self.kinematics,
+            self.bus,
+            self.supervisor,
+        )
+        self.components: list[Component] = [self.kinematics, self.motion]
         if cfg.view.enabled:
             from needled.view.component import ViewComponent
 

@@ -111,7 +111,7 @@ async function refresh() {
 }
 
 function openEvents() {
-  events = new EventSource(`${API}/events?token=${encodeURIComponent(token)}`);
+  events = new EventSource(`${API}/events?topic=procedure&token=${encodeURIComponent(token)}`);
   events.onmessage = () => {};
   events.addEventListener("procedure.state", (ev) => {
     const e = JSON.parse(ev.data).payload;

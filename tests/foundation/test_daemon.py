@@ -56,6 +56,19 @@ async def test_health_and_status(client: httpx.AsyncClient) -> None:
 
 
 @pytest.mark.asyncio
+async def test_simulated_mcu_connects_over_its_pty(daemon: Daemon) -> None:
+    for _ in range(100):
+        motion = daemon.component_health()["motion"]
+        if motion["ok"]:
+            break
+        await asyncio.sleep(0.05)
+    assert motion["ok"] and motion["detail"] == "connected"
+    assert motion["calibrated"] is False  # no encoder: unknown until calibrated
+    assert daemon.motion.stack is not None and daemon.motion.stack.sim_mcu is not None
+    assert daemon.motion.stack.sim_mcu.port_path.startswith("/dev/pts/")
+
+
+@pytest.mark.asyncio
 async def test_loop_lag_probe_sees_a_blocked_loop(
     daemon: Daemon, client: httpx.AsyncClient
 ) -> None:
