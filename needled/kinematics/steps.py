@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 from needled.kinematics.model import RobotModel
@@ -40,10 +40,14 @@ class ChannelSpec:
     joint: str
     motors: tuple[str, ...]
     step: float  # joint units (m or rad) per step
-    zero_offset_steps: int
+    # Channel count at joint zero. An integer from config; calibration makes it fractional,
+    # because the rack's teeth need not line up with the joint's zero.
+    zero_offset_steps: float
     sign: int  # +1, or -1 when the motor counts against the joint axis
     lower_steps: int  # inclusive range that keeps the joint inside its URDF limits
     upper_steps: int
+    joint_lower: float  # the joint's URDF limits (m or rad)
+    joint_upper: float
 
     def to_steps_float(self, value: Any) -> Any:
         """Fractional steps of a joint value (float or numpy array)."""
@@ -51,6 +55,19 @@ class ChannelSpec:
 
     def to_joint(self, steps: Any) -> Any:
         return self.sign * (steps - self.zero_offset_steps) * self.step
+
+
+def _with_zero(spec: ChannelSpec, zero: float) -> ChannelSpec:
+    """``spec`` with zero count ``zero`` and the whole-step range inside the URDF limits."""
+    a = zero + spec.sign * spec.joint_lower / spec.step
+    b = zero + spec.sign * spec.joint_upper / spec.step
+    lo, hi = min(a, b), max(a, b)
+    return replace(
+        spec,
+        zero_offset_steps=zero,
+        lower_steps=math.ceil(lo - _EPS),
+        upper_steps=math.floor(hi + _EPS),
+    )
 
 
 class StepModel:
@@ -94,21 +111,32 @@ class StepModel:
             if info.kind == "revolute" and first.step_rad is None:
                 raise ValueError(f"kinematics.motors.{first.name}: revolute joint needs step_rad")
             step = first.step_mm / 1000.0 if first.step_mm is not None else float(first.step_rad)
-            sign = -1 if first.invert else 1
-            a = first.zero_offset_steps + sign * info.lower / step
-            b = first.zero_offset_steps + sign * info.upper / step
-            lo, hi = min(a, b), max(a, b)
-            channels[ch] = ChannelSpec(
+            spec = ChannelSpec(
                 channel=ch,
                 joint=first.joint,
                 motors=tuple(m.name for m in motors),
                 step=step,
                 zero_offset_steps=first.zero_offset_steps,
-                sign=sign,
-                lower_steps=math.ceil(lo - _EPS),
-                upper_steps=math.floor(hi + _EPS),
+                sign=-1 if first.invert else 1,
+                lower_steps=0,
+                upper_steps=0,
+                joint_lower=info.lower,
+                joint_upper=info.upper,
             )
+            channels[ch] = _with_zero(spec, float(first.zero_offset_steps))
         return cls(channels)
+
+    def calibrated(self, zero_offsets_steps: Mapping[int, float]) -> StepModel:
+        """This model with the zero counts measured by calibration (channel → fractional
+        count at joint zero); step limits are recomputed so they stay inside the URDF's."""
+        channels = dict(self.channels)
+        for c, zero in zero_offsets_steps.items():
+            if c not in channels:
+                raise KeyError(f"no channel {c}")
+            if not math.isfinite(zero):
+                raise ValueError(f"channel {c}: zero offset {zero!r} is not finite")
+            channels[c] = _with_zero(channels[c], float(zero))
+        return StepModel(channels)
 
     def joints_to_steps_float(self, joints: dict[str, float]) -> dict[int, float]:
         """Exact (fractional) step counts of ``joints``; every actuated joint is required."""

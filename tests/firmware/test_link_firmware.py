@@ -17,10 +17,12 @@ pytestmark = pytest.mark.firmware
 
 def step_model() -> StepModel:
     specs = [
-        ChannelSpec(0, "Joint_0", ("rotation",), 2.68 / 340, 0, 1, -170, 170),
-        ChannelSpec(1, "Joint_1_1", ("top_a", "top_b"), 0.625e-3, 0, 1, -56, 56),
-        ChannelSpec(2, "Joint_1_2", ("bottom_a", "bottom_b"), 0.625e-3, 0, 1, -56, 56),
-        ChannelSpec(3, "Joint_3_1", ("middle",), 0.625e-3, 0, 1, -50, 50),
+        ChannelSpec(0, "Joint_0", ("rotation",), 2.68 / 340, 0, 1, -170, 170, -1.34, 1.34),
+        ChannelSpec(1, "Joint_1_1", ("top_a", "top_b"), 0.625e-3, 0, 1, -56, 56, -0.035, 0.035),
+        ChannelSpec(
+            2, "Joint_1_2", ("bottom_a", "bottom_b"), 0.625e-3, 0, 1, -56, 56, -0.035, 0.035
+        ),
+        ChannelSpec(3, "Joint_3_1", ("middle",), 0.625e-3, 0, 1, -50, 50, -0.03125, 0.03125),
     ]
     return StepModel({s.channel: s for s in specs})
 

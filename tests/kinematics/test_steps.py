@@ -143,3 +143,27 @@ def test_target_only_finds_collision_free_line_when_optimum_collides(ik: ClosedF
     q = ik.model.q_from_joints(r.joints)
     data, gdata = ik.model.new_data(), ik.collision.new_data()
     assert ik.collision.check_q(q, data, gdata) is None
+
+
+def test_calibrated_zero_is_fractional_and_limits_stay_inside_the_urdf(model: RobotModel) -> None:
+    sm = StepModel.from_config(KinematicsConfig(), model)
+    cal = sm.calibrated({1: 0.37, 0: -12.4})
+    spec = cal.channels[1]
+    assert spec.zero_offset_steps == 0.37
+    # joint = (steps - zero) * step: 0.37 steps of 0.625 mm
+    assert (
+        abs(cal.steps_to_joints({0: -12.4, 1: 0, 2: 0, 3: 0})["Joint_1_1"] + 0.37 * 0.625e-3)
+        < 1e-12
+    )
+    for c, (lo, hi) in cal.channel_limits_steps.items():
+        s = cal.channels[c]
+        for n in (lo, hi):
+            q = s.to_joint(n)
+            assert s.joint_lower - 1e-12 <= q <= s.joint_upper + 1e-12
+        # one step further would leave the URDF window
+        assert not (s.joint_lower <= s.to_joint(hi + 1) <= s.joint_upper)
+    assert cal.channels[2] == sm.channels[2]  # untouched channels unchanged
+    with pytest.raises(ValueError, match="not finite"):
+        sm.calibrated({1: float("nan")})
+    with pytest.raises(KeyError):
+        sm.calibrated({9: 0.0})
