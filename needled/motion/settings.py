@@ -51,9 +51,16 @@ class SimMotorsConfig(Section):
     # measured = up to 3 steps of 0.625 mm).
     coupled_mismatch_max_steps: int = Field(default=3, ge=0, le=20)
     # Steps commanded faster than this may be lost (Stormram 4: 8 Hz at full force).
-    lost_step_rate_threshold_hz: float = Field(default=10.0, gt=0.0, le=1000.0)
+    lost_step_rate_threshold_hz: float = Field(default=8.0, gt=0.0, le=1000.0)
     # Probability that one step above the threshold is lost.
     lost_step_probability: float = Field(default=0.05, ge=0.0, le=1.0)
+    # Probability that a step is lost at any rate (load, friction, pressure dips).
+    lost_step_probability_any_rate: float = Field(default=0.002, ge=0.0, le=1.0)
+    # The rack's teeth sit up to this fraction of a step off the joint's zero (drawn once
+    # per simulated robot): the true zero lies between steps.
+    grid_offset_max_steps: float = Field(default=0.5, ge=0.0, le=0.5)
+    # The second motor of a coupled pair starts at least this many steps from the first.
+    coupled_mismatch_min_steps: int = Field(default=2, ge=0, le=20)
     # Mechanical end stops this many steps beyond each joint's travel: steps into them are lost.
     end_stop_margin_steps: int = Field(default=2, ge=0, le=100)
     # Byte faults on the simulated serial line, each direction (probability per byte).

@@ -93,6 +93,11 @@ class SimMotors:
         self._steps: list[list[int]] = [[0] * m for m in self._motors]
         self._mech_phase: list[list[int]] = [[0] * m for m in self._motors]
         self._lost: list[list[int]] = [[0] * m for m in self._motors]
+        # Where the rack's teeth sit relative to the joint's zero: fixed by assembly, so drawn
+        # once per robot, not per power-up. It makes the true zero fall between steps, as on
+        # the real robot, so calibration must estimate a fraction of a step.
+        g = config.grid_offset_max_steps
+        self.grid_offset_steps = tuple(float(rng.uniform(-g, g)) for _ in self._motors)
         self.power_up()
 
     @property
@@ -109,8 +114,10 @@ class SimMotors:
             for m in range(count):
                 off = 0
                 if m > 0 and c.coupled_mismatch_max_steps > 0:
+                    # |mismatch| in [min, max]: coupled motors never start exactly together.
                     j = c.coupled_mismatch_max_steps
-                    off = int(self._rng.integers(-j, j + 1))
+                    i = min(c.coupled_mismatch_min_steps, j)
+                    off = int(self._rng.integers(i, j + 1)) * int(self._rng.choice((-1, 1)))
                 self._steps[ch][m] = int(np.clip(base + off, lo, hi))
                 self._mech_phase[ch][m] = 0
                 self._lost[ch][m] = 0
@@ -133,12 +140,11 @@ class SimMotors:
             delta = 1 if diff == 1 else -1
             new = self._steps[channel][m] + delta
             lost = not lo <= new <= hi
-            if (
-                not lost
-                and rate_hz > self._cfg.lost_step_rate_threshold_hz
-                and self._cfg.lost_step_probability > 0.0
-            ):
-                lost = bool(self._rng.random() < self._cfg.lost_step_probability)
+            p = self._cfg.lost_step_probability_any_rate
+            if rate_hz > self._cfg.lost_step_rate_threshold_hz:
+                p = max(p, self._cfg.lost_step_probability)
+            if not lost and p > 0.0:
+                lost = bool(self._rng.random() < p)
             if lost:
                 self._lost[channel][m] += 1
             else:
@@ -168,7 +174,8 @@ class SimMotors:
         }
 
     def _to_joint(self, ch: int, steps: float) -> float:
-        return self._sign[ch] * (steps - self._zero[ch]) * self._step[ch]
+        grid = self.grid_offset_steps[ch]
+        return self._sign[ch] * (steps + grid - self._zero[ch]) * self._step[ch]
 
     @classmethod
     def from_step_model(

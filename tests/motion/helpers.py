@@ -35,7 +35,9 @@ def step_model() -> StepModel:
 
 
 def sim_mcu(seed: int = 1, **motor_overrides: object) -> SimMcu:
-    cfg = SimMotorsConfig(**motor_overrides)  # type: ignore[arg-type]
+    # Ideal racks (teeth on the zero, no random loss) unless a test asks for the errors.
+    ideal: dict[str, object] = {"grid_offset_max_steps": 0.0, "lost_step_probability_any_rate": 0.0}
+    cfg = SimMotorsConfig(**{**ideal, **motor_overrides})  # type: ignore[arg-type]
     rng = np.random.default_rng(seed)
     return SimMcu(cfg, rng, SimMotors.from_step_model(cfg, rng, step_model()))
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from needled.motion.settings import SimMotorsConfig
 from needled.sim.motors import SimMotors
@@ -11,7 +12,9 @@ from .helpers import step_model
 
 
 def motors(seed: int = 0, **kw: object) -> SimMotors:
-    cfg = SimMotorsConfig(**kw)  # type: ignore[arg-type]
+    # Ideal racks (teeth on the zero, no random loss) unless a test asks for the errors.
+    ideal: dict[str, object] = {"grid_offset_max_steps": 0.0, "lost_step_probability_any_rate": 0.0}
+    cfg = SimMotorsConfig(**{**ideal, **kw})  # type: ignore[arg-type]
     return SimMotors.from_step_model(cfg, np.random.default_rng(seed), step_model())
 
 
@@ -59,3 +62,29 @@ def test_end_stop_and_truth_units() -> None:
     assert abs(j["Joint_3_1"] - 52 * 0.625e-3) < 1e-12
     rot = next(t for t in m.truth() if t.channel == 0)
     assert rot.unit == "rad" and rot.joint == "Joint_0"
+
+
+def test_default_error_model_is_no_milder_than_the_issue_asks() -> None:
+    """Teeth off the zero, coupled pairs apart by >= 1 step, >= 1 % loss above 8 Hz."""
+    cfg = SimMotorsConfig()
+    assert cfg.lost_step_rate_threshold_hz <= 8.0 and cfg.lost_step_probability >= 0.01
+    assert cfg.coupled_mismatch_min_steps >= 1
+    grids, gaps = [], []
+    for seed in range(40):
+        m = SimMotors.from_step_model(cfg, np.random.default_rng(seed), step_model())
+        grids += list(m.grid_offset_steps)
+        pair = m.true_steps(1)
+        gaps.append(abs(pair[0] - pair[1]))
+        # the joint value includes the fraction: it is not on the step grid
+        t = m.truth()[0]
+        assert t.position == pytest.approx((t.steps + m.grid_offset_steps[0]) * 2.68 / 340)
+    assert max(abs(g) for g in grids) <= 0.5 and np.std(grids) > 0.2
+    assert min(gaps) >= 2  # clipping at the travel end aside, never together
+
+
+def test_rare_losses_happen_at_any_rate() -> None:
+    m = motors(9, lost_step_probability_any_rate=0.01, power_up_offset_max_steps=0)
+    drive(m, 3, 40, rate_hz=2.0)
+    drive(m, 3, -40, rate_hz=2.0)
+    lost = sum(t.lost_steps for t in m.truth())
+    assert 0 < lost < 10
