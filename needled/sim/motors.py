@@ -67,7 +67,7 @@ class SimMotors:
         travel_steps: Sequence[tuple[int, int]] | None = None,
         joints: Sequence[str] = CHANNEL_JOINTS,
         units: Sequence[str] = UNITS,
-        zero_offset_steps: Sequence[int] = ZERO_OFFSET_STEPS,
+        zero_offset_steps: Sequence[float] = ZERO_OFFSET_STEPS,
         signs: Sequence[int] = SIGNS,
     ) -> None:
         """Per-channel sequences: motors on the channel, SI step size, the (lower, upper)
