@@ -1,0 +1,426 @@
+"""Frame sources behind one interface, chosen by ``[vision.camera] type``.
+
+``FrameSource`` implementations are blocking and used from the vision thread only:
+``sim`` (the renderer, paced at the frame rate, with drops and latency), ``realsense``
+(pyrealsense2, colour + depth aligned to colour), ``uvc`` (OpenCV VideoCapture, colour
+only) and ``replay`` (a folder written by ``needled record``).
+
+``Camera`` wraps a source: it distinguishes the *latest* frame (whatever arrived last, may
+have been seen) from a *fresh* one (never returned before), reports a status, and closes
+and reopens a source that fails or goes quiet instead of raising.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import threading
+import time
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Mapping
+from enum import StrEnum
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from needled.vision.frame import Frame, Intrinsics
+from needled.vision.markers import MarkerModel
+from needled.vision.render import SimRenderer
+from needled.vision.settings import CameraConfig, SimCameraConfig, VisionConfig
+
+log = logging.getLogger("needled.vision")
+
+#: Thread-safe snapshot of the simulator's TRUE joint values (m, rad).
+TruthFn = Callable[[], Mapping[str, float]]
+
+
+class CameraError(Exception):
+    """The source is gone (unplugged, closed, unreadable)."""
+
+
+class CameraStatus(StrEnum):
+    STARTING = "starting"
+    STREAMING = "streaming"
+    STALLED = "stalled"  # open, but no frame for stall_after_ms
+    DISCONNECTED = "disconnected"  # failed; reopening every reconnect_interval_ms
+    STOPPED = "stopped"
+
+
+class FrameSource(ABC):
+    """A blocking frame source. ``read`` returns the next frame, None on timeout, and
+    raises ``CameraError`` when the device is gone."""
+
+    intrinsics: Intrinsics | None = None
+
+    @abstractmethod
+    def open(self) -> None: ...
+
+    @abstractmethod
+    def read(self, timeout_s: float) -> Frame | None: ...
+
+    @abstractmethod
+    def close(self) -> None: ...
+
+
+class SimSource(FrameSource):
+    """The simulated D435i at its frame rate. Exposure ends at each poll of ``truth``; the
+    joints are interpolated between polls for motion blur. A dropped frame still uses its
+    sequence number (so the gap shows); delivery waits ``latency_ms`` after exposure."""
+
+    def __init__(
+        self, renderer: SimRenderer, cfg: SimCameraConfig, truth: TruthFn, seed: int
+    ) -> None:
+        self.renderer = renderer
+        self.cfg = cfg
+        self.truth = truth
+        self.intrinsics = renderer.intrinsics
+        self._rng = np.random.default_rng(seed)
+        self._seq = 0
+        self._next_s = 0.0
+        self._prev: tuple[float, dict[str, float]] | None = None
+
+    def open(self) -> None:
+        self._next_s = time.monotonic()
+
+    def close(self) -> None:
+        self._prev = None
+
+    def read(self, timeout_s: float) -> Frame | None:
+        period = 1.0 / self.cfg.fps_hz
+        deadline = time.monotonic() + timeout_s
+        while True:
+            now = time.monotonic()
+            if self._next_s > deadline:
+                time.sleep(max(deadline - now, 0.0))
+                return None
+            if self._next_s > now:
+                time.sleep(self._next_s - now)
+            t_end = self._next_s
+            self._next_s += period
+            if self._next_s < time.monotonic() - period:  # fell behind: skip, don't burst
+                self._next_s = time.monotonic() + period
+            joints = dict(self.truth())
+            prev = self._prev if self._prev is not None else (t_end - period, joints)
+            self._prev = (t_end, joints)
+            seq = self._seq
+            self._seq += 1
+            if self._rng.random() < self.cfg.drop_probability:
+                continue
+            frame = self.renderer.render(
+                t_end - self.cfg.exposure_ms / 2000.0, _interp(prev, (t_end, joints)), seq
+            )
+            ready = t_end + self.cfg.latency_ms / 1000.0
+            wait = ready - time.monotonic()
+            if wait > 0:
+                time.sleep(wait)
+            return frame
+
+
+def _interp(
+    a: tuple[float, dict[str, float]], b: tuple[float, dict[str, float]]
+) -> Callable[[float], dict[str, float]]:
+    (ta, ja), (tb, jb) = a, b
+
+    def at(t: float) -> dict[str, float]:
+        f = 1.0 if tb <= ta else min(max((t - ta) / (tb - ta), 0.0), 1.0)
+        return {k: ja.get(k, v) + f * (v - ja.get(k, v)) for k, v in jb.items()}
+
+    return at
+
+
+class UvcSource(FrameSource):
+    """A UVC camera through OpenCV: colour only, intrinsics from config."""
+
+    def __init__(self, cfg: CameraConfig) -> None:
+        self.cfg = cfg
+        self.intrinsics = Intrinsics(
+            cfg.width_px, cfg.height_px, cfg.uvc_fx_px, cfg.uvc_fy_px, cfg.uvc_cx_px, cfg.uvc_cy_px
+        )
+        self._cap: Any = None
+        self._seq = 0
+
+    def open(self) -> None:
+        cap = cv2.VideoCapture(self.cfg.uvc_device_index)
+        if not cap.isOpened():
+            raise CameraError(f"UVC device {self.cfg.uvc_device_index} cannot be opened")
+        cap.set(cv2.CAP_PROP_FRAME_WIDTH, self.cfg.width_px)
+        cap.set(cv2.CAP_PROP_FRAME_HEIGHT, self.cfg.height_px)
+        cap.set(cv2.CAP_PROP_FPS, self.cfg.fps_hz)
+        self._cap = cap
+
+    def read(self, timeout_s: float) -> Frame | None:
+        if self._cap is None:
+            raise CameraError("not open")
+        ok, img = self._cap.read()
+        if not ok or img is None:
+            raise CameraError("UVC read failed (device gone?)")
+        t = time.monotonic()
+        if img.shape[1] != self.intrinsics.width_px:  # type: ignore[union-attr]
+            raise CameraError(f"UVC gives {img.shape[1]}x{img.shape[0]}, config says otherwise")
+        self._seq += 1
+        return Frame(self._seq, t, img, None, self.intrinsics)  # type: ignore[arg-type]
+
+    def close(self) -> None:
+        if self._cap is not None:
+            self._cap.release()
+        self._cap = None
+
+
+class RealSenseSource(FrameSource):
+    """Intel RealSense (pyrealsense2, the ``[realsense]`` extra): colour + depth aligned to
+    colour, intrinsics and depth unit from the SDK."""
+
+    def __init__(self, cfg: CameraConfig) -> None:
+        self.cfg = cfg
+        self._pipe: Any = None
+        self._align: Any = None
+        self._unit_mm = 1.0
+
+    def open(self) -> None:
+        try:
+            import pyrealsense2 as rs
+        except ImportError as exc:
+            raise CameraError("pyrealsense2 missing: pip install needled[realsense]") from exc
+        pipe, conf = rs.pipeline(), rs.config()
+        if self.cfg.realsense_serial:
+            conf.enable_device(self.cfg.realsense_serial)
+        w, h, fps = self.cfg.width_px, self.cfg.height_px, int(self.cfg.fps_hz)
+        conf.enable_stream(rs.stream.color, w, h, rs.format.bgr8, fps)
+        conf.enable_stream(rs.stream.depth, w, h, rs.format.z16, fps)
+        try:
+            profile = pipe.start(conf)
+        except RuntimeError as exc:
+            raise CameraError(f"RealSense start failed: {exc}") from exc
+        self._unit_mm = profile.get_device().first_depth_sensor().get_depth_scale() * 1000.0
+        ci = profile.get_stream(rs.stream.color).as_video_stream_profile().get_intrinsics()
+        self.intrinsics = Intrinsics(ci.width, ci.height, ci.fx, ci.fy, ci.ppx, ci.ppy)
+        self._align = rs.align(rs.stream.color)
+        self._pipe = pipe
+
+    def read(self, timeout_s: float) -> Frame | None:
+        if self._pipe is None:
+            raise CameraError("not open")
+        try:
+            ok, frames = self._pipe.try_wait_for_frames(int(timeout_s * 1000))
+        except RuntimeError as exc:
+            raise CameraError(f"RealSense: {exc}") from exc
+        if not ok:
+            return None
+        frames = self._align.process(frames)
+        colour, depth = frames.get_color_frame(), frames.get_depth_frame()
+        if not colour or not depth:
+            return None
+        # SDK timestamps are system-clock ms: move them onto our monotonic clock.
+        age_s = time.time() - colour.get_timestamp() / 1000.0
+        assert self.intrinsics is not None  # set by open()
+        t = time.monotonic() - min(max(age_s, 0.0), 1.0)
+        return Frame(
+            int(colour.get_frame_number()),
+            t,
+            np.asanyarray(colour.get_data()).copy(),
+            np.asanyarray(depth.get_data()).copy(),
+            self.intrinsics,
+            self._unit_mm,
+        )
+
+    def close(self) -> None:
+        if self._pipe is not None:
+            with contextlib.suppress(RuntimeError):
+                self._pipe.stop()
+        self._pipe = None
+
+
+class ReplaySource(FrameSource):
+    """Frames recorded by ``needled record``: ``meta.json`` (intrinsics, depth unit) and
+    ``frames.jsonl`` (one line per frame: seq, capture_s, colour png, depth png)."""
+
+    def __init__(self, path: str | Path, loop: bool = True) -> None:
+        self.path = Path(path)
+        self.loop = loop
+        self._index: list[dict[str, Any]] = []
+        self._i = 0
+        self._unit_mm = 1.0
+        self._t0_rec = 0.0
+        self._t0 = 0.0
+
+    def open(self) -> None:
+        try:
+            meta = json.loads((self.path / "meta.json").read_text())
+            lines = (self.path / "frames.jsonl").read_text().splitlines()
+        except (OSError, ValueError) as exc:
+            raise CameraError(f"replay {self.path}: {exc}") from exc
+        self.intrinsics = Intrinsics.from_dict(meta["intrinsics"])
+        self._unit_mm = float(meta.get("depth_unit_mm", 1.0))
+        self._index = [json.loads(s) for s in lines if s.strip()]
+        if not self._index:
+            raise CameraError(f"replay {self.path}: no frames")
+        self._i = 0
+        self._t0_rec, self._t0 = float(self._index[0]["capture_s"]), time.monotonic()
+
+    def read(self, timeout_s: float) -> Frame | None:
+        if self._i >= len(self._index):
+            if not self.loop:
+                time.sleep(timeout_s)
+                return None
+            self._i = 0
+            self._t0 = time.monotonic()
+        rec = self._index[self._i]
+        due = self._t0 + float(rec["capture_s"]) - self._t0_rec
+        if due - time.monotonic() > timeout_s:
+            time.sleep(timeout_s)
+            return None
+        time.sleep(max(due - time.monotonic(), 0.0))
+        self._i += 1
+        colour = cv2.imread(str(self.path / rec["colour"]), cv2.IMREAD_COLOR)
+        depth = None
+        if rec.get("depth"):
+            depth = cv2.imread(str(self.path / rec["depth"]), cv2.IMREAD_UNCHANGED)
+        if colour is None:
+            raise CameraError(f"replay {self.path}: cannot read {rec['colour']}")
+        return Frame(
+            int(rec["seq"]),
+            due,
+            colour,
+            depth,
+            self.intrinsics,  # type: ignore[arg-type]
+            self._unit_mm,
+        )
+
+    def close(self) -> None:
+        self._index = []
+
+
+class Camera:
+    """A source kept open: status, reconnection, latest vs fresh frames.
+
+    ``read_fresh`` is called from the vision thread only; ``latest``, ``status`` and the
+    counters may be read from anywhere (single attribute reads).
+    """
+
+    def __init__(
+        self,
+        factory: Callable[[], FrameSource],
+        cfg: CameraConfig,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self._factory = factory
+        self.cfg = cfg
+        self._clock = clock
+        self._src: FrameSource | None = None
+        self._last_frame_s = 0.0
+        self._retry_at = 0.0
+        self._returned_seq: int | None = None
+        self.latest: Frame | None = None
+        self.status = CameraStatus.STARTING
+        self.detail = ""
+        self.reconnects = 0
+        self.frames = 0
+        self._lock = threading.Lock()
+
+    def _fail(self, why: str) -> None:
+        if self.status != CameraStatus.DISCONNECTED:
+            log.warning("camera disconnected", extra={"reason": why})
+        self.status, self.detail = CameraStatus.DISCONNECTED, why
+        if self._src is not None:
+            # Closing a dead device may fail too; it is gone either way.
+            with contextlib.suppress(Exception):
+                self._src.close()
+        self._src = None
+        self._retry_at = self._clock() + self.cfg.reconnect_interval_ms / 1000.0
+
+    def read_fresh(self, timeout_s: float) -> Frame | None:
+        """A frame not returned before, or None (timeout, or source down: see status)."""
+        now = self._clock()
+        if self._src is None:
+            if now < self._retry_at:
+                time.sleep(min(self._retry_at - now, timeout_s))
+                return None
+            try:
+                src = self._factory()
+                src.open()
+            except Exception as exc:  # any failure to open is a status, never a crash
+                self._fail(f"open failed: {exc}")
+                return None
+            if self.status == CameraStatus.DISCONNECTED:
+                self.reconnects += 1
+            self._src, self._last_frame_s = src, now
+            self.status, self.detail = CameraStatus.STALLED, "opened, waiting for frames"
+        try:
+            frame = self._src.read(timeout_s)
+        except Exception as exc:
+            self._fail(str(exc))
+            return None
+        now = self._clock()
+        if frame is None or frame.seq == self._returned_seq:
+            quiet_ms = (now - self._last_frame_s) * 1000.0
+            if quiet_ms > self.cfg.reconnect_after_ms:
+                self._fail(f"no frame for {quiet_ms:.0f} ms")
+            elif quiet_ms > self.cfg.stall_after_ms:
+                self.status, self.detail = CameraStatus.STALLED, f"no frame for {quiet_ms:.0f} ms"
+            return None
+        self._last_frame_s = now
+        self._returned_seq = frame.seq
+        self.latest = frame
+        self.frames += 1
+        self.status, self.detail = CameraStatus.STREAMING, ""
+        return frame
+
+    @property
+    def intrinsics(self) -> Intrinsics | None:
+        return self._src.intrinsics if self._src is not None else None
+
+    def close(self) -> None:
+        if self._src is not None:
+            self._src.close()
+        self._src = None
+        self.status = CameraStatus.STOPPED
+
+
+def source_factory(
+    cfg: CameraConfig,
+    sim: SimCameraConfig | None = None,
+    renderer_factory: Callable[[], SimRenderer] | None = None,
+    truth: TruthFn | None = None,
+    seed: int = 1,
+) -> Callable[[], FrameSource]:
+    """Build the configured source type (the renderer only when ``type = "sim"``)."""
+    if cfg.type == "sim":
+        if sim is None or renderer_factory is None:
+            raise ValueError("camera type 'sim' needs [sim.camera] and the robot model")
+        t = truth if truth is not None else dict
+        rf = renderer_factory
+        return lambda: SimSource(rf(), sim, t, seed)
+    if cfg.type == "uvc":
+        return lambda: UvcSource(cfg)
+    if cfg.type == "realsense":
+        return lambda: RealSenseSource(cfg)
+    if not cfg.replay_path:
+        raise ValueError("camera type 'replay' needs [vision.camera] replay_path")
+    return lambda: ReplaySource(cfg.replay_path, cfg.replay_loop)
+
+
+def build_camera(
+    vcfg: VisionConfig,
+    sim: SimCameraConfig,
+    markers: MarkerModel,
+    seed: int = 1,
+    truth: TruthFn | None = None,
+) -> Camera:
+    """The configured camera, ready for ``VisionPipeline`` (the daemon's one call).
+
+    For ``type = "sim"`` the renderer is built lazily in the vision thread (its noise banks
+    take a second) and prints ArUco squares when ``marker_type = "aruco"``; ``truth`` must
+    return a thread-safe snapshot of the simulator's true joint values (m, rad).
+    """
+    ids = vcfg.aruco.ids if vcfg.marker_type == "aruco" else None
+
+    def renderer() -> SimRenderer:
+        return SimRenderer(
+            sim, markers.copy(), seed, aruco_ids=ids, aruco_dictionary=vcfg.aruco.dictionary
+        )
+
+    factory = source_factory(vcfg.camera, sim, renderer, truth, seed)
+    return Camera(factory, vcfg.camera)

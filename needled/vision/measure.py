@@ -1,0 +1,337 @@
+"""From marker pixels to 3D points (camera frame, mm) and to joint values.
+
+Depth is made robust by fitting a plane to the marker's own depth pixels (the markers are
+flat) and reading it at the sub-pixel centre: single-pixel depth has the full D435 noise,
+the fit averages it down and removes the tilt bias of a plain mean.
+
+Joint values need no camera extrinsics: a distance between two markers is the same in the
+camera and robot frames. For each joint the solver uses every marker pair whose distance,
+in the URDF model, depends on that joint and no other (the configured pair, e.g.
+Joint_1_1-Ref_1, plus any others such as Joint_1_1-Joint_0 on the same two bodies), and
+finds the joint value that best explains the measured distances on a dense table of the
+model's distance curves. Zero and sign therefore come from the model at q = 0, never from
+configuration. For Joint_0 this is the marker's angle about the axis: two pairs at right
+angles (Joint_0-Ref_0 and Ref_1-Ref_0) keep the sensitivity up over the whole range.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from needled.vision.frame import Frame, Intrinsics
+from needled.vision.markers import MarkerModel
+from needled.vision.settings import MeasureConfig
+
+TABLE_SAMPLES = 1001
+
+
+def marker_depth_mm(
+    frame: Frame, u_px: float, v_px: float, radius_px: float, cfg: MeasureConfig
+) -> tuple[float, float] | None:
+    """Robust depth of a flat marker at its centre: (depth mm, 1-sigma mm), or None.
+
+    Uses valid pixels within ``depth_inner_frac`` of ``radius_px`` (edges mix the marker
+    with what is behind it), a least-squares plane with one 3-sigma outlier pass, and
+    the fit's standard error corrected for the depth noise's spatial correlation.
+    """
+    depth = frame.depth
+    if depth is None:
+        return None
+    h, w = depth.shape
+    r = max(radius_px * cfg.depth_inner_frac, 1.5)
+    u0, u1 = max(int(u_px - r), 0), min(int(u_px + r) + 2, w)
+    v0, v1 = max(int(v_px - r), 0), min(int(v_px + r) + 2, h)
+    if u1 <= u0 or v1 <= v0:
+        return None
+    patch = depth[v0:v1, u0:u1].astype(np.float64) * frame.depth_unit_mm
+    du = np.arange(u0, u1) - u_px
+    dv = np.arange(v0, v1)[:, None] - v_px
+    sel = (du * du + dv * dv <= r * r) & (patch > 0)
+    n = int(sel.sum())
+    if n < cfg.depth_min_pixels:
+        return None
+    z = patch[sel]
+    if cfg.depth_mode == "median":
+        med = float(np.median(z))
+        s = 1.2533 * float(np.std(z)) / math.sqrt(max(n / _corr_area(cfg), 1.0))
+        return med, s
+    uu = np.broadcast_to(du, sel.shape)[sel]
+    vv = np.broadcast_to(dv, sel.shape)[sel]
+    try:
+        coef, res = _plane(uu, vv, z)
+    except np.linalg.LinAlgError:  # degenerate support (pixels on a line): no plane
+        return None
+    s_res = float(np.std(res))
+    keep = np.abs(res) <= 4.0 * s_res + 1e-9
+    if not keep.all() and keep.sum() >= cfg.depth_min_pixels:
+        # One 4-sigma pass drops occluder edges and stereo outliers.
+        uu, vv, z = uu[keep], vv[keep], z[keep]
+        try:
+            coef, res = _plane(uu, vv, z)
+        except np.linalg.LinAlgError:
+            return None
+        s_res = float(np.std(res))
+    n = len(z)
+    # Standard error of the plane's value at the centroid (~ the marker centre): one
+    # independent sample per correlation area.
+    sigma = s_res * math.sqrt(_corr_area(cfg) / n)
+    return float(coef[0]), max(sigma, 0.5 * frame.depth_unit_mm / math.sqrt(n))
+
+
+def _plane(
+    u: NDArray[np.float64], v: NDArray[np.float64], z: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Least-squares z = c0 + c1 u + c2 v by the 3 x 3 normal equations (fast on ~500 px)."""
+    n = float(len(z))
+    su, sv, suu, svv, suv = u.sum(), v.sum(), u @ u, v @ v, u @ v
+    a = np.array([[n, su, sv], [su, suu, suv], [sv, suv, svv]])
+    b = np.array([z.sum(), u @ z, v @ z])
+    coef = np.linalg.solve(a, b)
+    return coef, z - (coef[0] + coef[1] * u + coef[2] * v)
+
+
+def _corr_area(cfg: MeasureConfig) -> float:
+    # Pixels per independent depth sample for a Gaussian correlation of sigma s: 4 pi s^2.
+    return max(1.0, 4.0 * math.pi * cfg.depth_correlation_px**2)
+
+
+def deproject_mm(intr: Intrinsics, u_px: float, v_px: float, z_mm: float) -> NDArray[np.float64]:
+    """Pixel + depth -> camera-frame point (mm): x right, y down, z along the optical axis."""
+    return np.array(
+        [(u_px - intr.cx_px) * z_mm / intr.fx_px, (v_px - intr.cy_px) * z_mm / intr.fy_px, z_mm]
+    )
+
+
+def point_covariance_mm2(
+    intr: Intrinsics, u_px: float, v_px: float, z_mm: float, sigma_px: float, sigma_z_mm: float
+) -> NDArray[np.float64]:
+    """First-order covariance of ``deproject_mm`` for isotropic pixel and depth noise."""
+    j = np.array(
+        [
+            [z_mm / intr.fx_px, 0.0, (u_px - intr.cx_px) / intr.fx_px],
+            [0.0, z_mm / intr.fy_px, (v_px - intr.cy_px) / intr.fy_px],
+            [0.0, 0.0, 1.0],
+        ]
+    )
+    return j @ np.diag([sigma_px**2, sigma_px**2, sigma_z_mm**2]) @ j.T
+
+
+@dataclass(frozen=True)
+class MarkerPoint:
+    """A marker centre in the camera frame (mm) with its 3 x 3 covariance (mm^2)."""
+
+    name: str
+    p_mm: NDArray[np.float64]
+    cov_mm2: NDArray[np.float64]
+
+
+def points_from_observations(
+    observations: Mapping[str, Any], intr: Intrinsics, radius_m: Mapping[str, float]
+) -> dict[str, MarkerPoint]:
+    """Tracker observations (``track.Observation``) -> camera-frame points with covariance.
+
+    Without depth (a UVC camera, or depth missing) the depth comes from the marker's
+    apparent size: z = f * R / r_px, with R the URDF radius.
+    """
+    out: dict[str, MarkerPoint] = {}
+    f = 0.5 * (intr.fx_px + intr.fy_px)
+    for name, o in observations.items():
+        z, zs = o.depth_mm, o.depth_sigma_mm
+        if z is None or zs is None:
+            if name not in radius_m or o.radius_px <= 1.0:
+                continue
+            z = f * radius_m[name] * 1000.0 / o.radius_px
+            zs = z * 0.05 / o.radius_px  # ~0.05 px on the radius
+        p = deproject_mm(intr, o.u_px, o.v_px, z)
+        out[name] = MarkerPoint(
+            name, p, point_covariance_mm2(intr, o.u_px, o.v_px, z, o.sigma_px, zs)
+        )
+    return out
+
+
+@dataclass(frozen=True)
+class JointReading:
+    """One joint from the camera. ``q`` in m (prismatic) or rad (revolute), as Pinocchio;
+    ``distance_mm`` is the configured pair's 3D distance (the thesis's quantity)."""
+
+    joint: str
+    q: float
+    q_sigma: float
+    revolute: bool
+    distance_mm: float | None
+    distance_sigma_mm: float | None
+    pairs_used: int
+    valid: bool
+
+
+@dataclass(frozen=True)
+class _PairCurve:
+    a: str
+    b: str
+    d_mm: NDArray[np.float64]  # distance at each table q
+    slope: NDArray[np.float64]  # d(distance)/dq, mm per m or rad
+    monotonic: bool  # alone, it determines q uniquely
+
+
+class JointSolver:
+    """Joint values from measured marker points; the tables come from the model at build."""
+
+    def __init__(self, markers: MarkerModel, pairs: Mapping[str, str], cfg: MeasureConfig) -> None:
+        self.cfg = cfg
+        self.pairs = dict(pairs)
+        names = markers.names
+        for joint, ref in self.pairs.items():
+            if joint not in names or ref not in names:
+                raise ValueError(f"pair {joint}-{ref}: both need a marker_* frame in the URDF")
+        self._grid: dict[str, NDArray[np.float64]] = {}
+        self._curves: dict[str, list[_PairCurve]] = {}
+        self._range: dict[str, tuple[float, float]] = {}
+        self._revolute: dict[str, bool] = {}
+        dep = _pair_dependence(markers)
+        for joint, ref in self.pairs.items():
+            lo, hi = markers.joint_range(joint)
+            grid = np.linspace(lo, hi, TABLE_SAMPLES)
+            chosen = [(joint, ref)]
+            if cfg.use_all_pairs:
+                chosen += [p for p, js in dep.items() if js == {joint} and set(p) != {joint, ref}]
+            centres = [markers.centres_m({joint: float(q)}) for q in grid]
+            curves = []
+            for a, b in chosen:
+                d = np.array([np.linalg.norm(c[a] - c[b]) * 1000.0 for c in centres])
+                slope = np.gradient(d, grid)
+                mono = bool(np.all(np.diff(d) > 0) or np.all(np.diff(d) < 0))
+                curves.append(_PairCurve(a, b, d, slope, mono))
+            if not curves[0].monotonic:
+                raise ValueError(f"{joint}-{ref}: distance is not monotonic over the joint range")
+            self._grid[joint], self._curves[joint] = grid, curves
+            self._range[joint] = (lo, hi)
+            self._revolute[joint] = markers.is_revolute(joint)
+        # Marker pairs on one rigid body (their distance depends on no joint) measure the
+        # camera's scale: a depth scale error or a focal-length error scales every distance.
+        c0 = markers.centres_m({})
+        self._rigid = {
+            p: float(np.linalg.norm(c0[p[0]] - c0[p[1]]) * 1000.0)
+            for p, js in dep.items()
+            if not js and np.linalg.norm(c0[p[0]] - c0[p[1]]) > 0.02
+        }
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the learned scale (a new camera, a new placement)."""
+        self.scale = 1.0
+        self.scale_sigma = math.inf
+        self._scale_n = 0
+
+    def pairs_for(self, joint: str) -> list[tuple[str, str]]:
+        return [(c.a, c.b) for c in self._curves[joint]]
+
+    @property
+    def rigid_pairs(self) -> list[tuple[str, str]]:
+        return list(self._rigid)
+
+    def _update_scale(self, points: Mapping[str, MarkerPoint]) -> None:
+        num = den = 0.0
+        for (a, b), d_model in self._rigid.items():
+            pa, pb = points.get(a), points.get(b)
+            if pa is None or pb is None:
+                continue
+            diff = pa.p_mm - pb.p_mm
+            d = float(np.linalg.norm(diff))
+            unit = diff / max(d, 1e-9)
+            var = float(unit @ (pa.cov_mm2 + pb.cov_mm2) @ unit) / d_model**2 + 1e-12
+            num += (d / d_model) / var
+            den += 1.0 / var
+        if den == 0.0:
+            return
+        self._scale_n += 1
+        # Running mean at first, then an exponential average over scale_window_frames.
+        alpha = max(1.0 / self._scale_n, 1.0 / self.cfg.scale_window_frames)
+        self.scale += alpha * (num / den - self.scale)
+        n_eff = min(self._scale_n, self.cfg.scale_window_frames)
+        self.scale_sigma = math.sqrt(1.0 / den / n_eff)
+
+    def solve(self, points: Mapping[str, MarkerPoint]) -> dict[str, JointReading]:
+        if self.cfg.scale_from_rigid_pairs and self._rigid:
+            self._update_scale(points)
+        k_scale = self.scale if self.cfg.scale_from_rigid_pairs else 1.0
+        out: dict[str, JointReading] = {}
+        for joint, curves in self._curves.items():
+            grid = self._grid[joint]
+            cost = np.zeros_like(grid)
+            used = []
+            primary: tuple[float, float] | None = None
+            for c in curves:
+                pa, pb = points.get(c.a), points.get(c.b)
+                if pa is None or pb is None:
+                    continue
+                diff = pa.p_mm - pb.p_mm
+                d = float(np.linalg.norm(diff))
+                unit = diff / max(d, 1e-9)
+                var = float(unit @ (pa.cov_mm2 + pb.cov_mm2) @ unit) / k_scale**2 + 1e-12
+                d /= k_scale
+                if self.cfg.scale_from_rigid_pairs and math.isfinite(self.scale_sigma):
+                    var += (d * self.scale_sigma) ** 2
+                if (c.a, c.b) == (joint, self.pairs[joint]):
+                    primary = (d, math.sqrt(var))
+                cost += (c.d_mm - d) ** 2 / var
+                used.append((c, var))
+            if not used:
+                out[joint] = JointReading(
+                    joint, math.nan, math.inf, self._revolute[joint], None, None, 0, False
+                )
+                continue
+            k = int(np.argmin(cost))
+            q = float(grid[k])
+            if 0 < k < len(grid) - 1:
+                c0, c1, c2 = cost[k - 1], cost[k], cost[k + 1]
+                den = c0 - 2 * c1 + c2
+                if den > 0:
+                    q += 0.5 * (c0 - c2) / den * float(grid[1] - grid[0])
+            info = sum(float(np.interp(q, grid, c.slope)) ** 2 / var for c, var in used)
+            sigma = 1.0 / math.sqrt(info) if info > 0 else math.inf
+            lo, hi = self._range[joint]
+            margin = self.cfg.range_margin_frac * (hi - lo)
+            # Without a monotonic curve (the configured pair hidden, say) two values fit.
+            unique = any(c.monotonic for c, _ in used)
+            valid = (lo - margin <= q <= hi + margin) and math.isfinite(sigma) and unique
+            out[joint] = JointReading(
+                joint,
+                q,
+                sigma,
+                self._revolute[joint],
+                primary[0] if primary else None,
+                primary[1] if primary else None,
+                len(used),
+                valid,
+            )
+        return out
+
+
+def _pair_dependence(markers: MarkerModel) -> dict[tuple[str, str], set[str]]:
+    """For every marker pair, the joints its distance depends on (numerically, on random
+    configurations of the model): a pair that depends on one joint only measures it."""
+    rng = np.random.default_rng(0)  # fixed: the test points only need to be generic
+    joints = markers.joint_names()
+    ranges = {j: markers.joint_range(j) for j in joints}
+    names = markers.names
+    pairs = list(itertools.combinations(names, 2))
+    dep: dict[tuple[str, str], set[str]] = {p: set() for p in pairs}
+    eps = 1e-4
+    for _ in range(6):
+        base = {j: float(rng.uniform(lo * 0.8, hi * 0.8)) for j, (lo, hi) in ranges.items()}
+        c0 = markers.centres_m(base)
+        for j in joints:
+            c1 = markers.centres_m({**base, j: base[j] + eps})
+            for a, b in pairs:
+                d0 = np.linalg.norm(c0[a] - c0[b])
+                d1 = np.linalg.norm(c1[a] - c1[b])
+                if abs(d1 - d0) > 1e-9:
+                    dep[(a, b)].add(j)
+    return dep

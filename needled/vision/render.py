@@ -1,0 +1,432 @@
+"""The simulated D435i: colour + aligned depth of the robot's markers at TRUE joint values.
+
+Geometry comes from the URDF through Pinocchio FK (``MarkerModel``); the camera pose and
+every error parameter from ``SimCameraConfig``. Markers are rendered exactly: each
+sub-sample ray (4 x 4 per pixel) is intersected with the disc's plane, so the projection is
+the true perspective ellipse and edges are anti-aliased by coverage. Motion blur averages
+sub-frames across the exposure. Depth is the plane depth plus Intel's RMS error
+(z^2 * subpixel / (f * baseline)) with spatially correlated noise, quantised to the depth
+unit, with invalid pixels. Static work (drape, clutter, noise banks) is done once here.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any, cast
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from needled.vision.frame import Frame, Intrinsics
+from needled.vision.markers import MarkerModel, MarkerPose
+from needled.vision.scene import BodyFace, body_faces, face_points_robot
+from needled.vision.settings import SimCameraConfig
+
+SUPERSAMPLE = 4
+NOISE_BANK = 4
+NOISE_PAD = 64
+JointsAt = Callable[[float], Mapping[str, float]]
+
+
+def camera_pose(cfg: SimCameraConfig) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """(R_robot_camera, t_robot_camera in m): camera looking down, then tilted."""
+
+    def rot(axis: int, deg: float) -> NDArray[np.float64]:
+        a = math.radians(deg)
+        c, s = math.cos(a), math.sin(a)
+        i, j = [(1, 2), (0, 2), (0, 1)][axis]
+        r = np.eye(3)
+        r[i, i], r[j, j] = c, c
+        r[i, j], r[j, i] = (-s, s) if axis != 1 else (s, -s)
+        return r
+
+    down = np.diag([1.0, -1.0, -1.0])
+    R = down @ rot(0, cfg.tilt_x_deg) @ rot(1, cfg.tilt_y_deg) @ rot(2, cfg.yaw_deg)
+    return R, np.asarray(cfg.position_mm, dtype=float) / 1000.0
+
+
+@dataclass
+class _Occlusion:
+    marker: str
+    angle_rad: float
+    frac: float
+    until_s: float
+
+
+def _smooth_field(rng: np.random.Generator, shape: tuple[int, int], sigma_px: float) -> NDArray:
+    """Unit-variance Gaussian noise with a Gaussian correlation of ``sigma_px``."""
+    f: NDArray[Any] = rng.standard_normal(shape).astype(np.float32)
+    if sigma_px > 0:
+        f = cv2.GaussianBlur(f, (0, 0), sigma_px)
+        f = f / max(float(f.std()), 1e-9)
+    return f
+
+
+class SimRenderer:
+    """Renders frames of the simulated camera. Not thread-safe: one renderer per thread."""
+
+    def __init__(
+        self,
+        cfg: SimCameraConfig,
+        markers: MarkerModel,
+        seed: int,
+        faces: list[BodyFace] | None = None,
+        aruco_ids: Mapping[str, int] | None = None,
+        aruco_dictionary: str = "DICT_4X4_50",
+    ) -> None:
+        """``aruco_ids`` (marker name -> id) prints ArUco squares of side 2 x URDF radius
+        with a white quiet zone instead of coloured discs (``marker_type = "aruco"``)."""
+        self.cfg = cfg
+        self._aruco: dict[str, NDArray[Any]] = {}
+        if aruco_ids:
+            d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, aruco_dictionary))
+            cells = d.markerSize + 2
+            for name, i in aruco_ids.items():
+                self._aruco[name] = cv2.aruco.generateImageMarker(d, i, cells) > 127
+        self.markers = markers
+        self.faces = body_faces(markers, markers.urdf_text) if faces is None else faces
+        self.intrinsics = Intrinsics(
+            cfg.width_px, cfg.height_px, cfg.fx_px, cfg.fy_px, cfg.cx_px, cfg.cy_px
+        )
+        self.R_rc, self.t_rc = camera_pose(cfg)
+        self._rng = np.random.default_rng(seed)
+        self._occ: _Occlusion | None = None
+        self._cache: dict[str, tuple[bytes, tuple[int, int, NDArray, NDArray, NDArray]]] = {}
+        self._build_static()
+
+    # ----- static scene ---------------------------------------------------------------
+    def _build_static(self) -> None:
+        cfg, rng = self.cfg, self._rng
+        h, w = cfg.height_px, cfg.width_px
+        u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+        d_cam = np.stack([(u - cfg.cx_px) / cfg.fx_px, (v - cfg.cy_px) / cfg.fy_px], axis=-1)
+        # Ray (x, y, 1) in camera frame -> robot z component; drape is the plane z = 0.
+        dz = self.R_rc[2, 0] * d_cam[..., 0] + self.R_rc[2, 1] * d_cam[..., 1] + self.R_rc[2, 2]
+        self._drape_z_mm = (-self.t_rc[2] / dz * 1000.0).astype(np.float32)
+        ang = rng.uniform(0, 2 * np.pi)
+        ramp = (np.cos(ang) * (2 * u / w - 1) + np.sin(ang) * (2 * v / h - 1)) / math.sqrt(2)
+        self._illum = (1.0 + cfg.light_gradient_frac * ramp).astype(np.float32)
+        texture = 6.0 * _smooth_field(rng, (h, w), 1.5) + 8.0 * _smooth_field(rng, (h, w), 25.0)
+        tint = np.array([1.08, 1.04, 0.92], dtype=np.float32)  # faint blue-green drape
+        drape = (cfg.drape_8bit + texture)[..., None] * tint * self._illum[..., None]
+        self._drape = np.clip(drape, 0, 255).astype(np.uint8)
+        self._draw_clutter()
+        bank = (
+            rng.standard_normal((NOISE_BANK, h + NOISE_PAD, w + NOISE_PAD, 3))
+            * cfg.pixel_noise_8bit
+        ).round()
+        self._noise_pos = np.clip(bank, 0, 255).astype(np.uint8)
+        self._noise_neg = np.clip(-bank, 0, 255).astype(np.uint8)
+        self._depth_fields = np.stack(
+            [
+                _smooth_field(rng, (h + NOISE_PAD, w + NOISE_PAD), cfg.depth_correlation_px)
+                for _ in range(NOISE_BANK)
+            ]
+        )
+        # Intel: RMS (mm) = z^2 * subpixel / (f * baseline), z in mm.
+        self._depth_k = cfg.depth_subpixel / (cfg.depth_fx_px * cfg.depth_baseline_mm)
+
+    def _keep_out(self) -> NDArray[Any]:
+        """Image mask of the robot (all body faces at zero and at the side ranges)."""
+        h, w = self.cfg.height_px, self.cfg.width_px
+        mask = np.zeros((h, w), np.uint8)
+        for joints in ({}, {"Joint_0": 1.0}, {"Joint_0": -1.0}):
+            try:
+                pts = face_points_robot(self.markers, self.faces, joints)
+            except KeyError:
+                pts = face_points_robot(self.markers, self.faces, {})
+            for p in pts:
+                uv = self.project(p)[0]
+                cv2.fillConvexPoly(mask, np.round(uv).astype(np.int32), 255)
+        return cv2.dilate(mask, np.ones((61, 61), np.uint8))
+
+    def _draw_clutter(self) -> None:
+        cfg, rng = self.cfg, self._rng
+        keep_out = self._keep_out()
+        h, w = cfg.height_px, cfg.width_px
+        specs = self.markers.specs
+        f_px = cfg.fx_px / (cfg.position_mm[2] / 1000.0)  # px per m on the drape, roughly
+        r_min = min(s.radius_m for s in specs) * f_px
+        r_max = max(s.radius_m for s in specs) * f_px
+        placed = 0
+        for _ in range(cfg.clutter_count * 20):
+            if placed >= cfg.clutter_count:
+                break
+            x, y = int(rng.uniform(0, w)), int(rng.uniform(0, h))
+            if keep_out[y, x]:
+                continue
+            if rng.random() < cfg.clutter_marker_colour_frac:
+                rgba = specs[int(rng.integers(len(specs)))].rgba
+                bgr = tuple(float(c * 255 * cfg.marker_albedo) for c in rgba[2::-1])
+            else:
+                g = rng.uniform(40, 230)
+                bgr = (g * rng.uniform(0.8, 1.2), g, g * rng.uniform(0.8, 1.2))
+            ill = float(self._illum[y, x])
+            colour = tuple(min(255.0, c * ill) for c in bgr)
+            kind = rng.integers(4)
+            if kind == 0:  # circle too small or too large to be a marker
+                rad = (
+                    rng.uniform(0.25, 0.55) * r_min
+                    if rng.random() < 0.5
+                    else rng.uniform(1.5, 3.0) * r_max
+                )
+                cv2.circle(self._drape, (x, y), max(1, int(rad)), colour, -1, cv2.LINE_AA)
+            else:  # marker-sized square, thin strip or triangle: not circular
+                s = rng.uniform(0.9, 1.1) * (r_min + r_max)
+                a = rng.uniform(0, np.pi)
+                if kind == 1:
+                    local = np.array([[-s, -s], [s, -s], [s, s], [-s, s]]) * 0.9
+                elif kind == 2:
+                    local = np.array(
+                        [[-3 * s, -0.3 * s], [3 * s, -0.3 * s], [3 * s, 0.3 * s], [-3 * s, 0.3 * s]]
+                    )
+                else:
+                    local = np.array([[0, -1.3 * s], [1.2 * s, 0.9 * s], [-1.2 * s, 0.9 * s]])
+                rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+                pts = (local @ rot.T + [x, y]) * 16
+                cv2.fillConvexPoly(self._drape, pts.astype(np.int32), colour, cv2.LINE_AA, shift=4)
+            placed += 1
+
+    # ----- geometry ---------------------------------------------------------------------
+    def to_camera(self, p_robot_m: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Robot-frame points (N x 3, m) -> camera frame (N x 3, m)."""
+        return (np.atleast_2d(p_robot_m) - self.t_rc) @ self.R_rc
+
+    def project(self, p_robot_m: NDArray[np.float64]) -> tuple[NDArray, NDArray]:
+        """Robot-frame points -> (pixels N x 2, camera depth N in m)."""
+        pc = self.to_camera(p_robot_m)
+        z = pc[:, 2]
+        uv = np.stack(
+            [
+                self.cfg.fx_px * pc[:, 0] / z + self.cfg.cx_px,
+                self.cfg.fy_px * pc[:, 1] / z + self.cfg.cy_px,
+            ],
+            axis=1,
+        )
+        return uv, z
+
+    def true_pixel_centres(self, joints: Mapping[str, float]) -> dict[str, NDArray]:
+        """Projected marker centres (px) at ``joints`` (for tests and diagnostics)."""
+        return {p.name: self.project(p.centre_m)[0][0] for p in self.markers.poses(joints)}
+
+    # ----- per-frame rendering -------------------------------------------------------------
+    def _disc_patch(
+        self, samples: list[MarkerPose], holder_frac: float
+    ) -> tuple[int, int, NDArray, NDArray, NDArray]:
+        """Coverage of marker and holder (averaged over blur sub-frames) and plane depth."""
+        cfg = self.cfg
+        r_h = samples[0].radius_m * holder_frac
+        # An ArUco quiet zone's corners reach 1.4 * sqrt(2) radii from the centre.
+        r_box = samples[0].radius_m * 2.0 if samples[0].name in self._aruco else r_h
+        uvs = []
+        for s in samples:
+            e1 = np.cross(s.normal, [1.0, 0.0, 0.0] if abs(s.normal[0]) < 0.9 else [0, 1.0, 0])
+            e1 /= np.linalg.norm(e1)
+            e2 = np.cross(s.normal, e1)
+            a = np.linspace(0, 2 * np.pi, 24, endpoint=False)
+            ring = s.centre_m + r_box * (np.outer(np.cos(a), e1) + np.outer(np.sin(a), e2))
+            uvs.append(self.project(ring)[0])
+        uv = np.concatenate(uvs)
+        u0 = max(int(np.floor(uv[:, 0].min())) - 2, 0)
+        v0 = max(int(np.floor(uv[:, 1].min())) - 2, 0)
+        u1 = min(int(np.ceil(uv[:, 0].max())) + 3, cfg.width_px)
+        v1 = min(int(np.ceil(uv[:, 1].max())) + 3, cfg.height_px)
+        if u1 <= u0 or v1 <= v0:
+            z = np.zeros((0, 0))
+            return u0, v0, z, z, z
+        n = SUPERSAMPLE
+        off = (np.arange(n) + 0.5) / n - 0.5
+        us = (np.arange(u0, u1)[:, None] + off[None, :]).ravel()
+        vs = (np.arange(v0, v1)[:, None] + off[None, :]).ravel()
+        xs = ((us - cfg.cx_px) / cfg.fx_px)[None, :]
+        ys = ((vs - cfg.cy_px) / cfg.fy_px)[:, None]
+        cov_m = np.zeros((v1 - v0, u1 - u0))
+        cov_h = np.zeros_like(cov_m)
+        depth = np.zeros_like(cov_m)
+        bits = self._aruco.get(samples[0].name)
+        for k, s in enumerate(samples):
+            c = self.to_camera(s.centre_m)[0]
+            nrm = s.normal @ self.R_rc
+            # Ray X = t * (x, y, 1) meets the plane nrm . (X - c) = 0.
+            t = (nrm @ c) / (nrm[0] * xs + nrm[1] * ys + nrm[2])
+            if bits is not None and s.x_axis is not None:
+                inside, holder = self._aruco_cells(bits, s, c, nrm, t * xs, t * ys, t)
+            else:
+                rho2 = (t * xs - c[0]) ** 2 + (t * ys - c[1]) ** 2 + (t - c[2]) ** 2
+                inside = rho2 <= s.radius_m**2
+                holder = (rho2 <= r_h**2) & ~inside
+            shape = (v1 - v0, n, u1 - u0, n)
+            cov_m += inside.reshape(shape).mean(axis=(1, 3))
+            cov_h += holder.reshape(shape).mean(axis=(1, 3))
+            if k == len(samples) // 2:
+                depth = t.reshape(shape).mean(axis=(1, 3)) * 1000.0
+        cov_m /= len(samples)
+        cov_h /= len(samples)
+        return u0, v0, cov_m, cov_h, depth
+
+    def _aruco_cells(
+        self,
+        bits: NDArray[Any],
+        s: MarkerPose,
+        c: NDArray,
+        nrm: NDArray,
+        px: NDArray,
+        py: NDArray,
+        pz: NDArray,
+    ) -> tuple[NDArray, NDArray]:
+        """(black, white) sub-samples of an ArUco square of half side = radius, with a
+        white quiet zone of 0.4 x radius around it."""
+        ex = np.asarray(s.x_axis) @ self.R_rc
+        ey = np.cross(nrm, ex)
+        a = (px - c[0]) * ex[0] + (py - c[1]) * ex[1] + (pz - c[2]) * ex[2]
+        b = (px - c[0]) * ey[0] + (py - c[1]) * ey[1] + (pz - c[2]) * ey[2]
+        r = s.radius_m
+        inside = (np.abs(a) < r) & (np.abs(b) < r)
+        n = bits.shape[0]
+        # Columns along +x, rows along -y: seen from the face's side, the print is not
+        # mirrored (ArUco does not decode mirror images).
+        col = np.clip(((a + r) / (2 * r) * n).astype(int), 0, n - 1)
+        row = np.clip(((r - b) / (2 * r) * n).astype(int), 0, n - 1)
+        white_cell = bits[row, col]
+        quiet = (np.abs(a) < 1.4 * r) & (np.abs(b) < 1.4 * r)
+        return inside & ~white_cell, (quiet & ~inside) | (inside & white_cell)
+
+    def occlude(self, marker: str, angle_rad: float, frac: float, until_s: float) -> None:
+        """Fault injection: cover ``frac`` of ``marker``'s diameter from the side facing
+        ``angle_rad`` (image frame) until ``until_s``."""
+        if marker not in self.markers.names:
+            raise KeyError(marker)
+        self._occ = _Occlusion(marker, angle_rad, frac, until_s)
+
+    def _occluder(self, t_s: float) -> _Occlusion | None:
+        cfg = self.cfg
+        if self._occ is not None and t_s > self._occ.until_s:
+            self._occ = None
+        if self._occ is None and self._rng.random() < cfg.occlusion_probability:
+            names = self.markers.names
+            self._occ = _Occlusion(
+                names[int(self._rng.integers(len(names)))],
+                float(self._rng.uniform(0, 2 * np.pi)),
+                float(self._rng.uniform(0.1, 1.0) * cfg.occlusion_max_frac),
+                t_s + cfg.occlusion_duration_ms / 1000.0,
+            )
+        return self._occ
+
+    def render(self, t_s: float, joints_at: JointsAt, seq: int = 0) -> Frame:
+        """The frame exposed around ``t_s`` (s) with joints ``joints_at(t)`` (m, rad)."""
+        cfg = self.cfg
+        exp_s = cfg.exposure_ms / 1000.0
+        n_sub = cfg.blur_samples if exp_s > 0 else 1
+        times = [t_s + exp_s * (k / max(n_sub - 1, 1) - 0.5) for k in range(n_sub)]
+        if n_sub == 1:
+            times = [t_s]
+        sub_poses = [self.markers.poses(joints_at(t)) for t in times]
+        mid = joints_at(t_s)
+        colour = self._drape.copy()
+        depth_mm = self._drape_z_mm.copy()
+        items: list[tuple[float, int, object]] = []
+        # Painter's order by height above the skin plane: every face is an upward-facing
+        # top face seen from above, so lower faces are hidden by higher ones (sorting by
+        # camera depth would let a long tilted rail cover the marker sitting on it).
+        for i, pts in enumerate(face_points_robot(self.markers, self.faces, mid)):
+            uv, z = self.project(pts)
+            items.append((float(pts[:, 2].mean()), 0, (uv, z, self.faces[i].rgb)))
+        for m in range(len(self.markers.specs)):
+            samples = [poses[m] for poses in sub_poses]
+            items.append((float(samples[len(samples) // 2].centre_m[2]) + 1e-4, 1, samples))
+        occ = self._occluder(t_s)
+        for _z, kind, item in sorted(items, key=lambda it: it[0]):
+            if kind == 0:
+                uv, z, rgb = cast(tuple[NDArray[Any], NDArray[Any], tuple[float, ...]], item)
+                cu, cv = np.clip(
+                    uv.mean(axis=0).astype(int), 0, [cfg.width_px - 1, cfg.height_px - 1]
+                )
+                ill = float(self._illum[cv, cu]) * 0.9 * 255.0
+                bgr = (rgb[2] * ill, rgb[1] * ill, rgb[0] * ill)
+                pts16 = np.round(uv * 16).astype(np.int32)
+                cv2.fillConvexPoly(colour, pts16, bgr, cv2.LINE_AA, shift=4)
+                cv2.fillConvexPoly(depth_mm, pts16, float(z.mean() * 1000.0), cv2.LINE_8, 4)
+            else:
+                self._composite_marker(colour, depth_mm, item, occ)  # type: ignore[arg-type]
+        gain = 1.0 + cfg.light_swing_frac * math.sin(2 * math.pi * t_s / cfg.light_period_s)
+        lut = np.clip(np.arange(256) * gain, 0, 255).astype(np.uint8)
+        cv2.LUT(colour, lut, dst=colour)
+        self._add_pixel_noise(colour)
+        return Frame(
+            seq, t_s, colour, self._depth_noise(depth_mm), self.intrinsics, cfg.depth_unit_mm
+        )
+
+    def _composite_marker(
+        self,
+        colour: NDArray,
+        depth_mm: NDArray,
+        samples: list[MarkerPose],
+        occ: _Occlusion | None,
+    ) -> None:
+        cfg = self.cfg
+        name = samples[0].name
+        key = b"".join(s.centre_m.tobytes() + s.normal.tobytes() for s in samples)
+        cached = self._cache.get(name)
+        if cached is not None and cached[0] == key:
+            u0, v0, cov_m, cov_h, dpl = cached[1]
+        else:
+            moved = np.linalg.norm(samples[0].centre_m - samples[-1].centre_m)
+            use = samples if moved > 2e-5 else [samples[len(samples) // 2]]
+            u0, v0, cov_m, cov_h, dpl = self._disc_patch(use, cfg.holder_radius_frac)
+            self._cache[name] = (key, (u0, v0, cov_m, cov_h, dpl))
+        if cov_m.size == 0:
+            return
+        ph, pw = cov_m.shape
+        ill = self._illum[v0 : v0 + ph, u0 : u0 + pw, None]
+        rgba = (0.03, 0.03, 0.03, 1.0) if name in self._aruco else samples[0].rgba
+        mcol = np.array(rgba[2::-1], dtype=np.float32) * 255.0 * cfg.marker_albedo
+        hcol = np.float32(cfg.holder_8bit)
+        cov_o = np.zeros_like(cov_m)
+        if occ is not None and occ.marker == name:
+            uv, zc = self.project(samples[len(samples) // 2].centre_m)
+            r_px = cfg.fx_px * samples[0].radius_m / zc[0]
+            uu = np.arange(u0, u0 + pw)[None, :] - uv[0, 0]
+            vv = np.arange(v0, v0 + ph)[:, None] - uv[0, 1]
+            sd = uu * math.cos(occ.angle_rad) + vv * math.sin(occ.angle_rad)
+            cov_o = np.clip(sd - r_px * (1 - 2 * occ.frac) + 0.5, 0, 1)
+        bg = colour[v0 : v0 + ph, u0 : u0 + pw].astype(np.float32)
+        cm = (cov_m * (1 - cov_o))[..., None]
+        ch = (cov_h * (1 - cov_o))[..., None]
+        out = bg * (1 - cm - ch - cov_o[..., None]) + (mcol * cm + hcol * ch) * ill
+        out += cov_o[..., None] * 45.0 * ill
+        colour[v0 : v0 + ph, u0 : u0 + pw] = np.clip(out, 0, 255).astype(np.uint8)
+        dpatch = depth_mm[v0 : v0 + ph, u0 : u0 + pw]
+        solid = (cov_m + cov_h) > 0.5
+        dpatch[solid] = dpl[solid]
+        dpatch[cov_o > 0.5] = dpl[cov_o > 0.5] - 20.0 if dpl.size else 0.0
+
+    def _add_pixel_noise(self, colour: NDArray[Any]) -> None:
+        if self.cfg.pixel_noise_8bit <= 0:
+            return
+        h, w = colour.shape[:2]
+        k = int(self._rng.integers(NOISE_BANK))
+        oy, ox = (int(v) for v in self._rng.integers(0, NOISE_PAD, 2))
+        cv2.add(colour, self._noise_pos[k, oy : oy + h, ox : ox + w], dst=colour)
+        cv2.subtract(colour, self._noise_neg[k, oy : oy + h, ox : ox + w], dst=colour)
+
+    def _depth_noise(self, depth_mm: NDArray[Any]) -> NDArray[Any]:
+        cfg = self.cfg
+        h, w = depth_mm.shape
+        k = int(self._rng.integers(NOISE_BANK))
+        oy, ox = (int(v) for v in self._rng.integers(0, NOISE_PAD, 2))
+        field = self._depth_fields[k, oy : oy + h, ox : ox + w]
+        noisy = depth_mm * depth_mm
+        noisy *= np.float32(self._depth_k)
+        noisy *= field
+        noisy += depth_mm
+        # The unit's systematic scale error, then counts of depth_unit_mm.
+        noisy *= np.float32((1.0 + cfg.depth_scale_error_frac) / cfg.depth_unit_mm)
+        out = np.clip(np.rint(noisy), 0, 65535).astype(np.uint16)
+        n_bad = int(cfg.depth_invalid_frac * h * w)
+        if n_bad:
+            idx = self._rng.integers(0, h * w, n_bad)
+            out.reshape(-1)[idx] = 0
+        return out

@@ -1,0 +1,377 @@
+"""Marker trackers behind one interface, chosen by ``[vision.track] tracker``.
+
+- ``ours``: detection inside a region of interest around each marker's prediction, with a
+  constant-velocity Kalman filter per marker on the image centre (u, v), and a filter on
+  the plane the marker moves in for its depth. The ROI crop is what makes it fast (a few
+  thousand pixels per marker instead of the 1280 x 720 frame); the depth filter is what
+  makes it accurate (one frame's depth over a 10 px marker has ~0.2 mm noise, but the
+  marker stays in its plane, so its depth follows from its pixel position).
+- ``kcf``, ``csrt``, ``mosse``, ``medianflow``: OpenCV trackers with the thesis policy:
+  whole-frame detection initialises one tracker per marker; all are re-detected when any
+  fails and every ``redetect_every_frames`` frames; the centre is the box centre.
+
+Every tracker returns, per marker name, an ``Observation`` in full-image pixels.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from needled.vision.detect import (
+    ColourBands,
+    Detection,
+    MarkerClass,
+    detect_all,
+    detect_colour,
+)
+from needled.vision.frame import Frame
+from needled.vision.measure import marker_depth_mm
+from needled.vision.settings import DetectConfig, MeasureConfig, TrackConfig
+
+
+@dataclass(frozen=True)
+class Observation:
+    """A tracked marker in this frame: centre (px) and depth (mm) with 1-sigma values.
+    ``status`` is "ok" (measured now), "coast" (predicted: missed or occluded)."""
+
+    name: str
+    u_px: float
+    v_px: float
+    sigma_px: float
+    radius_px: float
+    depth_mm: float | None
+    depth_sigma_mm: float | None
+    status: str
+
+
+class _Kalman1D2:
+    """Constant-velocity Kalman filter on one coordinate (state: value, rate)."""
+
+    def __init__(self, x0: float, r: float, accel: float, v_sigma: float) -> None:
+        self.x = np.array([x0, 0.0])
+        self.P = np.diag([r * r, v_sigma * v_sigma])
+        self.accel = accel
+
+    def predict(self, dt: float) -> None:
+        f = np.array([[1.0, dt], [0.0, 1.0]])
+        q = self.accel**2 * np.array([[dt**4 / 4, dt**3 / 2], [dt**3 / 2, dt**2]])
+        self.x = f @ self.x
+        self.P = f @ self.P @ f.T + q
+
+    def update(self, z: float, r: float) -> None:
+        s = self.P[0, 0] + r * r
+        k = self.P[:, 0] / s
+        self.x = self.x + k * (z - self.x[0])
+        self.P = self.P - np.outer(k, self.P[0, :])
+
+    def gate(self, z: float, r: float) -> float:
+        """Normalised innovation (sigmas)."""
+        return abs(z - self.x[0]) / math.sqrt(self.P[0, 0] + r * r)
+
+
+class _DepthPlane:
+    """Depth of a marker that moves within one plane (every joint here moves its markers
+    horizontally). For points of a plane, 1/z is exactly linear in the pixel position, so
+    a Kalman filter on (c, a, b) in 1/z = c + a du + b dv averages depth over the whole
+    history whether the marker moves or not; a random walk on c (``drift_mm_s``) lets it
+    follow the whole robot rising and falling."""
+
+    SLOPE_PRIOR = 1e-6  # 1/(mm px): a plane tilted ~20 deg to the image at 0.4 m
+
+    def __init__(self, u: float, v: float, z: float, sz: float, drift_mm_s: float) -> None:
+        self.u0, self.v0 = u, v
+        self.theta = np.array([1.0 / z, 0.0, 0.0])
+        self.P = np.diag([(sz / z**2) ** 2, self.SLOPE_PRIOR**2, self.SLOPE_PRIOR**2])
+        self.drift = drift_mm_s
+
+    def _phi(self, u: float, v: float) -> np.ndarray:
+        return np.array([1.0, u - self.u0, v - self.v0])
+
+    def predict(self, dt: float) -> None:
+        z = 1.0 / self.theta[0]
+        self.P[0, 0] += (self.drift * dt / z**2) ** 2
+
+    def at(self, u: float, v: float) -> tuple[float, float]:
+        """(depth mm, 1-sigma mm) at pixel (u, v)."""
+        ph = self._phi(u, v)
+        y = float(ph @ self.theta)
+        z = 1.0 / y
+        return z, z * z * math.sqrt(max(float(ph @ self.P @ ph), 0.0))
+
+    def gate(self, u: float, v: float, z: float, sz: float) -> float:
+        zp, sp = self.at(u, v)
+        return abs(z - zp) / math.hypot(sz, sp)
+
+    def update(self, u: float, v: float, z: float, sz: float) -> None:
+        ph = self._phi(u, v)
+        r = (sz / z**2) ** 2
+        pph = self.P @ ph
+        k = pph / (ph @ pph + r)
+        self.theta = self.theta + k * (1.0 / z - ph @ self.theta)
+        self.P = self.P - np.outer(k, pph)
+
+
+@dataclass
+class _Track:
+    cls: MarkerClass
+    ku: _Kalman1D2
+    kv: _Kalman1D2
+    kz: _DepthPlane | None
+    radius_px: float
+    area_px: float
+    t_s: float
+    misses: int = 0
+
+
+class OursTracker:
+    """ROI detection around the prediction + per-marker Kalman filters."""
+
+    name = "ours"
+
+    def __init__(
+        self,
+        markers: Sequence[MarkerClass],
+        bands: ColourBands,
+        dcfg: DetectConfig,
+        mcfg: MeasureConfig,
+        tcfg: TrackConfig,
+    ) -> None:
+        self.markers = list(markers)
+        self.bands, self.dcfg, self.mcfg, self.tcfg = bands, dcfg, mcfg, tcfg
+        self.tracks: dict[str, _Track] = {}
+        self.failures = 0  # markers lost (needed a whole-frame search)
+        self.redetections = 0
+        self._since_search = 0
+
+    def reset(self) -> None:
+        self.tracks.clear()
+        self._since_search = 0
+
+    def _start(self, det: Detection, cls: MarkerClass, t_s: float) -> _Track:
+        r = self.tcfg.kalman_measurement_px
+        a = self.tcfg.kalman_accel_px_s2
+        kz = None
+        if det.depth_mm is not None and det.depth_sigma_mm is not None:
+            kz = _DepthPlane(
+                det.u_px, det.v_px, det.depth_mm, det.depth_sigma_mm, self.tcfg.depth_drift_mm_s
+            )
+        return _Track(
+            cls,
+            _Kalman1D2(det.u_px, r, a, 200.0),
+            _Kalman1D2(det.v_px, r, a, 200.0),
+            kz,
+            det.major_px,
+            det.area_px,
+            t_s,
+        )
+
+    def _whole_frame(self, frame: Frame, names: set[str]) -> None:
+        self.redetections += 1
+        tracked = [(t.ku.x[0], t.kv.x[0], 2.0 * t.radius_px) for t in self.tracks.values()]
+        wanted = [m for m in self.markers if m.name in names]
+        found = detect_all(frame, wanted, self.bands, self.dcfg, self.mcfg, exclude_px=tracked)
+        for name, det in found.items():
+            cls = next(m for m in self.markers if m.name == name)
+            self.tracks[name] = self._start(det, cls, frame.capture_s)
+
+    def update(self, frame: Frame) -> dict[str, Observation]:
+        missing = {m.name for m in self.markers} - set(self.tracks)
+        self._since_search += 1
+        if missing and (not self.tracks or self._since_search >= self.tcfg.search_every_frames):
+            self._since_search = 0
+            self._whole_frame(frame, missing)
+            out = {}
+            for n in list(self.tracks):
+                if n in missing:
+                    out[n] = self._observation(self.tracks[n], "ok")
+            for n in set(self.tracks) - missing:
+                out[n] = self._step(frame, self.tracks[n])
+            return out
+        return {n: self._step(frame, tr) for n, tr in list(self.tracks.items())}
+
+    def _step(self, frame: Frame, tr: _Track) -> Observation:
+        tc = self.tcfg
+        dt = max(frame.capture_s - tr.t_s, 1e-4)
+        tr.t_s = frame.capture_s
+        tr.ku.predict(dt)
+        tr.kv.predict(dt)
+        if tr.kz is not None:
+            tr.kz.predict(dt)
+        u, v = tr.ku.x[0], tr.kv.x[0]
+        sig = math.sqrt(max(tr.ku.P[0, 0], tr.kv.P[0, 0]))
+        half = tr.radius_px * 1.3 + tc.roi_margin_px + tc.roi_sigma_gain * sig
+        roi = (int(u - half), int(v - half), int(u + half) + 2, int(v + half) + 2)
+        cands = detect_colour(frame, tr.cls.colour, self.bands, self.dcfg, self.mcfg, roi)
+        best: Detection | None = None
+        best_d = math.inf
+        for d in cands:
+            # Same marker: similar size (blur only grows it), nearest to the prediction.
+            if not 0.5 * tr.radius_px < d.major_px < 2.5 * tr.radius_px:
+                continue
+            dist = math.hypot(d.u_px - u, d.v_px - v)
+            if dist < best_d:
+                best, best_d = d, dist
+        if best is None:
+            tr.misses += 1
+            if tr.misses >= tc.lost_after_frames:
+                self.failures += 1
+                del self.tracks[tr.cls.name]
+            return self._observation(tr, "coast")
+        tr.misses = 0
+        expected = tr.area_px
+        z_now = (
+            best.depth_mm
+            if best.depth_mm is not None
+            else (tr.kz.at(best.u_px, best.v_px)[0] if tr.kz is not None else None)
+        )
+        if z_now is not None and z_now > 0:
+            # The URDF radius and the depth give the disc's true image area (the markers
+            # face the camera within a few degrees), also when it was hidden from the start.
+            f = 0.5 * (frame.intrinsics.fx_px + frame.intrinsics.fy_px)
+            expected = math.pi * (f * tr.cls.radius_m * 1000.0 / z_now) ** 2
+        occluded = best.area_px < tc.occlusion_area_frac * expected
+        if occluded:
+            # A partly hidden disc pulls the centroid off centre: keep the prediction.
+            return self._observation(tr, "coast")
+        r = tc.kalman_measurement_px
+        tr.ku.update(best.u_px, r)
+        tr.kv.update(best.v_px, r)
+        moving = math.hypot(tr.ku.x[1], tr.kv.x[1]) * dt > 0.3
+        if not moving:
+            # Only learn size and area at rest: blur stretches a moving marker.
+            tr.radius_px += 0.2 * (best.major_px - tr.radius_px)
+            tr.area_px += 0.2 * (best.area_px - tr.area_px)
+        if best.depth_mm is not None and best.depth_sigma_mm is not None:
+            u, v, z, sz = best.u_px, best.v_px, best.depth_mm, best.depth_sigma_mm
+            if tr.kz is None:
+                tr.kz = _DepthPlane(u, v, z, sz, tc.depth_drift_mm_s)
+            elif tr.kz.gate(u, v, z, sz) < 5.0:
+                tr.kz.update(u, v, z, sz)
+            else:  # a jump (the marker was re-found elsewhere): restart depth
+                tr.kz = _DepthPlane(u, v, z, sz, tc.depth_drift_mm_s)
+        return self._observation(tr, "ok")
+
+    @staticmethod
+    def _observation(tr: _Track, status: str) -> Observation:
+        z, zs = tr.kz.at(tr.ku.x[0], tr.kv.x[0]) if tr.kz is not None else (None, None)
+        sig = math.sqrt(max(tr.ku.P[0, 0], tr.kv.P[0, 0]))
+        return Observation(
+            tr.cls.name, float(tr.ku.x[0]), float(tr.kv.x[0]), sig, tr.radius_px, z, zs, status
+        )
+
+
+_CV_FACTORIES: dict[str, str] = {
+    "kcf": "TrackerKCF_create",
+    "csrt": "TrackerCSRT_create",
+    "mosse": "TrackerMOSSE_create",
+    "medianflow": "TrackerMedianFlow_create",
+}
+
+
+# Box side / marker diameter handed to each OpenCV tracker: the best of 1.0, 1.2, 1.6, 2.5
+# on a simulated translation sweep, so every baseline runs at its own best. MedianFlow
+# wants the tight thesis box (context points are static and hold it back); MOSSE cannot
+# initialise on a bare disc and needs context.
+BOX_SCALE = {"kcf": 1.2, "csrt": 1.2, "mosse": 2.5, "medianflow": 1.0}
+
+
+def _cv_factory(kind: str) -> Callable[[], object]:
+    # cv2.legacy has all four (MOSSE and MedianFlow exist only there), as the thesis used.
+    factory: Callable[[], object] = getattr(cv2.legacy, _CV_FACTORIES[kind])
+    return factory
+
+
+class CvTracker:
+    """An OpenCV multi-tracker with the thesis's re-detection policy."""
+
+    def __init__(
+        self,
+        kind: str,
+        markers: Sequence[MarkerClass],
+        bands: ColourBands,
+        dcfg: DetectConfig,
+        mcfg: MeasureConfig,
+        tcfg: TrackConfig,
+        box_scale: float | None = None,
+    ) -> None:
+        if kind not in _CV_FACTORIES:
+            raise ValueError(f"unknown tracker {kind!r}")
+        self.name = kind
+        self.box_scale = BOX_SCALE[kind] if box_scale is None else box_scale
+        self._factory = _cv_factory(kind)
+        self.markers = list(markers)
+        self.bands, self.dcfg, self.mcfg, self.tcfg = bands, dcfg, mcfg, tcfg
+        self._trackers: dict[str, object] = {}
+        self._radius: dict[str, float] = {}
+        self._since_detect = 0
+        self.failures = 0  # tracker-reported failures (each forces a re-detection)
+        self.redetections = 0
+
+    def reset(self) -> None:
+        self._trackers.clear()
+
+    def _detect(self, frame: Frame) -> dict[str, Observation]:
+        self.redetections += 1
+        self._trackers.clear()
+        self._since_detect = 0
+        out = {}
+        for name, det in detect_all(frame, self.markers, self.bands, self.dcfg, self.mcfg).items():
+            # A square box around the detected disc, box_scale x its diameter.
+            s = self.box_scale * 2.0 * det.major_px
+            box = (det.u_px + 0.5 - s / 2, det.v_px + 0.5 - s / 2, s, s)
+            t = self._factory()
+            t.init(frame.colour_bgr, box)  # type: ignore[attr-defined]
+            self._trackers[name] = t
+            self._radius[name] = det.major_px
+            out[name] = Observation(
+                name,
+                det.u_px,
+                det.v_px,
+                self.tcfg.kalman_measurement_px,
+                det.major_px,
+                det.depth_mm,
+                det.depth_sigma_mm,
+                "ok",
+            )
+        return out
+
+    def update(self, frame: Frame) -> dict[str, Observation]:
+        self._since_detect += 1
+        # Markers not found are retried at the next periodic re-detection (the thesis
+        # re-initialised on failure and every 200 frames, nothing more).
+        if not self._trackers or self._since_detect >= self.tcfg.redetect_every_frames:
+            return self._detect(frame)
+        out: dict[str, Observation] = {}
+        for name, t in self._trackers.items():
+            ok, box = t.update(frame.colour_bgr)  # type: ignore[attr-defined]
+            if not ok:
+                self.failures += 1
+                return self._detect(frame)
+            x, y, w, h = box
+            # Box centre in pixel-centre coordinates (pixel i spans i-0.5 .. i+0.5).
+            u, v = x + w / 2.0 - 0.5, y + h / 2.0 - 0.5
+            dz = marker_depth_mm(frame, u, v, self._radius[name], self.mcfg)
+            z, zs = dz if dz is not None else (None, None)
+            out[name] = Observation(name, u, v, 1.0, self._radius[name], z, zs, "ok")
+        return out
+
+
+Tracker = OursTracker | CvTracker
+
+
+def make_tracker(
+    kind: str,
+    markers: Sequence[MarkerClass],
+    bands: ColourBands,
+    dcfg: DetectConfig,
+    mcfg: MeasureConfig,
+    tcfg: TrackConfig,
+) -> Tracker:
+    if kind == "ours":
+        return OursTracker(markers, bands, dcfg, mcfg, tcfg)
+    return CvTracker(kind, markers, bands, dcfg, mcfg, tcfg)

@@ -1,0 +1,48 @@
+"""Vision fixtures: the repository URDF's markers and one shared simulated camera."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+
+from needled.vision.detect import ColourBands, MarkerClass
+from needled.vision.markers import MarkerModel
+from needled.vision.render import SimRenderer
+from needled.vision.settings import SimCameraConfig, VisionConfig
+
+URDF = Path(__file__).resolve().parents[2] / "urdf" / "needle_robot.urdf"
+
+
+@pytest.fixture(scope="session")
+def markers() -> MarkerModel:
+    return MarkerModel.from_urdf(URDF)
+
+
+@pytest.fixture(scope="session")
+def vcfg() -> VisionConfig:
+    return VisionConfig()
+
+
+@pytest.fixture(scope="session")
+def bands(vcfg: VisionConfig) -> ColourBands:
+    return ColourBands(vcfg.colours)
+
+
+@pytest.fixture(scope="session")
+def classes(markers: MarkerModel, bands: ColourBands) -> list[MarkerClass]:
+    return [MarkerClass(s.name, bands.classify_rgba(s.rgba), s.radius_m) for s in markers.specs]
+
+
+@pytest.fixture(scope="session")
+def renderer_factory(markers: MarkerModel) -> Callable[..., SimRenderer]:
+    cache: dict[tuple, SimRenderer] = {}
+
+    def make(seed: int = 3, **overrides: object) -> SimRenderer:
+        key = (seed, tuple(sorted(overrides.items())))
+        if key not in cache:
+            cache[key] = SimRenderer(SimCameraConfig(**overrides), markers.copy(), seed=seed)
+        return cache[key]
+
+    return make

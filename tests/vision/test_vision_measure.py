@@ -1,0 +1,145 @@
+"""Depth robustness, deprojection and joint values from marker distances."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from needled.vision.frame import Frame, Intrinsics
+from needled.vision.markers import MarkerModel
+from needled.vision.measure import (
+    JointSolver,
+    MarkerPoint,
+    deproject_mm,
+    marker_depth_mm,
+    point_covariance_mm2,
+)
+from needled.vision.settings import MeasureConfig, VisionConfig
+
+INTR = Intrinsics(200, 200, 900.0, 910.0, 100.0, 95.0)
+
+
+def _plane_frame(rng: np.random.Generator, noise_mm: float) -> Frame:
+    v, u = np.mgrid[0:200, 0:200]
+    z = 400.0 + 0.2 * (u - 100) - 0.1 * (v - 100)  # a strongly tilted marker plane
+    z = z + rng.normal(0, noise_mm, z.shape)
+    depth = np.rint(z * 10).astype(np.uint16)  # 0.1 mm unit
+    depth[rng.random(depth.shape) < 0.05] = 0  # holes
+    return Frame(0, 0.0, np.zeros((200, 200, 3), np.uint8), depth, INTR, 0.1)
+
+
+def test_plane_fit_reads_depth_at_the_centre_and_ignores_holes() -> None:
+    rng = np.random.default_rng(1)
+    f = _plane_frame(rng, 0.5)
+    # White noise here: every pixel is an independent sample.
+    z, s = marker_depth_mm(f, 110.3, 90.7, 15.0, MeasureConfig(depth_correlation_px=0.0))
+    expected = 400.0 + 0.2 * 10.3 - 0.1 * (-9.3)
+    assert abs(z - expected) < 3 * s and s < 0.05
+
+
+def test_median_is_biased_off_centre_on_a_tilted_marker() -> None:
+    rng = np.random.default_rng(2)
+    f = _plane_frame(rng, 0.0)
+    # Off-centre window clipped by the image edge: the median is no longer the centre.
+    plane, _ = marker_depth_mm(f, 2.0, 100.0, 15.0, MeasureConfig())
+    median, _ = marker_depth_mm(f, 2.0, 100.0, 15.0, MeasureConfig(depth_mode="median"))
+    truth = 400.0 + 0.2 * (2.0 - 100)
+    assert abs(plane - truth) < 0.1 < abs(median - truth)
+
+
+def test_no_depth_pixels_gives_none() -> None:
+    f = Frame(0, 0.0, np.zeros((50, 50, 3), np.uint8), np.zeros((50, 50), np.uint16), INTR)
+    assert marker_depth_mm(f, 25, 25, 10, MeasureConfig()) is None
+
+
+def test_deprojection_and_its_covariance() -> None:
+    p = deproject_mm(INTR, 190.0, 95.0, 450.0)
+    assert np.allclose(p, [90 * 450 / 900, 0.0, 450.0])
+    cov = point_covariance_mm2(INTR, 190.0, 95.0, 450.0, 0.1, 0.5)
+    # x depends on depth through the ray slope (u - cx) / fx = 0.1.
+    assert math.isclose(cov[0, 2], 0.1 * 0.25, rel_tol=1e-9)
+    assert math.isclose(cov[1, 1], (450 / 910 * 0.1) ** 2, rel_tol=1e-9)
+
+
+def _points(
+    markers: MarkerModel, q: dict[str, float], rng: np.random.Generator, noise_mm: float
+) -> dict[str, MarkerPoint]:
+    # An arbitrary camera pose: distances, hence joint values, must not depend on it.
+    a = rng.normal(size=3)
+    a /= np.linalg.norm(a)
+    k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    R = np.eye(3) + math.sin(1.1) * k + (1 - math.cos(1.1)) * k @ k
+    t = rng.normal(0, 100, 3)
+    out = {}
+    for name, c in markers.centres_m(q).items():
+        p = R @ (c * 1000.0) + t + rng.normal(0, noise_mm, 3)
+        out[name] = MarkerPoint(name, p, np.eye(3) * max(noise_mm, 1e-4) ** 2)
+    return out
+
+
+def test_exact_points_give_exact_joints(markers: MarkerModel) -> None:
+    solver = JointSolver(markers, VisionConfig().pairs, MeasureConfig())
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        q = {j: float(rng.uniform(*markers.joint_range(j))) for j in solver.pairs}
+        got = solver.solve(_points(markers, q, rng, 0.0))
+        for j, r in got.items():
+            assert r.valid
+            tol = 1e-5 if r.revolute else 1e-7  # rad, m
+            assert abs(r.q - q[j]) < tol, j
+
+
+def test_zero_and_sign_come_from_the_model(markers: MarkerModel) -> None:
+    solver = JointSolver(markers, VisionConfig().pairs, MeasureConfig(use_all_pairs=False))
+    rng = np.random.default_rng(6)
+    plus = solver.solve(_points(markers, {"Joint_1_1": 0.01}, rng, 0.0))["Joint_1_1"]
+    zero = solver.solve(_points(markers, {}, rng, 0.0))["Joint_1_1"]
+    assert abs(zero.q) < 1e-7 and abs(plus.q - 0.01) < 1e-7
+    assert plus.pairs_used == 1 and plus.distance_mm is not None
+
+
+def test_uncertainty_tracks_the_actual_error(markers: MarkerModel) -> None:
+    solver = JointSolver(markers, VisionConfig().pairs, MeasureConfig())
+    rng = np.random.default_rng(7)
+    errs, sig = [], []
+    for _ in range(200):
+        q = {"Joint_3_1": float(rng.uniform(-0.03, 0.03))}
+        r = solver.solve(_points(markers, q, rng, 0.2))["Joint_3_1"]
+        errs.append(r.q - q["Joint_3_1"])
+        sig.append(r.q_sigma)
+    ratio = float(np.std(errs) / np.mean(sig))
+    assert 0.7 < ratio < 1.3
+
+
+def test_missing_reference_marker_makes_the_joint_invalid(markers: MarkerModel) -> None:
+    solver = JointSolver(markers, VisionConfig().pairs, MeasureConfig(use_all_pairs=False))
+    pts = _points(markers, {}, np.random.default_rng(8), 0.0)
+    del pts["Ref_2"]
+    r = solver.solve(pts)["Joint_3_1"]
+    assert not r.valid and r.pairs_used == 0
+
+
+def test_pair_without_a_marker_is_refused(markers: MarkerModel) -> None:
+    with pytest.raises(ValueError, match="marker"):
+        JointSolver(markers, {"Joint_0": "Ref_9"}, MeasureConfig())
+
+
+def test_a_camera_scale_error_is_learned_from_rigid_pairs(markers: MarkerModel) -> None:
+    solver = JointSolver(markers, VisionConfig().pairs, MeasureConfig())
+    assert ("Joint_0", "Ref_1") in solver.rigid_pairs  # both on the rotating platform
+    rng = np.random.default_rng(9)
+    q = {"Joint_1_1": 0.03, "Joint_3_1": -0.02, "Joint_0": 0.5}
+    for _ in range(50):
+        pts = _points(markers, q, rng, 0.05)
+        # A 1 % depth scale error scales every point about the camera centre.
+        pts = {n: MarkerPoint(n, p.p_mm * 1.01, p.cov_mm2) for n, p in pts.items()}
+        got = solver.solve(pts)
+    assert abs(solver.scale - 1.01) < 5e-4
+    # One frame's noise is ~0.05 mm; a 1 % error on the ~80 mm distance would be 0.8 mm.
+    assert abs(got["Joint_1_1"].q - 0.03) < 2e-4
+    unscaled = JointSolver(
+        markers, VisionConfig().pairs, MeasureConfig(scale_from_rigid_pairs=False)
+    ).solve(pts)
+    assert abs(unscaled["Joint_1_1"].q - 0.03) > 5e-4

@@ -1,0 +1,92 @@
+"""Trackers on rendered sequences: ours (ROI + Kalman) and the OpenCV baselines."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from needled.vision.measure import JointSolver, points_from_observations
+from needled.vision.track import CvTracker, OursTracker, make_tracker
+
+
+def _sequence(r, n: int, speed_m_s: float = 0.01):
+    def q(t: float) -> dict[str, float]:
+        return {"Joint_1_1": -0.02 + speed_m_s * t, "Joint_3_1": 0.01 - speed_m_s * t}
+
+    return [r.render(k / 30.0, q, k) for k in range(n)], q
+
+
+def test_ours_follows_moving_joints_accurately(
+    renderer_factory, markers, classes, bands, vcfg
+) -> None:
+    r = renderer_factory(seed=21, occlusion_probability=0.0)
+    frames, q = _sequence(r, 30)
+    tracker = OursTracker(classes, bands, vcfg.detect, vcfg.measure, vcfg.track)
+    solver = JointSolver(markers, vcfg.pairs, vcfg.measure)
+    radius = {s.name: s.radius_m for s in markers.specs}
+    errors = []
+    for f in frames:
+        obs = tracker.update(f)
+        assert set(obs) == set(markers.names)
+        got = solver.solve(points_from_observations(obs, f.intrinsics, radius))
+        errors += [(got[j].q - q(f.capture_s)[j]) * 1000 for j in ("Joint_1_1", "Joint_3_1")]
+    assert tracker.failures == 0 and tracker.redetections == 1  # one whole-frame search
+    assert math.sqrt(np.mean(np.square(errors[4:]))) < 0.15  # mm
+
+
+def test_ours_coasts_through_a_partial_occlusion(renderer_factory, classes, bands, vcfg) -> None:
+    r = renderer_factory(seed=22, occlusion_probability=0.0)
+    tracker = OursTracker(classes, bands, vcfg.detect, vcfg.measure, vcfg.track)
+    first = tracker.update(r.render(0.0, lambda t: {}, 0))["Joint_3_1"]
+    r.occlude("Joint_3_1", angle_rad=0.5, frac=0.35, until_s=0.2)
+    hidden = [tracker.update(r.render(k / 30.0, lambda t: {}, k))["Joint_3_1"] for k in range(1, 5)]
+    # A third of the disc covered would drag a centroid ~3 px: the filter holds instead.
+    assert all(o.status == "coast" for o in hidden)
+    assert all(math.hypot(o.u_px - first.u_px, o.v_px - first.v_px) < 0.2 for o in hidden)
+    back = tracker.update(r.render(0.3, lambda t: {}, 9))["Joint_3_1"]
+    assert back.status == "ok" and tracker.failures == 0
+
+
+@pytest.mark.parametrize("kind", ["kcf", "mosse", "medianflow"])
+def test_opencv_trackers_run_with_the_thesis_policy(
+    renderer_factory, classes, bands, vcfg, kind
+) -> None:
+    r = renderer_factory(seed=23, occlusion_probability=0.0)
+    frames, _ = _sequence(r, 6)
+    cfg = vcfg.track.model_copy(update={"redetect_every_frames": 3})
+    tracker = make_tracker(kind, classes, bands, vcfg.detect, vcfg.measure, cfg)
+    assert isinstance(tracker, CvTracker)
+    seen = [tracker.update(f) for f in frames]
+    assert all(len(s) == len(classes) for s in seen)
+    assert tracker.redetections >= 2  # the first frame and every 3rd
+
+
+def test_unknown_tracker_is_refused(classes, bands, vcfg) -> None:
+    with pytest.raises(ValueError):
+        make_tracker("goturn", classes, bands, vcfg.detect, vcfg.measure, vcfg.track)
+
+
+def test_a_lost_marker_is_not_replaced_by_a_similar_neighbour(
+    renderer_factory, classes, bands, vcfg
+) -> None:
+    # Ref_1 and Ref_2 are both blue and only 9 % apart in size.
+    r = renderer_factory(seed=24, occlusion_probability=0.0)
+    tcfg = vcfg.track.model_copy(update={"search_every_frames": 1})
+    tracker = OursTracker(classes, bands, vcfg.detect, vcfg.measure, tcfg)
+    first = tracker.update(r.render(0.0, lambda t: {}, 0))
+    del tracker.tracks["Ref_2"]  # as if it had been lost
+    again = tracker.update(r.render(1 / 30, lambda t: {}, 1))
+    assert (
+        math.hypot(
+            again["Ref_2"].u_px - first["Ref_2"].u_px, again["Ref_2"].v_px - first["Ref_2"].v_px
+        )
+        < 0.5
+    )
+    assert (
+        math.hypot(
+            again["Ref_1"].u_px - first["Ref_1"].u_px, again["Ref_1"].v_px - first["Ref_1"].v_px
+        )
+        < 0.5
+    )
