@@ -28,6 +28,7 @@ from needled.motion.component import MotionComponent
 from needled.procedure.machine import ProcedureMachine, State
 from needled.sdnotify import SystemdNotifier
 from needled.supervisor import Supervisor
+from needled.vision.component import VisionComponent
 
 log = logging.getLogger(__name__)
 
@@ -85,6 +86,18 @@ class Daemon:
             self.supervisor,
         )
         self.components: list[Component] = [self.kinematics, self.motion]
+        self.vision: VisionComponent | None = None
+        if cfg.vision.enabled:
+            self.vision = VisionComponent(
+                cfg.vision,
+                cfg.sim.camera if cfg.sim.enabled else None,
+                cfg.sim.seed,
+                self.kinematics,
+                self.motion,
+                self.bus,
+                self.supervisor,
+            )
+            self.components.append(self.vision)
         if cfg.view.enabled:
             from needled.view.component import ViewComponent
 

@@ -16,16 +16,25 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture
-def test_config(tmp_path: Path) -> config.Config:
-    """The shipped default config, with a private journal, a free API port and no 3D view."""
+def full_config(tmp_path: Path) -> config.Config:
+    """The shipped default config (simulated robot, MCU and camera), with a private
+    journal, a free API port and no 3D view."""
     cfg, _ = config.load(REPO / "config.toml")
     return cfg.model_copy(
         update={
             "journal": config.JournalConfig(path=tmp_path / "journal.sqlite3"),
-            "api": config.ApiConfig(host="127.0.0.1", port=0),
+            "api": cfg.api.model_copy(update={"host": "127.0.0.1", "port": 0}),
             "view": config.ViewConfig(enabled=False),
         }
     )
+
+
+@pytest.fixture
+def test_config(full_config: config.Config) -> config.Config:
+    """As ``full_config`` without the camera: its 30 fps rendering costs a core, and most
+    tests do not look."""
+    vision = full_config.vision.model_copy(update={"enabled": False})
+    return full_config.model_copy(update={"vision": vision})
 
 
 @pytest_asyncio.fixture

@@ -14,7 +14,7 @@ from fastapi.staticfiles import StaticFiles
 
 from needled import __version__
 from needled.api.auth import TokenAuth
-from needled.api.routes import events, journal, procedure, system
+from needled.api.routes import camera, events, journal, procedure, system
 from needled.procedure.machine import WrongState
 
 if TYPE_CHECKING:
@@ -33,7 +33,7 @@ def create_app(daemon: Daemon) -> FastAPI:
     )
     app.state.daemon = daemon
     app.state.auth = TokenAuth(daemon.cfg.auth.tokens)
-    for module in (system, procedure, journal, events):
+    for module in (system, procedure, journal, events, camera):
         app.include_router(module.router)
 
     @app.exception_handler(WrongState)

@@ -1,0 +1,63 @@
+"""The daemon with its simulated camera: frames flow, joints are measured against truth."""
+
+from __future__ import annotations
+
+import asyncio
+
+import httpx
+import pytest
+
+from needled import config
+from needled.daemon import Daemon
+from needled.vision.pipeline import VISION_JOINTS
+
+PLANNER = {"Authorization": "Bearer planner-dev"}
+
+
+@pytest.mark.asyncio
+async def test_camera_measures_the_true_joints_and_serves_jpeg(
+    full_config: config.Config,
+) -> None:
+    d = Daemon(full_config)
+    sub = d.bus.subscribe(VISION_JOINTS.name)
+    await d.start()
+    try:
+        assert d.vision is not None and d.motion.stack is not None
+        truth = d.motion.stack.truth
+        assert truth is not None
+        readings = []
+        for _ in range(40):
+            event = await asyncio.wait_for(sub.get(), 10.0)
+            readings.append(event.payload)
+        true = truth.joint_positions()  # nothing moves: truth is constant
+        last = readings[-1]
+        for joint in ("Joint_1_1", "Joint_1_2", "Joint_3_1"):
+            r = last.reading(joint)
+            assert r is not None, joint
+            assert r.valid and abs(r.q - true[joint]) < 0.5e-3, (joint, r.q, true[joint])
+        r0 = last.reading("Joint_0")
+        assert r0 is not None and r0.valid and abs(r0.q - true["Joint_0"]) < 0.005
+        async with httpx.AsyncClient(base_url=f"http://127.0.0.1:{d.api.port}") as c:
+            for _ in range(50):
+                r = await c.get("/api/v1/camera/frame.jpg", headers=PLANNER)
+                if r.status_code == 200:
+                    break
+                await asyncio.sleep(0.1)
+            assert r.status_code == 200 and r.content[:2] == b"\xff\xd8"
+            assert (await c.get("/api/v1/camera/frame.jpg")).status_code == 401
+            vision = (await c.get("/api/v1/status")).json()["components"]["vision"]
+            assert vision["ok"] and vision["fps_hz"] > 5
+    finally:
+        await d.stop()
+
+
+@pytest.mark.asyncio
+async def test_camera_routes_say_when_vision_is_off(test_config: config.Config) -> None:
+    d = Daemon(test_config)
+    await d.start()
+    try:
+        async with httpx.AsyncClient(base_url=f"http://127.0.0.1:{d.api.port}") as c:
+            r = await c.get("/api/v1/camera/frame.jpg", headers=PLANNER)
+            assert r.status_code == 409 and "disabled" in r.json()["detail"]
+    finally:
+        await d.stop()
