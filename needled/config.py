@@ -15,6 +15,7 @@ from pydantic import Field, ValidationError, field_validator
 
 from needled.kinematics.settings import KinematicsConfig
 from needled.motion.settings import MotionConfig
+from needled.procedure.settings import ProcedureConfig
 from needled.settings_base import Section
 from needled.sim.settings import SimConfig
 from needled.vision.settings import VisionConfig
@@ -75,6 +76,7 @@ class Config(Section):
     kinematics: KinematicsConfig = KinematicsConfig()
     motion: MotionConfig = MotionConfig()
     vision: VisionConfig = VisionConfig()
+    procedure: ProcedureConfig = ProcedureConfig()
     sim: SimConfig = SimConfig()
 
 

@@ -17,6 +17,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Literal, Protocol
 
+import numpy as np
+
 from needled import __version__
 from needled.config import Config
 from needled.events import EventBus, Topic
@@ -26,7 +28,9 @@ from needled.lagprobe import LoopLagProbe
 from needled.metrics import MetricsRegistry, Sample
 from needled.motion.component import MotionComponent
 from needled.procedure.machine import ProcedureMachine, State
+from needled.procedure.service import ProcedureService
 from needled.sdnotify import SystemdNotifier
+from needled.sim.needle import SimNeedle
 from needled.supervisor import Supervisor
 from needled.vision.component import VisionComponent
 
@@ -98,6 +102,23 @@ class Daemon:
                 self.supervisor,
             )
             self.components.append(self.vision)
+        needle = None
+        if cfg.sim.enabled:
+            needle_rng = np.random.default_rng(np.random.SeedSequence(cfg.sim.seed).spawn(3)[2])
+            needle = SimNeedle(cfg.sim.needle, needle_rng)
+        self.service = ProcedureService(
+            cfg.procedure,
+            self.procedure,
+            self.kinematics,
+            self.motion,
+            self.journal,
+            self.bus,
+            self.supervisor,
+            self.lag_probe,
+            latest_frame_s=self._latest_frame_s if self.vision is not None else None,
+            sim_needle=needle,
+        )
+        self.components.append(self.service)
         if cfg.view.enabled:
             from needled.view.component import ViewComponent
 
@@ -197,9 +218,13 @@ class Daemon:
     async def emergency_stop(self, reason: str, actor: str) -> None:
         """STOP: latch ESTOP at once, then halt motion. Never refused, never waits on a disk
         before the state has changed."""
-        self.procedure.latch_now("estop", reason, actor)
         log.warning("ESTOP", extra={"reason": reason, "actor": actor})
-        await self.procedure.flush()
+        await self.service.emergency_stop(reason, actor)
+
+    def _latest_frame_s(self) -> float | None:
+        pipeline = self.vision.pipeline if self.vision is not None else None
+        latest = pipeline.latest if pipeline is not None else None
+        return latest.capture_s if latest is not None else None
 
     def _view_request(self, name: str, args: dict[str, Any]) -> None:
         """A click in the 3D view (handed over from viser's thread by the view)."""

@@ -14,8 +14,10 @@ from fastapi.staticfiles import StaticFiles
 
 from needled import __version__
 from needled.api.auth import TokenAuth
-from needled.api.routes import camera, events, journal, procedure, system
+from needled.api.routes import camera, clinical, events, journal, procedure, sim, system
+from needled.motion.controller import MotionError
 from needled.procedure.machine import WrongState
+from needled.procedure.service import RequestError
 
 if TYPE_CHECKING:
     from needled.daemon import Daemon
@@ -33,12 +35,25 @@ def create_app(daemon: Daemon) -> FastAPI:
     )
     app.state.daemon = daemon
     app.state.auth = TokenAuth(daemon.cfg.auth.tokens)
-    for module in (system, procedure, journal, events, camera):
+    for module in (system, procedure, clinical, journal, events, camera):
         app.include_router(module.router)
+    if daemon.cfg.sim.enabled:
+        # Ground truth and fault injection exist only in simulation, never with hardware.
+        app.include_router(sim.router)
 
     @app.exception_handler(WrongState)
     async def wrong_state(_: Request, exc: WrongState) -> JSONResponse:
         return JSONResponse({"detail": str(exc), "state": exc.state.value}, status_code=409)
+
+    @app.exception_handler(RequestError)
+    async def request_error(_: Request, exc: RequestError) -> JSONResponse:
+        return JSONResponse({"detail": str(exc), "state": daemon.state.value}, status_code=409)
+
+    @app.exception_handler(MotionError)
+    async def motion_error(_: Request, exc: MotionError) -> JSONResponse:
+        return JSONResponse(
+            {"detail": f"motion: {exc}", "state": daemon.state.value}, status_code=409
+        )
 
     @app.middleware("http")
     async def log_requests(

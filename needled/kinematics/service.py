@@ -67,6 +67,14 @@ class Kinematics:
             return {"ok": False, "detail": "model not loaded"}
         return {"ok": True, "detail": str(self.model.urdf_path)}
 
+    def use_step_model(self, steps: StepModel) -> None:
+        """Plan with ``steps`` from now on (calibration measured the zeros). A plan being
+        computed keeps the model it started with."""
+        if self.ik is None:
+            raise RuntimeError("kinematics component not started")
+        self.steps = steps
+        self.planner = StepPlanner(self.ik, steps, TargetOnlyPlanner(self.ik))
+
     def _build(self) -> None:
         model = RobotModel.load(resolve_urdf(self.cfg, self.base_dir))
         steps = StepModel.from_config(self.cfg, model)

@@ -76,5 +76,5 @@ async def reset(
     principal: Clinician,
 ) -> ProcedureView:
     """Leave FAULT/ESTOP: READY if the position is still known, else UNCALIBRATED."""
-    await request.app.state.daemon.procedure.reset(principal.role)
+    await request.app.state.daemon.service.reset(principal.role)
     return _view(request, principal)

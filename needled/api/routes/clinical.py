@@ -1,0 +1,116 @@
+"""Calibration, targets and plans, approval, insertion: the procedure's requests.
+
+Every request is validated by its model (422 with field errors), checked against the
+procedure's state (409 naming the state) and role (403), and changes nothing when refused.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from fastapi import APIRouter, Path, Request
+from pydantic import Field
+
+from needled.api.auth import Clinician, Planner
+from needled.api.schemas import ApiModel
+
+router = APIRouter(prefix="/api/v1", tags=["procedure"])
+
+# Finite, and within a metre of the robot: anything else is a unit or frame mistake.
+Coordinate_mm = Annotated[float, Field(ge=-1000.0, le=1000.0, allow_inf_nan=False)]
+Point_mm = tuple[Coordinate_mm, Coordinate_mm, Coordinate_mm]
+PlanId = Annotated[str, Path(pattern=r"^[0-9a-f]{12}$")]
+
+
+class TargetRequest(ApiModel):
+    frame: Literal["robot", "scanner_lps", "scanner_ras"] = Field(
+        description="frame of the coordinates; scanner frames need a registration"
+    )
+    target_mm: Point_mm = Field(description="target [x, y, z] in mm; below the skin (z < 0)")
+    entry_mm: Point_mm | None = Field(
+        default=None, description="optional entry point [x, y, z] in mm: fixes the line"
+    )
+    rule: Literal["least_tilt", "least_motion"] | None = Field(
+        default=None, description="target-only requests: how to pick the line"
+    )
+
+
+class CalibrationView(ApiModel):
+    state: str
+    running: bool
+    result: dict[str, Any] | None
+    error: str | None
+
+
+class InsertionView(ApiModel):
+    state: str
+    guidance: dict[str, Any]
+
+
+def _service(request: Request) -> Any:
+    return request.app.state.daemon.service
+
+
+@router.post("/calibration", status_code=202, response_model=CalibrationView)
+async def start_calibration(request: Request, principal: Clinician) -> CalibrationView:
+    """Start vision-guided zeroing (the robot moves). Poll GET or watch the events."""
+    await _service(request).start_calibration(principal.role)
+    return await get_calibration(request, principal)
+
+
+@router.get("/calibration", response_model=CalibrationView)
+async def get_calibration(request: Request, _: Planner) -> CalibrationView:
+    svc = _service(request)
+    return CalibrationView(
+        state=svc.machine.state.value,
+        running=svc.machine.state.value == "CALIBRATING",
+        result=svc.calibration.as_dict() if svc.calibration else None,
+        error=svc.calibration_error,
+    )
+
+
+@router.post("/targets")
+async def submit_target(request: Request, body: TargetRequest, principal: Planner) -> Any:
+    """Plan a needle line to a target. Reachable → PLANNED, awaiting the clinician's
+    approval; unreachable → the reason, and nothing changes."""
+    plan = await _service(request).submit_target(
+        body.frame, body.target_mm, body.entry_mm, body.rule, principal.role
+    )
+    return plan.as_dict()
+
+
+@router.get("/plans/current")
+async def current_plan(request: Request, _: Planner) -> Any:
+    plan = _service(request).plan
+    return {"plan": plan.as_dict() if plan else None}
+
+
+@router.post("/plans/{plan_id}/approve", status_code=202)
+async def approve(request: Request, plan_id: PlanId, principal: Clinician) -> Any:
+    """The clinician approves exactly this plan: the robot moves to it."""
+    await _service(request).approve(plan_id, principal.role)
+    return {"state": _service(request).machine.state.value, "plan_id": plan_id}
+
+
+@router.post("/plans/{plan_id}/cancel")
+async def cancel(request: Request, plan_id: PlanId, principal: Planner) -> Any:
+    await _service(request).cancel_plan(plan_id, principal.role)
+    return {"state": _service(request).machine.state.value}
+
+
+@router.get("/insertion", response_model=InsertionView)
+async def insertion(request: Request, _: Planner) -> InsertionView:
+    svc = _service(request)
+    return InsertionView(state=svc.machine.state.value, guidance=svc.guidance())
+
+
+@router.post("/insertion/{action}", response_model=InsertionView)
+async def insertion_action(
+    request: Request,
+    action: Literal["start", "complete", "retract", "retracted"],
+    principal: Clinician,
+) -> InsertionView:
+    """The clinician confirms each step of the manual insertion."""
+    svc = _service(request)
+    await svc.insertion(action, principal.role)
+    return InsertionView(state=svc.machine.state.value, guidance=svc.guidance())

@@ -1,0 +1,192 @@
+"""Vision-guided zeroing: where is each joint's zero in motor steps?
+
+The motors have no encoder; the MCU counts steps from wherever the robot powered up. For
+each group of joints, in the configured order (the thesis's: rotation; top side with
+middle; bottom side), calibration:
+
+1. reads the joint from the camera and steps towards its zero, coarsely, until within
+   1.5 steps;
+2. estimates the zero count ``z`` (fractional: the rack's teeth need not sit on the joint's
+   zero) from the mean of ``fine_frames`` frames: ``z = s - sign * q / step``;
+3. verifies it by a known move ``+k`` steps and back, re-estimating ``z`` each time; the
+   estimates must agree within ``verify_tolerance_steps`` (a lost step, a wrong step size or
+   a wrong marker shows up here), and their mean is the result;
+4. finally sets the firmware zero on the nearest whole step, keeping the fraction in the
+   host's step model.
+
+Each joint's zero comes with its standard error (from the camera's frame-to-frame spread)
+in mm or degrees. Anything unexpected raises ``CalibrationError`` with the reason; the
+caller leaves the robot holding where it is.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from dataclasses import dataclass
+
+from needled.kinematics.steps import StepModel
+from needled.motion.controller import MotionController
+from needled.procedure.observe import JointObserver
+from needled.procedure.settings import ProcedureConfig
+
+
+class CalibrationError(Exception):
+    """Calibration could not finish; ``str()`` says which joint and why."""
+
+
+@dataclass(frozen=True)
+class JointZero:
+    joint: str
+    channel: int
+    zero_steps: float  # in the MCU's counts before the zero was set
+    std_error_steps: float
+    estimates_steps: tuple[float, ...]
+    unit: str  # "mm" or "deg"
+    std_error: float  # in ``unit``
+
+    def as_dict(self) -> dict[str, object]:
+        return {
+            "joint": self.joint,
+            "channel": self.channel,
+            "zero_steps": round(self.zero_steps, 4),
+            "std_error_steps": round(self.std_error_steps, 4),
+            "estimates_steps": [round(e, 4) for e in self.estimates_steps],
+            f"std_error_{self.unit}": round(self.std_error, 4),
+        }
+
+
+@dataclass(frozen=True)
+class CalibrationResult:
+    zeros: dict[str, JointZero]
+    # The MCU count declared at the end, per channel, and the fractional zero that stays
+    # in the host's step model (joint = sign * (count - zero) * step).
+    declared_steps: dict[int, int]
+    zero_offsets_steps: dict[int, float]
+    duration_s: float
+
+    def as_dict(self) -> dict[str, object]:
+        return {
+            "joints": [z.as_dict() for z in self.zeros.values()],
+            "declared_steps": {str(c): s for c, s in self.declared_steps.items()},
+            "zero_offsets_steps": {str(c): round(z, 4) for c, z in self.zero_offsets_steps.items()},
+            "duration_s": round(self.duration_s, 2),
+        }
+
+
+class Calibrator:
+    def __init__(
+        self,
+        controller: MotionController,
+        observer: JointObserver,
+        steps: StepModel,
+        cfg: ProcedureConfig,
+        revolute: frozenset[str],
+    ) -> None:
+        self._revolute = revolute  # joints whose errors are reported in degrees
+        self._ctl = controller
+        self._obs = observer
+        self._steps = steps
+        self._cfg = cfg
+        self._channel: dict[str, int] = {}
+        for joint, chans in steps.joint_channels.items():
+            if len(chans) != 1:
+                # A decoupled pair needs one marker per motor to be zeroed separately.
+                raise CalibrationError(f"{joint}: calibrating a decoupled pair is not supported")
+            self._channel[joint] = chans[0]
+        order = [j for group in cfg.calibration_order for j in group]
+        missing = set(self._channel) - set(order)
+        unknown = set(order) - set(self._channel)
+        if missing or unknown:
+            raise CalibrationError(
+                f"calibration_order must list the actuated joints: missing {sorted(missing)}, "
+                f"unknown {sorted(unknown)}"
+            )
+
+    def _counts(self) -> dict[int, int]:
+        rep = self._ctl.reported_steps
+        if rep is None:
+            raise CalibrationError("no state report from the MCU")
+        return dict(rep)
+
+    async def _zero_estimates(
+        self, joints: list[str], frames: int
+    ) -> dict[str, tuple[float, float]]:
+        """Per joint: (zero count estimate, its standard error) at the current position."""
+        readings = await self._obs.measure(joints, frames, self._cfg.measurement_timeout_s)
+        counts = self._counts()
+        out = {}
+        for j in joints:
+            spec = self._steps.channels[self._channel[j]]
+            r = readings[j]
+            z = counts[spec.channel] - spec.sign * r.value / spec.step
+            out[j] = (z, r.std_error / spec.step)
+        return out
+
+    async def _move(self, targets: dict[int, int]) -> None:
+        await self._ctl.move_steps(targets, rate_hz=self._cfg.move_rate_hz)
+
+    async def _group(self, joints: list[str]) -> dict[str, JointZero]:
+        cfg = self._cfg
+        for _ in range(cfg.max_coarse_iterations):
+            est = await self._zero_estimates(joints, cfg.coarse_frames)
+            counts = self._counts()
+            far = {
+                self._channel[j]: round(z)
+                for j, (z, _) in est.items()
+                if abs(counts[self._channel[j]] - z) > 1.5
+            }
+            if not far:
+                break
+            await self._move(far)
+        else:
+            raise CalibrationError(
+                f"{', '.join(joints)}: still more than 1.5 steps from zero after "
+                f"{cfg.max_coarse_iterations} approaches (steps lost or marker misread)"
+            )
+        k = cfg.verify_offset_steps
+        home = {self._channel[j]: self._counts()[self._channel[j]] for j in joints}
+        rounds = [await self._zero_estimates(joints, cfg.fine_frames)]
+        await self._move({c: s + k for c, s in home.items()})
+        rounds.append(await self._zero_estimates(joints, cfg.fine_frames))
+        await self._move(home)
+        rounds.append(await self._zero_estimates(joints, cfg.fine_frames))
+        zeros = {}
+        for j in joints:
+            values = [r[j][0] for r in rounds]
+            if max(values) - min(values) > cfg.verify_tolerance_steps:
+                raise CalibrationError(
+                    f"{j}: zero estimates {', '.join(f'{v:.2f}' for v in values)} steps "
+                    f"disagree by more than {cfg.verify_tolerance_steps} after moving "
+                    f"{k} steps and back (lost steps or a wrong step size)"
+                )
+            sem = math.sqrt(sum(r[j][1] ** 2 for r in rounds)) / len(rounds)
+            spec = self._steps.channels[self._channel[j]]
+            unit, scale = (
+                ("deg", math.degrees(spec.step)) if j in self._revolute else ("mm", spec.step * 1e3)
+            )
+            zeros[j] = JointZero(
+                j, spec.channel, sum(values) / len(values), sem, tuple(values), unit, sem * scale
+            )
+        return zeros
+
+    async def run(self, clock_s: float) -> CalibrationResult:
+        """Zero every group in order; ``clock_s`` is the loop time at the start."""
+        zeros: dict[str, JointZero] = {}
+        for group in self._cfg.calibration_order:
+            zeros.update(await self._group(list(group)))
+        counts = self._counts()
+        declared: dict[int, int] = {}
+        offsets: dict[int, float] = {}
+        for j, z in zeros.items():
+            c = self._channel[j]
+            # Declare the current position as the whole count nearest to "current - zero";
+            # the remaining fraction of a step is the zero the host keeps.
+            declared[c] = round(counts[c] - z.zero_steps)
+            offsets[c] = declared[c] - (counts[c] - z.zero_steps)
+        calibrated = self._steps.calibrated(offsets)
+        self._ctl.steps = calibrated
+        await self._ctl.declare_position(declared)
+        return CalibrationResult(
+            zeros, declared, offsets, asyncio.get_running_loop().time() - clock_s
+        )

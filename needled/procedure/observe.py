@@ -1,0 +1,80 @@
+"""Averaged camera measurements of joints, for calibration and positioning checks.
+
+The camera publishes one ``JointMeasurement`` per frame on ``vision.joints``. A decision to
+move a robot should not rest on one noisy frame, so callers ask for the mean over ``frames``
+fresh frames: frames captured after the request (after the motors stopped), with the joint
+seen as valid in each.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from needled.events import EventBus
+from needled.vision.pipeline import VISION_JOINTS, JointMeasurement
+
+
+class MeasurementError(Exception):
+    """The camera could not measure what was asked (markers hidden, camera stalled)."""
+
+
+@dataclass(frozen=True)
+class Averaged:
+    """Mean of one joint over ``frames`` frames (m or rad) and its standard error."""
+
+    joint: str
+    value: float
+    std_error: float
+    spread: float  # standard deviation of the single frames
+    frames: int
+
+
+class JointObserver:
+    def __init__(self, bus: EventBus) -> None:
+        self._bus = bus
+
+    async def measure(
+        self,
+        joints: Sequence[str],
+        frames: int,
+        timeout_s: float,
+        settle_s: float = 0.1,
+    ) -> dict[str, Averaged]:
+        """Mean of each joint over ``frames`` valid frames captured ``settle_s`` from now."""
+        loop = asyncio.get_running_loop()
+        start_s = loop.time() + settle_s
+        sub = self._bus.subscribe(VISION_JOINTS.name, maxsize=frames * 4 + 16)
+        samples: dict[str, list[float]] = {j: [] for j in joints}
+        missing: dict[str, int] = dict.fromkeys(joints, 0)
+        try:
+            async with asyncio.timeout(timeout_s):
+                while min(len(v) for v in samples.values()) < frames:
+                    event = await sub.get()
+                    m: JointMeasurement = event.payload
+                    if m.capture_s < start_s:
+                        continue  # exposed before the robot settled
+                    for j in joints:
+                        r = m.reading(j)
+                        if r is not None and r.valid and math.isfinite(r.q):
+                            if len(samples[j]) < frames:
+                                samples[j].append(r.q)
+                        else:
+                            missing[j] += 1
+        except TimeoutError:
+            short = sorted(j for j, v in samples.items() if len(v) < frames)
+            raise MeasurementError(
+                f"camera did not measure {', '.join(short)} in {timeout_s:.1f} s "
+                f"(markers not seen in {max(missing[j] for j in short)} frames)"
+            ) from None
+        finally:
+            sub.close()
+        out = {}
+        for j, values in samples.items():
+            n = len(values)
+            mean = sum(values) / n
+            spread = math.sqrt(sum((v - mean) ** 2 for v in values) / max(n - 1, 1))
+            out[j] = Averaged(j, mean, spread / math.sqrt(n), spread, n)
+        return out

@@ -1,0 +1,89 @@
+"""Move to an approved plan under the camera's supervision.
+
+The plan gives whole motor steps. After the move the camera says where each joint really
+is; converted to motor counts with the calibrated zeros, any channel more than
+``lost_step_tolerance_steps`` away from the MCU's count has lost steps. The MCU is told the
+true count of those channels and the move is repeated, up to ``max_corrections`` times;
+POSITIONED is reached only when every channel is within tolerance.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from needled.kinematics.stepplan import StepPlan
+from needled.kinematics.steps import StepModel
+from needled.motion.controller import MotionController
+from needled.procedure.observe import JointObserver
+from needled.procedure.settings import ProcedureConfig
+
+
+class PositioningError(Exception):
+    """The robot could not be brought to the plan within tolerance."""
+
+
+@dataclass(frozen=True)
+class PositionResult:
+    commanded_steps: dict[int, int]
+    # MCU count minus the count the camera sees, per channel, at the end (steps).
+    final_deviation_steps: dict[int, float]
+    measured_joints: dict[str, float]
+    corrections: int  # lost steps corrected, summed over channels
+    rounds: int
+
+    def as_dict(self) -> dict[str, object]:
+        return {
+            "commanded_steps": {str(c): s for c, s in self.commanded_steps.items()},
+            "final_deviation_steps": {
+                str(c): round(d, 3) for c, d in self.final_deviation_steps.items()
+            },
+            "measured_joints": {j: round(v, 7) for j, v in self.measured_joints.items()},
+            "corrected_steps": self.corrections,
+            "rounds": self.rounds,
+        }
+
+
+def camera_counts(steps: StepModel, joints: dict[str, float]) -> dict[int, float]:
+    """Motor counts (fractional) of camera-measured joints under the calibrated zeros."""
+    return {
+        c: spec.to_steps_float(joints[spec.joint])
+        for c, spec in steps.channels.items()
+        if spec.joint in joints
+    }
+
+
+class Positioner:
+    def __init__(
+        self, controller: MotionController, observer: JointObserver, cfg: ProcedureConfig
+    ) -> None:
+        self._ctl = controller
+        self._obs = observer
+        self._cfg = cfg
+
+    async def run(self, plan: StepPlan) -> PositionResult:
+        cfg = self._cfg
+        targets = dict(plan.steps)
+        corrected = 0
+        for attempt in range(cfg.max_corrections + 1):
+            await self._ctl.move_steps(targets, rate_hz=cfg.move_rate_hz)
+            steps = self._ctl.steps
+            joints = list(steps.joint_channels)
+            seen = await self._obs.measure(joints, cfg.fine_frames, cfg.measurement_timeout_s)
+            measured = {j: a.value for j, a in seen.items()}
+            cam = camera_counts(steps, measured)
+            counts = self._ctl.reported_steps or {}
+            deviation = {c: counts[c] - cam[c] for c in targets}
+            lost = {c: d for c, d in deviation.items() if abs(d) > cfg.lost_step_tolerance_steps}
+            if not lost:
+                return PositionResult(targets, deviation, measured, corrected, attempt + 1)
+            if attempt == cfg.max_corrections:
+                break
+            # The motor is where the camera sees it: tell the MCU, then move again.
+            truth = {c: round(cam[c]) for c in lost}
+            corrected += sum(abs(counts[c] - truth[c]) for c in lost)
+            await self._ctl.declare_position(truth)
+        worst = max(lost, key=lambda c: abs(lost[c]))
+        raise PositioningError(
+            f"channel {worst} still {lost[worst]:+.2f} steps from the camera's reading after "
+            f"{cfg.max_corrections} corrections"
+        )

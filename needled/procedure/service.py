@@ -1,0 +1,402 @@
+"""The procedure: calibrate → plan → approve → position → insert, with every guard.
+
+Requests come from the API (and the 3D view, OpenIGTLink); each is checked against the
+transition table before anything happens, journaled, and answered. Long operations
+(calibration, positioning) run as supervised tasks; their outcome fires the next transition.
+Every way to a safe state goes through :class:`SafetySupervisor.shutdown` or STOP.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import time
+import uuid
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from needled.events import EventBus
+from needled.journal import Journal
+from needled.kinematics.service import Kinematics
+from needled.kinematics.stepplan import StepPlan
+from needled.kinematics.steps import StepModel
+from needled.lagprobe import LoopLagProbe
+from needled.motion import events as motion_events
+from needled.motion.component import MotionComponent
+from needled.motion.controller import MotionController, MotionError, MoveStopped
+from needled.procedure.calibrate import CalibrationError, CalibrationResult, Calibrator
+from needled.procedure.machine import MOVING, ProcedureMachine, State, WrongState
+from needled.procedure.observe import JointObserver, MeasurementError
+from needled.procedure.position import Positioner, PositioningError, PositionResult
+from needled.procedure.safety import FreshnessMonitor, LoopLagMonitor, SafetySupervisor
+from needled.procedure.settings import ProcedureConfig
+from needled.sim.needle import SimNeedle
+from needled.supervisor import Supervisor
+
+log = logging.getLogger(__name__)
+
+
+class RequestError(Exception):
+    """A request that is well-formed but cannot be served (the API answers 409)."""
+
+
+@dataclass(frozen=True)
+class Plan:
+    plan_id: str
+    created_unix_s: float
+    frame: str
+    target_robot_mm: tuple[float, float, float]
+    entry_robot_mm: tuple[float, float, float] | None
+    step_plan: StepPlan = field(repr=False)
+
+    @property
+    def reachable(self) -> bool:
+        return self.step_plan.reachable
+
+    def as_dict(self) -> dict[str, Any]:
+        sp = self.step_plan
+        out: dict[str, Any] = {
+            "plan_id": self.plan_id,
+            "created_unix_s": self.created_unix_s,
+            "frame": self.frame,
+            "target_robot_mm": list(self.target_robot_mm),
+            "entry_robot_mm": list(self.entry_robot_mm) if self.entry_robot_mm else None,
+            "reachable": sp.reachable,
+            "reason": sp.reason or None,
+        }
+        if sp.reachable:
+            out.update(
+                steps={str(c): s for c, s in sp.steps.items()},
+                joints=_joint_values(sp.joints),
+                insertion_depth_mm=round(sp.insertion_depth_mm, 4),
+                predicted_tip_error_mm=round(sp.tip_error_mm, 4),
+                # Only a line request has an entry point to deviate from.
+                entry_deviation_mm=None
+                if self.entry_robot_mm is None or math.isnan(sp.entry_deviation_mm)
+                else round(sp.entry_deviation_mm, 4),
+            )
+        return out
+
+
+def _joint_values(joints: dict[str, float]) -> dict[str, float]:
+    """Joint values with their unit in the key (``Joint_0_rad``, ``Joint_1_1_mm``)."""
+    out = {}
+    for name, v in joints.items():
+        if name in ("Joint_0", "Joint_2_1", "Joint_2_2"):
+            out[f"{name}_rad"] = round(v, 6)
+        else:
+            out[f"{name}_mm"] = round(v * 1000.0, 4)
+    return out
+
+
+class ProcedureService:
+    name = "procedure"
+
+    def __init__(
+        self,
+        cfg: ProcedureConfig,
+        machine: ProcedureMachine,
+        kinematics: Kinematics,
+        motion: MotionComponent,
+        journal: Journal,
+        bus: EventBus,
+        supervisor: Supervisor,
+        lag_probe: LoopLagProbe,
+        latest_frame_s: Any = None,
+        sim_needle: SimNeedle | None = None,
+    ) -> None:
+        self.cfg = cfg
+        self.machine = machine
+        self._kin = kinematics
+        self._motion = motion
+        self._journal = journal
+        self._bus = bus
+        self._supervisor = supervisor
+        self._observer = JointObserver(bus)
+        self._sim_needle = sim_needle
+        self.plan: Plan | None = None
+        self.calibration: CalibrationResult | None = None
+        self.calibration_error: str | None = None
+        self.last_position: PositionResult | None = None
+        self.true_tip_mm: tuple[float, float, float] | None = None
+        self._task: asyncio.Task[Any] | None = None
+        self._base: StepModel | None = None
+        monitors: list[Any] = [LoopLagMonitor(lag_probe, cfg.loop_lag_limit_ms)]
+        if latest_frame_s is not None:
+            monitors.append(
+                FreshnessMonitor("camera", latest_frame_s, cfg.camera_max_age_ms, "camera frame")
+            )
+        self.safety = SafetySupervisor(machine, self._halt, monitors)
+        self._latest_frame_s = latest_frame_s
+
+    # ----------------------------------------------------------------- lifecycle
+    async def start(self) -> None:
+        self._base = self._kin.steps
+        self._supervisor.spawn("procedure.safety", self.safety.run())
+        self._supervisor.spawn("procedure.motion_faults", self._follow_motion_faults())
+
+    async def stop(self) -> None:
+        if self._task is not None and not self._task.done():
+            self._task.cancel()
+
+    def health(self) -> dict[str, Any]:
+        return {"ok": self.machine.state != State.FAULT, "detail": self.machine.state.value}
+
+    @property
+    def controller(self) -> MotionController:
+        if self._motion.stack is None:
+            raise RequestError("motion is not running")
+        return self._motion.stack.controller
+
+    async def _halt(self, reason: str) -> None:
+        if self._motion.stack is not None:
+            await self.controller.halt()
+
+    async def _follow_motion_faults(self) -> None:
+        sub = self._bus.subscribe(motion_events.FAULT.name)
+        async for event in sub:
+            fault: motion_events.MotionFault = event.payload
+            moving = self.machine.state in MOVING
+            if fault.position_lost:
+                await self.machine.lose_position(f"motion: {fault.reason}")
+            if moving:
+                await self.safety.shutdown(fault.reason, "motion")
+
+    def _spawn(self, name: str, coro: Any) -> None:
+        self._task = self._supervisor.spawn(name, coro, forever=False)
+
+    # ----------------------------------------------------------------- STOP / reset
+    async def emergency_stop(self, reason: str, actor: str) -> None:
+        """STOP: ESTOP at once (no request can start a move after this line), then halt."""
+        self.machine.latch_now("estop", reason, actor)
+        try:
+            await self._halt(reason)
+        except MotionError as exc:
+            # The MCU's own watchdog stops it within 500 ms of the host going quiet; say so.
+            log.error("STOP not delivered", extra={"reason": str(exc)})
+        await self.machine.flush()
+
+    async def reset(self, actor: str) -> None:
+        if self.machine.state not in (State.FAULT, State.ESTOP):
+            raise WrongState(self.machine.state, "reset")
+        if self._motion.stack is not None and self.controller.fault is not None:
+            await self.controller.reset_fault()
+        if self._motion.stack is not None and not self.controller.calibrated:
+            self.machine.position_known = False
+        self.plan = None
+        await self.machine.reset(actor)
+
+    # ----------------------------------------------------------------- calibration
+    def _require_motion_ready(self) -> None:
+        """Refuse to start a move that the safety monitors would stop at once."""
+        if self._motion.stack is None or not self._motion.stack.link.connected.is_set():
+            raise RequestError("the MCU is not connected")
+        if self.controller.fault is not None:
+            raise RequestError(f"motion fault latched: {self.controller.fault}; reset first")
+        if self._latest_frame_s is None:
+            raise RequestError("no camera configured: calibration and positioning need it")
+        seen = self._latest_frame_s()
+        age_ms = None if seen is None else (asyncio.get_running_loop().time() - seen) * 1e3
+        if age_ms is None or age_ms > self.cfg.camera_max_age_ms:
+            raise RequestError(
+                "the camera is not streaming yet"
+                if age_ms is None
+                else f"the camera's last frame is {age_ms:.0f} ms old"
+            )
+
+    async def start_calibration(self, actor: str) -> None:
+        if not self.machine.can("calibrate"):
+            raise WrongState(self.machine.state, "calibrate")
+        self._require_motion_ready()
+        await self.machine.fire("calibrate", f"requested by {actor}", actor)
+        self.plan = None
+        self.calibration_error = None
+        self._spawn("procedure.calibration", self._calibrate())
+
+    async def _calibrate(self) -> None:
+        loop = asyncio.get_running_loop()
+        t0 = loop.time()
+        model = self._kin.model
+        assert model is not None and self._kin.steps is not None
+        revolute = frozenset(n for n, j in model.joints.items() if j.kind == "revolute")
+        try:
+            calibrator = Calibrator(
+                self.controller, self._observer, self._base_steps(), self.cfg, revolute
+            )
+            result = await calibrator.run(t0)
+        except MoveStopped:
+            return  # STOP or a fault ended it; that path has set the state
+        except (CalibrationError, MeasurementError, MotionError) as exc:
+            self.calibration_error = str(exc)
+            await self._journal.append("calibration.failed", {"reason": str(exc)})
+            if self.machine.state == State.CALIBRATING:
+                try:
+                    await self._halt(str(exc))
+                finally:
+                    await self.machine.fire("calibration_failed", str(exc))
+            return
+        self.calibration = result
+        self._kin.use_step_model(self.controller.steps)
+        await self._journal.append("calibration.result", result.as_dict())
+        if self.machine.state == State.CALIBRATING:
+            await self.machine.fire("calibration_done", "zeros verified and set")
+
+    def _base_steps(self) -> StepModel:
+        # Always calibrate from the configured model, never from an earlier calibration.
+        if self._base is None:
+            raise RequestError("kinematics not started")
+        return self._base
+
+    # ----------------------------------------------------------------- planning
+    async def submit_target(
+        self,
+        frame: str,
+        target_mm: tuple[float, float, float],
+        entry_mm: tuple[float, float, float] | None,
+        rule: str | None,
+        actor: str,
+    ) -> Plan:
+        if frame != "robot":
+            raise RequestError(
+                f"frame {frame!r} needs a registration to the robot; none is loaded "
+                "(send coordinates in the robot frame)"
+            )
+        if not self.machine.can("plan"):
+            raise WrongState(self.machine.state, "plan")
+        current = None
+        if self._motion.stack is not None:
+            current = self.controller.reported_joints()
+        if entry_mm is None:
+            step_plan = await self._kin.plan_target(target_mm, current, rule)
+        else:
+            step_plan = await self._kin.plan_line(target_mm, entry_mm, current)
+        plan = Plan(uuid.uuid4().hex[:12], time.time(), frame, target_mm, entry_mm, step_plan)
+        await self._journal.append(
+            "plan.created" if plan.reachable else "plan.unreachable",
+            {**plan.as_dict(), "actor": actor},
+        )
+        if plan.reachable:
+            await self.machine.fire("plan", f"plan {plan.plan_id} by {actor}", actor)
+            self.plan = plan
+        return plan
+
+    async def cancel_plan(self, plan_id: str, actor: str) -> None:
+        self._current(plan_id)
+        await self.machine.fire("cancel_plan", f"plan {plan_id} cancelled by {actor}", actor)
+        self.plan = None
+
+    def _current(self, plan_id: str) -> Plan:
+        if self.plan is None or self.plan.plan_id != plan_id:
+            current = self.plan.plan_id if self.plan else "none"
+            raise RequestError(f"plan {plan_id!r} is not the current plan (current: {current})")
+        return self.plan
+
+    # ----------------------------------------------------------------- positioning
+    async def approve(self, plan_id: str, actor: str) -> None:
+        plan = self._current(plan_id)
+        if not self.machine.can("approve"):
+            raise WrongState(self.machine.state, "approve")
+        self._require_motion_ready()
+        if not self.controller.calibrated:
+            raise RequestError("the robot is not calibrated")
+        await self.machine.fire("approve", f"plan {plan_id} approved by {actor}", actor)
+        self._spawn("procedure.positioning", self._position(plan))
+
+    async def _position(self, plan: Plan) -> None:
+        try:
+            result = await Positioner(self.controller, self._observer, self.cfg).run(plan.step_plan)
+        except MoveStopped:
+            if self.machine.state == State.POSITIONING:
+                await self.machine.fire("positioning_stopped", "move ended early")
+            return
+        except (PositioningError, MeasurementError, MotionError) as exc:
+            await self._journal.append("positioning.failed", {"reason": str(exc)})
+            if self.machine.state == State.POSITIONING:
+                await self.safety.shutdown(str(exc), "positioning")
+            return
+        self.last_position = result
+        await self._journal.append(
+            "positioning.result", {"plan_id": plan.plan_id, **result.as_dict()}
+        )
+        if self.machine.state == State.POSITIONING:
+            await self.machine.fire("positioning_done", f"plan {plan.plan_id} reached")
+
+    # ----------------------------------------------------------------- insertion
+    def guidance(self) -> dict[str, Any]:
+        """What the clinician needs to push the needle: the depth, from the skin and guide."""
+        if self.plan is None or self.machine.state not in (
+            State.POSITIONED,
+            State.INSERTING,
+            State.INSERTED,
+        ):
+            return {"active": False}
+        sp = self.plan.step_plan
+        top_to_tip = self._top_to_tip_m(sp) * 1000.0
+        return {
+            "active": True,
+            "plan_id": self.plan.plan_id,
+            "insertion_depth_mm": round(sp.insertion_depth_mm, 2),
+            "push_from_top_guide_mm": round(top_to_tip, 2),
+            # No needle-hub marker on this robot yet: depth is not measured live.
+            "measured_depth_mm": None,
+        }
+
+    def _top_to_tip_m(self, sp: StepPlan) -> float:
+        model = self._kin.model
+        assert model is not None
+        pts = model.needle_points_m(model.q_from_joints(sp.joints))
+        return float(np.linalg.norm(pts["needle_tip_1"] - pts["top_guide"]))
+
+    async def insertion(self, action: str, actor: str) -> None:
+        trigger = {
+            "start": "insert",
+            "complete": "insertion_complete",
+            "retract": "retract",
+            "retracted": "retraction_done",
+        }[action]
+        if not self.machine.can(trigger):
+            raise WrongState(self.machine.state, trigger)
+        if trigger == "insertion_complete":
+            await self._record_final_needle(actor)
+        await self.machine.fire(trigger, f"{action} confirmed by {actor}", actor)
+        if trigger == "retraction_done":
+            self.plan = None
+            self.true_tip_mm = None
+
+    async def _record_final_needle(self, actor: str) -> None:
+        assert self.plan is not None
+        sp = self.plan.step_plan
+        record: dict[str, Any] = {
+            "plan_id": self.plan.plan_id,
+            "target_robot_mm": list(self.plan.target_robot_mm),
+            "predicted_tip_error_mm": sp.tip_error_mm,
+            "actor": actor,
+        }
+        truth = self._sim_truth_tip_mm(sp)
+        if truth is not None:
+            self.true_tip_mm = truth
+            record["sim_true_tip_mm"] = list(truth)
+            record["sim_true_error_mm"] = float(
+                np.linalg.norm(np.subtract(truth, self.plan.target_robot_mm))
+            )
+        await self._journal.append("needle.final", record)
+
+    def _sim_truth_tip_mm(self, sp: StepPlan) -> tuple[float, float, float] | None:
+        """Where the simulated hand insertion really put the tip (truth), robot frame mm."""
+        stack = self._motion.stack
+        if self._sim_needle is None or stack is None or stack.truth is None:
+            return None
+        model, ik = self._kin.model, self._kin.ik
+        assert model is not None and ik is not None
+        true = stack.truth.joint_positions()
+        # The passive bottom middle slider follows the needle: same lateral offset of the
+        # line as the top one sets. (The guide points do not depend on the passive tilts.)
+        g = ik.geo
+        lateral_m = g.s_y_top * true["Joint_3_1"] + g.top_v0_m
+        joints = {**sp.joints, **true, "Joint_3_2": g.s_y_bot * (lateral_m - g.bot_v0_m)}
+        pts = model.needle_points_m(model.q_from_joints(joints))
+        tip = self._sim_needle.insert(pts["top_guide"], pts["bottom_guide"], self._top_to_tip_m(sp))
+        return (float(tip[0] * 1e3), float(tip[1] * 1e3), float(tip[2] * 1e3))

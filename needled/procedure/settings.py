@@ -1,0 +1,46 @@
+"""Configuration section ``[procedure]``: calibration, positioning and safety limits."""
+
+from __future__ import annotations
+
+from pydantic import Field, field_validator
+
+from needled.settings_base import Section
+
+
+def _thesis_order() -> list[list[str]]:
+    # The thesis's order: rotation; top side with middle; bottom side.
+    return [["Joint_0"], ["Joint_1_1", "Joint_3_1"], ["Joint_1_2"]]
+
+
+class ProcedureConfig(Section):
+    calibration_order: list[list[str]] = Field(default_factory=_thesis_order, min_length=1)
+    # Step rate of calibration and positioning moves (steps/s); at most motion.max_step_rate_hz.
+    move_rate_hz: float = Field(default=8.0, gt=0.0, le=30.0)
+    # Frames averaged for a coarse reading, and for a fine one (zero estimate, final check).
+    coarse_frames: int = Field(default=6, ge=1, le=300)
+    fine_frames: int = Field(default=15, ge=1, le=300)
+    max_coarse_iterations: int = Field(default=4, ge=1, le=20)
+    # Verification: move this many steps away and back; the camera must see the same zero
+    # within this many steps each time, or calibration fails.
+    verify_offset_steps: int = Field(default=4, ge=1, le=50)
+    verify_tolerance_steps: float = Field(default=0.5, gt=0.0, le=5.0)
+    # Positioning: a channel this far (steps) from where the camera says it is has lost
+    # steps; it is corrected up to max_corrections times, then the move FAULTs.
+    lost_step_tolerance_steps: float = Field(default=0.5, gt=0.0, le=5.0)
+    max_corrections: int = Field(default=3, ge=0, le=10)
+    # Camera silent this long during motion -> safety shutdown (ms).
+    camera_max_age_ms: float = Field(default=500.0, ge=50.0, le=10_000.0)
+    # Following error: camera vs MCU-reported joints during a move, in steps.
+    following_error_max_steps: float = Field(default=3.0, gt=0.0, le=50.0)
+    # Event-loop lag during motion beyond this -> safety shutdown (ms).
+    loop_lag_limit_ms: float = Field(default=150.0, ge=5.0, le=5000.0)
+    # Longest a camera measurement may take before it is a failure (s).
+    measurement_timeout_s: float = Field(default=3.0, gt=0.0, le=60.0)
+
+    @field_validator("calibration_order")
+    @classmethod
+    def _no_repeats(cls, order: list[list[str]]) -> list[list[str]]:
+        flat = [j for group in order for j in group]
+        if len(flat) != len(set(flat)) or any(not g for g in order):
+            raise ValueError("each joint at most once, no empty group")
+        return order

@@ -1,0 +1,195 @@
+"""The whole procedure over HTTP against the simulated robot, MCU and camera."""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import AsyncIterator
+from typing import Any
+
+import httpx
+import pytest
+import pytest_asyncio
+
+from needled import config
+from needled.daemon import Daemon
+
+CLINICIAN = {"Authorization": "Bearer clinician-dev"}
+PLANNER = {"Authorization": "Bearer planner-dev"}
+SERVICE = {"Authorization": "Bearer service-dev"}
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(180)]
+
+
+@pytest_asyncio.fixture
+async def sim(full_config: config.Config) -> AsyncIterator[tuple[Daemon, httpx.AsyncClient]]:
+    d = Daemon(full_config)
+    await d.start()
+    async with httpx.AsyncClient(base_url=f"http://127.0.0.1:{d.api.port}", timeout=10) as c:
+        yield d, c
+    await d.stop()
+
+
+async def _wait_state(c: httpx.AsyncClient, leave: str, timeout_s: float = 60.0) -> str:
+    async with asyncio.timeout(timeout_s):
+        while True:
+            state = (await c.get("/api/v1/procedure", headers=PLANNER)).json()["state"]
+            if state != leave:
+                return str(state)
+            await asyncio.sleep(0.2)
+
+
+async def _calibrate(c: httpx.AsyncClient) -> dict[str, Any]:
+    async with asyncio.timeout(20):
+        while True:  # the simulated camera needs a moment to render its first frames
+            r = await c.post("/api/v1/calibration", headers=CLINICIAN)
+            if r.status_code == 202:
+                break
+            assert r.status_code == 409 and "camera" in r.json()["detail"], r.json()
+            await asyncio.sleep(0.3)
+    assert await _wait_state(c, "CALIBRATING") == "READY"
+    return dict((await c.get("/api/v1/calibration", headers=PLANNER)).json())
+
+
+@pytest.mark.asyncio
+async def test_calibrate_plan_approve_position_insert_retract(
+    sim: tuple[Daemon, httpx.AsyncClient],
+) -> None:
+    d, c = sim
+    # Nothing moves before calibration: a plan is refused with the state named.
+    r = await c.post(
+        "/api/v1/targets", headers=PLANNER, json={"frame": "robot", "target_mm": [0, 0, -30]}
+    )
+    assert r.status_code == 409 and r.json()["state"] == "UNCALIBRATED"
+
+    cal = await _calibrate(c)
+    assert [j["joint"] for j in cal["result"]["joints"]] == [
+        "Joint_0",
+        "Joint_1_1",
+        "Joint_3_1",
+        "Joint_1_2",
+    ]
+    # Against the simulator's truth: the host's joint values now match the true joints.
+    truth = (await c.get("/api/v1/sim/truth", headers=PLANNER)).json()["joints"]
+    host = d.service.controller.reported_joints()
+    assert host is not None
+    assert abs(host["Joint_1_1"] * 1e3 - truth["Joint_1_1_mm"]) < 0.2
+    assert abs(host["Joint_3_1"] * 1e3 - truth["Joint_3_1_mm"]) < 0.2
+    assert abs(host["Joint_1_2"] * 1e3 - truth["Joint_1_2_mm"]) < 0.2
+    assert abs(host["Joint_0"] - truth["Joint_0_rad"]) < 0.0035  # 0.2 degrees
+
+    plan = (
+        await c.post(
+            "/api/v1/targets", headers=PLANNER, json={"frame": "robot", "target_mm": [12, -6, -40]}
+        )
+    ).json()
+    assert plan["reachable"] and plan["predicted_tip_error_mm"] < 0.1
+    # The planner may plan but never approve; approval names the exact plan.
+    r = await c.post(f"/api/v1/plans/{plan['plan_id']}/approve", headers=PLANNER)
+    assert r.status_code == 403
+    r = await c.post("/api/v1/plans/0123456789ab/approve", headers=CLINICIAN)
+    assert r.status_code == 409 and "not the current plan" in r.json()["detail"]
+    r = await c.post(f"/api/v1/plans/{plan['plan_id']}/approve", headers=CLINICIAN)
+    assert r.status_code == 202
+    assert await _wait_state(c, "POSITIONING") == "POSITIONED"
+
+    guidance = (await c.get("/api/v1/insertion", headers=PLANNER)).json()["guidance"]
+    assert guidance["insertion_depth_mm"] == pytest.approx(plan["insertion_depth_mm"], abs=0.01)
+    for action, state in (("start", "INSERTING"), ("complete", "INSERTED")):
+        r = await c.post(f"/api/v1/insertion/{action}", headers=CLINICIAN)
+        assert r.status_code == 200 and r.json()["state"] == state
+    # With the needle in, nothing may move the robot.
+    r = await c.post("/api/v1/calibration", headers=CLINICIAN)
+    assert r.status_code == 409 and r.json()["state"] == "INSERTED"
+    tip = (await c.get("/api/v1/sim/truth", headers=PLANNER)).json()["needle_tip_mm"]
+    error_mm = sum((a - b) ** 2 for a, b in zip(tip, [12, -6, -40], strict=True)) ** 0.5
+    assert error_mm < 1.0  # needle play and hand depth error included
+    final = (await c.get("/api/v1/journal?kind=needle.final", headers=PLANNER)).json()
+    assert final["records"][0]["payload"]["sim_true_error_mm"] == pytest.approx(error_mm)
+    for action, state in (("retract", "RETRACTED"), ("retracted", "READY")):
+        r = await c.post(f"/api/v1/insertion/{action}", headers=CLINICIAN)
+        assert r.status_code == 200 and r.json()["state"] == state
+
+
+@pytest.mark.asyncio
+async def test_stop_mid_move_holds_and_latches(sim: tuple[Daemon, httpx.AsyncClient]) -> None:
+    d, c = sim
+    await _calibrate(c)
+    plan = (
+        await c.post(
+            "/api/v1/targets", headers=PLANNER, json={"frame": "robot", "target_mm": [-20, 15, -35]}
+        )
+    ).json()
+    await c.post(f"/api/v1/plans/{plan['plan_id']}/approve", headers=CLINICIAN)
+    await asyncio.sleep(1.0)  # mid-move
+    stack = d.motion.stack
+    assert stack is not None and stack.truth is not None
+    r = await c.post("/api/v1/stop", headers=PLANNER, json={"reason": "test STOP"})
+    assert r.status_code == 200 and r.json()["state"] == "ESTOP"
+    await asyncio.sleep(0.3)
+    held = stack.truth.joint_positions()
+    await asyncio.sleep(1.0)
+    assert stack.truth.joint_positions() == held  # holding, not creeping on
+    assert d.state == "ESTOP"
+    r = await c.post("/api/v1/reset", headers=CLINICIAN)
+    assert r.json()["state"] == "READY"  # zero still known after a STOP
+
+
+@pytest.mark.asyncio
+async def test_mcu_reset_mid_move_faults_and_requires_recalibration(
+    sim: tuple[Daemon, httpx.AsyncClient],
+) -> None:
+    _d, c = sim
+    await _calibrate(c)
+    plan = (
+        await c.post(
+            "/api/v1/targets", headers=PLANNER, json={"frame": "robot", "target_mm": [20, 10, -45]}
+        )
+    ).json()
+    await c.post(f"/api/v1/plans/{plan['plan_id']}/approve", headers=CLINICIAN)
+    await asyncio.sleep(0.8)
+    r = await c.post("/api/v1/sim/faults", headers=PLANNER, json={"kind": "mcu_reset"})
+    assert r.status_code == 403  # fault injection is a service-role tool
+    r = await c.post("/api/v1/sim/faults", headers=SERVICE, json={"kind": "mcu_reset"})
+    assert r.status_code == 200
+    assert await _wait_state(c, "POSITIONING", 10) == "FAULT"
+    status = (await c.get("/api/v1/status")).json()
+    assert status["position_known"] is False and "MCU reset" in status["fault_reason"]
+    r = await c.post("/api/v1/reset", headers=CLINICIAN)
+    assert r.json()["state"] == "UNCALIBRATED"
+    r = await c.post(
+        "/api/v1/targets", headers=PLANNER, json={"frame": "robot", "target_mm": [0, 0, -30]}
+    )
+    assert r.status_code == 409
+
+
+@pytest.mark.asyncio
+async def test_link_loss_mid_move_faults_and_requires_recalibration(
+    sim: tuple[Daemon, httpx.AsyncClient],
+) -> None:
+    d, c = sim
+    await _calibrate(c)
+    plan = (
+        await c.post(
+            "/api/v1/targets",
+            headers=PLANNER,
+            json={"frame": "robot", "target_mm": [-15, -10, -40]},
+        )
+    ).json()
+    await c.post(f"/api/v1/plans/{plan['plan_id']}/approve", headers=CLINICIAN)
+    await asyncio.sleep(0.8)
+    r = await c.post(
+        "/api/v1/sim/faults", headers=SERVICE, json={"kind": "link_bytes", "drop_probability": 1.0}
+    )
+    assert r.status_code == 200
+    assert await _wait_state(c, "POSITIONING", 10) == "FAULT"
+    assert d.procedure.position_known is False
+    r = await c.post(
+        "/api/v1/sim/faults", headers=SERVICE, json={"kind": "link_bytes", "drop_probability": 0.0}
+    )
+    async with asyncio.timeout(10):
+        while not (await c.get("/api/v1/status")).json()["components"]["motion"]["ok"]:
+            await asyncio.sleep(0.2)
+            if d.service.controller.fault is not None:
+                break
+    r = await c.post("/api/v1/reset", headers=CLINICIAN)
+    assert r.status_code == 200 and r.json()["state"] == "UNCALIBRATED"
