@@ -35,6 +35,10 @@ class CalibrationError(Exception):
     """Calibration could not finish; ``str()`` says which joint and why."""
 
 
+class _VerificationFailed(Exception):
+    """The zero estimates of one group disagreed: retried, then a CalibrationError."""
+
+
 @dataclass(frozen=True)
 class JointZero:
     joint: str
@@ -127,6 +131,17 @@ class Calibrator:
         await self._ctl.move_steps(targets, rate_hz=self._cfg.move_rate_hz)
 
     async def _group(self, joints: list[str]) -> dict[str, JointZero]:
+        """Zero one group; a verification spoiled by a lost step is started over (the
+        motors lose a step now and then: that is why the verification exists)."""
+        for attempt in range(1, self._cfg.verify_attempts + 1):
+            try:
+                return await self._group_once(joints)
+            except _VerificationFailed as exc:
+                if attempt == self._cfg.verify_attempts:
+                    raise CalibrationError(f"{exc} ({attempt} attempts)") from None
+        raise AssertionError("unreachable")
+
+    async def _group_once(self, joints: list[str]) -> dict[str, JointZero]:
         cfg = self._cfg
         for _ in range(cfg.max_coarse_iterations):
             est = await self._zero_estimates(joints, cfg.coarse_frames)
@@ -155,7 +170,7 @@ class Calibrator:
         for j in joints:
             values = [r[j][0] for r in rounds]
             if max(values) - min(values) > cfg.verify_tolerance_steps:
-                raise CalibrationError(
+                raise _VerificationFailed(
                     f"{j}: zero estimates {', '.join(f'{v:.2f}' for v in values)} steps "
                     f"disagree by more than {cfg.verify_tolerance_steps} after moving "
                     f"{k} steps and back (lost steps or a wrong step size)"

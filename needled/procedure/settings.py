@@ -24,6 +24,8 @@ class ProcedureConfig(Section):
     # within this many steps each time, or calibration fails.
     verify_offset_steps: int = Field(default=4, ge=1, le=50)
     verify_tolerance_steps: float = Field(default=0.5, gt=0.0, le=5.0)
+    # A group whose verification fails (a lost step) is zeroed again, up to this many times.
+    verify_attempts: int = Field(default=3, ge=1, le=10)
     # Positioning: a channel this far (steps) from where the camera says it is has lost
     # steps; it is corrected up to max_corrections times, then the move FAULTs.
     lost_step_tolerance_steps: float = Field(default=0.5, gt=0.0, le=5.0)

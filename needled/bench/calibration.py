@@ -1,0 +1,110 @@
+"""``needled bench calibration --json --runs 20``: zeroing accuracy against simulator truth.
+
+Each run is a fresh simulated robot (new seed: new power-up position of every motor, new
+coupled mismatch, new tooth offsets) with every error of the default config on, calibrated
+through the daemon exactly as a clinician's request would. The error is the host's joint
+value minus the true one after calibration. Beside it, from the same runs: the thesis's
+policy of taking the whole step nearest the zero as the zero (no fraction of a step).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from needled.bench import simrun
+from needled.daemon import Daemon
+
+REVOLUTE = {"Joint_0"}
+
+
+async def _run(seed: int, tmp: Path) -> dict[str, Any]:
+    d = Daemon(simrun.bench_config(seed, tmp))
+    await d.start()
+    try:
+        t0 = time.monotonic()
+        await simrun.calibrate(d)
+        duration = time.monotonic() - t0
+        errors = simrun.calibration_errors(d)
+        result = d.service.calibration
+        assert result is not None
+        stack = d.motion.stack
+        assert stack is not None and stack.truth is not None
+        # Thesis policy on the same run: the zero is the whole step nearest the camera's
+        # zero reading, so its error is the true zero's distance to that whole step.
+        steps = d.service.controller.steps
+        baseline = {}
+        for joint, z in result.zeros.items():
+            spec = steps.channels[z.channel]
+            exact_zero_count = spec.zero_offset_steps - errors[joint] / (spec.sign * spec.step)
+            baseline[joint] = (round(exact_zero_count) - exact_zero_count) * spec.step
+        return {"seed": seed, "errors": errors, "baseline": baseline, "duration_s": duration}
+    finally:
+        await d.stop()
+
+
+def _figures(runs: list[dict[str, Any]], key: str) -> dict[str, float]:
+    trans = [abs(r[key][j]) * 1e3 for r in runs for j in r[key] if j not in REVOLUTE]
+    rot = [abs(math.degrees(r[key][j])) for r in runs for j in r[key] if j in REVOLUTE]
+    return {
+        "translation_mean_error_mm": sum(trans) / len(trans),
+        "translation_max_error_mm": max(trans),
+        "rotation_mean_error_deg": sum(rot) / len(rot),
+        "rotation_max_error_deg": max(rot),
+    }
+
+
+async def _main(args: argparse.Namespace) -> dict[str, Any]:
+    simrun.quiet()
+    runs: list[dict[str, Any]] = []
+    failures: list[str] = []
+    with simrun.temp_dir() as tmp:
+        for i in range(args.runs):
+            try:
+                runs.append(await _run(args.seed + i, Path(tmp)))
+            except Exception as exc:  # a failed calibration is a result, not a crash
+                failures.append(f"seed {args.seed + i}: {exc}")
+            if not args.json:
+                print(f"run {i + 1}/{args.runs} done", file=sys.stderr)
+    if not runs:
+        return {"runs": 0, "failures": failures}
+    per_joint = {
+        j: {
+            "mean_abs_error": sum(abs(r["errors"][j]) for r in runs) / len(runs),
+            "unit": "rad" if j in REVOLUTE else "m",
+        }
+        for j in runs[0]["errors"]
+    }
+    return {
+        "runs": len(runs),
+        **_figures(runs, "errors"),
+        "failures": failures,
+        "per_joint": per_joint,
+        "mean_duration_s": sum(r["duration_s"] for r in runs) / len(runs),
+        "baseline": {
+            "name": "thesis policy: zero = the whole step nearest the zero reading",
+            **_figures(runs, "baseline"),
+        },
+        "thesis_reported": "calibration error 1-1.5 mm (std < 1 mm)",
+    }
+
+
+def main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="needled bench calibration", description=__doc__)
+    ap.add_argument("--runs", type=int, default=20)
+    ap.add_argument("--seed", type=int, default=1000)
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args(argv)
+    out = asyncio.run(_main(args))
+    print(json.dumps(out) if args.json else json.dumps(out, indent=2))
+    return 0 if out.get("runs") else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

@@ -1,0 +1,102 @@
+"""A whole simulated daemon for benchmarks: fresh power-up per seed, calibrate, truth."""
+
+from __future__ import annotations
+
+import asyncio
+import functools
+import logging
+import tempfile
+from pathlib import Path
+from typing import Any
+
+from needled import config
+from needled.daemon import Daemon
+from needled.procedure.machine import State
+from needled.procedure.service import RequestError
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@functools.cache
+def _shipped_config() -> config.Config:
+    # Read once: every run of a benchmark uses the same settings, even if the file changes.
+    return config.load(REPO / "config.toml")[0]
+
+
+def bench_config(seed: int, journal_dir: Path) -> config.Config:
+    """The shipped default config (all simulator errors on), one seed, no ports to share."""
+    cfg = _shipped_config()
+    return cfg.model_copy(
+        update={
+            "journal": config.JournalConfig(path=journal_dir / f"journal-{seed}.sqlite3"),
+            "api": cfg.api.model_copy(update={"port": 0}),
+            "view": config.ViewConfig(enabled=False),
+            "sim": cfg.sim.model_copy(update={"seed": seed}),
+        }
+    )
+
+
+async def wait_state(d: Daemon, leave: State, timeout_s: float) -> State:
+    async with asyncio.timeout(timeout_s):
+        while d.state == leave:  # noqa: ASYNC110 - polls another component's state
+            await asyncio.sleep(0.05)
+    return d.state
+
+
+async def calibrate(d: Daemon, timeout_s: float = 120.0) -> None:
+    async with asyncio.timeout(30.0):
+        while True:  # the simulated camera renders its first frames after a moment
+            try:
+                await d.service.start_calibration("bench")
+                break
+            except RequestError:
+                await asyncio.sleep(0.2)
+    state = await wait_state(d, State.CALIBRATING, timeout_s)
+    if state != State.READY:
+        raise RuntimeError(f"calibration ended in {state.value}: {d.service.calibration_error}")
+
+
+def calibration_errors(d: Daemon) -> dict[str, float]:
+    """Host's joint value minus the true one, per joint (m or rad), at the current counts."""
+    stack = d.motion.stack
+    assert stack is not None and stack.truth is not None
+    host = stack.controller.reported_joints()
+    assert host is not None
+    true = stack.truth.joint_positions()
+    return {j: host[j] - true[j] for j in true}
+
+
+def quiet() -> None:
+    logging.getLogger().setLevel(logging.ERROR)
+
+
+def temp_dir() -> tempfile.TemporaryDirectory[str]:
+    return tempfile.TemporaryDirectory(prefix="needled-bench-")
+
+
+class LagRecorder:
+    """Every event-loop lag sample of a run (the daemon's probe keeps only a window)."""
+
+    def __init__(self, interval_s: float = 0.02) -> None:
+        self.interval_s = interval_s
+        self.samples_ms: list[float] = []
+
+    async def run(self) -> None:
+        loop = asyncio.get_running_loop()
+        while True:
+            planned = loop.time() + self.interval_s
+            await asyncio.sleep(self.interval_s)
+            self.samples_ms.append(max(0.0, (loop.time() - planned) * 1000.0))
+
+
+def pct(values: list[float], q: float) -> float:
+    import numpy as np
+
+    return float(np.percentile(np.asarray(values), q)) if values else float("nan")
+
+
+def summary(values: list[float]) -> dict[str, Any]:
+    import numpy as np
+
+    a = np.abs(np.asarray(values))
+    return {"mean": float(a.mean()), "max": float(a.max()), "std": float(a.std())}

@@ -1,0 +1,148 @@
+"""``needled bench targets --json``: the thesis's target test, against simulator truth.
+
+14 targets on a plane at a known depth; 10 repetitions, each on a fresh simulated robot (new
+power-up positions, coupled mismatch and tooth offsets) calibrated through the daemon; each
+target planned (target-only), approved, positioned under camera supervision and "inserted"
+by the simulated hand (needle play in both guides, depth error). Error = true needle tip
+(simulator truth) to target. The camera runs at 30 fps throughout and the event-loop lag is
+recorded for the whole run. Beside it, from the same plans: the tip error the plan would have
+with every joint rounded to its nearest step (no step-aware search), as the baseline.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from needled.bench import simrun
+from needled.daemon import Daemon
+from needled.procedure.machine import State
+
+
+def target_grid(depth_mm: float) -> list[tuple[float, float, float]]:
+    """14 targets, 7 x 2, 10 mm apart, on the plane ``z = -depth_mm`` (robot frame, mm)."""
+    return [(x, y, -depth_mm) for y in (-10.0, 10.0) for x in np.arange(-30.0, 31.0, 10.0)]
+
+
+async def _repetition(
+    seed: int, tmp: Path, targets: list[tuple[float, float, float]], lag: simrun.LagRecorder
+) -> list[dict[str, Any]]:
+    d = Daemon(simrun.bench_config(seed, tmp))
+    await d.start()
+    lag_task = asyncio.get_running_loop().create_task(lag.run())
+    out = []
+    try:
+        await simrun.calibrate(d)
+        svc = d.service
+        for target in targets:
+            plan = await svc.submit_target("robot", target, None, None, "bench")
+            if not plan.reachable:
+                out.append(
+                    {"target_mm": target, "reachable": False, "reason": plan.step_plan.reason}
+                )
+                continue
+            await svc.approve(plan.plan_id, "bench")
+            state = await simrun.wait_state(d, State.POSITIONING, 120.0)
+            if state != State.POSITIONED:
+                raise RuntimeError(
+                    f"positioning ended in {state.value}: {d.procedure.latched_reason}"
+                )
+            await svc.insertion("start", "bench")
+            await svc.insertion("complete", "bench")
+            assert svc.true_tip_mm is not None
+            err = float(np.linalg.norm(np.subtract(svc.true_tip_mm, target)))
+            assert svc.last_position is not None
+            out.append(
+                {
+                    "target_mm": target,
+                    "reachable": True,
+                    "error_mm": err,
+                    "naive_rounding_tip_error_mm": plan.step_plan.naive_tip_error_mm,
+                    "planned_tip_error_mm": plan.step_plan.tip_error_mm,
+                    "corrected_steps": svc.last_position.corrections,
+                }
+            )
+            await svc.insertion("retract", "bench")
+            await svc.insertion("retracted", "bench")
+        fps = d.vision.health()["fps_hz"] if d.vision else 0.0
+        for o in out:
+            o["camera_fps"] = fps
+    finally:
+        lag_task.cancel()
+        await d.stop()
+    return out
+
+
+async def _main(args: argparse.Namespace) -> dict[str, Any]:
+    simrun.quiet()
+    targets = target_grid(args.depth_mm)[: args.targets]
+    lag = simrun.LagRecorder()
+    results: list[list[dict[str, Any]]] = []
+    with simrun.temp_dir() as tmp:
+        for r in range(args.repetitions):
+            results.append(await _repetition(args.seed + r, Path(tmp), targets, lag))
+            if not args.json:
+                print(f"repetition {r + 1}/{args.repetitions} done", file=sys.stderr)
+    per_target = []
+    all_err: list[float] = []
+    naive: list[float] = []
+    for i, t in enumerate(targets):
+        errs = [rep[i]["error_mm"] for rep in results if rep[i]["reachable"]]
+        naive += [rep[i]["naive_rounding_tip_error_mm"] for rep in results if rep[i]["reachable"]]
+        all_err += errs
+        per_target.append(
+            {
+                "target_mm": list(t),
+                "reached": len(errs),
+                "mean_error_mm": float(np.mean(errs)) if errs else None,
+                "max_error_mm": float(np.max(errs)) if errs else None,
+            }
+        )
+    corrected = sum(o.get("corrected_steps", 0) for rep in results for o in rep)
+    return {
+        "targets": len(targets),
+        "repetitions": args.repetitions,
+        "depth_mm": args.depth_mm,
+        "mean_error_mm": float(np.mean(all_err)),
+        "std_error_mm": float(np.std(all_err)),
+        "max_error_mm": float(np.max(all_err)),
+        "per_target": per_target,
+        "loop_lag_p99_ms": simrun.pct(lag.samples_ms, 99),
+        "loop_lag_max_ms": max(lag.samples_ms),
+        "camera_fps_mean": float(np.mean([rep[0]["camera_fps"] for rep in results])),
+        "lost_steps_corrected": corrected,
+        "baseline": {
+            "name": "same plans with every joint rounded to its nearest step (tip error "
+            "of the plan alone, before needle play and hand depth error)",
+            "mean_tip_error_mm": float(np.mean(naive)),
+            "planned_step_aware_mean_tip_error_mm": float(
+                np.mean(
+                    [o["planned_tip_error_mm"] for rep in results for o in rep if o["reachable"]]
+                )
+            ),
+        },
+        "thesis_reported": "mean error 1-3 mm per target, up to 4-5 mm",
+    }
+
+
+def main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="needled bench targets", description=__doc__)
+    ap.add_argument("--repetitions", type=int, default=10)
+    ap.add_argument("--targets", type=int, default=14)
+    ap.add_argument("--depth-mm", type=float, default=40.0)
+    ap.add_argument("--seed", type=int, default=2000)
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args(argv)
+    out = asyncio.run(_main(args))
+    print(json.dumps(out) if args.json else json.dumps(out, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
