@@ -27,7 +27,13 @@ from needled.events import EventBus
 from needled.kinematics.steps import StepModel
 from needled.motion import events as ev
 from needled.motion import protocol_table as T
-from needled.motion.link import CommandAborted, CommandRefused, LinkDown, McuLink
+from needled.motion.link import (
+    CommandAborted,
+    CommandRefused,
+    LinkDown,
+    McuLink,
+    WrongExecution,
+)
 from needled.motion.protocol import Message
 from needled.motion.settings import MotionConfig
 
@@ -162,6 +168,11 @@ class MotionController:
             last_seq = None
             try:
                 for c, target in targets.items():
+                    if self._interrupt.done():
+                        # STOP arrived between two channels: send no further MOVE.
+                        raise MoveStopped(
+                            f"move stopped before channel {c} ({self._interrupt.result()})"
+                        )
                     # Scale each channel so all finish together (straight in step space).
                     r = rate * deltas[c] / longest if longest else rate
                     rate_chz = max(1, min(round(r * 100), T.MAX_RATE_CHZ))
@@ -196,6 +207,9 @@ class MotionController:
             self._interrupt.set_result("STOP")
         try:
             await self.link.stop_motion(0xFF)
+        except WrongExecution as exc:
+            self._latch(f"STOP answered for another frame: {exc}", position_lost=True)
+            raise MotionError(self.fault or str(exc)) from exc
         except LinkDown as exc:
             # Undeliverable; the MCU's own watchdog stops everything within 500 ms of
             # the host's last frame.
@@ -227,6 +241,10 @@ class MotionController:
             raise MotionError(str(exc)) from exc
         except LinkDown as exc:
             raise MotionError(f"link down: {exc}") from exc
+        except WrongExecution as exc:
+            # The MCU ran a frame other than ours: nothing it counts can be trusted now.
+            self._latch(f"MCU executed the wrong command: {exc}", position_lost=True)
+            raise MotionError(self.fault or str(exc)) from exc
 
     async def _wait_stopped(self, after_seq: int | None, timeout_s: float) -> None:
         assert self._interrupt is not None

@@ -172,6 +172,13 @@ class McuLink:
         inflight = self._inflight
         if inflight is not None and not inflight.priority:
             self._interrupt.set()
+        # Nothing queued before the STOP may run after it (a MOVE for the next channel of
+        # a multi-channel move would start that channel moving again).
+        while self._queue:
+            queued = self._queue.popleft()
+            if not queued.future.done():
+                self.stats.aborted += 1
+                queued.future.set_exception(CommandAborted(f"{queued.name} pre-empted by STOP"))
         return await self._submit("STOP", proto.body("STOP", channel_mask=channel_mask), True)
 
     async def wait_state(

@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from typing import Any
 
 import pytest
 
@@ -84,6 +85,35 @@ async def test_halt_mid_move_holds() -> None:
         assert ctl.reported_steps == held
         assert ctl.fault is None
         await ctl.move_steps({3: held[3] + 1}, rate_hz=8.0)  # still usable after a STOP
+
+
+@pytest.mark.asyncio
+async def test_halt_between_the_moves_of_a_multi_channel_move_starts_no_further_channel() -> None:
+    """STOP landing after the first channel's MOVE: no later channel may start."""
+    async with rig(lost_step_probability=0.0) as (ctl, _mcu):
+        start = ctl.reported_steps
+        assert start is not None
+        send = ctl.link.command
+        moves = 0
+
+        async def command_then_stop(name: str, **fields: Any) -> Any:
+            nonlocal moves
+            ack = await send(name, **fields)
+            if name == "MOVE":
+                moves += 1
+                if moves == 1:
+                    await ctl.halt()  # the clinician's STOP, between two channel MOVEs
+            return ack
+
+        ctl.link.command = command_then_stop  # type: ignore[method-assign]
+        with pytest.raises(MoveStopped):
+            await ctl.move_steps({0: 20, 1: 20, 3: 20}, rate_hz=8.0)
+        assert moves == 1
+        await asyncio.sleep(0.5)
+        held = ctl.reported_steps
+        assert held is not None
+        assert [held[c] - start[c] for c in (1, 3)] == [0, 0]
+        assert abs(held[0] - start[0]) <= 1  # channel 0 halts after finishing its phase
 
 
 @pytest.mark.asyncio
