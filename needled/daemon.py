@@ -211,6 +211,8 @@ class Daemon:
         self.bus.publish(FAULT_TOPIC, fault)
         if self.lifecycle in ("STARTING", "RUNNING"):
             self.procedure.latch_now("fault", f"{source}: {reason}", "daemon")
+            if source == "journal_fault":
+                return  # journaling the journal's own failure would fail again, forever
             self.supervisor.spawn(
                 "journal_fault", self.journal.append("daemon.fault", asdict(fault)), forever=False
             )

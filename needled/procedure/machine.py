@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import logging
 import time
 from dataclasses import dataclass
 from enum import StrEnum
@@ -24,6 +25,8 @@ from needled.events import EventBus, Topic
 from needled.journal import Journal
 
 Role = Literal["planner", "clinician", "service"]
+
+log = logging.getLogger(__name__)
 
 
 class State(StrEnum):
@@ -154,7 +157,9 @@ TABLE: tuple[Transition, ...] = (
     ),
     Transition(
         "position_lost",
-        ALL - LATCHED - {State.UNCALIBRATED},
+        # Not with a needle in: that would land in UNCALIBRATED, where calibration moves the
+        # robot. The zero is marked lost and the retraction ends in UNCALIBRATED instead.
+        ALL - LATCHED - NEEDLE_IN - {State.UNCALIBRATED, State.RETRACTED},
         State.UNCALIBRATED,
         _INTERNAL,
         "MCU reset, step loss or link loss: the zero is no longer known",
@@ -165,6 +170,20 @@ TABLE: tuple[Transition, ...] = (
         State.READY,
         _INTERNAL,
         "reset by a clinician with the position still known",
+    ),
+    Transition(
+        "reset_retracted",
+        LATCHED,
+        State.RETRACTED,
+        _INTERNAL,
+        "reset by a clinician while a needle may be in the patient: confirm it is out first",
+    ),
+    Transition(
+        "retraction_done_uncalibrated",
+        frozenset({State.RETRACTED}),
+        State.UNCALIBRATED,
+        _CLIN,
+        "needle out of the patient; the zero was lost meanwhile, so recalibrate",
     ),
     Transition(
         "reset_uncalibrated",
@@ -253,9 +272,13 @@ class ProcedureMachine:
         self._bus = bus
         self.state = State.UNCALIBRATED
         self.position_known = False
+        # A needle may be in the patient from the start of an insertion until the clinician
+        # confirms it is out; no reset or fault path may lead to motion meanwhile.
+        self.needle_in = False
         self.latched_reason: str | None = None
         self._lock = asyncio.Lock()
         self._pending: set[asyncio.Task[Any]] = set()
+        self.journal_errors = 0
 
     def can(self, trigger: str) -> bool:
         return self.state in transition(trigger).sources
@@ -269,6 +292,10 @@ class ProcedureMachine:
             self.position_known = False
         elif t.trigger == "calibration_done":
             self.position_known = True
+        if t.target == State.INSERTING:
+            self.needle_in = True
+        elif t.trigger in ("retraction_done", "retraction_done_uncalibrated"):
+            self.needle_in = False
         self._bus.publish(STATE_TOPIC, change)
         return change
 
@@ -334,9 +361,13 @@ class ProcedureMachine:
         return change
 
     async def flush(self) -> None:
-        """Wait until every latched change has reached the journal."""
+        """Wait until every latched change has reached the journal. A failed write is
+        logged and counted, never raised: the latch itself has already happened."""
         if self._pending:
-            await asyncio.gather(*self._pending)
+            for result in await asyncio.gather(*self._pending, return_exceptions=True):
+                if isinstance(result, Exception):
+                    self.journal_errors += 1
+                    log.error("latched transition not journaled", extra={"reason": repr(result)})
 
     async def lose_position(self, cause: str) -> None:
         """The zero is gone (MCU reset, step loss, link loss): recalibration is required.
@@ -348,8 +379,13 @@ class ProcedureMachine:
             await self.fire("position_lost", cause)
 
     async def reset(self, actor: str) -> StateChange:
-        """Leave FAULT/ESTOP: READY if the zero is still known, else UNCALIBRATED."""
-        trigger = "reset_ready" if self.position_known else "reset_uncalibrated"
+        """Leave FAULT/ESTOP: RETRACTED while a needle may be in (the clinician confirms it
+        is out before anything can move), else READY if the zero is known, else
+        UNCALIBRATED."""
+        if self.needle_in:
+            trigger = "reset_retracted"
+        else:
+            trigger = "reset_ready" if self.position_known else "reset_uncalibrated"
         if self.state not in LATCHED:
             raise WrongState(self.state, "reset")
         return await self.fire(trigger, f"reset by {actor}", actor)

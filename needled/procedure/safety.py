@@ -108,12 +108,13 @@ class SafetySupervisor:
         self.shutdowns += 1
         self.last_reason = f"{source}: {reason}"
         log.error("safety shutdown", extra={"source": source, "reason": reason})
+        # Latch first: from this line no request can start a move, even while the halt
+        # retries; then halt (even if it fails, the state already says the truth).
+        if self._procedure.state != State.FAULT:
+            self._procedure.latch_now("fault", self.last_reason, source)
         try:
             await self._halt(reason)
         finally:
-            # Latch even if halting failed (link down): the state must say the truth.
-            if self._procedure.state != State.FAULT:
-                self._procedure.latch_now("fault", self.last_reason, source)
             await self._procedure.flush()
 
     def check_once(self, now_s: float) -> tuple[str, str] | None:

@@ -355,14 +355,17 @@ class ProcedureService:
             "start": "insert",
             "complete": "insertion_complete",
             "retract": "retract",
-            "retracted": "retraction_done",
+            # Out of the patient: READY, or UNCALIBRATED if the zero was lost meanwhile.
+            "retracted": "retraction_done"
+            if self.machine.position_known
+            else "retraction_done_uncalibrated",
         }[action]
         if not self.machine.can(trigger):
             raise WrongState(self.machine.state, trigger)
         if trigger == "insertion_complete":
             await self._record_final_needle(actor)
         await self.machine.fire(trigger, f"{action} confirmed by {actor}", actor)
-        if trigger == "retraction_done":
+        if trigger.startswith("retraction_done"):
             self.plan = None
             self.true_tip_mm = None
 

@@ -58,11 +58,24 @@ async def test_stop_from_any_role_latches_and_only_clinician_resets(
 
 
 @pytest.mark.asyncio
-async def test_stop_body_is_validated(client: httpx.AsyncClient) -> None:
-    r = await client.post("/api/v1/stop", headers=PLANNER, json={"reason": 5, "extra": 1})
-    assert r.status_code == 422
-    fields = {tuple(e["loc"]) for e in r.json()["detail"]}
-    assert ("body", "reason") in fields and ("body", "extra") in fields
+@pytest.mark.parametrize(
+    ("body", "reason"),
+    [
+        (b'{"reason": 5, "extra": 1}', "without a text reason"),
+        (b"\xff not json", "not JSON"),
+        (b"", "STOP pressed"),
+    ],
+)
+async def test_stop_works_whatever_the_body(
+    daemon: Daemon, client: httpx.AsyncClient, body: bytes, reason: str
+) -> None:
+    """STOP always works: a malformed body is noted, never a reason not to stop."""
+    r = await client.post(
+        "/api/v1/stop", headers={**PLANNER, "Content-Type": "application/json"}, content=body
+    )
+    assert r.status_code == 200 and r.json()["state"] == "ESTOP"
+    assert reason in r.json()["latched_reason"]
+    assert daemon.state == "ESTOP"
 
 
 @pytest.mark.asyncio

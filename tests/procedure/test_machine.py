@@ -141,3 +141,46 @@ async def test_estop_during_a_pending_transition_wins(journal: Journal) -> None:
     assert "procedure.superseded" in kinds
     last = (await journal.query(kind="procedure.transition"))[-1]
     assert last.payload["trigger"] == "estop"
+
+
+def test_no_path_from_a_needle_in_the_patient_to_motion_without_retraction() -> None:
+    """Whatever happens (STOP, FAULT, position lost, reset), motion is reachable from a
+    needle-in state only through a clinician's confirmation that the needle is out."""
+    confirm = {"retraction_done", "retraction_done_uncalibrated"}
+    # Over-approximate the runtime: every reset variant is possible from a latch.
+    frontier, seen = [State.INSERTING, State.INSERTED], set()
+    while frontier:
+        state = frontier.pop()
+        if state in seen:
+            continue
+        seen.add(state)
+        for t in TABLE:
+            if state in t.sources and t.trigger not in confirm:
+                if t.trigger in ("reset_ready", "reset_uncalibrated"):
+                    continue  # never chosen while a needle is in (see next test)
+                frontier.append(t.target)
+    assert not (seen & MOVING), seen & MOVING
+
+
+@pytest.mark.asyncio
+async def test_reset_with_a_needle_in_waits_for_its_retraction(journal: Journal) -> None:
+    m = ProcedureMachine(journal, EventBus())
+    for trigger in [
+        "calibrate",
+        "calibration_done",
+        "plan",
+        "approve",
+        "positioning_done",
+        "insert",
+        "insertion_complete",
+    ]:
+        await m.fire(trigger, "t")
+    await m.fire("estop", "STOP")
+    await m.lose_position("MCU reset while stopped")
+    await m.reset("clinician")
+    assert m.state == State.RETRACTED and m.needle_in
+    for forbidden in ("calibrate", "approve", "plan"):
+        with pytest.raises(WrongState):
+            await m.fire(forbidden, "t")
+    await m.fire("retraction_done_uncalibrated", "needle out")
+    assert m.state == State.UNCALIBRATED and not m.needle_in

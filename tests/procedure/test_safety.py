@@ -31,7 +31,7 @@ async def test_stale_feed_during_motion_halts_then_latches_fault(tmp_path: Path)
     halted: list[str] = []
 
     async def halt(reason: str) -> None:
-        assert m.state == State.CALIBRATING  # motors halted before the state changes
+        assert m.state == State.FAULT  # latched first: nothing can start while halting
         halted.append(reason)
 
     last = [0.0]

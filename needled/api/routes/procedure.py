@@ -55,17 +55,35 @@ async def get_table(_: Planner) -> Any:
     return json.loads(table_json())
 
 
-@router.post("/stop", response_model=ProcedureView)
-async def stop(
-    request: Request,
-    principal: Planner,
-    body: StopRequest | None = None,
-) -> ProcedureView:
-    """STOP: halts all motion (the motors hold) and latches ESTOP. Any valid token."""
+@router.post(
+    "/stop",
+    response_model=ProcedureView,
+    openapi_extra={
+        "requestBody": {
+            "required": False,
+            "content": {"application/json": {"schema": StopRequest.model_json_schema()}},
+        }
+    },
+)
+async def stop(request: Request, principal: Planner) -> ProcedureView:
+    """STOP: halts all motion (the motors hold) and latches ESTOP. Any valid token.
+
+    The body is optional and read leniently: a malformed or unexpected body must never
+    keep the robot from stopping (it is noted in the reason instead)."""
+    reason = "STOP pressed"
+    raw = await request.body()
+    if raw:
+        try:
+            data = json.loads(raw)
+            if isinstance(data, dict) and isinstance(data.get("reason"), str):
+                reason = data["reason"]
+            else:
+                reason = "STOP (request body without a text reason)"
+        except ValueError:
+            reason = "STOP (request body not JSON)"
     daemon = request.app.state.daemon
-    reason = (body.reason if body else "STOP pressed")[:200]
     await daemon.emergency_stop(
-        f"{reason} ({principal.role} {principal.token_id})", actor=principal.role
+        f"{reason[:200]} ({principal.role} {principal.token_id})", actor=principal.role
     )
     return _view(request, principal)
 
