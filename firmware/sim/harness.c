@@ -3,7 +3,8 @@
  * Usage: harness FIRMWARE.elf
  * stdout: "PTY <path>" once the pty exists (the host connects there, exactly as to
  *         /dev/ttyACM0), then "V <sim_ms> <valves hex>" on every valve-port change.
- * stdin:  "estop 1" (pull the e-stop input low), "estop 0" (release), "reset" (MCU reset,
+ * stdin:  "estop 1" (press: the normally-closed button opens, the pull-up takes the input
+ *         high), "estop 0" (release: input low), "reset" (MCU reset,
  *         as a brown-out would), "quit".
  * The simulation is throttled to real time so the firmware's watchdogs and step rates
  * are real; simavr alone would run several times faster.
@@ -23,7 +24,7 @@
 #include "sim_elf.h"
 #include "parts/uart_pty.h"
 
-static atomic_int want_estop = 0;   /* 1 = input low */
+static atomic_int want_estop = 0;   /* 1 = pressed = input high */
 static atomic_int want_reset = 0;
 static atomic_int want_quit = 0;
 static avr_t *avr;
@@ -55,6 +56,15 @@ static void *stdin_thread(void *arg) {
     return NULL;
 }
 
+/* Drive the e-stop pin from outside. simavr's pull-up emulation would otherwise pull an
+ * input high whenever the firmware writes its PORT bit, hiding a button held low, so the
+ * external level is declared with SET_EXTERNAL as well as raised. */
+static void set_estop_line(avr_t *avr, avr_irq_t *estop, int high) {
+    avr_ioport_external_t ext = {.name = 'E', .mask = 1u << 4, .value = high ? 1u << 4 : 0};
+    avr_ioctl(avr, AVR_IOCTL_IOPORT_SET_EXTERNAL('E'), &ext);
+    avr_raise_irq(estop, high ? 1 : 0);
+}
+
 int main(int argc, char **argv) {
     if (argc != 2) {
         fprintf(stderr, "usage: %s firmware.elf\n", argv[0]);
@@ -78,7 +88,7 @@ int main(int argc, char **argv) {
     uart_pty_connect(&pty, '0');
 
     avr_irq_t *estop = avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('E'), 4);
-    avr_raise_irq(estop, 1); /* released button: the pull-up holds the line high */
+    set_estop_line(avr, estop, 0); /* released normally-closed button: the line is held low */
     avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('A'), IOPORT_IRQ_PIN_ALL),
                             on_valves, NULL);
 
@@ -102,12 +112,12 @@ int main(int argc, char **argv) {
         }
         if (want_estop != estop_level) {
             estop_level = want_estop;
-            avr_raise_irq(estop, estop_level ? 0 : 1);
+            set_estop_line(avr, estop, estop_level);
         }
         if (want_reset) {
             want_reset = 0;
             avr_reset(avr);
-            avr_raise_irq(estop, estop_level ? 0 : 1);
+            set_estop_line(avr, estop, estop_level);
         }
         double ahead = (double)(avr->cycle - c0) / avr->frequency - (wall_s() - t0);
         if (ahead > 0.0005) {

@@ -216,7 +216,7 @@ static uint8_t execute(struct Core *c, uint8_t type, const uint8_t *body) {
         return ERR_NONE;
     }
     case MSG_CLEAR_FAULTS:
-        if (c->estop_low) return ERR_ESTOP_ACTIVE;
+        if (c->estop_active) return ERR_ESTOP_ACTIVE;
         c->faults = 0;
         c->report_now = 1;
         return ERR_NONE;
@@ -358,10 +358,10 @@ static void step_channel(struct Core *c, uint8_t i) {
     }
 }
 
-void core_tick(struct Core *c, uint32_t now_ms, uint8_t estop_low) {
+void core_tick(struct Core *c, uint32_t now_ms, uint8_t estop_active) {
     c->now_ms = now_ms;
-    c->estop_low = estop_low;
-    if (estop_low) shutdown(c, FAULT_ESTOP, STOP_REASON_ESTOP);
+    c->estop_active = estop_active;
+    if (estop_active) shutdown(c, FAULT_ESTOP, STOP_REASON_ESTOP);
     /* The host watchdog arms with the first session: a firmware waiting for its host
      * after power-up is not a fault. */
     if (c->identified && (uint32_t)(now_ms - c->last_valid_ms) >= PROTO_HOST_WATCHDOG_MS)

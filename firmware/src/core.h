@@ -40,7 +40,7 @@ struct Core {
     uint8_t identified;       /* a session exists (IDENTIFY seen since boot) */
     uint8_t faults;           /* FAULT_* bits, latched */
     uint8_t stop_reason;
-    uint8_t estop_low;
+    uint8_t estop_active;
     uint8_t report_now;
     uint8_t reset_cause;
     /* Cached answer to last_seq, re-sent verbatim for a duplicate. */
@@ -60,8 +60,8 @@ struct Core {
 void core_init(struct Core *c, uint8_t reset_cause);
 /* One received byte. */
 void core_rx_byte(struct Core *c, uint8_t b);
-/* Advance time to now_ms (called every millisecond); estop_low = 1 when the input is low. */
-void core_tick(struct Core *c, uint32_t now_ms, uint8_t estop_low);
+/* Advance time to now_ms (called every millisecond); estop_active = 1 while the e-stop is pressed (AVR: input high). */
+void core_tick(struct Core *c, uint32_t now_ms, uint8_t estop_active);
 /* Valve outputs: bit 2*ch = valve A, bit 2*ch+1 = valve B of channel ch. */
 uint8_t core_valves(const struct Core *c);
 /* Transmit side: number of bytes queued, and pop one. */

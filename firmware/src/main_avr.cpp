@@ -49,7 +49,9 @@ static void hw_init(void) {
     VALVE_PORT = 0; /* phase 0 of every channel: all valves off */
     VALVE_DDR = 0xFF;
     ESTOP_DDR &= (uint8_t)~_BV(ESTOP_BIT);
-    ESTOP_PORT |= _BV(ESTOP_BIT); /* pull-up: an open e-stop wire reads low = stop */
+    /* Pull-up with a normally-closed button to GND: closed (run) reads low; pressed, a
+     * broken wire or an unplugged button reads high = stop. Fails safe. */
+    ESTOP_PORT |= _BV(ESTOP_BIT);
 
     UCSR0A = _BV(U2X0);
     UBRR0 = (uint16_t)((F_CPU / (8UL * HOST_BAUD)) - 1); /* 16: 2.1 % error, as Arduino */
@@ -94,8 +96,8 @@ int main(void) {
         ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { now = ticks_ms; }
         while (done_ms != now) {
             done_ms++;
-            uint8_t estop_low = (ESTOP_PIN & _BV(ESTOP_BIT)) ? 0 : 1;
-            core_tick(&core, done_ms, estop_low);
+            uint8_t estop_active = (ESTOP_PIN & _BV(ESTOP_BIT)) ? 1 : 0;
+            core_tick(&core, done_ms, estop_active);
         }
 #ifdef NEEDLED_TEST_HANG_MS
         /* Test build only (make wdt-test): hang once, to prove the hardware watchdog

@@ -14,7 +14,8 @@
 /* Mega pin numbers, for the wiring diagram only. */
 #define VALVE_ARDUINO_PIN_FIRST 22
 
-/* E-stop input: digital pin 2 = PE4, active low, internal pull-up (a broken wire = stop). */
+/* E-stop input: digital pin 2 = PE4, internal pull-up, normally-closed button to GND:
+ * low = run; high (pressed, broken wire, unplugged) = stop. */
 #define ESTOP_PORT PORTE
 #define ESTOP_DDR DDRE
 #define ESTOP_PIN PINE

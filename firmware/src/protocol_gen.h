@@ -75,7 +75,7 @@ struct __attribute__((packed)) msg_set_limits_t {
 };
 PROTO_STATIC_ASSERT(sizeof(struct msg_set_limits_t) == MSG_SET_LIMITS_LEN, "SET_LIMITS size");
 
-/* Clear latched faults (refused with ESTOP_ACTIVE while the e-stop input is low). */
+/* Clear latched faults (refused with ESTOP_ACTIVE while the e-stop is pressed). */
 #define MSG_CLEAR_FAULTS 0x14u
 #define MSG_CLEAR_FAULTS_LEN 0u
 #define MSG_CLEAR_FAULTS_SEQUENCED 1

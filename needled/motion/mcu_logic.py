@@ -53,7 +53,7 @@ class McuLogic:
         self.identified = False
         self.faults = 0
         self.stop_reason = 0
-        self.estop_low = False
+        self.estop_active = False
         self.report_now = False
         self.reset_cause = reset_cause
         self._last_resp: tuple[str, int, int] | None = None
@@ -174,7 +174,7 @@ class McuLogic:
             )
             return E["NONE"]
         if name == "CLEAR_FAULTS":
-            if self.estop_low:
+            if self.estop_active:
                 return E["ESTOP_ACTIVE"]
             self.faults = 0
             self.report_now = True
@@ -258,11 +258,11 @@ class McuLogic:
             self.stop_reason = SR["REACHED"]
             self.report_now = True
 
-    def tick(self, now_ms: int, estop_low: bool) -> None:
+    def tick(self, now_ms: int, estop_active: bool) -> None:
         """One millisecond of firmware time (call once per ms, in order)."""
         self.now_ms = now_ms
-        self.estop_low = estop_low
-        if estop_low:
+        self.estop_active = estop_active
+        if estop_active:
             self._shutdown(T.FAULTS["ESTOP"], SR["ESTOP"])
         if self.identified and now_ms - self.last_valid_ms >= T.HOST_WATCHDOG_MS:
             self._shutdown(T.FAULTS["WATCHDOG"], SR["WATCHDOG"])

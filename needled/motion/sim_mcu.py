@@ -137,7 +137,7 @@ class SimMcu:
         self._tx_pending.clear()
 
     def set_estop(self, pressed: bool) -> None:
-        """Press (input low) or release the e-stop button."""
+        """Press or release the e-stop button (pressed = input high on the real pin)."""
         self._estop = pressed
 
     @property
