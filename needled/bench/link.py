@@ -9,14 +9,15 @@ needed). Measured, in this order, with the daemon's own :class:`McuLink`:
   (after the STOP's seq), during a running move, p50/p99;
 - ``watchdog_stop_ms``: last host frame → STATE report with the WATCHDOG fault and no
   channel moving (raw client: the link's heartbeat would keep the MCU alive), median;
-- ``corruption``: N commands with ``--corrupt`` of the bytes damaged (half flipped bits,
-  half dropped) in both directions. ``wrong_commands`` counts every command executed
-  other than exactly once as sent: ACKs whose CRC differs from the frame sent, the MCU's
-  executed-command counter against the commands acknowledged, and the final position of
-  every channel against the last value set (and, on ``sim``, the MCU's own execution log).
+- ``corruption``: N commands with ``--damage-fraction`` (default 1 %) of the bytes damaged
+  (half flipped bits, half dropped) in both directions. ``wrong_commands`` counts every
+  command executed other than exactly once as sent: ACKs whose CRC differs from the frame
+  sent, the MCU's executed-command counter against the commands acknowledged, and the final
+  position of every channel against the last value set (and, on ``sim``, the MCU's own
+  execution log).
 
-``baseline``: the wire time of the same frames at the same baud, in the same process, so
-the overhead of the host, pty and MCU is visible beside it.
+``baseline``: the wire time of the same frames at the same baud, computed (not measured)
+from the frame sizes, so the overhead of the host, pty and MCU is visible beside it.
 """
 
 from __future__ import annotations
@@ -98,14 +99,20 @@ async def _watchdog(target: Target, trials: int) -> list[float]:
 
 
 async def _corruption(
-    link: McuLink, faults: list[ByteFaults], n: int, rng: np.random.Generator, target: Target
-) -> dict[str, int]:
+    link: McuLink,
+    faults: list[ByteFaults],
+    n: int,
+    rng: np.random.Generator,
+    target: Target,
+    damage_fraction: float,
+) -> dict[str, Any]:
     clear = await link.command("CLEAR_FAULTS")
     st0 = await link.wait_state(lambda s: True, 1.0, after_seq=clear.seq)
     executed0 = len(target.mcu.logic.executed) if isinstance(target, SimTarget) else 0
     for f in faults:
-        f.corrupt_probability = f.drop_probability = 0.005
+        f.corrupt_probability = f.drop_probability = damage_fraction / 2
     retrans0, wrong0 = link.stats.retransmits, link.stats.wrong_acks
+    parse0 = link.stats.parse_errors
     sent: list[dict[str, int]] = []
     last = dict(enumerate(st0.position_steps))
     acked = 0
@@ -134,12 +141,15 @@ async def _corruption(
         "commands": n,
         "wrong_commands": wrong,
         "retransmits": link.stats.retransmits - retrans0,
-        "parse_errors": link.stats.parse_errors,
+        "parse_errors": link.stats.parse_errors - parse0,
         "bytes_damaged": sum(f.corrupted + f.dropped for f in faults),
+        "damage_fraction": damage_fraction,
     }
 
 
-async def run(target_name: str, commands: int, seed: int) -> dict[str, Any]:
+async def run(
+    target_name: str, commands: int, seed: int, damage_fraction: float = 0.01
+) -> dict[str, Any]:
     if target_name != "sim":
         why = build_firmware(target_name)
         if why is not None:
@@ -156,7 +166,7 @@ async def run(target_name: str, commands: int, seed: int) -> dict[str, Any]:
         await link.command("SET_LIMITS", channel=3, min_steps=-400, max_steps=400, max_rate_chz=800)
         rtt = await _rtt(link, 300)
         stop = await _stop_latency(link, 40)
-        corruption = await _corruption(link, [tx, rx], commands, rng, target)
+        corruption = await _corruption(link, [tx, rx], commands, rng, target, damage_fraction)
     finally:
         await link.stop()
     try:
@@ -192,10 +202,11 @@ def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="needled bench link", description=__doc__.split("\n")[0])
     ap.add_argument("--target", choices=["sim", "simavr", "host"], default="sim")
     ap.add_argument("--commands", type=int, default=10_000)
+    ap.add_argument("--damage-fraction", type=float, default=0.01, help="fraction of bytes damaged")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
-    result = asyncio.run(run(args.target, args.commands, args.seed))
+    result = asyncio.run(run(args.target, args.commands, args.seed, args.damage_fraction))
     if args.json:
         print(json.dumps(result))
     else:

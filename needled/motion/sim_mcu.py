@@ -182,13 +182,18 @@ class SimMcu:
         while self._done_ms < now_ms:
             self._done_ms += 1
             self.logic.tick(self._done_ms, self._estop)
+        # UART pacing: 10 bits per byte (8N1). A UART cannot bank the time it sat idle, so
+        # line time is credited only while bytes were waiting; otherwise a burst after a
+        # quiet spell would leave with no serialisation time at all.
+        if self._tx_pending:
+            self._tx_credit = min(
+                self._tx_credit + (now - self._last_tick) * self._cfg.link_baud / 10.0, 512.0
+            )
+        else:
+            self._tx_credit = 0.0
+        self._last_tick = now
         while self.logic.tx:
             self._tx_pending += self.logic.tx.popleft()
-        # UART pacing: 10 bits per byte (8N1).
-        self._tx_credit = min(
-            self._tx_credit + (now - self._last_tick) * self._cfg.link_baud / 10.0, 512.0
-        )
-        self._last_tick = now
         n = min(int(self._tx_credit), len(self._tx_pending))
         if n:
             chunk = bytes(self._tx_pending[:n])
