@@ -306,8 +306,12 @@ class MotionController:
         self._session_seen = self.link.session
         with contextlib.suppress(asyncio.TimeoutError):
             await self.link.wait_state(lambda s: True, 1.0)
-        with contextlib.suppress(MotionError):
+        try:
             await self._send_limits()
+        except MotionError as exc:
+            # Without its limits the MCU would accept moves far beyond the joints' travel:
+            # refuse motion until a reset has pushed them.
+            self._latch(f"limits not set on the MCU: {exc}", position_lost=False)
 
     async def _send_limits(self) -> None:
         max_chz = min(math.floor(self.cfg.max_step_rate_hz * 100), T.MAX_RATE_CHZ)

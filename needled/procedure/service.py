@@ -137,6 +137,7 @@ class ProcedureService:
         self._base = self._kin.steps
         self._supervisor.spawn("procedure.safety", self.safety.run())
         self._supervisor.spawn("procedure.motion_faults", self._follow_motion_faults())
+        self._supervisor.spawn("procedure.mcu_faults", self._follow_mcu_faults())
 
     async def stop(self) -> None:
         if self._task is not None and not self._task.done():
@@ -165,6 +166,23 @@ class ProcedureService:
             if moving:
                 await self.safety.shutdown(fault.reason, "motion")
 
+    async def _follow_mcu_faults(self) -> None:
+        """Faults the MCU latches on its own (e-stop button, watchdog), moving or not."""
+        sub = self._bus.subscribe(motion_events.STATE.name, maxsize=8)
+        previous: frozenset[str] = frozenset()
+        async for event in sub:
+            state: motion_events.McuState = event.payload
+            faults = frozenset(state.faults)
+            new = faults - previous
+            previous = faults
+            if not new or self.machine.state in (State.FAULT, State.ESTOP):
+                continue
+            if "ESTOP" in new:
+                self.machine.latch_now("estop", "e-stop button pressed (MCU input)", "mcu")
+                await self.machine.flush()
+            else:
+                await self.safety.shutdown(f"MCU fault: {', '.join(sorted(new))}", "mcu")
+
     def _spawn(self, name: str, coro: Any) -> None:
         self._task = self._supervisor.spawn(name, coro, forever=False)
 
@@ -182,7 +200,8 @@ class ProcedureService:
     async def reset(self, actor: str) -> None:
         if self.machine.state not in (State.FAULT, State.ESTOP):
             raise WrongState(self.machine.state, "reset")
-        if self._motion.stack is not None and self.controller.fault is not None:
+        if self._motion.stack is not None and self._motion.stack.link.connected.is_set():
+            # Clears the host's latch and the MCU's (refused while the e-stop is pressed).
             await self.controller.reset_fault()
         if self._motion.stack is not None and not self.controller.calibrated:
             self.machine.position_known = False
@@ -210,6 +229,12 @@ class ProcedureService:
     async def start_calibration(self, actor: str) -> None:
         if not self.machine.can("calibrate"):
             raise WrongState(self.machine.state, "calibrate")
+        stack = self._motion.stack
+        if stack is not None and stack.link.connected.is_set() and self.controller.fault:
+            # The procedure was reset by a clinician while the MCU was unreachable; this
+            # clinician request clears the motion latch that reset could not (refused by the
+            # MCU while its e-stop is pressed).
+            await self.controller.reset_fault()
         self._require_motion_ready()
         await self.machine.fire("calibrate", f"requested by {actor}", actor)
         self.plan = None

@@ -193,3 +193,26 @@ async def test_link_loss_mid_move_faults_and_requires_recalibration(
                 break
     r = await c.post("/api/v1/reset", headers=CLINICIAN)
     assert r.status_code == 200 and r.json()["state"] == "UNCALIBRATED"
+
+
+@pytest.mark.asyncio
+async def test_hardware_estop_while_idle_latches_and_blocks_reset_until_released(
+    sim: tuple[Daemon, httpx.AsyncClient],
+) -> None:
+    d, c = sim
+    await _calibrate(c)
+    r = await c.post(
+        "/api/v1/sim/faults", headers=SERVICE, json={"kind": "estop_pin", "pressed": True}
+    )
+    assert r.status_code == 200
+    assert await _wait_state(c, "READY", 5) == "ESTOP"
+    proc = (await c.get("/api/v1/procedure", headers=PLANNER)).json()
+    assert proc["latched_reason"] == "e-stop button pressed (MCU input)"
+    r = await c.post("/api/v1/reset", headers=CLINICIAN)
+    assert r.status_code == 409 and "ESTOP_ACTIVE" in r.json()["detail"]
+    assert d.state == "ESTOP"  # still latched: the button is still pressed
+    await c.post(
+        "/api/v1/sim/faults", headers=SERVICE, json={"kind": "estop_pin", "pressed": False}
+    )
+    r = await c.post("/api/v1/reset", headers=CLINICIAN)
+    assert r.status_code == 200 and r.json()["state"] == "READY"
