@@ -46,6 +46,12 @@ class ViewConfig(Section):
     port: int = Field(default=8471, ge=0, le=65535)
 
 
+class IgtlConfig(Section):
+    enabled: bool = True
+    host: str = Field(default="127.0.0.1", min_length=1)
+    port: int = Field(default=18944, ge=0, le=65535)
+
+
 class JournalConfig(Section):
     path: Path = Path("var/journal.sqlite3")
 
@@ -71,6 +77,7 @@ class Config(Section):
     daemon: DaemonConfig = DaemonConfig()
     api: ApiConfig = ApiConfig()
     view: ViewConfig = ViewConfig()
+    igtl: IgtlConfig = IgtlConfig()
     journal: JournalConfig = JournalConfig()
     auth: AuthConfig = AuthConfig()
     kinematics: KinematicsConfig = KinematicsConfig()

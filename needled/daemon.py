@@ -22,6 +22,8 @@ import numpy as np
 from needled import __version__
 from needled.config import Config
 from needled.events import EventBus, Topic
+from needled.igtl.brp import BrpHandler
+from needled.igtl.server import IgtlServer
 from needled.journal import Journal
 from needled.kinematics.service import Kinematics
 from needled.lagprobe import LoopLagProbe
@@ -119,6 +121,10 @@ class Daemon:
             sim_needle=needle,
         )
         self.components.append(self.service)
+        self.igtl: IgtlServer | None = None
+        if cfg.igtl.enabled:
+            self.igtl = IgtlServer(BrpHandler(self), cfg.igtl.host, cfg.igtl.port)
+            self.components.append(self.igtl)
         if cfg.view.enabled:
             from needled.view.component import ViewComponent
 

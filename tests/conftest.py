@@ -25,6 +25,7 @@ def full_config(tmp_path: Path) -> config.Config:
             "journal": config.JournalConfig(path=tmp_path / "journal.sqlite3"),
             "api": cfg.api.model_copy(update={"host": "127.0.0.1", "port": 0}),
             "view": config.ViewConfig(enabled=False),
+            "igtl": config.IgtlConfig(port=0),
         }
     )
 

@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import logging
+import math
 import time
 import uuid
 from collections.abc import Awaitable, Callable
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from fastapi import FastAPI, Request, Response
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 
@@ -23,6 +26,17 @@ if TYPE_CHECKING:
     from needled.daemon import Daemon
 
 log = logging.getLogger("needled.api")
+
+
+def _json_safe(value: Any) -> Any:
+    """``value`` with non-finite floats as strings ("nan", "inf"), so it encodes as JSON."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return str(value)
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_safe(v) for v in value]
+    return value
 
 
 def create_app(daemon: Daemon) -> FastAPI:
@@ -40,6 +54,12 @@ def create_app(daemon: Daemon) -> FastAPI:
     if daemon.cfg.sim.enabled:
         # Ground truth and fault injection exist only in simulation, never with hardware.
         app.include_router(sim.router)
+
+    @app.exception_handler(RequestValidationError)
+    async def invalid_request(_: Request, exc: RequestValidationError) -> JSONResponse:
+        # The default handler echoes the bad input, and a NaN there cannot be encoded as
+        # JSON: it would turn a 422 into a 500.
+        return JSONResponse({"detail": _json_safe(jsonable_encoder(exc.errors()))}, 422)
 
     @app.exception_handler(WrongState)
     async def wrong_state(_: Request, exc: WrongState) -> JSONResponse:

@@ -31,6 +31,7 @@ def bench_config(seed: int, journal_dir: Path) -> config.Config:
             "journal": config.JournalConfig(path=journal_dir / f"journal-{seed}.sqlite3"),
             "api": cfg.api.model_copy(update={"port": 0}),
             "view": config.ViewConfig(enabled=False),
+            "igtl": config.IgtlConfig(enabled=False),
             "sim": cfg.sim.model_copy(update={"seed": seed}),
         }
     )

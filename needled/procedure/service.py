@@ -81,6 +81,26 @@ class Plan:
         return out
 
 
+def pose_from_line(point_mm: np.ndarray, direction: np.ndarray) -> np.ndarray:
+    """4 x 4 pose: origin at ``point_mm``, z along ``direction`` (normalised here)."""
+    z = direction / np.linalg.norm(direction)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    x = np.cross(helper, z)
+    x /= np.linalg.norm(x)
+    m = np.eye(4)
+    m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = x, np.cross(z, x), z, point_mm
+    return m
+
+
+def _from_ras(frame: str) -> np.ndarray:
+    """T_ras_<frame>: LPS and RAS differ by the sign of x and y."""
+    if frame == "scanner_lps":
+        return np.diag([-1.0, -1.0, 1.0, 1.0])
+    if frame == "scanner_ras":
+        return np.eye(4)
+    raise RequestError(f"unknown frame {frame!r}")
+
+
 def _joint_values(joints: dict[str, float]) -> dict[str, float]:
     """Joint values with their unit in the key (``Joint_0_rad``, ``Joint_1_1_mm``)."""
     out = {}
@@ -122,6 +142,9 @@ class ProcedureService:
         self.calibration_error: str | None = None
         self.last_position: PositionResult | None = None
         self.true_tip_mm: tuple[float, float, float] | None = None
+        # T_robot_scanner_ras (mm): set by a fiducial registration or by OpenIGTLink CLB.
+        self.registration: np.ndarray | None = None
+        self.registration_info: dict[str, Any] | None = None
         self._task: asyncio.Task[Any] | None = None
         self._base: StepModel | None = None
         monitors: list[Any] = [LoopLagMonitor(lag_probe, cfg.loop_lag_limit_ms)]
@@ -285,10 +308,9 @@ class ProcedureService:
         actor: str,
     ) -> Plan:
         if frame != "robot":
-            raise RequestError(
-                f"frame {frame!r} needs a registration to the robot; none is loaded "
-                "(send coordinates in the robot frame)"
-            )
+            target_mm = self.scanner_to_robot_point(target_mm, frame)
+            if entry_mm is not None:
+                entry_mm = self.scanner_to_robot_point(entry_mm, frame)
         if not self.machine.can("plan"):
             raise WrongState(self.machine.state, "plan")
         current = None
@@ -318,6 +340,71 @@ class ProcedureService:
             current = self.plan.plan_id if self.plan else "none"
             raise RequestError(f"plan {plan_id!r} is not the current plan (current: {current})")
         return self.plan
+
+    # ----------------------------------------------------------------- registration
+    def set_registration(self, T_robot_scanner_mm: np.ndarray, source: str, frame: str) -> None:
+        """Load ``T_robot_<frame>`` (4 x 4, mm); stored as robot <- scanner RAS."""
+        m = np.asarray(T_robot_scanner_mm, dtype=float)
+        if m.shape != (4, 4) or not np.isfinite(m).all():
+            raise ValueError("a registration is a finite 4 x 4 matrix")
+        r = m[:3, :3]
+        if not np.allclose(r @ r.T, np.eye(3), atol=1e-4) or np.linalg.det(r) < 0:
+            raise ValueError("the registration's rotation is not a proper rotation")
+        self.registration = m @ _from_ras(frame)
+        self.registration_info = {"source": source, "frame": frame, "time_unix_s": time.time()}
+        self._supervisor.spawn(
+            "journal_registration",
+            self._journal.append(
+                "registration.loaded",
+                {**self.registration_info, "T_robot_scanner_ras": self.registration.tolist()},
+            ),
+            forever=False,
+        )
+
+    def scanner_to_robot_point(
+        self, point_mm: tuple[float, float, float], frame: str
+    ) -> tuple[float, float, float]:
+        if self.registration is None:
+            raise RequestError(
+                f"frame {frame!r} needs a registration to the robot; none is loaded "
+                "(register first, or send coordinates in the robot frame)"
+            )
+        p = self.registration @ _from_ras(frame) @ np.array([*point_mm, 1.0])
+        return (float(p[0]), float(p[1]), float(p[2]))
+
+    def robot_to_scanner(self, pose_robot: np.ndarray, frame: str) -> np.ndarray:
+        if self.registration is None:
+            raise RequestError("no registration loaded")
+        return np.asarray(
+            np.linalg.inv(_from_ras(frame)) @ np.linalg.inv(self.registration) @ pose_robot
+        )
+
+    def needle_line_mm(self, joints: dict[str, float]) -> tuple[np.ndarray, np.ndarray] | None:
+        """Top guide and nominal tip (robot frame, mm) of the needle at ``joints``."""
+        model, ik = self._kin.model, self._kin.ik
+        if model is None or ik is None:
+            return None
+        g = ik.geo
+        full = dict(joints)
+        if "Joint_3_2" not in full and "Joint_3_1" in full:
+            # The passive bottom slider follows the needle's lateral offset from the top.
+            lateral_m = g.s_y_top * full["Joint_3_1"] + g.top_v0_m
+            full["Joint_3_2"] = g.s_y_bot * (lateral_m - g.bot_v0_m)
+        pts = model.needle_points_m(model.q_from_joints(full))
+        return pts["top_guide"] * 1e3, pts["bottom_guide"] * 1e3
+
+    def current_needle_pose_robot(self) -> np.ndarray | None:
+        """The needle line where it crosses the skin (z = 0), z axis into the patient."""
+        if self._motion.stack is None or not self.controller.calibrated:
+            return None
+        joints = self.controller.reported_joints()
+        line = None if joints is None else self.needle_line_mm(joints)
+        if line is None:
+            return None
+        top, bottom = line
+        d = bottom - top
+        at_skin = top + d * (top[2] / (top[2] - bottom[2])) if top[2] != bottom[2] else top
+        return pose_from_line(at_skin, d)
 
     # ----------------------------------------------------------------- positioning
     async def approve(self, plan_id: str, actor: str) -> None:

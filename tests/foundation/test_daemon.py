@@ -175,7 +175,7 @@ def test_run_serves_health_quickly_and_exits_0_on_signal(tmp_path: Path, sig: in
     cfg_file = tmp_path / "c.toml"
     # Every section has safe defaults, so a file naming only what differs is a full config.
     cfg_file.write_text(
-        f"[api]\nport = {port}\n[view]\nenabled = false\n"
+        f"[api]\nport = {port}\n[view]\nenabled = false\n[igtl]\nenabled = false\n"
         f'[journal]\npath = "{tmp_path / "j.sqlite3"}"\n'
     )
     start = time.monotonic()

@@ -8,11 +8,13 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, Path, Request
+import numpy as np
+from fastapi import APIRouter, HTTPException, Path, Request
 from pydantic import Field
 
 from needled.api.auth import Clinician, Planner
 from needled.api.schemas import ApiModel
+from needled.kinematics.registration import expected_fre, register_rigid
 
 router = APIRouter(prefix="/api/v1", tags=["procedure"])
 
@@ -33,6 +35,18 @@ class TargetRequest(ApiModel):
     rule: Literal["least_tilt", "least_motion"] | None = Field(
         default=None, description="target-only requests: how to pick the line"
     )
+
+
+class FiducialPair(ApiModel):
+    robot_mm: Point_mm
+    scanner_mm: Point_mm
+
+
+class RegistrationRequest(ApiModel):
+    frame: Literal["scanner_lps", "scanner_ras"]
+    fiducials: list[FiducialPair] = Field(min_length=3, max_length=100)
+    # Expected fiducial localisation error (mm RMS), for the predicted TRE.
+    fle_mm: float = Field(default=0.5, gt=0.0, le=20.0, allow_inf_nan=False)
 
 
 class CalibrationView(ApiModel):
@@ -114,3 +128,41 @@ async def insertion_action(
     svc = _service(request)
     await svc.insertion(action, principal.role)
     return InsertionView(state=svc.machine.state.value, guidance=svc.guidance())
+
+
+@router.post("/registration")
+async def register(request: Request, body: RegistrationRequest, principal: Planner) -> Any:
+    """Rigid point registration scanner → robot from fiducial pairs (SVD, reflection-safe).
+    Degenerate fiducials (duplicates, collinear) are refused and nothing changes."""
+    src = np.array([f.scanner_mm for f in body.fiducials])
+    dst = np.array([f.robot_mm for f in body.fiducials])
+    try:
+        reg = register_rigid(src, dst)
+    except ValueError as exc:  # DegenerateFiducials included
+        raise HTTPException(422, f"registration refused: {exc}") from None
+    svc = _service(request)
+    svc.set_registration(reg.T_dst_src, f"fiducials by {principal.role}", body.frame)
+    return {
+        "frame": body.frame,
+        "fiducials": len(body.fiducials),
+        "fre_mm": reg.fre,
+        "expected_fre_mm": expected_fre(len(body.fiducials), body.fle_mm),
+        "residuals_mm": [float(r) for r in reg.residuals],
+        # At the robot's origin (the skin over the rotation axis), where targets cluster.
+        "predicted_tre_at_robot_origin_mm": reg.predicted_tre(
+            np.linalg.inv(reg.T_dst_src)[:3, 3], body.fle_mm
+        ),
+        "T_robot_scanner": reg.T_dst_src.tolist(),
+    }
+
+
+@router.get("/registration")
+async def get_registration(request: Request, _: Planner) -> Any:
+    svc = _service(request)
+    if svc.registration is None:
+        return {"loaded": False}
+    return {
+        "loaded": True,
+        **(svc.registration_info or {}),
+        "T_robot_scanner_ras": svc.registration.tolist(),
+    }
