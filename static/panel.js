@@ -75,7 +75,26 @@ function render(proc, status) {
   $("#role").textContent = proc.role;
   $("#conn").textContent = "online";
   $("#conn").className = "pill on";
-  $("#guidance").hidden = !["POSITIONED", "INSERTING", "INSERTED"].includes(proc.state);
+  const guiding = ["POSITIONED", "INSERTING", "INSERTED"].includes(proc.state);
+  $("#guidance").hidden = !guiding;
+  if (guiding) showGuidance();
+}
+
+async function showGuidance() {
+  try {
+    const g = (await call("GET", "/insertion")).guidance;
+    if (!g.active) return;
+    $("#push").textContent = `${g.push_from_top_guide_mm.toFixed(1)} mm`;
+    $("#depth").textContent = `${g.insertion_depth_mm.toFixed(1)} mm`;
+  } catch (_) { /* shown again on the next refresh */ }
+}
+
+function startCamera() {
+  const img = $("#camera");
+  if (img.dataset.live) return;
+  img.dataset.live = "1";
+  img.src = `${API}/camera/stream.mjpeg?token=${encodeURIComponent(token)}`;
+  img.onerror = () => { delete img.dataset.live; };
 }
 
 function renderPlan(p) {
@@ -95,7 +114,6 @@ function renderPlan(p) {
     <tr><th>insertion depth</th><td>${p.insertion_depth_mm.toFixed(1)} mm</td></tr>
     <tr><th>predicted tip error</th><td>${p.predicted_tip_error_mm.toFixed(3)} mm</td></tr>
     </table>`;
-  $("#depth").textContent = `${p.insertion_depth_mm.toFixed(1)} mm`;
 }
 
 async function refresh() {
@@ -104,6 +122,7 @@ async function refresh() {
     const [proc, status] = await Promise.all([call("GET", "/procedure"), call("GET", "/status")]);
     render(proc, status);
     if (!events) openEvents();
+    if (status.components.vision && status.components.vision.ok) startCamera();
   } catch (e) {
     $("#conn").textContent = "offline";
     $("#conn").className = "pill off";

@@ -176,9 +176,17 @@ class MotionController:
                     # Scale each channel so all finish together (straight in step space).
                     r = rate * deltas[c] / longest if longest else rate
                     rate_chz = max(1, min(round(r * 100), T.MAX_RATE_CHZ))
-                    ack = await self._send(
-                        "MOVE", channel=c, target_steps=target, rate_chz=rate_chz
-                    )
+                    try:
+                        ack = await self._send(
+                            "MOVE", channel=c, target_steps=target, rate_chz=rate_chz
+                        )
+                    except MoveStopped:
+                        raise
+                    except MotionError as exc:
+                        raise MotionError(
+                            f"channel {c} to {target} steps from {start[c]} at {rate_chz} "
+                            f"centi-steps/s: {exc}"
+                        ) from exc
                     self.commanded_steps[c] = target
                     last_seq = ack.seq
             except MotionError:

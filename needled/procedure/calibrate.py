@@ -107,6 +107,10 @@ class Calibrator:
                 f"unknown {sorted(unknown)}"
             )
 
+    def _travel_steps(self, joint: str) -> int:
+        lo, hi = self._steps.channel_limits_steps[self._channel[joint]]
+        return hi - lo
+
     def _counts(self) -> dict[int, int]:
         rep = self._ctl.reported_steps
         if rep is None:
@@ -143,9 +147,19 @@ class Calibrator:
 
     async def _group_once(self, joints: list[str]) -> dict[str, JointZero]:
         cfg = self._cfg
+        implausible: list[str] = []
         for _ in range(cfg.max_coarse_iterations):
             est = await self._zero_estimates(joints, cfg.coarse_frames)
             counts = self._counts()
+            # The zero lies within one full travel of wherever the joint is now; a reading
+            # that says otherwise is a misread marker: measure again, never move on it.
+            implausible = [
+                f"{j} reads {z - counts[self._channel[j]]:+.1f} steps from zero"
+                for j, (z, _) in est.items()
+                if abs(z - counts[self._channel[j]]) > self._travel_steps(j)
+            ]
+            if implausible:
+                continue
             far = {
                 self._channel[j]: round(z)
                 for j, (z, _) in est.items()
@@ -155,9 +169,10 @@ class Calibrator:
                 break
             await self._move(far)
         else:
+            why = "; ".join(implausible) or "steps lost or marker misread"
             raise CalibrationError(
                 f"{', '.join(joints)}: still more than 1.5 steps from zero after "
-                f"{cfg.max_coarse_iterations} approaches (steps lost or marker misread)"
+                f"{cfg.max_coarse_iterations} approaches ({why})"
             )
         k = cfg.verify_offset_steps
         home = {self._channel[j]: self._counts()[self._channel[j]] for j in joints}

@@ -11,6 +11,7 @@ import pytest
 import pytest_asyncio
 from playwright.async_api import Page, async_playwright
 
+from needled import config
 from needled.daemon import Daemon
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
@@ -91,3 +92,61 @@ async def test_wrong_token_shows_login_again(page: Page) -> None:
     await _sign_in(p, "not-a-token")
     await p.wait_for_selector("#login", state="visible")
     assert await p.text_content("#state") == "—"
+
+
+@pytest_asyncio.fixture
+async def sim_page(full_config: config.Config) -> AsyncIterator[tuple[Page, Daemon]]:
+    d = Daemon(full_config)
+    await d.start()
+    try:
+        async with async_playwright() as pw:
+            browser = await pw.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+            page = await (
+                await browser.new_context(viewport={"width": 1280, "height": 1400})
+            ).new_page()
+            errors: list[str] = []
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            await page.goto(f"http://127.0.0.1:{d.api.port}/")
+            yield page, d
+            shot = os.environ.get("NEEDLED_UI_SCREENSHOT")
+            if shot:
+                await page.screenshot(path=shot, full_page=True)
+            await browser.close()
+            assert errors == [], errors
+    finally:
+        await d.stop()
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(150)
+@pytest.mark.asyncio
+async def test_clinician_calibrates_plans_approves_and_sees_guidance(
+    sim_page: tuple[Page, Daemon],
+) -> None:
+    p, d = sim_page
+    await _sign_in(p, "clinician-dev")
+    await p.wait_for_selector("#state[data-state=UNCALIBRATED]")
+    # The camera needs a moment for its first frames; calibrate is refused until then.
+    for _ in range(60):
+        await p.click("[data-action=calibrate]")
+        try:
+            await p.wait_for_selector("#state[data-state=CALIBRATING]", timeout=700)
+            break
+        except Exception:
+            continue
+    await p.wait_for_selector("#state[data-state=READY]", timeout=60_000)
+    await p.fill("input[name=tx]", "8")
+    await p.fill("input[name=ty]", "-4")
+    await p.fill("input[name=tz]", "-35")
+    await p.click("#target-form button[type=submit]")
+    await p.wait_for_selector("#state[data-state=PLANNED]")
+    assert "predicted tip error" in (await p.text_content("#plan") or "")
+    await p.click("[data-action=approve]")
+    await p.wait_for_selector("#state[data-state=POSITIONED]", timeout=60_000)
+    await p.wait_for_selector("#guidance:not([hidden])")
+    await p.wait_for_function("document.querySelector('#push').textContent.endsWith('mm')")
+    assert d.service.plan is not None
+    push = d.service.guidance()["push_from_top_guide_mm"]
+    assert await p.text_content("#push") == f"{push:.1f} mm"
+    # The annotated camera stream is live in the panel.
+    await p.wait_for_function("document.querySelector('#camera').naturalWidth > 0")
