@@ -119,6 +119,7 @@ class Daemon:
             self.lag_probe,
             latest_frame_s=self._latest_frame_s if self.vision is not None else None,
             sim_needle=needle,
+            latest_joints=self._latest_joints if self.vision is not None else None,
         )
         self.components.append(self.service)
         self.igtl: IgtlServer | None = None
@@ -228,6 +229,14 @@ class Daemon:
         before the state has changed."""
         log.warning("ESTOP", extra={"reason": reason, "actor": actor})
         await self.service.emergency_stop(reason, actor)
+
+    def _latest_joints(self) -> dict[str, float] | None:
+        """The latest camera frame's valid joint readings (m, rad)."""
+        pipeline = self.vision.pipeline if self.vision is not None else None
+        latest = pipeline.latest if pipeline is not None else None
+        if latest is None:
+            return None
+        return {r.joint: r.q for r in latest.joints if r.valid}
 
     def _latest_frame_s(self) -> float | None:
         pipeline = self.vision.pipeline if self.vision is not None else None

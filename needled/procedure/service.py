@@ -13,6 +13,7 @@ import logging
 import math
 import time
 import uuid
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -30,8 +31,18 @@ from needled.motion.controller import MotionController, MotionError, MoveStopped
 from needled.procedure.calibrate import CalibrationError, CalibrationResult, Calibrator
 from needled.procedure.machine import MOVING, ProcedureMachine, State, WrongState
 from needled.procedure.observe import JointObserver, MeasurementError
-from needled.procedure.position import Positioner, PositioningError, PositionResult
-from needled.procedure.safety import FreshnessMonitor, LoopLagMonitor, SafetySupervisor
+from needled.procedure.position import (
+    Positioner,
+    PositioningError,
+    PositionResult,
+    camera_counts,
+)
+from needled.procedure.safety import (
+    FreshnessMonitor,
+    LoopLagMonitor,
+    SafetySupervisor,
+    ThresholdMonitor,
+)
 from needled.procedure.settings import ProcedureConfig
 from needled.sim.needle import SimNeedle
 from needled.supervisor import Supervisor
@@ -127,6 +138,7 @@ class ProcedureService:
         lag_probe: LoopLagProbe,
         latest_frame_s: Any = None,
         sim_needle: SimNeedle | None = None,
+        latest_joints: Callable[[], dict[str, float] | None] | None = None,
     ) -> None:
         self.cfg = cfg
         self.machine = machine
@@ -147,13 +159,40 @@ class ProcedureService:
         self.registration_info: dict[str, Any] | None = None
         self._task: asyncio.Task[Any] | None = None
         self._base: StepModel | None = None
+        self._latest_joints = latest_joints
         monitors: list[Any] = [LoopLagMonitor(lag_probe, cfg.loop_lag_limit_ms)]
         if latest_frame_s is not None:
             monitors.append(
                 FreshnessMonitor("camera", latest_frame_s, cfg.camera_max_age_ms, "camera frame")
             )
+        if latest_joints is not None:
+            monitors.append(
+                ThresholdMonitor(
+                    "following_error",
+                    self.following_error_steps,
+                    cfg.following_error_max_steps,
+                    "camera vs MCU following error",
+                    "steps",
+                    # Only once calibrated: before that the camera's zero is unknown.
+                    active_in=frozenset({State.POSITIONING}),
+                )
+            )
         self.safety = SafetySupervisor(machine, self._halt, monitors)
         self._latest_frame_s = latest_frame_s
+
+    def following_error_steps(self) -> float | None:
+        """Largest gap (steps) between where the camera sees a joint and where the MCU
+        says its motor is; camera latency at 8 steps/s keeps it under one step."""
+        stack = self._motion.stack
+        seen = self._latest_joints() if self._latest_joints is not None else None
+        if stack is None or seen is None or not self.controller.calibrated:
+            return None
+        counts = self.controller.reported_steps
+        if counts is None:
+            return None
+        cam = camera_counts(self.controller.steps, seen)
+        gaps = [abs(counts[c] - v) for c, v in cam.items() if c in counts]
+        return max(gaps) if gaps else None
 
     # ----------------------------------------------------------------- lifecycle
     async def start(self) -> None:

@@ -129,3 +129,43 @@ async def test_sse_streams_state_changes(daemon: Daemon, client: httpx.AsyncClie
     await asyncio.wait_for(task, 5.0)
     assert got[0]["topic"] == "procedure.state"
     assert got[0]["payload"]["state"] == "ESTOP"  # type: ignore[index]
+
+
+@pytest.mark.asyncio
+async def test_config_is_readable_by_the_service_role_only_and_hides_token_hashes(
+    client: httpx.AsyncClient,
+) -> None:
+    for headers, code in ((PLANNER, 403), (CLINICIAN, 403), ({}, 401), (SERVICE, 200)):
+        assert (await client.get("/api/v1/config", headers=headers)).status_code == code
+    body = (await client.get("/api/v1/config", headers=SERVICE)).json()
+    assert body["config"]["api"]["host"] == "127.0.0.1"
+    assert body["config"]["kinematics"]["motors"][0]["name"] == "rotation"
+    assert "sha256" not in str(body)
+
+
+@pytest.mark.asyncio
+@pytest.mark.parametrize(
+    ("method", "path", "needs"),
+    [
+        ("POST", "/api/v1/calibration", "clinician"),
+        ("POST", "/api/v1/plans/0123456789ab/approve", "clinician"),
+        ("POST", "/api/v1/insertion/start", "clinician"),
+        ("POST", "/api/v1/reset", "clinician"),
+        ("POST", "/api/v1/sim/faults", "service"),
+        ("GET", "/api/v1/config", "service"),
+    ],
+)
+async def test_every_role_gets_exactly_what_it_may(
+    daemon: Daemon, client: httpx.AsyncClient, method: str, path: str, needs: str
+) -> None:
+    """Too low a role is 403 and changes nothing; no token is 401."""
+    rank = {"planner": 1, "clinician": 2, "service": 3}
+    for role, headers in (("planner", PLANNER), ("clinician", CLINICIAN), ("service", SERVICE)):
+        r = await client.request(method, path, headers=headers, json={"kind": "mcu_reset"})
+        if rank[role] < rank[needs]:
+            assert r.status_code == 403, (role, path)
+            assert daemon.state == "UNCALIBRATED"
+        else:
+            assert r.status_code not in (401, 403), (role, path, r.text)
+            assert r.status_code < 500
+    assert (await client.request(method, path)).status_code == 401

@@ -90,7 +90,14 @@ async def test_calibrate_plan_approve_position_insert_retract(
     assert r.status_code == 409 and "not the current plan" in r.json()["detail"]
     r = await c.post(f"/api/v1/plans/{plan['plan_id']}/approve", headers=CLINICIAN)
     assert r.status_code == 202
-    assert await _wait_state(c, "POSITIONING") == "POSITIONED"
+    following: list[float] = []
+    while d.state == "POSITIONING":  # the safety monitor's view while the robot moves
+        gap = d.service.following_error_steps()
+        if gap is not None:
+            following.append(gap)
+        await asyncio.sleep(0.05)
+    assert d.state == "POSITIONED"
+    assert len(following) > 10 and max(following) < d.cfg.procedure.following_error_max_steps
 
     guidance = (await c.get("/api/v1/insertion", headers=PLANNER)).json()["guidance"]
     assert guidance["insertion_depth_mm"] == pytest.approx(plan["insertion_depth_mm"], abs=0.01)

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 from dataclasses import asdict
+from typing import Any
 
 from fastapi import APIRouter, Request
 from fastapi.responses import PlainTextResponse
 
 from needled import __version__
+from needled.api.auth import Service
 from needled.api.schemas import FaultInfo, Health, Status
 
 router = APIRouter()
@@ -44,3 +46,12 @@ async def metrics(request: Request) -> PlainTextResponse:
     return PlainTextResponse(
         request.app.state.daemon.metrics.render(), media_type="text/plain; version=0.0.4"
     )
+
+
+@router.get("/api/v1/config", tags=["system"])
+async def get_config(request: Request, _: Service) -> Any:
+    """The configuration in force (service role). Token hashes are not shown."""
+    daemon = request.app.state.daemon
+    data = daemon.cfg.model_dump(mode="json")
+    data["auth"] = {"tokens": [{"role": t["role"]} for t in data["auth"]["tokens"]]}
+    return {"path": str(daemon.config_path) if daemon.config_path else None, "config": data}
