@@ -50,9 +50,19 @@ async def _repetition(
             await svc.approve(plan.plan_id, "bench")
             state = await simrun.wait_state(d, State.POSITIONING, 120.0)
             if state != State.POSITIONED:
-                raise RuntimeError(
-                    f"positioning ended in {state.value}: {d.procedure.latched_reason}"
+                # A failure is a result: count it, recover as a clinician would, go on.
+                out.append(
+                    {
+                        "target_mm": target,
+                        "reachable": True,
+                        "failed": True,
+                        "reason": f"{state.value}: {d.procedure.latched_reason}",
+                    }
                 )
+                await svc.reset("bench")
+                if d.state == State.UNCALIBRATED:
+                    await simrun.calibrate(d)
+                continue
             await svc.insertion("start", "bench")
             await svc.insertion("complete", "bench")
             assert svc.true_tip_mm is not None
@@ -93,8 +103,9 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
     all_err: list[float] = []
     naive: list[float] = []
     for i, t in enumerate(targets):
-        errs = [rep[i]["error_mm"] for rep in results if rep[i]["reachable"]]
-        naive += [rep[i]["naive_rounding_tip_error_mm"] for rep in results if rep[i]["reachable"]]
+        done = [rep[i] for rep in results if rep[i]["reachable"] and not rep[i].get("failed")]
+        errs = [o["error_mm"] for o in done]
+        naive += [o["naive_rounding_tip_error_mm"] for o in done]
         all_err += errs
         per_target.append(
             {
@@ -105,6 +116,7 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
             }
         )
     corrected = sum(o.get("corrected_steps", 0) for rep in results for o in rep)
+    failures = [o["reason"] for rep in results for o in rep if o.get("failed")]
     return {
         "targets": len(targets),
         "repetitions": args.repetitions,
@@ -117,13 +129,14 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
         "loop_lag_max_ms": max(lag.samples_ms),
         "camera_fps_mean": float(np.mean([rep[0]["camera_fps"] for rep in results])),
         "lost_steps_corrected": corrected,
+        "positioning_failures": failures,
         "baseline": {
             "name": "same plans with every joint rounded to its nearest step (tip error "
             "of the plan alone, before needle play and hand depth error)",
             "mean_tip_error_mm": float(np.mean(naive)),
             "planned_step_aware_mean_tip_error_mm": float(
                 np.mean(
-                    [o["planned_tip_error_mm"] for rep in results for o in rep if o["reachable"]]
+                    [o["planned_tip_error_mm"] for rep in results for o in rep if "error_mm" in o]
                 )
             ),
         },
