@@ -230,13 +230,13 @@ class Daemon:
         log.warning("ESTOP", extra={"reason": reason, "actor": actor})
         await self.service.emergency_stop(reason, actor)
 
-    def _latest_joints(self) -> dict[str, float] | None:
-        """The latest camera frame's valid joint readings (m, rad)."""
+    def _latest_joints(self) -> tuple[float, dict[str, float]] | None:
+        """The latest camera frame's capture time (loop clock) and valid joints (m, rad)."""
         pipeline = self.vision.pipeline if self.vision is not None else None
         latest = pipeline.latest if pipeline is not None else None
         if latest is None:
             return None
-        return {r.joint: r.q for r in latest.joints if r.valid}
+        return latest.capture_s, {r.joint: r.q for r in latest.joints if r.valid}
 
     def _latest_frame_s(self) -> float | None:
         pipeline = self.vision.pipeline if self.vision is not None else None

@@ -51,13 +51,10 @@ async def _repetition(
             state = await simrun.wait_state(d, State.POSITIONING, 120.0)
             if state != State.POSITIONED:
                 # A failure is a result: count it, recover as a clinician would, go on.
+                reason = f"{state.value}: {d.procedure.latched_reason}"
+                print(f"seed {seed} target {target}: {reason}", file=sys.stderr, flush=True)
                 out.append(
-                    {
-                        "target_mm": target,
-                        "reachable": True,
-                        "failed": True,
-                        "reason": f"{state.value}: {d.procedure.latched_reason}",
-                    }
+                    {"target_mm": target, "reachable": True, "failed": True, "reason": reason}
                 )
                 await svc.reset("bench")
                 if d.state == State.UNCALIBRATED:
@@ -97,6 +94,10 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
     with simrun.temp_dir() as tmp:
         for r in range(args.repetitions):
             results.append(await _repetition(args.seed + r, Path(tmp), targets, lag))
+            # Partial results survive an interrupted run.
+            print(
+                json.dumps({"repetition": r, "results": results[-1]}), file=sys.stderr, flush=True
+            )
             if not args.json:
                 print(f"repetition {r + 1}/{args.repetitions} done", file=sys.stderr)
     per_target = []

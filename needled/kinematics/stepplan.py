@@ -151,9 +151,11 @@ class StepPlanner:
                 w = np.asarray(e) - a
                 entry_dev = float(np.linalg.norm(w - (w @ u) * u))
             steps = self.sm.joints_to_steps({j: joints[j] for j in _ACT})
-            for j, nj in zip(_ACT, n, strict=True):  # exact grid indices, not re-rounded
-                for ch in self.sm.joint_channels[j]:
-                    steps[ch] = int(nj[k])
+            # The searched channel of each joint gets its exact grid index (not re-rounded);
+            # the other channel of a decoupled pair has its own zero, so it keeps its own
+            # nearest count of the same joint value from joints_to_steps.
+            for j, nj in zip(_ACT, n, strict=True):
+                steps[self.sm.joint_channels[j][0]] = int(nj[k])
             return StepPlan(
                 True,
                 steps=steps,

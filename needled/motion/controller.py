@@ -236,6 +236,12 @@ class MotionController:
     async def reset_fault(self) -> None:
         """Clinician reset: clear latched faults here and on the MCU (position stays lost)."""
         await self._send("CLEAR_FAULTS")
+        # A halt finishes the current valve phase: the MCU refuses new limits (BUSY) until
+        # every channel has stopped, so wait for a report that shows them stopped.
+        try:
+            await self.link.wait_state(lambda s: not s.moving, 2.0)
+        except TimeoutError:
+            raise MotionError("channels still moving 2 s after the fault was cleared") from None
         self.fault = None
         await self._send_limits()  # the window depends on whether we are still calibrated
 

@@ -13,6 +13,7 @@ import logging
 import math
 import time
 import uuid
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -138,7 +139,7 @@ class ProcedureService:
         lag_probe: LoopLagProbe,
         latest_frame_s: Any = None,
         sim_needle: SimNeedle | None = None,
-        latest_joints: Callable[[], dict[str, float] | None] | None = None,
+        latest_joints: Callable[[], tuple[float, dict[str, float]] | None] | None = None,
     ) -> None:
         self.cfg = cfg
         self.machine = machine
@@ -159,6 +160,8 @@ class ProcedureService:
         self.registration_info: dict[str, Any] | None = None
         self._task: asyncio.Task[Any] | None = None
         self._base: StepModel | None = None
+        # (loop time received, counts) of the MCU's STATE reports: 50 Hz for 2 s.
+        self._mcu_history: deque[tuple[float, dict[int, int]]] = deque(maxlen=100)
         self._latest_joints = latest_joints
         monitors: list[Any] = [LoopLagMonitor(lag_probe, cfg.loop_lag_limit_ms)]
         if latest_frame_s is not None:
@@ -181,13 +184,15 @@ class ProcedureService:
         self._latest_frame_s = latest_frame_s
 
     def following_error_steps(self) -> float | None:
-        """Largest gap (steps) between where the camera sees a joint and where the MCU
-        says its motor is; camera latency at 8 steps/s keeps it under one step."""
+        """Largest gap (steps) between where the camera saw a joint and where the MCU said
+        its motor was when that frame was captured: comparing with the MCU's latest count
+        instead would count the camera's latency as error."""
         stack = self._motion.stack
-        seen = self._latest_joints() if self._latest_joints is not None else None
-        if stack is None or seen is None or not self.controller.calibrated:
+        latest = self._latest_joints() if self._latest_joints is not None else None
+        if stack is None or latest is None or not self.controller.calibrated:
             return None
-        counts = self.controller.reported_steps
+        capture_s, seen = latest
+        counts = self._mcu_counts_at(capture_s)
         if counts is None:
             return None
         cam = camera_counts(self.controller.steps, seen)
@@ -228,12 +233,21 @@ class ProcedureService:
             if moving:
                 await self.safety.shutdown(fault.reason, "motion")
 
+    def _mcu_counts_at(self, t_s: float) -> dict[int, int] | None:
+        """The MCU's reported counts nearest to loop time ``t_s`` (from the last 2 s)."""
+        if not self._mcu_history:
+            return None
+        received_s, counts = min(self._mcu_history, key=lambda h: abs(h[0] - t_s))
+        return counts if abs(received_s - t_s) < 0.1 else None
+
     async def _follow_mcu_faults(self) -> None:
-        """Faults the MCU latches on its own (e-stop button, watchdog), moving or not."""
-        sub = self._bus.subscribe(motion_events.STATE.name, maxsize=8)
+        """Faults the MCU latches on its own (e-stop button, watchdog), moving or not; and
+        the history of reported counts the following-error monitor compares against."""
+        sub = self._bus.subscribe(motion_events.STATE.name, maxsize=64)
         previous: frozenset[str] = frozenset()
         async for event in sub:
             state: motion_events.McuState = event.payload
+            self._mcu_history.append((state.received_s, dict(enumerate(state.position_steps))))
             faults = frozenset(state.faults)
             new = faults - previous
             previous = faults

@@ -64,6 +64,21 @@ def test_decoupled_pair_gets_two_channels(model: RobotModel) -> None:
     )
 
 
+def test_decoupled_pair_with_different_zeros_is_planned_per_motor(
+    model: RobotModel, ik: ClosedFormIK
+) -> None:
+    """After calibration the two motors of a decoupled pair have their own zero counts:
+    each must be commanded to the same joint value in its own counts."""
+    motors = [m for m in KinematicsConfig().motors if m.name != "top_side_b"]
+    motors.append(MotorConfig(name="top_side_b", channel=4, joint="Joint_1_1", step_mm=0.625))
+    sm = StepModel.from_config(KinematicsConfig(motors=motors), model).calibrated({1: 0.3, 4: -2.2})
+    plan = StepPlanner(ik, sm, TargetOnlyPlanner(ik)).plan_target((10.0, -5.0, -40.0))
+    assert plan.reachable
+    value = sm.channels[1].to_joint(plan.steps[1])
+    assert plan.steps[4] == round(sm.channels[4].to_steps_float(value))
+    assert plan.steps[4] != plan.steps[1]  # 2.5 steps apart in their own counts
+
+
 def test_coupled_motors_must_agree(model: RobotModel) -> None:
     motors = list(KinematicsConfig().motors)
     motors[2] = MotorConfig(name="top_side_b", channel=1, joint="Joint_1_1", step_mm=0.5)
