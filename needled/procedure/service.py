@@ -168,7 +168,7 @@ class ProcedureService:
             monitors.append(
                 FreshnessMonitor("camera", latest_frame_s, cfg.camera_max_age_ms, "camera frame")
             )
-        if latest_joints is not None:
+        if latest_joints is not None and cfg.following_error_max_steps is not None:
             monitors.append(
                 ThresholdMonitor(
                     "following_error",

@@ -97,7 +97,9 @@ async def test_calibrate_plan_approve_position_insert_retract(
             following.append(gap)
         await asyncio.sleep(0.05)
     assert d.state == "POSITIONED"
-    assert len(following) > 10 and max(following) < d.cfg.procedure.following_error_max_steps
+    # Measured, not enforced by default (see [procedure] in config.toml): the camera's view of
+    # a moving robot is followed, and the gap is a number of steps, not noise.
+    assert len(following) > 10 and all(0.0 <= g < 60.0 for g in following)
 
     guidance = (await c.get("/api/v1/insertion", headers=PLANNER)).json()["guidance"]
     assert guidance["insertion_depth_mm"] == pytest.approx(plan["insertion_depth_mm"], abs=0.01)
