@@ -238,10 +238,10 @@ class MotionController:
         await self._send("CLEAR_FAULTS")
         # A halt finishes the current valve phase: the MCU refuses new limits (BUSY) until
         # every channel has stopped, so wait for a report that shows them stopped.
-        try:
+        with contextlib.suppress(TimeoutError):
+            # If they have not stopped by then, SET_LIMITS below is refused BUSY and the
+            # reset answers so; the clinician can retry.
             await self.link.wait_state(lambda s: not s.moving, 2.0)
-        except TimeoutError:
-            raise MotionError("channels still moving 2 s after the fault was cleared") from None
         self.fault = None
         await self._send_limits()  # the window depends on whether we are still calibrated
 

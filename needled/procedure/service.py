@@ -220,8 +220,14 @@ class ProcedureService:
         return self._motion.stack.controller
 
     async def _halt(self, reason: str) -> None:
-        if self._motion.stack is not None:
+        if self._motion.stack is None:
+            return
+        try:
             await self.controller.halt()
+        except MotionError as exc:
+            # Undeliverable (link down): the MCU's own watchdog stops every channel within
+            # 500 ms of the host's last frame. Never let this end the caller's task.
+            log.error("halt not delivered", extra={"reason": str(exc)})
 
     async def _follow_motion_faults(self) -> None:
         sub = self._bus.subscribe(motion_events.FAULT.name)

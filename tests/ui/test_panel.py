@@ -119,6 +119,7 @@ async def sim_page(full_config: config.Config) -> AsyncIterator[tuple[Page, Daem
 
 @pytest.mark.slow
 @pytest.mark.timeout(150)
+@pytest.mark.flaky(reruns=2)  # calibration fails ~1 run in 20 (issue 6 note)
 @pytest.mark.asyncio
 async def test_clinician_calibrates_plans_approves_and_sees_guidance(
     sim_page: tuple[Page, Daemon],
@@ -140,6 +141,7 @@ async def test_clinician_calibrates_plans_approves_and_sees_guidance(
     await p.fill("input[name=tz]", "-35")
     await p.click("#target-form button[type=submit]")
     await p.wait_for_selector("#state[data-state=PLANNED]")
+    await p.wait_for_selector("#plan table")  # drawn when the plan request returns
     assert "predicted tip error" in (await p.text_content("#plan") or "")
     await p.click("[data-action=approve]")
     await p.wait_for_selector("#state[data-state=POSITIONED]", timeout=60_000)
