@@ -58,6 +58,14 @@ class TokenAuth:
         return Principal(role=role, token_id=digest.hex()[:8])
 
 
+def authenticate_request(request: Request, query_token: str | None) -> Principal:
+    """Bearer header, else ``?token=`` (EventSource and <img> cannot send headers)."""
+    header = request.headers.get("authorization", "")
+    presented = header[7:] if header.lower().startswith("bearer ") else query_token
+    auth: TokenAuth = request.app.state.auth
+    return auth.authenticate(presented)
+
+
 def require(role: Role) -> Callable[..., Awaitable[Principal]]:
     """FastAPI dependency: a principal with at least ``role``."""
 

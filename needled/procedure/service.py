@@ -563,14 +563,10 @@ class ProcedureService:
         stack = self._motion.stack
         if self._sim_needle is None or stack is None or stack.truth is None:
             return None
-        model, ik = self._kin.model, self._kin.ik
-        assert model is not None and ik is not None
-        true = stack.truth.joint_positions()
-        # The passive bottom middle slider follows the needle: same lateral offset of the
-        # line as the top one sets. (The guide points do not depend on the passive tilts.)
-        g = ik.geo
-        lateral_m = g.s_y_top * true["Joint_3_1"] + g.top_v0_m
-        joints = {**sp.joints, **true, "Joint_3_2": g.s_y_bot * (lateral_m - g.bot_v0_m)}
-        pts = model.needle_points_m(model.q_from_joints(joints))
-        tip = self._sim_needle.insert(pts["top_guide"], pts["bottom_guide"], self._top_to_tip_m(sp))
+        # The true motor positions, with the passive slider solved from them (not planned).
+        planned = {j: v for j, v in sp.joints.items() if j != "Joint_3_2"}
+        line = self.needle_line_mm({**planned, **stack.truth.joint_positions()})
+        assert line is not None
+        top_m, bottom_m = line[0] / 1e3, line[1] / 1e3
+        tip = self._sim_needle.insert(top_m, bottom_m, self._top_to_tip_m(sp))
         return (float(tip[0] * 1e3), float(tip[1] * 1e3), float(tip[2] * 1e3))

@@ -8,7 +8,7 @@ from collections.abc import AsyncIterator
 from fastapi import APIRouter, HTTPException, Query, Request
 from fastapi.responses import Response, StreamingResponse
 
-from needled.api.auth import Planner
+from needled.api.auth import Planner, authenticate_request
 
 router = APIRouter(prefix="/api/v1/camera", tags=["camera"])
 
@@ -38,10 +38,7 @@ async def stream(
     max_fps: float = Query(5.0, gt=0.0, le=30.0, allow_inf_nan=False),
 ) -> StreamingResponse:
     """MJPEG stream of the annotated frames; ``?token=`` for an <img> tag."""
-    header = request.headers.get("authorization", "")
-    request.app.state.auth.authenticate(
-        header[7:] if header.lower().startswith("bearer ") else token
-    )
+    authenticate_request(request, token)
     pipeline = _pipeline(request)
 
     async def parts() -> AsyncIterator[bytes]:

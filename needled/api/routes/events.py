@@ -15,6 +15,7 @@ from typing import Any
 from fastapi import APIRouter, Query, Request
 from fastapi.responses import StreamingResponse
 
+from needled.api.auth import authenticate_request
 from needled.events import Event
 
 router = APIRouter(prefix="/api/v1", tags=["events"])
@@ -46,9 +47,7 @@ async def events(
     token: str | None = Query(None, max_length=256),
 ) -> StreamingResponse:
     """SSE stream of bus events under ``topic`` (all when empty). Needs any valid token."""
-    header = request.headers.get("authorization", "")
-    presented = header[7:] if header.lower().startswith("bearer ") else token
-    request.app.state.auth.authenticate(presented)
+    authenticate_request(request, token)
     bus = request.app.state.daemon.bus
     sub = bus.subscribe(topic, maxsize=512)
 
