@@ -281,7 +281,7 @@ class JointSolver:
                 if (c.a, c.b) == (joint, self.pairs[joint]):
                     primary = (d, math.sqrt(var))
                 cost += (c.d_mm - d) ** 2 / var
-                used.append((c, var))
+                used.append((c, var, d))
             if not used:
                 out[joint] = JointReading(
                     joint, math.nan, math.inf, self._revolute[joint], None, None, 0, False
@@ -294,13 +294,18 @@ class JointSolver:
                 den = c0 - 2 * c1 + c2
                 if den > 0:
                     q += 0.5 * (c0 - c2) / den * float(grid[1] - grid[0])
-            info = sum(float(np.interp(q, grid, c.slope)) ** 2 / var for c, var in used)
+            info = sum(float(np.interp(q, grid, c.slope)) ** 2 / var for c, var, _ in used)
             sigma = 1.0 / math.sqrt(info) if info > 0 else math.inf
             lo, hi = self._range[joint]
             margin = self.cfg.range_margin_frac * (hi - lo)
             # Without a monotonic curve (the configured pair hidden, say) two values fit.
-            unique = any(c.monotonic for c, _ in used)
-            valid = (lo - margin <= q <= hi + margin) and math.isfinite(sigma) and unique
+            unique = any(c.monotonic for c, _, _ in used)
+            valid = (
+                (lo - margin <= q <= hi + margin)
+                and math.isfinite(sigma)
+                and unique
+                and self._consistent(q, grid, used)
+            )
             out[joint] = JointReading(
                 joint,
                 q,
@@ -312,6 +317,17 @@ class JointSolver:
                 valid,
             )
         return out
+
+    def _consistent(
+        self, q: float, grid: NDArray[np.float64], used: list[tuple[_PairCurve, float, float]]
+    ) -> bool:
+        """Every pair's measured distance agrees with the model's at ``q``."""
+        floor = self.cfg.max_pair_residual_mm
+        return all(_fits(d - float(np.interp(q, grid, c.d_mm)), var, floor) for c, var, d in used)
+
+
+def _fits(residual_mm: float, var_mm2: float, floor_mm: float) -> bool:
+    return abs(residual_mm) <= max(floor_mm, 5.0 * math.sqrt(var_mm2))
 
 
 def _pair_dependence(markers: MarkerModel) -> dict[tuple[str, str], set[str]]:

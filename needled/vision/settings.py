@@ -136,6 +136,11 @@ class TrackConfig(Section):
     # A detection whose area is below this fraction of the expected is treated as
     # occluded: the filter coasts instead of being pulled off centre.
     occlusion_area_frac: float = Field(default=0.85, gt=0.0, le=1.0)
+    # ... or whose axis ratio (minor / major) at rest falls this far below the marker's own
+    # (learned while unhidden): a disc cut by a cable edge loses width across the cut about
+    # twice as fast as area, and a cut of 5 % of the diameter already moves the centroid
+    # by 2 % of the radius, which the area test alone lets through.
+    occlusion_shape_drop: float = Field(default=0.01, gt=0.0, le=1.0)
 
 
 class MeasureConfig(Section):
@@ -160,6 +165,11 @@ class MeasureConfig(Section):
     scale_window_frames: int = Field(default=300, ge=1, le=1_000_000)
     # Joint values farther outside the joint's URDF range than this are flagged invalid.
     range_margin_frac: float = Field(default=0.05, ge=0.0, le=1.0)
+    # A joint fitted from several marker pairs is flagged invalid when one pair's measured
+    # distance misses the model's at the fitted value by more than this (mm) and by more
+    # than 5 sigma: one marker is then not where the model says it can be (taken for
+    # another of its colour, or half hidden).
+    max_pair_residual_mm: float = Field(default=1.0, gt=0.0, le=100.0)
 
 
 class VisionConfig(Section):

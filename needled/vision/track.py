@@ -125,7 +125,17 @@ class _Track:
     radius_px: float
     area_px: float
     t_s: float
+    shape: float = 1.0  # minor / major axis ratio while unhidden, at rest
     misses: int = 0
+    dt_s: float = 0.0  # time since the frame before
+
+
+def _axis_ratio(det: Detection) -> float:
+    return det.minor_px / det.major_px if det.major_px > 0 else 0.0
+
+
+def _sigma_px(tr: _Track) -> float:
+    return math.sqrt(max(tr.ku.P[0, 0], tr.kv.P[0, 0]))
 
 
 class OursTracker:
@@ -168,6 +178,7 @@ class OursTracker:
             det.major_px,
             det.area_px,
             t_s,
+            _axis_ratio(det),
         )
 
     def _whole_frame(self, frame: Frame, names: set[str]) -> None:
@@ -185,25 +196,53 @@ class OursTracker:
         if missing and (not self.tracks or self._since_search >= self.tcfg.search_every_frames):
             self._since_search = 0
             self._whole_frame(frame, missing)
-            out = {}
-            for n in list(self.tracks):
-                if n in missing:
-                    out[n] = self._observation(self.tracks[n], "ok")
-            for n in set(self.tracks) - missing:
-                out[n] = self._step(frame, self.tracks[n])
-            return out
-        return {n: self._step(frame, tr) for n, tr in list(self.tracks.items())}
+            found = [t for n, t in self.tracks.items() if n in missing]
+            out = {t.cls.name: self._observation(t, "ok") for t in found}
+            stepped = [t for n, t in self.tracks.items() if n not in missing]
+            claimed = [(t.ku.x[0], t.kv.x[0], t.radius_px) for t in found]
+            return {**out, **self._step_all(frame, stepped, claimed)}
+        return self._step_all(frame, list(self.tracks.values()), [])
 
-    def _step(self, frame: Frame, tr: _Track) -> Observation:
-        tc = self.tcfg
-        dt = max(frame.capture_s - tr.t_s, 1e-4)
-        tr.t_s = frame.capture_s
+    def _step_all(
+        self, frame: Frame, tracks: list[_Track], claimed: list[tuple[float, float, float]]
+    ) -> dict[str, Observation]:
+        """Step every track with each blob going to one marker at most.
+
+        Two markers of one colour and similar size (Joint_1_1 and Joint_3_1 are both red)
+        would otherwise both lock onto one blob: a coasting track's ROI grows until it
+        takes its neighbour's, and from then on reads that marker's joint as its own. The
+        surest tracks (smallest predicted sigma) choose first; a blob already taken, or
+        where another sure track is predicted, is not a candidate for the rest.
+        """
+        for tr in tracks:
+            self._predict(tr, frame.capture_s)
+        tracks = sorted(tracks, key=_sigma_px)
+        sure = [(t, t.ku.x[0], t.kv.x[0], t.radius_px) for t in tracks if _sigma_px(t) < 2.0]
+        out: dict[str, Observation] = {}
+        for tr in tracks:
+            others = claimed + [(u, v, r) for t, u, v, r in sure if t is not tr]
+            obs, det = self._step(frame, tr, others)
+            out[tr.cls.name] = obs
+            if det is not None:
+                claimed.append((det.u_px, det.v_px, det.major_px))
+        return out
+
+    def _predict(self, tr: _Track, t_s: float) -> None:
+        dt = max(t_s - tr.t_s, 1e-4)
+        tr.t_s, tr.dt_s = t_s, dt
         tr.ku.predict(dt)
         tr.kv.predict(dt)
         if tr.kz is not None:
             tr.kz.predict(dt)
+
+    def _step(
+        self, frame: Frame, tr: _Track, others: list[tuple[float, float, float]]
+    ) -> tuple[Observation, Detection | None]:
+        """Measure one predicted track; ``others`` are (u, v, radius) of blobs it must not
+        take. Returns the observation and the detection it used, if any."""
+        tc = self.tcfg
         u, v = tr.ku.x[0], tr.kv.x[0]
-        sig = math.sqrt(max(tr.ku.P[0, 0], tr.kv.P[0, 0]))
+        sig = _sigma_px(tr)
         half = tr.radius_px * 1.3 + tc.roi_margin_px + tc.roi_sigma_gain * sig
         roi = (int(u - half), int(v - half), int(u + half) + 2, int(v + half) + 2)
         cands = detect_colour(frame, tr.cls.colour, self.bands, self.dcfg, self.mcfg, roi)
@@ -213,6 +252,8 @@ class OursTracker:
             # Same marker: similar size (blur only grows it), nearest to the prediction.
             if not 0.5 * tr.radius_px < d.major_px < 2.5 * tr.radius_px:
                 continue
+            if any(math.hypot(d.u_px - ou, d.v_px - ov) < max(r, 1.0) for ou, ov, r in others):
+                continue  # another marker's blob
             dist = math.hypot(d.u_px - u, d.v_px - v)
             if dist < best_d:
                 best, best_d = d, dist
@@ -221,7 +262,7 @@ class OursTracker:
             if tr.misses >= tc.lost_after_frames:
                 self.failures += 1
                 del self.tracks[tr.cls.name]
-            return self._observation(tr, "coast")
+            return self._observation(tr, "coast"), None
         tr.misses = 0
         expected = tr.area_px
         z_now = (
@@ -234,18 +275,25 @@ class OursTracker:
             # face the camera within a few degrees), also when it was hidden from the start.
             f = 0.5 * (frame.intrinsics.fx_px + frame.intrinsics.fy_px)
             expected = math.pi * (f * tr.cls.radius_m * 1000.0 / z_now) ** 2
-        occluded = best.area_px < tc.occlusion_area_frac * expected
+        # At rest only: blur stretches a moving disc, which is not a cut.
+        still = math.hypot(tr.ku.x[1], tr.kv.x[1]) * tr.dt_s < 0.3
+        ratio = _axis_ratio(best)
+        occluded = best.area_px < tc.occlusion_area_frac * expected or (
+            still and ratio < tr.shape - tc.occlusion_shape_drop
+        )
         if occluded:
-            # A partly hidden disc pulls the centroid off centre: keep the prediction.
-            return self._observation(tr, "coast")
+            # A partly hidden disc pulls the centroid off centre: keep the prediction (the
+            # blob is still this marker's, so no other track may take it).
+            return self._observation(tr, "coast"), best
         r = tc.kalman_measurement_px
         tr.ku.update(best.u_px, r)
         tr.kv.update(best.v_px, r)
-        moving = math.hypot(tr.ku.x[1], tr.kv.x[1]) * dt > 0.3
+        moving = math.hypot(tr.ku.x[1], tr.kv.x[1]) * tr.dt_s > 0.3
         if not moving:
             # Only learn size and area at rest: blur stretches a moving marker.
             tr.radius_px += 0.2 * (best.major_px - tr.radius_px)
             tr.area_px += 0.2 * (best.area_px - tr.area_px)
+            tr.shape += 0.2 * (ratio - tr.shape)
         if best.depth_mm is not None and best.depth_sigma_mm is not None:
             u, v, z, sz = best.u_px, best.v_px, best.depth_mm, best.depth_sigma_mm
             if tr.kz is None:
@@ -254,12 +302,12 @@ class OursTracker:
                 tr.kz.update(u, v, z, sz)
             else:  # a jump (the marker was re-found elsewhere): restart depth
                 tr.kz = _DepthPlane(u, v, z, sz, tc.depth_drift_mm_s)
-        return self._observation(tr, "ok")
+        return self._observation(tr, "ok"), best
 
     @staticmethod
     def _observation(tr: _Track, status: str) -> Observation:
         z, zs = tr.kz.at(tr.ku.x[0], tr.kv.x[0]) if tr.kz is not None else (None, None)
-        sig = math.sqrt(max(tr.ku.P[0, 0], tr.kv.P[0, 0]))
+        sig = _sigma_px(tr)
         return Observation(
             tr.cls.name, float(tr.ku.x[0]), float(tr.kv.x[0]), sig, tr.radius_px, z, zs, status
         )

@@ -121,6 +121,26 @@ def test_missing_reference_marker_makes_the_joint_invalid(markers: MarkerModel) 
     assert not r.valid and r.pairs_used == 0
 
 
+def test_a_marker_read_at_its_neighbours_place_makes_the_joint_invalid(
+    markers: MarkerModel,
+) -> None:
+    # The tracker once took Joint_1_1's disc (same colour) for Joint_3_1's. The primary
+    # pair alone then gives a plausible value; the other pairs through that marker cannot
+    # all agree with it, and the reading must say so rather than report a wrong joint.
+    solver = JointSolver(markers, VisionConfig().pairs, MeasureConfig())
+    q = {"Joint_1_1": 0.001, "Joint_3_1": 0.005}
+    pts = _points(markers, q, np.random.default_rng(9), 0.05)
+    good = solver.solve(pts)["Joint_3_1"]
+    assert good.valid and good.pairs_used >= 2 and abs(good.q - 0.005) < 1e-4
+    swapped = {
+        **pts,
+        "Joint_3_1": MarkerPoint("Joint_3_1", pts["Joint_1_1"].p_mm, pts["Joint_1_1"].cov_mm2),
+    }
+    bad = solver.solve(swapped)["Joint_3_1"]
+    assert not bad.valid
+    assert solver.solve(swapped)["Joint_1_2"].valid  # joints without that marker unaffected
+
+
 def test_pair_without_a_marker_is_refused(markers: MarkerModel) -> None:
     with pytest.raises(ValueError, match="marker"):
         JointSolver(markers, {"Joint_0": "Ref_9"}, MeasureConfig())

@@ -36,11 +36,16 @@ def test_ours_follows_moving_joints_accurately(
     assert math.sqrt(np.mean(np.square(errors[4:]))) < 0.15  # mm
 
 
-def test_ours_coasts_through_a_partial_occlusion(renderer_factory, classes, bands, vcfg) -> None:
+@pytest.mark.parametrize("frac", [0.35, 0.2])
+def test_ours_coasts_through_a_partial_occlusion(
+    renderer_factory, classes, bands, vcfg, frac: float
+) -> None:
+    # 0.35 of the diameter hides a quarter of the disc. 0.2 hides only 7 % (the area test
+    # lets it through) yet drags the centroid by 0.7 px (~0.3 mm): the shape test holds.
     r = renderer_factory(seed=22, occlusion_probability=0.0)
     tracker = OursTracker(classes, bands, vcfg.detect, vcfg.measure, vcfg.track)
     first = tracker.update(r.render(0.0, lambda t: {}, 0))["Joint_3_1"]
-    r.occlude("Joint_3_1", angle_rad=0.5, frac=0.35, until_s=0.2)
+    r.occlude("Joint_3_1", angle_rad=0.5, frac=frac, until_s=0.2)
     hidden = [tracker.update(r.render(k / 30.0, lambda t: {}, k))["Joint_3_1"] for k in range(1, 5)]
     # A third of the disc covered would drag a centroid ~3 px: the filter holds instead.
     assert all(o.status == "coast" for o in hidden)
@@ -90,3 +95,25 @@ def test_a_lost_marker_is_not_replaced_by_a_similar_neighbour(
         )
         < 0.5
     )
+
+
+def test_a_coasting_track_does_not_take_a_neighbour_of_its_colour(
+    renderer_factory, classes, bands, vcfg
+) -> None:
+    # Joint_3_1 and Joint_1_1 are both red. A Joint_3_1 track that has coasted (its marker
+    # hidden) grows its search region until it covers Joint_1_1's disc; taking that disc
+    # would read Joint_1_1's marker as Joint_3_1's from then on (seen in calibration).
+    r = renderer_factory(seed=25, occlusion_probability=0.0)
+    tracker = OursTracker(classes, bands, vcfg.detect, vcfg.measure, vcfg.track)
+    first = tracker.update(r.render(0.0, lambda t: {}, 0))
+    j31, j11 = tracker.tracks["Joint_3_1"], first["Joint_1_1"]
+    # As if coasted for a while: predicted between the two discs, 40 px uncertain.
+    j31.ku.x[:] = [0.5 * (first["Joint_3_1"].u_px + j11.u_px), 0.0]
+    j31.kv.x[:] = [0.5 * (first["Joint_3_1"].v_px + j11.v_px), 0.0]
+    j31.ku.P[0, 0] = j31.kv.P[0, 0] = 40.0**2
+    r.occlude("Joint_3_1", angle_rad=0.0, frac=1.0, until_s=1.0)
+    seen = tracker.update(r.render(1 / 30, lambda t: {}, 1))
+    assert math.hypot(seen["Joint_1_1"].u_px - j11.u_px, seen["Joint_1_1"].v_px - j11.v_px) < 0.5
+    # Joint_3_1 found nothing of its own: it coasts, it is not at Joint_1_1's disc.
+    gap = math.hypot(seen["Joint_3_1"].u_px - j11.u_px, seen["Joint_3_1"].v_px - j11.v_px)
+    assert seen["Joint_3_1"].status == "coast" and gap > j11.radius_px
