@@ -148,18 +148,20 @@ class Calibrator:
     async def _group_once(self, joints: list[str]) -> dict[str, JointZero]:
         cfg = self._cfg
         implausible: list[str] = []
+        before: dict[str, tuple[int, float]] | None = None  # (count, seen steps) per joint
         for _ in range(cfg.max_coarse_iterations):
             est = await self._zero_estimates(joints, cfg.coarse_frames)
             counts = self._counts()
-            # The zero lies within one full travel of wherever the joint is now; a reading
-            # that says otherwise is a misread marker: measure again, never move on it.
-            implausible = [
-                f"{j} reads {z - counts[self._channel[j]]:+.1f} steps from zero"
-                for j, (z, _) in est.items()
-                if abs(z - counts[self._channel[j]]) > self._travel_steps(j)
-            ]
+            implausible = self._implausible(est, counts)
             if implausible:
-                continue
+                continue  # a misread marker: measure again, never move on it
+            now = {
+                j: (counts[self._channel[j]], counts[self._channel[j]] - z)
+                for j, (z, _) in est.items()
+            }
+            if before is not None:
+                self._check_seen_move(before, now)
+            before = now
             far = {
                 self._channel[j]: round(z)
                 for j, (z, _) in est.items()
@@ -199,6 +201,36 @@ class Calibrator:
                 j, spec.channel, sum(values) / len(values), sem, tuple(values), unit, sem * scale
             )
         return zeros
+
+    def _implausible(
+        self, est: dict[str, tuple[float, float]], counts: dict[int, int]
+    ) -> list[str]:
+        """Readings no robot can give. The zero lies within one full travel of wherever the
+        joint is now, and reaching it must stay inside the window the MCU allows before
+        calibration (one full travel either side of power-up)."""
+        out = []
+        for j, (z, _) in est.items():
+            c = self._channel[j]
+            travel = self._travel_steps(j)
+            if abs(z - counts[c]) > travel or abs(z) > travel:
+                out.append(f"{j} reads {counts[c] - z:+.1f} steps from zero at count {counts[c]}")
+        return out
+
+    def _check_seen_move(
+        self, before: dict[str, tuple[int, float]], now: dict[str, tuple[int, float]]
+    ) -> None:
+        """The camera must see each joint move as far as it was stepped. A few lost steps
+        are normal; a joint that does not follow (its marker taken for another, a stalled
+        motor) must not be driven on towards its end stop."""
+        for j, (count, seen) in now.items():
+            commanded = count - before[j][0]
+            observed = seen - before[j][1]
+            if abs(observed - commanded) > max(3.0, 0.25 * abs(commanded)):
+                raise CalibrationError(
+                    f"{j}: stepped {commanded:+d} steps but the camera saw it move "
+                    f"{observed:+.1f}: a marker mistaken for another, or the motor stalled; "
+                    "calibration stopped with the robot holding"
+                )
 
     async def run(self, clock_s: float) -> CalibrationResult:
         """Zero every group in order; ``clock_s`` is the loop time at the start."""

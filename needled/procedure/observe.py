@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import statistics
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -28,8 +29,9 @@ class Averaged:
     joint: str
     value: float
     std_error: float
-    spread: float  # standard deviation of the single frames
-    frames: int
+    spread: float  # standard deviation of the single frames kept
+    frames: int  # frames averaged
+    rejected: int = 0  # outlying frames left out
 
 
 class JointObserver:
@@ -71,10 +73,16 @@ class JointObserver:
             ) from None
         finally:
             sub.close()
-        out = {}
-        for j, values in samples.items():
-            n = len(values)
-            mean = sum(values) / n
-            spread = math.sqrt(sum((v - mean) ** 2 for v in values) / max(n - 1, 1))
-            out[j] = Averaged(j, mean, spread / math.sqrt(n), spread, n)
-        return out
+        return {j: _robust_mean(j, values) for j, values in samples.items()}
+
+
+def _robust_mean(joint: str, values: list[float]) -> Averaged:
+    """Mean of the frames after dropping outliers (beyond 5 robust sigmas of the median):
+    one frame with a half-hidden marker must not move a calibration zero."""
+    med = statistics.median(values)
+    mad_sigma = 1.4826 * statistics.median(abs(v - med) for v in values)
+    kept = [v for v in values if abs(v - med) <= 5.0 * mad_sigma] if mad_sigma > 0 else values
+    n = len(kept)
+    mean = sum(kept) / n
+    spread = math.sqrt(sum((v - mean) ** 2 for v in kept) / max(n - 1, 1))
+    return Averaged(joint, mean, spread / math.sqrt(n), spread, n, len(values) - n)

@@ -1,0 +1,62 @@
+"""Averaged camera readings: fresh frames only, outlying frames left out."""
+
+from __future__ import annotations
+
+import asyncio
+
+import pytest
+
+from needled.events import EventBus
+from needled.procedure.observe import JointObserver, MeasurementError
+from needled.vision.measure import JointReading
+from needled.vision.pipeline import VISION_JOINTS, JointMeasurement
+
+
+def _frame(seq: int, capture_s: float, q_m: float | None) -> JointMeasurement:
+    valid = q_m is not None
+    r = JointReading("Joint_3_1", q_m or 0.0, 1e-5, False, None, None, 2, valid)
+    return JointMeasurement(seq, capture_s, 30.0, 2.0, (r,), ("Joint_3_1",))
+
+
+async def _publish(bus: EventBus, values: list[float | None], start_s: float) -> None:
+    for k, q in enumerate(values):
+        await asyncio.sleep(0.005)
+        bus.publish(VISION_JOINTS, _frame(k, start_s + 1.0 + 0.001 * k, q))
+
+
+@pytest.mark.asyncio
+async def test_one_outlying_frame_does_not_move_the_mean() -> None:
+    bus = EventBus()
+    obs = JointObserver(bus)
+    now = asyncio.get_running_loop().time()
+    # 14 frames near 5.000 mm, one at 5.800 mm (a half-hidden marker's centroid).
+    values: list[float | None] = [5.0e-3 + 1e-6 * ((k % 5) - 2) for k in range(14)]
+    values.insert(7, 5.8e-3)
+    task = asyncio.create_task(obs.measure(["Joint_3_1"], 15, 2.0, settle_s=0.0))
+    await _publish(bus, values, now)
+    got = (await task)["Joint_3_1"]
+    assert got.rejected == 1 and got.frames == 14
+    assert abs(got.value - 5.0e-3) < 1e-6  # a plain mean would be 5.053 mm
+
+
+@pytest.mark.asyncio
+async def test_frames_exposed_before_the_request_and_invalid_ones_are_skipped() -> None:
+    bus = EventBus()
+    obs = JointObserver(bus)
+    now = asyncio.get_running_loop().time()
+    task = asyncio.create_task(obs.measure(["Joint_3_1"], 3, 2.0, settle_s=0.5))
+    await asyncio.sleep(0)
+    for k, q in enumerate([9e-3, 9e-3]):  # exposed before the robot settled
+        bus.publish(VISION_JOINTS, _frame(k, now, q))
+    await _publish(bus, [None, 2e-3, 2e-3, None, 2e-3], now)
+    got = (await task)["Joint_3_1"]
+    assert got.frames == 3 and abs(got.value - 2e-3) < 1e-12
+
+
+@pytest.mark.asyncio
+async def test_a_hidden_marker_is_a_clear_failure() -> None:
+    bus = EventBus()
+    task = asyncio.create_task(JointObserver(bus).measure(["Joint_3_1"], 3, 0.2, 0.0))
+    await _publish(bus, [None] * 5, asyncio.get_running_loop().time())
+    with pytest.raises(MeasurementError, match="Joint_3_1"):
+        await task
