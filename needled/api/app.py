@@ -19,8 +19,8 @@ from needled import __version__
 from needled.api.auth import TokenAuth
 from needled.api.routes import camera, clinical, events, journal, procedure, sim, system
 from needled.motion.controller import MotionError
+from needled.procedure.errors import RequestError
 from needled.procedure.machine import WrongState
-from needled.procedure.service import RequestError
 
 if TYPE_CHECKING:
     from needled.daemon import Daemon

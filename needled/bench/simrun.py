@@ -11,8 +11,8 @@ from typing import Any
 
 from needled import config
 from needled.daemon import Daemon
+from needled.procedure.errors import RequestError
 from needled.procedure.machine import State
-from needled.procedure.service import RequestError
 
 REPO = Path(__file__).resolve().parents[2]
 

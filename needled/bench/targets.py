@@ -62,8 +62,8 @@ async def _repetition(
                 continue
             await svc.insertion("start", "bench")
             await svc.insertion("complete", "bench")
-            assert svc.true_tip_mm is not None
-            err = float(np.linalg.norm(np.subtract(svc.true_tip_mm, target)))
+            assert svc.insert.true_tip_mm is not None
+            err = float(np.linalg.norm(np.subtract(svc.insert.true_tip_mm, target)))
             assert svc.last_position is not None
             out.append(
                 {

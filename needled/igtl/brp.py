@@ -20,8 +20,9 @@ import numpy as np
 
 from needled.igtl import codec
 from needled.igtl.server import Reply
+from needled.procedure.errors import RequestError
+from needled.procedure.frames import pose_from_line
 from needled.procedure.machine import WrongState
-from needled.procedure.service import RequestError, pose_from_line
 
 if TYPE_CHECKING:
     from needled.daemon import Daemon
@@ -73,11 +74,11 @@ class BrpHandler:
             return None, Reply(codec.STATUS_NOT_READY, "NOT_READY", str(exc))
         if not plan.reachable:
             return None, Reply(codec.STATUS_CONFIG_ERROR, "UNREACHABLE", plan.step_plan.reason)
-        line = svc.needle_line_mm(plan.step_plan.joints)
+        line = svc.needle.line_mm(plan.step_plan.joints)
         assert line is not None
         top, bottom = line
         pose_robot = pose_from_line(np.asarray(plan.target_robot_mm), bottom - top)
-        return svc.robot_to_scanner(pose_robot, "scanner_ras"), Reply(
+        return svc.frames.to_scanner(pose_robot, "scanner_ras"), Reply(
             message=f"plan {plan.plan_id}: approve at the panel"
         )
 
@@ -86,6 +87,6 @@ class BrpHandler:
         pose = svc.current_needle_pose_robot()
         if pose is None:
             return None
-        if svc.registration is None:
+        if svc.frames.T_robot_ras is None:
             return pose
-        return svc.robot_to_scanner(pose, "scanner_ras")
+        return svc.frames.to_scanner(pose, "scanner_ras")

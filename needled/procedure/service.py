@@ -30,6 +30,9 @@ from needled.motion import events as motion_events
 from needled.motion.component import MotionComponent
 from needled.motion.controller import MotionController, MotionError, MoveStopped
 from needled.procedure.calibrate import CalibrationError, CalibrationResult, Calibrator
+from needled.procedure.errors import RequestError
+from needled.procedure.frames import ScannerRegistration
+from needled.procedure.insert import Insertion, NeedleGeometry
 from needled.procedure.machine import MOVING, ProcedureMachine, State, WrongState
 from needled.procedure.observe import JointObserver, MeasurementError
 from needled.procedure.position import (
@@ -49,10 +52,6 @@ from needled.sim.needle import SimNeedle
 from needled.supervisor import Supervisor
 
 log = logging.getLogger(__name__)
-
-
-class RequestError(Exception):
-    """A request that is well-formed but cannot be served (the API answers 409)."""
 
 
 @dataclass(frozen=True)
@@ -93,26 +92,6 @@ class Plan:
         return out
 
 
-def pose_from_line(point_mm: np.ndarray, direction: np.ndarray) -> np.ndarray:
-    """4 x 4 pose: origin at ``point_mm``, z along ``direction`` (normalised here)."""
-    z = direction / np.linalg.norm(direction)
-    helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    x = np.cross(helper, z)
-    x /= np.linalg.norm(x)
-    m = np.eye(4)
-    m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = x, np.cross(z, x), z, point_mm
-    return m
-
-
-def _from_ras(frame: str) -> np.ndarray:
-    """T_ras_<frame>: LPS and RAS differ by the sign of x and y."""
-    if frame == "scanner_lps":
-        return np.diag([-1.0, -1.0, 1.0, 1.0])
-    if frame == "scanner_ras":
-        return np.eye(4)
-    raise RequestError(f"unknown frame {frame!r}")
-
-
 def _joint_values(joints: dict[str, float]) -> dict[str, float]:
     """Joint values with their unit in the key (``Joint_0_rad``, ``Joint_1_1_mm``)."""
     out = {}
@@ -149,15 +128,14 @@ class ProcedureService:
         self._bus = bus
         self._supervisor = supervisor
         self._observer = JointObserver(bus)
-        self._sim_needle = sim_needle
         self.plan: Plan | None = None
         self.calibration: CalibrationResult | None = None
         self.calibration_error: str | None = None
         self.last_position: PositionResult | None = None
-        self.true_tip_mm: tuple[float, float, float] | None = None
-        # T_robot_scanner_ras (mm): set by a fiducial registration or by OpenIGTLink CLB.
-        self.registration: np.ndarray | None = None
-        self.registration_info: dict[str, Any] | None = None
+        # Set by a fiducial registration or by OpenIGTLink CLB.
+        self.frames = ScannerRegistration()
+        self.needle = NeedleGeometry(kinematics)
+        self.insert = Insertion(machine, journal, self.needle, sim_needle, self._true_joints)
         self._task: asyncio.Task[Any] | None = None
         self._base: StepModel | None = None
         # (loop time received, counts) of the MCU's STATE reports: 50 Hz for 2 s.
@@ -198,6 +176,10 @@ class ProcedureService:
         cam = camera_counts(self.controller.steps, seen)
         gaps = [abs(counts[c] - v) for c, v in cam.items() if c in counts]
         return max(gaps) if gaps else None
+
+    def _true_joints(self) -> dict[str, float] | None:
+        stack = self._motion.stack
+        return None if stack is None or stack.truth is None else stack.truth.joint_positions()
 
     # ----------------------------------------------------------------- lifecycle
     async def start(self) -> None:
@@ -367,9 +349,9 @@ class ProcedureService:
         actor: str,
     ) -> Plan:
         if frame != "robot":
-            target_mm = self.scanner_to_robot_point(target_mm, frame)
+            target_mm = self.frames.to_robot_point(target_mm, frame)
             if entry_mm is not None:
-                entry_mm = self.scanner_to_robot_point(entry_mm, frame)
+                entry_mm = self.frames.to_robot_point(entry_mm, frame)
         if not self.machine.can("plan"):
             raise WrongState(self.machine.state, "plan")
         current = None
@@ -401,69 +383,21 @@ class ProcedureService:
         return self.plan
 
     # ----------------------------------------------------------------- registration
-    def set_registration(self, T_robot_scanner_mm: np.ndarray, source: str, frame: str) -> None:
-        """Load ``T_robot_<frame>`` (4 x 4, mm); stored as robot <- scanner RAS."""
-        m = np.asarray(T_robot_scanner_mm, dtype=float)
-        if m.shape != (4, 4) or not np.isfinite(m).all():
-            raise ValueError("a registration is a finite 4 x 4 matrix")
-        r = m[:3, :3]
-        if not np.allclose(r @ r.T, np.eye(3), atol=1e-4) or np.linalg.det(r) < 0:
-            raise ValueError("the registration's rotation is not a proper rotation")
-        self.registration = m @ _from_ras(frame)
-        self.registration_info = {"source": source, "frame": frame, "time_unix_s": time.time()}
+    def set_registration(self, T_robot_frame_mm: np.ndarray, source: str, frame: str) -> None:
+        """Load ``T_robot_<frame>`` (4 x 4, mm) and journal it; ValueError changes nothing."""
+        record = self.frames.load(T_robot_frame_mm, source, frame)
         self._supervisor.spawn(
             "journal_registration",
-            self._journal.append(
-                "registration.loaded",
-                {**self.registration_info, "T_robot_scanner_ras": self.registration.tolist()},
-            ),
+            self._journal.append("registration.loaded", record),
             forever=False,
         )
-
-    def scanner_to_robot_point(
-        self, point_mm: tuple[float, float, float], frame: str
-    ) -> tuple[float, float, float]:
-        if self.registration is None:
-            raise RequestError(
-                f"frame {frame!r} needs a registration to the robot; none is loaded "
-                "(register first, or send coordinates in the robot frame)"
-            )
-        p = self.registration @ _from_ras(frame) @ np.array([*point_mm, 1.0])
-        return (float(p[0]), float(p[1]), float(p[2]))
-
-    def robot_to_scanner(self, pose_robot: np.ndarray, frame: str) -> np.ndarray:
-        if self.registration is None:
-            raise RequestError("no registration loaded")
-        return np.asarray(
-            np.linalg.inv(_from_ras(frame)) @ np.linalg.inv(self.registration) @ pose_robot
-        )
-
-    def needle_line_mm(self, joints: dict[str, float]) -> tuple[np.ndarray, np.ndarray] | None:
-        """Top guide and nominal tip (robot frame, mm) of the needle at ``joints``."""
-        model, ik = self._kin.model, self._kin.ik
-        if model is None or ik is None:
-            return None
-        g = ik.geo
-        full = dict(joints)
-        if "Joint_3_2" not in full and "Joint_3_1" in full:
-            # The passive bottom slider follows the needle's lateral offset from the top.
-            lateral_m = g.s_y_top * full["Joint_3_1"] + g.top_v0_m
-            full["Joint_3_2"] = g.s_y_bot * (lateral_m - g.bot_v0_m)
-        pts = model.needle_points_m(model.q_from_joints(full))
-        return pts["top_guide"] * 1e3, pts["bottom_guide"] * 1e3
 
     def current_needle_pose_robot(self) -> np.ndarray | None:
         """The needle line where it crosses the skin (z = 0), z axis into the patient."""
         if self._motion.stack is None or not self.controller.calibrated:
             return None
         joints = self.controller.reported_joints()
-        line = None if joints is None else self.needle_line_mm(joints)
-        if line is None:
-            return None
-        top, bottom = line
-        d = bottom - top
-        at_skin = top + d * (top[2] / (top[2] - bottom[2])) if top[2] != bottom[2] else top
-        return pose_from_line(at_skin, d)
+        return None if joints is None else self.needle.pose_at_skin(joints)
 
     # ----------------------------------------------------------------- positioning
     async def approve(self, plan_id: str, actor: str) -> None:
@@ -497,76 +431,9 @@ class ProcedureService:
 
     # ----------------------------------------------------------------- insertion
     def guidance(self) -> dict[str, Any]:
-        """What the clinician needs to push the needle: the depth, from the skin and guide."""
-        if self.plan is None or self.machine.state not in (
-            State.POSITIONED,
-            State.INSERTING,
-            State.INSERTED,
-        ):
-            return {"active": False}
-        sp = self.plan.step_plan
-        top_to_tip = self._top_to_tip_m(sp) * 1000.0
-        return {
-            "active": True,
-            "plan_id": self.plan.plan_id,
-            "insertion_depth_mm": round(sp.insertion_depth_mm, 2),
-            "push_from_top_guide_mm": round(top_to_tip, 2),
-            # No needle-hub marker on this robot yet: depth is not measured live.
-            "measured_depth_mm": None,
-        }
-
-    def _top_to_tip_m(self, sp: StepPlan) -> float:
-        model = self._kin.model
-        assert model is not None
-        pts = model.needle_points_m(model.q_from_joints(sp.joints))
-        return float(np.linalg.norm(pts["needle_tip_1"] - pts["top_guide"]))
+        return self.insert.guidance(self.plan)
 
     async def insertion(self, action: str, actor: str) -> None:
-        trigger = {
-            "start": "insert",
-            "complete": "insertion_complete",
-            "retract": "retract",
-            # Out of the patient: READY, or UNCALIBRATED if the zero was lost meanwhile.
-            "retracted": "retraction_done"
-            if self.machine.position_known
-            else "retraction_done_uncalibrated",
-        }[action]
-        if not self.machine.can(trigger):
-            raise WrongState(self.machine.state, trigger)
-        if trigger == "insertion_complete":
-            await self._record_final_needle(actor)
-        await self.machine.fire(trigger, f"{action} confirmed by {actor}", actor)
+        trigger = await self.insert.act(action, actor, self.plan)
         if trigger.startswith("retraction_done"):
             self.plan = None
-            self.true_tip_mm = None
-
-    async def _record_final_needle(self, actor: str) -> None:
-        assert self.plan is not None
-        sp = self.plan.step_plan
-        record: dict[str, Any] = {
-            "plan_id": self.plan.plan_id,
-            "target_robot_mm": list(self.plan.target_robot_mm),
-            "predicted_tip_error_mm": sp.tip_error_mm,
-            "actor": actor,
-        }
-        truth = self._sim_truth_tip_mm(sp)
-        if truth is not None:
-            self.true_tip_mm = truth
-            record["sim_true_tip_mm"] = list(truth)
-            record["sim_true_error_mm"] = float(
-                np.linalg.norm(np.subtract(truth, self.plan.target_robot_mm))
-            )
-        await self._journal.append("needle.final", record)
-
-    def _sim_truth_tip_mm(self, sp: StepPlan) -> tuple[float, float, float] | None:
-        """Where the simulated hand insertion really put the tip (truth), robot frame mm."""
-        stack = self._motion.stack
-        if self._sim_needle is None or stack is None or stack.truth is None:
-            return None
-        # The true motor positions, with the passive slider solved from them (not planned).
-        planned = {j: v for j, v in sp.joints.items() if j != "Joint_3_2"}
-        line = self.needle_line_mm({**planned, **stack.truth.joint_positions()})
-        assert line is not None
-        top_m, bottom_m = line[0] / 1e3, line[1] / 1e3
-        tip = self._sim_needle.insert(top_m, bottom_m, self._top_to_tip_m(sp))
-        return (float(tip[0] * 1e3), float(tip[1] * 1e3), float(tip[2] * 1e3))

@@ -44,7 +44,7 @@ async def test_fiducial_registration_recovers_a_known_transform(
     # a target sent in scanner LPS lands where the registration says (robot frame)
     loaded = (await client.get("/api/v1/registration", headers=PLANNER)).json()
     assert loaded["loaded"] and loaded["frame"] == "scanner_lps"
-    p = daemon.service.scanner_to_robot_point(tuple(scanner[0]), "scanner_lps")
+    p = daemon.service.frames.to_robot_point(tuple(scanner[0]), "scanner_lps")
     assert np.allclose(p, robot[0], atol=1.5)
 
 
@@ -59,7 +59,7 @@ async def test_degenerate_or_missing_registration_is_refused(
         json={"frame": "scanner_ras", "fiducials": collinear},
     )
     assert r.status_code == 422 and "collinear" in r.json()["detail"]
-    assert daemon.service.registration is None  # nothing changed
+    assert daemon.service.frames.T_robot_ras is None  # nothing changed
     r = await client.post(
         "/api/v1/targets", headers=PLANNER, json={"frame": "scanner_ras", "target_mm": [0, 0, -30]}
     )
@@ -98,8 +98,8 @@ async def test_slicer_over_openigtlink(daemon: Daemon) -> None:
     writer.write(codec.encode("TRANSFORM", "CLB_2", codec.encode_transform(reg)))
     assert (await _read(reader))[0].device == "ACK_2"
     assert codec.decode_status((await _read(reader))[1]).code == codec.STATUS_OK
-    assert daemon.service.registration is not None
-    assert np.allclose(daemon.service.registration[:3, 3], [-10.0, -20.0, -30.0])
+    assert daemon.service.frames.T_robot_ras is not None
+    assert np.allclose(daemon.service.frames.T_robot_ras[:3, 3], [-10.0, -20.0, -30.0])
     writer.write(codec.encode("TRANSFORM", "TGT_3", codec.encode_transform(np.eye(4))))
     assert (await _read(reader))[0].device == "ACK_3"
     status = codec.decode_status((await _read(reader))[1])

@@ -159,10 +159,10 @@ async def register(request: Request, body: RegistrationRequest, principal: Plann
 @router.get("/registration")
 async def get_registration(request: Request, _: Planner) -> Any:
     svc = _service(request)
-    if svc.registration is None:
+    if svc.frames.T_robot_ras is None:
         return {"loaded": False}
     return {
         "loaded": True,
-        **(svc.registration_info or {}),
-        "T_robot_scanner_ras": svc.registration.tolist(),
+        **(svc.frames.info or {}),
+        "T_robot_scanner_ras": svc.frames.T_robot_ras.tolist(),
     }

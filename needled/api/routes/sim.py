@@ -56,7 +56,7 @@ async def truth(request: Request, _: Planner) -> Any:
             }
             for t in stack.truth.truth()
         ],
-        "needle_tip_mm": list(service.true_tip_mm) if service.true_tip_mm else None,
+        "needle_tip_mm": list(tip) if (tip := service.insert.true_tip_mm) else None,
     }
 
 

@@ -1,0 +1,152 @@
+"""Insertion: the clinician pushes the needle by hand along the line the robot holds.
+
+The robot never moves the needle along its axis. Once POSITIONED, guidance gives the depth
+to push: the planned depth below the skin and, what the hand measures, the push from the
+top guide to the tip. The clinician confirms each step (start, complete, retract, needle
+out); the transition table decides what each confirmation may do, and only "needle out"
+lets the robot move again. At "complete" the final needle is journaled: the plan's
+predicted tip error and, in simulation, the true tip of the simulated hand insertion.
+
+The depth is not measured live: this robot has no needle-hub marker yet, so
+``measured_depth_mm`` stays None rather than repeating the plan's number.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from needled.journal import Journal
+from needled.kinematics.service import Kinematics
+from needled.kinematics.stepplan import StepPlan
+from needled.procedure.frames import pose_from_line
+from needled.procedure.machine import ProcedureMachine, State, WrongState
+from needled.sim.needle import SimNeedle
+
+if TYPE_CHECKING:
+    from needled.procedure.service import Plan
+
+GUIDED_STATES = (State.POSITIONED, State.INSERTING, State.INSERTED)
+
+
+class NeedleGeometry:
+    """Where the needle lies for given joint values, from the URDF model."""
+
+    def __init__(self, kinematics: Kinematics) -> None:
+        self._kin = kinematics
+
+    def line_mm(self, joints: dict[str, float]) -> tuple[np.ndarray, np.ndarray] | None:
+        """Top guide and nominal tip (robot frame, mm) of the needle at ``joints``."""
+        model, ik = self._kin.model, self._kin.ik
+        if model is None or ik is None:
+            return None
+        g = ik.geo
+        full = dict(joints)
+        if "Joint_3_2" not in full and "Joint_3_1" in full:
+            # The passive bottom slider follows the needle's lateral offset from the top.
+            lateral_m = g.s_y_top * full["Joint_3_1"] + g.top_v0_m
+            full["Joint_3_2"] = g.s_y_bot * (lateral_m - g.bot_v0_m)
+        pts = model.needle_points_m(model.q_from_joints(full))
+        return pts["top_guide"] * 1e3, pts["bottom_guide"] * 1e3
+
+    def top_to_tip_m(self, joints: dict[str, float]) -> float:
+        model = self._kin.model
+        assert model is not None
+        pts = model.needle_points_m(model.q_from_joints(joints))
+        return float(np.linalg.norm(pts["needle_tip_1"] - pts["top_guide"]))
+
+    def pose_at_skin(self, joints: dict[str, float]) -> np.ndarray | None:
+        """The needle line where it crosses the skin (z = 0), z axis into the patient."""
+        line = self.line_mm(joints)
+        if line is None:
+            return None
+        top, bottom = line
+        d = bottom - top
+        at_skin = top + d * (top[2] / (top[2] - bottom[2])) if top[2] != bottom[2] else top
+        return pose_from_line(at_skin, d)
+
+
+class Insertion:
+    """Guidance, the clinician's confirmations, and the final needle record."""
+
+    def __init__(
+        self,
+        machine: ProcedureMachine,
+        journal: Journal,
+        geometry: NeedleGeometry,
+        sim_needle: SimNeedle | None = None,
+        true_joints: Callable[[], dict[str, float] | None] | None = None,
+    ) -> None:
+        self._machine = machine
+        self._journal = journal
+        self._geo = geometry
+        self._sim_needle = sim_needle
+        self._true_joints = true_joints
+        # Where the simulated hand put the tip (robot frame, mm); simulation only.
+        self.true_tip_mm: tuple[float, float, float] | None = None
+
+    def guidance(self, plan: Plan | None) -> dict[str, Any]:
+        """What the clinician needs to push the needle: the depth, from the skin and guide."""
+        if plan is None or self._machine.state not in GUIDED_STATES:
+            return {"active": False}
+        sp = plan.step_plan
+        return {
+            "active": True,
+            "plan_id": plan.plan_id,
+            "insertion_depth_mm": round(sp.insertion_depth_mm, 2),
+            "push_from_top_guide_mm": round(self._geo.top_to_tip_m(sp.joints) * 1000.0, 2),
+            "measured_depth_mm": None,  # no needle-hub marker: not measured live
+        }
+
+    async def act(self, action: str, actor: str, plan: Plan | None) -> str:
+        """Fire the transition the clinician confirmed; returns its trigger."""
+        trigger = {
+            "start": "insert",
+            "complete": "insertion_complete",
+            "retract": "retract",
+            # Out of the patient: READY, or UNCALIBRATED if the zero was lost meanwhile.
+            "retracted": "retraction_done"
+            if self._machine.position_known
+            else "retraction_done_uncalibrated",
+        }[action]
+        if not self._machine.can(trigger):
+            raise WrongState(self._machine.state, trigger)
+        if trigger == "insertion_complete":
+            assert plan is not None  # INSERTING is reached only through a plan
+            await self._record_final_needle(plan, actor)
+        await self._machine.fire(trigger, f"{action} confirmed by {actor}", actor)
+        if trigger.startswith("retraction_done"):
+            self.true_tip_mm = None
+        return trigger
+
+    async def _record_final_needle(self, plan: Plan, actor: str) -> None:
+        sp = plan.step_plan
+        record: dict[str, Any] = {
+            "plan_id": plan.plan_id,
+            "target_robot_mm": list(plan.target_robot_mm),
+            "predicted_tip_error_mm": sp.tip_error_mm,
+            "actor": actor,
+        }
+        truth = self._sim_truth_tip_mm(sp)
+        if truth is not None:
+            self.true_tip_mm = truth
+            record["sim_true_tip_mm"] = list(truth)
+            record["sim_true_error_mm"] = float(
+                np.linalg.norm(np.subtract(truth, plan.target_robot_mm))
+            )
+        await self._journal.append("needle.final", record)
+
+    def _sim_truth_tip_mm(self, sp: StepPlan) -> tuple[float, float, float] | None:
+        """Where the simulated hand insertion really put the tip (truth), robot frame mm."""
+        true = self._true_joints() if self._true_joints is not None else None
+        if self._sim_needle is None or true is None:
+            return None
+        # The true motor positions, with the passive slider solved from them (not planned).
+        planned = {j: v for j, v in sp.joints.items() if j != "Joint_3_2"}
+        line = self._geo.line_mm({**planned, **true})
+        assert line is not None
+        top_m, bottom_m = line[0] / 1e3, line[1] / 1e3
+        tip = self._sim_needle.insert(top_m, bottom_m, self._geo.top_to_tip_m(sp.joints))
+        return (float(tip[0] * 1e3), float(tip[1] * 1e3), float(tip[2] * 1e3))
