@@ -231,12 +231,13 @@ class Daemon:
         await self.service.emergency_stop(reason, actor)
 
     def _latest_joints(self) -> tuple[float, dict[str, float]] | None:
-        """The latest camera frame's capture time (loop clock) and valid joints (m, rad)."""
+        """The latest camera frame's capture time (loop clock) and the joints it measured
+        (m, rad): valid and seen, not predicted by a coasting tracker."""
         pipeline = self.vision.pipeline if self.vision is not None else None
         latest = pipeline.latest if pipeline is not None else None
         if latest is None:
             return None
-        return latest.capture_s, {r.joint: r.q for r in latest.joints if r.valid}
+        return latest.capture_s, {r.joint: r.q for r in latest.joints if r.valid and not r.coasted}
 
     def _latest_frame_s(self) -> float | None:
         pipeline = self.vision.pipeline if self.vision is not None else None

@@ -60,7 +60,9 @@ class JointObserver:
                         continue  # exposed before the robot settled
                     for j in joints:
                         r = m.reading(j)
-                        if r is not None and r.valid and math.isfinite(r.q):
+                        # Only frames that saw the markers: a coasting track repeats
+                        # its prediction, which cannot show a step lost meanwhile.
+                        if r is not None and r.valid and not r.coasted and math.isfinite(r.q):
                             if len(samples[j]) < frames:
                                 samples[j].append(r.q)
                         else:

@@ -27,6 +27,8 @@ class Monitor(Protocol):
     name: str
     # States in which the monitor applies; a camera going stale matters only while moving.
     active_in: frozenset[State]
+    # Whether a trip also means the step counts no longer say where the robot is.
+    position_lost: bool
 
     def check(self, now_s: float) -> str | None:
         """A reason to shut down now, or None while all is well."""
@@ -40,6 +42,7 @@ class LoopLagMonitor:
     limit_ms: float
     name: str = "loop_lag"
     active_in: frozenset[State] = MOVING
+    position_lost: bool = False
 
     def check(self, now_s: float) -> str | None:
         last = self.probe.snapshot()["last_ms"]
@@ -57,6 +60,7 @@ class FreshnessMonitor:
     max_age_ms: float
     what: str
     active_in: frozenset[State] = MOVING
+    position_lost: bool = False
 
     def check(self, now_s: float) -> str | None:
         seen = self.last_seen_s()
@@ -70,7 +74,7 @@ class FreshnessMonitor:
 
 @dataclass
 class ThresholdMonitor:
-    """A measured quantity (e.g. following error in mm) above its limit."""
+    """A measured quantity (e.g. following error in steps) above its limit."""
 
     name: str
     value: Callable[[], float | None]
@@ -78,6 +82,7 @@ class ThresholdMonitor:
     what: str
     unit: str
     active_in: frozenset[State] = MOVING
+    position_lost: bool = False
 
     def check(self, now_s: float) -> str | None:
         v = self.value()
@@ -103,8 +108,11 @@ class SafetySupervisor:
         self.shutdowns = 0
         self.last_reason: str | None = None
 
-    async def shutdown(self, reason: str, source: str = "safety") -> None:
-        """The one way to a safe state: halt motion, latch FAULT, journal it."""
+    async def shutdown(
+        self, reason: str, source: str = "safety", position_lost: bool = False
+    ) -> None:
+        """The one way to a safe state: halt motion, latch FAULT, journal it. With
+        ``position_lost`` the later reset lands in UNCALIBRATED."""
         self.shutdowns += 1
         self.last_reason = f"{source}: {reason}"
         log.error("safety shutdown", extra={"source": source, "reason": reason})
@@ -112,18 +120,20 @@ class SafetySupervisor:
         # retries; then halt (even if it fails, the state already says the truth).
         if self._procedure.state != State.FAULT:
             self._procedure.latch_now("fault", self.last_reason, source)
+        if position_lost:
+            await self._procedure.lose_position(self.last_reason)
         try:
             await self._halt(reason)
         finally:
             await self._procedure.flush()
 
-    def check_once(self, now_s: float) -> tuple[str, str] | None:
+    def check_once(self, now_s: float) -> tuple[Monitor, str] | None:
         state = self._procedure.state
         for monitor in self.monitors:
             if state in monitor.active_in:
                 reason = monitor.check(now_s)
                 if reason is not None:
-                    return monitor.name, reason
+                    return monitor, reason
         return None
 
     async def run(self) -> None:
@@ -131,5 +141,6 @@ class SafetySupervisor:
         while True:
             tripped = self.check_once(loop.time())
             if tripped is not None:
-                await self.shutdown(tripped[1], source=tripped[0])
+                monitor, reason = tripped
+                await self.shutdown(reason, monitor.name, monitor.position_lost)
             await asyncio.sleep(self.period_s)

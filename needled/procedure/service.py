@@ -156,6 +156,8 @@ class ProcedureService:
                     "steps",
                     # Only once calibrated: before that the camera's zero is unknown.
                     active_in=frozenset({State.POSITIONING}),
+                    # The motors are not where the MCU counted them: the zero is gone.
+                    position_lost=True,
                 )
             )
         self.safety = SafetySupervisor(machine, self._halt, monitors)

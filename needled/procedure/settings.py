@@ -32,10 +32,9 @@ class ProcedureConfig(Section):
     max_corrections: int = Field(default=3, ge=0, le=10)
     # Camera silent this long during motion -> safety shutdown (ms).
     camera_max_age_ms: float = Field(default=500.0, ge=50.0, le=10_000.0)
-    # Following error: camera vs MCU-reported joints during a move, in steps.
-    # None = off (the default): the camera's readings while the robot moves are not yet
-    # trustworthy enough to judge following error (see config.toml).
-    following_error_max_steps: float | None = Field(default=None, gt=0.0, le=50.0)
+    # Following error while positioning: camera vs the MCU's count at the frame's exposure,
+    # in steps; None = off. 4 steps is twice the worst seen at 8 steps/s (see config.toml).
+    following_error_max_steps: float | None = Field(default=4.0, gt=0.0, le=50.0)
     # Event-loop lag during motion beyond this -> safety shutdown (ms).
     loop_lag_limit_ms: float = Field(default=150.0, ge=5.0, le=5000.0)
     # Longest a camera measurement may take before it is a failure (s).

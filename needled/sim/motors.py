@@ -93,6 +93,9 @@ class SimMotors:
         self._steps: list[list[int]] = [[0] * m for m in self._motors]
         self._mech_phase: list[list[int]] = [[0] * m for m in self._motors]
         self._lost: list[list[int]] = [[0] * m for m in self._motors]
+        # Fault injection: channels whose motors do not follow their valves (an air line
+        # off or a jammed rack); every step they are driven is lost.
+        self.stalled: set[int] = set()
         # Where the rack's teeth sit relative to the joint's zero: fixed by assembly, so drawn
         # once per robot, not per power-up. It makes the true zero fall between steps, as on
         # the real robot, so calibration must estimate a fraction of a step.
@@ -139,7 +142,7 @@ class SimMotors:
                 continue
             delta = 1 if diff == 1 else -1
             new = self._steps[channel][m] + delta
-            lost = not lo <= new <= hi
+            lost = not lo <= new <= hi or channel in self.stalled
             p = self._cfg.lost_step_probability_any_rate
             if rate_hz > self._cfg.lost_step_rate_threshold_hz:
                 p = max(p, self._cfg.lost_step_probability)

@@ -169,6 +169,9 @@ class JointReading:
     distance_sigma_mm: float | None
     pairs_used: int
     valid: bool
+    # A marker it rests on was predicted this frame, not seen (hidden, or its disc cut):
+    # good enough to show, not to judge a move by.
+    coasted: bool = False
 
 
 @dataclass(frozen=True)
@@ -257,7 +260,11 @@ class JointSolver:
         n_eff = min(self._scale_n, self.cfg.scale_window_frames)
         self.scale_sigma = math.sqrt(1.0 / den / n_eff)
 
-    def solve(self, points: Mapping[str, MarkerPoint]) -> dict[str, JointReading]:
+    def solve(
+        self, points: Mapping[str, MarkerPoint], coasting: frozenset[str] = frozenset()
+    ) -> dict[str, JointReading]:
+        """Joint readings from marker points; ``coasting`` names the markers whose point is
+        a prediction this frame."""
         if self.cfg.scale_from_rigid_pairs and self._rigid:
             self._update_scale(points)
         k_scale = self.scale if self.cfg.scale_from_rigid_pairs else 1.0
@@ -315,6 +322,7 @@ class JointSolver:
                 primary[1] if primary else None,
                 len(used),
                 valid,
+                any(c.a in coasting or c.b in coasting for c, _, _ in used),
             )
         return out
 

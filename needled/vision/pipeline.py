@@ -193,7 +193,8 @@ class VisionPipeline:
                 else:
                     obs = tracker.update(frame)
                 points = points_from_observations(obs, frame.intrinsics, radius)
-                readings = solver.solve(points)
+                coasting = frozenset(n for n, o in obs.items() if o.status != "ok")
+                readings = solver.solve(points, coasting)
             except Exception:  # one bad frame must not stop the camera: count it
                 errors += 1
                 log.exception("vision frame failed", extra={"seq": frame.seq})

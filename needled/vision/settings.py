@@ -141,6 +141,9 @@ class TrackConfig(Section):
     # twice as fast as area, and a cut of 5 % of the diameter already moves the centroid
     # by 2 % of the radius, which the area test alone lets through.
     occlusion_shape_drop: float = Field(default=0.01, gt=0.0, le=1.0)
+    # A blob judged cut this many frames in a row is taken as it is and its shape learned
+    # again: a disc seen at a new angle must not coast for ever.
+    occlusion_max_frames: int = Field(default=20, ge=1, le=10_000)
 
 
 class MeasureConfig(Section):

@@ -126,6 +126,7 @@ class _Track:
     area_px: float
     t_s: float
     shape: float = 1.0  # minor / major axis ratio while unhidden, at rest
+    held: int = 0  # frames in a row its visible blob was judged cut
     misses: int = 0
     dt_s: float = 0.0  # time since the frame before
 
@@ -281,10 +282,16 @@ class OursTracker:
         occluded = best.area_px < tc.occlusion_area_frac * expected or (
             still and ratio < tr.shape - tc.occlusion_shape_drop
         )
-        if occluded:
+        if occluded and tr.held < tc.occlusion_max_frames:
             # A partly hidden disc pulls the centroid off centre: keep the prediction (the
             # blob is still this marker's, so no other track may take it).
+            tr.held += 1
             return self._observation(tr, "coast"), best
+        if occluded:
+            # Judged cut for too long: more likely the disc itself looks different now
+            # (seen at another angle). Take it as it is and learn its shape again.
+            tr.shape, tr.area_px = ratio, best.area_px
+        tr.held = 0
         r = tc.kalman_measurement_px
         tr.ku.update(best.u_px, r)
         tr.kv.update(best.v_px, r)

@@ -99,9 +99,9 @@ async def test_calibrate_plan_approve_position_insert_retract(
             following.append(gap)
         await asyncio.sleep(0.05)
     assert d.state == "POSITIONED"
-    # Measured, not enforced by default (see [procedure] in config.toml): the camera's view of
-    # a moving robot is followed, and the gap is a number of steps, not noise.
-    assert len(following) > 10 and all(0.0 <= g < 60.0 for g in following)
+    # The safety monitor judged the move from the camera throughout, within its limit.
+    assert "following_error" in [m.name for m in d.service.safety.monitors]
+    assert len(following) > 10 and all(0.0 <= g < 4.0 for g in following)
 
     guidance = (await c.get("/api/v1/insertion", headers=PLANNER)).json()["guidance"]
     assert guidance["insertion_depth_mm"] == pytest.approx(plan["insertion_depth_mm"], abs=0.01)
@@ -210,6 +210,35 @@ async def test_link_loss_mid_move_faults_and_requires_recalibration(
             assert r.status_code == 409 and d.state == "FAULT", r.text
             await asyncio.sleep(0.3)
     assert r.json()["state"] == "UNCALIBRATED"
+
+
+@pytest.mark.asyncio
+async def test_stalled_motor_mid_move_trips_following_error_and_loses_the_zero(
+    sim: tuple[Daemon, httpx.AsyncClient],
+) -> None:
+    d, c = sim
+    await _calibrate(c)
+    plan = (
+        await c.post(
+            "/api/v1/targets", headers=PLANNER, json={"frame": "robot", "target_mm": [25, 20, -45]}
+        )
+    ).json()
+    counts = d.service.controller.reported_steps or {}
+    travel = {int(ch): abs(s - counts[int(ch)]) for ch, s in plan["steps"].items()}
+    channel = max(travel, key=lambda ch: travel[ch])
+    assert travel[channel] >= 15  # long enough to stall half way
+    await c.post(f"/api/v1/plans/{plan['plan_id']}/approve", headers=CLINICIAN)
+    await asyncio.sleep(0.4)
+    fault = {"kind": "motor_stall", "channel": channel, "stalled": True}
+    r = await c.post("/api/v1/sim/faults", headers=SERVICE, json=fault)
+    assert r.status_code == 200
+    # The MCU keeps counting steps the motor does not make; the camera sees it stand still.
+    assert await _wait_state(c, "POSITIONING", 10) == "FAULT"
+    status = (await c.get("/api/v1/status")).json()
+    assert "following error" in status["fault_reason"]
+    await c.post("/api/v1/sim/faults", headers=SERVICE, json={**fault, "stalled": False})
+    r = await c.post("/api/v1/reset", headers=CLINICIAN)
+    assert r.json()["state"] == "UNCALIBRATED"  # the counts no longer say where it is
 
 
 @pytest.mark.asyncio

@@ -39,8 +39,8 @@ async def test_stale_feed_during_motion_halts_then_latches_fault(tmp_path: Path)
     safety = SafetySupervisor(m, halt, [mon], period_ms=5)
     assert safety.check_once(0.05) is None
     tripped = safety.check_once(0.25)
-    assert tripped == ("camera", "camera frame is 250 ms old (limit 100 ms)")
-    await safety.shutdown(tripped[1], tripped[0])
+    assert tripped == (mon, "camera frame is 250 ms old (limit 100 ms)")
+    await safety.shutdown(tripped[1], tripped[0].name)
     assert halted == ["camera frame is 250 ms old (limit 100 ms)"]
     assert m.state == State.FAULT and m.latched_reason == "camera: " + halted[0]
     records = await journal.query(kind="procedure.transition")
@@ -85,7 +85,9 @@ async def test_run_loop_trips_on_threshold_and_lag(tmp_path: Path) -> None:
         halts.append(reason)
 
     error = [0.1]
-    follow = ThresholdMonitor("following", lambda: error[0], 0.5, "following error", "mm")
+    follow = ThresholdMonitor(
+        "following", lambda: error[0], 0.5, "following error", "mm", position_lost=True
+    )
     probe = LoopLagProbe(interval_ms=10)
     lag = LoopLagMonitor(probe, limit_ms=50)
     safety = SafetySupervisor(m, halt, [lag, follow], period_ms=5)
@@ -97,11 +99,20 @@ async def test_run_loop_trips_on_threshold_and_lag(tmp_path: Path) -> None:
     task.cancel()
     assert halts == ["following error 0.800 mm exceeds 0.500 mm"]
     assert m.state == State.FAULT
+    # The motors are not where they were counted: the reset must not trust the zero.
+    assert m.position_known is False
+    assert (await m.reset("clinician")).state == "UNCALIBRATED"
     probe.record(80.0)
     m2 = ProcedureMachine(journal, EventBus())
     await m2.fire("calibrate", "t")
     assert SafetySupervisor(m2, halt, [lag]).check_once(0.0) == (
-        "loop_lag",
+        lag,
         "event-loop lag 80.0 ms exceeds 50.0 ms during motion",
     )
+    # A lag trip stops the robot where it was counted: the zero survives the reset.
+    m3 = ProcedureMachine(journal, EventBus())
+    for trigger in ("calibrate", "calibration_done", "plan", "approve"):
+        await m3.fire(trigger, "t")
+    await SafetySupervisor(m3, halt, [lag]).shutdown("lag", "loop_lag")
+    assert (await m3.reset("clinician")).state == "READY"
     await journal.stop()

@@ -19,11 +19,14 @@ Probability = Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)]
 
 
 class FaultRequest(ApiModel):
-    kind: Literal["mcu_reset", "estop_pin", "link_bytes"] = Field(
+    kind: Literal["mcu_reset", "estop_pin", "link_bytes", "motor_stall"] = Field(
         description="mcu_reset: the MCU reboots (position lost); estop_pin: the e-stop "
-        "input; link_bytes: byte faults on the serial line in both directions"
+        "input; link_bytes: byte faults on the serial line in both directions; "
+        "motor_stall: a channel's motors stop following their valves (air line off)"
     )
     pressed: bool | None = Field(default=None, description="estop_pin: pressed or released")
+    channel: int | None = Field(default=None, ge=0, description="motor_stall: the channel")
+    stalled: bool | None = Field(default=None, description="motor_stall: on or off")
     drop_probability: Probability | None = None
     corrupt_probability: Probability | None = None
 
@@ -71,6 +74,14 @@ async def inject(request: Request, body: FaultRequest, _: Service) -> Any:
         if body.pressed is None:
             raise HTTPException(422, "estop_pin needs pressed: true or false")
         mcu.set_estop(body.pressed)
+    elif body.kind == "motor_stall":
+        if body.channel is None or body.stalled is None:
+            raise HTTPException(422, "motor_stall needs channel and stalled")
+        if body.channel >= stack.truth.channels:
+            raise HTTPException(
+                422, f"channel {body.channel}: the robot has {stack.truth.channels}"
+            )
+        (stack.truth.stalled.add if body.stalled else stack.truth.stalled.discard)(body.channel)
     else:
         if body.drop_probability is None and body.corrupt_probability is None:
             raise HTTPException(422, "link_bytes needs drop_probability or corrupt_probability")
