@@ -86,6 +86,8 @@ async function showGuidance() {
     if (!g.active) return;
     $("#push").textContent = `${g.push_from_top_guide_mm.toFixed(1)} mm`;
     $("#depth").textContent = `${g.insertion_depth_mm.toFixed(1)} mm`;
+    $("#tip-error").textContent =
+      g.predicted_tip_error_mm === null ? "not measured" : `${g.predicted_tip_error_mm.toFixed(2)} mm`;
   } catch (_) { /* shown again on the next refresh */ }
 }
 

@@ -30,17 +30,44 @@ def target_grid(depth_mm: float) -> list[tuple[float, float, float]]:
     return [(x, y, -depth_mm) for y in (-10.0, 10.0) for x in np.arange(-30.0, 31.0, 10.0)]
 
 
+async def _calibrate(d: Daemon, seed: int, failures: list[str]) -> bool:
+    """Calibrate as the clinician would: a failed calibration is reported and tried again
+    once. False after a second failure: the repetition's remaining targets are not tried."""
+    for _ in range(2):
+        try:
+            await simrun.calibrate(d)
+            return True
+        except RuntimeError as exc:
+            print(f"seed {seed}: calibration failed: {exc}", file=sys.stderr, flush=True)
+            failures.append(f"seed {seed}: {exc}")
+    return False
+
+
 async def _repetition(
-    seed: int, tmp: Path, targets: list[tuple[float, float, float]], lag: simrun.LagRecorder
+    seed: int,
+    tmp: Path,
+    targets: list[tuple[float, float, float]],
+    lag: simrun.LagRecorder,
+    calibration_failures: list[str],
 ) -> list[dict[str, Any]]:
     d = Daemon(simrun.bench_config(seed, tmp))
     await d.start()
     lag_task = asyncio.get_running_loop().create_task(lag.run())
-    out = []
+    out: list[dict[str, Any]] = []
     try:
-        await simrun.calibrate(d)
+        calibrated = await _calibrate(d, seed, calibration_failures)
         svc = d.service
         for target in targets:
+            if not calibrated:
+                out.append(
+                    {
+                        "target_mm": target,
+                        "reachable": True,
+                        "failed": True,
+                        "reason": "not calibrated",
+                    }
+                )
+                continue
             plan = await svc.submit_target("robot", target, None, None, "bench")
             if not plan.reachable:
                 out.append(
@@ -58,7 +85,7 @@ async def _repetition(
                 )
                 await svc.reset("bench")
                 if d.state == State.UNCALIBRATED:
-                    await simrun.calibrate(d)
+                    calibrated = await _calibrate(d, seed, calibration_failures)
                 continue
             await svc.insertion("start", "bench")
             await svc.insertion("complete", "bench")
@@ -91,9 +118,11 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
     targets = target_grid(args.depth_mm)[: args.targets]
     lag = simrun.LagRecorder()
     results: list[list[dict[str, Any]]] = []
+    calibration_failures: list[str] = []
     with simrun.temp_dir() as tmp:
         for r in range(args.repetitions):
-            results.append(await _repetition(args.seed + r, Path(tmp), targets, lag))
+            rep = await _repetition(args.seed + r, Path(tmp), targets, lag, calibration_failures)
+            results.append(rep)
             # Partial results survive an interrupted run.
             print(
                 json.dumps({"repetition": r, "results": results[-1]}), file=sys.stderr, flush=True
@@ -128,9 +157,10 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
         "per_target": per_target,
         "loop_lag_p99_ms": simrun.pct(lag.samples_ms, 99),
         "loop_lag_max_ms": max(lag.samples_ms),
-        "camera_fps_mean": float(np.mean([rep[0]["camera_fps"] for rep in results])),
+        "camera_fps_mean": float(np.mean([o["camera_fps"] for rep in results for o in rep])),
         "lost_steps_corrected": corrected,
         "positioning_failures": failures,
+        "calibration_failures": calibration_failures,
         "baseline": {
             "name": "same plans with every joint rounded to its nearest step (tip error "
             "of the plan alone, before needle play and hand depth error)",

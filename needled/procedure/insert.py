@@ -57,6 +57,16 @@ class NeedleGeometry:
         pts = model.needle_points_m(model.q_from_joints(joints))
         return float(np.linalg.norm(pts["needle_tip_1"] - pts["top_guide"]))
 
+    def tip_mm(self, joints: dict[str, float], plan: StepPlan) -> np.ndarray:
+        """Where the tip reaches when pushed the plan's depth along the line the actuated
+        ``joints`` hold (passive joints from the plan, the bottom slider solved)."""
+        planned = {j: v for j, v in plan.joints.items() if j != "Joint_3_2"}
+        line = self.line_mm({**planned, **joints})
+        assert line is not None
+        top, bottom = line
+        axis = (bottom - top) / np.linalg.norm(bottom - top)
+        return top + axis * self.top_to_tip_m(plan.joints) * 1000.0
+
     def pose_at_skin(self, joints: dict[str, float]) -> np.ndarray | None:
         """The needle line where it crosses the skin (z = 0), z axis into the patient."""
         line = self.line_mm(joints)
@@ -87,8 +97,11 @@ class Insertion:
         # Where the simulated hand put the tip (robot frame, mm); simulation only.
         self.true_tip_mm: tuple[float, float, float] | None = None
 
-    def guidance(self, plan: Plan | None) -> dict[str, Any]:
-        """What the clinician needs to push the needle: the depth, from the skin and guide."""
+    def guidance(
+        self, plan: Plan | None, positioned_tip_error_mm: float | None = None
+    ) -> dict[str, Any]:
+        """What the clinician needs to push the needle: the depth, from the skin and guide,
+        and how far from the target the line the camera measured would put the tip."""
         if plan is None or self._machine.state not in GUIDED_STATES:
             return {"active": False}
         sp = plan.step_plan
@@ -97,6 +110,9 @@ class Insertion:
             "plan_id": plan.plan_id,
             "insertion_depth_mm": round(sp.insertion_depth_mm, 2),
             "push_from_top_guide_mm": round(self._geo.top_to_tip_m(sp.joints) * 1000.0, 2),
+            "predicted_tip_error_mm": None
+            if positioned_tip_error_mm is None
+            else round(positioned_tip_error_mm, 3),
             "measured_depth_mm": None,  # no needle-hub marker: not measured live
         }
 

@@ -51,6 +51,7 @@ class JointObserver:
         sub = self._bus.subscribe(VISION_JOINTS.name, maxsize=frames * 4 + 16)
         samples: dict[str, list[float]] = {j: [] for j in joints}
         missing: dict[str, int] = dict.fromkeys(joints, 0)
+        hidden: tuple[str, ...] = ()
         try:
             async with asyncio.timeout(timeout_s):
                 while min(len(v) for v in samples.values()) < frames:
@@ -58,6 +59,7 @@ class JointObserver:
                     m: JointMeasurement = event.payload
                     if m.capture_s < start_s:
                         continue  # exposed before the robot settled
+                    hidden = m.markers_hidden
                     for j in joints:
                         r = m.reading(j)
                         # Only frames that saw the markers: a coasting track repeats
@@ -69,9 +71,10 @@ class JointObserver:
                             missing[j] += 1
         except TimeoutError:
             short = sorted(j for j, v in samples.items() if len(v) < frames)
+            seen_none = f"; markers not seen: {', '.join(hidden)}" if hidden else ""
             raise MeasurementError(
                 f"camera did not measure {', '.join(short)} in {timeout_s:.1f} s "
-                f"(markers not seen in {max(missing[j] for j in short)} frames)"
+                f"(missing in {max(missing[j] for j in short)} frames{seen_none})"
             ) from None
         finally:
             sub.close()

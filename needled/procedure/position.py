@@ -30,9 +30,15 @@ class PositionResult:
     measured_joints: dict[str, float]
     corrections: int  # lost steps corrected, summed over channels
     rounds: int
+    # Target to the tip the needle would reach along the line the camera measured, at the
+    # planned depth (mm); set by the caller, which knows the target.
+    predicted_tip_error_mm: float | None = None
 
     def as_dict(self) -> dict[str, object]:
         return {
+            "predicted_tip_error_mm": None
+            if self.predicted_tip_error_mm is None
+            else round(self.predicted_tip_error_mm, 4),
             "commanded_steps": {str(c): s for c, s in self.commanded_steps.items()},
             "final_deviation_steps": {
                 str(c): round(d, 3) for c, d in self.final_deviation_steps.items()

@@ -9,6 +9,7 @@ Every way to a safe state goes through :class:`SafetySupervisor.shutdown` or STO
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import logging
 import math
 import time
@@ -141,7 +142,15 @@ class ProcedureService:
         # (loop time received, counts) of the MCU's STATE reports: 50 Hz for 2 s.
         self._mcu_history: deque[tuple[float, dict[int, int]]] = deque(maxlen=100)
         self._latest_joints = latest_joints
-        monitors: list[Any] = [LoopLagMonitor(lag_probe, cfg.loop_lag_limit_ms)]
+        monitors: list[Any] = [
+            LoopLagMonitor(lag_probe, cfg.loop_lag_limit_ms),
+            FreshnessMonitor(
+                "serial_link",
+                self._last_mcu_report_s,
+                cfg.mcu_report_max_age_ms,
+                "MCU state report",
+            ),
+        ]
         if latest_frame_s is not None:
             monitors.append(
                 FreshnessMonitor("camera", latest_frame_s, cfg.camera_max_age_ms, "camera frame")
@@ -162,6 +171,9 @@ class ProcedureService:
             )
         self.safety = SafetySupervisor(machine, self._halt, monitors)
         self._latest_frame_s = latest_frame_s
+
+    def _last_mcu_report_s(self) -> float | None:
+        return self._mcu_history[-1][0] if self._mcu_history else None
 
     def following_error_steps(self) -> float | None:
         """Largest gap (steps) between where the camera saw a joint and where the MCU said
@@ -410,6 +422,7 @@ class ProcedureService:
         if not self.controller.calibrated:
             raise RequestError("the robot is not calibrated")
         await self.machine.fire("approve", f"plan {plan_id} approved by {actor}", actor)
+        self.last_position = None
         self._spawn("procedure.positioning", self._position(plan))
 
     async def _position(self, plan: Plan) -> None:
@@ -424,6 +437,9 @@ class ProcedureService:
             if self.machine.state == State.POSITIONING:
                 await self.safety.shutdown(str(exc), "positioning")
             return
+        tip = self.needle.tip_mm(result.measured_joints, plan.step_plan)
+        error_mm = float(np.linalg.norm(tip - np.asarray(plan.target_robot_mm)))
+        result = dataclasses.replace(result, predicted_tip_error_mm=error_mm)
         self.last_position = result
         await self._journal.append(
             "positioning.result", {"plan_id": plan.plan_id, **result.as_dict()}
@@ -433,7 +449,8 @@ class ProcedureService:
 
     # ----------------------------------------------------------------- insertion
     def guidance(self) -> dict[str, Any]:
-        return self.insert.guidance(self.plan)
+        pos = self.last_position
+        return self.insert.guidance(self.plan, pos.predicted_tip_error_mm if pos else None)
 
     async def insertion(self, action: str, actor: str) -> None:
         trigger = await self.insert.act(action, actor, self.plan)

@@ -32,6 +32,10 @@ class ProcedureConfig(Section):
     max_corrections: int = Field(default=3, ge=0, le=10)
     # Camera silent this long during motion -> safety shutdown (ms).
     camera_max_age_ms: float = Field(default=500.0, ge=50.0, le=10_000.0)
+    # No state report from the MCU (sent every 20 ms) this long during motion -> safety
+    # shutdown (ms). A backstop behind the link's own watchdog (motion.state_timeout_ms,
+    # 250 ms, which also marks the position lost): longer, so that one acts first.
+    mcu_report_max_age_ms: float = Field(default=400.0, ge=50.0, le=10_000.0)
     # Following error while positioning: camera vs the MCU's count at the frame's exposure,
     # in steps; None = off. 4 steps is twice the worst seen at 8 steps/s (see config.toml).
     following_error_max_steps: float | None = Field(default=4.0, gt=0.0, le=50.0)

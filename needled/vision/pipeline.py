@@ -45,6 +45,8 @@ class JointMeasurement:
     markers_seen: tuple[str, ...]
     # (name, x, y, z) of each marker centre in the CAMERA frame (mm), for the 3D view.
     marker_points_mm: tuple[tuple[str, float, float, float], ...] = ()
+    # Markers not seen in this frame (out of view, hidden, or only predicted).
+    markers_hidden: tuple[str, ...] = ()
 
     def reading(self, joint: str) -> JointReading | None:
         return next((j for j in self.joints if j.joint == joint), None)
@@ -215,6 +217,7 @@ class VisionPipeline:
                     (n, float(p.p_mm[0]), float(p.p_mm[1]), float(p.p_mm[2]))
                     for n, p in sorted(points.items())
                 ),
+                tuple(sorted(n for n in markers.names if n not in obs or n in coasting)),
             )
             self._hand(self._deliver, m)
             if cfg.jpeg_max_hz > 0 and done >= next_jpeg:

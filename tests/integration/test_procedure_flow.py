@@ -17,9 +17,7 @@ CLINICIAN = {"Authorization": "Bearer clinician-dev"}
 PLANNER = {"Authorization": "Bearer planner-dev"}
 SERVICE = {"Authorization": "Bearer service-dev"}
 
-# Known flake (1 run in ~4 on this 2-core machine, cause not yet found, see the issue 6
-# note): these real-time whole-daemon scenarios are re-run up to twice before failing.
-pytestmark = [pytest.mark.slow, pytest.mark.timeout(180), pytest.mark.flaky(reruns=2)]
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(180)]
 
 
 @pytest_asyncio.fixture
@@ -52,6 +50,20 @@ async def _calibrate(c: httpx.AsyncClient) -> dict[str, Any]:
     return dict((await c.get("/api/v1/calibration", headers=PLANNER)).json())
 
 
+async def _plan(c: httpx.AsyncClient, target_mm: list[float]) -> dict[str, Any]:
+    r = await c.post(
+        "/api/v1/targets", headers=PLANNER, json={"frame": "robot", "target_mm": target_mm}
+    )
+    plan = dict(r.json())
+    assert r.status_code == 200 and plan["reachable"], plan
+    return plan
+
+
+async def _approve(c: httpx.AsyncClient, plan: dict[str, Any]) -> None:
+    r = await c.post(f"/api/v1/plans/{plan['plan_id']}/approve", headers=CLINICIAN)
+    assert r.status_code == 202, r.text
+
+
 @pytest.mark.asyncio
 async def test_calibrate_plan_approve_position_insert_retract(
     sim: tuple[Daemon, httpx.AsyncClient],
@@ -79,11 +91,7 @@ async def test_calibrate_plan_approve_position_insert_retract(
     assert abs(host["Joint_1_2"] * 1e3 - truth["Joint_1_2_mm"]) < 0.2
     assert abs(host["Joint_0"] - truth["Joint_0_rad"]) < 0.0035  # 0.2 degrees
 
-    plan = (
-        await c.post(
-            "/api/v1/targets", headers=PLANNER, json={"frame": "robot", "target_mm": [12, -6, -40]}
-        )
-    ).json()
+    plan = await _plan(c, [12, -6, -40])
     assert plan["reachable"] and plan["predicted_tip_error_mm"] < 0.1
     # The planner may plan but never approve; approval names the exact plan.
     r = await c.post(f"/api/v1/plans/{plan['plan_id']}/approve", headers=PLANNER)
@@ -105,6 +113,11 @@ async def test_calibrate_plan_approve_position_insert_retract(
 
     guidance = (await c.get("/api/v1/insertion", headers=PLANNER)).json()["guidance"]
     assert guidance["insertion_depth_mm"] == pytest.approx(plan["insertion_depth_mm"], abs=0.01)
+    # The tip error predicted from the line the camera measured after the move (mm).
+    positioned = (await c.get("/api/v1/journal?kind=positioning.result", headers=PLANNER)).json()
+    predicted = positioned["records"][0]["payload"]["predicted_tip_error_mm"]
+    assert guidance["predicted_tip_error_mm"] == pytest.approx(predicted, abs=1e-3)
+    assert 0.0 <= predicted < 0.6
     for action, state in (("start", "INSERTING"), ("complete", "INSERTED")):
         r = await c.post(f"/api/v1/insertion/{action}", headers=CLINICIAN)
         assert r.status_code == 200 and r.json()["state"] == state
@@ -125,12 +138,8 @@ async def test_calibrate_plan_approve_position_insert_retract(
 async def test_stop_mid_move_holds_and_latches(sim: tuple[Daemon, httpx.AsyncClient]) -> None:
     d, c = sim
     await _calibrate(c)
-    plan = (
-        await c.post(
-            "/api/v1/targets", headers=PLANNER, json={"frame": "robot", "target_mm": [-20, 15, -35]}
-        )
-    ).json()
-    await c.post(f"/api/v1/plans/{plan['plan_id']}/approve", headers=CLINICIAN)
+    plan = await _plan(c, [-20, 15, -35])
+    await _approve(c, plan)
     await asyncio.sleep(1.0)  # mid-move
     stack = d.motion.stack
     assert stack is not None and stack.truth is not None
@@ -151,12 +160,8 @@ async def test_mcu_reset_mid_move_faults_and_requires_recalibration(
 ) -> None:
     _d, c = sim
     await _calibrate(c)
-    plan = (
-        await c.post(
-            "/api/v1/targets", headers=PLANNER, json={"frame": "robot", "target_mm": [20, 10, -45]}
-        )
-    ).json()
-    await c.post(f"/api/v1/plans/{plan['plan_id']}/approve", headers=CLINICIAN)
+    plan = await _plan(c, [20, 10, -45])
+    await _approve(c, plan)
     await asyncio.sleep(0.8)
     r = await c.post("/api/v1/sim/faults", headers=PLANNER, json={"kind": "mcu_reset"})
     assert r.status_code == 403  # fault injection is a service-role tool
@@ -179,14 +184,8 @@ async def test_link_loss_mid_move_faults_and_requires_recalibration(
 ) -> None:
     d, c = sim
     await _calibrate(c)
-    plan = (
-        await c.post(
-            "/api/v1/targets",
-            headers=PLANNER,
-            json={"frame": "robot", "target_mm": [-15, -10, -40]},
-        )
-    ).json()
-    await c.post(f"/api/v1/plans/{plan['plan_id']}/approve", headers=CLINICIAN)
+    plan = await _plan(c, [-15, -10, -40])
+    await _approve(c, plan)
     await asyncio.sleep(0.8)
     r = await c.post(
         "/api/v1/sim/faults", headers=SERVICE, json={"kind": "link_bytes", "drop_probability": 1.0}
@@ -218,16 +217,12 @@ async def test_stalled_motor_mid_move_trips_following_error_and_loses_the_zero(
 ) -> None:
     d, c = sim
     await _calibrate(c)
-    plan = (
-        await c.post(
-            "/api/v1/targets", headers=PLANNER, json={"frame": "robot", "target_mm": [25, 20, -45]}
-        )
-    ).json()
+    plan = await _plan(c, [25, 20, -45])
     counts = d.service.controller.reported_steps or {}
     travel = {int(ch): abs(s - counts[int(ch)]) for ch, s in plan["steps"].items()}
     channel = max(travel, key=lambda ch: travel[ch])
     assert travel[channel] >= 15  # long enough to stall half way
-    await c.post(f"/api/v1/plans/{plan['plan_id']}/approve", headers=CLINICIAN)
+    await _approve(c, plan)
     await asyncio.sleep(0.4)
     fault = {"kind": "motor_stall", "channel": channel, "stalled": True}
     r = await c.post("/api/v1/sim/faults", headers=SERVICE, json=fault)

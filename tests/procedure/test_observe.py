@@ -15,7 +15,8 @@ from needled.vision.pipeline import VISION_JOINTS, JointMeasurement
 def _frame(seq: int, capture_s: float, q_m: float | None) -> JointMeasurement:
     valid = q_m is not None
     r = JointReading("Joint_3_1", q_m or 0.0, 1e-5, False, None, None, 2, valid)
-    return JointMeasurement(seq, capture_s, 30.0, 2.0, (r,), ("Joint_3_1",))
+    hidden = () if valid else ("Ref_2",)
+    return JointMeasurement(seq, capture_s, 30.0, 2.0, (r,), ("Joint_3_1",), (), hidden)
 
 
 async def _publish(bus: EventBus, values: list[float | None], start_s: float) -> None:
@@ -58,5 +59,5 @@ async def test_a_hidden_marker_is_a_clear_failure() -> None:
     bus = EventBus()
     task = asyncio.create_task(JointObserver(bus).measure(["Joint_3_1"], 3, 0.2, 0.0))
     await _publish(bus, [None] * 5, asyncio.get_running_loop().time())
-    with pytest.raises(MeasurementError, match="Joint_3_1"):
+    with pytest.raises(MeasurementError, match=r"Joint_3_1 .*markers not seen: Ref_2"):
         await task

@@ -119,7 +119,6 @@ async def sim_page(full_config: config.Config) -> AsyncIterator[tuple[Page, Daem
 
 @pytest.mark.slow
 @pytest.mark.timeout(150)
-@pytest.mark.flaky(reruns=2)  # calibration fails ~1 run in 20 (issue 6 note)
 @pytest.mark.asyncio
 async def test_clinician_calibrates_plans_approves_and_sees_guidance(
     sim_page: tuple[Page, Daemon],
@@ -148,7 +147,9 @@ async def test_clinician_calibrates_plans_approves_and_sees_guidance(
     await p.wait_for_selector("#guidance:not([hidden])")
     await p.wait_for_function("document.querySelector('#push').textContent.endsWith('mm')")
     assert d.service.plan is not None
-    push = d.service.guidance()["push_from_top_guide_mm"]
-    assert await p.text_content("#push") == f"{push:.1f} mm"
+    guidance = d.service.guidance()
+    assert await p.text_content("#push") == f"{guidance['push_from_top_guide_mm']:.1f} mm"
+    tip_error = guidance["predicted_tip_error_mm"]
+    assert await p.text_content("#tip-error") == f"{tip_error:.2f} mm"
     # The annotated camera stream is live in the panel.
     await p.wait_for_function("document.querySelector('#camera').naturalWidth > 0")
