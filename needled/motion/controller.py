@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import logging
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -36,6 +37,8 @@ from needled.motion.link import (
 )
 from needled.motion.protocol import Message
 from needled.motion.settings import MotionConfig
+
+log = logging.getLogger(__name__)
 
 
 class MotionError(Exception):
@@ -320,6 +323,16 @@ class MotionController:
         self._session_seen = self.link.session
         with contextlib.suppress(asyncio.TimeoutError):
             await self.link.wait_state(lambda s: True, 1.0)
+        state = self.link.state
+        if state is not None and state.moving and not self._moving:
+            # Still moving from before this session: the link came back before the MCU's
+            # watchdog fired, and the STOP sent meanwhile never arrived. Nobody supervises
+            # that move any more: stop it before anything else.
+            log.warning("stopping a move left over from the last session")
+            with contextlib.suppress(LinkDown, CommandRefused, CommandAborted):
+                await self.link.stop_motion(0xFF)
+            with contextlib.suppress(asyncio.TimeoutError):
+                await self.link.wait_state(lambda s: not s.moving, 2.0)
         try:
             await self._send_limits()
         except MotionError as exc:

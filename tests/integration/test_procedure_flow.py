@@ -196,19 +196,17 @@ async def test_link_loss_mid_move_faults_and_requires_recalibration(
     r = await c.post(
         "/api/v1/sim/faults", headers=SERVICE, json={"kind": "link_bytes", "drop_probability": 0.0}
     )
-    async with asyncio.timeout(10):
-        while not (await c.get("/api/v1/status")).json()["components"]["motion"]["ok"]:
-            await asyncio.sleep(0.2)
-            if d.service.controller.fault is not None:
-                break
-    async with asyncio.timeout(10):
-        while True:  # a reset may be answered 409 while the MCU is still reconnecting
-            r = await c.post("/api/v1/reset", headers=CLINICIAN)
-            if r.status_code == 200:
-                break
-            assert r.status_code == 409 and d.state == "FAULT", r.text
-            await asyncio.sleep(0.3)
-    assert r.json()["state"] == "UNCALIBRATED"
+    stack = d.motion.stack
+    assert stack is not None and stack.truth is not None
+    await asyncio.wait_for(stack.link.connected.wait(), 10)
+    # Back within the MCU's 500 ms watchdog or not: the robot is still, not finishing the
+    # move nobody supervised.
+    await asyncio.sleep(0.5)
+    held = stack.truth.joint_positions()
+    await asyncio.sleep(0.6)
+    assert stack.truth.joint_positions() == held
+    r = await c.post("/api/v1/reset", headers=CLINICIAN)
+    assert r.status_code == 200 and r.json()["state"] == "UNCALIBRATED"
 
 
 @pytest.mark.asyncio

@@ -145,6 +145,28 @@ async def test_link_loss_during_motion_is_a_fault() -> None:
 
 
 @pytest.mark.asyncio
+async def test_a_move_left_over_from_a_lost_session_is_stopped_on_reconnect() -> None:
+    # The link drops mid-move and comes back before the MCU's 500 ms watchdog fires: the
+    # STOP sent meanwhile never arrived, and the MCU would finish the move unsupervised.
+    async with rig() as (ctl, mcu):
+        await ctl.declare_position(dict.fromkeys(range(4), 0))
+        move = asyncio.create_task(ctl.move_steps({0: 60}, rate_hz=8.0))
+        await asyncio.sleep(0.3)
+        for faults in (mcu.rx_faults, mcu.tx_faults):
+            faults.drop_probability = 1.0
+        with pytest.raises(MotionError):
+            await move
+        for faults in (mcu.rx_faults, mcu.tx_faults):
+            faults.drop_probability = 0.0
+        await ctl.link.wait_connected(2)
+        await asyncio.sleep(0.3)  # the new session is configured
+        held = truth_steps(mcu)
+        await asyncio.sleep(0.6)
+        assert truth_steps(mcu) == held and held[0][0] < 40  # stopped, far from 60
+        assert ctl.link.state is not None and not ctl.link.state.moving
+
+
+@pytest.mark.asyncio
 async def test_estop_during_motion_latches_until_reset() -> None:
     async with rig() as (ctl, mcu):
         move = asyncio.create_task(ctl.move_steps({1: 30}, rate_hz=8.0))
