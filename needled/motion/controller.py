@@ -228,9 +228,18 @@ class MotionController:
 
     async def declare_position(self, steps: dict[int, int]) -> None:
         """Calibration result: the current position of each channel is ``steps``."""
+        ack = None
         for c, s in steps.items():
-            await self._send("SET_ZERO", channel=c, position_steps=s)
+            ack = await self._send("SET_ZERO", channel=c, position_steps=s)
             self.commanded_steps[c] = s
+        if ack is not None:
+            # Until a report made after the last SET_ZERO arrives, reported_steps still
+            # shows the old counts: a move planned from them would get the wrong duration
+            # (and time out) after a large correction.
+            try:
+                await self.link.wait_state(lambda _: True, 1.0, after_seq=ack.seq)
+            except TimeoutError:
+                raise MotionError("no state report after SET_ZERO within 1 s") from None
         if set(steps) == set(self.channels):
             self.calibrated = True
             self.position_lost = False
