@@ -86,6 +86,9 @@ class MotionController:
         self._bus = bus
         self.channels = tuple(sorted(step_model.channels))
         self.calibrated = False
+        # Loop time by which the MCU's reports show the last declared counts: an earlier
+        # report (or a camera frame exposed earlier) is in another count frame.
+        self.declared_at_s = -math.inf
         self.position_lost = True  # no encoder: unknown until calibrated
         self.fault: str | None = None
         self.commanded_steps: dict[int, int] = dict.fromkeys(self.channels, 0)
@@ -240,6 +243,7 @@ class MotionController:
                 await self.link.wait_state(lambda _: True, 1.0, after_seq=ack.seq)
             except TimeoutError:
                 raise MotionError("no state report after SET_ZERO within 1 s") from None
+            self.declared_at_s = asyncio.get_running_loop().time()
         if set(steps) == set(self.channels):
             self.calibrated = True
             self.position_lost = False

@@ -184,6 +184,10 @@ class ProcedureService:
         if stack is None or latest is None or not self.controller.calibrated:
             return None
         capture_s, seen = latest
+        if capture_s <= self.controller.declared_at_s:
+            # Exposed before the counts were last declared (calibration's end, a lost-step
+            # correction): its nearest report counts in the old frame.
+            return None
         counts = self._mcu_counts_at(capture_s)
         if counts is None:
             return None

@@ -90,6 +90,19 @@ async def test_calibrate_plan_approve_position_insert_retract(
     assert abs(host["Joint_3_1"] * 1e3 - truth["Joint_3_1_mm"]) < 0.2
     assert abs(host["Joint_1_2"] * 1e3 - truth["Joint_1_2_mm"]) < 0.2
     assert abs(host["Joint_0"] - truth["Joint_0_rad"]) < 0.0035  # 0.2 degrees
+    # A frame exposed before calibration declared the counts is in the power-up count frame:
+    # the following-error check must not compare it (it once tripped the first move).
+    svc = d.service
+    latest = svc._latest_joints
+    assert latest is not None and latest() is not None
+    try:
+        before = svc.controller.declared_at_s - 0.01
+        svc._latest_joints = lambda: (before, {"Joint_0": 0.5})
+        assert svc.following_error_steps() is None
+        svc._latest_joints = lambda: (before + 0.02, {"Joint_0": 0.5})
+        assert (svc.following_error_steps() or 0.0) > 50.0  # 0.5 rad from the counts
+    finally:
+        svc._latest_joints = latest
 
     plan = await _plan(c, [12, -6, -40])
     assert plan["reachable"] and plan["predicted_tip_error_mm"] < 0.1

@@ -170,7 +170,7 @@ async def test_a_move_left_over_from_a_lost_session_is_stopped_on_reconnect() ->
 async def test_a_move_right_after_a_large_correction_is_timed_from_the_new_count() -> None:
     # Positioning re-declares a channel that lost steps and moves again at once; a move
     # timed from the count before SET_ZERO (a stale report) would time out half way.
-    async with rig() as (ctl, mcu):
+    async with rig() as (ctl, _mcu):
         await ctl.declare_position(dict.fromkeys(range(4), 0))
         await ctl.declare_position({0: 20})  # 20 steps found lost
         result = await ctl.move_steps({0: 0}, rate_hz=8.0)  # 2.5 s; margin 0.5 s
