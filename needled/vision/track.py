@@ -125,10 +125,15 @@ class _Track:
     radius_px: float
     area_px: float
     t_s: float
-    shape: float = 1.0  # minor / major axis ratio while unhidden, at rest
+    shape: float = 1.0  # minor / major axis ratio while unhidden, at rest ...
+    shape_at: tuple[float, float] = (math.nan, math.nan)  # ... learned here (px)
     held: int = 0  # frames in a row its visible blob was judged cut
     misses: int = 0
     dt_s: float = 0.0  # time since the frame before
+
+
+# How far (px) a disc may move before the shape learned for it no longer applies.
+SHAPE_LOCAL_PX = 3.0
 
 
 def _axis_ratio(det: Detection) -> float:
@@ -180,6 +185,7 @@ class OursTracker:
             det.area_px,
             t_s,
             _axis_ratio(det),
+            (det.u_px, det.v_px),
         )
 
     def _whole_frame(self, frame: Frame, names: set[str]) -> None:
@@ -276,11 +282,14 @@ class OursTracker:
             # face the camera within a few degrees), also when it was hidden from the start.
             f = 0.5 * (frame.intrinsics.fx_px + frame.intrinsics.fy_px)
             expected = math.pi * (f * tr.cls.radius_m * 1000.0 / z_now) ** 2
-        # At rest only: blur stretches a moving disc, which is not a cut.
+        # At rest only: blur stretches a moving disc, which is not a cut. And only where
+        # the shape was learned: the same disc seen from elsewhere (the robot has moved)
+        # looks different, so its shape is learned afresh at the first frame at rest.
         still = math.hypot(tr.ku.x[1], tr.kv.x[1]) * tr.dt_s < 0.3
         ratio = _axis_ratio(best)
+        here = math.dist(tr.shape_at, (best.u_px, best.v_px)) <= SHAPE_LOCAL_PX
         occluded = best.area_px < tc.occlusion_area_frac * expected or (
-            still and ratio < tr.shape - tc.occlusion_shape_drop
+            still and here and ratio < tr.shape - tc.occlusion_shape_drop
         )
         if occluded and tr.held < tc.occlusion_max_frames:
             # A partly hidden disc pulls the centroid off centre: keep the prediction (the
@@ -300,7 +309,9 @@ class OursTracker:
             # Only learn size and area at rest: blur stretches a moving marker.
             tr.radius_px += 0.2 * (best.major_px - tr.radius_px)
             tr.area_px += 0.2 * (best.area_px - tr.area_px)
-            tr.shape += 0.2 * (ratio - tr.shape)
+            # Averaged where it was learned; learned afresh where the disc has moved to.
+            tr.shape = tr.shape + 0.2 * (ratio - tr.shape) if here else ratio
+            tr.shape_at = (best.u_px, best.v_px)
         if best.depth_mm is not None and best.depth_sigma_mm is not None:
             u, v, z, sz = best.u_px, best.v_px, best.depth_mm, best.depth_sigma_mm
             if tr.kz is None:

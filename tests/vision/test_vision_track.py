@@ -117,3 +117,22 @@ def test_a_coasting_track_does_not_take_a_neighbour_of_its_colour(
     # Joint_3_1 found nothing of its own: it coasts, it is not at Joint_1_1's disc.
     gap = math.hypot(seen["Joint_3_1"].u_px - j11.u_px, seen["Joint_3_1"].v_px - j11.v_px)
     assert seen["Joint_3_1"].status == "coast" and gap > j11.radius_px
+
+
+def test_a_disc_that_looks_different_after_a_move_is_measured_not_coasted(
+    renderer_factory, classes, bands, vcfg
+) -> None:
+    # Far out (Joint_0 at -63 deg, the sliders near their ends) Joint_1_1's disc is seen
+    # at an angle, narrower than at home: that is not a cut, and the tracker must measure
+    # it there (the target bench once timed out waiting for a reading at this pose).
+    r = renderer_factory(seed=26, occlusion_probability=0.0)
+    far = {"Joint_0": -1.0956, "Joint_1_1": 0.0312, "Joint_1_2": 0.0106, "Joint_3_1": -0.0312}
+
+    def q(t: float) -> dict[str, float]:
+        f = min(t / 2.0, 1.0)  # 2 s from home to far, then at rest
+        return {j: f * v for j, v in far.items()}
+
+    tracker = OursTracker(classes, bands, vcfg.detect, vcfg.measure, vcfg.track)
+    seen = [tracker.update(r.render(k / 30.0, q, k)) for k in range(80)]
+    at_rest = [s["Joint_1_1"].status for s in seen[-15:]]
+    assert at_rest == ["ok"] * 15
