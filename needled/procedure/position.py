@@ -2,7 +2,8 @@
 
 The plan gives whole motor steps. After the move the camera says where each joint really
 is; converted to motor counts with the calibrated zeros, any channel more than
-``lost_step_tolerance_steps`` away from the MCU's count has lost steps. The MCU is told the
+``lost_step_tolerance_steps`` (``coupled_tolerance_steps`` for a coupled pair, whose two
+motors may end up one step apart) away from the MCU's count has lost steps. The MCU is told the
 true count of those channels and the move is repeated, up to ``max_corrections`` times;
 POSITIONED is reached only when every channel is within tolerance.
 """
@@ -66,6 +67,11 @@ class Positioner:
         self._obs = observer
         self._cfg = cfg
 
+    def _tolerance(self, steps: StepModel, channel: int) -> float:
+        coupled = len(steps.channels[channel].motors) > 1
+        cfg = self._cfg
+        return cfg.coupled_tolerance_steps if coupled else cfg.lost_step_tolerance_steps
+
     async def run(self, plan: StepPlan) -> PositionResult:
         cfg = self._cfg
         targets = dict(plan.steps)
@@ -79,7 +85,7 @@ class Positioner:
             cam = camera_counts(steps, measured)
             counts = self._ctl.reported_steps or {}
             deviation = {c: counts[c] - cam[c] for c in targets}
-            lost = {c: d for c, d in deviation.items() if abs(d) > cfg.lost_step_tolerance_steps}
+            lost = {c: d for c, d in deviation.items() if abs(d) > self._tolerance(steps, c)}
             if not lost:
                 return PositionResult(targets, deviation, measured, corrected, attempt + 1)
             if attempt == cfg.max_corrections:

@@ -29,6 +29,10 @@ class ProcedureConfig(Section):
     # Positioning: a channel this far (steps) from where the camera says it is has lost
     # steps; it is corrected up to max_corrections times, then the move FAULTs.
     lost_step_tolerance_steps: float = Field(default=0.5, gt=0.0, le=5.0)
+    # The same for a coupled pair (two motors on one valve pair, the camera sees their
+    # mean): when one of them loses a step the pair sits half a step off any count, which
+    # no move of both can correct; a whole step lost still shows as 1.
+    coupled_tolerance_steps: float = Field(default=0.75, gt=0.0, le=5.0)
     max_corrections: int = Field(default=3, ge=0, le=10)
     # Camera silent this long during motion -> safety shutdown (ms).
     camera_max_age_ms: float = Field(default=500.0, ge=50.0, le=10_000.0)
