@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from types import SimpleNamespace
 
 import pytest
@@ -10,42 +9,10 @@ import pytest
 from needled.kinematics.model import RobotModel
 from needled.kinematics.settings import KinematicsConfig
 from needled.kinematics.steps import StepModel
-from needled.procedure.observe import Averaged
 from needled.procedure.position import Positioner, PositioningError
 from needled.procedure.settings import ProcedureConfig
 
-
-class FakeRobot:
-    """MCU counts; the camera sees each channel at count + ``offset`` (steps)."""
-
-    def __init__(self, steps: StepModel, offset: dict[int, float]) -> None:
-        self.steps = steps
-        self.counts = dict.fromkeys(steps.channels, 0)
-        self.offset = offset
-        self.declared: list[dict[int, int]] = []
-
-    @property
-    def reported_steps(self) -> dict[int, int]:
-        return dict(self.counts)
-
-    async def move_steps(self, targets: dict[int, int], rate_hz: float | None = None) -> None:
-        self.counts.update(targets)
-
-    async def declare_position(self, counts: dict[int, int]) -> None:
-        self.declared.append(dict(counts))
-        for c, v in counts.items():
-            # The motor is where it was: the count moves, the offset to it closes.
-            self.offset[c] += self.counts[c] - v
-            self.counts[c] = v
-
-    async def measure(
-        self, joints: Sequence[str], frames: int, timeout_s: float
-    ) -> dict[str, Averaged]:
-        out = {}
-        for spec in self.steps.channels.values():
-            q = spec.to_joint(self.counts[spec.channel] + self.offset[spec.channel])
-            out[spec.joint] = Averaged(spec.joint, float(q), 1e-7, 1e-6, frames)
-        return out
+from .fakes import FakeRobot
 
 
 @pytest.fixture(scope="module")
@@ -54,7 +21,7 @@ def steps() -> StepModel:
 
 
 async def _run(steps: StepModel, offset: dict[int, float]) -> tuple[FakeRobot, object]:
-    robot = FakeRobot(steps, {**dict.fromkeys(steps.channels, 0.0), **offset})
+    robot = FakeRobot(steps, offset)  # the camera sees each channel at count + offset
     plan = SimpleNamespace(steps={0: 10, 1: -12, 2: 6, 3: 20})
     positioner = Positioner(robot, robot, ProcedureConfig())  # type: ignore[arg-type]
     return robot, await positioner.run(plan)  # type: ignore[arg-type]
@@ -82,13 +49,12 @@ async def test_a_whole_lost_step_is_corrected_on_any_channel(steps: StepModel) -
 
 @pytest.mark.asyncio
 async def test_a_channel_that_cannot_be_corrected_fails(steps: StepModel) -> None:
-    robot = FakeRobot(steps, dict.fromkeys(steps.channels, 0.0))
+    robot = FakeRobot(steps, {0: 0.9})
 
     async def stuck(counts: dict[int, int]) -> None:  # the MCU ignores the correction
         robot.declared.append(counts)
 
     robot.declare_position = stuck  # type: ignore[method-assign]
-    robot.offset[0] = 0.9
     plan = SimpleNamespace(steps={0: 10})
     with pytest.raises(PositioningError, match="channel 0 still"):
         await Positioner(robot, robot, ProcedureConfig()).run(plan)  # type: ignore[arg-type]
