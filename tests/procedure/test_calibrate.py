@@ -6,18 +6,11 @@ import math
 
 import pytest
 
-from needled.kinematics.model import RobotModel
-from needled.kinematics.settings import KinematicsConfig
 from needled.kinematics.steps import StepModel
 from needled.procedure.calibrate import CalibrationError, Calibrator
 from needled.procedure.settings import ProcedureConfig
 
 from .fakes import FakeRobot
-
-
-@pytest.fixture(scope="module")
-def steps() -> StepModel:
-    return StepModel.from_config(KinematicsConfig(), RobotModel.load())
 
 
 def _calibrator(robot: FakeRobot) -> Calibrator:

@@ -6,18 +6,11 @@ from types import SimpleNamespace
 
 import pytest
 
-from needled.kinematics.model import RobotModel
-from needled.kinematics.settings import KinematicsConfig
 from needled.kinematics.steps import StepModel
 from needled.procedure.position import Positioner, PositioningError
 from needled.procedure.settings import ProcedureConfig
 
 from .fakes import FakeRobot
-
-
-@pytest.fixture(scope="module")
-def steps() -> StepModel:
-    return StepModel.from_config(KinematicsConfig(), RobotModel.load())
 
 
 async def _run(steps: StepModel, offset: dict[int, float]) -> tuple[FakeRobot, object]:
