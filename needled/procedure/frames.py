@@ -14,8 +14,6 @@ import numpy as np
 
 from needled.procedure.errors import RequestError
 
-FRAMES = ("robot", "scanner_lps", "scanner_ras")
-
 
 def T_ras_from(frame: str) -> np.ndarray:
     """T_ras_<frame>: LPS and RAS differ by the sign of x and y."""

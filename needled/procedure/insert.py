@@ -38,7 +38,8 @@ class NeedleGeometry:
         self._kin = kinematics
 
     def line_mm(self, joints: dict[str, float]) -> tuple[np.ndarray, np.ndarray] | None:
-        """Top guide and nominal tip (robot frame, mm) of the needle at ``joints``."""
+        """Top and bottom guide points (robot frame, mm) of the needle at ``joints``; the
+        passive bottom slider is solved when not given."""
         model, ik = self._kin.model, self._kin.ik
         if model is None or ik is None:
             return None
@@ -57,13 +58,20 @@ class NeedleGeometry:
         pts = model.needle_points_m(model.q_from_joints(joints))
         return float(np.linalg.norm(pts["needle_tip_1"] - pts["top_guide"]))
 
-    def tip_mm(self, joints: dict[str, float], plan: StepPlan) -> np.ndarray:
-        """Where the tip reaches when pushed the plan's depth along the line the actuated
-        ``joints`` hold (passive joints from the plan, the bottom slider solved)."""
+    def held_line_mm(
+        self, joints: dict[str, float], plan: StepPlan
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The guide points where the actuated ``joints`` really are (measured, or true in
+        simulation): passive joints from the plan, the bottom slider solved from them."""
         planned = {j: v for j, v in plan.joints.items() if j != "Joint_3_2"}
         line = self.line_mm({**planned, **joints})
         assert line is not None
-        top, bottom = line
+        return line
+
+    def tip_mm(self, joints: dict[str, float], plan: StepPlan) -> np.ndarray:
+        """Where the tip reaches when pushed the plan's depth along the line the actuated
+        ``joints`` hold."""
+        top, bottom = self.held_line_mm(joints, plan)
         axis = (bottom - top) / np.linalg.norm(bottom - top)
         return top + axis * self.top_to_tip_m(plan.joints) * 1000.0
 
@@ -159,10 +167,8 @@ class Insertion:
         true = self._true_joints() if self._true_joints is not None else None
         if self._sim_needle is None or true is None:
             return None
-        # The true motor positions, with the passive slider solved from them (not planned).
-        planned = {j: v for j, v in sp.joints.items() if j != "Joint_3_2"}
-        line = self._geo.line_mm({**planned, **true})
-        assert line is not None
-        top_m, bottom_m = line[0] / 1e3, line[1] / 1e3
-        tip = self._sim_needle.insert(top_m, bottom_m, self._geo.top_to_tip_m(sp.joints))
+        top_mm, bottom_mm = self._geo.held_line_mm(true, sp)
+        tip = self._sim_needle.insert(
+            top_mm / 1e3, bottom_mm / 1e3, self._geo.top_to_tip_m(sp.joints)
+        )
         return (float(tip[0] * 1e3), float(tip[1] * 1e3), float(tip[2] * 1e3))
