@@ -237,7 +237,7 @@ class Daemon:
         latest = pipeline.latest if pipeline is not None else None
         if latest is None:
             return None
-        return latest.capture_s, {r.joint: r.q for r in latest.joints if r.valid and not r.coasted}
+        return latest.capture_s, {r.joint: r.q for r in latest.joints if r.measured}
 
     def _latest_frame_s(self) -> float | None:
         pipeline = self.vision.pipeline if self.vision is not None else None

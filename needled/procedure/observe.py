@@ -64,7 +64,7 @@ class JointObserver:
                         r = m.reading(j)
                         # Only frames that saw the markers: a coasting track repeats
                         # its prediction, which cannot show a step lost meanwhile.
-                        if r is not None and r.valid and not r.coasted and math.isfinite(r.q):
+                        if r is not None and r.measured:
                             if len(samples[j]) < frames:
                                 samples[j].append(r.q)
                         else:

@@ -173,6 +173,11 @@ class JointReading:
     # good enough to show, not to judge a move by.
     coasted: bool = False
 
+    @property
+    def measured(self) -> bool:
+        """Valid and seen this frame: fit to judge where the robot is."""
+        return self.valid and not self.coasted and math.isfinite(self.q)
+
 
 @dataclass(frozen=True)
 class _PairCurve:
