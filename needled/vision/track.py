@@ -140,6 +140,11 @@ def _axis_ratio(det: Detection) -> float:
     return det.minor_px / det.major_px if det.major_px > 0 else 0.0
 
 
+def _at_rest(tr: _Track) -> bool:
+    """Moving less than 0.3 px a frame by the filter's velocity: too little to blur."""
+    return math.hypot(tr.ku.x[1], tr.kv.x[1]) * tr.dt_s <= 0.3
+
+
 def _sigma_px(tr: _Track) -> float:
     return math.sqrt(max(tr.ku.P[0, 0], tr.kv.P[0, 0]))
 
@@ -285,7 +290,7 @@ class OursTracker:
         # At rest only: blur stretches a moving disc, which is not a cut. And only where
         # the shape was learned: the same disc seen from elsewhere (the robot has moved)
         # looks different, so its shape is learned afresh at the first frame at rest.
-        still = math.hypot(tr.ku.x[1], tr.kv.x[1]) * tr.dt_s < 0.3
+        still = _at_rest(tr)
         ratio = _axis_ratio(best)
         here = math.dist(tr.shape_at, (best.u_px, best.v_px)) <= SHAPE_LOCAL_PX
         occluded = best.area_px < tc.occlusion_area_frac * expected or (
@@ -304,8 +309,7 @@ class OursTracker:
         r = tc.kalman_measurement_px
         tr.ku.update(best.u_px, r)
         tr.kv.update(best.v_px, r)
-        moving = math.hypot(tr.ku.x[1], tr.kv.x[1]) * tr.dt_s > 0.3
-        if not moving:
+        if _at_rest(tr):  # judged again with the velocity this frame updated
             # Only learn size and area at rest: blur stretches a moving marker.
             tr.radius_px += 0.2 * (best.major_px - tr.radius_px)
             tr.area_px += 0.2 * (best.area_px - tr.area_px)
