@@ -253,11 +253,9 @@ class MotionController:
         """Clinician reset: clear latched faults here and on the MCU (position stays lost)."""
         await self._send("CLEAR_FAULTS")
         # A halt finishes the current valve phase: the MCU refuses new limits (BUSY) until
-        # every channel has stopped, so wait for a report that shows them stopped.
-        with contextlib.suppress(TimeoutError):
-            # If they have not stopped by then, SET_LIMITS below is refused BUSY and the
-            # reset answers so; the clinician can retry.
-            await self.link.wait_state(lambda s: not s.moving, 2.0)
+        # every channel has stopped. If they have not stopped by then, SET_LIMITS below is
+        # refused BUSY and the reset answers so; the clinician can retry.
+        await self._until_stopped()
         self.fault = None
         await self._send_limits()  # the window depends on whether we are still calibrated
 
@@ -344,14 +342,19 @@ class MotionController:
             log.warning("stopping a move left over from the last session")
             with contextlib.suppress(LinkDown, CommandRefused, CommandAborted):
                 await self.link.stop_motion(0xFF)
-            with contextlib.suppress(asyncio.TimeoutError):
-                await self.link.wait_state(lambda s: not s.moving, 2.0)
+            await self._until_stopped()
         try:
             await self._send_limits()
         except MotionError as exc:
             # Without its limits the MCU would accept moves far beyond the joints' travel:
             # refuse motion until a reset has pushed them.
             self._latch(f"limits not set on the MCU: {exc}", position_lost=False)
+
+    async def _until_stopped(self, timeout_s: float = 2.0) -> None:
+        """Wait (at most ``timeout_s``) for a report showing every channel stopped: the MCU
+        refuses new limits while any still moves."""
+        with contextlib.suppress(TimeoutError):
+            await self.link.wait_state(lambda s: not s.moving, timeout_s)
 
     async def _send_limits(self) -> None:
         max_chz = min(math.floor(self.cfg.max_step_rate_hz * 100), T.MAX_RATE_CHZ)
