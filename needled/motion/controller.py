@@ -10,6 +10,9 @@ Safety rules kept here:
 - a move is refused unless connected, fault-free and (for joint moves) calibrated;
 - channels are rate-limited to ``max_step_rate_hz`` and scaled so all arrive together;
 - :meth:`halt` (STOP) always goes out first, pre-empting anything queued;
+- :meth:`latch_halt` (the shutdown path's latch) refuses every MOVE and SET_ZERO until an
+  explicit :meth:`reset_fault`: a task that has not yet seen the STOP cannot move the robot,
+  whoever calls, so the rule does not depend on every caller checking the state;
 - link loss or an MCU reset while moving → FAULT with ``position_lost`` (the MCU counted
   steps no one can now trust: recalibration required); an MCU reset at any time loses the
   position; faults stay latched until :meth:`reset_fault`.
@@ -21,6 +24,7 @@ import asyncio
 import contextlib
 import logging
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -49,6 +53,10 @@ class MoveStopped(MotionError):
     """The move ended early by STOP (the robot holds where it stopped)."""
 
 
+class MotionLatched(MoveStopped):
+    """Refused: the shutdown path has latched motion; only :meth:`reset_fault` clears it."""
+
+
 @dataclass(frozen=True)
 class MoveResult:
     commanded_steps: dict[int, int]
@@ -65,6 +73,7 @@ class MotionStatus:
     calibrated: bool
     position_lost: bool
     fault: str | None
+    halted: str | None
     commanded_steps: dict[int, int]
     reported_steps: dict[int, int] | None
     mcu_faults: tuple[str, ...]
@@ -91,8 +100,16 @@ class MotionController:
         self.declared_at_s = -math.inf
         self.position_lost = True  # no encoder: unknown until calibrated
         self.fault: str | None = None
+        # The shutdown path's latch (STOP, any FAULT): set synchronously before the STOP is
+        # sent, cleared only by reset_fault().
+        self.halted: str | None = None
         self.commanded_steps: dict[int, int] = dict.fromkeys(self.channels, 0)
         self._moving = False
+        # What the controller is doing: "idle", "commanding" (sending a move's MOVEs),
+        # "moving" (waiting for the channels to stop) or "declaring" (SET_ZEROs). Listeners
+        # are told synchronously (the stop benchmark and tests stop at a given moment).
+        self.phase = "idle"
+        self.phase_listeners: list[Callable[[str], None]] = []
         self._interrupt: asyncio.Future[str] | None = None
         self._tasks: set[asyncio.Task[None]] = set()
         self._session_seen = 0
@@ -130,6 +147,7 @@ class MotionController:
             calibrated=self.calibrated,
             position_lost=self.position_lost,
             fault=self.fault,
+            halted=self.halted,
             commanded_steps=dict(self.commanded_steps),
             reported_steps=self.reported_steps,
             mcu_faults=st.faults if st else (),
@@ -145,6 +163,7 @@ class MotionController:
         self, joints: dict[str, float], rate_hz: float | None = None
     ) -> MoveResult:
         """Move the actuated joints to ``joints`` (URDF units); returns when all stopped."""
+        self._refuse_if_latched()
         if not self.calibrated or self.position_lost:
             raise MotionError("not calibrated: joint moves need a known position")
         exact = self.steps.joints_to_steps_float(joints)
@@ -156,8 +175,7 @@ class MotionController:
 
     async def move_steps(self, targets: dict[int, int], rate_hz: float | None = None) -> MoveResult:
         """Move channels to step targets (also before calibration, e.g. while calibrating)."""
-        if self.fault is not None:
-            raise MotionError(f"motion fault latched: {self.fault}")
+        self._refuse_if_latched()
         if self._moving:
             raise MotionError("a move is already running")
         if not self.link.connected.is_set() or self.link.state is None:
@@ -170,15 +188,15 @@ class MotionController:
         t0 = loop.time()
         self._moving = True
         self._interrupt = loop.create_future()
+        self._set_phase("commanding")
         try:
             last_seq = None
             try:
                 for c, target in targets.items():
-                    if self._interrupt.done():
+                    if self.halted is not None or self._interrupt.done():
                         # STOP arrived between two channels: send no further MOVE.
-                        raise MoveStopped(
-                            f"move stopped before channel {c} ({self._interrupt.result()})"
-                        )
+                        why = self.halted or self._interrupt.result()
+                        raise MoveStopped(f"move stopped before channel {c} ({why})")
                     # Scale each channel so all finish together (straight in step space).
                     r = rate * deltas[c] / longest if longest else rate
                     rate_chz = max(1, min(round(r * 100), T.MAX_RATE_CHZ))
@@ -201,10 +219,12 @@ class MotionController:
                     await self.link.stop_motion(0xFF)
                 raise
             timeout = longest / rate + self.cfg.move_timeout_margin_ms / 1000.0
+            self._set_phase("moving")
             await self._wait_stopped(last_seq, timeout)
         finally:
             self._moving = False
             self._interrupt = None
+            self._set_phase("idle")
         reported = self.reported_steps or {}
         if any(reported.get(c) != t for c, t in targets.items()):
             st = self.link.state
@@ -214,6 +234,26 @@ class MotionController:
                 raise MotionError(self.fault or "")
             raise MoveStopped(f"move ended early ({reason}) at {reported}")
         return MoveResult(dict(targets), {c: reported[c] for c in targets}, loop.time() - t0)
+
+    def latch_halt(self, cause: str) -> None:
+        """The shutdown path's latch, synchronous: from this line every MOVE and SET_ZERO is
+        refused (:class:`MotionLatched`) until :meth:`reset_fault`, and a move in progress
+        sends no further channel. The STOP itself is :meth:`halt`."""
+        if self.halted is None:
+            self.halted = cause
+        if self._interrupt is not None and not self._interrupt.done():
+            self._interrupt.set_result("STOP")
+
+    def _set_phase(self, phase: str) -> None:
+        self.phase = phase
+        for listener in list(self.phase_listeners):
+            listener(phase)
+
+    def _refuse_if_latched(self) -> None:
+        if self.halted is not None:
+            raise MotionLatched(f"motion latched by {self.halted}; reset first")
+        if self.fault is not None:
+            raise MotionError(f"motion fault latched: {self.fault}")
 
     async def halt(self) -> None:
         """STOP all channels now. Works in any state while the link is up."""
@@ -229,12 +269,32 @@ class MotionController:
             # the host's last frame.
             raise MotionError(f"STOP not delivered ({exc}); MCU watchdog stops motion") from exc
 
-    async def declare_position(self, steps: dict[int, int]) -> None:
-        """Calibration result: the current position of each channel is ``steps``."""
+    async def declare_position(
+        self, steps: dict[int, int], step_model: StepModel | None = None
+    ) -> None:
+        """Calibration result: the current position of each channel is ``steps``; with
+        ``step_model`` (the calibrated zeros) it replaces the controller's, under the same
+        latch check, so a stopped calibration can change neither."""
+        if self._moving:
+            raise MotionError("SET_ZERO refused: a move is running")
         ack = None
-        for c, s in steps.items():
-            ack = await self._send("SET_ZERO", channel=c, position_steps=s)
-            self.commanded_steps[c] = s
+        self._set_phase("declaring")
+        try:
+            for c, s in steps.items():
+                # Checked before every SET_ZERO: a STOP between two channels ends it there.
+                self._refuse_if_latched()
+                if step_model is not None and ack is None:
+                    self.steps = step_model
+                ack = await self._send("SET_ZERO", channel=c, position_steps=s)
+                self.commanded_steps[c] = s
+        except MotionError:
+            if ack is not None:
+                # Some channels count from the new zero, some from the old: none can be
+                # trusted until calibrated again.
+                self._latch("zero set on only some channels", position_lost=True)
+            raise
+        finally:
+            self._set_phase("idle")
         if ack is not None:
             # Until a report made after the last SET_ZERO arrives, reported_steps still
             # shows the old counts: a move planned from them would get the wrong duration
@@ -249,6 +309,12 @@ class MotionController:
             self.position_lost = False
             await self._send_limits()
 
+    def forget_position(self) -> None:
+        """The counts may be right, but the calibration that set them was ended before its
+        result was taken: nobody vouches for them, so joint moves wait for a new one."""
+        self.calibrated = False
+        self.position_lost = True
+
     async def reset_fault(self) -> None:
         """Clinician reset: clear latched faults here and on the MCU (position stays lost)."""
         await self._send("CLEAR_FAULTS")
@@ -257,6 +323,7 @@ class MotionController:
         # refused BUSY and the reset answers so; the clinician can retry.
         await self._until_stopped()
         self.fault = None
+        self.halted = None
         await self._send_limits()  # the window depends on whether we are still calibrated
 
     # --- internals ------------------------------------------------------------------
@@ -349,6 +416,16 @@ class MotionController:
             # Without its limits the MCU would accept moves far beyond the joints' travel:
             # refuse motion until a reset has pushed them.
             self._latch(f"limits not set on the MCU: {exc}", position_lost=False)
+
+    async def wait_still(self, timeout_s: float) -> bool:
+        """Whether the MCU reports every channel still within ``timeout_s``."""
+        if not self.link.connected.is_set():
+            return False
+        try:
+            await self.link.wait_state(lambda s: not s.moving, timeout_s)
+        except TimeoutError:
+            return False
+        return True
 
     async def _until_stopped(self, timeout_s: float = 2.0) -> None:
         """Wait (at most ``timeout_s``) for a report showing every channel stopped: the MCU

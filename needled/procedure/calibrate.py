@@ -246,9 +246,9 @@ class Calibrator:
             # the remaining fraction of a step is the zero the host keeps.
             declared[c] = round(counts[c] - z.zero_steps)
             offsets[c] = declared[c] - (counts[c] - z.zero_steps)
-        calibrated = self._steps.calibrated(offsets)
-        self._ctl.steps = calibrated
-        await self._ctl.declare_position(declared)
+        # The controller takes the calibrated zeros only with its SET_ZEROs, under its latch:
+        # a calibration stopped here changes neither.
+        await self._ctl.declare_position(declared, self._steps.calibrated(offsets))
         return CalibrationResult(
             zeros, declared, offsets, asyncio.get_running_loop().time() - clock_s
         )

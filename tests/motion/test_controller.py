@@ -9,7 +9,7 @@ from typing import Any
 
 import pytest
 
-from needled.motion.controller import MotionController, MotionError, MoveStopped
+from needled.motion.controller import MotionController, MotionError, MotionLatched, MoveStopped
 from needled.motion.sim_mcu import SimMcu
 
 from .helpers import FAST, memory_link, sim_mcu, step_model
@@ -204,3 +204,53 @@ async def test_refused_channel_stops_the_rest_of_the_move() -> None:
         st = await ctl.link.wait_state(lambda s: True, 1.0)
         assert not st.moving and st.stop_reason == "STOP_COMMAND"
         assert abs(st.position_steps[0]) <= 3  # stopped at once, not 30 steps later
+
+
+@pytest.mark.asyncio
+async def test_the_shutdown_latch_refuses_every_move_and_zero_until_reset() -> None:
+    """Enforced in the controller, not by its callers: once latched, nothing moves and no
+    count changes, whoever asks, until an explicit reset."""
+    async with rig(lost_step_probability=0.0) as (ctl, mcu):
+        await ctl.declare_position({c: mcu.motors.true_steps(c)[0] for c in range(4)})
+        move = asyncio.create_task(ctl.move_steps({3: 30}, rate_hz=8.0))
+        await asyncio.sleep(0.3)
+        ctl.latch_halt("rest: STOP")  # synchronous: before the STOP frame is even sent
+        await ctl.halt()
+        with pytest.raises(MoveStopped):
+            await move
+        held = truth_steps(mcu)
+        counts = ctl.reported_steps
+        zero_target = {"Joint_0": 0.0, "Joint_1_1": 0.0, "Joint_1_2": 0.0, "Joint_3_1": 0.0}
+        for attempt in (
+            ctl.move_steps({3: 0}),
+            ctl.move_to_joints(zero_target),
+            ctl.declare_position({3: 5}),
+        ):
+            with pytest.raises(MotionLatched, match="rest: STOP"):
+                await attempt
+        await asyncio.sleep(0.3)
+        assert truth_steps(mcu) == held and ctl.reported_steps == counts
+        assert ctl.status().halted == "rest: STOP"
+        await ctl.reset_fault()
+        assert ctl.halted is None
+        await ctl.move_steps({3: 0}, rate_hz=30.0)
+        assert ctl.reported_steps is not None and ctl.reported_steps[3] == 0
+
+
+@pytest.mark.asyncio
+async def test_a_latch_between_two_set_zeros_loses_the_position() -> None:
+    """Half a calibration's zeros set is no zero at all."""
+    async with rig(lost_step_probability=0.0) as (ctl, _mcu):
+        send = ctl.link.command
+
+        async def command_then_latch(name: str, **fields: Any) -> Any:
+            ack = await send(name, **fields)
+            if name == "SET_ZERO":
+                ctl.latch_halt("fault: test")
+            return ack
+
+        ctl.link.command = command_then_latch  # type: ignore[method-assign]
+        with pytest.raises(MotionLatched):
+            await ctl.declare_position({0: 1, 1: 2, 2: 3, 3: 4})
+        assert not ctl.calibrated and ctl.position_lost
+        assert ctl.fault == "zero set on only some channels"

@@ -33,8 +33,12 @@ class FakeRobot:
             self.true[c] += t - self.counts[c]
             self.counts[c] = t
 
-    async def declare_position(self, counts: dict[int, int]) -> None:
+    async def declare_position(
+        self, counts: dict[int, int], step_model: StepModel | None = None
+    ) -> None:
         # The MCU is told where it is: the count changes, the motor does not.
+        if step_model is not None:
+            self.steps = step_model
         self.declared.append(dict(counts))
         self.counts.update(counts)
 
