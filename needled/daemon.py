@@ -1,14 +1,17 @@
 """The needled daemon: builds the components from config, starts them in a fixed order, stops
 them in reverse, supervises every background task and latches into FAULT when one fails.
 
-Start order: journal → components (devices, then consumers) → loop-lag probe and systemd
-watchdog → API. The API comes last so nobody can send a request to a half-built daemon, and goes
-first on stop so no request arrives while devices shut down.
+Start order: journal (and what it says the last run left: a needle possibly in the patient
+means RETRACTED) → components (devices, then consumers) → loop-lag probe and systemd watchdog
+→ API. The API comes last so nobody can send a request to a half-built daemon. Stop order:
+STOP every channel and wait for the MCU to report still, then the API (no request arrives
+while devices shut down), then the components in reverse.
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import signal
 import time
@@ -75,7 +78,7 @@ class Daemon:
         self.bus = EventBus()
         self.metrics = MetricsRegistry()
         self.supervisor = Supervisor(self._on_fault)
-        self.journal = Journal(cfg.journal.path)
+        self.journal = Journal(cfg.journal.path, on_failure=self._journal_failed)
         self.lag_probe = LoopLagProbe(cfg.daemon.loop_lag_probe_interval_ms)
         self.notifier = SystemdNotifier()
         self.lifecycle: Lifecycle = "STOPPED"
@@ -147,6 +150,7 @@ class Daemon:
         self.lifecycle = "STARTING"
         self._start_monotonic_s = time.monotonic()
         await self.journal.start()
+        await self._recover()
         await self.journal.append(
             "daemon.start",
             {"version": __version__, "config": str(self.config_path), "sim": self.cfg.sim.enabled},
@@ -168,12 +172,42 @@ class Daemon:
             extra={"api": f"http://{self.cfg.api.host}:{self.api.port}", "state": self.state},
         )
 
+    async def _recover(self) -> None:
+        """Read where the last run left off; record an unclean stop as such."""
+        previous = await self.journal.last("daemon.start", "daemon.stop")
+        clean = previous is None or previous.kind == "daemon.stop"
+        last = await self.journal.last("procedure.transition")
+        if not clean:
+            assert previous is not None
+            await self.journal.append(
+                "daemon.unclean_stop",
+                {
+                    "previous_start_id": previous.id,
+                    "last_state": last.payload.get("to") if last else None,
+                },
+            )
+        await self.procedure.recover(last.payload if last else None, clean)
+        if self.procedure.recovery is not None:
+            log.warning("recovered", extra=self.procedure.recovery)
+
     async def stop(self) -> None:
         if self.lifecycle in ("STOPPING", "STOPPED"):
             return
         self.lifecycle = "STOPPING"
         self.notifier.notify("STOPPING=1")
         timeout_s = self.cfg.daemon.shutdown_timeout_s
+        if self.service in self._started:
+            # Before anything lets go: STOP every channel, end the task that might move,
+            # wait for the MCU to report every channel still.
+            try:
+                still = await asyncio.wait_for(
+                    self.service.halt_for_exit("daemon stopping"), timeout=timeout_s / 2
+                )
+            except Exception as exc:  # keep stopping: the MCU's watchdog is the backstop
+                still = False
+                log.error("halt before exit failed", extra={"reason": repr(exc)})
+            with contextlib.suppress(Exception):
+                await self.journal.append("daemon.halted", {"mcu_still": still})
         if self.api is not None:
             await self.api.stop()
         for component in reversed(self._started):
@@ -212,23 +246,25 @@ class Daemon:
 
     # ----------------------------------------------------------------- faults
     def _on_fault(self, source: str, reason: str) -> None:
+        """A supervised task failed, a component raised a fault or the journal failed: the
+        one shutdown path (FAULT, motion latched, STOP, task ended, journaled)."""
         fault = Fault(source=source, reason=reason, time_unix_s=time.time())
         self.faults.append(fault)
         log.error("FAULT latched", extra={"source": source, "reason": reason})
         self.bus.publish(FAULT_TOPIC, fault)
         if self.lifecycle in ("STARTING", "RUNNING"):
-            self.procedure.latch_now("fault", f"{source}: {reason}", "daemon")
-            if source == "journal_fault":
-                return  # journaling the journal's own failure would fail again, forever
-            self.supervisor.spawn(
-                "journal_fault", self.journal.append("daemon.fault", asdict(fault)), forever=False
-            )
+            self.service.trip("fault", reason, source, actor="daemon", details=asdict(fault))
 
-    async def emergency_stop(self, reason: str, actor: str) -> None:
+    def _journal_failed(self, reason: str) -> None:
+        self._on_fault("journal", reason)
+
+    async def emergency_stop(
+        self, reason: str, actor: str, details: dict[str, Any] | None = None
+    ) -> None:
         """STOP: latch ESTOP at once, then halt motion. Never refused, never waits on a disk
         before the state has changed."""
         log.warning("ESTOP", extra={"reason": reason, "actor": actor})
-        await self.service.emergency_stop(reason, actor)
+        await self.service.emergency_stop(reason, actor, details)
 
     def _latest_joints(self) -> tuple[float, dict[str, float]] | None:
         """The latest camera frame's capture time (loop clock) and the joints it measured
@@ -247,10 +283,9 @@ class Daemon:
     def _view_request(self, name: str, args: dict[str, Any]) -> None:
         """A click in the 3D view (handed over from viser's thread by the view)."""
         if name == "stop":
-            self.supervisor.spawn(
-                "view_stop",
-                self.emergency_stop("STOP pressed in the 3D view", "view"),
-                forever=False,
+            # On the loop already (handed over with call_soon_threadsafe): latch now.
+            self.service.trip(
+                "estop", "STOP pressed in the 3D view", "view", details={"interface": "view"}
             )
         else:
             log.warning("unknown 3D-view request", extra={"request": name})

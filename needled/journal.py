@@ -17,7 +17,7 @@ import json
 import re
 import sqlite3
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -161,6 +161,16 @@ class JournalStore:
         ).fetchall()
         return [Record(r[0], r[1], r[2], r[3], json.loads(r[4])) for r in rows]
 
+    def last(self, kinds: tuple[str, ...]) -> Record | None:
+        """The newest record of one of ``kinds`` (exact kinds), or None."""
+        marks = ",".join("?" for _ in kinds)
+        row = self.conn.execute(
+            f"SELECT id, time_unix_s, kind, source, payload FROM records "
+            f"WHERE kind IN ({marks}) ORDER BY id DESC LIMIT 1",
+            kinds,
+        ).fetchone()
+        return None if row is None else Record(row[0], row[1], row[2], row[3], json.loads(row[4]))
+
     def iter_all(self, batch: int = 1000) -> Iterator[Record]:
         after = 0
         while True:
@@ -180,11 +190,15 @@ class JournalStore:
 class Journal:
     """Async journal: all SQLite work happens on one dedicated thread, in submission order."""
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, on_failure: Callable[[str], None] | None = None) -> None:
         self.path = Path(path)
         self._store = JournalStore(self.path)
         self._executor: ThreadPoolExecutor | None = None
         self.appended = 0
+        # Told (on the loop) when an append fails after one that succeeded: the daemon
+        # latches FAULT. Edge-triggered, so the fault's own record failing does not loop.
+        self.on_failure = on_failure
+        self._failing = False
 
     async def start(self) -> None:
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="journal")
@@ -205,9 +219,20 @@ class Journal:
     async def append(
         self, kind: str, payload: dict[str, Any], source: str = "daemon", durable: bool = True
     ) -> int:
-        record_id = await self._run(self._store.append, kind, payload, source, durable)
+        try:
+            record_id = await self._run(self._store.append, kind, payload, source, durable)
+        except (JournalError, OSError, sqlite3.Error) as exc:
+            if not self._failing and self.on_failure is not None:
+                self.on_failure(f"journal append of {kind!r} failed: {exc}")
+            self._failing = True
+            raise
+        self._failing = False
         self.appended += 1
         return int(record_id)
+
+    async def last(self, *kinds: str) -> Record | None:
+        record: Record | None = await self._run(self._store.last, kinds)
+        return record
 
     async def query(self, **kwargs: Any) -> list[Record]:
         return list(await self._run(lambda: self._store.query(**kwargs)))

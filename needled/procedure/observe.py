@@ -37,6 +37,8 @@ class Averaged:
 class JointObserver:
     def __init__(self, bus: EventBus) -> None:
         self._bus = bus
+        # Measurements in progress (what the stop benchmark calls "the camera is read").
+        self.measuring = 0
 
     async def measure(
         self,
@@ -52,6 +54,7 @@ class JointObserver:
         samples: dict[str, list[float]] = {j: [] for j in joints}
         missing: dict[str, int] = dict.fromkeys(joints, 0)
         hidden: tuple[str, ...] = ()
+        self.measuring += 1
         try:
             async with asyncio.timeout(timeout_s):
                 while min(len(v) for v in samples.values()) < frames:
@@ -77,6 +80,7 @@ class JointObserver:
                 f"(missing in {max(missing[j] for j in short)} frames{seen_none})"
             ) from None
         finally:
+            self.measuring -= 1
             sub.close()
         return {j: _robust_mean(j, values) for j, values in samples.items()}
 

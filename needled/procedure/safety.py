@@ -2,9 +2,9 @@
 
 Each monitor is a small object that looks at one thing (serial link, camera freshness, following
 error, loop lag) and returns a reason when it is unsafe to go on. The ``SafetySupervisor`` polls
-them at a fixed rate on the event loop, and every path to a safe state goes through
-``shutdown``: halt the motors first (they hold position while pressurised), then latch FAULT,
-then journal. Klipper's habit: many small checks, one shutdown.
+them at a fixed rate on the event loop and hands a trip to the daemon's one shutdown path
+(:mod:`needled.procedure.shutdown`: latch FAULT, latch motion, STOP, end the running task,
+journal). Klipper's habit: many small checks, one shutdown.
 """
 
 from __future__ import annotations
@@ -20,7 +20,8 @@ from needled.procedure.machine import MOVING, ProcedureMachine, State
 
 log = logging.getLogger(__name__)
 
-Halt = Callable[[str], Awaitable[None]]
+# The shutdown path, as the monitors use it: (reason, source, position_lost).
+Shutdown = Callable[[str, str, bool], Awaitable[None]]
 
 
 class Monitor(Protocol):
@@ -97,12 +98,12 @@ class SafetySupervisor:
     def __init__(
         self,
         procedure: ProcedureMachine,
-        halt: Halt,
+        shutdown: Shutdown,
         monitors: Iterable[Monitor] = (),
         period_ms: float = 20.0,
     ) -> None:
         self._procedure = procedure
-        self._halt = halt
+        self._shutdown = shutdown
         self.monitors: list[Monitor] = list(monitors)
         self.period_s = period_ms / 1000.0
         self.shutdowns = 0
@@ -111,21 +112,11 @@ class SafetySupervisor:
     async def shutdown(
         self, reason: str, source: str = "safety", position_lost: bool = False
     ) -> None:
-        """The one way to a safe state: halt motion, latch FAULT, journal it. With
-        ``position_lost`` the later reset lands in UNCALIBRATED."""
+        """Trip the shutdown path. With ``position_lost`` the later reset lands in
+        UNCALIBRATED."""
         self.shutdowns += 1
         self.last_reason = f"{source}: {reason}"
-        log.error("safety shutdown", extra={"source": source, "reason": reason})
-        # Latch first: from this line no request can start a move, even while the halt
-        # retries; then halt (even if it fails, the state already says the truth).
-        if self._procedure.state != State.FAULT:
-            self._procedure.latch_now("fault", self.last_reason, source)
-        if position_lost:
-            await self._procedure.lose_position(self.last_reason)
-        try:
-            await self._halt(reason)
-        finally:
-            await self._procedure.flush()
+        await self._shutdown(reason, source, position_lost)
 
     def check_once(self, now_s: float) -> tuple[Monitor, str] | None:
         state = self._procedure.state

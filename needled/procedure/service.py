@@ -2,8 +2,10 @@
 
 Requests come from the API (and the 3D view, OpenIGTLink); each is checked against the
 transition table before anything happens, journaled, and answered. Long operations
-(calibration, positioning) run as supervised tasks; their outcome fires the next transition.
-Every way to a safe state goes through :class:`SafetySupervisor.shutdown` or STOP.
+(calibration, positioning) run as supervised tasks; their outcome fires the next transition,
+and only if the task still belongs to the current plan and the state it was started in.
+Every way to a safe state, STOP and FAULT alike, goes through :attr:`ProcedureService.shutdown`
+(:mod:`needled.procedure.shutdown`), which ends the running task before it journals.
 """
 
 from __future__ import annotations
@@ -49,6 +51,7 @@ from needled.procedure.safety import (
     ThresholdMonitor,
 )
 from needled.procedure.settings import ProcedureConfig
+from needled.procedure.shutdown import Kind, ShutdownPath
 from needled.sim.needle import SimNeedle
 from needled.supervisor import Supervisor
 
@@ -91,6 +94,28 @@ class Plan:
                 else round(sp.entry_deviation_mm, 4),
             )
         return out
+
+
+@dataclass(frozen=True)
+class _Ticket:
+    """What a procedure task was started for: its result applies only while all holds."""
+
+    epoch: int
+    state: State
+    plan_id: str | None
+
+
+class _MotionLatch:
+    """The shutdown path's view of motion: latch the controller, send STOP."""
+
+    def __init__(self, service: ProcedureService) -> None:
+        self._svc = service
+
+    def latch(self, cause: str) -> None:
+        self._svc._on_trip(cause)
+
+    async def halt(self, cause: str) -> None:
+        await self._svc._halt(cause)
 
 
 def _joint_values(joints: dict[str, float]) -> dict[str, float]:
@@ -169,7 +194,9 @@ class ProcedureService:
                     position_lost=True,
                 )
             )
-        self.safety = SafetySupervisor(machine, self._halt, monitors)
+        self._epoch = 0
+        self.shutdown = ShutdownPath(machine, journal, _MotionLatch(self), self._end_task)
+        self.safety = SafetySupervisor(machine, self._safety_trip, monitors)
         self._latest_frame_s = latest_frame_s
 
     def _last_mcu_report_s(self) -> float | None:
@@ -207,8 +234,22 @@ class ProcedureService:
         self._supervisor.spawn("procedure.mcu_faults", self._follow_mcu_faults())
 
     async def stop(self) -> None:
-        if self._task is not None and not self._task.done():
-            self._task.cancel()
+        await self._end_task()
+
+    async def halt_for_exit(self, reason: str, still_timeout_s: float = 1.0) -> bool:
+        """The daemon is going away (SIGTERM, SIGINT, a failed start): latch motion, STOP
+        every channel, end the running task and wait for the MCU to report every channel
+        still before the port is let go. Returns whether that report came."""
+        stack = self._motion.stack
+        if stack is not None:
+            stack.controller.latch_halt(reason)
+        self._epoch += 1
+        await self._halt(reason)
+        await self._end_task()
+        still = stack is None or await stack.controller.wait_still(still_timeout_s)
+        if not still:
+            log.error("MCU did not report still before exit", extra={"reason": reason})
+        return still
 
     def health(self) -> dict[str, Any]:
         return {"ok": self.machine.state != State.FAULT, "detail": self.machine.state.value}
@@ -234,10 +275,12 @@ class ProcedureService:
         async for event in sub:
             fault: motion_events.MotionFault = event.payload
             moving = self.machine.state in MOVING
-            if fault.position_lost:
-                await self.machine.lose_position(f"motion: {fault.reason}")
             if moving:
-                await self.safety.shutdown(fault.reason, "motion")
+                await self.shutdown(
+                    "fault", fault.reason, "motion", position_lost=fault.position_lost
+                )
+            elif fault.position_lost:
+                await self.machine.lose_position(f"motion: {fault.reason}")
 
     def _mcu_counts_at(self, t_s: float) -> dict[int, int] | None:
         """The MCU's reported counts nearest to loop time ``t_s`` (from the last 2 s)."""
@@ -260,28 +303,88 @@ class ProcedureService:
             if not new or self.machine.state in (State.FAULT, State.ESTOP):
                 continue
             if "ESTOP" in new:
-                self.machine.latch_now("estop", "e-stop button pressed (MCU input)", "mcu")
-                await self.machine.flush()
+                await self.shutdown(
+                    "estop",
+                    "e-stop button pressed (MCU input)",
+                    "estop_input",
+                    details={"interface": "estop_input"},
+                )
             else:
-                await self.safety.shutdown(f"MCU fault: {', '.join(sorted(new))}", "mcu")
+                await self.shutdown("fault", f"MCU fault: {', '.join(sorted(new))}", "mcu")
 
-    def _spawn(self, name: str, coro: Any) -> None:
+    def _ticket(self) -> _Ticket:
+        self._epoch += 1
+        return _Ticket(self._epoch, self.machine.state, self.plan.plan_id if self.plan else None)
+
+    def _still_current(self, ticket: _Ticket) -> bool:
+        """No trip, no other task since ``ticket``; same state, same plan."""
+        plan_id = self.plan.plan_id if self.plan else None
+        return (
+            ticket.epoch == self._epoch
+            and self.machine.state == ticket.state
+            and plan_id == ticket.plan_id
+        )
+
+    async def _fire_if_current(self, ticket: _Ticket, trigger: str, cause: str) -> None:
+        """A task's outcome, applied only while the task is current. A latch landing while
+        the transition is being journaled supersedes it (the machine journals that): the
+        task just ends, it has not failed."""
+        if not self._still_current(ticket):
+            return
+        try:
+            await self.machine.fire(trigger, cause)
+        except WrongState:
+            if self._still_current(ticket):
+                raise
+
+    async def _spawn(self, name: str, coro: Any) -> None:
+        # Never two: a task left over (it should not be) is ended before the next starts.
+        await self._end_task()
         self._task = self._supervisor.spawn(name, coro, forever=False)
 
+    async def _end_task(self) -> None:
+        """Cancel the running procedure task and wait (bounded) until it has ended."""
+        task = self._task
+        if task is None or task.done() or task is asyncio.current_task():
+            return
+        task.cancel()
+        _, pending = await asyncio.wait({task}, timeout=self.cfg.task_end_timeout_s)
+        if pending:
+            # Motion is latched, so it cannot move the robot; say that it hangs.
+            log.error("procedure task did not end", extra={"task": task.get_name()})
+
     # ----------------------------------------------------------------- STOP / reset
-    async def emergency_stop(self, reason: str, actor: str) -> None:
-        """STOP: ESTOP at once (no request can start a move after this line), then halt."""
-        self.machine.latch_now("estop", reason, actor)
-        try:
-            await self._halt(reason)
-        except MotionError as exc:
-            # The MCU's own watchdog stops it within 500 ms of the host going quiet; say so.
-            log.error("STOP not delivered", extra={"reason": str(exc)})
-        await self.machine.flush()
+    def _on_trip(self, cause: str) -> None:
+        """The shutdown path's step 2, synchronous: latch the controller; every running
+        task's result is stale from here, even one that outlives its cancellation."""
+        self._epoch += 1
+        stack = self._motion.stack
+        if stack is not None:
+            stack.controller.latch_halt(cause)
+        task = self._task
+        if task is not None and not task.done() and task.get_name() == "procedure.calibration":
+            self.calibration_error = f"calibration ended by {cause}"
+
+    async def _safety_trip(self, reason: str, source: str, position_lost: bool) -> None:
+        await self.shutdown("fault", reason, source, position_lost=position_lost)
+
+    async def emergency_stop(
+        self, reason: str, actor: str, details: dict[str, Any] | None = None
+    ) -> None:
+        """STOP through the one shutdown path: ESTOP at once, motion latched, STOP sent, the
+        running task ended, journaled."""
+        await self.shutdown("estop", reason, actor, details=details)
+
+    def trip(self, kind: Kind, reason: str, source: str, **kw: Any) -> asyncio.Task[None]:
+        """The shutdown path from a synchronous callback (a crashed task, a thread)."""
+        return self.shutdown.trip(kind, reason, source, **kw)
 
     async def reset(self, actor: str) -> None:
         if self.machine.state not in (State.FAULT, State.ESTOP):
             raise WrongState(self.machine.state, "reset")
+        # The shutdown that latched must have ended its task before motion is unlatched.
+        await self.shutdown.settled()
+        await self._end_task()
         if self._motion.stack is not None and self._motion.stack.link.connected.is_set():
             # Clears the host's latch and the MCU's (refused while the e-stop is pressed).
             await self.controller.reset_fault()
@@ -297,6 +400,8 @@ class ProcedureService:
             raise RequestError("the MCU is not connected")
         if self.controller.fault is not None:
             raise RequestError(f"motion fault latched: {self.controller.fault}; reset first")
+        if self.controller.halted is not None:
+            raise RequestError(f"motion latched by {self.controller.halted}; reset first")
         if self._latest_frame_s is None:
             raise RequestError("no camera configured: calibration and positioning need it")
         seen = self._latest_frame_s()
@@ -312,7 +417,11 @@ class ProcedureService:
         if not self.machine.can("calibrate"):
             raise WrongState(self.machine.state, "calibrate")
         stack = self._motion.stack
-        if stack is not None and stack.link.connected.is_set() and self.controller.fault:
+        if (
+            stack is not None
+            and stack.link.connected.is_set()
+            and (self.controller.fault or self.controller.halted)
+        ):
             # The procedure was reset by a clinician while the MCU was unreachable; this
             # clinician request clears the motion latch that reset could not (refused by the
             # MCU while its e-stop is pressed).
@@ -321,9 +430,9 @@ class ProcedureService:
         await self.machine.fire("calibrate", f"requested by {actor}", actor)
         self.plan = None
         self.calibration_error = None
-        self._spawn("procedure.calibration", self._calibrate())
+        await self._spawn("procedure.calibration", self._calibrate(self._ticket()))
 
-    async def _calibrate(self) -> None:
+    async def _calibrate(self, ticket: _Ticket) -> None:
         loop = asyncio.get_running_loop()
         t0 = loop.time()
         model = self._kin.model
@@ -337,19 +446,26 @@ class ProcedureService:
         except MoveStopped:
             return  # STOP or a fault ended it; that path has set the state
         except (CalibrationError, MeasurementError, MotionError) as exc:
+            if not self._still_current(ticket):
+                return  # a shutdown ended it; the shutdown's record says why
             self.calibration_error = str(exc)
             await self._journal.append("calibration.failed", {"reason": str(exc)})
-            if self.machine.state == State.CALIBRATING:
+            if self._still_current(ticket):
                 try:
                     await self._halt(str(exc))
                 finally:
-                    await self.machine.fire("calibration_failed", str(exc))
+                    await self._fire_if_current(ticket, "calibration_failed", str(exc))
+            return
+        if not self._still_current(ticket):
+            # The zeros reached the MCU but a shutdown ended the calibration before its
+            # result was taken: the planner and the controller would disagree on them.
+            self.controller.forget_position()
+            self.machine.position_known = False
             return
         self.calibration = result
         self._kin.use_step_model(self.controller.steps)
         await self._journal.append("calibration.result", result.as_dict())
-        if self.machine.state == State.CALIBRATING:
-            await self.machine.fire("calibration_done", "zeros verified and set")
+        await self._fire_if_current(ticket, "calibration_done", "zeros verified and set")
 
     def _base_steps(self) -> StepModel:
         # Always calibrate from the configured model, never from an earlier calibration.
@@ -401,14 +517,12 @@ class ProcedureService:
         return self.plan
 
     # ----------------------------------------------------------------- registration
-    def set_registration(self, T_robot_frame_mm: np.ndarray, source: str, frame: str) -> None:
-        """Load ``T_robot_<frame>`` (4 x 4, mm) and journal it; ValueError changes nothing."""
-        record = self.frames.load(T_robot_frame_mm, source, frame)
-        self._supervisor.spawn(
-            "journal_registration",
-            self._journal.append("registration.loaded", record),
-            forever=False,
-        )
+    async def set_registration(self, T_robot_frame_mm: np.ndarray, source: str, frame: str) -> None:
+        """Journal ``T_robot_<frame>`` (4 x 4, mm), then load it: the caller answers after
+        the record is durable. ValueError (or a failed write) changes nothing."""
+        record = self.frames.check(T_robot_frame_mm, source, frame)
+        await self._journal.append("registration.loaded", record)
+        self.frames.apply(record)
 
     def current_needle_pose_robot(self) -> np.ndarray | None:
         """The needle line where it crosses the skin (z = 0), z axis into the patient."""
@@ -427,19 +541,22 @@ class ProcedureService:
             raise RequestError("the robot is not calibrated")
         await self.machine.fire("approve", f"plan {plan_id} approved by {actor}", actor)
         self.last_position = None
-        self._spawn("procedure.positioning", self._position(plan))
+        await self._spawn("procedure.positioning", self._position(plan, self._ticket()))
 
-    async def _position(self, plan: Plan) -> None:
+    async def _position(self, plan: Plan, ticket: _Ticket) -> None:
         try:
             result = await Positioner(self.controller, self._observer, self.cfg).run(plan.step_plan)
         except MoveStopped:
-            if self.machine.state == State.POSITIONING:
-                await self.machine.fire("positioning_stopped", "move ended early")
+            await self._fire_if_current(ticket, "positioning_stopped", "move ended early")
             return
         except (PositioningError, MeasurementError, MotionError) as exc:
+            if not self._still_current(ticket):
+                return  # a shutdown ended it; the shutdown's record says why
             await self._journal.append("positioning.failed", {"reason": str(exc)})
-            if self.machine.state == State.POSITIONING:
-                await self.safety.shutdown(str(exc), "positioning")
+            if self._still_current(ticket):
+                await self.shutdown("fault", str(exc), "positioning")
+            return
+        if not self._still_current(ticket):
             return
         tip = self.needle.tip_mm(result.measured_joints, plan.step_plan)
         error_mm = float(np.linalg.norm(tip - np.asarray(plan.target_robot_mm)))
@@ -448,8 +565,7 @@ class ProcedureService:
         await self._journal.append(
             "positioning.result", {"plan_id": plan.plan_id, **result.as_dict()}
         )
-        if self.machine.state == State.POSITIONING:
-            await self.machine.fire("positioning_done", f"plan {plan.plan_id} reached")
+        await self._fire_if_current(ticket, "positioning_done", f"plan {plan.plan_id} reached")
 
     # ----------------------------------------------------------------- insertion
     def guidance(self) -> dict[str, Any]:

@@ -47,6 +47,9 @@ class ProcedureConfig(Section):
     loop_lag_limit_ms: float = Field(default=150.0, ge=5.0, le=5000.0)
     # Longest a camera measurement may take before it is a failure (s).
     measurement_timeout_s: float = Field(default=3.0, gt=0.0, le=60.0)
+    # A shutdown cancels the running calibration or positioning task and waits this long
+    # for it to end (s); motion is latched meanwhile, so a task that hangs cannot move.
+    task_end_timeout_s: float = Field(default=2.0, gt=0.0, le=30.0)
 
     @field_validator("calibration_order")
     @classmethod

@@ -14,7 +14,7 @@ import pytest
 
 from needled import config
 from needled.daemon import FAULT_TOPIC, Daemon
-from needled.journal import JournalStore
+from needled.journal import JournalError, JournalStore
 from needled.supervisor import Supervisor
 
 REPO = Path(__file__).resolve().parents[2]
@@ -109,7 +109,13 @@ async def test_crashing_task_latches_fault_and_daemon_keeps_serving(
     store = JournalStore(test_config.journal.path)
     store.open()
     kinds = [r.kind for r in store.iter_all()]
-    assert kinds == ["daemon.start", "procedure.transition", "daemon.fault", "daemon.stop"]
+    assert kinds == [
+        "daemon.start",
+        "procedure.transition",
+        "shutdown",
+        "daemon.halted",
+        "daemon.stop",
+    ]
     store.close()
 
 
@@ -225,3 +231,24 @@ async def test_daemon_serves_the_3d_view_from_the_urdf(test_config: config.Confi
         assert d.state == "ESTOP"
     finally:
         await d.stop()
+
+
+@pytest.mark.asyncio
+async def test_a_journal_failure_latches_fault_through_the_one_shutdown_path(
+    daemon: Daemon,
+) -> None:
+    journal = daemon.journal
+    await journal._run(journal._store.close)  # the disk went away under the daemon
+    try:
+        with pytest.raises(JournalError):
+            await journal.append("test.record", {})
+        await asyncio.sleep(0.05)
+        assert daemon.state == "FAULT"
+        assert daemon.procedure.latched_reason is not None
+        assert daemon.procedure.latched_reason.startswith("journal: ")
+        # Tripped once: the shutdown's own record failing did not trip it again.
+        await daemon.service.shutdown.settled()
+        assert daemon.service.shutdown.trips == 1
+        assert daemon.service.shutdown.journal_errors == 1
+    finally:
+        await journal._run(journal._store.open)

@@ -259,7 +259,7 @@ async def test_hardware_estop_while_idle_latches_and_blocks_reset_until_released
     assert r.status_code == 200
     assert await _wait_state(c, "READY", 5) == "ESTOP"
     proc = (await c.get("/api/v1/procedure", headers=PLANNER)).json()
-    assert proc["latched_reason"] == "e-stop button pressed (MCU input)"
+    assert proc["latched_reason"] == "estop_input: e-stop button pressed (MCU input)"
     r = await c.post("/api/v1/reset", headers=CLINICIAN)
     assert r.status_code == 409 and "ESTOP_ACTIVE" in r.json()["detail"]
     assert d.state == "ESTOP"  # still latched: the button is still pressed

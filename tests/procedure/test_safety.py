@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import asyncio
+from collections.abc import Awaitable, Callable
 from pathlib import Path
 
 import pytest
@@ -12,9 +13,48 @@ from needled.procedure.machine import ProcedureMachine, State
 from needled.procedure.safety import (
     FreshnessMonitor,
     LoopLagMonitor,
+    Monitor,
     SafetySupervisor,
     ThresholdMonitor,
 )
+from needled.procedure.shutdown import ShutdownPath
+
+Halt = Callable[[str], Awaitable[None]]
+
+
+class _Motion:
+    """The shutdown path's motion side, recording; ``halt`` is the test's."""
+
+    def __init__(self, machine: ProcedureMachine, halt: Halt) -> None:
+        self._machine = machine
+        self._halt = halt
+        self.latched: list[str] = []
+
+    def latch(self, cause: str) -> None:
+        assert self._machine.state == State.FAULT  # the procedure is latched first
+        self.latched.append(cause)
+
+    async def halt(self, cause: str) -> None:
+        assert self.latched  # motion is latched before the STOP goes out
+        await self._halt(cause.split(": ", 1)[1])
+
+
+def _safety(
+    m: ProcedureMachine,
+    journal: Journal,
+    halt: Halt,
+    monitors: list[Monitor],
+    period_ms: float = 20,
+) -> SafetySupervisor:
+    async def no_task() -> None:
+        return None
+
+    path = ShutdownPath(m, journal, _Motion(m, halt), no_task)
+
+    async def trip(reason: str, source: str, position_lost: bool) -> None:
+        await path("fault", reason, source, position_lost=position_lost)
+
+    return SafetySupervisor(m, trip, monitors, period_ms)
 
 
 async def _moving_machine(tmp_path: Path) -> tuple[Journal, ProcedureMachine]:
@@ -36,7 +76,7 @@ async def test_stale_feed_during_motion_halts_then_latches_fault(tmp_path: Path)
 
     last = [0.0]
     mon = FreshnessMonitor("camera", lambda: last[0], max_age_ms=100, what="camera frame")
-    safety = SafetySupervisor(m, halt, [mon], period_ms=5)
+    safety = _safety(m, journal, halt, [mon], period_ms=5)
     assert safety.check_once(0.05) is None
     tripped = safety.check_once(0.25)
     assert tripped == (mon, "camera frame is 250 ms old (limit 100 ms)")
@@ -58,7 +98,7 @@ async def test_monitors_only_apply_in_their_states(tmp_path: Path) -> None:
         raise AssertionError("must not halt")
 
     mon = FreshnessMonitor("camera", lambda: None, max_age_ms=100, what="camera frame")
-    assert SafetySupervisor(m, halt, [mon]).check_once(10.0) is None
+    assert _safety(m, journal, halt, [mon]).check_once(10.0) is None
     await journal.stop()
 
 
@@ -69,10 +109,13 @@ async def test_failed_halt_still_latches_fault(tmp_path: Path) -> None:
     async def halt(reason: str) -> None:
         raise ConnectionError("serial link down")
 
-    safety = SafetySupervisor(m, halt)
+    safety = _safety(m, journal, halt, [])
     with pytest.raises(ConnectionError):
         await safety.shutdown("link lost", "link")
     assert m.state == State.FAULT
+    # The shutdown is journaled with its cause even though the STOP failed.
+    records = await journal.query(kind="shutdown")
+    assert records[-1].payload["cause"] == "link: link lost"
     await journal.stop()
 
 
@@ -90,7 +133,7 @@ async def test_run_loop_trips_on_threshold_and_lag(tmp_path: Path) -> None:
     )
     probe = LoopLagProbe(interval_ms=10)
     lag = LoopLagMonitor(probe, limit_ms=50)
-    safety = SafetySupervisor(m, halt, [lag, follow], period_ms=5)
+    safety = _safety(m, journal, halt, [lag, follow], period_ms=5)
     task = asyncio.create_task(safety.run())
     await asyncio.sleep(0.03)
     assert halts == []
@@ -105,7 +148,7 @@ async def test_run_loop_trips_on_threshold_and_lag(tmp_path: Path) -> None:
     probe.record(80.0)
     m2 = ProcedureMachine(journal, EventBus())
     await m2.fire("calibrate", "t")
-    assert SafetySupervisor(m2, halt, [lag]).check_once(0.0) == (
+    assert _safety(m2, journal, halt, [lag]).check_once(0.0) == (
         lag,
         "event-loop lag 80.0 ms exceeds 50.0 ms during motion",
     )
@@ -113,6 +156,6 @@ async def test_run_loop_trips_on_threshold_and_lag(tmp_path: Path) -> None:
     m3 = ProcedureMachine(journal, EventBus())
     for trigger in ("calibrate", "calibration_done", "plan", "approve"):
         await m3.fire(trigger, "t")
-    await SafetySupervisor(m3, halt, [lag]).shutdown("lag", "loop_lag")
+    await _safety(m3, journal, halt, [lag]).shutdown("lag", "loop_lag")
     assert (await m3.reset("clinician")).state == "READY"
     await journal.stop()
