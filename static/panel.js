@@ -67,6 +67,9 @@ function render(proc, status) {
   const latched = $("#latched");
   latched.hidden = !proc.latched_reason || !["FAULT", "ESTOP"].includes(proc.state);
   latched.textContent = proc.latched_reason ? `Reason: ${proc.latched_reason}` : "";
+  const recovery = $("#recovery");
+  recovery.hidden = !proc.recovery;
+  recovery.textContent = proc.recovery || "";
   allowed = proc.allowed_actions;
   for (const b of document.querySelectorAll("[data-action]")) {
     b.disabled = !allowed.includes(b.dataset.action);
@@ -151,9 +154,23 @@ function num(form, name) {
 }
 
 $("#stop").addEventListener("click", async () => {
-  // STOP first, questions later: no confirmation dialog.
-  if (!token) { say("sign in to use STOP from this panel", true); showLogin(true); return; }
-  await post("/stop", { reason: "STOP pressed on the clinician panel" });
+  // STOP first, questions later: no confirmation dialog, no sign-in needed (the daemon
+  // latches ESTOP before it looks at the token; it only journals the role).
+  try {
+    const headers = { "Content-Type": "application/json" };
+    if (token) headers.Authorization = `Bearer ${token}`;
+    const r = await fetch(API + "/stop", {
+      method: "POST", headers,
+      body: JSON.stringify({ reason: "STOP pressed on the clinician panel" }),
+    });
+    const data = await r.json();
+    $("#state").textContent = data.state;
+    $("#state").dataset.state = data.state;
+    say(`stop: ${data.state}`);
+  } catch (e) {
+    say(`STOP may not have arrived: ${e.message}`, true);
+  }
+  if (token) await refresh();
 });
 
 for (const b of document.querySelectorAll("#actions [data-action]")) {

@@ -1,8 +1,8 @@
 """Bearer tokens mapped to roles: planner < clinician < service.
 
 Tokens are stored as SHA-256 hashes only; a presented token is hashed and compared in constant
-time. 401 = no or unknown token, 403 = valid token whose role is too low. STOP needs only a
-valid token (any role): whoever sees a problem must be able to halt the robot.
+time. 401 = no or unknown token, 403 = valid token whose role is too low. STOP needs no
+token at all: whoever sees a problem must be able to halt the robot.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ class Principal:
     token_id: str
 
     def at_least(self, role: str) -> bool:
-        return ROLE_RANK[self.role] >= ROLE_RANK[role]
+        return ROLE_RANK.get(self.role, 0) >= ROLE_RANK[role]
 
 
 class TokenAuth:

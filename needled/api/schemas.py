@@ -45,6 +45,10 @@ class Status(ApiModel):
     uptime_s: float
     loop_lag: LoopLag
     fault_reason: str | None
+    # FAULT or ESTOP: the cause of the latch (source and reason); None otherwise.
+    latched_reason: str | None = None
+    # After a restart that found the procedure under way: what it means now.
+    recovery: str | None = None
     faults: list[FaultInfo]
     components: dict[str, ComponentHealth]
 

@@ -36,10 +36,14 @@ class BrpHandler:
     def __init__(self, daemon: Daemon) -> None:
         self._daemon = daemon
 
-    async def command(self, workphase: str) -> Reply:
+    async def command(self, workphase: str, peer: str = "") -> Reply:
         d = self._daemon
         if workphase in ("STOP", "EMERGENCY"):
-            await d.emergency_stop(f"OpenIGTLink {workphase}", "igtl")
+            await d.emergency_stop(
+                f"OpenIGTLink {workphase} from {peer or 'unknown peer'}",
+                "igtl",
+                {"interface": "igtl", "address": peer, "role": "planner"},
+            )
             return Reply(message=f"stopped: {d.state.value}")
         if workphase == "MOVE_TO_TARGET":
             return Reply(
@@ -53,7 +57,7 @@ class BrpHandler:
 
     async def registration(self, T_scanner_robot_mm: np.ndarray) -> Reply:
         try:
-            self._daemon.service.set_registration(
+            await self._daemon.service.set_registration(
                 np.linalg.inv(T_scanner_robot_mm), "igtl CLB", "scanner_ras"
             )
         except ValueError as exc:

@@ -40,7 +40,7 @@ class Reply:
 
 
 class BrpHandler(Protocol):
-    async def command(self, workphase: str) -> Reply: ...
+    async def command(self, workphase: str, peer: str = "") -> Reply: ...
 
     async def registration(self, T_scanner_robot_mm: np.ndarray) -> Reply: ...
 
@@ -51,6 +51,13 @@ class BrpHandler(Protocol):
     def current_position(self) -> np.ndarray | None:
         """The needle pose now (scanner frame when registered, else robot frame)."""
         ...
+
+
+def _address(peer: object) -> str:
+    """``host:port`` of a socket's peer name (a tuple for IP), for the journal."""
+    if isinstance(peer, tuple) and len(peer) >= 2:
+        return f"{peer[0]}:{peer[1]}"
+    return str(peer or "")
 
 
 class IgtlServer:
@@ -174,7 +181,8 @@ class IgtlServer:
         if mtype == "STRING" and prefix == "CMD" and ident:
             text = codec.decode_string(content)
             self._send(writer, "STRING", f"ACK_{ident}", codec.encode_string(text))
-            self._status(writer, await self._handler.command(text.strip().upper()))
+            peer = writer.get_extra_info("peername")
+            self._status(writer, await self._handler.command(text.strip().upper(), _address(peer)))
         elif mtype == "TRANSFORM" and prefix in ("CLB", "TGT") and ident:
             matrix = codec.decode_transform(content)
             self._send(writer, "TRANSFORM", f"ACK_{ident}", content)

@@ -45,6 +45,14 @@ class ScannerRegistration:
     def load(self, T_robot_frame_mm: np.ndarray, source: str, frame: str) -> dict[str, Any]:
         """Load ``T_robot_<frame>`` (4 x 4, mm); returns the record to journal. A matrix
         that is not a finite proper rigid transform raises ValueError and changes nothing."""
+        record = self.check(T_robot_frame_mm, source, frame)
+        self.apply(record)
+        return record
+
+    def check(self, T_robot_frame_mm: np.ndarray, source: str, frame: str) -> dict[str, Any]:
+        """Validate ``T_robot_<frame>`` and return the record that :meth:`apply` loads (and
+        the caller journals first); ValueError for anything but a finite proper rigid
+        transform. Changes nothing."""
         m = np.asarray(T_robot_frame_mm, dtype=float)
         if m.shape != (4, 4) or not np.isfinite(m).all():
             raise ValueError("a registration is a finite 4 x 4 matrix")
@@ -52,9 +60,17 @@ class ScannerRegistration:
         if not np.allclose(r @ r.T, np.eye(3), atol=1e-4) or np.linalg.det(r) < 0:
             raise ValueError("the registration's rotation is not a proper rotation")
         T = m @ T_ras_from(frame)
-        self.T_robot_ras = T
-        self.info = {"source": source, "frame": frame, "time_unix_s": time.time()}
-        return {**self.info, "T_robot_scanner_ras": T.tolist()}
+        return {
+            "source": source,
+            "frame": frame,
+            "time_unix_s": time.time(),
+            "T_robot_scanner_ras": T.tolist(),
+        }
+
+    def apply(self, record: dict[str, Any]) -> None:
+        """Load a record made by :meth:`check`."""
+        self.T_robot_ras = np.asarray(record["T_robot_scanner_ras"], dtype=float)
+        self.info = {k: record[k] for k in ("source", "frame", "time_unix_s")}
 
     def to_robot_point(
         self, point_mm: tuple[float, float, float], frame: str

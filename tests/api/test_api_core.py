@@ -78,6 +78,48 @@ async def test_stop_works_whatever_the_body(
     assert daemon.state == "ESTOP"
 
 
+_NESTED = b"[" * 1000 + b"]" * 1000  # 2 kB, nested past what the JSON parser recurses
+
+
+@pytest.mark.asyncio
+@pytest.mark.parametrize(
+    ("headers", "body", "role"),
+    [
+        ({}, b"", None),  # no token at all
+        ({"Authorization": "Bearer nope"}, b"", None),  # a wrong token
+        ({"Authorization": "Basic Zm9vOmJhcg=="}, b"", None),  # another scheme
+        ({**PLANNER, "Content-Type": "application/json"}, _NESTED, "planner"),
+        ({"Content-Type": "application/json"}, b'{"reason": "' + b"x" * 1_000_000 + b'"}', None),
+        ({"Content-Type": "text/plain"}, b"\x00\xff STOP!", None),
+        ({**CLINICIAN, "Content-Type": "multipart/form-data; boundary=x"}, b"--x--", "clinician"),
+    ],
+)
+async def test_stop_latches_whatever_the_token_and_body(
+    daemon: Daemon, client: httpx.AsyncClient, headers: dict[str, str], body: bytes, role: str
+) -> None:
+    """STOP can't fail: no token, a wrong one, any body, any size, any content type."""
+    r = await client.post("/api/v1/stop", headers=headers, content=body)
+    assert r.status_code == 200, r.text
+    assert r.json()["state"] == "ESTOP" and daemon.state == "ESTOP"
+    assert r.json()["role"] == (role or "anonymous")
+    # Journaled with its source: the interface, the caller's address, the token's role.
+    record = (await daemon.journal.query(kind="stop.request"))[-1].payload
+    assert record["interface"] == "rest" and record["role"] == role
+    assert record["address"].startswith("127.0.0.1:")
+    shutdown = (await daemon.journal.query(kind="shutdown"))[-1].payload
+    assert shutdown["kind"] == "estop" and shutdown["source"] == "rest"
+
+
+@pytest.mark.asyncio
+async def test_the_latched_reason_goes_with_the_latch(client: httpx.AsyncClient) -> None:
+    await client.post("/api/v1/stop", json={"reason": "patient coughed"})
+    status = (await client.get("/api/v1/status")).json()
+    assert "patient coughed" in status["latched_reason"]
+    r = await client.post("/api/v1/reset", headers=CLINICIAN)
+    assert r.json()["latched_reason"] is None  # READY/UNCALIBRATED names no old STOP
+    assert (await client.get("/api/v1/status")).json()["latched_reason"] is None
+
+
 @pytest.mark.asyncio
 async def test_journal_query_validation_paging_and_export(
     daemon: Daemon, client: httpx.AsyncClient

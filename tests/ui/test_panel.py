@@ -75,6 +75,18 @@ async def test_panel_signs_in_stops_and_resets(page: Page, daemon: Daemon) -> No
 
 
 @pytest.mark.asyncio
+async def test_stop_works_before_sign_in(page: Page, daemon: Daemon) -> None:
+    """Whoever stands at the cart can stop the robot: no sign-in first."""
+    p = page
+    assert await p.is_visible("#login")
+    await p.click("#stop")
+    await p.wait_for_selector("#state[data-state=ESTOP]")
+    assert daemon.state == "ESTOP"
+    record = (await daemon.journal.query(kind="stop.request"))[-1].payload
+    assert record["role"] is None and record["reason"] == "STOP pressed on the clinician panel"
+
+
+@pytest.mark.asyncio
 async def test_planner_cannot_calibrate_but_can_stop(page: Page, daemon: Daemon) -> None:
     p = page
     await _sign_in(p, "planner-dev")

@@ -141,7 +141,7 @@ async def register(request: Request, body: RegistrationRequest, principal: Plann
     except ValueError as exc:  # DegenerateFiducials included
         raise HTTPException(422, f"registration refused: {exc}") from None
     svc = _service(request)
-    svc.set_registration(reg.T_dst_src, f"fiducials by {principal.role}", body.frame)
+    await svc.set_registration(reg.T_dst_src, f"fiducials by {principal.role}", body.frame)
     return {
         "frame": body.frame,
         "fiducials": len(body.fiducials),

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import asyncio
 import json
 from typing import Any
 
 from fastapi import APIRouter, Request
 
-from needled.api.auth import Clinician, Planner, Principal
+from needled.api.auth import Clinician, Planner, Principal, authenticate_request
 from needled.api.schemas import ApiModel
 from needled.procedure.machine import allowed_triggers, table_json, transition
 
@@ -21,6 +22,9 @@ class ProcedureView(ApiModel):
     latched_reason: str | None
     # What the caller's role may do now: the panel enables exactly these buttons.
     allowed_actions: list[str]
+    # Set after a restart that found the procedure under way (e.g. a needle possibly in
+    # the patient): what happened and what it means now.
+    recovery: str | None = None
 
 
 class StopRequest(ApiModel):
@@ -38,6 +42,7 @@ def _view(request: Request, principal: Principal) -> ProcedureView:
         position_known=m.position_known,
         latched_reason=m.latched_reason,
         allowed_actions=actions,
+        recovery=m.recovery["note"] if m.recovery else None,
     )
 
 
@@ -55,6 +60,11 @@ async def get_table(_: Planner) -> Any:
     return json.loads(table_json())
 
 
+# STOP reads at most this much of a body, for at most this long, and only after latching.
+_STOP_BODY_MAX_BYTES = 4096
+_STOP_BODY_TIMEOUT_S = 1.0
+
+
 @router.post(
     "/stop",
     response_model=ProcedureView,
@@ -65,27 +75,63 @@ async def get_table(_: Planner) -> Any:
         }
     },
 )
-async def stop(request: Request, principal: Planner) -> ProcedureView:
-    """STOP: halts all motion (the motors hold) and latches ESTOP. Any valid token.
+async def stop(request: Request) -> ProcedureView:
+    """STOP: halts all motion (the motors hold) and latches ESTOP. Needs no token.
 
-    The body is optional and read leniently: a malformed or unexpected body must never
-    keep the robot from stopping (it is noted in the reason instead)."""
-    reason = "STOP pressed"
-    raw = await request.body()
-    if raw:
-        try:
-            data = json.loads(raw)
-            if isinstance(data, dict) and isinstance(data.get("reason"), str):
-                reason = data["reason"]
-            else:
-                reason = "STOP (request body without a text reason)"
-        except ValueError:
-            reason = "STOP (request body not JSON)"
+    It latches before it reads anything it could choke on: no token, a wrong one, any body
+    (any size, any content type, malformed) are all a STOP. The body's ``reason`` and the
+    token's role, where there are any, only go to the journal with the caller's address."""
     daemon = request.app.state.daemon
-    await daemon.emergency_stop(
-        f"{reason[:200]} ({principal.role} {principal.token_id})", actor=principal.role
+    address = f"{request.client.host}:{request.client.port}" if request.client else "unknown"
+    first = f"STOP via REST from {address}"
+    shutdown = daemon.service.trip("estop", first, "rest", details={"address": address})
+    principal = _principal_or_none(request)
+    reason = await _stop_reason(request)
+    # Latched already; now the reason can say what the caller said, and who it was.
+    who = f"{principal.role} {principal.token_id}" if principal else "no valid token"
+    daemon.procedure.refine_latched_reason(
+        f"rest: {first}", f"rest: {reason} (from {address}, {who})"
     )
-    return _view(request, principal)
+    await asyncio.shield(shutdown)
+    await daemon.journal.append(
+        "stop.request",
+        {
+            "interface": "rest",
+            "address": address,
+            "role": principal.role if principal else None,
+            "token_id": principal.token_id if principal else None,
+            "reason": reason,
+        },
+    )
+    return _view(request, principal or Principal("anonymous", ""))
+
+
+def _principal_or_none(request: Request) -> Principal | None:
+    try:
+        return authenticate_request(request, None)
+    except Exception:  # no token or a wrong one: still a STOP, journaled as anonymous
+        return None
+
+
+async def _stop_reason(request: Request) -> str:
+    """The body's text ``reason``, read leniently; never raises."""
+    raw = bytearray()
+    try:
+        async with asyncio.timeout(_STOP_BODY_TIMEOUT_S):
+            async for chunk in request.stream():
+                raw += chunk
+                if len(raw) > _STOP_BODY_MAX_BYTES:
+                    return "STOP (request body too large to read)"
+        if not raw:
+            return "STOP pressed"
+        data = json.loads(bytes(raw))
+        if isinstance(data, dict) and isinstance(data.get("reason"), str):
+            return str(data["reason"])[:200]
+        return "STOP (request body without a text reason)"
+    except ValueError:  # not UTF-8, not JSON
+        return "STOP (request body not JSON)"
+    except Exception:  # nested past the parser's depth, cut off, the client gone
+        return "STOP (request body unreadable)"
 
 
 @router.post("/reset", response_model=ProcedureView)

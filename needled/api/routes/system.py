@@ -35,6 +35,8 @@ async def status(request: Request) -> Status:
         uptime_s=round(daemon.uptime_s, 3),
         loop_lag=daemon.lag_probe.snapshot(),
         fault_reason=daemon.procedure.latched_reason if daemon.state == "FAULT" else None,
+        latched_reason=daemon.procedure.latched_reason,
+        recovery=daemon.procedure.recovery["note"] if daemon.procedure.recovery else None,
         faults=faults,
         components=daemon.component_health(),
     )
