@@ -186,6 +186,13 @@ TABLE: tuple[Transition, ...] = (
         "needle out of the patient; the zero was lost meanwhile, so recalibrate",
     ),
     Transition(
+        "recover_retracted",
+        frozenset({State.UNCALIBRATED}),
+        State.RETRACTED,
+        _INTERNAL,
+        "start after a stop while a needle may have been in the patient: confirm it is out",
+    ),
+    Transition(
         "reset_uncalibrated",
         LATCHED,
         State.UNCALIBRATED,
@@ -276,6 +283,9 @@ class ProcedureMachine:
         # confirms it is out; no reset or fault path may lead to motion meanwhile.
         self.needle_in = False
         self.latched_reason: str | None = None
+        # Set at start when the journal shows the last run ended with the procedure under
+        # way: what state it was in, whether the stop was clean, what that means now.
+        self.recovery: dict[str, Any] | None = None
         self._lock = asyncio.Lock()
         self._pending: set[asyncio.Task[Any]] = set()
         self.journal_errors = 0
@@ -286,9 +296,9 @@ class ProcedureMachine:
     def _apply(self, t: Transition, cause: str, actor: str) -> StateChange:
         change = StateChange(self.state.value, t.target.value, t.trigger, cause, actor, time.time())
         self.state = t.target
-        if t.target in LATCHED:
-            self.latched_reason = cause
-        elif t.target == State.UNCALIBRATED:
+        # The reason shows only while latched: READY after a reset names no old STOP.
+        self.latched_reason = cause if t.target in LATCHED else None
+        if t.target == State.UNCALIBRATED:
             self.position_known = False
         elif t.trigger == "calibration_done":
             self.position_known = True
@@ -296,6 +306,7 @@ class ProcedureMachine:
             self.needle_in = True
         elif t.trigger in ("retraction_done", "retraction_done_uncalibrated"):
             self.needle_in = False
+            self.recovery = None
         self._bus.publish(STATE_TOPIC, change)
         return change
 
@@ -310,16 +321,15 @@ class ProcedureMachine:
             if self.state not in t.sources:
                 raise WrongState(self.state, trigger)
             before = self.state
-            await self._journal.append(
-                "procedure.transition",
-                {
-                    "from": before.value,
-                    "to": t.target.value,
-                    "trigger": trigger,
-                    "cause": cause,
-                    "actor": actor,
-                },
-            )
+            try:
+                await self._journal.append(
+                    "procedure.transition", self._record(before, t, trigger, cause, actor)
+                )
+            except asyncio.CancelledError:
+                # The caller was ended (a shutdown cancels the procedure's task) while the
+                # record was being written: it never takes effect, and the journal says so.
+                self._write_later("procedure.superseded", {"trigger": trigger, "by": "cancelled"})
+                raise
             if self.state != before:
                 # An estop/fault landed while the disk was busy: it wins, and the journal
                 # says the transition just written never took effect.
@@ -336,22 +346,36 @@ class ProcedureMachine:
             return StateChange(
                 self.state.value, self.state.value, trigger, cause, actor, time.time()
             )
+        before = self.state
         change = self._apply(t, cause, actor)
-        task = asyncio.get_running_loop().create_task(
-            self._journal.append(
-                "procedure.transition",
-                {
-                    "from": change.previous,
-                    "to": change.state,
-                    "trigger": trigger,
-                    "cause": cause,
-                    "actor": actor,
-                },
-            )
-        )
+        self._write_later("procedure.transition", self._record(before, t, trigger, cause, actor))
+        return change
+
+    def _record(
+        self, before: State, t: Transition, trigger: str, cause: str, actor: str
+    ) -> dict[str, Any]:
+        """A transition's journal record. ``needle_in`` is what it will be after the
+        transition: a restart reads it from the last record alone."""
+        if t.target == State.INSERTING:
+            needle_in = True
+        elif trigger in ("retraction_done", "retraction_done_uncalibrated"):
+            needle_in = False
+        else:
+            needle_in = self.needle_in
+        return {
+            "from": before.value,
+            "to": t.target.value,
+            "trigger": trigger,
+            "cause": cause,
+            "actor": actor,
+            "needle_in": needle_in,
+        }
+
+    def _write_later(self, kind: str, payload: dict[str, Any]) -> None:
+        """Journal without waiting (latches must not wait on a disk); ``flush`` awaits it."""
+        task = asyncio.get_running_loop().create_task(self._journal.append(kind, payload))
         self._pending.add(task)
         task.add_done_callback(self._pending.discard)
-        return change
 
     async def latch(
         self, trigger: Literal["estop", "fault"], cause: str, actor: str
@@ -377,6 +401,44 @@ class ProcedureMachine:
         self.position_known = False
         if self.can("position_lost"):
             await self.fire("position_lost", cause)
+
+    def refine_latched_reason(self, was: str, now: str) -> None:
+        """Replace the latched reason ``was`` by the fuller ``now`` (a STOP that latched
+        before reading what its caller said); another latch meanwhile keeps its own."""
+        if self.state in LATCHED and self.latched_reason == was:
+            self.latched_reason = now
+
+    async def recover(self, last: dict[str, Any] | None, clean: bool) -> None:
+        """At start, from the journal's last transition (``last``, its payload) and whether
+        the last run stopped cleanly: RETRACTED if a needle may be in the patient (nothing
+        moves until the clinician confirms it is out), else UNCALIBRATED (the zero of a
+        stopped robot is never trusted)."""
+        if last is None:
+            return  # a new journal: nothing was under way
+        was = str(last.get("to", "UNCALIBRATED"))
+        if "needle_in" in last:
+            needle = bool(last["needle_in"])
+        else:  # a journal from before the field: judge by the states, erring to "in"
+            risky = {s.value for s in NEEDLE_IN | {State.RETRACTED}}
+            needle = was in risky or (
+                was in {s.value for s in LATCHED} and last.get("from") in risky
+            )
+        how = "a clean stop" if clean else "an unclean stop"
+        if not needle and was == State.UNCALIBRATED.value and clean:
+            return
+        if needle:
+            note = (
+                f"recovered after {how} while {was}: a needle may be in the patient; the "
+                "robot stays still until the clinician confirms it is out"
+            )
+        else:
+            note = f"recovered after {how} while {was}: the zero is unknown, calibrate again"
+        self.recovery = {"previous_state": was, "clean_stop": clean, "note": note}
+        if needle:
+            self.needle_in = True
+            await self.fire("recover_retracted", note, "daemon")
+        else:
+            await self._journal.append("procedure.recovered", dict(self.recovery))
 
     async def reset(self, actor: str) -> StateChange:
         """Leave FAULT/ESTOP: RETRACTED while a needle may be in (the clinician confirms it

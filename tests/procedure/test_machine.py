@@ -184,3 +184,59 @@ async def test_reset_with_a_needle_in_waits_for_its_retraction(journal: Journal)
             await m.fire(forbidden, "t")
     await m.fire("retraction_done_uncalibrated", "needle out")
     assert m.state == State.UNCALIBRATED and not m.needle_in
+
+
+_NEEDLE_STATES = {"INSERTING", "INSERTED", "RETRACTED"}
+
+
+@pytest.mark.asyncio
+@pytest.mark.parametrize("clean", [True, False])
+@pytest.mark.parametrize("was", [s.value for s in State])
+async def test_a_restart_recovers_from_every_state_the_last_run_ended_in(
+    journal: Journal, was: str, clean: bool
+) -> None:
+    """RETRACTED (still, until the needle is confirmed out) when a needle may be in the
+    patient, UNCALIBRATED otherwise; said so, and journaled, unless nothing was under way."""
+    for needle_in in (True, False) if was in ("FAULT", "ESTOP") else (was in _NEEDLE_STATES,):
+        m = ProcedureMachine(journal, EventBus())
+        last = {"from": "READY", "to": was, "trigger": "t", "needle_in": needle_in}
+        await m.recover(last, clean)
+        assert m.state == (State.RETRACTED if needle_in else State.UNCALIBRATED)
+        assert m.needle_in is needle_in and m.position_known is False
+        if was == "UNCALIBRATED" and clean:
+            assert m.recovery is None
+            continue
+        assert m.recovery is not None
+        assert m.recovery["previous_state"] == was and m.recovery["clean_stop"] is clean
+        assert ("unclean stop" in m.recovery["note"]) is (not clean)
+        assert ("needle may be in the patient" in m.recovery["note"]) is needle_in
+        assert not m.can("calibrate") if needle_in else m.can("calibrate")
+
+
+@pytest.mark.asyncio
+async def test_a_journal_from_before_needle_in_was_recorded_errs_towards_the_needle(
+    journal: Journal,
+) -> None:
+    m = ProcedureMachine(journal, EventBus())
+    await m.recover({"from": "INSERTED", "to": "ESTOP", "trigger": "estop"}, clean=False)
+    assert m.state == State.RETRACTED
+
+
+@pytest.mark.asyncio
+async def test_every_transition_record_says_whether_a_needle_may_be_in(journal: Journal) -> None:
+    m = ProcedureMachine(journal, EventBus())
+    for trigger in ("calibrate", "calibration_done", "plan", "approve", "positioning_done"):
+        await m.fire(trigger, "t")
+    await m.fire("insert", "t")
+    m.latch_now("estop", "STOP", "clinician")
+    await m.flush()
+    await m.reset("clinician")
+    await m.fire("retraction_done", "t")
+    records = await journal.query(kind="procedure.transition")
+    flags = [(r.payload["to"], r.payload["needle_in"]) for r in records]
+    assert flags[-4:] == [
+        ("INSERTING", True),
+        ("ESTOP", True),
+        ("RETRACTED", True),
+        ("READY", False),
+    ]

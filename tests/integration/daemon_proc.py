@@ -1,0 +1,147 @@
+"""A needled daemon in its own process, as systemd runs it: the shipped config with this
+test's ports and journal, driven over REST, killed or signalled like a real one."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import httpx
+
+REPO = Path(__file__).resolve().parents[2]
+CLINICIAN = {"Authorization": "Bearer clinician-dev"}
+PLANNER = {"Authorization": "Bearer planner-dev"}
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def write_config(folder: Path, api_port: int, igtl_port: int) -> Path:
+    """The shipped config.toml with this test's ports and journal; paths made absolute."""
+    text = (REPO / "config.toml").read_text()
+    subs = [
+        (r"(?m)^port = 8470$", f"port = {api_port}"),
+        (r"(?m)^port = 18944$", f"port = {igtl_port}"),
+        (r'(?m)^static_dir = "static"$', f'static_dir = "{REPO / "static"}"'),
+        (r'(?m)^path = "var/journal.sqlite3"$', f'path = "{folder / "journal.sqlite3"}"'),
+        (r'(?m)^urdf_path = "urdf/', f'urdf_path = "{REPO}/urdf/'),
+        (r"(?ms)^(\[view\][^\[]*?)^enabled = true$", r"\1enabled = false"),
+    ]
+    for pattern, repl in subs:
+        text, n = re.subn(pattern, repl, text, count=1)
+        assert n == 1, f"config.toml no longer has {pattern!r}"
+    path = folder / "needled.toml"
+    path.write_text(text)
+    return path
+
+
+class DaemonProcess:
+    """``needled run`` in a child process; ``kill()`` is SIGKILL (kill -9)."""
+
+    def __init__(self, folder: Path) -> None:
+        self.folder = folder
+        self.api_port = free_port()
+        self.igtl_port = free_port()
+        self.config = write_config(folder, self.api_port, self.igtl_port)
+        self.proc: subprocess.Popen[str] | None = None
+        self.base_url = f"http://127.0.0.1:{self.api_port}"
+
+    def _spawn(self) -> subprocess.Popen[str]:
+        with (self.folder / "stderr.log").open("a") as log:
+            return subprocess.Popen(
+                [sys.executable, "-m", "needled", "--config", str(self.config), "run"],
+                cwd=REPO,
+                stdout=subprocess.DEVNULL,
+                stderr=log,
+                text=True,
+                env={**os.environ, "PYTHONPATH": str(REPO)},
+            )
+
+    async def start(self, timeout_s: float = 60.0) -> None:
+        self.proc = self._spawn()
+        async with httpx.AsyncClient(base_url=self.base_url, timeout=2.0) as c:
+            async with asyncio.timeout(timeout_s):
+                while True:
+                    assert self.proc.poll() is None, self.log_tail()
+                    try:
+                        if (await c.get("/api/v1/health")).status_code == 200:
+                            return
+                    except httpx.TransportError:
+                        pass
+                    await asyncio.sleep(0.2)
+
+    def log_tail(self, lines: int = 30) -> str:
+        path = self.folder / "stderr.log"
+        return "\n".join(path.read_text().splitlines()[-lines:]) if path.exists() else ""
+
+    def kill(self) -> None:
+        assert self.proc is not None
+        self.proc.send_signal(signal.SIGKILL)
+        self.proc.wait(10)
+
+    def terminate(self, timeout_s: float = 30.0) -> int:
+        assert self.proc is not None
+        self.proc.send_signal(signal.SIGTERM)
+        return self.proc.wait(timeout_s)
+
+    def ensure_dead(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(10)
+
+    def client(self) -> httpx.AsyncClient:
+        return httpx.AsyncClient(base_url=self.base_url, timeout=20.0)
+
+
+async def state(c: httpx.AsyncClient) -> str:
+    return str((await c.get("/api/v1/procedure", headers=PLANNER)).json()["state"])
+
+
+async def wait_state(c: httpx.AsyncClient, leave: str, timeout_s: float = 90.0) -> str:
+    async with asyncio.timeout(timeout_s):
+        while (now := await state(c)) == leave:  # noqa: ASYNC110 - another process's state
+            await asyncio.sleep(0.1)
+    return now
+
+
+async def start_calibration(c: httpx.AsyncClient) -> None:
+    async with asyncio.timeout(30):
+        while True:  # the simulated camera needs a moment to render its first frames
+            r = await c.post("/api/v1/calibration", headers=CLINICIAN)
+            if r.status_code == 202:
+                return
+            assert r.status_code == 409 and "camera" in r.json()["detail"], r.text
+            await asyncio.sleep(0.3)
+
+
+async def calibrate(c: httpx.AsyncClient) -> None:
+    await start_calibration(c)
+    assert await wait_state(c, "CALIBRATING") == "READY"
+
+
+async def plan(c: httpx.AsyncClient, target_mm: tuple[float, float, float]) -> dict[str, Any]:
+    r = await c.post(
+        "/api/v1/targets", headers=PLANNER, json={"frame": "robot", "target_mm": target_mm}
+    )
+    assert r.status_code == 200 and r.json()["reachable"], r.text
+    return dict(r.json())
+
+
+async def approve(c: httpx.AsyncClient, plan_id: str) -> None:
+    r = await c.post(f"/api/v1/plans/{plan_id}/approve", headers=CLINICIAN)
+    assert r.status_code == 202, r.text
+
+
+async def insertion(c: httpx.AsyncClient, action: str) -> None:
+    r = await c.post(f"/api/v1/insertion/{action}", headers=CLINICIAN)
+    assert r.status_code == 200, r.text
