@@ -54,7 +54,8 @@ async def calibrate(d: Daemon, timeout_s: float = 120.0) -> None:
                 await asyncio.sleep(0.2)
     state = await wait_state(d, State.CALIBRATING, timeout_s)
     if state != State.READY:
-        raise RuntimeError(f"calibration ended in {state.value}: {d.service.calibration_error}")
+        why = d.service.calibration_error or d.procedure.latched_reason or "no cause recorded"
+        raise RuntimeError(f"calibration ended in {state.value}: {why}")
 
 
 def calibration_errors(d: Daemon) -> dict[str, float]:

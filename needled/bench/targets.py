@@ -22,7 +22,9 @@ import numpy as np
 
 from needled.bench import simrun
 from needled.daemon import Daemon
-from needled.procedure.machine import State
+from needled.motion.controller import MotionError
+from needled.procedure.errors import RequestError
+from needled.procedure.machine import LATCHED, State, WrongState
 
 
 def target_grid(depth_mm: float) -> list[tuple[float, float, float]]:
@@ -43,6 +45,56 @@ async def _calibrate(d: Daemon, seed: int, failures: list[str]) -> bool:
     return False
 
 
+async def _one_target(d: Daemon, target: tuple[float, float, float]) -> dict[str, Any]:
+    """Plan, approve, position, insert (simulated hand) and retract one target."""
+    svc = d.service
+    plan = await svc.submit_target("robot", target, None, None, "bench")
+    if not plan.reachable:
+        return {"target_mm": target, "reachable": False, "reason": plan.step_plan.reason}
+    await svc.approve(plan.plan_id, "bench")
+    state = await simrun.wait_state(d, State.POSITIONING, 120.0)
+    if state != State.POSITIONED:
+        reason = f"{state.value}: {d.procedure.latched_reason or 'no latched cause'}"
+        return {"target_mm": target, "reachable": True, "failed": True, "reason": reason}
+    await svc.insertion("start", "bench")
+    await svc.insertion("complete", "bench")
+    if svc.insert.true_tip_mm is None or svc.last_position is None:
+        raise RuntimeError("inserted without a true tip or a positioning result")
+    err = float(np.linalg.norm(np.subtract(svc.insert.true_tip_mm, target)))
+    result = {
+        "target_mm": target,
+        "reachable": True,
+        "error_mm": err,
+        "naive_rounding_tip_error_mm": plan.step_plan.naive_tip_error_mm,
+        "planned_tip_error_mm": plan.step_plan.tip_error_mm,
+        "corrected_steps": svc.last_position.corrections,
+    }
+    await svc.insertion("retract", "bench")
+    await svc.insertion("retracted", "bench")
+    return result
+
+
+async def _recover(d: Daemon, seed: int, failures: list[str]) -> bool:
+    """After a failed target, as a clinician would: reset, take the needle out, drop the
+    plan, recalibrate if the zero is gone. Whether the robot is calibrated again."""
+    svc = d.service
+    try:
+        if d.state in LATCHED:
+            await svc.reset("bench")
+        if d.state in (State.INSERTING, State.INSERTED):
+            await svc.insertion("retract", "bench")
+        if d.state == State.RETRACTED:
+            await svc.insertion("retracted", "bench")
+        if d.state == State.PLANNED and svc.plan is not None:
+            await svc.cancel_plan(svc.plan.plan_id, "bench")
+    except (WrongState, RequestError, MotionError) as exc:
+        failures.append(f"seed {seed}: recovery failed in {d.state.value}: {exc}")
+        return False
+    if d.state == State.UNCALIBRATED:
+        return await _calibrate(d, seed, failures)
+    return d.state in (State.READY, State.POSITIONED)
+
+
 async def _repetition(
     seed: int,
     tmp: Path,
@@ -56,7 +108,6 @@ async def _repetition(
     out: list[dict[str, Any]] = []
     try:
         calibrated = await _calibrate(d, seed, calibration_failures)
-        svc = d.service
         for target in targets:
             if not calibrated:
                 out.append(
@@ -68,42 +119,22 @@ async def _repetition(
                     }
                 )
                 continue
-            plan = await svc.submit_target("robot", target, None, None, "bench")
-            if not plan.reachable:
-                out.append(
-                    {"target_mm": target, "reachable": False, "reason": plan.step_plan.reason}
-                )
-                continue
-            await svc.approve(plan.plan_id, "bench")
-            state = await simrun.wait_state(d, State.POSITIONING, 120.0)
-            if state != State.POSITIONED:
-                # A failure is a result: count it, recover as a clinician would, go on.
-                reason = f"{state.value}: {d.procedure.latched_reason}"
-                print(f"seed {seed} target {target}: {reason}", file=sys.stderr, flush=True)
-                out.append(
-                    {"target_mm": target, "reachable": True, "failed": True, "reason": reason}
-                )
-                await svc.reset("bench")
-                if d.state == State.UNCALIBRATED:
-                    calibrated = await _calibrate(d, seed, calibration_failures)
-                continue
-            await svc.insertion("start", "bench")
-            await svc.insertion("complete", "bench")
-            assert svc.insert.true_tip_mm is not None
-            err = float(np.linalg.norm(np.subtract(svc.insert.true_tip_mm, target)))
-            assert svc.last_position is not None
-            out.append(
-                {
+            try:
+                result = await _one_target(d, target)
+            except (WrongState, RequestError, MotionError, RuntimeError, TimeoutError) as exc:
+                # Whatever the daemon refused or latched meanwhile: a result with its cause.
+                cause = d.procedure.latched_reason or "no latched cause"
+                result = {
                     "target_mm": target,
                     "reachable": True,
-                    "error_mm": err,
-                    "naive_rounding_tip_error_mm": plan.step_plan.naive_tip_error_mm,
-                    "planned_tip_error_mm": plan.step_plan.tip_error_mm,
-                    "corrected_steps": svc.last_position.corrections,
+                    "failed": True,
+                    "reason": f"{type(exc).__name__}: {exc} (state {d.state.value}: {cause})",
                 }
-            )
-            await svc.insertion("retract", "bench")
-            await svc.insertion("retracted", "bench")
+            out.append(result)
+            if result.get("failed"):
+                print(f"seed {seed} target {target}: {result['reason']}", file=sys.stderr)
+                # A failure is a result: recover as a clinician would, go on.
+                calibrated = await _recover(d, seed, calibration_failures)
         fps = d.vision.health()["fps_hz"] if d.vision else 0.0
         for o in out:
             o["camera_fps"] = fps

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import math
 import os
 import tty
 from collections.abc import Callable
@@ -81,6 +82,10 @@ class SimMcu:
         #: Called with (uptime ms, valve byte) on every valve change (tests, the sim API).
         self.valve_listeners: list[Callable[[int, int], None]] = []
         self._estop = False
+        # Every true step, counted, and the simulated time (loop clock) of the last: what a
+        # STOP's latency is measured against.
+        self.steps_total = 0
+        self.last_step_s = -math.inf
         self._master: int | None = None
         self._slave: int | None = None
         self._memory_reader: asyncio.StreamReader | None = None
@@ -147,6 +152,8 @@ class SimMcu:
     # --- internals ------------------------------------------------------------------
     def _on_phase(self, channel: int, phase: int, rate_hz: float) -> None:
         self.motors.apply_phase(channel, phase, rate_hz)
+        self.steps_total += 1
+        self.last_step_s = self._t0 + self._done_ms / 1000.0
         for listener in self.valve_listeners:
             listener(self._done_ms, self.logic.valves())
 

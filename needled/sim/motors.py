@@ -153,6 +153,15 @@ class SimMotors:
             else:
                 self._steps[channel][m] = new
 
+    def slip(self, channel: int, steps: int) -> None:
+        """Fault injection: every motor of ``channel`` slips ``steps`` on its rack with no
+        valve change (a load that beats the piston): steps lost that the MCU never knows."""
+        lo = self._travel[channel][0] - self._cfg.end_stop_margin_steps
+        hi = self._travel[channel][1] + self._cfg.end_stop_margin_steps
+        for m in range(self._motors[channel]):
+            self._steps[channel][m] = int(np.clip(self._steps[channel][m] + steps, lo, hi))
+            self._lost[channel][m] += abs(steps)
+
     def truth(self) -> list[MotorTruth]:
         """Every motor's true state (read-only snapshot)."""
         return [

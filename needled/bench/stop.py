@@ -1,0 +1,456 @@
+"""``needled bench stop --json``: STOP from every interface, in every state that moves, at
+every moment, measured against the simulator's true motors.
+
+One simulated daemon (the shipped config, every simulator error on). Each trial starts what
+moves the robot (a calibration, or a positioning to a random nearby target), waits for a
+*moment* inside it, and sends a stop from one *interface*:
+
+- moments: ``move`` (the MCU is stepping), ``command`` (a MOVE was just acknowledged: the
+  next channels' MOVEs are still to go), ``camera`` (a camera measurement is being read),
+  ``correction`` (positioning only: the SET_ZERO of a correction after lost steps, injected
+  as a slip of the middle motor on its rack during the first move; the correction move
+  follows it);
+- interfaces: ``rest`` (POST /api/v1/stop, with or without a token), ``igtl`` (CMD STOP
+  over OpenIGTLink), ``view`` (the 3D view's button, handed over from a thread as viser
+  does), ``estop_input`` (the e-stop pin on the MCU), ``task_failure`` (a supervised task
+  that raises: FAULT).
+
+Figures: ``stop_ms`` from the request to the last true motor step after it (0 when no motor
+stepped after the request), ``ack_ms`` from the request to its acknowledgment (REST answer,
+OpenIGTLink STATUS, or the latched state for the others), and ``steps_after_stop``: valve
+steps after the acknowledgment, over a watch window long enough for any task left running to
+act. Baseline beside it, in the same process: ``controller.halt()`` called directly.
+Failures are recorded with their cause; the run goes on.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+
+from needled import config
+from needled.bench import simrun
+from needled.daemon import Daemon
+from needled.igtl import codec
+from needled.motion.sim_mcu import SimMcu
+from needled.motion.stack import MotionStack
+from needled.procedure.errors import RequestError
+from needled.procedure.machine import LATCHED, State
+
+INTERFACES = ("rest", "igtl", "view", "estop_input", "task_failure")
+MOMENTS = {
+    State.CALIBRATING: ("move", "command", "camera"),
+    State.POSITIONING: ("move", "command", "camera", "correction"),
+}
+# The middle motor (one motor, no coupled partner) slips this far for a correction: past
+# the lost-step tolerance, under the following-error limit.
+SLIP_CHANNEL = 3
+SLIP_STEPS = 1
+# A positioning trial's move is this many steps on its longest channel (1 to 2.5 s at 8 Hz):
+# long enough for a moment inside it, short enough for many trials.
+MOVE_STEPS = (8, 20)
+
+
+def stop_config(seed: int, journal_dir: Path) -> config.Config:
+    cfg = simrun.bench_config(seed, journal_dir)
+    return cfg.model_copy(update={"igtl": config.IgtlConfig(host="127.0.0.1", port=0)})
+
+
+class MomentMissed(Exception):
+    """The motion ended before the moment came (a move shorter than the random delay into
+    it): no stop was sent, so the trial is run again, and the miss counted."""
+
+
+@dataclass
+class Trial:
+    state: str
+    moment: str
+    interface: str
+    stop_ms: float | None = None
+    ack_ms: float | None = None
+    steps_after_stop: int | None = None
+    motors_moved_after_stop: bool | None = None
+    latched: str | None = None
+    failure: str | None = None
+
+
+class _Moment:
+    """Fires once when the daemon reaches ``moment`` (from the controller's phase and the
+    observer's measuring count), and says when."""
+
+    def __init__(self, d: Daemon, moment: str, rng: np.random.Generator) -> None:
+        self._d = d
+        self.moment = moment
+        self.reached = asyncio.Event()
+        self._moves = 0
+        self._rng = rng
+
+    def _into_move(self, within_s: float) -> None:
+        """Reach the moment a random time into the move (a step is 125 ms at 8 Hz: a STOP
+        right at the start would always land before the first step), if still moving."""
+
+        def check() -> None:
+            if self._stack().controller.phase == "moving":
+                self.reached.set()
+
+        delay_s = float(self._rng.uniform(0.0, within_s))
+        asyncio.get_running_loop().call_later(delay_s, check)
+
+    def _stack(self) -> MotionStack:
+        stack = self._d.motion.stack
+        assert stack is not None
+        return stack
+
+    def on_phase(self, phase: str) -> None:
+        if self.reached.is_set():
+            return
+        stack = self._stack()
+        if phase == "commanding":
+            self._moves += 1
+        if self.moment == "command" and phase == "commanding":
+            # Just after the first MOVE's ACK: the next poll sees the link's state.
+            asyncio.get_running_loop().call_later(0.005, self.reached.set)
+        elif self.moment == "move" and phase == "moving":
+            self._into_move(0.4)
+        elif self.moment == "correction" and phase == "moving" and self._moves == 1:
+            truth = stack.truth
+            assert truth is not None
+            truth.slip(SLIP_CHANNEL, SLIP_STEPS)
+        elif self.moment == "correction" and phase == "declaring":
+            # The lost step found: the MCU is being told the camera's count, and the
+            # correction move follows. A one-step move is over in a few ms, so this is the
+            # window a STOP can land in.
+            self.reached.set()
+
+    async def watch_camera(self) -> None:
+        observer = self._d.service._observer
+        while self.moment == "camera" and not self.reached.is_set():
+            if observer.measuring and self._stack().controller.phase == "idle":
+                await asyncio.sleep(0.03)  # a frame or so into the measurement
+                self.reached.set()
+                return
+            await asyncio.sleep(0.002)
+
+
+class StopBench:
+    def __init__(self, d: Daemon, rng: np.random.Generator, watch_s: float) -> None:
+        self.d = d
+        self.rng = rng
+        self.watch_s = watch_s
+        self.client = httpx.AsyncClient(base_url=f"http://127.0.0.1:{d.api.port}", timeout=10)
+        self._cmd_id = 0
+
+    @property
+    def sim(self) -> SimMcu:
+        stack = self.d.motion.stack
+        assert stack is not None and stack.sim_mcu is not None
+        return stack.sim_mcu
+
+    def _truth(self) -> list[int]:
+        stack = self.d.motion.stack
+        assert stack is not None and stack.truth is not None
+        return [t.steps for t in stack.truth.truth()]
+
+    async def close(self) -> None:
+        await self.client.aclose()
+
+    # ----------------------------------------------------------------- interfaces
+    async def _send_stop(self, interface: str) -> None:
+        """Send a stop; return once it is acknowledged the way that interface says so."""
+        d = self.d
+        if interface == "rest":
+            # Half with a token, half without: STOP needs none.
+            headers = {"Authorization": "Bearer planner-dev"} if self.rng.random() < 0.5 else {}
+            r = await self.client.post("/api/v1/stop", headers=headers, json={"reason": "bench"})
+            if r.status_code != 200 or r.json()["state"] != "ESTOP":
+                raise RuntimeError(f"REST STOP answered {r.status_code}: {r.text[:200]}")
+        elif interface == "igtl":
+            await self._igtl_stop()
+        elif interface == "view":
+            loop = asyncio.get_running_loop()
+            # As viser does: from its own thread, handed to the loop.
+            t = threading.Thread(
+                target=loop.call_soon_threadsafe, args=(d._view_request, "stop", {})
+            )
+            t.start()
+            await self._until_latched()
+            t.join()
+        elif interface == "estop_input":
+            self.sim.set_estop(True)
+            await self._until_latched()
+        elif interface == "task_failure":
+
+            async def crash() -> None:
+                raise RuntimeError("bench: a supervised task failed")
+
+            d.supervisor.spawn("bench.crash", crash(), forever=False)
+            await self._until_latched()
+        elif interface == "none":
+            return  # the control: nothing is sent, so the measurement must see motion
+        elif interface == "direct":
+            stack = d.motion.stack
+            assert stack is not None
+            await stack.controller.halt()
+        else:
+            raise ValueError(f"unknown interface {interface!r}")
+
+    async def _until_latched(self) -> None:
+        async with asyncio.timeout(2.0):
+            while self.d.state not in LATCHED:  # noqa: ASYNC110 - the daemon's own state
+                await asyncio.sleep(0.001)
+        # Latched is not yet stopped: the acknowledgment is the MCU holding (or the
+        # shutdown having ended, for sources that do not wait on the MCU).
+        await self.d.service.shutdown.settled()
+
+    async def _igtl_stop(self) -> None:
+        assert self.d.igtl is not None
+        reader, writer = await asyncio.open_connection("127.0.0.1", self.d.igtl.port)
+        try:
+            self._cmd_id += 1
+            writer.write(codec.encode("STRING", f"CMD_{self._cmd_id}", codec.encode_string("STOP")))
+            await writer.drain()
+            async with asyncio.timeout(5.0):
+                while True:
+                    header = codec.decode_header(await reader.readexactly(codec.HEADER_SIZE))
+                    body = await reader.readexactly(header.body_size)
+                    if header.type == "STATUS":
+                        status = codec.decode_status(codec.content_of(header, body))
+                        if status.code != codec.STATUS_OK:
+                            raise RuntimeError(f"OpenIGTLink STOP answered {status}")
+                        return
+        finally:
+            writer.close()
+
+    # ----------------------------------------------------------------- procedure
+    async def _start(self, state: State) -> None:
+        svc = self.d.service
+        if state == State.CALIBRATING:
+            async with asyncio.timeout(30.0):
+                while True:  # the simulated camera renders its first frames after a moment
+                    try:
+                        await svc.start_calibration("bench")
+                        return
+                    except RequestError:
+                        await asyncio.sleep(0.1)
+        for _ in range(50):
+            target = (
+                float(self.rng.uniform(-25, 25)),
+                float(self.rng.uniform(-15, 15)),
+                float(self.rng.uniform(-45, -25)),
+            )
+            plan = await svc.submit_target("robot", target, None, None, "bench")
+            if not plan.reachable:
+                continue
+            now = svc.controller.reported_steps or {}
+            longest = max(abs(s - now.get(c, s)) for c, s in plan.step_plan.steps.items())
+            if MOVE_STEPS[0] <= longest <= MOVE_STEPS[1]:
+                await svc.approve(plan.plan_id, "bench")
+                return
+        raise RuntimeError(f"no reachable target {MOVE_STEPS} steps away in 50 draws")
+
+    async def ready_for(self, state: State) -> None:
+        """Bring the daemon to where ``state`` can start: reset, release the e-stop,
+        calibrate for positioning."""
+        d = self.d
+        self.sim.set_estop(False)
+        if d.state in LATCHED:
+            await asyncio.sleep(0.05)  # the MCU reports the released pin
+            await d.service.reset("bench")
+        if state == State.POSITIONING:
+            if d.state == State.UNCALIBRATED:
+                await simrun.calibrate(d)
+            if d.state == State.PLANNED and d.service.plan is not None:
+                await d.service.cancel_plan(d.service.plan.plan_id, "bench")
+        elif d.state == State.CALIBRATING:
+            raise RuntimeError("calibration still running")
+
+    async def trial(self, state: State, moment: str, interface: str) -> Trial:
+        d = self.d
+        out = Trial(state.value, moment, interface)
+        stack = d.motion.stack
+        assert stack is not None
+        await self.ready_for(state)
+        if d.state not in (State.READY, State.UNCALIBRATED, State.POSITIONED):
+            raise RuntimeError(f"cannot start a trial in {d.state.value}")
+        probe = _Moment(d, moment, self.rng)
+        stack.controller.phase_listeners.append(probe.on_phase)
+        camera = asyncio.get_running_loop().create_task(probe.watch_camera())
+        loop = asyncio.get_running_loop()
+        try:
+            await self._start(state)
+            async with asyncio.timeout(30.0):
+                while not probe.reached.is_set():
+                    if d.state != state:
+                        raise MomentMissed(
+                            f"left {state.value} for {d.state.value} before the moment "
+                            f"{moment!r}: {d.procedure.latched_reason or 'no latched cause'}"
+                        )
+                    await asyncio.sleep(0.001)
+            t_req = loop.time()
+            await self._send_stop(interface)
+            t_ack = loop.time()
+            steps_at_ack = self.sim.steps_total
+            held = self._truth()
+            await asyncio.sleep(self.watch_s)
+            out.ack_ms = (t_ack - t_req) * 1e3
+            out.stop_ms = max(0.0, (self.sim.last_step_s - t_req) * 1e3)
+            out.steps_after_stop = self.sim.steps_total - steps_at_ack
+            out.motors_moved_after_stop = self._truth() != held
+            out.latched = d.procedure.latched_reason
+            if d.state not in LATCHED:
+                out.failure = f"not latched after the stop: {d.state.value}"
+        finally:
+            camera.cancel()
+            stack.controller.phase_listeners.remove(probe.on_phase)
+        return out
+
+    async def trial_retrying(
+        self, state: State, moment: str, interface: str, attempts: int = 3
+    ) -> tuple[Trial, int]:
+        """A trial, run again when its moment was missed; returns it and the misses."""
+        for missed in range(attempts):
+            try:
+                return await self.trial(state, moment, interface), missed
+            except MomentMissed as exc:
+                last = exc
+                await _recover(self.d)
+        return Trial(state.value, moment, interface, failure=f"{attempts} misses: {last}"), attempts
+
+    async def baseline(self) -> Trial:
+        """The bare STOP: controller.halt() during a positioning move, no interface."""
+        stack = self.d.motion.stack
+        assert stack is not None
+        out = await self.trial(State.POSITIONING, "move", "direct")
+        # The procedure never latched: it saw its move end early (READY).
+        out.failure = None
+        return out
+
+
+def _stats(values: list[float]) -> dict[str, float | None]:
+    if not values:
+        return {"p50": None, "p99": None, "max": None}
+    a = np.asarray(values)
+    return {
+        "p50": round(float(np.percentile(a, 50)), 3),
+        "p99": round(float(np.percentile(a, 99)), 3),
+        "max": round(float(a.max()), 3),
+    }
+
+
+def _plan(trials: int) -> list[tuple[State, str, str]]:
+    """Every (state, moment, interface), round-robin, until ``trials``; calibration trials
+    first, positioning after (one calibration serves them all)."""
+    combos = [(s, m, i) for s, moments in MOMENTS.items() for m in moments for i in INTERFACES]
+    out = [combos[k % len(combos)] for k in range(trials)]
+    return sorted(out, key=lambda c: c[0] != State.CALIBRATING)
+
+
+async def run(trials: int, seed: int, watch_s: float, baseline_every: int = 10) -> dict[str, Any]:
+    results: list[Trial] = []
+    baselines: list[Trial] = []
+    failures: list[str] = []
+    missed = 0
+    rng = np.random.default_rng(seed)
+    started = time.monotonic()
+    with simrun.temp_dir() as tmp:
+        d = Daemon(stop_config(seed, Path(tmp)))
+        await d.start()
+        bench = StopBench(d, rng, watch_s)
+        try:
+            for k, (state, moment, interface) in enumerate(_plan(trials)):
+                try:
+                    t, misses = await bench.trial_retrying(state, moment, interface)
+                    missed += misses
+                except Exception as exc:  # a failed trial is a result with its cause
+                    t = Trial(
+                        state.value, moment, interface, failure=f"{type(exc).__name__}: {exc}"
+                    )
+                    await _recover(d)
+                results.append(t)
+                if t.failure:
+                    failures.append(f"{state.value}/{moment}/{interface}: {t.failure}")
+                if state == State.POSITIONING and k % baseline_every == 0:
+                    try:
+                        baselines.append(await bench.baseline())
+                    except Exception as exc:
+                        failures.append(f"baseline: {type(exc).__name__}: {exc}")
+                        await _recover(d)
+        finally:
+            await bench.close()
+            await d.stop()
+    done = [t for t in results if t.failure is None]
+    return {
+        "trials": len(results),
+        "completed": len(done),
+        "states": sorted({t.state for t in results}),
+        "moments": sorted({t.moment for t in results}),
+        "interfaces": sorted({t.interface for t in results}),
+        "stop_ms": _stats([t.stop_ms for t in done if t.stop_ms is not None]),
+        "ack_ms": _stats([t.ack_ms for t in done if t.ack_ms is not None]),
+        "steps_after_stop": sum(t.steps_after_stop or 0 for t in done),
+        "motors_moved_after_stop": sum(bool(t.motors_moved_after_stop) for t in done),
+        "by_interface": {
+            i: {
+                "trials": sum(t.interface == i for t in done),
+                "stop_ms": _stats(
+                    [t.stop_ms for t in done if t.interface == i and t.stop_ms is not None]
+                ),
+                "ack_ms": _stats(
+                    [t.ack_ms for t in done if t.interface == i and t.ack_ms is not None]
+                ),
+            }
+            for i in INTERFACES
+        },
+        "baseline": {
+            "name": "controller.halt() called directly during a positioning move",
+            "trials": len(baselines),
+            "stop_ms": _stats([t.stop_ms for t in baselines if t.stop_ms is not None]),
+            "ack_ms": _stats([t.ack_ms for t in baselines if t.ack_ms is not None]),
+            "steps_after_stop": sum(t.steps_after_stop or 0 for t in baselines),
+        },
+        "moments_missed": missed,
+        "watch_s": watch_s,
+        "failures": failures,
+        "duration_s": round(time.monotonic() - started, 1),
+    }
+
+
+async def _recover(d: Daemon) -> None:
+    """After a failed trial: release the e-stop, wait for any shutdown, reset if latched."""
+    stack = d.motion.stack
+    if stack is not None and stack.sim_mcu is not None:
+        stack.sim_mcu.set_estop(False)
+    await d.service.shutdown.settled()
+    await asyncio.sleep(0.1)
+    if d.state in LATCHED:
+        try:
+            await d.service.reset("bench")
+        except Exception as exc:
+            print(f"reset after a failed trial failed: {exc}", file=sys.stderr)
+
+
+def main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="needled bench stop", description=__doc__)
+    ap.add_argument("--trials", type=int, default=200)
+    ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument("--watch-s", type=float, default=0.6)
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args(argv)
+    simrun.quiet()
+    out = asyncio.run(run(args.trials, args.seed, args.watch_s))
+    print(json.dumps(out) if args.json else json.dumps(out, indent=2))
+    return 0 if out["completed"] else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
