@@ -196,8 +196,9 @@ class Daemon:
         self.lifecycle = "STOPPING"
         self.notifier.notify("STOPPING=1")
         timeout_s = self.cfg.daemon.shutdown_timeout_s
-        if self.service in self._started:
-            # Before anything lets go: STOP every channel, end the task that might move,
+        if self.motion in self._started:
+            # Before anything lets go (a failed start included: motion may be up while a
+            # later component failed): STOP every channel, end the task that might move,
             # wait for the MCU to report every channel still.
             try:
                 still = await asyncio.wait_for(

@@ -98,8 +98,14 @@ class ShutdownPath:
         log.error("shutdown", extra={"kind": kind, "cause": cause, "actor": trip.actor})
         task = asyncio.get_running_loop().create_task(self._finish(trip), name=f"shutdown.{kind}")
         self._running.add(task)
-        task.add_done_callback(self._running.discard)
+        task.add_done_callback(self._done)
         return task
+
+    def _done(self, task: asyncio.Task[None]) -> None:
+        self._running.discard(task)
+        if not task.cancelled() and task.exception() is not None:
+            # Nobody may be awaiting a trip from a callback: never let its failure vanish.
+            log.error("shutdown step failed", extra={"reason": repr(task.exception())})
 
     async def __call__(
         self,

@@ -252,3 +252,39 @@ async def test_a_journal_failure_latches_fault_through_the_one_shutdown_path(
         assert daemon.service.shutdown.journal_errors == 1
     finally:
         await journal._run(journal._store.open)
+
+
+@pytest.mark.asyncio
+async def test_a_failed_start_still_stops_every_channel_before_letting_go(
+    test_config: config.Config,
+) -> None:
+    """A component after motion fails to start: the stop that follows STOPs every channel
+    and waits for the MCU to report still before the port closes."""
+
+    class FailsAfterTheMcuIsUp:
+        name = "late"
+        daemon: Daemon
+
+        async def start(self) -> None:
+            stack = self.daemon.motion.stack
+            assert stack is not None
+            await stack.link.wait_connected(5.0)
+            raise RuntimeError("late component cannot start")
+
+        async def stop(self) -> None:
+            return None
+
+    late = FailsAfterTheMcuIsUp()
+    d = Daemon(test_config, extra_components=[late])
+    late.daemon = d
+    with pytest.raises(RuntimeError, match="late component"):
+        await d.start()
+    await d.stop()
+    store = JournalStore(test_config.journal.path)
+    store.open()
+    halted = [r.payload for r in store.iter_all() if r.kind == "daemon.halted"]
+    store.close()
+    assert halted == [{"mcu_still": True}]
+    stack = d.motion.stack
+    assert stack is not None and stack.sim_mcu is not None
+    assert stack.sim_mcu.logic.moving_mask() == 0
