@@ -242,13 +242,16 @@ class StopBench:
                         return
                     except RequestError:
                         await asyncio.sleep(0.1)
+        # "least_motion" picks the line nearest where the robot is: the rotation (340 steps
+        # over its range) would otherwise dominate every move.
+        fallback: tuple[int, tuple[float, float, float]] | None = None
         for _ in range(50):
             target = (
                 float(self.rng.uniform(-25, 25)),
                 float(self.rng.uniform(-15, 15)),
                 float(self.rng.uniform(-45, -25)),
             )
-            plan = await svc.submit_target("robot", target, None, None, "bench")
+            plan = await svc.submit_target("robot", target, None, "least_motion", "bench")
             if not plan.reachable:
                 continue
             now = svc.controller.reported_steps or {}
@@ -256,7 +259,13 @@ class StopBench:
             if MOVE_STEPS[0] <= longest <= MOVE_STEPS[1]:
                 await svc.approve(plan.plan_id, "bench")
                 return
-        raise RuntimeError(f"no reachable target {MOVE_STEPS} steps away in 50 draws")
+            if longest >= MOVE_STEPS[0] and (fallback is None or longest < fallback[0]):
+                fallback = (longest, target)
+        if fallback is None:
+            raise RuntimeError(f"no reachable target {MOVE_STEPS[0]} steps away in 50 draws")
+        # None in range: the shortest move of at least the minimum.
+        plan = await svc.submit_target("robot", fallback[1], None, "least_motion", "bench")
+        await svc.approve(plan.plan_id, "bench")
 
     async def ready_for(self, state: State) -> None:
         """Bring the daemon to where ``state`` can start: reset, release the e-stop,

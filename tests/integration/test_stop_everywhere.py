@@ -81,8 +81,12 @@ async def test_stop_during_calibration_stops_every_motor_from_every_interface(
     assert not bad, "\n".join(bad)
     assert len(trials) == len(MOMENTS[State.CALIBRATING]) * len(INTERFACES)
     d = bench.d
-    # No calibration result was journaled or applied after any of those stops.
+    # No calibration result was journaled or applied after any of those stops, and the
+    # calibration's own view names what ended it (the last trial's task failure).
     assert d.service.calibration is None
+    assert d.service.calibration_error == "calibration ended by bench.crash: " + (
+        "RuntimeError: bench: a supervised task failed"
+    )
     records = await d.journal.query(kind="calibration")
     assert [r.kind for r in records if r.kind == "calibration.result"] == []
     # Every stop went through the one shutdown path and named its source.
