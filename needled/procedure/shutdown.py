@@ -95,7 +95,12 @@ class ShutdownPath:
             # Latched already, so this only marks the zero lost: the reset lands UNCALIBRATED.
             self._machine.position_known = False
         self._motion.latch(cause)  # 2
-        log.error("shutdown", extra={"kind": kind, "cause": cause, "actor": trip.actor})
+        # A STOP is an operator's action (a warning); a FAULT is something that went wrong.
+        log.log(
+            logging.WARNING if kind == "estop" else logging.ERROR,
+            "shutdown",
+            extra={"kind": kind, "cause": cause, "actor": trip.actor},
+        )
         task = asyncio.get_running_loop().create_task(self._finish(trip), name=f"shutdown.{kind}")
         self._running.add(task)
         task.add_done_callback(self._done)
