@@ -62,6 +62,14 @@ function showLogin(show) {
 }
 
 function render(proc, status) {
+  renderProcedure(proc);
+  $("#mode").textContent = status.mode;
+  $("#conn").textContent = "online";
+  $("#conn").className = "pill on";
+}
+
+// Everything that follows from the procedure view, in one go (STOP's answer is one too).
+function renderProcedure(proc) {
   $("#state").textContent = proc.state;
   $("#state").dataset.state = proc.state;
   const latched = $("#latched");
@@ -74,10 +82,7 @@ function render(proc, status) {
   for (const b of document.querySelectorAll("[data-action]")) {
     b.disabled = !allowed.includes(b.dataset.action);
   }
-  $("#mode").textContent = status.mode;
   $("#role").textContent = proc.role;
-  $("#conn").textContent = "online";
-  $("#conn").className = "pill on";
   const guiding = ["POSITIONED", "INSERTING", "INSERTED"].includes(proc.state);
   $("#guidance").hidden = !guiding;
   if (guiding) showGuidance();
@@ -163,10 +168,9 @@ $("#stop").addEventListener("click", async () => {
       method: "POST", headers,
       body: JSON.stringify({ reason: "STOP pressed on the clinician panel" }),
     });
-    const data = await r.json();
-    $("#state").textContent = data.state;
-    $("#state").dataset.state = data.state;
-    say(`stop: ${data.state}`);
+    // The answer is the latched procedure view: shown whole, signed in or not.
+    renderProcedure(await r.json());
+    say("stop: ok");
   } catch (e) {
     say(`STOP may not have arrived: ${e.message}`, true);
   }
