@@ -45,7 +45,7 @@ from needled.igtl import codec
 from needled.motion.sim_mcu import SimMcu
 from needled.motion.stack import MotionStack
 from needled.procedure.errors import RequestError
-from needled.procedure.machine import LATCHED, State
+from needled.procedure.machine import LATCHED, MOVING, State
 
 INTERFACES = ("rest", "igtl", "view", "estop_input", "task_failure")
 MOMENTS = {
@@ -171,6 +171,9 @@ class StopBench:
         if interface == "rest":
             # Half with a token, half without: STOP needs none.
             headers = {"Authorization": "Bearer planner-dev"} if self.rng.random() < 0.5 else {}
+            # A connection of its own, as a panel after a pause has: a pooled one the server
+            # is closing for idleness (uvicorn's 5 s keep-alive) fails with no answer.
+            headers["Connection"] = "close"
             r = await self.client.post("/api/v1/stop", headers=headers, json={"reason": "bench"})
             if r.status_code != 200 or r.json()["state"] != "ESTOP":
                 raise RuntimeError(f"REST STOP answered {r.status_code}: {r.text[:200]}")
@@ -323,6 +326,9 @@ class StopBench:
             stack.controller.phase_listeners.remove(probe.on_phase)
         return out
 
+    async def recover(self) -> None:
+        await _recover(self.d)
+
     async def trial_retrying(
         self, state: State, moment: str, interface: str, attempts: int = 3
     ) -> tuple[Trial, int]:
@@ -435,10 +441,13 @@ async def run(trials: int, seed: int, watch_s: float, baseline_every: int = 10) 
 
 
 async def _recover(d: Daemon) -> None:
-    """After a failed trial: release the e-stop, wait for any shutdown, reset if latched."""
+    """After a failed trial: stop what still moves (the trial's stop may never have
+    arrived), release the e-stop, wait for the shutdown, reset."""
     stack = d.motion.stack
     if stack is not None and stack.sim_mcu is not None:
         stack.sim_mcu.set_estop(False)
+    if d.state in MOVING:
+        await d.service.emergency_stop("bench: recovery after a failed trial", "bench")
     await d.service.shutdown.settled()
     await asyncio.sleep(0.1)
     if d.state in LATCHED:

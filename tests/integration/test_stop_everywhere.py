@@ -69,6 +69,7 @@ async def _walk(bench: StopBench, state: State) -> list[Trial]:
                 trials.append((await bench.trial_retrying(state, moment, interface))[0])
             except Exception as exc:  # reported with the others, not the first only
                 trials.append(Trial(state.value, moment, interface, failure=repr(exc)))
+                await bench.recover()
     return trials
 
 
