@@ -263,8 +263,7 @@ class Daemon:
         self, reason: str, actor: str, details: dict[str, Any] | None = None
     ) -> None:
         """STOP: latch ESTOP at once, then halt motion. Never refused, never waits on a disk
-        before the state has changed."""
-        log.warning("ESTOP", extra={"reason": reason, "actor": actor})
+        before the state has changed. (The shutdown path logs it.)"""
         await self.service.emergency_stop(reason, actor, details)
 
     def _latest_joints(self) -> tuple[float, dict[str, float]] | None:

@@ -240,10 +240,10 @@ class ProcedureService:
         """The daemon is going away (SIGTERM, SIGINT, a failed start): latch motion, STOP
         every channel, end the running task and wait for the MCU to report every channel
         still before the port is let go. Returns whether that report came."""
+        # The shutdown path's latch, without its state change: the journal's last transition
+        # must still say where the procedure was (a needle in stays in on restart).
+        self._on_trip(reason)
         stack = self._motion.stack
-        if stack is not None:
-            stack.controller.latch_halt(reason)
-        self._epoch += 1
         await self._halt(reason)
         await self._end_task()
         still = stack is None or await stack.controller.wait_still(still_timeout_s)
