@@ -1,4 +1,4 @@
-"""Command line: ``needled run | check-config | bench NAME | workspace | record``.
+"""Command line: ``needled run | sim | check-config | bench NAME | workspace | record``.
 
 Sub-tools that belong to a component (benchmarks, the workspace report, recording) live in that
 component's module as ``main(argv) -> int`` and are imported only when asked for, so
@@ -22,7 +22,7 @@ EXIT_CONFIG = 2
 # Delegated sub-commands: name -> module whose ``main(argv)`` runs it.
 DELEGATED = {
     "workspace": "needled.kinematics.workspace",
-    "record": "needled.vision.record",
+    "record": "needled.tools.record",
 }
 
 
@@ -60,6 +60,12 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_sim(args: argparse.Namespace) -> int:
+    from needled.sim.device import main as sim_main
+
+    return sim_main([*(["--config", args.config] if args.config else []), *args.rest])
+
+
 def _run_module(module: str, argv: list[str]) -> int:
     try:
         mod = importlib.import_module(module)
@@ -87,6 +93,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     run = sub.add_parser("run", help="run the daemon in the foreground")
     run.set_defaults(func=cmd_run)
+    sim = sub.add_parser("sim", help="run the simulated robot (the daemon starts one itself)")
+    sim.add_argument("rest", nargs=argparse.REMAINDER)
+    sim.set_defaults(func=cmd_sim)
     check = sub.add_parser("check-config", help="validate a config file and summarise it")
     check.add_argument("path", nargs="?", help="file to check (default as --config)")
     check.set_defaults(func=cmd_check_config)
@@ -107,6 +116,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     # delegated commands get their arguments untouched.
     if args_list and args_list[0] in DELEGATED:
         return _run_module(DELEGATED[args_list[0]], args_list[1:])
+    if args_list and args_list[0] == "sim":
+        from needled.sim.device import main as sim_main
+
+        return sim_main(args_list[1:])
     parser = build_parser()
     args = parser.parse_args(args_list)
     return int(args.func(args))

@@ -20,8 +20,6 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Literal, Protocol
 
-import numpy as np
-
 from needled import __version__
 from needled.config import Config
 from needled.events import EventBus, Topic
@@ -35,7 +33,8 @@ from needled.motion.component import MotionComponent
 from needled.procedure.machine import ProcedureMachine, State
 from needled.procedure.service import ProcedureService
 from needled.sdnotify import SystemdNotifier
-from needled.sim.needle import SimNeedle
+from needled.sim.control import SimError
+from needled.sim.device import SimDevice
 from needled.supervisor import Supervisor
 from needled.vision.component import VisionComponent
 
@@ -85,32 +84,27 @@ class Daemon:
         self.procedure = ProcedureMachine(self.journal, self.bus)
         self.faults: list[Fault] = []
         base_dir = config_path.parent if config_path is not None else None
+        # Simulation is a device: the simulator's process, reached through its MCU's
+        # pseudo-terminal and its camera's frame ring, as the cart's devices are.
+        self.sim: SimDevice | None = SimDevice(cfg, base_dir) if cfg.sim.enabled else None
+        motion_cfg, camera_cfg = cfg.motion, cfg.vision.camera
+        if self.sim is not None:
+            motion_cfg = motion_cfg.model_copy(update={"port": self.sim.motion_port})
+            camera_cfg = camera_cfg.model_copy(
+                update={"type": "shm", "shm_path": self.sim.frames_path}
+            )
         self.kinematics = Kinematics(cfg.kinematics, base_dir=base_dir)
-        self.motion = MotionComponent(
-            cfg.motion,
-            cfg.sim.motors if cfg.sim.enabled else None,
-            cfg.sim.seed,
-            self.kinematics,
-            self.bus,
-            self.supervisor,
-        )
+        self.motion = MotionComponent(motion_cfg, self.kinematics, self.bus, self.supervisor)
         self.components: list[Component] = [self.kinematics, self.motion]
         self.vision: VisionComponent | None = None
         if cfg.vision.enabled:
             self.vision = VisionComponent(
-                cfg.vision,
-                cfg.sim.camera if cfg.sim.enabled else None,
-                cfg.sim.seed,
+                cfg.vision.model_copy(update={"camera": camera_cfg}),
                 self.kinematics,
-                self.motion,
                 self.bus,
                 self.supervisor,
             )
             self.components.append(self.vision)
-        needle = None
-        if cfg.sim.enabled:
-            needle_rng = np.random.default_rng(np.random.SeedSequence(cfg.sim.seed).spawn(3)[2])
-            needle = SimNeedle(cfg.sim.needle, needle_rng)
         self.service = ProcedureService(
             cfg.procedure,
             self.procedure,
@@ -121,7 +115,7 @@ class Daemon:
             self.supervisor,
             self.lag_probe,
             latest_frame_s=self._latest_frame_s if self.vision is not None else None,
-            sim_needle=needle,
+            true_tip=self._sim_true_tip if self.sim is not None else None,
             latest_joints=self._latest_joints if self.vision is not None else None,
         )
         self.components.append(self.service)
@@ -155,6 +149,8 @@ class Daemon:
             "daemon.start",
             {"version": __version__, "config": str(self.config_path), "sim": self.cfg.sim.enabled},
         )
+        if self.sim is not None:
+            await self.sim.start()
         for component in self.components:
             log.info("starting component", extra={"component": component.name})
             await component.start()
@@ -220,6 +216,11 @@ class Daemon:
                     extra={"component": component.name, "reason": repr(exc)},
                 )
         self._started.clear()
+        if self.sim is not None:
+            try:
+                await self.sim.stop()
+            except Exception as exc:  # its world is saved as it runs; keep stopping
+                log.error("simulator stop failed", extra={"reason": repr(exc)})
         await self.supervisor.stop(timeout_s / 2)
         try:
             await self.procedure.flush()
@@ -279,6 +280,24 @@ class Daemon:
         pipeline = self.vision.pipeline if self.vision is not None else None
         latest = pipeline.latest if pipeline is not None else None
         return latest.capture_s if latest is not None else None
+
+    async def _sim_true_tip(
+        self, planned: dict[str, float] | None, push_m: float
+    ) -> tuple[float, float, float] | None:
+        """The simulated hand: push the needle (planned joints given) or pull it out (None)."""
+        assert self.sim is not None and self.sim.client is not None
+        try:
+            if planned is None:
+                await self.sim.client.request("retract_needle")
+                return None
+            reply = await self.sim.client.request(
+                "insert_needle", push_from_top_guide_m=push_m, planned_joints=planned
+            )
+        except SimError as exc:  # the truth is a simulator's extra: never fail the clinician
+            log.warning("simulated needle not answered", extra={"reason": str(exc)})
+            return None
+        x, y, z = reply["tip_mm"]
+        return (float(x), float(y), float(z))
 
     def _view_request(self, name: str, args: dict[str, Any]) -> None:
         """A click in the 3D view (handed over from viser's thread by the view)."""

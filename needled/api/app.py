@@ -48,6 +48,8 @@ def create_app(daemon: Daemon) -> FastAPI:
         openapi_url="/openapi.json",
     )
     app.state.daemon = daemon
+    # The simulator's control channel (truth, faults) in simulation; None on hardware.
+    app.state.sim = daemon.sim.client if daemon.sim is not None else None
     app.state.auth = TokenAuth(daemon.cfg.auth.tokens)
     for module in (system, procedure, clinical, journal, events, camera):
         app.include_router(module.router)

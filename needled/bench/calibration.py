@@ -31,11 +31,9 @@ async def _run(seed: int, tmp: Path) -> dict[str, Any]:
         t0 = time.monotonic()
         await simrun.calibrate(d)
         duration = time.monotonic() - t0
-        errors = simrun.calibration_errors(d)
+        errors = await simrun.calibration_errors(d)
         result = d.service.calibration
         assert result is not None
-        stack = d.motion.stack
-        assert stack is not None and stack.truth is not None
         # Thesis policy on the same run: the zero is the whole step nearest the camera's
         # zero reading, so its error is the true zero's distance to that whole step.
         steps = d.service.controller.steps

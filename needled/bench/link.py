@@ -33,11 +33,11 @@ import numpy as np
 
 from needled.motion import protocol as proto
 from needled.motion import protocol_table as T
-from needled.motion.conformance import RawClient
 from needled.motion.link import McuLink
 from needled.motion.settings import MotionConfig
-from needled.motion.targets import SimTarget, Target, build_firmware, make_target
+from needled.sim.conformance import RawClient
 from needled.sim.faults import ByteFaults
+from needled.sim.targets import SimTarget, Target, build_firmware, make_target
 
 
 def _pct(xs: list[float]) -> dict[str, float]:

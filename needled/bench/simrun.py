@@ -32,7 +32,9 @@ def bench_config(seed: int, journal_dir: Path) -> config.Config:
             "api": cfg.api.model_copy(update={"port": 0}),
             "view": config.ViewConfig(enabled=False),
             "igtl": config.IgtlConfig(enabled=False),
-            "sim": cfg.sim.model_copy(update={"seed": seed}),
+            "sim": cfg.sim.model_copy(
+                update={"seed": seed, "state_dir": journal_dir / f"sim-{seed}"}
+            ),
         }
     )
 
@@ -58,13 +60,19 @@ async def calibrate(d: Daemon, timeout_s: float = 120.0) -> None:
         raise RuntimeError(f"calibration ended in {state.value}: {why}")
 
 
-def calibration_errors(d: Daemon) -> dict[str, float]:
+async def true_joints(d: Daemon) -> dict[str, float]:
+    """The simulator's true joint values (m, rad), through its control channel."""
+    assert d.sim is not None and d.sim.client is not None
+    return await d.sim.client.joints()
+
+
+async def calibration_errors(d: Daemon) -> dict[str, float]:
     """Host's joint value minus the true one, per joint (m or rad), at the current counts."""
     stack = d.motion.stack
-    assert stack is not None and stack.truth is not None
+    assert stack is not None
     host = stack.controller.reported_joints()
     assert host is not None
-    true = stack.truth.joint_positions()
+    true = await true_joints(d)
     return {j: host[j] - true[j] for j in true}
 
 

@@ -42,10 +42,10 @@ from needled import config
 from needled.bench import simrun
 from needled.daemon import Daemon
 from needled.igtl import codec
-from needled.motion.sim_mcu import SimMcu
 from needled.motion.stack import MotionStack
 from needled.procedure.errors import RequestError
 from needled.procedure.machine import LATCHED, MOVING, State
+from needled.sim.control import SimClient
 
 INTERFACES = ("rest", "igtl", "view", "estop_input", "task_failure")
 MOMENTS = {
@@ -94,6 +94,7 @@ class _Moment:
         self.reached = asyncio.Event()
         self._moves = 0
         self._rng = rng
+        self._tasks: set[asyncio.Task[Any]] = set()
 
     def _into_move(self, within_s: float) -> None:
         """Reach the moment a random time into the move (a step is 125 ms at 8 Hz: a STOP
@@ -114,7 +115,6 @@ class _Moment:
     def on_phase(self, phase: str) -> None:
         if self.reached.is_set():
             return
-        stack = self._stack()
         if phase == "commanding":
             self._moves += 1
         if self.moment == "command" and phase == "commanding":
@@ -123,9 +123,14 @@ class _Moment:
         elif self.moment == "move" and phase == "moving":
             self._into_move(0.4)
         elif self.moment == "correction" and phase == "moving" and self._moves == 1:
-            truth = stack.truth
-            assert truth is not None
-            truth.slip(SLIP_CHANNEL, SLIP_STEPS)
+            sim = self._d.sim
+            assert sim is not None and sim.client is not None
+            # A load beats the piston: steps lost that the MCU never knows of.
+            task = asyncio.get_running_loop().create_task(
+                sim.client.request("slip", channel=SLIP_CHANNEL, steps=SLIP_STEPS)
+            )
+            self._tasks.add(task)
+            task.add_done_callback(self._tasks.discard)
         elif self.moment == "correction" and phase == "declaring":
             # The lost step found: the MCU is being told the camera's count, and the
             # correction move follows. A one-step move is over in a few ms, so this is the
@@ -151,15 +156,16 @@ class StopBench:
         self._cmd_id = 0
 
     @property
-    def sim(self) -> SimMcu:
-        stack = self.d.motion.stack
-        assert stack is not None and stack.sim_mcu is not None
-        return stack.sim_mcu
+    def sim(self) -> SimClient:
+        """The simulator's control channel: its truth, its e-stop pin."""
+        assert self.d.sim is not None and self.d.sim.client is not None
+        return self.d.sim.client
 
-    def _truth(self) -> list[int]:
-        stack = self.d.motion.stack
-        assert stack is not None and stack.truth is not None
-        return [t.steps for t in stack.truth.truth()]
+    async def _truth(self) -> list[int]:
+        return [int(m["rack_steps"]) for m in (await self.sim.truth())["motors"]]
+
+    async def set_estop(self, pressed: bool) -> None:
+        await self.sim.fault("estop_pin", pressed=pressed)
 
     async def close(self) -> None:
         await self.client.aclose()
@@ -189,7 +195,7 @@ class StopBench:
             await self._until_latched()
             t.join()
         elif interface == "estop_input":
-            self.sim.set_estop(True)
+            await self.set_estop(True)
             await self._until_latched()
         elif interface == "task_failure":
 
@@ -274,7 +280,7 @@ class StopBench:
         """Bring the daemon to where ``state`` can start: reset, release the e-stop,
         calibrate for positioning."""
         d = self.d
-        self.sim.set_estop(False)
+        await self.set_estop(False)
         if d.state in LATCHED:
             await asyncio.sleep(0.05)  # the MCU reports the released pin
             await d.service.reset("bench")
@@ -311,13 +317,15 @@ class StopBench:
             t_req = loop.time()
             await self._send_stop(interface)
             t_ack = loop.time()
-            steps_at_ack = self.sim.steps_total
-            held = self._truth()
+            held = await self._truth()
             await asyncio.sleep(self.watch_s)
             out.ack_ms = (t_ack - t_req) * 1e3
-            out.stop_ms = max(0.0, (self.sim.last_step_s - t_req) * 1e3)
-            out.steps_after_stop = self.sim.steps_total - steps_at_ack
-            out.motors_moved_after_stop = self._truth() != held
+            # The loop clock is the monotonic clock the simulator stamps its steps with.
+            after = await self.sim.request("steps_after", t_s=t_ack)
+            last = after["last_step_s"]
+            out.stop_ms = 0.0 if last is None else max(0.0, (last - t_req) * 1e3)
+            out.steps_after_stop = int(after["count"])
+            out.motors_moved_after_stop = await self._truth() != held
             out.latched = d.procedure.latched_reason
             if d.state not in LATCHED:
                 out.failure = f"not latched after the stop: {d.state.value}"
@@ -443,9 +451,8 @@ async def run(trials: int, seed: int, watch_s: float, baseline_every: int = 10) 
 async def _recover(d: Daemon) -> None:
     """After a failed trial: stop what still moves (the trial's stop may never have
     arrived), release the e-stop, wait for the shutdown, reset."""
-    stack = d.motion.stack
-    if stack is not None and stack.sim_mcu is not None:
-        stack.sim_mcu.set_estop(False)
+    if d.sim is not None and d.sim.client is not None:
+        await d.sim.client.fault("estop_pin", pressed=False)
     if d.state in MOVING:
         await d.service.emergency_stop("bench: recovery after a failed trial", "bench")
     await d.service.shutdown.settled()

@@ -29,12 +29,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from needled.sim.render import SimRenderer
+from needled.sim.settings import SimCameraConfig
 from needled.vision.detect import ColourBands, MarkerClass
 from needled.vision.frame import Frame
 from needled.vision.markers import MarkerModel
 from needled.vision.measure import JointSolver, points_from_observations
-from needled.vision.render import SimRenderer
-from needled.vision.settings import SimCameraConfig, VisionConfig
+from needled.vision.settings import VisionConfig
 from needled.vision.track import make_tracker
 
 TRACKERS = ("ours", "kcf", "csrt", "mosse", "medianflow")

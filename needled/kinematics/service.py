@@ -75,6 +75,10 @@ class Kinematics:
         self.steps = steps
         self.planner = StepPlanner(self.ik, steps, TargetOnlyPlanner(self.ik))
 
+    def build(self) -> None:
+        """Load the model now, in this thread (a process that plans nothing: the simulator)."""
+        self._build()
+
     def _build(self) -> None:
         model = RobotModel.load(resolve_urdf(self.cfg, self.base_dir))
         steps = StepModel.from_config(self.cfg, model)

@@ -6,7 +6,7 @@ from typing import Any
 
 from needled.events import EventBus
 from needled.kinematics.service import Kinematics
-from needled.motion.settings import MotionConfig, SimMotorsConfig
+from needled.motion.settings import MotionConfig
 from needled.motion.stack import MotionStack
 from needled.supervisor import Supervisor
 
@@ -17,15 +17,11 @@ class MotionComponent:
     def __init__(
         self,
         cfg: MotionConfig,
-        sim_motors: SimMotorsConfig | None,
-        seed: int,
         kinematics: Kinematics,
         bus: EventBus,
         supervisor: Supervisor,
     ) -> None:
         self._cfg = cfg
-        self._sim_motors = sim_motors
-        self._seed = seed
         self._kinematics = kinematics
         self._bus = bus
         self._supervisor = supervisor
@@ -35,11 +31,7 @@ class MotionComponent:
         steps = self._kinematics.steps
         if steps is None:
             raise RuntimeError("motion needs the kinematics component started first")
-        if self._cfg.port == "sim" and self._sim_motors is None:
-            raise RuntimeError('motion.port = "sim" needs simulation enabled ([sim] enabled)')
-        self.stack = MotionStack(
-            self._cfg, self._sim_motors or SimMotorsConfig(), self._seed, steps, self._bus
-        )
+        self.stack = MotionStack(self._cfg, steps, self._bus)
         await self.stack.start()
         # The link's background tasks raise through supervise(): a crash latches FAULT.
         self._supervisor.spawn("motion.link", self.stack.supervise())

@@ -13,65 +13,35 @@ The depth is not measured live: this robot has no needle-hub marker yet, so
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from needled.journal import Journal
-from needled.kinematics.service import Kinematics
+from needled.kinematics.needle_line import NeedleLine
 from needled.kinematics.stepplan import StepPlan
 from needled.procedure.frames import pose_from_line
 from needled.procedure.machine import ProcedureMachine, State, WrongState
-from needled.sim.needle import SimNeedle
 
 if TYPE_CHECKING:
     from needled.procedure.service import Plan
 
 GUIDED_STATES = (State.POSITIONED, State.INSERTING, State.INSERTED)
 
+#: In simulation: the simulated hand pushes the needle (planned joints, push from the top
+#: guide in m) and the simulator answers where the tip truly is (robot frame, mm); None out
+#: of the patient (retracted). Wired by the daemon; absent on hardware.
+TrueTip = Callable[[dict[str, float] | None, float], Awaitable[tuple[float, float, float] | None]]
 
-class NeedleGeometry:
-    """Where the needle lies for given joint values, from the URDF model."""
 
-    def __init__(self, kinematics: Kinematics) -> None:
-        self._kin = kinematics
-
-    def line_mm(self, joints: dict[str, float]) -> tuple[np.ndarray, np.ndarray] | None:
-        """Top and bottom guide points (robot frame, mm) of the needle at ``joints``; the
-        passive bottom slider is solved when not given."""
-        model, ik = self._kin.model, self._kin.ik
-        if model is None or ik is None:
-            return None
-        g = ik.geo
-        full = dict(joints)
-        if "Joint_3_2" not in full and "Joint_3_1" in full:
-            # The passive bottom slider follows the needle's lateral offset from the top.
-            lateral_m = g.s_y_top * full["Joint_3_1"] + g.top_v0_m
-            full["Joint_3_2"] = g.s_y_bot * (lateral_m - g.bot_v0_m)
-        pts = model.needle_points_m(model.q_from_joints(full))
-        return pts["top_guide"] * 1e3, pts["bottom_guide"] * 1e3
-
-    def top_to_tip_m(self, joints: dict[str, float]) -> float:
-        model = self._kin.model
-        assert model is not None
-        pts = model.needle_points_m(model.q_from_joints(joints))
-        return float(np.linalg.norm(pts["needle_tip_1"] - pts["top_guide"]))
-
-    def held_line_mm(
-        self, joints: dict[str, float], plan: StepPlan
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """The guide points where the actuated ``joints`` really are (measured, or true in
-        simulation): passive joints from the plan, the bottom slider solved from them."""
-        planned = {j: v for j, v in plan.joints.items() if j != "Joint_3_2"}
-        line = self.line_mm({**planned, **joints})
-        assert line is not None
-        return line
+class NeedleGeometry(NeedleLine):
+    """The needle line, and where it meets the plan's depth and the skin."""
 
     def tip_mm(self, joints: dict[str, float], plan: StepPlan) -> np.ndarray:
         """Where the tip reaches when pushed the plan's depth along the line the actuated
         ``joints`` hold."""
-        top, bottom = self.held_line_mm(joints, plan)
+        top, bottom = self.held_line_mm(joints, plan.joints)
         axis = (bottom - top) / np.linalg.norm(bottom - top)
         return top + axis * self.top_to_tip_m(plan.joints) * 1000.0
 
@@ -94,14 +64,12 @@ class Insertion:
         machine: ProcedureMachine,
         journal: Journal,
         geometry: NeedleGeometry,
-        sim_needle: SimNeedle | None = None,
-        true_joints: Callable[[], dict[str, float] | None] | None = None,
+        true_tip: TrueTip | None = None,
     ) -> None:
         self._machine = machine
         self._journal = journal
         self._geo = geometry
-        self._sim_needle = sim_needle
-        self._true_joints = true_joints
+        self._true_tip = true_tip
         # Where the simulated hand put the tip (robot frame, mm); simulation only.
         self.true_tip_mm: tuple[float, float, float] | None = None
 
@@ -143,6 +111,8 @@ class Insertion:
         await self._machine.fire(trigger, f"{action} confirmed by {actor}", actor)
         if trigger.startswith("retraction_done"):
             self.true_tip_mm = None
+            if self._true_tip is not None:
+                await self._true_tip(None, 0.0)
         return trigger
 
     async def _record_final_needle(self, plan: Plan, actor: str) -> None:
@@ -153,7 +123,9 @@ class Insertion:
             "predicted_tip_error_mm": sp.tip_error_mm,
             "actor": actor,
         }
-        truth = self._sim_truth_tip_mm(sp)
+        truth = None
+        if self._true_tip is not None:
+            truth = await self._true_tip(dict(sp.joints), self._geo.top_to_tip_m(sp.joints))
         if truth is not None:
             self.true_tip_mm = truth
             record["sim_true_tip_mm"] = list(truth)
@@ -161,14 +133,3 @@ class Insertion:
                 np.linalg.norm(np.subtract(truth, plan.target_robot_mm))
             )
         await self._journal.append("needle.final", record)
-
-    def _sim_truth_tip_mm(self, sp: StepPlan) -> tuple[float, float, float] | None:
-        """Where the simulated hand insertion really put the tip (truth), robot frame mm."""
-        true = self._true_joints() if self._true_joints is not None else None
-        if self._sim_needle is None or true is None:
-            return None
-        top_mm, bottom_mm = self._geo.held_line_mm(true, sp)
-        tip = self._sim_needle.insert(
-            top_mm / 1e3, bottom_mm / 1e3, self._geo.top_to_tip_m(sp.joints)
-        )
-        return (float(tip[0] * 1e3), float(tip[1] * 1e3), float(tip[2] * 1e3))

@@ -35,7 +35,7 @@ from needled.motion.controller import MotionController, MotionError, MoveStopped
 from needled.procedure.calibrate import CalibrationError, CalibrationResult, Calibrator
 from needled.procedure.errors import RequestError
 from needled.procedure.frames import ScannerRegistration
-from needled.procedure.insert import Insertion, NeedleGeometry
+from needled.procedure.insert import Insertion, NeedleGeometry, TrueTip
 from needled.procedure.machine import MOVING, ProcedureMachine, State, WrongState
 from needled.procedure.observe import JointObserver, MeasurementError
 from needled.procedure.position import (
@@ -52,7 +52,6 @@ from needled.procedure.safety import (
 )
 from needled.procedure.settings import ProcedureConfig
 from needled.procedure.shutdown import Kind, ShutdownPath
-from needled.sim.needle import SimNeedle
 from needled.supervisor import Supervisor
 
 log = logging.getLogger(__name__)
@@ -94,6 +93,10 @@ class Plan:
                 else round(sp.entry_deviation_mm, 4),
             )
         return out
+
+
+#: Faults the MCU latches when its host goes away: at this run's first report, history.
+HOST_LOSS_FAULTS = frozenset({"WATCHDOG"})
 
 
 @dataclass(frozen=True)
@@ -143,7 +146,7 @@ class ProcedureService:
         supervisor: Supervisor,
         lag_probe: LoopLagProbe,
         latest_frame_s: Any = None,
-        sim_needle: SimNeedle | None = None,
+        true_tip: TrueTip | None = None,
         latest_joints: Callable[[], tuple[float, dict[str, float]] | None] | None = None,
     ) -> None:
         self.cfg = cfg
@@ -161,7 +164,7 @@ class ProcedureService:
         # Set by a fiducial registration or by OpenIGTLink CLB.
         self.frames = ScannerRegistration()
         self.needle = NeedleGeometry(kinematics)
-        self.insert = Insertion(machine, journal, self.needle, sim_needle, self._true_joints)
+        self.insert = Insertion(machine, journal, self.needle, true_tip)
         self._task: asyncio.Task[Any] | None = None
         self._base: StepModel | None = None
         # (loop time received, counts) of the MCU's STATE reports: 50 Hz for 2 s.
@@ -221,10 +224,6 @@ class ProcedureService:
         cam = camera_counts(self.controller.steps, seen)
         gaps = [abs(counts[c] - v) for c, v in cam.items() if c in counts]
         return max(gaps) if gaps else None
-
-    def _true_joints(self) -> dict[str, float] | None:
-        stack = self._motion.stack
-        return None if stack is None or stack.truth is None else stack.truth.joint_positions()
 
     # ----------------------------------------------------------------- lifecycle
     async def start(self) -> None:
@@ -294,12 +293,18 @@ class ProcedureService:
         the history of reported counts the following-error monitor compares against."""
         sub = self._bus.subscribe(motion_events.STATE.name, maxsize=64)
         previous: frozenset[str] = frozenset()
+        first = True
         async for event in sub:
             state: motion_events.McuState = event.payload
             self._mcu_history.append((state.received_s, dict(enumerate(state.position_steps))))
             faults = frozenset(state.faults)
             new = faults - previous
             previous = faults
+            if first:
+                first = False
+                if faults and faults <= HOST_LOSS_FAULTS:
+                    await self._clear_host_loss(faults)
+                    continue
             if not new or self.machine.state in (State.FAULT, State.ESTOP):
                 continue
             if "ESTOP" in new:
@@ -311,6 +316,20 @@ class ProcedureService:
                 )
             else:
                 await self.shutdown("fault", f"MCU fault: {', '.join(sorted(new))}", "mcu")
+
+    async def _clear_host_loss(self, faults: frozenset[str]) -> None:
+        """The MCU's first report to this run says its watchdog stopped every channel when
+        the last host went away (a kill -9, a crash): the robot is holding, which is what
+        that fault is for. It is history, not a hazard of this run: journaled, then cleared
+        on the MCU. The procedure's own recovery already knows the run ended uncleanly."""
+        await self._journal.append("mcu.fault_at_connect", {"faults": sorted(faults)})
+        log.warning(
+            "MCU held a host-loss fault from before this run", extra={"faults": sorted(faults)}
+        )
+        try:
+            await self.controller.reset_fault()
+        except MotionError as exc:
+            await self.shutdown("fault", f"MCU fault at connect not cleared: {exc}", "mcu")
 
     def _ticket(self) -> _Ticket:
         self._epoch += 1

@@ -18,27 +18,17 @@ Read-only accessor for other simulators (vision renders markers at the TRUE join
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from needled.motion.settings import SimMotorsConfig
+from needled.sim.settings import SimMotorsConfig
 
 if TYPE_CHECKING:
+    from needled.kinematics.model import RobotModel
     from needled.kinematics.steps import StepModel
-
-#: Channel layout from SPEC §1: joint driven, motors on the valve pair, SI step size and
-#: half travel in steps. The daemon may pass the kinematics step model's values instead.
-CHANNEL_JOINTS: tuple[str, ...] = ("Joint_0", "Joint_1_1", "Joint_1_2", "Joint_3_1")
-MOTORS_PER_CHANNEL: tuple[int, ...] = (1, 2, 2, 1)
-STEP_SIZE_SI: tuple[float, ...] = (2.68 / 340, 0.625e-3, 0.625e-3, 0.625e-3)
-UNITS: tuple[str, ...] = ("rad", "m", "m", "m")
-HALF_TRAVEL_STEPS: tuple[int, ...] = (170, 56, 56, 50)
-_REVOLUTE = {"Joint_0"}
-ZERO_OFFSET_STEPS: tuple[int, ...] = (0, 0, 0, 0)
-SIGNS: tuple[int, ...] = (1, 1, 1, 1)
 
 
 @dataclass(frozen=True)
@@ -62,20 +52,18 @@ class SimMotors:
         config: SimMotorsConfig,
         rng: np.random.Generator,
         *,
-        motors_per_channel: Sequence[int] = MOTORS_PER_CHANNEL,
-        step_size_si: Sequence[float] = STEP_SIZE_SI,
-        travel_steps: Sequence[tuple[int, int]] | None = None,
-        joints: Sequence[str] = CHANNEL_JOINTS,
-        units: Sequence[str] = UNITS,
-        zero_offset_steps: Sequence[float] = ZERO_OFFSET_STEPS,
-        signs: Sequence[int] = SIGNS,
+        motors_per_channel: Sequence[int],
+        step_size_si: Sequence[float],
+        travel_steps: Sequence[tuple[int, int]],
+        joints: Sequence[str],
+        units: Sequence[str],
+        zero_offset_steps: Sequence[float],
+        signs: Sequence[int],
     ) -> None:
         """Per-channel sequences: motors on the channel, SI step size, the (lower, upper)
         travel in firmware steps (joint limits), the joint, its SI unit, and the step
         model's zero offset and sign (joint = sign * (steps - zero_offset) * step)."""
         n = len(motors_per_channel)
-        if travel_steps is None:
-            travel_steps = [(-h, h) for h in HALF_TRAVEL_STEPS]
         lengths = {
             len(x) for x in (step_size_si, travel_steps, joints, units, zero_offset_steps, signs)
         }
@@ -124,6 +112,30 @@ class SimMotors:
                 self._steps[ch][m] = int(np.clip(base + off, lo, hi))
                 self._mech_phase[ch][m] = 0
                 self._lost[ch][m] = 0
+
+    def state(self) -> dict[str, Any]:
+        """What survives a power cut of the simulator: where every rack and valve phase is,
+        the steps lost so far, the stalled channels and this robot's rack offsets."""
+        return {
+            "layout": [list(self._joints), list(self._motors)],
+            "steps": [list(x) for x in self._steps],
+            "mech_phase": [list(x) for x in self._mech_phase],
+            "lost": [list(x) for x in self._lost],
+            "grid_offset_steps": list(self.grid_offset_steps),
+            "stalled": sorted(self.stalled),
+        }
+
+    def restore(self, state: dict[str, Any]) -> bool:
+        """Put the motors back where :meth:`state` saw them; False (and nothing changed)
+        when the saved robot is laid out differently from this one."""
+        if state.get("layout") != [list(self._joints), list(self._motors)]:
+            return False
+        self._steps = [[int(v) for v in row] for row in state["steps"]]
+        self._mech_phase = [[int(v) % 4 for v in row] for row in state["mech_phase"]]
+        self._lost = [[int(v) for v in row] for row in state["lost"]]
+        self.grid_offset_steps = tuple(float(v) for v in state["grid_offset_steps"])
+        self.stalled = {int(c) for c in state["stalled"]}
+        return True
 
     def apply_phase(self, channel: int, phase: int, rate_hz: float) -> None:
         """The valves of ``channel`` now show Gray phase ``phase`` (0..3), stepped at rate_hz.
@@ -190,10 +202,27 @@ class SimMotors:
         return self._sign[ch] * (steps + grid - self._zero[ch]) * self._step[ch]
 
     @classmethod
-    def from_step_model(
-        cls, config: SimMotorsConfig, rng: np.random.Generator, step_model: StepModel
+    def from_robot(
+        cls,
+        config: SimMotorsConfig,
+        rng: np.random.Generator,
+        step_model: StepModel,
+        model: RobotModel,
     ) -> SimMotors:
-        """Motors laid out as the kinematics step model says (channels 0..n-1)."""
+        """Motors laid out as the robot's design says: channels 0..n-1 of the step model
+        built from its config, each joint's unit from its URDF type."""
+        revolute = {j.name for j in model.joints.values() if j.kind == "revolute"}
+        return cls.from_step_model(config, rng, step_model, revolute)
+
+    @classmethod
+    def from_step_model(
+        cls,
+        config: SimMotorsConfig,
+        rng: np.random.Generator,
+        step_model: StepModel,
+        revolute: Collection[str],
+    ) -> SimMotors:
+        """Motors laid out as ``step_model`` says; ``revolute`` joints are in radians."""
         specs = [step_model.channels[c] for c in sorted(step_model.channels)]
         if [s.channel for s in specs] != list(range(len(specs))):
             raise ValueError("step model channels must be 0..n-1")
@@ -204,10 +233,21 @@ class SimMotors:
             step_size_si=[s.step for s in specs],
             travel_steps=[(s.lower_steps, s.upper_steps) for s in specs],
             joints=[s.joint for s in specs],
-            units=["rad" if s.joint in _REVOLUTE else "m" for s in specs],
+            units=["rad" if s.joint in revolute else "m" for s in specs],
             zero_offset_steps=[s.zero_offset_steps for s in specs],
             signs=[s.sign for s in specs],
         )
+
+    @classmethod
+    def of_default_robot(cls, config: SimMotorsConfig, rng: np.random.Generator) -> SimMotors:
+        """The shipped robot's motors (URDF and default config): for MCU tests and benches
+        that need a robot, not a particular one."""
+        from needled.kinematics.model import RobotModel
+        from needled.kinematics.settings import KinematicsConfig
+        from needled.kinematics.steps import StepModel
+
+        model = RobotModel.load()
+        return cls.from_robot(config, rng, StepModel.from_config(KinematicsConfig(), model), model)
 
     def true_steps(self, channel: int) -> tuple[int, ...]:
         """True rack positions (steps from joint zero) of the motors on ``channel``."""

@@ -1,13 +1,102 @@
-"""Configuration section ``[sim]``: the simulated robot world."""
+"""Configuration section ``[sim]``: the simulated robot world, a device of its own.
+
+``[sim] enabled`` is the one switch: with it on, the daemon starts (or finds running) the
+simulator process and reaches it as it reaches hardware: the MCU on the simulator's
+pseudo-terminal, the camera through its shared-memory frames, whatever ``[motion] port`` and
+``[vision.camera] type`` say (those name the real devices).
+"""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from pydantic import Field
 
-from needled.motion.settings import SimMotorsConfig
 from needled.settings_base import Section
 from needled.sim.needle import SimNeedleConfig
-from needled.vision.settings import SimCameraConfig
+
+
+class SimMotorsConfig(Section):
+    """The simulated motors' and MCU's error model (``[sim.motors]``)."""
+
+    # Each motor powers up somewhere in +-N steps of its joint zero, unknown to the host.
+    power_up_offset_max_steps: int = Field(default=20, ge=0, le=200)
+    # The second motor of a coupled pair starts up to this far from the first (1-1.85 mm
+    # measured = up to 3 steps of 0.625 mm).
+    coupled_mismatch_max_steps: int = Field(default=3, ge=0, le=20)
+    # Steps commanded faster than this may be lost (Stormram 4: 8 Hz at full force).
+    lost_step_rate_threshold_hz: float = Field(default=8.0, gt=0.0, le=1000.0)
+    # Probability that one step above the threshold is lost.
+    lost_step_probability: float = Field(default=0.05, ge=0.0, le=1.0)
+    # Probability that a step is lost at any rate (load, friction, pressure dips).
+    lost_step_probability_any_rate: float = Field(default=0.002, ge=0.0, le=1.0)
+    # The rack's teeth sit up to this fraction of a step off the joint's zero (drawn once
+    # per simulated robot): the true zero lies between steps.
+    grid_offset_max_steps: float = Field(default=0.5, ge=0.0, le=0.5)
+    # The second motor of a coupled pair starts at least this many steps from the first.
+    coupled_mismatch_min_steps: int = Field(default=2, ge=0, le=20)
+    # Mechanical end stops this many steps beyond each joint's travel: steps into them are lost.
+    end_stop_margin_steps: int = Field(default=2, ge=0, le=100)
+    # Byte faults on the simulated serial line, each direction (probability per byte).
+    link_drop_byte_probability: float = Field(default=0.0, ge=0.0, le=0.5)
+    link_corrupt_byte_probability: float = Field(default=0.0, ge=0.0, le=0.5)
+    # Wire speed of the simulated line; the sim MCU paces its output to it.
+    link_baud: int = Field(default=115200, ge=1200, le=2_000_000)
+
+
+class SimCameraConfig(Section):
+    """The simulated D435i (``[sim.camera]``): pose (truth), optics and error model.
+
+    The pose is the camera in the robot frame: it starts looking straight down (camera z =
+    robot -z, camera x = robot x) from ``position_mm``, then is tilted by the three angles
+    (applied about the camera's own x, y, z axes in that order).
+    """
+
+    width_px: int = Field(default=1280, ge=64, le=4096)
+    height_px: int = Field(default=720, ge=48, le=4096)
+    fx_px: float = Field(default=920.0, gt=0.0, le=20_000.0)
+    fy_px: float = Field(default=920.0, gt=0.0, le=20_000.0)
+    cx_px: float = Field(default=640.0, ge=0.0, le=4096.0)
+    cy_px: float = Field(default=360.0, ge=0.0, le=4096.0)
+    fps_hz: float = Field(default=30.0, gt=0.0, le=120.0)
+    position_mm: tuple[float, float, float] = (40.0, -50.0, 450.0)
+    tilt_x_deg: float = Field(default=5.0, ge=-45.0, le=45.0)
+    tilt_y_deg: float = Field(default=-3.0, ge=-45.0, le=45.0)
+    yaw_deg: float = Field(default=2.0, ge=-180.0, le=180.0)
+    # Colour sensor noise (8-bit levels, 1 sigma) and the matte markers' reflectance.
+    pixel_noise_8bit: float = Field(default=2.5, ge=0.0, le=50.0)
+    marker_albedo: float = Field(default=0.8, gt=0.0, le=1.0)
+    holder_radius_frac: float = Field(default=1.15, ge=1.0, le=5.0)
+    holder_8bit: int = Field(default=205, ge=0, le=255)
+    drape_8bit: int = Field(default=95, ge=0, le=255)
+    # Depth: Intel's RMS = z^2 * subpixel / (f_depth * baseline); spatial correlation
+    # (Gaussian sigma, px) from the stereo window; invalid (zero) pixel fraction; unit.
+    depth_fx_px: float = Field(default=674.0, gt=0.0, le=20_000.0)
+    depth_baseline_mm: float = Field(default=50.0, gt=0.0, le=1000.0)
+    depth_subpixel: float = Field(default=0.08, ge=0.0, le=1.0)
+    depth_correlation_px: float = Field(default=2.5, ge=0.0, le=50.0)
+    depth_invalid_frac: float = Field(default=0.01, ge=0.0, le=0.5)
+    depth_unit_mm: float = Field(default=1.0, gt=0.0, le=10.0)
+    # Systematic depth scale error of this unit (fraction; D435 spec: <= 2 % at 2 m).
+    depth_scale_error_frac: float = Field(default=0.004, ge=-0.05, le=0.05)
+    # Motion blur: exposure time and the sub-frames averaged across it.
+    exposure_ms: float = Field(default=8.0, ge=0.0, le=100.0)
+    blur_samples: int = Field(default=5, ge=1, le=32)
+    # Lighting: slow global gain swing (fraction, period) and a static gradient.
+    light_swing_frac: float = Field(default=0.15, ge=0.0, le=0.9)
+    light_period_s: float = Field(default=12.0, gt=0.0, le=3600.0)
+    light_gradient_frac: float = Field(default=0.15, ge=0.0, le=0.9)
+    # Background clutter on the drape; a share of it in marker colours.
+    clutter_count: int = Field(default=24, ge=0, le=500)
+    clutter_marker_colour_frac: float = Field(default=0.5, ge=0.0, le=1.0)
+    # Partial occlusion (a cable or glove edge over one marker): start chance per frame,
+    # how long it stays, and the largest covered fraction of the marker's diameter.
+    occlusion_probability: float = Field(default=0.01, ge=0.0, le=1.0)
+    occlusion_duration_ms: float = Field(default=400.0, ge=0.0, le=60_000.0)
+    occlusion_max_frac: float = Field(default=0.3, ge=0.0, le=1.0)
+    # Transport: frames lost and the delay from exposure to delivery.
+    drop_probability: float = Field(default=0.01, ge=0.0, le=0.9)
+    latency_ms: float = Field(default=45.0, ge=0.0, le=2000.0)
 
 
 class SimConfig(Section):
@@ -15,6 +104,14 @@ class SimConfig(Section):
 
     enabled: bool = True
     seed: int = Field(default=1, ge=0, le=2**32 - 1)
+    # Where the simulator keeps its world between runs (true motor positions, the needle)
+    # and says how to reach it (sim.json); relative to the config file's folder. Empty:
+    # next to the journal, in a folder "sim".
+    state_dir: Path | None = None
+    # A simulator the daemon started exits (saving its world) once no daemon has held its
+    # control channel for this long: it outlives a kill -9 of the daemon, as hardware
+    # would, without lingering for ever.
+    orphan_timeout_s: float = Field(default=30.0, gt=0.0, le=86_400.0)
     motors: SimMotorsConfig = SimMotorsConfig()
     camera: SimCameraConfig = SimCameraConfig()
     needle: SimNeedleConfig = SimNeedleConfig()

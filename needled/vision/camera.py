@@ -1,7 +1,8 @@
 """Frame sources behind one interface, chosen by ``[vision.camera] type``.
 
 ``FrameSource`` implementations are blocking and used from the vision thread only:
-``sim`` (the renderer, paced at the frame rate, with drops and latency), ``realsense``
+``shm`` (frames a camera process writes to shared memory: the simulator's camera),
+``realsense``
 (pyrealsense2, colour + depth aligned to colour), ``uvc`` (OpenCV VideoCapture, colour
 only) and ``replay`` (a folder written by ``needled record``).
 
@@ -18,7 +19,7 @@ import logging
 import threading
 import time
 from abc import ABC, abstractmethod
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from enum import StrEnum
 from pathlib import Path
 from typing import Any
@@ -27,14 +28,9 @@ import cv2
 import numpy as np
 
 from needled.vision.frame import Frame, Intrinsics
-from needled.vision.markers import MarkerModel
-from needled.vision.render import SimRenderer
-from needled.vision.settings import CameraConfig, SimCameraConfig, VisionConfig
+from needled.vision.settings import CameraConfig, VisionConfig
 
 log = logging.getLogger("needled.vision")
-
-#: Thread-safe snapshot of the simulator's TRUE joint values (m, rad).
-TruthFn = Callable[[], Mapping[str, float]]
 
 
 class CameraError(Exception):
@@ -63,72 +59,6 @@ class FrameSource(ABC):
 
     @abstractmethod
     def close(self) -> None: ...
-
-
-class SimSource(FrameSource):
-    """The simulated D435i at its frame rate. Exposure ends at each poll of ``truth``; the
-    joints are interpolated between polls for motion blur. A dropped frame still uses its
-    sequence number (so the gap shows); delivery waits ``latency_ms`` after exposure."""
-
-    def __init__(
-        self, renderer: SimRenderer, cfg: SimCameraConfig, truth: TruthFn, seed: int
-    ) -> None:
-        self.renderer = renderer
-        self.cfg = cfg
-        self.truth = truth
-        self.intrinsics = renderer.intrinsics
-        self._rng = np.random.default_rng(seed)
-        self._seq = 0
-        self._next_s = 0.0
-        self._prev: tuple[float, dict[str, float]] | None = None
-
-    def open(self) -> None:
-        self._next_s = time.monotonic()
-
-    def close(self) -> None:
-        self._prev = None
-
-    def read(self, timeout_s: float) -> Frame | None:
-        period = 1.0 / self.cfg.fps_hz
-        deadline = time.monotonic() + timeout_s
-        while True:
-            now = time.monotonic()
-            if self._next_s > deadline:
-                time.sleep(max(deadline - now, 0.0))
-                return None
-            if self._next_s > now:
-                time.sleep(self._next_s - now)
-            t_end = self._next_s
-            self._next_s += period
-            if self._next_s < time.monotonic() - period:  # fell behind: skip, don't burst
-                self._next_s = time.monotonic() + period
-            joints = dict(self.truth())
-            prev = self._prev if self._prev is not None else (t_end - period, joints)
-            self._prev = (t_end, joints)
-            seq = self._seq
-            self._seq += 1
-            if self._rng.random() < self.cfg.drop_probability:
-                continue
-            frame = self.renderer.render(
-                t_end - self.cfg.exposure_ms / 2000.0, _interp(prev, (t_end, joints)), seq
-            )
-            ready = t_end + self.cfg.latency_ms / 1000.0
-            wait = ready - time.monotonic()
-            if wait > 0:
-                time.sleep(wait)
-            return frame
-
-
-def _interp(
-    a: tuple[float, dict[str, float]], b: tuple[float, dict[str, float]]
-) -> Callable[[float], dict[str, float]]:
-    (ta, ja), (tb, jb) = a, b
-
-    def at(t: float) -> dict[str, float]:
-        f = 1.0 if tb <= ta else min(max((t - ta) / (tb - ta), 0.0), 1.0)
-        return {k: ja.get(k, v) + f * (v - ja.get(k, v)) for k, v in jb.items()}
-
-    return at
 
 
 class UvcSource(FrameSource):
@@ -379,20 +309,15 @@ class Camera:
         self.status = CameraStatus.STOPPED
 
 
-def source_factory(
-    cfg: CameraConfig,
-    sim: SimCameraConfig | None = None,
-    renderer_factory: Callable[[], SimRenderer] | None = None,
-    truth: TruthFn | None = None,
-    seed: int = 1,
-) -> Callable[[], FrameSource]:
-    """Build the configured source type (the renderer only when ``type = "sim"``)."""
-    if cfg.type == "sim":
-        if sim is None or renderer_factory is None:
-            raise ValueError("camera type 'sim' needs [sim.camera] and the robot model")
-        t = truth if truth is not None else dict
-        rf = renderer_factory
-        return lambda: SimSource(rf(), sim, t, seed)
+def source_factory(cfg: CameraConfig) -> Callable[[], FrameSource]:
+    """Build the configured source type."""
+    if cfg.type == "shm":
+        from needled.vision.shm import ShmSource  # beside this module: it subclasses FrameSource
+
+        if not cfg.shm_path:
+            raise ValueError("camera type 'shm' needs [vision.camera] shm_path")
+        path = cfg.shm_path
+        return lambda: ShmSource(path)
     if cfg.type == "uvc":
         return lambda: UvcSource(cfg)
     if cfg.type == "realsense":
@@ -402,25 +327,6 @@ def source_factory(
     return lambda: ReplaySource(cfg.replay_path, cfg.replay_loop)
 
 
-def build_camera(
-    vcfg: VisionConfig,
-    sim: SimCameraConfig,
-    markers: MarkerModel,
-    seed: int = 1,
-    truth: TruthFn | None = None,
-) -> Camera:
-    """The configured camera, ready for ``VisionPipeline`` (the daemon's one call).
-
-    For ``type = "sim"`` the renderer is built lazily in the vision thread (its noise banks
-    take a second) and prints ArUco squares when ``marker_type = "aruco"``; ``truth`` must
-    return a thread-safe snapshot of the simulator's true joint values (m, rad).
-    """
-    ids = vcfg.aruco.ids if vcfg.marker_type == "aruco" else None
-
-    def renderer() -> SimRenderer:
-        return SimRenderer(
-            sim, markers.copy(), seed, aruco_ids=ids, aruco_dictionary=vcfg.aruco.dictionary
-        )
-
-    factory = source_factory(vcfg.camera, sim, renderer, truth, seed)
-    return Camera(factory, vcfg.camera)
+def build_camera(vcfg: VisionConfig) -> Camera:
+    """The configured camera, ready for ``VisionPipeline`` (the daemon's one call)."""
+    return Camera(source_factory(vcfg.camera), vcfg.camera)

@@ -1,24 +1,17 @@
-"""Vision as a daemon component: camera + tracking thread, fed (in simulation) by the
-simulated robot's true joints."""
+"""Vision as a daemon component: the configured camera and the tracking thread."""
 
 from __future__ import annotations
 
 import asyncio
-from collections.abc import Mapping
 from typing import Any
 
 from needled.events import EventBus
 from needled.kinematics.service import Kinematics
-from needled.motion.component import MotionComponent
 from needled.supervisor import Supervisor
 from needled.vision.camera import build_camera
 from needled.vision.markers import MarkerModel
 from needled.vision.pipeline import VisionPipeline
-from needled.vision.settings import SimCameraConfig, VisionConfig
-
-# How often the simulated camera's view of the true joints is refreshed (s): well above the
-# 30 fps frame rate, so motion blur samples a smooth trajectory.
-TRUTH_PERIOD_S = 0.004
+from needled.vision.settings import VisionConfig
 
 
 class VisionComponent:
@@ -27,57 +20,25 @@ class VisionComponent:
     def __init__(
         self,
         cfg: VisionConfig,
-        sim_camera: SimCameraConfig | None,
-        seed: int,
         kinematics: Kinematics,
-        motion: MotionComponent,
         bus: EventBus,
         supervisor: Supervisor,
     ) -> None:
         self._cfg = cfg
-        self._sim_camera = sim_camera
-        self._seed = seed
         self._kinematics = kinematics
-        self._motion = motion
         self._bus = bus
         self._supervisor = supervisor
         self.pipeline: VisionPipeline | None = None
-        # The vision thread reads this reference; the loop replaces it whole, never mutates
-        # it, so the thread always sees one consistent snapshot.
-        self._truth: Mapping[str, float] = {}
 
     async def start(self) -> None:
         model = self._kinematics.model
         if model is None:
             raise RuntimeError("vision needs the kinematics component started first")
         markers = MarkerModel.from_robot_model(model)
-        truth = None
-        if self._cfg.camera.type == "sim":
-            if self._sim_camera is None or self._motion.stack is None:
-                raise RuntimeError('vision camera type "sim" needs the simulated robot')
-            if self._motion.stack.truth is None:
-                raise RuntimeError('vision camera type "sim" needs motion.port = "sim"')
-            self._refresh_truth()
-            truth = self._read_truth
-            self._supervisor.spawn("vision.truth", self._follow_truth())
-        camera = build_camera(
-            self._cfg, self._sim_camera or SimCameraConfig(), markers, self._seed, truth
-        )
+        camera = build_camera(self._cfg)
         self.pipeline = VisionPipeline(self._cfg, camera, markers, self._bus)
         await self.pipeline.start()
         self._supervisor.spawn("vision.thread", self._watch())
-
-    def _read_truth(self) -> Mapping[str, float]:
-        return self._truth
-
-    def _refresh_truth(self) -> None:
-        assert self._motion.stack is not None and self._motion.stack.truth is not None
-        self._truth = dict(self._motion.stack.truth.joint_positions())
-
-    async def _follow_truth(self) -> None:
-        while True:
-            self._refresh_truth()
-            await asyncio.sleep(TRUTH_PERIOD_S)
 
     async def _watch(self) -> None:
         """Turn a dead vision thread into a supervised failure (FAULT with its reason)."""

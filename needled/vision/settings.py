@@ -48,7 +48,9 @@ def _default_pairs() -> dict[str, str]:
 class CameraConfig(Section):
     """Which frame source to open and how to keep it open."""
 
-    type: Literal["sim", "realsense", "uvc", "replay"] = "sim"
+    # The camera on the cart. With [sim] enabled the simulator's camera is used instead
+    # (as type "shm"), whatever this says.
+    type: Literal["realsense", "uvc", "replay", "shm"] = "realsense"
     width_px: int = Field(default=1280, ge=64, le=4096)
     height_px: int = Field(default=720, ge=48, le=4096)
     fps_hz: float = Field(default=30.0, gt=0.0, le=120.0)
@@ -67,6 +69,8 @@ class CameraConfig(Section):
     # Folder written by `needled record`; relative to the working directory.
     replay_path: str = ""
     replay_loop: bool = True
+    # type "shm": the frame-ring file a camera process writes (needled/vision/shm.py).
+    shm_path: str = ""
 
 
 class ArucoConfig(Section):
@@ -190,58 +194,3 @@ class VisionConfig(Section):
     # Annotated JPEG for the UI: quality and the most frames per second encoded.
     jpeg_quality: int = Field(default=80, ge=10, le=100)
     jpeg_max_hz: float = Field(default=5.0, ge=0.0, le=120.0)
-
-
-class SimCameraConfig(Section):
-    """The simulated D435i (``[sim.camera]``): pose (truth), optics and error model.
-
-    The pose is the camera in the robot frame: it starts looking straight down (camera z =
-    robot -z, camera x = robot x) from ``position_mm``, then is tilted by the three angles
-    (applied about the camera's own x, y, z axes in that order).
-    """
-
-    width_px: int = Field(default=1280, ge=64, le=4096)
-    height_px: int = Field(default=720, ge=48, le=4096)
-    fx_px: float = Field(default=920.0, gt=0.0, le=20_000.0)
-    fy_px: float = Field(default=920.0, gt=0.0, le=20_000.0)
-    cx_px: float = Field(default=640.0, ge=0.0, le=4096.0)
-    cy_px: float = Field(default=360.0, ge=0.0, le=4096.0)
-    fps_hz: float = Field(default=30.0, gt=0.0, le=120.0)
-    position_mm: tuple[float, float, float] = (40.0, -50.0, 450.0)
-    tilt_x_deg: float = Field(default=5.0, ge=-45.0, le=45.0)
-    tilt_y_deg: float = Field(default=-3.0, ge=-45.0, le=45.0)
-    yaw_deg: float = Field(default=2.0, ge=-180.0, le=180.0)
-    # Colour sensor noise (8-bit levels, 1 sigma) and the matte markers' reflectance.
-    pixel_noise_8bit: float = Field(default=2.5, ge=0.0, le=50.0)
-    marker_albedo: float = Field(default=0.8, gt=0.0, le=1.0)
-    holder_radius_frac: float = Field(default=1.15, ge=1.0, le=5.0)
-    holder_8bit: int = Field(default=205, ge=0, le=255)
-    drape_8bit: int = Field(default=95, ge=0, le=255)
-    # Depth: Intel's RMS = z^2 * subpixel / (f_depth * baseline); spatial correlation
-    # (Gaussian sigma, px) from the stereo window; invalid (zero) pixel fraction; unit.
-    depth_fx_px: float = Field(default=674.0, gt=0.0, le=20_000.0)
-    depth_baseline_mm: float = Field(default=50.0, gt=0.0, le=1000.0)
-    depth_subpixel: float = Field(default=0.08, ge=0.0, le=1.0)
-    depth_correlation_px: float = Field(default=2.5, ge=0.0, le=50.0)
-    depth_invalid_frac: float = Field(default=0.01, ge=0.0, le=0.5)
-    depth_unit_mm: float = Field(default=1.0, gt=0.0, le=10.0)
-    # Systematic depth scale error of this unit (fraction; D435 spec: <= 2 % at 2 m).
-    depth_scale_error_frac: float = Field(default=0.004, ge=-0.05, le=0.05)
-    # Motion blur: exposure time and the sub-frames averaged across it.
-    exposure_ms: float = Field(default=8.0, ge=0.0, le=100.0)
-    blur_samples: int = Field(default=5, ge=1, le=32)
-    # Lighting: slow global gain swing (fraction, period) and a static gradient.
-    light_swing_frac: float = Field(default=0.15, ge=0.0, le=0.9)
-    light_period_s: float = Field(default=12.0, gt=0.0, le=3600.0)
-    light_gradient_frac: float = Field(default=0.15, ge=0.0, le=0.9)
-    # Background clutter on the drape; a share of it in marker colours.
-    clutter_count: int = Field(default=24, ge=0, le=500)
-    clutter_marker_colour_frac: float = Field(default=0.5, ge=0.0, le=1.0)
-    # Partial occlusion (a cable or glove edge over one marker): start chance per frame,
-    # how long it stays, and the largest covered fraction of the marker's diameter.
-    occlusion_probability: float = Field(default=0.01, ge=0.0, le=1.0)
-    occlusion_duration_ms: float = Field(default=400.0, ge=0.0, le=60_000.0)
-    occlusion_max_frac: float = Field(default=0.3, ge=0.0, le=1.0)
-    # Transport: frames lost and the delay from exposure to delivery.
-    drop_probability: float = Field(default=0.01, ge=0.0, le=0.9)
-    latency_ms: float = Field(default=45.0, ge=0.0, le=2000.0)

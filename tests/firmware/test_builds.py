@@ -8,7 +8,7 @@ import subprocess
 
 import pytest
 
-from needled.motion.targets import FIRMWARE_DIR
+from needled.sim.targets import FIRMWARE_DIR
 
 
 @pytest.mark.firmware

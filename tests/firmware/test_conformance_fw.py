@@ -7,8 +7,8 @@ import functools
 
 import pytest
 
-from needled.motion.conformance import SCENARIOS, run_scenario
-from needled.motion.targets import ProcessTarget, build_firmware
+from needled.sim.conformance import SCENARIOS, run_scenario
+from needled.sim.targets import ProcessTarget, build_firmware
 
 pytestmark = pytest.mark.firmware
 

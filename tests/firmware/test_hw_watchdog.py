@@ -7,8 +7,8 @@ import asyncio
 import pytest
 
 from needled.motion import protocol_table as T
-from needled.motion.conformance import RawClient
-from needled.motion.targets import FIRMWARE_DIR, ProcessTarget, build_firmware
+from needled.sim.conformance import RawClient
+from needled.sim.targets import FIRMWARE_DIR, ProcessTarget, build_firmware
 
 pytestmark = pytest.mark.firmware
 

@@ -10,7 +10,7 @@ from needled.kinematics.steps import ChannelSpec, StepModel
 from needled.motion.controller import MotionController, MotionError
 from needled.motion.link import McuLink
 from needled.motion.settings import MotionConfig
-from needled.motion.targets import ProcessTarget, build_firmware
+from needled.sim.targets import ProcessTarget, build_firmware
 
 pytestmark = pytest.mark.firmware
 

@@ -15,6 +15,7 @@ import pytest
 from needled import config
 from needled.daemon import FAULT_TOPIC, Daemon
 from needled.journal import JournalError, JournalStore
+from needled.sim.device import SimDevice
 from needled.supervisor import Supervisor
 
 REPO = Path(__file__).resolve().parents[2]
@@ -64,8 +65,10 @@ async def test_simulated_mcu_connects_over_its_pty(daemon: Daemon) -> None:
         await asyncio.sleep(0.05)
     assert motion["ok"] and motion["detail"] == "connected"
     assert motion["calibrated"] is False  # no encoder: unknown until calibrated
-    assert daemon.motion.stack is not None and daemon.motion.stack.sim_mcu is not None
-    assert daemon.motion.stack.sim_mcu.port_path.startswith("/dev/pts/")
+    # The simulator is a device of its own: a pseudo-terminal, reached through its path.
+    assert daemon.sim is not None and daemon.sim.pid not in (None, os.getpid())
+    pty = await asyncio.to_thread(os.path.realpath, daemon.sim.motion_port)
+    assert pty.startswith("/dev/pts/")
 
 
 @pytest.mark.asyncio
@@ -279,12 +282,19 @@ async def test_a_failed_start_still_stops_every_channel_before_letting_go(
     late.daemon = d
     with pytest.raises(RuntimeError, match="late component"):
         await d.start()
+    # Keep the simulated robot switched on after the daemon goes, to look at its MCU.
+    assert d.sim is not None and d.sim.client is not None
+    d.sim.started_here = False
     await d.stop()
     store = JournalStore(test_config.journal.path)
     store.open()
     halted = [r.payload for r in store.iter_all() if r.kind == "daemon.halted"]
     store.close()
     assert halted == [{"mcu_still": True}]
-    stack = d.motion.stack
-    assert stack is not None and stack.sim_mcu is not None
-    assert stack.sim_mcu.logic.moving_mask() == 0
+    again = SimDevice(test_config, None)
+    await again.start()
+    try:
+        assert (await again.client.truth())["moving_mask"] == 0  # type: ignore[union-attr]
+    finally:
+        again.started_here = True
+        await again.stop()

@@ -4,6 +4,7 @@ test's ports and journal, driven over REST, killed or signalled like a real one.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import os
 import re
 import signal
@@ -14,6 +15,8 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+
+from needled.sim.paths import SimPaths
 
 REPO = Path(__file__).resolve().parents[2]
 CLINICIAN = {"Authorization": "Bearer clinician-dev"}
@@ -95,9 +98,19 @@ class DaemonProcess:
         return self.proc.wait(timeout_s)
 
     def ensure_dead(self) -> None:
+        """The daemon and the simulator it left running (a kill -9 leaves it on, as it
+        would leave a robot): both gone when the test ends."""
         if self.proc is not None and self.proc.poll() is None:
             self.proc.kill()
             self.proc.wait(10)
+        endpoint = SimPaths(self.folder / "sim").read_endpoint()
+        if endpoint is not None:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(int(endpoint["pid"]), signal.SIGKILL)
+
+    def sim_pid(self) -> int | None:
+        endpoint = SimPaths(self.folder / "sim").read_endpoint()
+        return None if endpoint is None else int(endpoint["pid"])
 
     def client(self) -> httpx.AsyncClient:
         return httpx.AsyncClient(base_url=self.base_url, timeout=20.0)

@@ -147,6 +147,13 @@ async def test_calibrate_plan_approve_position_insert_retract(
         assert r.status_code == 200 and r.json()["state"] == state
 
 
+async def _true_joints(c: httpx.AsyncClient) -> dict[str, float]:
+    """The simulator's truth, as a test client reads it: through /api/v1/sim/truth."""
+    r = await c.get("/api/v1/sim/truth", headers=PLANNER)
+    assert r.status_code == 200
+    return dict(r.json()["joints"])
+
+
 @pytest.mark.asyncio
 async def test_stop_mid_move_holds_and_latches(sim: tuple[Daemon, httpx.AsyncClient]) -> None:
     d, c = sim
@@ -154,14 +161,12 @@ async def test_stop_mid_move_holds_and_latches(sim: tuple[Daemon, httpx.AsyncCli
     plan = await _plan(c, [-20, 15, -35])
     await _approve(c, plan)
     await asyncio.sleep(1.0)  # mid-move
-    stack = d.motion.stack
-    assert stack is not None and stack.truth is not None
     r = await c.post("/api/v1/stop", headers=PLANNER, json={"reason": "test STOP"})
     assert r.status_code == 200 and r.json()["state"] == "ESTOP"
     await asyncio.sleep(0.3)
-    held = stack.truth.joint_positions()
+    held = await _true_joints(c)
     await asyncio.sleep(1.0)
-    assert stack.truth.joint_positions() == held  # holding, not creeping on
+    assert await _true_joints(c) == held  # holding, not creeping on
     assert d.state == "ESTOP"
     r = await c.post("/api/v1/reset", headers=CLINICIAN)
     assert r.json()["state"] == "READY"  # zero still known after a STOP
@@ -210,14 +215,14 @@ async def test_link_loss_mid_move_faults_and_requires_recalibration(
         "/api/v1/sim/faults", headers=SERVICE, json={"kind": "link_bytes", "drop_probability": 0.0}
     )
     stack = d.motion.stack
-    assert stack is not None and stack.truth is not None
+    assert stack is not None
     await asyncio.wait_for(stack.link.connected.wait(), 10)
     # Back within the MCU's 500 ms watchdog or not: the robot is still, not finishing the
     # move nobody supervised.
     await asyncio.sleep(0.5)
-    held = stack.truth.joint_positions()
+    held = await _true_joints(c)
     await asyncio.sleep(0.6)
-    assert stack.truth.joint_positions() == held
+    assert await _true_joints(c) == held
     r = await c.post("/api/v1/reset", headers=CLINICIAN)
     assert r.status_code == 200 and r.json()["state"] == "UNCALIBRATED"
 

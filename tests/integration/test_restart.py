@@ -15,6 +15,7 @@ import pytest
 from needled import config
 from needled.daemon import Daemon
 from needled.procedure.machine import State
+from needled.sim.device import SimDevice
 
 from .daemon_proc import (
     CLINICIAN,
@@ -94,9 +95,24 @@ async def test_kill_9_in_every_state_comes_back_where_it_is_safe(tmp_path: Path)
                 if latched:
                     r = await c.post("/api/v1/stop")
                     assert r.json()["state"] == "ESTOP"
+                before = (await c.get("/api/v1/sim/truth", headers=PLANNER)).json()
+            sim_pid = proc.sim_pid()
             proc.kill()
             await proc.start()
             async with proc.client() as c:
+                # The simulated robot outlived the daemon, as hardware does, and is found
+                # where it was: same process, same true motor positions.
+                assert proc.sim_pid() == sim_pid is not None
+                after = (await c.get("/api/v1/sim/truth", headers=PLANNER)).json()
+                # Killed mid-move, the MCU finishes steps until its watchdog stops every
+                # channel (500 ms at 8 steps/s: 4, one more for a phase under way).
+                bound = 5 if kill_in in ("CALIBRATING", "POSITIONING") and not latched else 0
+                moved = [
+                    abs(a["rack_steps"] - b["rack_steps"])
+                    for a, b in zip(after["motors"], before["motors"], strict=True)
+                ]
+                assert max(moved) <= bound, (kill_in, moved)
+                assert after["needle_tip_mm"] == before["needle_tip_mm"]
                 now = await state(c)
                 status = (await c.get("/api/v1/status")).json()
                 seen.append((kill_in if not latched else f"ESTOP after {kill_in}", now, expect))
@@ -111,9 +127,18 @@ async def test_kill_9_in_every_state_comes_back_where_it_is_safe(tmp_path: Path)
                     proc_view = (await c.get("/api/v1/procedure", headers=PLANNER)).json()
                     assert proc_view["recovery"] == status["recovery"]
         # A clean stop with the needle in comes back RETRACTED too, and says it was clean.
+        # The daemon switched its simulator off; the next one powers up where it stopped.
+        async with proc.client() as c:
+            before = (await c.get("/api/v1/sim/truth", headers=PLANNER)).json()
         assert proc.terminate() == 0
+        assert proc.sim_pid() is None
         await proc.start()
         async with proc.client() as c:
+            after = (await c.get("/api/v1/sim/truth", headers=PLANNER)).json()
+            assert [m["rack_steps"] for m in after["motors"]] == [
+                m["rack_steps"] for m in before["motors"]
+            ]
+            assert after["needle_tip_mm"] == before["needle_tip_mm"]
             assert await state(c) == "RETRACTED"
             assert "after a clean stop" in (await c.get("/api/v1/status")).json()["recovery"]
     finally:
@@ -147,13 +172,14 @@ async def test_sigterm_mid_move_stops_the_true_motors_within_100_ms(
         far = await d.service.submit_target("robot", (25.0, -10.0, -40.0), None, None, "t")
         await d.service.approve(far.plan_id, "test")
         stack = d.motion.stack
-        assert stack is not None and stack.sim_mcu is not None
-        sim = stack.sim_mcu
+        assert stack is not None and d.sim is not None and d.sim.client is not None
+        # Keep the simulated robot on after the daemon lets go, to look at its MCU then.
+        d.sim.started_here = False
         async with asyncio.timeout(10):
             while stack.controller.phase != "moving":  # noqa: ASYNC110
                 await asyncio.sleep(0.005)
         await asyncio.sleep(0.3)
-        steps_before = sim.steps_total
+        steps_before = (await d.sim.client.truth())["steps_total"]
         t_signal = loop.time()
         os.kill(os.getpid(), signal.SIGTERM)
         await asyncio.wait_for(runner, 30)
@@ -164,8 +190,16 @@ async def test_sigterm_mid_move_stops_the_true_motors_within_100_ms(
     assert steps_before > 0
     # The last true step came at most 100 ms after the signal, and the MCU was left with
     # no channel moving when the daemon let go of the port.
-    assert sim.last_step_s - t_signal <= 0.100
-    assert sim.logic.moving_mask() == 0
+    again = SimDevice(full_config, None)
+    await again.start()
+    try:
+        assert again.client is not None
+        truth = await again.client.truth()
+    finally:
+        again.started_here = True
+        await again.stop()
+    assert truth["last_step_s"] - t_signal <= 0.100
+    assert truth["moving_mask"] == 0
     records = [r async for r in _records(full_config.journal.path)]
     halted = [r for r in records if r[0] == "daemon.halted"]
     assert halted and '"mcu_still":true' in halted[-1][1]

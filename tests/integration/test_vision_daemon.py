@@ -22,14 +22,12 @@ async def test_camera_measures_the_true_joints_and_serves_jpeg(
     sub = d.bus.subscribe(VISION_JOINTS.name)
     await d.start()
     try:
-        assert d.vision is not None and d.motion.stack is not None
-        truth = d.motion.stack.truth
-        assert truth is not None
+        assert d.vision is not None and d.sim is not None and d.sim.client is not None
         readings = []
         for _ in range(40):
             event = await asyncio.wait_for(sub.get(), 10.0)
             readings.append(event.payload)
-        true = truth.joint_positions()  # nothing moves: truth is constant
+        true = await d.sim.client.joints()  # nothing moves: truth is constant
         last = readings[-1]
         for joint in ("Joint_1_1", "Joint_1_2", "Joint_3_1"):
             r = last.reading(joint)

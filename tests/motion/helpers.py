@@ -6,9 +6,10 @@ import numpy as np
 
 from needled.kinematics.steps import ChannelSpec, StepModel
 from needled.motion.link import McuLink
-from needled.motion.settings import MotionConfig, SimMotorsConfig
-from needled.motion.sim_mcu import SimMcu
+from needled.motion.settings import MotionConfig
+from needled.sim.mcu import SimMcu
 from needled.sim.motors import SimMotors
+from needled.sim.settings import SimMotorsConfig
 
 FAST = MotionConfig(
     ack_timeout_ms=20.0,
@@ -39,7 +40,7 @@ def sim_mcu(seed: int = 1, **motor_overrides: object) -> SimMcu:
     ideal: dict[str, object] = {"grid_offset_max_steps": 0.0, "lost_step_probability_any_rate": 0.0}
     cfg = SimMotorsConfig(**{**ideal, **motor_overrides})  # type: ignore[arg-type]
     rng = np.random.default_rng(seed)
-    return SimMcu(cfg, rng, SimMotors.from_step_model(cfg, rng, step_model()))
+    return SimMcu(cfg, rng, SimMotors.from_step_model(cfg, rng, step_model(), {"Joint_0"}))
 
 
 def memory_link(mcu: SimMcu, config: MotionConfig = FAST, **kw: object) -> McuLink:

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from needled.motion.conformance import SCENARIOS, run_scenario
-from needled.motion.targets import SimTarget
+from needled.sim.conformance import SCENARIOS, run_scenario
+from needled.sim.targets import SimTarget
 
 
 @pytest.mark.asyncio

@@ -10,7 +10,7 @@ from typing import Any
 import pytest
 
 from needled.motion.controller import MotionController, MotionError, MotionLatched, MoveStopped
-from needled.motion.sim_mcu import SimMcu
+from needled.sim.mcu import SimMcu
 
 from .helpers import FAST, memory_link, sim_mcu, step_model
 

@@ -8,7 +8,8 @@ import tomllib
 import pytest
 from pydantic import ValidationError
 
-from needled.motion.settings import MotionConfig, SimMotorsConfig
+from needled.motion.settings import MotionConfig
+from needled.sim.settings import SimMotorsConfig
 
 CONFIG = pathlib.Path(__file__).resolve().parents[2] / "config.toml"
 

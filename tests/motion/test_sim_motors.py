@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from needled.motion.settings import SimMotorsConfig
 from needled.sim.motors import SimMotors
+from needled.sim.settings import SimMotorsConfig
 
 from .helpers import step_model
 
@@ -15,7 +15,7 @@ def motors(seed: int = 0, **kw: object) -> SimMotors:
     # Ideal racks (teeth on the zero, no random loss) unless a test asks for the errors.
     ideal: dict[str, object] = {"grid_offset_max_steps": 0.0, "lost_step_probability_any_rate": 0.0}
     cfg = SimMotorsConfig(**{**ideal, **kw})  # type: ignore[arg-type]
-    return SimMotors.from_step_model(cfg, np.random.default_rng(seed), step_model())
+    return SimMotors.from_step_model(cfg, np.random.default_rng(seed), step_model(), {"Joint_0"})
 
 
 def drive(m: SimMotors, channel: int, steps: int, rate_hz: float, phase: int = 0) -> int:
@@ -71,7 +71,7 @@ def test_default_error_model_is_no_milder_than_the_issue_asks() -> None:
     assert cfg.coupled_mismatch_min_steps >= 1
     grids, gaps = [], []
     for seed in range(40):
-        m = SimMotors.from_step_model(cfg, np.random.default_rng(seed), step_model())
+        m = SimMotors.from_step_model(cfg, np.random.default_rng(seed), step_model(), {"Joint_0"})
         grids += list(m.grid_offset_steps)
         pair = m.true_steps(1)
         gaps.append(abs(pair[0] - pair[1]))

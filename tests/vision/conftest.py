@@ -7,10 +7,11 @@ from pathlib import Path
 
 import pytest
 
+from needled.sim.render import SimRenderer
+from needled.sim.settings import SimCameraConfig
 from needled.vision.detect import ColourBands, MarkerClass
 from needled.vision.markers import MarkerModel
-from needled.vision.render import SimRenderer
-from needled.vision.settings import SimCameraConfig, VisionConfig
+from needled.vision.settings import VisionConfig
 
 URDF = Path(__file__).resolve().parents[2] / "urdf" / "needle_robot.urdf"
 

@@ -9,7 +9,8 @@ from pathlib import Path
 
 from needled.bench import vision as bench
 from needled.settings_base import Section
-from needled.vision.settings import SimCameraConfig, VisionConfig
+from needled.sim.settings import SimCameraConfig
+from needled.vision.settings import VisionConfig
 
 REPO = Path(__file__).resolve().parents[2]
 

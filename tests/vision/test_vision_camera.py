@@ -7,18 +7,20 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from needled.sim.camera import SimCamera
+from needled.sim.settings import SimCameraConfig
 from needled.vision.camera import (
     Camera,
     CameraError,
     CameraStatus,
     FrameSource,
     ReplaySource,
-    SimSource,
     source_factory,
 )
 from needled.vision.frame import Frame, Intrinsics
 from needled.vision.record import Recorder
-from needled.vision.settings import CameraConfig, SimCameraConfig
+from needled.vision.settings import CameraConfig
+from needled.vision.shm import FrameRingWriter, ShmSource
 
 INTR = Intrinsics(8, 6, 10.0, 10.0, 4.0, 3.0)
 
@@ -98,18 +100,55 @@ def test_a_quiet_camera_stalls_then_is_reopened() -> None:
     assert CameraStatus.STALLED in statuses and CameraStatus.DISCONNECTED in statuses
 
 
-def test_sim_source_paces_drops_and_delays(renderer_factory) -> None:
-    r = renderer_factory()
+def test_the_sim_camera_reaches_vision_through_shared_memory(renderer_factory, tmp_path) -> None:
+    """The simulator's camera process side writes the ring; the daemon's side reads it as a
+    device: its own intrinsics from the header, paced frames, drops leaving seq gaps."""
+    ring = tmp_path / "frames"
+    missing = ShmSource(ring)
+    with pytest.raises(CameraError, match="no camera"):
+        missing.open()  # no camera process yet: a device that is not plugged in
     cfg = SimCameraConfig(fps_hz=60.0, drop_probability=0.3, latency_ms=5.0)
-    src = SimSource(r, cfg, lambda: {"Joint_1_1": 0.01}, seed=4)
-    src.open()
-    seqs = []
-    for _ in range(12):
-        f = src.read(1.0)
-        assert f is not None
-        seqs.append(f.seq)
+    cam = SimCamera(cfg, renderer_factory, lambda: {"Joint_1_1": 0.01}, ring, seed=4)
+    cam.start()
+    try:
+        assert cam.wait_ready(30.0) and cam.error is None
+        src = ShmSource(ring)
+        src.open()
+        assert src.intrinsics is not None and src.intrinsics.fx_px == cfg.fx_px
+        seqs, stamps = [], []
+        for _ in range(12):
+            f = src.read(1.0)
+            assert f is not None and f.colour_bgr.shape == (cfg.height_px, cfg.width_px, 3)
+            assert f.depth is not None and f.depth.any()
+            seqs.append(f.seq)
+            stamps.append(f.capture_s)
+        src.close()
+    finally:
+        cam.stop()
     gaps = np.diff(seqs)
     assert (gaps >= 1).all() and (gaps > 1).any()  # dropped frames leave sequence gaps
+    assert (np.diff(stamps) > 0).all()
+    assert not ring.exists()  # the camera process removes its ring when it stops
+
+
+def test_a_frame_overwritten_while_copied_is_never_returned(tmp_path) -> None:
+    """The ring's sequence lock: a slot rewritten under the reader is dropped, not mixed."""
+    intr = Intrinsics(8, 6, 10.0, 10.0, 4.0, 3.0)
+    w = FrameRingWriter(tmp_path / "ring", intr, 1.0)
+    src = ShmSource(tmp_path / "ring")
+    src.open()
+    w.publish(0, 1.0, np.full((6, 8, 3), 7, np.uint8), None)
+    f = src.read(0.1)
+    assert f is not None and f.seq == 0 and (f.colour_bgr == 7).all()
+    # Seq 3 shares slot 0: stamp its start only, as a writer caught mid-frame would.
+    import struct
+
+    from needled.vision import shm
+
+    struct.pack_into("<q", w._mm, shm._HEADER_BYTES, 3)
+    struct.pack_into("<q", w._mm, shm._LATEST_OFFSET, 3)
+    assert src.read(0.01) is None
+    w.close()
 
 
 def test_record_then_replay_gives_the_same_frames(tmp_path, renderer_factory) -> None:
@@ -135,34 +174,34 @@ def test_factory_needs_what_each_type_needs() -> None:
     with pytest.raises(ValueError):
         source_factory(CameraConfig(type="replay"))
     with pytest.raises(ValueError):
-        source_factory(CameraConfig(type="sim"))
+        source_factory(CameraConfig(type="shm"))
     missing = source_factory(CameraConfig(type="replay", replay_path="/nonexistent"))()
     with pytest.raises(CameraError):
         missing.open()
 
 
 def test_needled_record_writes_a_replayable_folder(tmp_path) -> None:
-    from needled.vision import record
+    """In simulation ``needled record`` switches the simulator on, records its camera and
+    switches it off again."""
+    from needled.tools import record
 
-    out = tmp_path / "rec"
-    assert (
-        record.main(
-            [
-                str(out),
-                "--frames",
-                "3",
-                "--config",
-                str(Path(__file__).resolve().parents[2] / "config.toml"),
-            ]
-        )
-        == 0
+    shipped = (Path(__file__).resolve().parents[2] / "config.toml").read_text()
+    conf = tmp_path / "config.toml"
+    conf.write_text(
+        shipped.replace(
+            'path = "var/journal.sqlite3"', f'path = "{tmp_path}/journal.sqlite3"'
+        ).replace('urdf_path = "urdf/', f'urdf_path = "{Path(__file__).resolve().parents[2]}/urdf/')
     )
+    out = tmp_path / "rec"
+    assert record.main([str(out), "--frames", "3", "--config", str(conf)]) == 0
+    assert not (tmp_path / "sim" / "sim.json").exists()  # switched off again
     src = ReplaySource(out, loop=False)
     src.open()
     frames = [src.read(1.0) for _ in range(3)]
     assert all(f is not None and f.depth is not None for f in frames)
     assert src.intrinsics is not None and src.intrinsics.width_px == 1280
-    assert record.main([str(out), "--frames", "1"]) == 2  # never overwrites a recording
+    # Never overwrites a recording.
+    assert record.main([str(out), "--frames", "1", "--config", str(conf)]) == 2
 
 
 def test_missing_hardware_is_a_camera_error_not_a_crash() -> None:

@@ -89,8 +89,8 @@ def test_aruco_centre_is_the_diagonal_intersection() -> None:
 
 
 def test_simulated_aruco_markers_are_found_at_their_centres(markers) -> None:
-    from needled.vision.render import SimRenderer
-    from needled.vision.settings import SimCameraConfig
+    from needled.sim.render import SimRenderer
+    from needled.sim.settings import SimCameraConfig
 
     cfg = VisionConfig(marker_type="aruco")
     r = SimRenderer(

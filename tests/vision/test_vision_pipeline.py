@@ -109,20 +109,34 @@ async def test_a_config_that_cannot_work_is_reported_not_silent(renderer_factory
 
 
 @pytest.mark.asyncio
-async def test_simulated_camera_end_to_end_in_real_time(markers) -> None:
+async def test_simulated_camera_end_to_end_in_real_time(markers, tmp_path) -> None:
+    """The simulator's camera (its renderer thread and frame ring) into the pipeline, read
+    as a device through shared memory."""
+    from needled.sim.camera import SimCamera
+    from needled.sim.render import SimRenderer
+    from needled.sim.settings import SimCameraConfig
     from needled.vision.camera import build_camera
-    from needled.vision.settings import SimCameraConfig
 
     sim = SimCameraConfig(latency_ms=40.0, drop_probability=0.0)
     truth = {"Joint_0": -0.2, "Joint_1_1": 0.012, "Joint_3_1": -0.008, "Joint_1_2": 0.01}
-    camera = build_camera(VisionConfig(), sim, markers, seed=5, truth=lambda: truth)
+    ring = tmp_path / "frames"
+    device = SimCamera(sim, lambda: SimRenderer(sim, markers.copy(), 5), lambda: truth, ring, 5)
+    device.start()
+    vcfg = VisionConfig()
+    vcfg = vcfg.model_copy(
+        update={"camera": vcfg.camera.model_copy(update={"type": "shm", "shm_path": str(ring)})}
+    )
+    camera = build_camera(vcfg)
     bus = EventBus()
     sub = bus.subscribe("vision.joints")
-    pipe = VisionPipeline(VisionConfig(), camera, markers, bus)
+    pipe = VisionPipeline(vcfg, camera, markers, bus)
     await pipe.start()
-    async with asyncio.timeout(30):
-        got = [(await sub.get()).payload for _ in range(8)]
-    await pipe.stop()
+    try:
+        async with asyncio.timeout(30):
+            got = [(await sub.get()).payload for _ in range(8)]
+    finally:
+        await pipe.stop()
+        device.stop()
     assert camera.status.value == "stopped"
     last = got[-1]
     assert last.latency_ms >= 40.0  # delivered after the simulated transport delay

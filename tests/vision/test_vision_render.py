@@ -6,9 +6,10 @@ import math
 
 import numpy as np
 
+from needled.sim.render import camera_pose
+from needled.sim.settings import SimCameraConfig
 from needled.vision.detect import detect_all
-from needled.vision.render import camera_pose
-from needled.vision.settings import MeasureConfig, SimCameraConfig, VisionConfig
+from needled.vision.settings import MeasureConfig, VisionConfig
 
 Q = {"Joint_0": 0.2, "Joint_1_1": 0.01, "Joint_3_1": -0.005}
 

@@ -3,14 +3,15 @@ from __future__ import annotations
 import pytest
 from pydantic import ValidationError
 
+from needled.sim.settings import SimCameraConfig
 from needled.vision.detect import ColourBands
 from needled.vision.markers import MarkerModel
-from needled.vision.settings import DetectConfig, SimCameraConfig, TrackConfig, VisionConfig
+from needled.vision.settings import DetectConfig, TrackConfig, VisionConfig
 
 
 def test_defaults_are_valid_and_frozen() -> None:
     cfg = VisionConfig()
-    assert cfg.camera.type == "sim" and cfg.track.tracker == "ours"
+    assert cfg.camera.type == "realsense" and cfg.track.tracker == "ours"
     assert (cfg.camera.width_px, cfg.camera.height_px) == (1280, 720)
     with pytest.raises(ValidationError):
         cfg.jpeg_quality = 10  # type: ignore[misc]

@@ -31,64 +31,43 @@ class FaultRequest(ApiModel):
     corrupt_probability: Probability | None = None
 
 
-def _stack(request: Request) -> Any:
-    stack = request.app.state.daemon.motion.stack
-    if stack is None or stack.sim_mcu is None or stack.truth is None:
+def _sim(request: Request) -> Any:
+    sim = getattr(request.app.state, "sim", None)
+    if sim is None:
         raise HTTPException(409, "the simulated robot is not running")
-    return stack
+    return sim
+
+
+async def _ask(request: Request, op: str, **args: Any) -> dict[str, Any]:
+    try:
+        reply: dict[str, Any] = await _sim(request).request(op, **args)
+    except Exception as exc:  # the simulator refused (bad arguments) or is gone
+        status = 503 if "not reachable" in str(exc) or "closed" in str(exc) else 422
+        raise HTTPException(status, str(exc)) from None
+    return reply
 
 
 @router.get("/truth")
 async def truth(request: Request, _: Planner) -> Any:
-    """True joint values, motor positions and lost steps; the true needle tip once inserted."""
-    stack = _stack(request)
-    joints = stack.truth.joint_positions()
-    service = request.app.state.daemon.service
+    """True joint values, motor positions and lost steps; the true needle tip once inserted
+    (from the simulator's control channel)."""
+    t = await _ask(request, "truth")
+    units = t["units"]
     return {
         "joints": {
-            (f"{j}_rad" if j == "Joint_0" else f"{j}_mm"): (v if j == "Joint_0" else v * 1e3)
-            for j, v in joints.items()
+            (f"{j}_rad" if units[j] == "rad" else f"{j}_mm"): (v if units[j] == "rad" else v * 1e3)
+            for j, v in t["joints_si"].items()
         },
-        "motors": [
-            {
-                "channel": t.channel,
-                "motor": t.motor,
-                "joint": t.joint,
-                "rack_steps": t.steps,
-                "lost_steps": t.lost_steps,
-            }
-            for t in stack.truth.truth()
-        ],
-        "needle_tip_mm": list(tip) if (tip := service.insert.true_tip_mm) else None,
+        "motors": t["motors"],
+        "needle_tip_mm": t["needle_tip_mm"],
     }
 
 
 @router.post("/faults")
 async def inject(request: Request, body: FaultRequest, _: Service) -> Any:
     """Inject a fault (service role: it can fault a running procedure)."""
-    stack = _stack(request)
-    mcu = stack.sim_mcu
-    if body.kind == "mcu_reset":
-        mcu.reset()
-    elif body.kind == "estop_pin":
-        if body.pressed is None:
-            raise HTTPException(422, "estop_pin needs pressed: true or false")
-        mcu.set_estop(body.pressed)
-    elif body.kind == "motor_stall":
-        if body.channel is None or body.stalled is None:
-            raise HTTPException(422, "motor_stall needs channel and stalled")
-        if body.channel >= stack.truth.channels:
-            raise HTTPException(
-                422, f"channel {body.channel}: the robot has {stack.truth.channels}"
-            )
-        (stack.truth.stalled.add if body.stalled else stack.truth.stalled.discard)(body.channel)
-    else:
-        if body.drop_probability is None and body.corrupt_probability is None:
-            raise HTTPException(422, "link_bytes needs drop_probability or corrupt_probability")
-        for faults in (mcu.rx_faults, mcu.tx_faults):
-            if body.drop_probability is not None:
-                faults.drop_probability = body.drop_probability
-            if body.corrupt_probability is not None:
-                faults.corrupt_probability = body.corrupt_probability
+    args = body.model_dump(exclude_none=True)
+    kind = args.pop("kind")
+    reply = await _ask(request, "fault", kind=kind, **args)
     await request.app.state.daemon.journal.append("sim.fault", body.model_dump())
-    return {"injected": body.kind}
+    return reply

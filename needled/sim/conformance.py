@@ -2,7 +2,7 @@
 
 Each scenario drives a raw protocol client (:class:`RawClient`: exact frames, including
 damaged ones, over pyserial-asyncio as the daemon opens /dev/ttyACM0) against a fresh
-target (:mod:`needled.motion.targets`) and raises AssertionError on any deviation from
+target (:mod:`needled.sim.targets`) and raises AssertionError on any deviation from
 firmware/PROTOCOL.md. tests/motion and tests/firmware run the same list against the
 simulated MCU, the host build and the AVR build in simavr.
 """
@@ -19,7 +19,7 @@ import serial_asyncio
 from needled.motion import protocol as proto
 from needled.motion import protocol_table as T
 from needled.motion.framing import FrameDecoder, pack_frame
-from needled.motion.targets import Target
+from needled.sim.targets import Target
 
 E = T.ERRORS
 

@@ -1,6 +1,6 @@
 """A simulated valve MCU speaking the firmware's protocol over a pty (or in memory).
 
-:class:`SimMcu` runs :class:`~needled.motion.mcu_logic.McuLogic` (the firmware core's
+:class:`SimMcu` runs :class:`~needled.sim.mcu_logic.McuLogic` (the firmware core's
 rules) on the event loop at a 1 kHz firmware clock, drives the simulated motors
 (:mod:`needled.sim.motors`, the robot's truth) with its valve phases, and paces its output
 to the configured baud rate like a real UART. Fault injection for tests and the sim API:
@@ -19,15 +19,16 @@ import contextlib
 import math
 import os
 import tty
+from collections import deque
 from collections.abc import Callable
 
 import numpy as np
 
 from needled.motion import protocol_table as T
-from needled.motion.mcu_logic import McuLogic
-from needled.motion.settings import SimMotorsConfig
 from needled.sim.faults import ByteFaults
+from needled.sim.mcu_logic import McuLogic
 from needled.sim.motors import SimMotors
+from needled.sim.settings import SimMotorsConfig
 
 _TICK_S = 0.002  # how often the loop catches the firmware clock up (2 ms)
 
@@ -86,6 +87,8 @@ class SimMcu:
         # STOP's latency is measured against.
         self.steps_total = 0
         self.last_step_s = -math.inf
+        # The time of each recent step: what "did anything step after t" is answered from.
+        self.step_times_s: deque[float] = deque(maxlen=100_000)
         self._master: int | None = None
         self._slave: int | None = None
         self._memory_reader: asyncio.StreamReader | None = None
@@ -154,6 +157,7 @@ class SimMcu:
         self.motors.apply_phase(channel, phase, rate_hz)
         self.steps_total += 1
         self.last_step_s = self._t0 + self._done_ms / 1000.0
+        self.step_times_s.append(self.last_step_s)
         for listener in self.valve_listeners:
             listener(self._done_ms, self.logic.valves())
 

@@ -17,9 +17,9 @@ import subprocess
 
 import numpy as np
 
-from needled.motion.settings import SimMotorsConfig
-from needled.motion.sim_mcu import SimMcu
+from needled.sim.mcu import SimMcu
 from needled.sim.motors import SimMotors
+from needled.sim.settings import SimMotorsConfig
 
 FIRMWARE_DIR = pathlib.Path(__file__).resolve().parents[2] / "firmware"
 ELF = FIRMWARE_DIR / "build" / "needled.elf"
@@ -60,7 +60,7 @@ class SimTarget:
     def __init__(self, seed: int = 1, config: SimMotorsConfig | None = None) -> None:
         cfg = config or SimMotorsConfig()
         rng = np.random.default_rng(seed)
-        self.mcu = SimMcu(cfg, rng, SimMotors(cfg, rng))
+        self.mcu = SimMcu(cfg, rng, SimMotors.of_default_robot(cfg, rng))
         self.valve_log: list[tuple[int, int]] = []
         self.port_path = ""
 

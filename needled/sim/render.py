@@ -20,10 +20,10 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from needled.sim.scene import BodyFace, body_faces, face_points_robot
+from needled.sim.settings import SimCameraConfig
 from needled.vision.frame import Frame, Intrinsics
 from needled.vision.markers import MarkerModel, MarkerPose
-from needled.vision.scene import BodyFace, body_faces, face_points_robot
-from needled.vision.settings import SimCameraConfig
 
 SUPERSAMPLE = 4
 NOISE_BANK = 4

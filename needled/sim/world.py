@@ -1,0 +1,321 @@
+"""The simulated world in a process of its own: the robot's true motors, the MCU on a
+pseudo-terminal, the camera into shared memory, the needle in the patient, and the control
+channel for truth and faults.
+
+It reads the robot's design as the daemon does (URDF and config); it hands the daemon
+nothing but bytes on its serial line and pixels in its frame ring. Its world survives
+restarts: it saves the true motor positions while they change and at exit, and a simulator
+started on the same folder powers up where the last one stopped, as a robot left on the
+table would.
+
+Run it with ``needled sim`` (foreground; a daemon started later finds it), or let the
+daemon start it (then it exits once no daemon has held its control channel for
+``[sim] orphan_timeout_s``).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import os
+import signal
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from needled.config import Config
+from needled.kinematics.needle_line import NeedleLine
+from needled.kinematics.service import Kinematics
+from needled.sim.camera import SimCamera
+from needled.sim.control import ControlServer, SimError
+from needled.sim.mcu import SimMcu
+from needled.sim.motors import SimMotors
+from needled.sim.needle import SimNeedle
+from needled.sim.paths import SimPaths, write_atomic
+from needled.sim.render import SimRenderer
+from needled.vision.markers import MarkerModel
+
+log = logging.getLogger("needled.sim")
+
+TRUTH_PERIOD_S = 0.004  # the camera's view of the true joints: well above 30 fps
+SAVE_PERIOD_S = 0.25
+CAMERA_READY_TIMEOUT_S = 30.0
+
+
+class SimWorld:
+    def __init__(
+        self, cfg: Config, base_dir: Path | None, paths: SimPaths, orphan_timeout_s: float | None
+    ) -> None:
+        self.cfg = cfg
+        self.paths = paths
+        self.orphan_timeout_s = orphan_timeout_s
+        sim = cfg.sim
+        # The robot as designed: its own copy of the URDF and the motor layout.
+        self.kin = Kinematics(cfg.kinematics, base_dir=base_dir)
+        self.kin.build()
+        assert self.kin.model is not None and self.kin.steps is not None
+        self.line = NeedleLine(self.kin)
+        seeds = np.random.SeedSequence(sim.seed).spawn(3)
+        self.motors = SimMotors.from_robot(
+            sim.motors, np.random.default_rng(seeds[0]), self.kin.steps, self.kin.model
+        )
+        self.needle_tip_mm: list[float] | None = None
+        self.restored = self._restore()
+        self.mcu = SimMcu(sim.motors, np.random.default_rng(seeds[1]), self.motors)
+        self.needle = SimNeedle(sim.needle, np.random.default_rng(seeds[2]))
+        self._truth: dict[str, float] = dict(self.motors.joint_positions())
+        vis = cfg.vision
+        ids = vis.aruco.ids if vis.marker_type == "aruco" else None
+        markers = MarkerModel.from_robot_model(self.kin.model)
+        self.camera = SimCamera(
+            sim.camera,
+            lambda: SimRenderer(
+                sim.camera, markers, sim.seed, aruco_ids=ids, aruco_dictionary=vis.aruco.dictionary
+            ),
+            lambda: self._truth,
+            paths.frames,
+            sim.seed,
+            active=lambda: self.control.clients > 0,
+        )
+        self.control = ControlServer(
+            {
+                "hello": self._hello,
+                "truth": self._truth_op,
+                "fault": self._fault,
+                "slip": self._slip,
+                "steps_after": self._steps_after,
+                "insert_needle": self._insert_needle,
+                "retract_needle": self._retract_needle,
+                "shutdown": self._shutdown_op,
+            }
+        )
+        self._done = asyncio.Event()
+        self._started_s = time.monotonic()
+        self._saved = ""
+
+    # ----------------------------------------------------------------- lifecycle
+    async def run(self) -> None:
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, self._done.set)
+        self.paths.folder.mkdir(parents=True, exist_ok=True)
+        await self.mcu.start()
+        assert self.mcu.port_path is not None
+        tmp = self.paths.tty.with_name("mcu.tty.new")
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
+        os.symlink(self.mcu.port_path, tmp)
+        os.replace(tmp, self.paths.tty)
+        self.camera.start()
+        tasks = [
+            asyncio.create_task(self._follow_truth(), name="sim.truth"),
+            asyncio.create_task(self._keep_saved(), name="sim.save"),
+        ]
+        await loop.run_in_executor(None, self.camera.wait_ready, CAMERA_READY_TIMEOUT_S)
+        await self.control.start()
+        write_atomic(
+            self.paths.endpoint,
+            json.dumps(
+                {
+                    "pid": os.getpid(),
+                    "control_host": "127.0.0.1",
+                    "control_port": self.control.port,
+                    "tty": str(self.paths.tty),
+                    "frames": str(self.paths.frames),
+                }
+            ),
+        )
+        log.info(
+            "simulator ready",
+            extra={
+                "tty": self.mcu.port_path,
+                "control_port": self.control.port,
+                "restored": self.restored,
+            },
+        )
+        if self.orphan_timeout_s is not None:
+            tasks.append(asyncio.create_task(self._exit_when_orphaned(), name="sim.orphan"))
+        try:
+            await self._done.wait()
+        finally:
+            for t in tasks:
+                t.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+            await self.control.stop()
+            await loop.run_in_executor(None, self.camera.stop)
+            await self.mcu.stop()
+            self._save()
+            for p in (self.paths.endpoint, self.paths.tty):
+                with contextlib.suppress(FileNotFoundError):
+                    p.unlink()
+            log.info("simulator stopped", extra={"steps_total": self.mcu.steps_total})
+
+    async def _follow_truth(self) -> None:
+        while True:
+            # Replaced whole, never mutated: the camera thread sees one snapshot.
+            self._truth = dict(self.motors.joint_positions())
+            await asyncio.sleep(TRUTH_PERIOD_S)
+
+    async def _keep_saved(self) -> None:
+        while True:
+            await asyncio.sleep(SAVE_PERIOD_S)
+            self._save()
+
+    async def _exit_when_orphaned(self) -> None:
+        assert self.orphan_timeout_s is not None
+        alone_since = time.monotonic()
+        while True:
+            await asyncio.sleep(0.5)
+            if self.control.clients > 0:
+                alone_since = time.monotonic()
+            elif time.monotonic() - alone_since > self.orphan_timeout_s:
+                log.warning("no daemon for a while: the simulator stops")
+                self._done.set()
+                return
+
+    def _save(self) -> None:
+        text = json.dumps(
+            {
+                "seed": self.cfg.sim.seed,
+                "motors": self.motors.state(),
+                "needle_tip_mm": self.needle_tip_mm,
+            }
+        )
+        if text != self._saved:
+            write_atomic(self.paths.world, text)
+            self._saved = text
+
+    def _restore(self) -> bool:
+        try:
+            data = json.loads(self.paths.world.read_text())
+        except (OSError, ValueError):
+            return False
+        if data.get("seed") != self.cfg.sim.seed or not self.motors.restore(data["motors"]):
+            log.warning("saved world is another robot's: powering up fresh")
+            return False
+        tip = data.get("needle_tip_mm")
+        self.needle_tip_mm = [float(v) for v in tip] if tip else None
+        return True
+
+    # ----------------------------------------------------------------- control ops
+    async def _hello(self, req: dict[str, Any]) -> dict[str, Any]:
+        return {
+            "pid": os.getpid(),
+            "seed": self.cfg.sim.seed,
+            "orphan_timeout_s": self.orphan_timeout_s,
+            "restored": self.restored,
+            "camera_error": self.camera.error,
+            "uptime_s": time.monotonic() - self._started_s,
+        }
+
+    async def _truth_op(self, req: dict[str, Any]) -> dict[str, Any]:
+        joints = self.motors.joint_positions()
+        return {
+            "joints_si": joints,
+            "units": {t.joint: t.unit for t in self.motors.truth()},
+            "motors": [
+                {
+                    "channel": t.channel,
+                    "motor": t.motor,
+                    "joint": t.joint,
+                    "rack_steps": t.steps,
+                    "lost_steps": t.lost_steps,
+                }
+                for t in self.motors.truth()
+            ],
+            "steps_total": self.mcu.steps_total,
+            "last_step_s": self.mcu.last_step_s if self.mcu.steps_total else None,
+            "moving_mask": self.mcu.logic.moving_mask(),
+            "mcu_uptime_ms": self.mcu.uptime_ms,
+            "mcu_resets": self.mcu.resets,
+            "camera_frames": self.camera.frames,
+            "needle_tip_mm": self.needle_tip_mm,
+        }
+
+    def _channel(self, req: dict[str, Any]) -> int:
+        ch = req.get("channel")
+        if not isinstance(ch, int) or isinstance(ch, bool) or not 0 <= ch < self.motors.channels:
+            raise SimError(f"channel {ch!r}: the robot has channels 0..{self.motors.channels - 1}")
+        return ch
+
+    async def _fault(self, req: dict[str, Any]) -> dict[str, Any]:
+        kind = req.get("kind")
+        if kind == "mcu_reset":
+            self.mcu.reset()
+        elif kind == "estop_pin":
+            if not isinstance(req.get("pressed"), bool):
+                raise SimError("estop_pin needs pressed: true or false")
+            self.mcu.set_estop(req["pressed"])
+        elif kind == "motor_stall":
+            ch = self._channel(req)
+            if not isinstance(req.get("stalled"), bool):
+                raise SimError("motor_stall needs channel and stalled")
+            (self.motors.stalled.add if req["stalled"] else self.motors.stalled.discard)(ch)
+        elif kind == "link_bytes":
+            drop, corrupt = req.get("drop_probability"), req.get("corrupt_probability")
+            if drop is None and corrupt is None:
+                raise SimError("link_bytes needs drop_probability or corrupt_probability")
+            for p in (drop, corrupt):
+                if p is not None and not (isinstance(p, int | float) and 0.0 <= p <= 1.0):
+                    raise SimError(f"probability {p!r} is not in [0, 1]")
+            for faults in (self.mcu.rx_faults, self.mcu.tx_faults):
+                if drop is not None:
+                    faults.drop_probability = float(drop)
+                if corrupt is not None:
+                    faults.corrupt_probability = float(corrupt)
+        else:
+            raise SimError(f"unknown fault kind {kind!r}")
+        return {"injected": kind}
+
+    async def _slip(self, req: dict[str, Any]) -> dict[str, Any]:
+        steps = req.get("steps")
+        if not isinstance(steps, int) or isinstance(steps, bool):
+            raise SimError("slip needs steps (an integer)")
+        self.motors.slip(self._channel(req), steps)
+        return {}
+
+    async def _steps_after(self, req: dict[str, Any]) -> dict[str, Any]:
+        """How many steps the motors took after ``t_s`` (the shared monotonic clock), and
+        when the last one was: what a STOP's latency is measured against."""
+        t = req.get("t_s")
+        if not isinstance(t, int | float):
+            raise SimError("steps_after needs t_s (monotonic seconds)")
+        times = self.mcu.step_times_s
+        count = 0
+        for x in reversed(times):  # newest first: stop at the first step before t
+            if x <= t:
+                break
+            count += 1
+        return {
+            "count": count,
+            "last_step_s": times[-1] if times else None,
+            "steps_total": self.mcu.steps_total,
+        }
+
+    async def _insert_needle(self, req: dict[str, Any]) -> dict[str, Any]:
+        """The simulated hand pushes the needle ``push_from_top_guide_m`` along the line the
+        robot truly holds (its passive joints as the plan set them)."""
+        push = req.get("push_from_top_guide_m")
+        planned = req.get("planned_joints", {})
+        if not isinstance(push, int | float) or not 0.0 < push < 1.0:
+            raise SimError("insert_needle needs push_from_top_guide_m in (0, 1) m")
+        if not isinstance(planned, dict):
+            raise SimError("planned_joints must be an object of joint values")
+        top_mm, bottom_mm = self.line.held_line_mm(
+            self.motors.joint_positions(), {str(k): float(v) for k, v in planned.items()}
+        )
+        tip = self.needle.insert(top_mm / 1e3, bottom_mm / 1e3, float(push))
+        self.needle_tip_mm = [float(v * 1e3) for v in tip]
+        return {"tip_mm": self.needle_tip_mm}
+
+    async def _retract_needle(self, req: dict[str, Any]) -> dict[str, Any]:
+        self.needle_tip_mm = None
+        return {}
+
+    async def _shutdown_op(self, req: dict[str, Any]) -> dict[str, Any]:
+        asyncio.get_running_loop().call_soon(self._done.set)
+        return {}
