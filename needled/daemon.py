@@ -20,7 +20,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Literal, Protocol
 
-from needled import __version__
+from needled import __version__, realtime
 from needled.config import Config
 from needled.events import EventBus, Topic
 from needled.igtl.brp import BrpHandler
@@ -134,6 +134,7 @@ class Daemon:
         self._started: list[Component] = []
         self._start_monotonic_s = time.monotonic()
         self._stop_requested = asyncio.Event()
+        self._previous_sched: realtime.Previous | None = None
         self.metrics.register(self._collect)
 
     # ----------------------------------------------------------------- lifecycle
@@ -143,6 +144,8 @@ class Daemon:
 
         self.lifecycle = "STARTING"
         self._start_monotonic_s = time.monotonic()
+        # Before any thread or child exists, so the loop's threads inherit it.
+        self._previous_sched = realtime.enter(self.cfg.daemon.realtime_priority)
         await self.journal.start()
         await self._recover()
         await self.journal.append(
@@ -227,6 +230,8 @@ class Daemon:
             await self.journal.append("daemon.stop", {"faults": len(self.faults)})
         finally:
             await self.journal.stop()
+            realtime.leave(self._previous_sched)
+            self._previous_sched = None
         self.lifecycle = "STOPPED"
 
     def request_stop(self) -> None:

@@ -21,17 +21,24 @@ from typing import Any
 from needled.bench import simrun
 from needled.daemon import Daemon
 
-REVOLUTE = {"Joint_0"}
 
-
-async def _run(seed: int, tmp: Path) -> dict[str, Any]:
-    d = Daemon(simrun.bench_config(seed, tmp))
+async def _run(
+    seed: int, tmp: Path, lag: simrun.LagRecorder, cpu: simrun.CpuMeter, faults: list[str]
+) -> dict[str, Any]:
+    cfg = simrun.bench_config(seed, tmp)
+    d = Daemon(cfg)
     await d.start()
+    lag_task = asyncio.get_running_loop().create_task(lag.run())
+    cpu.begin(d)
     try:
         t0 = time.monotonic()
         await simrun.calibrate(d)
         duration = time.monotonic() - t0
+        cpu.end()
+        lag_task.cancel()
         errors = await simrun.calibration_errors(d)
+        assert d.sim is not None and d.sim.client is not None
+        units = (await d.sim.client.truth())["units"]
         result = d.service.calibration
         assert result is not None
         # Thesis policy on the same run: the zero is the whole step nearest the camera's
@@ -42,14 +49,22 @@ async def _run(seed: int, tmp: Path) -> dict[str, Any]:
             spec = steps.channels[z.channel]
             exact_zero_count = spec.zero_offset_steps - errors[joint] / (spec.sign * spec.step)
             baseline[joint] = (round(exact_zero_count) - exact_zero_count) * spec.step
-        return {"seed": seed, "errors": errors, "baseline": baseline, "duration_s": duration}
+        return {
+            "seed": seed,
+            "errors": errors,
+            "baseline": baseline,
+            "duration_s": duration,
+            "units": units,
+        }
     finally:
+        lag_task.cancel()
         await d.stop()
+        faults += [f"seed {seed}: {f}" for f in simrun.fault_reasons(cfg.journal.path)]
 
 
 def _figures(runs: list[dict[str, Any]], key: str) -> dict[str, float]:
-    trans = [abs(r[key][j]) * 1e3 for r in runs for j in r[key] if j not in REVOLUTE]
-    rot = [abs(math.degrees(r[key][j])) for r in runs for j in r[key] if j in REVOLUTE]
+    trans = [abs(r[key][j]) * 1e3 for r in runs for j in r[key] if r["units"][j] == "m"]
+    rot = [abs(math.degrees(r[key][j])) for r in runs for j in r[key] if r["units"][j] == "rad"]
     return {
         "translation_mean_error_mm": sum(trans) / len(trans),
         "translation_max_error_mm": max(trans),
@@ -62,10 +77,13 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
     simrun.quiet()
     runs: list[dict[str, Any]] = []
     failures: list[str] = []
-    with simrun.temp_dir() as tmp:
+    faults: list[str] = []
+    lag = simrun.LagRecorder()
+    cpu = simrun.CpuMeter()
+    with simrun.temp_dir() as tmp, simrun.BusyLoad(args.busy):
         for i in range(args.runs):
             try:
-                runs.append(await _run(args.seed + i, Path(tmp)))
+                runs.append(await _run(args.seed + i, Path(tmp), lag, cpu, faults))
             except Exception as exc:  # a failed calibration is a result, not a crash
                 failures.append(f"seed {args.seed + i}: {exc}")
             if not args.json:
@@ -75,7 +93,7 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
     per_joint = {
         j: {
             "mean_abs_error": sum(abs(r["errors"][j]) for r in runs) / len(runs),
-            "unit": "rad" if j in REVOLUTE else "m",
+            "unit": runs[0]["units"][j],
         }
         for j in runs[0]["errors"]
     }
@@ -83,6 +101,11 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
         "runs": len(runs),
         **_figures(runs, "errors"),
         "failures": failures,
+        "faults": faults,
+        "busy_loops": args.busy,
+        "loop_lag_p99_ms": round(simrun.pct(lag.samples_ms, 99), 2),
+        "loop_lag_max_ms": round(max(lag.samples_ms, default=float("nan")), 2),
+        **cpu.figures(),
         "per_joint": per_joint,
         "mean_duration_s": sum(r["duration_s"] for r in runs) / len(runs),
         "baseline": {
@@ -98,6 +121,9 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--runs", type=int, default=20)
     ap.add_argument("--seed", type=int, default=1000)
     ap.add_argument("--json", action="store_true")
+    ap.add_argument(
+        "--busy", type=int, default=0, help="busy-loop processes competing for the CPU meanwhile"
+    )
     args = ap.parse_args(argv)
     out = asyncio.run(_main(args))
     print(json.dumps(out) if args.json else json.dumps(out, indent=2))

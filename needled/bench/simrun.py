@@ -110,3 +110,88 @@ def summary(values: list[float]) -> dict[str, Any]:
 
     a = np.abs(np.asarray(values))
     return {"mean": float(a.mean()), "max": float(a.max()), "std": float(a.std())}
+
+
+class BusyLoad:
+    """``n`` processes spinning on the CPU (``python3 -c 'while True: pass'``) for as long
+    as the context lasts: the figures must hold on a loaded machine, not only a quiet one."""
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+        self._procs: list[Any] = []
+
+    def __enter__(self) -> BusyLoad:
+        import subprocess
+        import sys
+
+        self._procs = [
+            subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(self.n)
+        ]
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for p in self._procs:
+            p.kill()
+            p.wait()
+
+
+def process_cpu_s(pid: int) -> float | None:
+    """User + system CPU seconds of process ``pid`` so far (None once it is gone)."""
+    import os
+
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+class CpuMeter:
+    """CPU used by the daemon (this process) and, apart, by its simulator, over the runs
+    measured; shares are % of one core over the wall time measured."""
+
+    def __init__(self) -> None:
+        self.wall_s = 0.0
+        self.daemon_cpu_s = 0.0
+        self.sim_cpu_s = 0.0
+        self._t0 = self._daemon0 = self._sim0 = 0.0
+        self._pid: int | None = None
+
+    def begin(self, d: Daemon) -> None:
+        import time
+
+        self._pid = d.sim.pid if d.sim is not None else None
+        self._t0, self._daemon0 = time.monotonic(), time.process_time()
+        self._sim0 = (process_cpu_s(self._pid) or 0.0) if self._pid else 0.0
+
+    def end(self) -> None:
+        import time
+
+        self.wall_s += time.monotonic() - self._t0
+        self.daemon_cpu_s += time.process_time() - self._daemon0
+        if self._pid:
+            self.sim_cpu_s += (process_cpu_s(self._pid) or self._sim0) - self._sim0
+
+    def figures(self) -> dict[str, float]:
+        wall = max(self.wall_s, 1e-9)
+        return {
+            "daemon_cpu_percent_of_one_core": round(100.0 * self.daemon_cpu_s / wall, 1),
+            "sim_cpu_percent_of_one_core": round(100.0 * self.sim_cpu_s / wall, 1),
+            "measured_wall_s": round(self.wall_s, 1),
+        }
+
+
+def fault_reasons(journal_path: Path) -> list[str]:
+    """Every FAULT the shutdown path journaled in a run (source: cause), read back from the
+    run's journal once the daemon has stopped."""
+    import json
+    import sqlite3
+
+    db = sqlite3.connect(journal_path)
+    try:
+        rows = db.execute("SELECT payload FROM records WHERE kind = 'shutdown'").fetchall()
+    finally:
+        db.close()
+    trips = [json.loads(p) for (p,) in rows]
+    return [f"{t['source']}: {t['cause']}" for t in trips if t["kind"] == "fault"]

@@ -101,10 +101,14 @@ async def _repetition(
     targets: list[tuple[float, float, float]],
     lag: simrun.LagRecorder,
     calibration_failures: list[str],
+    cpu: simrun.CpuMeter,
+    faults: list[str],
 ) -> list[dict[str, Any]]:
-    d = Daemon(simrun.bench_config(seed, tmp))
+    cfg = simrun.bench_config(seed, tmp)
+    d = Daemon(cfg)
     await d.start()
     lag_task = asyncio.get_running_loop().create_task(lag.run())
+    cpu.begin(d)
     out: list[dict[str, Any]] = []
     try:
         calibrated = await _calibrate(d, seed, calibration_failures)
@@ -139,8 +143,10 @@ async def _repetition(
         for o in out:
             o["camera_fps"] = fps
     finally:
+        cpu.end()
         lag_task.cancel()
         await d.stop()
+        faults += [f"seed {seed}: {f}" for f in simrun.fault_reasons(cfg.journal.path)]
     return out
 
 
@@ -150,9 +156,13 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
     lag = simrun.LagRecorder()
     results: list[list[dict[str, Any]]] = []
     calibration_failures: list[str] = []
-    with simrun.temp_dir() as tmp:
+    faults: list[str] = []
+    cpu = simrun.CpuMeter()
+    with simrun.temp_dir() as tmp, simrun.BusyLoad(args.busy):
         for r in range(args.repetitions):
-            rep = await _repetition(args.seed + r, Path(tmp), targets, lag, calibration_failures)
+            rep = await _repetition(
+                args.seed + r, Path(tmp), targets, lag, calibration_failures, cpu, faults
+            )
             results.append(rep)
             # Partial results survive an interrupted run.
             print(
@@ -188,6 +198,9 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
         "per_target": per_target,
         "loop_lag_p99_ms": simrun.pct(lag.samples_ms, 99),
         "loop_lag_max_ms": max(lag.samples_ms),
+        "faults": faults,
+        "busy_loops": args.busy,
+        **cpu.figures(),
         "camera_fps_mean": float(np.mean([o["camera_fps"] for rep in results for o in rep])),
         "lost_steps_corrected": corrected,
         "positioning_failures": failures,
@@ -213,6 +226,9 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--depth-mm", type=float, default=40.0)
     ap.add_argument("--seed", type=int, default=2000)
     ap.add_argument("--json", action="store_true")
+    ap.add_argument(
+        "--busy", type=int, default=0, help="busy-loop processes competing for the CPU meanwhile"
+    )
     args = ap.parse_args(argv)
     out = asyncio.run(_main(args))
     print(json.dumps(out) if args.json else json.dumps(out, indent=2))

@@ -155,7 +155,7 @@ def main(argv: list[str]) -> int:
     """``needled sim``: the simulator in the foreground (``--spec``: started by a daemon)."""
     import argparse
 
-    from needled import config, logs
+    from needled import config, logs, realtime
     from needled.sim.world import SimWorld
 
     ap = argparse.ArgumentParser(prog="needled sim", description="run the simulated robot")
@@ -175,6 +175,8 @@ def main(argv: list[str]) -> int:
             return 2
         base = path.parent
     logs.setup(cfg.daemon.log_level)
+    # The simulator is another device, not part of the control loop: never its priority.
+    realtime.reset_to_normal()
     device = SimDevice(cfg, base)
     endpoint = device.paths.read_endpoint()
     if endpoint is not None:
