@@ -127,7 +127,9 @@ class Daemon:
             from needled.view.component import ViewComponent
 
             self.components.append(
-                ViewComponent(self.kinematics, cfg.view.host, cfg.view.port, self._view_request)
+                ViewComponent(
+                    self.kinematics, self.bus, cfg.view.host, cfg.view.port, self._view_request
+                )
             )
         self.components.extend(extra_components)
         self.api: Any = None

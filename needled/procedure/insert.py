@@ -25,7 +25,7 @@ from needled.procedure.frames import pose_from_line
 from needled.procedure.machine import ProcedureMachine, State, WrongState
 
 if TYPE_CHECKING:
-    from needled.procedure.service import Plan
+    from needled.procedure.plan import Plan
 
 GUIDED_STATES = (State.POSITIONED, State.INSERTING, State.INSERTED)
 

@@ -13,12 +13,11 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import logging
-import math
 import time
 import uuid
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -26,7 +25,6 @@ import numpy as np
 from needled.events import EventBus
 from needled.journal import Journal
 from needled.kinematics.service import Kinematics
-from needled.kinematics.stepplan import StepPlan
 from needled.kinematics.steps import StepModel
 from needled.lagprobe import LoopLagProbe
 from needled.motion import events as motion_events
@@ -38,6 +36,7 @@ from needled.procedure.frames import ScannerRegistration
 from needled.procedure.insert import Insertion, NeedleGeometry, TrueTip
 from needled.procedure.machine import MOVING, ProcedureMachine, State, WrongState
 from needled.procedure.observe import JointObserver, MeasurementError
+from needled.procedure.plan import PLAN_TOPIC, Plan, PlanChange
 from needled.procedure.position import (
     Positioner,
     PositioningError,
@@ -55,44 +54,6 @@ from needled.procedure.shutdown import Kind, ShutdownPath
 from needled.supervisor import Supervisor
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class Plan:
-    plan_id: str
-    created_unix_s: float
-    frame: str
-    target_robot_mm: tuple[float, float, float]
-    entry_robot_mm: tuple[float, float, float] | None
-    step_plan: StepPlan = field(repr=False)
-
-    @property
-    def reachable(self) -> bool:
-        return self.step_plan.reachable
-
-    def as_dict(self) -> dict[str, Any]:
-        sp = self.step_plan
-        out: dict[str, Any] = {
-            "plan_id": self.plan_id,
-            "created_unix_s": self.created_unix_s,
-            "frame": self.frame,
-            "target_robot_mm": list(self.target_robot_mm),
-            "entry_robot_mm": list(self.entry_robot_mm) if self.entry_robot_mm else None,
-            "reachable": sp.reachable,
-            "reason": sp.reason or None,
-        }
-        if sp.reachable:
-            out.update(
-                steps={str(c): s for c, s in sp.steps.items()},
-                joints=_joint_values(sp.joints),
-                insertion_depth_mm=round(sp.insertion_depth_mm, 4),
-                predicted_tip_error_mm=round(sp.tip_error_mm, 4),
-                # Only a line request has an entry point to deviate from.
-                entry_deviation_mm=None
-                if self.entry_robot_mm is None or math.isnan(sp.entry_deviation_mm)
-                else round(sp.entry_deviation_mm, 4),
-            )
-        return out
 
 
 #: Faults the MCU latches when its host goes away: at this run's first report, history.
@@ -121,17 +82,6 @@ class _MotionLatch:
         await self._svc._halt(cause)
 
 
-def _joint_values(joints: dict[str, float]) -> dict[str, float]:
-    """Joint values with their unit in the key (``Joint_0_rad``, ``Joint_1_1_mm``)."""
-    out = {}
-    for name, v in joints.items():
-        if name in ("Joint_0", "Joint_2_1", "Joint_2_2"):
-            out[f"{name}_rad"] = round(v, 6)
-        else:
-            out[f"{name}_mm"] = round(v * 1000.0, 4)
-    return out
-
-
 class ProcedureService:
     name = "procedure"
 
@@ -157,7 +107,7 @@ class ProcedureService:
         self._bus = bus
         self._supervisor = supervisor
         self._observer = JointObserver(bus)
-        self.plan: Plan | None = None
+        self._plan: Plan | None = None
         self.calibration: CalibrationResult | None = None
         self.calibration_error: str | None = None
         self.last_position: PositionResult | None = None
@@ -252,6 +202,23 @@ class ProcedureService:
 
     def health(self) -> dict[str, Any]:
         return {"ok": self.machine.state != State.FAULT, "detail": self.machine.state.value}
+
+    @property
+    def plan(self) -> Plan | None:
+        return self._plan
+
+    @plan.setter
+    def plan(self, plan: Plan | None) -> None:
+        """Every change of the current plan is published: the view and clients follow it."""
+        if plan is not self._plan:
+            self._plan = plan
+            self._bus.publish(PLAN_TOPIC, PlanChange(plan))
+
+    def _revolute(self) -> frozenset[str]:
+        model = self._kin.model
+        if model is None:
+            return frozenset()
+        return frozenset(j.name for j in model.joints.values() if j.kind == "revolute")
 
     @property
     def controller(self) -> MotionController:
@@ -514,7 +481,15 @@ class ProcedureService:
             step_plan = await self._kin.plan_target(target_mm, current, rule)
         else:
             step_plan = await self._kin.plan_line(target_mm, entry_mm, current)
-        plan = Plan(uuid.uuid4().hex[:12], time.time(), frame, target_mm, entry_mm, step_plan)
+        plan = Plan(
+            uuid.uuid4().hex[:12],
+            time.time(),
+            frame,
+            target_mm,
+            entry_mm,
+            step_plan,
+            self._revolute(),
+        )
         await self._journal.append(
             "plan.created" if plan.reachable else "plan.unreachable",
             {**plan.as_dict(), "actor": actor},

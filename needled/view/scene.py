@@ -12,6 +12,7 @@ metres (robot frame); the ``set_plan`` arguments are millimetres.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import threading
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -23,6 +24,8 @@ from needled.kinematics.model import RobotModel
 from needled.kinematics.settings import KinematicsConfig
 
 RequestHandler = Callable[[str, dict[str, Any]], None]
+#: A point in mm: a 3-sequence or a numpy array.
+PointMm = Sequence[float] | np.ndarray
 
 
 def _rgb(rgba: np.ndarray) -> tuple[int, int, int]:
@@ -53,6 +56,7 @@ class RobotScene:
         self._plan: dict[str, Any] = {}
         self.measured: dict[str, float] = {}
         self.commanded: dict[str, float] | None = None
+        self.needle: tuple[list[float], list[float]] | None = None
 
     # --------------------------------------------------------------- lifecycle
     async def start(self) -> None:
@@ -85,6 +89,8 @@ class RobotScene:
                 )
         for h in self._handles["ghost"].values():
             h.visible = False
+        # The skin plane (z = 0): the needle goes in below it.
+        scene.add_box("/skin", color=(230, 190, 170), dimensions=(0.30, 0.30, 0.0005), opacity=0.2)
         stop = server.gui.add_button("STOP")
         ghost = server.gui.add_checkbox("Show commanded pose", initial_value=True)
 
@@ -166,24 +172,29 @@ class RobotScene:
         self,
         target_mm: Sequence[float] | None,
         entry_mm: Sequence[float] | None = None,
-        line_mm: tuple[Sequence[float], Sequence[float]] | None = None,
+        line_mm: tuple[PointMm, PointMm] | None = None,
         depth_mm: float | None = None,
+        workspace_mm: np.ndarray | None = None,
     ) -> None:
-        """Target, entry point, planned needle line (two points) and depth; None clears."""
+        """Target, entry point, planned needle line (two points), depth and the reachable
+        region's outline at that depth ((k, 3) mm, closed); None clears."""
         with self._lock:
             self._plan = {
                 "target": target_mm,
                 "entry": entry_mm,
                 "line": line_mm,
                 "depth": depth_mm,
+                "workspace": None if workspace_mm is None else len(workspace_mm),
             }
             if self._server is None:
                 return
             scene = self._server.scene
-            if target_mm is None:
-                for h in self._handles.pop("plan", {}).values():
+            # The old plan's nodes go first: a new plan may lack some (no entry point).
+            for h in self._handles.pop("plan", {}).values():
+                with contextlib.suppress(Exception):
                     h.remove()
-                self._handles["plan"] = {}
+            self._handles["plan"] = {}
+            if target_mm is None:
                 return
             hs: dict[str, Any] = {}
             t = np.asarray(target_mm, dtype=float) * 1e-3
@@ -214,7 +225,29 @@ class RobotScene:
                 )
             if depth_mm is not None:
                 hs["depth"] = scene.add_label("/plan/depth", f"depth {depth_mm:.1f} mm", position=t)
+            if workspace_mm is not None and len(workspace_mm) >= 3:
+                pts = np.asarray(workspace_mm, dtype=float) * 1e-3
+                segs = np.stack([pts, np.roll(pts, -1, axis=0)], axis=1)
+                hs["workspace"] = scene.add_line_segments(
+                    "/plan/workspace", segs, colors=(90, 200, 90), thickness=0.0006
+                )
             self._handles["plan"] = hs
+
+    def set_needle(self, line_mm: tuple[PointMm, PointMm] | None) -> None:
+        """The needle as inserted, hub (top guide) to tip (mm); None: no needle in."""
+        with self._lock:
+            self.needle = None if line_mm is None else (list(line_mm[0]), list(line_mm[1]))
+            if self._server is None:
+                return
+            old = self._handles.pop("needle", {}).get("line")
+            if old is not None:
+                old.remove()
+            self._handles["needle"] = {}
+            if line_mm is not None:
+                seg = np.asarray(line_mm, dtype=float).reshape(1, 2, 3) * 1e-3
+                self._handles["needle"]["line"] = self._server.scene.add_line_segments(
+                    "/needle", seg, colors=(230, 230, 230), thickness=0.0012
+                )
 
     @property
     def plan(self) -> dict[str, Any]:

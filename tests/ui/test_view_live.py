@@ -1,0 +1,107 @@
+"""The live 3D view in a real browser (Debian's chromium): it follows the procedure through
+READY, PLANNED and POSITIONED, fed only by the bus, and matches the simulator's truth."""
+
+from __future__ import annotations
+
+import asyncio
+import io
+import socket
+from collections.abc import AsyncIterator
+
+import numpy as np
+import pytest
+import pytest_asyncio
+from playwright.async_api import Page, async_playwright
+
+from needled import config
+from needled.bench import simrun
+from needled.daemon import Daemon
+from needled.view.component import ViewComponent
+
+from .test_panel import ARGS, CHROMIUM, pytestmark  # noqa: F401 - same browser, same skip
+
+# WebGL without a GPU: chromium's software renderer.
+VIEW_ARGS = [*ARGS, "--use-angle=swiftshader", "--enable-unsafe-swiftshader"]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest_asyncio.fixture
+async def viewed(full_config: config.Config) -> AsyncIterator[tuple[Daemon, Page]]:
+    cfg = full_config.model_copy(
+        update={"view": config.ViewConfig(enabled=True, port=_free_port())}
+    )
+    d = Daemon(cfg)
+    await d.start()
+    try:
+        async with async_playwright() as pw:
+            browser = await pw.chromium.launch(executable_path=CHROMIUM, args=VIEW_ARGS)
+            page = await browser.new_page(viewport={"width": 900, "height": 700})
+            await page.goto(f"http://127.0.0.1:{cfg.view.port}/")
+            await page.wait_for_selector("canvas", timeout=30_000)
+            yield d, page
+            await browser.close()
+    finally:
+        await d.stop()
+
+
+def _view(d: Daemon) -> ViewComponent:
+    return next(c for c in d.components if isinstance(c, ViewComponent))
+
+
+async def _shot(page: Page) -> np.ndarray:
+    """The rendered canvas as pixels, once the scene has settled."""
+    from PIL import Image
+
+    await asyncio.sleep(1.5)
+    png = await page.locator("canvas").first.screenshot()
+    return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"), dtype=np.int16)
+
+
+def _changed_fraction(a: np.ndarray, b: np.ndarray) -> float:
+    return float((np.abs(a - b).max(axis=2) > 24).mean())
+
+
+@pytest.mark.asyncio
+@pytest.mark.timeout(180)
+async def test_the_view_follows_ready_planned_positioned(
+    viewed: tuple[Daemon, Page],
+) -> None:
+    d, page = viewed
+    view = _view(d)
+    assert view.scene is not None
+    await simrun.calibrate(d)
+    async with asyncio.timeout(10):
+        while view.updates == 0:  # noqa: ASYNC110 - the view's own counter
+            await asyncio.sleep(0.05)
+    ready = await _shot(page)
+    ready_pose = view.scene.measured
+    # The control: nothing happens, nothing changes (beyond the camera's noise).
+    still = _changed_fraction(ready, await _shot(page))
+    assert still < 0.001, still
+
+    plan = await d.service.submit_target("robot", (20.0, -8.0, -35.0), None, None, "test")
+    assert plan.reachable
+    planned = await _shot(page)
+    assert view.scene.plan["target"] == plan.target_robot_mm  # the plan came over the bus
+    assert view.scene.plan["workspace"] and view.scene.commanded == plan.step_plan.joints
+    appeared = _changed_fraction(ready, planned)
+    assert appeared > max(0.001, 5 * still), appeared  # the line, target, ghost appeared
+
+    await d.service.approve(plan.plan_id, "test")
+    assert await simrun.wait_state(d, d.state, 60.0) == "POSITIONED"
+    positioned = await _shot(page)
+    moved = _changed_fraction(planned, positioned)
+    assert moved > max(0.001, 5 * still), moved  # the robot moved in the view
+    print(f"view changed: still {still:.5f}, planned {appeared:.4f}, positioned {moved:.4f}")
+    # The measured robot in the view is where the simulated robot truly is.
+    true = await simrun.true_joints(d)
+    shown = view.scene.measured
+    for joint, value in true.items():
+        tol = 0.01 if joint == "Joint_0" else 0.5e-3  # rad, m: the camera's accuracy
+        assert abs(shown[joint] - value) < tol, (joint, shown[joint], value)
+    assert any(abs(shown[j] - ready_pose[j]) > 1e-3 for j in true)
