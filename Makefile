@@ -26,6 +26,7 @@ lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy needled
+	$(BIN)/lint-imports
 
 venv: $(STAMP)
 

@@ -11,8 +11,9 @@ import tomllib
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import Field, ValidationError, field_validator
+from pydantic import Field, ValidationError
 
+from needled.api.settings import ApiConfig, AuthConfig
 from needled.kinematics.settings import KinematicsConfig
 from needled.motion.settings import MotionConfig
 from needled.procedure.settings import ProcedureConfig
@@ -23,7 +24,6 @@ from needled.vision.settings import VisionConfig
 ENV_VAR = "NEEDLED_CONFIG"
 DEFAULT_PATH = Path("config.toml")
 
-Role = Literal["planner", "clinician", "service"]
 LogLevel = Literal["DEBUG", "INFO", "WARNING", "ERROR"]
 
 
@@ -34,12 +34,6 @@ class DaemonConfig(Section):
     log_level: LogLevel = "INFO"
     # SCHED_RR priority of the control loop's threads (needled/realtime.py); 0 = normal.
     realtime_priority: int = Field(default=10, ge=0, le=99)
-
-
-class ApiConfig(Section):
-    host: str = Field(default="127.0.0.1", min_length=1)
-    port: int = Field(default=8470, ge=0, le=65535)
-    static_dir: Path = Path("static")
 
 
 class ViewConfig(Section):
@@ -56,23 +50,6 @@ class IgtlConfig(Section):
 
 class JournalConfig(Section):
     path: Path = Path("var/journal.sqlite3")
-
-
-class TokenConfig(Section):
-    role: Role
-    sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
-
-
-class AuthConfig(Section):
-    tokens: tuple[TokenConfig, ...] = ()
-
-    @field_validator("tokens")
-    @classmethod
-    def _unique_hashes(cls, tokens: tuple[TokenConfig, ...]) -> tuple[TokenConfig, ...]:
-        seen = [t.sha256 for t in tokens]
-        if len(seen) != len(set(seen)):
-            raise ValueError("the same token hash is listed twice")
-        return tokens
 
 
 class Config(Section):

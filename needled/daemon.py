@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any, Literal, Protocol
 
 from needled import __version__, realtime
+from needled.api.context import ApiContext
 from needled.config import Config
 from needled.events import EventBus, Topic
 from needled.igtl.brp import BrpHandler
@@ -81,7 +82,7 @@ class Daemon:
         self.lag_probe = LoopLagProbe(cfg.daemon.loop_lag_probe_interval_ms)
         self.notifier = SystemdNotifier()
         self.lifecycle: Lifecycle = "STOPPED"
-        self.procedure = ProcedureMachine(self.journal, self.bus)
+        machine = ProcedureMachine(self.journal, self.bus)
         self.faults: list[Fault] = []
         base_dir = config_path.parent if config_path is not None else None
         # Simulation is a device: the simulator's process, reached through its MCU's
@@ -107,21 +108,20 @@ class Daemon:
             self.components.append(self.vision)
         self.service = ProcedureService(
             cfg.procedure,
-            self.procedure,
+            machine,
             self.kinematics,
             self.motion,
             self.journal,
             self.bus,
             self.supervisor,
             self.lag_probe,
-            latest_frame_s=self._latest_frame_s if self.vision is not None else None,
+            camera=self.vision is not None,
             true_tip=self._sim_true_tip if self.sim is not None else None,
-            latest_joints=self._latest_joints if self.vision is not None else None,
         )
         self.components.append(self.service)
         self.igtl: IgtlServer | None = None
         if cfg.igtl.enabled:
-            self.igtl = IgtlServer(BrpHandler(self), cfg.igtl.host, cfg.igtl.port)
+            self.igtl = IgtlServer(BrpHandler(self.service), cfg.igtl.host, cfg.igtl.port)
             self.components.append(self.igtl)
         if cfg.view.enabled:
             from needled.view.component import ViewComponent
@@ -163,7 +163,7 @@ class Daemon:
         self.supervisor.spawn("loop_lag_probe", self.lag_probe.run())
         self.supervisor.spawn("systemd_watchdog", self.notifier.watchdog_loop())
         self.api = ApiServer(
-            create_app(self), self.cfg.api.host, self.cfg.api.port, self.supervisor
+            create_app(self.api_context()), self.cfg.api.host, self.cfg.api.port, self.supervisor
         )
         await self.api.start()
         self.lifecycle = "RUNNING"
@@ -187,9 +187,9 @@ class Daemon:
                     "last_state": last.payload.get("to") if last else None,
                 },
             )
-        await self.procedure.recover(last.payload if last else None, clean)
-        if self.procedure.recovery is not None:
-            log.warning("recovered", extra=self.procedure.recovery)
+        await self.service.machine.recover(last.payload if last else None, clean)
+        if self.service.machine.recovery is not None:
+            log.warning("recovered", extra=self.service.machine.recovery)
 
     async def stop(self) -> None:
         if self.lifecycle in ("STOPPING", "STOPPED"):
@@ -228,7 +228,7 @@ class Daemon:
                 log.error("simulator stop failed", extra={"reason": repr(exc)})
         await self.supervisor.stop(timeout_s / 2)
         try:
-            await self.procedure.flush()
+            await self.service.machine.flush()
             await self.journal.append("daemon.stop", {"faults": len(self.faults)})
         finally:
             await self.journal.stop()
@@ -274,20 +274,6 @@ class Daemon:
         before the state has changed. (The shutdown path logs it.)"""
         await self.service.emergency_stop(reason, actor, details)
 
-    def _latest_joints(self) -> tuple[float, dict[str, float]] | None:
-        """The latest camera frame's capture time (loop clock) and the joints it measured
-        (m, rad): valid and seen, not predicted by a coasting tracker."""
-        pipeline = self.vision.pipeline if self.vision is not None else None
-        latest = pipeline.latest if pipeline is not None else None
-        if latest is None:
-            return None
-        return latest.capture_s, {r.joint: r.q for r in latest.joints if r.measured}
-
-    def _latest_frame_s(self) -> float | None:
-        pipeline = self.vision.pipeline if self.vision is not None else None
-        latest = pipeline.latest if pipeline is not None else None
-        return latest.capture_s if latest is not None else None
-
     async def _sim_true_tip(
         self, planned: dict[str, float] | None, push_m: float
     ) -> tuple[float, float, float] | None:
@@ -321,10 +307,38 @@ class Daemon:
         self._on_fault(source, reason)
 
     # ----------------------------------------------------------------- read side
+    def api_context(self) -> ApiContext:
+        """What the API gets: the procedure, the bus, the journal, this process read-only."""
+        base = self.config_path.parent if self.config_path is not None else Path.cwd()
+        static = self.cfg.api.static_dir
+        return ApiContext(
+            service=self.service,
+            bus=self.bus,
+            journal=self.journal,
+            system=self,
+            name=self.cfg.daemon.name,
+            tokens=self.cfg.auth.tokens,
+            static_dir=static if static.is_absolute() else base / static,
+            vision=self.vision,
+            sim=self.sim.client if self.sim is not None else None,
+        )
+
+    def metrics_text(self) -> str:
+        return self.metrics.render()
+
+    def loop_lag(self) -> dict[str, float]:
+        return self.lag_probe.snapshot()
+
+    def config_view(self) -> dict[str, Any]:
+        """The configuration in force, token hashes left out."""
+        data = self.cfg.model_dump(mode="json")
+        data["auth"] = {"tokens": [{"role": t["role"]} for t in data["auth"]["tokens"]]}
+        return {"path": str(self.config_path) if self.config_path else None, "config": data}
+
     @property
     def state(self) -> State:
         """The one state clients see: the procedure's (FAULT included)."""
-        return self.procedure.state
+        return self.service.machine.state
 
     @property
     def uptime_s(self) -> float:

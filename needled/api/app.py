@@ -1,4 +1,5 @@
-"""FastAPI application factory. Routes are thin: they read daemon state or submit requests."""
+"""FastAPI application factory. Routes are thin: they read the procedure's state or submit
+requests to it, through the :class:`~needled.api.context.ApiContext` they are given."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import math
 import time
 import uuid
 from collections.abc import Awaitable, Callable
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from fastapi import FastAPI, Request, Response
 from fastapi.encoders import jsonable_encoder
@@ -17,13 +18,11 @@ from fastapi.staticfiles import StaticFiles
 
 from needled import __version__
 from needled.api.auth import TokenAuth
+from needled.api.context import ApiContext
 from needled.api.routes import camera, clinical, events, journal, procedure, sim, system
 from needled.motion.controller import MotionError
 from needled.procedure.errors import RequestError
 from needled.procedure.machine import WrongState
-
-if TYPE_CHECKING:
-    from needled.daemon import Daemon
 
 log = logging.getLogger("needled.api")
 
@@ -39,7 +38,7 @@ def _json_safe(value: Any) -> Any:
     return value
 
 
-def create_app(daemon: Daemon) -> FastAPI:
+def create_app(ctx: ApiContext) -> FastAPI:
     app = FastAPI(
         title="needled",
         version=__version__,
@@ -47,13 +46,12 @@ def create_app(daemon: Daemon) -> FastAPI:
         docs_url="/docs",
         openapi_url="/openapi.json",
     )
-    app.state.daemon = daemon
-    # The simulator's control channel (truth, faults) in simulation; None on hardware.
-    app.state.sim = daemon.sim.client if daemon.sim is not None else None
-    app.state.auth = TokenAuth(daemon.cfg.auth.tokens)
+    app.state.ctx = ctx
+    app.state.auth = TokenAuth(ctx.tokens)
+    machine = ctx.service.machine
     for module in (system, procedure, clinical, journal, events, camera):
         app.include_router(module.router)
-    if daemon.cfg.sim.enabled:
+    if ctx.sim is not None:
         # Ground truth and fault injection exist only in simulation, never with hardware.
         app.include_router(sim.router)
 
@@ -69,12 +67,12 @@ def create_app(daemon: Daemon) -> FastAPI:
 
     @app.exception_handler(RequestError)
     async def request_error(_: Request, exc: RequestError) -> JSONResponse:
-        return JSONResponse({"detail": str(exc), "state": daemon.state.value}, status_code=409)
+        return JSONResponse({"detail": str(exc), "state": machine.state.value}, status_code=409)
 
     @app.exception_handler(MotionError)
     async def motion_error(_: Request, exc: MotionError) -> JSONResponse:
         return JSONResponse(
-            {"detail": f"motion: {exc}", "state": daemon.state.value}, status_code=409
+            {"detail": f"motion: {exc}", "state": machine.state.value}, status_code=409
         )
 
     @app.middleware("http")
@@ -104,7 +102,7 @@ def create_app(daemon: Daemon) -> FastAPI:
         )
         return response
 
-    static = daemon.cfg.api.static_dir
+    static = ctx.static_dir
     if static.is_dir():
         # Mounted last so it never shadows an API route.
         app.mount("/", StaticFiles(directory=static, html=True), name="panel")

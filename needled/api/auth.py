@@ -16,7 +16,8 @@ from typing import Annotated
 from fastapi import Depends, HTTPException, Request, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
-from needled.config import Role, TokenConfig
+from needled.api.settings import TokenConfig
+from needled.procedure.machine import Role
 
 ROLE_RANK: dict[str, int] = {"planner": 1, "clinician": 2, "service": 3}
 

@@ -56,7 +56,7 @@ async def calibrate(d: Daemon, timeout_s: float = 120.0) -> None:
                 await asyncio.sleep(0.2)
     state = await wait_state(d, State.CALIBRATING, timeout_s)
     if state != State.READY:
-        why = d.service.calibration_error or d.procedure.latched_reason or "no cause recorded"
+        why = d.service.calibration_error or d.service.machine.latched_reason or "no cause recorded"
         raise RuntimeError(f"calibration ended in {state.value}: {why}")
 
 

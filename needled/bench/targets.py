@@ -54,7 +54,7 @@ async def _one_target(d: Daemon, target: tuple[float, float, float]) -> dict[str
     await svc.approve(plan.plan_id, "bench")
     state = await simrun.wait_state(d, State.POSITIONING, 120.0)
     if state != State.POSITIONED:
-        reason = f"{state.value}: {d.procedure.latched_reason or 'no latched cause'}"
+        reason = f"{state.value}: {d.service.machine.latched_reason or 'no latched cause'}"
         return {"target_mm": target, "reachable": True, "failed": True, "reason": reason}
     await svc.insertion("start", "bench")
     await svc.insertion("complete", "bench")
@@ -127,7 +127,7 @@ async def _repetition(
                 result = await _one_target(d, target)
             except (WrongState, RequestError, MotionError, RuntimeError, TimeoutError) as exc:
                 # Whatever the daemon refused or latched meanwhile: a result with its cause.
-                cause = d.procedure.latched_reason or "no latched cause"
+                cause = d.service.machine.latched_reason or "no latched cause"
                 result = {
                     "target_mm": target,
                     "reachable": True,

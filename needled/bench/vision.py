@@ -36,9 +36,9 @@ from needled.vision.frame import Frame
 from needled.vision.markers import MarkerModel
 from needled.vision.measure import JointSolver, points_from_observations
 from needled.vision.settings import VisionConfig
-from needled.vision.track import make_tracker
+from needled.vision.trackers import make_tracker
 
-TRACKERS = ("ours", "kcf", "csrt", "mosse", "medianflow")
+TRACKERS = ("roi_kalman", "kcf", "csrt", "mosse", "medianflow")
 SIDE, MIDDLE, ROT = "Joint_1_1", "Joint_3_1", "Joint_0"
 TRANSLATION_MARKERS = ("Joint_1_1", "Joint_3_1", "Ref_1", "Ref_2")
 ROTATION_MARKERS = ("Joint_0", "Ref_0", "Ref_1")
@@ -232,9 +232,9 @@ def run(args: argparse.Namespace) -> dict[str, object]:
                 r["fails"].append((group, run_i, failed))
                 for j in driven:
                     r["err"].append((j, run_i, failed, errs[j], levels[j]))
-            if group == "translation" and "ours" in trackers and run_i == 0:
+            if group == "translation" and "roi_kalman" in trackers and run_i == 0:
                 _, t_all, _ = _track_run(
-                    "ours", frames, all_classes, bands, vcfg, solver, radius, truth, driven
+                    "roi_kalman", frames, all_classes, bands, vcfg, solver, radius, truth, driven
                 )
                 all_marker_times += t_all
             del frames
@@ -296,10 +296,10 @@ def run(args: argparse.Namespace) -> dict[str, object]:
             "bench_wall_s": time.perf_counter() - t_start,
         },
     }
-    if "ours" in by and "kcf" in by:
-        out["speedup_vs_kcf"] = by["kcf"]["median_frame_ms"] / by["ours"]["median_frame_ms"]
+    if "roi_kalman" in by and "kcf" in by:
+        out["speedup_vs_kcf"] = by["kcf"]["median_frame_ms"] / by["roi_kalman"]["median_frame_ms"]
     if all_marker_times:
-        out["ours_all_7_markers_median_frame_ms"] = statistics.median(all_marker_times)
+        out["roi_kalman_all_7_markers_median_frame_ms"] = statistics.median(all_marker_times)
     return out
 
 
@@ -354,7 +354,7 @@ def main(argv: list[str] | None = None) -> int:
                 f"p99 {row['p99_frame_ms']:.2f} ms"
             )
         if "speedup_vs_kcf" in out:
-            print(f"ours is {out['speedup_vs_kcf']:.1f}x faster than KCF")
+            print(f"roi_kalman is {out['speedup_vs_kcf']:.1f}x faster than KCF")
     return 0
 
 

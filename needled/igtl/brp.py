@@ -25,7 +25,7 @@ from needled.procedure.frames import pose_from_line
 from needled.procedure.machine import WrongState
 
 if TYPE_CHECKING:
-    from needled.daemon import Daemon
+    from needled.procedure.service import ProcedureService
 
 ACK_ONLY = {"START_UP", "PLANNING", "CALIBRATION", "TARGETING", "MANUAL"}
 # A direction this close to the identity's z counts as "no direction given".
@@ -33,18 +33,18 @@ _IDENTITY_TOL = 1e-9
 
 
 class BrpHandler:
-    def __init__(self, daemon: Daemon) -> None:
-        self._daemon = daemon
+    def __init__(self, service: ProcedureService) -> None:
+        self._service = service
 
     async def command(self, workphase: str, peer: str = "") -> Reply:
-        d = self._daemon
+        svc = self._service
         if workphase in ("STOP", "EMERGENCY"):
-            await d.emergency_stop(
+            await svc.emergency_stop(
                 f"OpenIGTLink {workphase} from {peer or 'unknown peer'}",
                 "igtl",
                 {"interface": "igtl", "address": peer, "role": "planner"},
             )
-            return Reply(message=f"stopped: {d.state.value}")
+            return Reply(message=f"stopped: {svc.machine.state.value}")
         if workphase == "MOVE_TO_TARGET":
             return Reply(
                 codec.STATUS_ACCESS_DENIED,
@@ -52,12 +52,12 @@ class BrpHandler:
                 "the clinician approves moves at the needled panel",
             )
         if workphase in ACK_ONLY:
-            return Reply(message=d.state.value)
+            return Reply(message=svc.machine.state.value)
         return Reply(codec.STATUS_UNKNOWN_INSTRUCTION, "UNKNOWN_WORKPHASE", workphase)
 
     async def registration(self, T_scanner_robot_mm: np.ndarray) -> Reply:
         try:
-            await self._daemon.service.set_registration(
+            await self._service.set_registration(
                 np.linalg.inv(T_scanner_robot_mm), "igtl CLB", "scanner_ras"
             )
         except ValueError as exc:
@@ -65,7 +65,7 @@ class BrpHandler:
         return Reply(message="registration loaded")
 
     async def target(self, T: np.ndarray) -> tuple[np.ndarray | None, Reply]:
-        svc = self._daemon.service
+        svc = self._service
         target = T[:3, 3]
         entry = None
         if not np.allclose(T[:3, :3], np.eye(3), atol=_IDENTITY_TOL):
@@ -87,7 +87,7 @@ class BrpHandler:
         )
 
     def current_position(self) -> np.ndarray | None:
-        svc = self._daemon.service
+        svc = self._service
         pose = svc.current_needle_pose_robot()
         if pose is None:
             return None

@@ -28,11 +28,13 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 
+from needled.kinematics.geometry import ACTUATED
 from needled.kinematics.ik import ORDER, ClosedFormIK, IkResult, PointMm
 from needled.kinematics.steps import StepModel
 from needled.kinematics.targetonly import TargetOnlyPlanner
 
-_ACT = ("Joint_0", "Joint_1_1", "Joint_1_2", "Joint_3_1")
+# The closed form's actuated joints: one list, in geometry.py (the design family's roles).
+_ACT = ACTUATED
 
 
 @dataclass(frozen=True)

@@ -6,6 +6,7 @@ from typing import Any
 
 from needled.events import EventBus
 from needled.kinematics.service import Kinematics
+from needled.motion.controller import MotionController
 from needled.motion.settings import MotionConfig
 from needled.motion.stack import MotionStack
 from needled.supervisor import Supervisor
@@ -39,6 +40,14 @@ class MotionComponent:
     async def stop(self) -> None:
         if self.stack is not None:
             await self.stack.stop()
+
+    @property
+    def controller(self) -> MotionController | None:
+        return self.stack.controller if self.stack is not None else None
+
+    @property
+    def connected(self) -> bool:
+        return self.stack is not None and self.stack.link.connected.is_set()
 
     def health(self) -> dict[str, Any]:
         if self.stack is None:

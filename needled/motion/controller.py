@@ -25,7 +25,6 @@ import contextlib
 import logging
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Any
 
 from needled.events import EventBus
@@ -39,44 +38,27 @@ from needled.motion.link import (
     McuLink,
     WrongExecution,
 )
+from needled.motion.moves import (
+    MotionError,
+    MotionLatched,
+    MotionStatus,
+    MoveResult,
+    MoveStopped,
+)
 from needled.motion.protocol import Message
+from needled.motion.session import SessionSetup, limit_fields
 from needled.motion.settings import MotionConfig
 
 log = logging.getLogger(__name__)
 
-
-class MotionError(Exception):
-    """A move was refused or did not complete; ``reason`` says why."""
-
-
-class MoveStopped(MotionError):
-    """The move ended early by STOP (the robot holds where it stopped)."""
-
-
-class MotionLatched(MoveStopped):
-    """Refused: the shutdown path has latched motion; only :meth:`reset_fault` clears it."""
-
-
-@dataclass(frozen=True)
-class MoveResult:
-    commanded_steps: dict[int, int]
-    reported_steps: dict[int, int]
-    duration_s: float
-
-
-@dataclass(frozen=True)
-class MotionStatus:
-    """Snapshot for the API/view: what was commanded vs what the MCU reports."""
-
-    connected: bool
-    moving: bool
-    calibrated: bool
-    position_lost: bool
-    fault: str | None
-    halted: str | None
-    commanded_steps: dict[int, int]
-    reported_steps: dict[int, int] | None
-    mcu_faults: tuple[str, ...]
+__all__ = [
+    "MotionController",
+    "MotionError",
+    "MotionLatched",
+    "MotionStatus",
+    "MoveResult",
+    "MoveStopped",
+]
 
 
 class MotionController:
@@ -112,12 +94,14 @@ class MotionController:
         self.phase_listeners: list[Callable[[str], None]] = []
         self._interrupt: asyncio.Future[str] | None = None
         self._tasks: set[asyncio.Task[None]] = set()
-        self._session_seen = 0
+        self._session = SessionSetup(
+            link, self._send_limits, self._latch, lambda: self._moving, self._until_stopped
+        )
 
     # --- lifecycle ------------------------------------------------------------------
     async def start(self) -> None:
         self.link.listeners.append(self._on_link)
-        t = asyncio.create_task(self._configure_on_connect(), name="motion.configure")
+        t = asyncio.create_task(self._session.on_connect(), name="motion.configure")
         self._tasks.add(t)
 
     async def stop(self) -> None:
@@ -384,38 +368,10 @@ class MotionController:
             self._latch(f"link fault: {event.reason}", position_lost=True)
         elif event.kind == "connected":
             t = asyncio.get_running_loop().create_task(
-                self._configure(), name="motion.configure_session"
+                self._session.configure(), name="motion.configure_session"
             )
             self._tasks.add(t)
             t.add_done_callback(self._tasks.discard)
-
-    async def _configure_on_connect(self) -> None:
-        await self.link.connected.wait()
-        if self.link.session != self._session_seen:
-            await self._configure()
-
-    async def _configure(self) -> None:
-        """A new session: push the limits; a session after a reset starts uncalibrated."""
-        if self._session_seen == self.link.session:
-            return
-        self._session_seen = self.link.session
-        with contextlib.suppress(asyncio.TimeoutError):
-            await self.link.wait_state(lambda s: True, 1.0)
-        state = self.link.state
-        if state is not None and state.moving and not self._moving:
-            # Still moving from before this session: the link came back before the MCU's
-            # watchdog fired, and the STOP sent meanwhile never arrived. Nobody supervises
-            # that move any more: stop it before anything else.
-            log.warning("stopping a move left over from the last session")
-            with contextlib.suppress(LinkDown, CommandRefused, CommandAborted):
-                await self.link.stop_motion(0xFF)
-            await self._until_stopped()
-        try:
-            await self._send_limits()
-        except MotionError as exc:
-            # Without its limits the MCU would accept moves far beyond the joints' travel:
-            # refuse motion until a reset has pushed them.
-            self._latch(f"limits not set on the MCU: {exc}", position_lost=False)
 
     async def wait_still(self, timeout_s: float) -> bool:
         """Whether the MCU reports every channel still within ``timeout_s``."""
@@ -434,13 +390,5 @@ class MotionController:
             await self.link.wait_state(lambda s: not s.moving, timeout_s)
 
     async def _send_limits(self) -> None:
-        max_chz = min(math.floor(self.cfg.max_step_rate_hz * 100), T.MAX_RATE_CHZ)
-        for c in self.channels:
-            lo, hi = self.steps.channel_limits_steps[c]
-            if not self.calibrated:
-                # Before calibration the position is relative to an unknown power-up
-                # point: allow any move that stays within one full travel of it.
-                lo, hi = lo - hi, hi - lo
-            await self._send(
-                "SET_LIMITS", channel=c, min_steps=lo, max_steps=hi, max_rate_chz=max_chz
-            )
+        for fields in limit_fields(self.cfg, self.steps, self.channels, self.calibrated):
+            await self._send("SET_LIMITS", **fields)

@@ -1,33 +1,29 @@
-"""The serial link to the valve MCU: connect, identify, heartbeat, ack/retransmit.
+"""The serial link to the valve MCU: connect, identify, heartbeat, and the sequenced
+commands of :mod:`needled.motion.commands` (one in flight, same-seq retransmits, STOP first).
 
 Transport: pyserial-asyncio on a device (``/dev/ttyACM0``), a pty path or any pyserial URL
 (``socket://host:port``); tests may pass an ``opener`` returning (reader, writer).
 
-Rules (firmware/PROTOCOL.md): one sequenced command in flight at a time, retransmitted
-with the SAME seq every ``ack_timeout_ms`` until ACK/NAK (the MCU re-answers a duplicate
-and never executes it twice); :meth:`McuLink.stop_motion` pre-empts the command in flight
-(abandoned, never retransmitted again, so a stale copy can only arrive before the STOP);
-a heartbeat feeds the MCU's 500 ms watchdog; damaged or unknown frames are counted in
-``stats.parse_errors`` and never acted upon. No answer after ``max_retransmits``, no STATE
-for ``state_timeout_ms`` or a closed port = link lost: everything pending fails with
-:class:`LinkDown` and the link reconnects with exponential backoff. An MCU reset (uptime
-going back, or NOT_IDENTIFIED) is reported as a ``mcu_reset`` event. A protocol or table
-mismatch at IDENTIFY latches ``fault`` with the reason and stops reconnecting.
+Rules (firmware/PROTOCOL.md): a heartbeat feeds the MCU's 500 ms watchdog; damaged or
+unknown frames are counted in ``stats.parse_errors`` and never acted upon. No answer after
+``max_retransmits``, no STATE for ``state_timeout_ms`` or a closed port = link lost:
+everything pending fails with :class:`LinkDown` and the link reconnects with exponential
+backoff. An MCU reset (uptime going back, or NOT_IDENTIFIED) is reported as a ``mcu_reset``
+event. A protocol or table mismatch at IDENTIFY latches ``fault`` and stops reconnecting.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
-from collections import deque
 from collections.abc import Awaitable, Callable
-from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 from needled.events import EventBus
 from needled.motion import events as ev
 from needled.motion import protocol as proto
 from needled.motion import protocol_table as T
+from needled.motion.commands import CommandQueue
 from needled.motion.errors import (
     CommandAborted,
     CommandRefused,
@@ -48,12 +44,6 @@ __all__ = [
 ]
 
 
-class Writer(Protocol):
-    def write(self, data: bytes) -> None: ...
-    async def drain(self) -> None: ...
-    def close(self) -> None: ...
-
-
 class ByteFilter(Protocol):
     """Anything that maps bytes sent to bytes received (fault injection in benches)."""
 
@@ -61,17 +51,6 @@ class ByteFilter(Protocol):
 
 
 Opener = Callable[[], Awaitable[tuple[asyncio.StreamReader, Any]]]
-
-
-@dataclass(eq=False)
-class _Pending:
-    name: str
-    body: bytes
-    priority: bool
-    future: asyncio.Future[proto.Message]
-    seq: int = -1
-    crc: int = -1
-    answer: asyncio.Future[proto.Message] | None = field(default=None)
 
 
 class _Lost(Exception):
@@ -106,12 +85,9 @@ class McuLink:
         #: Called (on the loop) with every LinkEvent: connected, lost, mcu_reset, fault.
         self.listeners: list[Callable[[ev.LinkEvent], None]] = []
         self._decoder = FrameDecoder()
-        self._seq = 0
-        self._queue: deque[_Pending] = deque()
-        self._prio: deque[_Pending] = deque()
-        self._wake = asyncio.Event()
-        self._interrupt = asyncio.Event()
-        self._inflight: _Pending | None = None
+        self._commands = CommandQueue(
+            config, self.stats, self._write_frame, self._lose, self._mcu_reset
+        )
         self._identify: tuple[int, asyncio.Future[proto.Message]] | None = None
         self._state_cond = asyncio.Condition()
         self._writer: Any = None
@@ -169,16 +145,7 @@ class McuLink:
 
     async def stop_motion(self, channel_mask: int = 0xFF) -> proto.Message:
         """STOP, ahead of anything queued; the command in flight is abandoned."""
-        inflight = self._inflight
-        if inflight is not None and not inflight.priority:
-            self._interrupt.set()
-        # Nothing queued before the STOP may run after it (a MOVE for the next channel of
-        # a multi-channel move would start that channel moving again).
-        while self._queue:
-            queued = self._queue.popleft()
-            if not queued.future.done():
-                self.stats.aborted += 1
-                queued.future.set_exception(CommandAborted(f"{queued.name} pre-empted by STOP"))
+        self._commands.preempt_for_stop()
         return await self._submit("STOP", proto.body("STOP", channel_mask=channel_mask), True)
 
     async def wait_state(
@@ -218,15 +185,7 @@ class McuLink:
             raise LinkDown(f"link fault: {self.fault}")
         if not self.connected.is_set():
             raise LinkDown("MCU not connected")
-        fut: asyncio.Future[proto.Message] = asyncio.get_running_loop().create_future()
-        p = _Pending(name, body, priority, fut)
-        (self._prio if priority else self._queue).append(p)
-        self._wake.set()
-        return await fut
-
-    def _next_seq(self) -> int:
-        self._seq = (self._seq + 1) & 0xFFFF
-        return self._seq
+        return await self._commands.submit(name, body, priority)
 
     def _write_frame(self, name: str, seq: int, body: bytes) -> int:
         data, crc = proto.pack_frame(proto.SPECS[name].id, seq, body)
@@ -249,14 +208,7 @@ class McuLink:
             with contextlib.suppress(Exception):
                 self._writer.close()
             self._writer = None
-        for p in [*self._prio, *self._queue]:
-            if not p.future.done():
-                p.future.set_exception(LinkDown(reason))
-        self._prio.clear()
-        self._queue.clear()
-        if self._inflight is not None and not self._inflight.future.done():
-            self._inflight.future.set_exception(LinkDown(reason))
-        self._inflight = None
+        self._commands.fail_all(reason)
 
     def _lose(self, reason: str) -> None:
         if self._lost is not None and not self._lost.done():
@@ -310,7 +262,7 @@ class McuLink:
             await self._handshake()
             if self.fault is not None:
                 return self.fault
-            helpers.append(self._spawn(self._send(), "link.send"))
+            helpers.append(self._spawn(self._commands.run(), "link.send"))
             helpers.append(self._spawn(self._heartbeat(), "link.heartbeat"))
             helpers.append(self._spawn(self._watch_states(), "link.watch"))
             self.connected.set()
@@ -328,7 +280,7 @@ class McuLink:
 
     async def _handshake(self) -> None:
         fut: asyncio.Future[proto.Message] = asyncio.get_running_loop().create_future()
-        seq = self._next_seq()
+        seq = self._commands.next_seq()
         self._identify = (seq, fut)
         body = proto.body("IDENTIFY", host_protocol_version=T.PROTOCOL_VERSION)
         deadline = asyncio.get_running_loop().time() + self.cfg.identify_timeout_ms / 1000.0
@@ -384,10 +336,7 @@ class McuLink:
             if ident is not None and msg.seq == ident[0] and not ident[1].done():
                 ident[1].set_result(msg)
         elif msg.name in ("ACK", "NAK"):
-            p = self._inflight
-            if p is None or msg.seq != p.seq or p.answer is None or p.answer.done():
-                return  # an answer to an abandoned or already answered command
-            p.answer.set_result(msg)
+            self._commands.answer(msg)
         else:
             self.stats.parse_errors += 1  # a host-to-MCU message coming back: ignore
 
@@ -447,81 +396,3 @@ class McuLink:
             if loop.time() - last > timeout:
                 self._lose(f"no STATE report for {self.cfg.state_timeout_ms:.0f} ms")
                 return
-
-    async def _send(self) -> None:
-        loop = asyncio.get_running_loop()
-        while True:
-            while not (self._prio or self._queue):
-                self._wake.clear()
-                await self._wake.wait()
-            p = self._prio.popleft() if self._prio else self._queue.popleft()
-            if p.future.done():
-                continue
-            if not p.priority:
-                self._interrupt.clear()
-            p.seq = self._next_seq()
-            p.answer = loop.create_future()
-            self._inflight = p
-            self.stats.commands += 1
-            try:
-                ok = await self._exchange(p)
-            except asyncio.CancelledError:
-                if not p.future.done():
-                    p.future.set_exception(LinkDown("link lost while waiting for the answer"))
-                raise
-            finally:
-                self._inflight = None
-            if not ok:
-                return
-
-    async def _exchange(self, p: _Pending) -> bool:
-        """Send p until answered; False if the link is lost for want of an answer."""
-        assert p.answer is not None
-        for attempt in range(self.cfg.max_retransmits + 1):
-            if attempt:
-                self.stats.retransmits += 1
-            p.crc = self._write_frame(p.name, p.seq, p.body)
-            waiters: set[asyncio.Future[Any]] = {p.answer}
-            intr: asyncio.Task[bool] | None = None
-            if not p.priority:
-                intr = asyncio.ensure_future(self._interrupt.wait())
-                waiters.add(intr)
-            try:
-                await asyncio.wait(
-                    waiters,
-                    timeout=self.cfg.ack_timeout_ms / 1000.0,
-                    return_when=asyncio.FIRST_COMPLETED,
-                )
-            finally:
-                if intr is not None:
-                    intr.cancel()
-            if p.answer.done():
-                self._resolve(p, p.answer.result())
-                return True
-            if not p.priority and self._interrupt.is_set():
-                self.stats.aborted += 1
-                p.future.set_exception(CommandAborted(f"{p.name} pre-empted by STOP"))
-                return True
-        reason = f"{p.name} unanswered after {self.cfg.max_retransmits} retransmits"
-        p.future.set_exception(LinkDown(reason))
-        self._lose(reason)
-        return False
-
-    def _resolve(self, p: _Pending, msg: proto.Message) -> None:
-        if msg.name == "ACK":
-            if msg["cmd_crc"] != p.crc:
-                self.stats.wrong_acks += 1
-                p.future.set_exception(
-                    WrongExecution(f"{p.name}: MCU executed frame crc 0x{msg['cmd_crc']:04x}")
-                )
-                return
-            self.stats.acks += 1
-            p.future.set_result(msg)
-            return
-        self.stats.naks += 1
-        err = proto.ERROR_NAMES.get(msg["error"], str(msg["error"]))
-        if err == "NOT_IDENTIFIED":
-            p.future.set_exception(LinkDown("MCU reset (no session): command not executed"))
-            self._mcu_reset("MCU answered NOT_IDENTIFIED")
-            return
-        p.future.set_exception(CommandRefused(p.name, err))

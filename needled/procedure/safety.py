@@ -1,7 +1,7 @@
 """Safety monitors, all ending in one ``shutdown(reason)``.
 
 Each monitor is a small object that looks at one thing (serial link, camera freshness, following
-error, loop lag) and returns a reason when it is unsafe to go on. The ``SafetySupervisor`` polls
+error, loop lag) and returns a reason when it is unsafe to go on. The ``SafetyMonitors`` polls
 them at a fixed rate on the event loop and hands a trip to the daemon's one shutdown path
 (:mod:`needled.procedure.shutdown`: latch FAULT, latch motion, STOP, end the running task,
 journal). Klipper's habit: many small checks, one shutdown.
@@ -92,7 +92,7 @@ class ThresholdMonitor:
         return None
 
 
-class SafetySupervisor:
+class SafetyMonitors:
     name = "safety"
 
     def __init__(

@@ -15,9 +15,6 @@ import dataclasses
 import logging
 import time
 import uuid
-from collections import deque
-from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -27,46 +24,23 @@ from needled.journal import Journal
 from needled.kinematics.service import Kinematics
 from needled.kinematics.steps import StepModel
 from needled.lagprobe import LoopLagProbe
-from needled.motion import events as motion_events
-from needled.motion.component import MotionComponent
 from needled.motion.controller import MotionController, MotionError, MoveStopped
 from needled.procedure.calibrate import CalibrationError, CalibrationResult, Calibrator
 from needled.procedure.errors import RequestError
 from needled.procedure.frames import ScannerRegistration
 from needled.procedure.insert import Insertion, NeedleGeometry, TrueTip
-from needled.procedure.machine import MOVING, ProcedureMachine, State, WrongState
+from needled.procedure.machine import ProcedureMachine, State, WrongState
 from needled.procedure.observe import JointObserver, MeasurementError
 from needled.procedure.plan import PLAN_TOPIC, Plan, PlanChange
-from needled.procedure.position import (
-    Positioner,
-    PositioningError,
-    PositionResult,
-    camera_counts,
-)
-from needled.procedure.safety import (
-    FreshnessMonitor,
-    LoopLagMonitor,
-    SafetySupervisor,
-    ThresholdMonitor,
-)
+from needled.procedure.position import Positioner, PositioningError, PositionResult
+from needled.procedure.safety import SafetyMonitors
 from needled.procedure.settings import ProcedureConfig
 from needled.procedure.shutdown import Kind, ShutdownPath
+from needled.procedure.tasks import TaskSlot, Ticket
+from needled.procedure.watch import Motion, Watch
 from needled.supervisor import Supervisor
 
 log = logging.getLogger(__name__)
-
-
-#: Faults the MCU latches when its host goes away: at this run's first report, history.
-HOST_LOSS_FAULTS = frozenset({"WATCHDOG"})
-
-
-@dataclass(frozen=True)
-class _Ticket:
-    """What a procedure task was started for: its result applies only while all holds."""
-
-    epoch: int
-    state: State
-    plan_id: str | None
 
 
 class _MotionLatch:
@@ -90,15 +64,16 @@ class ProcedureService:
         cfg: ProcedureConfig,
         machine: ProcedureMachine,
         kinematics: Kinematics,
-        motion: MotionComponent,
+        motion: Motion,
         journal: Journal,
         bus: EventBus,
         supervisor: Supervisor,
         lag_probe: LoopLagProbe,
-        latest_frame_s: Any = None,
+        camera: bool = False,
         true_tip: TrueTip | None = None,
-        latest_joints: Callable[[], tuple[float, dict[str, float]] | None] | None = None,
     ) -> None:
+        """``camera``: a camera is configured; its measurements arrive on the bus
+        (``vision.joints``), as everything else the procedure follows does."""
         self.cfg = cfg
         self.machine = machine
         self._kin = kinematics
@@ -115,75 +90,24 @@ class ProcedureService:
         self.frames = ScannerRegistration()
         self.needle = NeedleGeometry(kinematics)
         self.insert = Insertion(machine, journal, self.needle, true_tip)
-        self._task: asyncio.Task[Any] | None = None
         self._base: StepModel | None = None
-        # (loop time received, counts) of the MCU's STATE reports: 50 Hz for 2 s.
-        self._mcu_history: deque[tuple[float, dict[int, int]]] = deque(maxlen=100)
-        self._latest_joints = latest_joints
-        monitors: list[Any] = [
-            LoopLagMonitor(lag_probe, cfg.loop_lag_limit_ms),
-            FreshnessMonitor(
-                "serial_link",
-                self._last_mcu_report_s,
-                cfg.mcu_report_max_age_ms,
-                "MCU state report",
-            ),
-        ]
-        if latest_frame_s is not None:
-            monitors.append(
-                FreshnessMonitor("camera", latest_frame_s, cfg.camera_max_age_ms, "camera frame")
-            )
-        if latest_joints is not None and cfg.following_error_max_steps is not None:
-            monitors.append(
-                ThresholdMonitor(
-                    "following_error",
-                    self.following_error_steps,
-                    cfg.following_error_max_steps,
-                    "camera vs MCU following error",
-                    "steps",
-                    # Only once calibrated: before that the camera's zero is unknown.
-                    active_in=frozenset({State.POSITIONING}),
-                    # The motors are not where the MCU counted them: the zero is gone.
-                    position_lost=True,
-                )
-            )
-        self._epoch = 0
-        self.shutdown = ShutdownPath(machine, journal, _MotionLatch(self), self._end_task)
-        self.safety = SafetySupervisor(machine, self._safety_trip, monitors)
-        self._latest_frame_s = latest_frame_s
-
-    def _last_mcu_report_s(self) -> float | None:
-        return self._mcu_history[-1][0] if self._mcu_history else None
-
-    def following_error_steps(self) -> float | None:
-        """Largest gap (steps) between where the camera saw a joint and where the MCU said
-        its motor was when that frame was captured: comparing with the MCU's latest count
-        instead would count the camera's latency as error."""
-        stack = self._motion.stack
-        latest = self._latest_joints() if self._latest_joints is not None else None
-        if stack is None or latest is None or not self.controller.calibrated:
-            return None
-        capture_s, seen = latest
-        if capture_s <= self.controller.declared_at_s:
-            # Exposed before the counts were last declared (calibration's end, a lost-step
-            # correction): its nearest report counts in the old frame.
-            return None
-        counts = self._mcu_counts_at(capture_s)
-        if counts is None:
-            return None
-        cam = camera_counts(self.controller.steps, seen)
-        gaps = [abs(counts[c] - v) for c, v in cam.items() if c in counts]
-        return max(gaps) if gaps else None
+        self._camera = camera
+        self.tasks = TaskSlot(machine, self._plan_id, supervisor, cfg.task_end_timeout_s)
+        self.shutdown = ShutdownPath(machine, journal, _MotionLatch(self), self.tasks.end)
+        self.watch = Watch(cfg, machine, motion, bus, journal, self.shutdown, camera)
+        self.safety = SafetyMonitors(machine, self._safety_trip, self.watch.monitors(lag_probe))
 
     # ----------------------------------------------------------------- lifecycle
     async def start(self) -> None:
         self._base = self._kin.steps
         self._supervisor.spawn("procedure.safety", self.safety.run())
-        self._supervisor.spawn("procedure.motion_faults", self._follow_motion_faults())
-        self._supervisor.spawn("procedure.mcu_faults", self._follow_mcu_faults())
+        if self._camera:
+            self._supervisor.spawn("procedure.camera", self.watch.follow_camera())
+        self._supervisor.spawn("procedure.motion_faults", self.watch.follow_motion_faults())
+        self._supervisor.spawn("procedure.mcu_faults", self.watch.follow_mcu_faults())
 
     async def stop(self) -> None:
-        await self._end_task()
+        await self.tasks.end()
 
     async def halt_for_exit(self, reason: str, still_timeout_s: float = 1.0) -> bool:
         """The daemon is going away (SIGTERM, SIGINT, a failed start): latch motion, STOP
@@ -192,16 +116,20 @@ class ProcedureService:
         # The shutdown path's latch, without its state change: the journal's last transition
         # must still say where the procedure was (a needle in stays in on restart).
         self._on_trip(reason)
-        stack = self._motion.stack
+        controller = self._motion.controller
         await self._halt(reason)
-        await self._end_task()
-        still = stack is None or await stack.controller.wait_still(still_timeout_s)
+        await self.tasks.end()
+        still = controller is None or await controller.wait_still(still_timeout_s)
         if not still:
             log.error("MCU did not report still before exit", extra={"reason": reason})
         return still
 
     def health(self) -> dict[str, Any]:
         return {"ok": self.machine.state != State.FAULT, "detail": self.machine.state.value}
+
+    @property
+    def journal(self) -> Journal:
+        return self._journal
 
     @property
     def plan(self) -> Plan | None:
@@ -214,6 +142,9 @@ class ProcedureService:
             self._plan = plan
             self._bus.publish(PLAN_TOPIC, PlanChange(plan))
 
+    def _plan_id(self) -> str | None:
+        return self.plan.plan_id if self.plan is not None else None
+
     def _revolute(self) -> frozenset[str]:
         model = self._kin.model
         if model is None:
@@ -222,12 +153,13 @@ class ProcedureService:
 
     @property
     def controller(self) -> MotionController:
-        if self._motion.stack is None:
+        controller = self._motion.controller
+        if controller is None:
             raise RequestError("motion is not running")
-        return self._motion.stack.controller
+        return controller
 
     async def _halt(self, reason: str) -> None:
-        if self._motion.stack is None:
+        if self._motion.controller is None:
             return
         try:
             await self.controller.halt()
@@ -236,119 +168,15 @@ class ProcedureService:
             # 500 ms of the host's last frame. Never let this end the caller's task.
             log.error("halt not delivered", extra={"reason": str(exc)})
 
-    async def _follow_motion_faults(self) -> None:
-        sub = self._bus.subscribe(motion_events.FAULT.name)
-        async for event in sub:
-            fault: motion_events.MotionFault = event.payload
-            moving = self.machine.state in MOVING
-            if moving:
-                await self.shutdown(
-                    "fault", fault.reason, "motion", position_lost=fault.position_lost
-                )
-            elif fault.position_lost:
-                await self.machine.lose_position(f"motion: {fault.reason}")
-
-    def _mcu_counts_at(self, t_s: float) -> dict[int, int] | None:
-        """The MCU's reported counts nearest to loop time ``t_s`` (from the last 2 s)."""
-        if not self._mcu_history:
-            return None
-        received_s, counts = min(self._mcu_history, key=lambda h: abs(h[0] - t_s))
-        return counts if abs(received_s - t_s) < 0.1 else None
-
-    async def _follow_mcu_faults(self) -> None:
-        """Faults the MCU latches on its own (e-stop button, watchdog), moving or not; and
-        the history of reported counts the following-error monitor compares against."""
-        sub = self._bus.subscribe(motion_events.STATE.name, maxsize=64)
-        previous: frozenset[str] = frozenset()
-        first = True
-        async for event in sub:
-            state: motion_events.McuState = event.payload
-            self._mcu_history.append((state.received_s, dict(enumerate(state.position_steps))))
-            faults = frozenset(state.faults)
-            new = faults - previous
-            previous = faults
-            if first:
-                first = False
-                if faults and faults <= HOST_LOSS_FAULTS:
-                    await self._clear_host_loss(faults)
-                    continue
-            if not new or self.machine.state in (State.FAULT, State.ESTOP):
-                continue
-            if "ESTOP" in new:
-                await self.shutdown(
-                    "estop",
-                    "e-stop button pressed (MCU input)",
-                    "estop_input",
-                    details={"interface": "estop_input"},
-                )
-            else:
-                await self.shutdown("fault", f"MCU fault: {', '.join(sorted(new))}", "mcu")
-
-    async def _clear_host_loss(self, faults: frozenset[str]) -> None:
-        """The MCU's first report to this run says its watchdog stopped every channel when
-        the last host went away (a kill -9, a crash): the robot is holding, which is what
-        that fault is for. It is history, not a hazard of this run: journaled, then cleared
-        on the MCU. The procedure's own recovery already knows the run ended uncleanly."""
-        await self._journal.append("mcu.fault_at_connect", {"faults": sorted(faults)})
-        log.warning(
-            "MCU held a host-loss fault from before this run", extra={"faults": sorted(faults)}
-        )
-        try:
-            await self.controller.reset_fault()
-        except MotionError as exc:
-            await self.shutdown("fault", f"MCU fault at connect not cleared: {exc}", "mcu")
-
-    def _ticket(self) -> _Ticket:
-        self._epoch += 1
-        return _Ticket(self._epoch, self.machine.state, self.plan.plan_id if self.plan else None)
-
-    def _still_current(self, ticket: _Ticket) -> bool:
-        """No trip, no other task since ``ticket``; same state, same plan."""
-        plan_id = self.plan.plan_id if self.plan else None
-        return (
-            ticket.epoch == self._epoch
-            and self.machine.state == ticket.state
-            and plan_id == ticket.plan_id
-        )
-
-    async def _fire_if_current(self, ticket: _Ticket, trigger: str, cause: str) -> None:
-        """A task's outcome, applied only while the task is current. A latch landing while
-        the transition is being journaled supersedes it (the machine journals that): the
-        task just ends, it has not failed."""
-        if not self._still_current(ticket):
-            return
-        try:
-            await self.machine.fire(trigger, cause)
-        except WrongState:
-            if self._still_current(ticket):
-                raise
-
-    async def _spawn(self, name: str, coro: Any) -> None:
-        # Never two: a task left over (it should not be) is ended before the next starts.
-        await self._end_task()
-        self._task = self._supervisor.spawn(name, coro, forever=False)
-
-    async def _end_task(self) -> None:
-        """Cancel the running procedure task and wait (bounded) until it has ended."""
-        task = self._task
-        if task is None or task.done() or task is asyncio.current_task():
-            return
-        task.cancel()
-        _, pending = await asyncio.wait({task}, timeout=self.cfg.task_end_timeout_s)
-        if pending:
-            # Motion is latched, so it cannot move the robot; say that it hangs.
-            log.error("procedure task did not end", extra={"task": task.get_name()})
-
     # ----------------------------------------------------------------- STOP / reset
     def _on_trip(self, cause: str) -> None:
         """The shutdown path's step 2, synchronous: latch the controller; every running
         task's result is stale from here, even one that outlives its cancellation."""
-        self._epoch += 1
-        stack = self._motion.stack
-        if stack is not None:
-            stack.controller.latch_halt(cause)
-        task = self._task
-        if task is not None and not task.done() and task.get_name() == "procedure.calibration":
+        self.tasks.invalidate()
+        controller = self._motion.controller
+        if controller is not None:
+            controller.latch_halt(cause)
+        if self.tasks.running == "procedure.calibration":
             self.calibration_error = f"calibration ended by {cause}"
 
     async def _safety_trip(self, reason: str, source: str, position_lost: bool) -> None:
@@ -370,11 +198,11 @@ class ProcedureService:
             raise WrongState(self.machine.state, "reset")
         # The shutdown that latched must have ended its task before motion is unlatched.
         await self.shutdown.settled()
-        await self._end_task()
-        if self._motion.stack is not None and self._motion.stack.link.connected.is_set():
+        await self.tasks.end()
+        if self._motion.connected:
             # Clears the host's latch and the MCU's (refused while the e-stop is pressed).
             await self.controller.reset_fault()
-        if self._motion.stack is not None and not self.controller.calibrated:
+        if self._motion.controller is not None and not self.controller.calibrated:
             self.machine.position_known = False
         self.plan = None
         await self.machine.reset(actor)
@@ -382,15 +210,15 @@ class ProcedureService:
     # ----------------------------------------------------------------- calibration
     def _require_motion_ready(self) -> None:
         """Refuse to start a move that the safety monitors would stop at once."""
-        if self._motion.stack is None or not self._motion.stack.link.connected.is_set():
+        if not self._motion.connected:
             raise RequestError("the MCU is not connected")
         if self.controller.fault is not None:
             raise RequestError(f"motion fault latched: {self.controller.fault}; reset first")
         if self.controller.halted is not None:
             raise RequestError(f"motion latched by {self.controller.halted}; reset first")
-        if self._latest_frame_s is None:
+        if not self._camera:
             raise RequestError("no camera configured: calibration and positioning need it")
-        seen = self._latest_frame_s()
+        seen = self.watch.frame_capture_s()
         age_ms = None if seen is None else (asyncio.get_running_loop().time() - seen) * 1e3
         if age_ms is None or age_ms > self.cfg.camera_max_age_ms:
             raise RequestError(
@@ -402,12 +230,7 @@ class ProcedureService:
     async def start_calibration(self, actor: str) -> None:
         if not self.machine.can("calibrate"):
             raise WrongState(self.machine.state, "calibrate")
-        stack = self._motion.stack
-        if (
-            stack is not None
-            and stack.link.connected.is_set()
-            and (self.controller.fault or self.controller.halted)
-        ):
+        if self._motion.connected and (self.controller.fault or self.controller.halted):
             # The procedure was reset by a clinician while the MCU was unreachable; this
             # clinician request clears the motion latch that reset could not (refused by the
             # MCU while its e-stop is pressed).
@@ -416,9 +239,9 @@ class ProcedureService:
         await self.machine.fire("calibrate", f"requested by {actor}", actor)
         self.plan = None
         self.calibration_error = None
-        await self._spawn("procedure.calibration", self._calibrate(self._ticket()))
+        await self.tasks.spawn("procedure.calibration", self._calibrate(self.tasks.ticket()))
 
-    async def _calibrate(self, ticket: _Ticket) -> None:
+    async def _calibrate(self, ticket: Ticket) -> None:
         loop = asyncio.get_running_loop()
         t0 = loop.time()
         model = self._kin.model
@@ -432,17 +255,17 @@ class ProcedureService:
         except MoveStopped:
             return  # STOP or a fault ended it; that path has set the state
         except (CalibrationError, MeasurementError, MotionError) as exc:
-            if not self._still_current(ticket):
+            if not self.tasks.still_current(ticket):
                 return  # a shutdown ended it; the shutdown's record says why
             self.calibration_error = str(exc)
             await self._journal.append("calibration.failed", {"reason": str(exc)})
-            if self._still_current(ticket):
+            if self.tasks.still_current(ticket):
                 try:
                     await self._halt(str(exc))
                 finally:
-                    await self._fire_if_current(ticket, "calibration_failed", str(exc))
+                    await self.tasks.fire_if_current(ticket, "calibration_failed", str(exc))
             return
-        if not self._still_current(ticket):
+        if not self.tasks.still_current(ticket):
             # The zeros reached the MCU but a shutdown ended the calibration before its
             # result was taken: the planner and the controller would disagree on them.
             self.controller.forget_position()
@@ -451,7 +274,7 @@ class ProcedureService:
         self.calibration = result
         self._kin.use_step_model(self.controller.steps)
         await self._journal.append("calibration.result", result.as_dict())
-        await self._fire_if_current(ticket, "calibration_done", "zeros verified and set")
+        await self.tasks.fire_if_current(ticket, "calibration_done", "zeros verified and set")
 
     def _base_steps(self) -> StepModel:
         # Always calibrate from the configured model, never from an earlier calibration.
@@ -475,7 +298,7 @@ class ProcedureService:
         if not self.machine.can("plan"):
             raise WrongState(self.machine.state, "plan")
         current = None
-        if self._motion.stack is not None:
+        if self._motion.controller is not None:
             current = self.controller.reported_joints()
         if entry_mm is None:
             step_plan = await self._kin.plan_target(target_mm, current, rule)
@@ -520,7 +343,7 @@ class ProcedureService:
 
     def current_needle_pose_robot(self) -> np.ndarray | None:
         """The needle line where it crosses the skin (z = 0), z axis into the patient."""
-        if self._motion.stack is None or not self.controller.calibrated:
+        if self._motion.controller is None or not self.controller.calibrated:
             return None
         joints = self.controller.reported_joints()
         return None if joints is None else self.needle.pose_at_skin(joints)
@@ -535,22 +358,22 @@ class ProcedureService:
             raise RequestError("the robot is not calibrated")
         await self.machine.fire("approve", f"plan {plan_id} approved by {actor}", actor)
         self.last_position = None
-        await self._spawn("procedure.positioning", self._position(plan, self._ticket()))
+        await self.tasks.spawn("procedure.positioning", self._position(plan, self.tasks.ticket()))
 
-    async def _position(self, plan: Plan, ticket: _Ticket) -> None:
+    async def _position(self, plan: Plan, ticket: Ticket) -> None:
         try:
             result = await Positioner(self.controller, self._observer, self.cfg).run(plan.step_plan)
         except MoveStopped:
-            await self._fire_if_current(ticket, "positioning_stopped", "move ended early")
+            await self.tasks.fire_if_current(ticket, "positioning_stopped", "move ended early")
             return
         except (PositioningError, MeasurementError, MotionError) as exc:
-            if not self._still_current(ticket):
+            if not self.tasks.still_current(ticket):
                 return  # a shutdown ended it; the shutdown's record says why
             await self._journal.append("positioning.failed", {"reason": str(exc)})
-            if self._still_current(ticket):
+            if self.tasks.still_current(ticket):
                 await self.shutdown("fault", str(exc), "positioning")
             return
-        if not self._still_current(ticket):
+        if not self.tasks.still_current(ticket):
             return
         tip = self.needle.tip_mm(result.measured_joints, plan.step_plan)
         error_mm = float(np.linalg.norm(tip - np.asarray(plan.target_robot_mm)))
@@ -559,7 +382,7 @@ class ProcedureService:
         await self._journal.append(
             "positioning.result", {"plan_id": plan.plan_id, **result.as_dict()}
         )
-        await self._fire_if_current(ticket, "positioning_done", f"plan {plan.plan_id} reached")
+        await self.tasks.fire_if_current(ticket, "positioning_done", f"plan {plan.plan_id} reached")
 
     # ----------------------------------------------------------------- insertion
     def guidance(self) -> dict[str, Any]:

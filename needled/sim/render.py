@@ -20,32 +20,14 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from needled.sim.optics import SensorNoise, camera_pose, smooth_field
 from needled.sim.scene import BodyFace, body_faces, face_points_robot
 from needled.sim.settings import SimCameraConfig
 from needled.vision.frame import Frame, Intrinsics
 from needled.vision.markers import MarkerModel, MarkerPose
 
 SUPERSAMPLE = 4
-NOISE_BANK = 4
-NOISE_PAD = 64
 JointsAt = Callable[[float], Mapping[str, float]]
-
-
-def camera_pose(cfg: SimCameraConfig) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """(R_robot_camera, t_robot_camera in m): camera looking down, then tilted."""
-
-    def rot(axis: int, deg: float) -> NDArray[np.float64]:
-        a = math.radians(deg)
-        c, s = math.cos(a), math.sin(a)
-        i, j = [(1, 2), (0, 2), (0, 1)][axis]
-        r = np.eye(3)
-        r[i, i], r[j, j] = c, c
-        r[i, j], r[j, i] = (-s, s) if axis != 1 else (s, -s)
-        return r
-
-    down = np.diag([1.0, -1.0, -1.0])
-    R = down @ rot(0, cfg.tilt_x_deg) @ rot(1, cfg.tilt_y_deg) @ rot(2, cfg.yaw_deg)
-    return R, np.asarray(cfg.position_mm, dtype=float) / 1000.0
 
 
 @dataclass
@@ -54,15 +36,6 @@ class _Occlusion:
     angle_rad: float
     frac: float
     until_s: float
-
-
-def _smooth_field(rng: np.random.Generator, shape: tuple[int, int], sigma_px: float) -> NDArray:
-    """Unit-variance Gaussian noise with a Gaussian correlation of ``sigma_px``."""
-    f: NDArray[Any] = rng.standard_normal(shape).astype(np.float32)
-    if sigma_px > 0:
-        f = cv2.GaussianBlur(f, (0, 0), sigma_px)
-        f = f / max(float(f.std()), 1e-9)
-    return f
 
 
 class SimRenderer:
@@ -109,25 +82,12 @@ class SimRenderer:
         ang = rng.uniform(0, 2 * np.pi)
         ramp = (np.cos(ang) * (2 * u / w - 1) + np.sin(ang) * (2 * v / h - 1)) / math.sqrt(2)
         self._illum = (1.0 + cfg.light_gradient_frac * ramp).astype(np.float32)
-        texture = 6.0 * _smooth_field(rng, (h, w), 1.5) + 8.0 * _smooth_field(rng, (h, w), 25.0)
+        texture = 6.0 * smooth_field(rng, (h, w), 1.5) + 8.0 * smooth_field(rng, (h, w), 25.0)
         tint = np.array([1.08, 1.04, 0.92], dtype=np.float32)  # faint blue-green drape
         drape = (cfg.drape_8bit + texture)[..., None] * tint * self._illum[..., None]
         self._drape = np.clip(drape, 0, 255).astype(np.uint8)
         self._draw_clutter()
-        bank = (
-            rng.standard_normal((NOISE_BANK, h + NOISE_PAD, w + NOISE_PAD, 3))
-            * cfg.pixel_noise_8bit
-        ).round()
-        self._noise_pos = np.clip(bank, 0, 255).astype(np.uint8)
-        self._noise_neg = np.clip(-bank, 0, 255).astype(np.uint8)
-        self._depth_fields = np.stack(
-            [
-                _smooth_field(rng, (h + NOISE_PAD, w + NOISE_PAD), cfg.depth_correlation_px)
-                for _ in range(NOISE_BANK)
-            ]
-        )
-        # Intel: RMS (mm) = z^2 * subpixel / (f * baseline), z in mm.
-        self._depth_k = cfg.depth_subpixel / (cfg.depth_fx_px * cfg.depth_baseline_mm)
+        self._noise = SensorNoise(cfg, rng, h, w)
 
     def _keep_out(self) -> NDArray[Any]:
         """Image mask of the robot (all body faces at zero and at the side ranges)."""
@@ -354,9 +314,9 @@ class SimRenderer:
         gain = 1.0 + cfg.light_swing_frac * math.sin(2 * math.pi * t_s / cfg.light_period_s)
         lut = np.clip(np.arange(256) * gain, 0, 255).astype(np.uint8)
         cv2.LUT(colour, lut, dst=colour)
-        self._add_pixel_noise(colour)
+        self._noise.add_pixel_noise(colour)
         return Frame(
-            seq, t_s, colour, self._depth_noise(depth_mm), self.intrinsics, cfg.depth_unit_mm
+            seq, t_s, colour, self._noise.depth(depth_mm), self.intrinsics, cfg.depth_unit_mm
         )
 
     def _composite_marker(
@@ -402,31 +362,3 @@ class SimRenderer:
         solid = (cov_m + cov_h) > 0.5
         dpatch[solid] = dpl[solid]
         dpatch[cov_o > 0.5] = dpl[cov_o > 0.5] - 20.0 if dpl.size else 0.0
-
-    def _add_pixel_noise(self, colour: NDArray[Any]) -> None:
-        if self.cfg.pixel_noise_8bit <= 0:
-            return
-        h, w = colour.shape[:2]
-        k = int(self._rng.integers(NOISE_BANK))
-        oy, ox = (int(v) for v in self._rng.integers(0, NOISE_PAD, 2))
-        cv2.add(colour, self._noise_pos[k, oy : oy + h, ox : ox + w], dst=colour)
-        cv2.subtract(colour, self._noise_neg[k, oy : oy + h, ox : ox + w], dst=colour)
-
-    def _depth_noise(self, depth_mm: NDArray[Any]) -> NDArray[Any]:
-        cfg = self.cfg
-        h, w = depth_mm.shape
-        k = int(self._rng.integers(NOISE_BANK))
-        oy, ox = (int(v) for v in self._rng.integers(0, NOISE_PAD, 2))
-        field = self._depth_fields[k, oy : oy + h, ox : ox + w]
-        noisy = depth_mm * depth_mm
-        noisy *= np.float32(self._depth_k)
-        noisy *= field
-        noisy += depth_mm
-        # The unit's systematic scale error, then counts of depth_unit_mm.
-        noisy *= np.float32((1.0 + cfg.depth_scale_error_frac) / cfg.depth_unit_mm)
-        out = np.clip(np.rint(noisy), 0, 65535).astype(np.uint16)
-        n_bad = int(cfg.depth_invalid_frac * h * w)
-        if n_bad:
-            idx = self._rng.integers(0, h * w, n_bad)
-            out.reshape(-1)[idx] = 0
-        return out

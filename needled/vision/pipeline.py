@@ -28,7 +28,8 @@ from needled.vision.frame import Frame
 from needled.vision.markers import MarkerModel
 from needled.vision.measure import JointReading, JointSolver, points_from_observations
 from needled.vision.settings import VisionConfig
-from needled.vision.track import Observation, make_tracker
+from needled.vision.track import Observation
+from needled.vision.trackers import make_tracker
 
 log = logging.getLogger("needled.vision")
 

@@ -118,9 +118,9 @@ class DetectConfig(Section):
 
 
 class TrackConfig(Section):
-    """Tracker choice. "ours" = detection in a predicted ROI + constant-velocity Kalman."""
+    """Tracker choice. "roi_kalman" = detection in a predicted ROI + constant-velocity Kalman."""
 
-    tracker: Literal["ours", "kcf", "csrt", "mosse", "medianflow"] = "ours"
+    tracker: Literal["roi_kalman", "kcf", "csrt", "mosse", "medianflow"] = "roi_kalman"
     # Thesis policy for the OpenCV trackers: re-detect every N frames and on failure.
     redetect_every_frames: int = Field(default=200, ge=1, le=100_000)
     # ROI half-size = marker radius + margin + gain * predicted position sigma.

@@ -1,6 +1,6 @@
 """Marker trackers behind one interface, chosen by ``[vision.track] tracker``.
 
-- ``ours``: detection inside a region of interest around each marker's prediction, with a
+- ``roi_kalman``: detection inside a region of interest around each marker's prediction, with a
   constant-velocity Kalman filter per marker on the image centre (u, v), and a filter on
   the plane the marker moves in for its depth. The ROI crop is what makes it fast (a few
   thousand pixels per marker instead of the 1280 x 720 frame); the depth filter is what
@@ -16,10 +16,9 @@ Every tracker returns, per marker name, an ``Observation`` in full-image pixels.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 from needled.vision.detect import (
@@ -30,7 +29,6 @@ from needled.vision.detect import (
     detect_colour,
 )
 from needled.vision.frame import Frame
-from needled.vision.measure import marker_depth_mm
 from needled.vision.settings import DetectConfig, MeasureConfig, TrackConfig
 
 
@@ -149,10 +147,10 @@ def _sigma_px(tr: _Track) -> float:
     return math.sqrt(max(tr.ku.P[0, 0], tr.kv.P[0, 0]))
 
 
-class OursTracker:
+class RoiKalmanTracker:
     """ROI detection around the prediction + per-marker Kalman filters."""
 
-    name = "ours"
+    name = "roi_kalman"
 
     def __init__(
         self,
@@ -333,115 +331,3 @@ class OursTracker:
         return Observation(
             tr.cls.name, float(tr.ku.x[0]), float(tr.kv.x[0]), sig, tr.radius_px, z, zs, status
         )
-
-
-_CV_FACTORIES: dict[str, str] = {
-    "kcf": "TrackerKCF_create",
-    "csrt": "TrackerCSRT_create",
-    "mosse": "TrackerMOSSE_create",
-    "medianflow": "TrackerMedianFlow_create",
-}
-
-
-# Box side / marker diameter handed to each OpenCV tracker: the best of 1.0, 1.2, 1.6, 2.5
-# on a simulated translation sweep, so every baseline runs at its own best. MedianFlow
-# wants the tight thesis box (context points are static and hold it back); MOSSE cannot
-# initialise on a bare disc and needs context.
-BOX_SCALE = {"kcf": 1.2, "csrt": 1.2, "mosse": 2.5, "medianflow": 1.0}
-
-
-def _cv_factory(kind: str) -> Callable[[], object]:
-    # cv2.legacy has all four (MOSSE and MedianFlow exist only there), as the thesis used.
-    factory: Callable[[], object] = getattr(cv2.legacy, _CV_FACTORIES[kind])
-    return factory
-
-
-class CvTracker:
-    """An OpenCV multi-tracker with the thesis's re-detection policy."""
-
-    def __init__(
-        self,
-        kind: str,
-        markers: Sequence[MarkerClass],
-        bands: ColourBands,
-        dcfg: DetectConfig,
-        mcfg: MeasureConfig,
-        tcfg: TrackConfig,
-        box_scale: float | None = None,
-    ) -> None:
-        if kind not in _CV_FACTORIES:
-            raise ValueError(f"unknown tracker {kind!r}")
-        self.name = kind
-        self.box_scale = BOX_SCALE[kind] if box_scale is None else box_scale
-        self._factory = _cv_factory(kind)
-        self.markers = list(markers)
-        self.bands, self.dcfg, self.mcfg, self.tcfg = bands, dcfg, mcfg, tcfg
-        self._trackers: dict[str, object] = {}
-        self._radius: dict[str, float] = {}
-        self._since_detect = 0
-        self.failures = 0  # tracker-reported failures (each forces a re-detection)
-        self.redetections = 0
-
-    def reset(self) -> None:
-        self._trackers.clear()
-
-    def _detect(self, frame: Frame) -> dict[str, Observation]:
-        self.redetections += 1
-        self._trackers.clear()
-        self._since_detect = 0
-        out = {}
-        for name, det in detect_all(frame, self.markers, self.bands, self.dcfg, self.mcfg).items():
-            # A square box around the detected disc, box_scale x its diameter.
-            s = self.box_scale * 2.0 * det.major_px
-            box = (det.u_px + 0.5 - s / 2, det.v_px + 0.5 - s / 2, s, s)
-            t = self._factory()
-            t.init(frame.colour_bgr, box)  # type: ignore[attr-defined]
-            self._trackers[name] = t
-            self._radius[name] = det.major_px
-            out[name] = Observation(
-                name,
-                det.u_px,
-                det.v_px,
-                self.tcfg.kalman_measurement_px,
-                det.major_px,
-                det.depth_mm,
-                det.depth_sigma_mm,
-                "ok",
-            )
-        return out
-
-    def update(self, frame: Frame) -> dict[str, Observation]:
-        self._since_detect += 1
-        # Markers not found are retried at the next periodic re-detection (the thesis
-        # re-initialised on failure and every 200 frames, nothing more).
-        if not self._trackers or self._since_detect >= self.tcfg.redetect_every_frames:
-            return self._detect(frame)
-        out: dict[str, Observation] = {}
-        for name, t in self._trackers.items():
-            ok, box = t.update(frame.colour_bgr)  # type: ignore[attr-defined]
-            if not ok:
-                self.failures += 1
-                return self._detect(frame)
-            x, y, w, h = box
-            # Box centre in pixel-centre coordinates (pixel i spans i-0.5 .. i+0.5).
-            u, v = x + w / 2.0 - 0.5, y + h / 2.0 - 0.5
-            dz = marker_depth_mm(frame, u, v, self._radius[name], self.mcfg)
-            z, zs = dz if dz is not None else (None, None)
-            out[name] = Observation(name, u, v, 1.0, self._radius[name], z, zs, "ok")
-        return out
-
-
-Tracker = OursTracker | CvTracker
-
-
-def make_tracker(
-    kind: str,
-    markers: Sequence[MarkerClass],
-    bands: ColourBands,
-    dcfg: DetectConfig,
-    mcfg: MeasureConfig,
-    tcfg: TrackConfig,
-) -> Tracker:
-    if kind == "ours":
-        return OursTracker(markers, bands, dcfg, mcfg, tcfg)
-    return CvTracker(kind, markers, bands, dcfg, mcfg, tcfg)

@@ -247,8 +247,8 @@ async def test_a_journal_failure_latches_fault_through_the_one_shutdown_path(
             await journal.append("test.record", {})
         await asyncio.sleep(0.05)
         assert daemon.state == "FAULT"
-        assert daemon.procedure.latched_reason is not None
-        assert daemon.procedure.latched_reason.startswith("journal: ")
+        assert daemon.service.machine.latched_reason is not None
+        assert daemon.service.machine.latched_reason.startswith("journal: ")
         # Tripped once: the shutdown's own record failing did not trip it again.
         await daemon.service.shutdown.settled()
         assert daemon.service.shutdown.trips == 1

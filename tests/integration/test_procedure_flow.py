@@ -93,16 +93,16 @@ async def test_calibrate_plan_approve_position_insert_retract(
     # A frame exposed before calibration declared the counts is in the power-up count frame:
     # the following-error check must not compare it (it once tripped the first move).
     svc = d.service
-    latest = svc._latest_joints
-    assert latest is not None and latest() is not None
+    latest = svc.watch.latest_seen  # what the camera's measurements on the bus last said
+    assert latest is not None
     try:
         before = svc.controller.declared_at_s - 0.01
-        svc._latest_joints = lambda: (before, {"Joint_0": 0.5})
-        assert svc.following_error_steps() is None
-        svc._latest_joints = lambda: (before + 0.02, {"Joint_0": 0.5})
-        assert (svc.following_error_steps() or 0.0) > 50.0  # 0.5 rad from the counts
+        svc.watch.latest_seen = (before, {"Joint_0": 0.5})
+        assert svc.watch.following_error_steps() is None
+        svc.watch.latest_seen = (before + 0.02, {"Joint_0": 0.5})
+        assert (svc.watch.following_error_steps() or 0.0) > 50.0  # 0.5 rad from the counts
     finally:
-        svc._latest_joints = latest
+        svc.watch.latest_seen = latest
 
     plan = await _plan(c, [12, -6, -40])
     assert plan["reachable"] and plan["predicted_tip_error_mm"] < 0.1
@@ -115,7 +115,7 @@ async def test_calibrate_plan_approve_position_insert_retract(
     assert r.status_code == 202
     following: list[float] = []
     while d.state == "POSITIONING":  # the safety monitor's view while the robot moves
-        gap = d.service.following_error_steps()
+        gap = d.service.watch.following_error_steps()
         if gap is not None:
             following.append(gap)
         await asyncio.sleep(0.05)
@@ -210,7 +210,7 @@ async def test_link_loss_mid_move_faults_and_requires_recalibration(
     )
     assert r.status_code == 200
     assert await _wait_state(c, "POSITIONING", 10) == "FAULT"
-    assert d.procedure.position_known is False
+    assert d.service.machine.position_known is False
     r = await c.post(
         "/api/v1/sim/faults", headers=SERVICE, json={"kind": "link_bytes", "drop_probability": 0.0}
     )

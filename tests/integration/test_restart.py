@@ -299,8 +299,8 @@ async def test_a_journal_ending_mid_procedure_restarts_safe_in_process(
         await d.start()
         try:
             assert d.state == expect
-            assert d.procedure.recovery is not None
-            assert d.procedure.recovery["previous_state"] == "FAULT"
-            assert d.procedure.recovery["clean_stop"] is False
+            assert d.service.machine.recovery is not None
+            assert d.service.machine.recovery["previous_state"] == "FAULT"
+            assert d.service.machine.recovery["clean_stop"] is False
         finally:
             await d.stop()

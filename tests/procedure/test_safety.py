@@ -14,7 +14,7 @@ from needled.procedure.safety import (
     FreshnessMonitor,
     LoopLagMonitor,
     Monitor,
-    SafetySupervisor,
+    SafetyMonitors,
     ThresholdMonitor,
 )
 from needled.procedure.shutdown import ShutdownPath
@@ -45,7 +45,7 @@ def _safety(
     halt: Halt,
     monitors: list[Monitor],
     period_ms: float = 20,
-) -> SafetySupervisor:
+) -> SafetyMonitors:
     async def no_task() -> None:
         return None
 
@@ -54,7 +54,7 @@ def _safety(
     async def trip(reason: str, source: str, position_lost: bool) -> None:
         await path("fault", reason, source, position_lost=position_lost)
 
-    return SafetySupervisor(m, trip, monitors, period_ms)
+    return SafetyMonitors(m, trip, monitors, period_ms)
 
 
 async def _moving_machine(tmp_path: Path) -> tuple[Journal, ProcedureMachine]:

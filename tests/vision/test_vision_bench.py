@@ -16,11 +16,11 @@ REPO = Path(__file__).resolve().parents[2]
 
 
 def test_bench_prints_one_json_object(capsys) -> None:
-    rc = bench.main(["--json", "--runs", "1", "--frames", "12", "--trackers", "ours,kcf"])
+    rc = bench.main(["--json", "--runs", "1", "--frames", "12", "--trackers", "roi_kalman,kcf"])
     assert rc == 0
     out = json.loads(capsys.readouterr().out)
     rows = {r["tracker"]: r for r in out["trackers"]}
-    assert set(rows) == {"ours", "kcf"}
+    assert set(rows) == {"roi_kalman", "kcf"}
     for r in rows.values():
         for key in (
             "rms_mm",
@@ -32,7 +32,7 @@ def test_bench_prints_one_json_object(capsys) -> None:
         ):
             assert key in r
         assert r["runs"] == 2 and r["median_frame_ms"] > 0
-    assert rows["ours"]["failures"] == 0 and rows["ours"]["rms_mm"] < 0.5
+    assert rows["roi_kalman"]["failures"] == 0 and rows["roi_kalman"]["rms_mm"] < 0.5
     assert out["setup"]["frame_px"] == [1280, 720] and "speedup_vs_kcf" in out
 
 

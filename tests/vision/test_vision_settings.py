@@ -11,7 +11,7 @@ from needled.vision.settings import DetectConfig, TrackConfig, VisionConfig
 
 def test_defaults_are_valid_and_frozen() -> None:
     cfg = VisionConfig()
-    assert cfg.camera.type == "realsense" and cfg.track.tracker == "ours"
+    assert cfg.camera.type == "realsense" and cfg.track.tracker == "roi_kalman"
     assert (cfg.camera.width_px, cfg.camera.height_px) == (1280, 720)
     with pytest.raises(ValidationError):
         cfg.jpeg_quality = 10  # type: ignore[misc]

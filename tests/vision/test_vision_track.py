@@ -1,4 +1,4 @@
-"""Trackers on rendered sequences: ours (ROI + Kalman) and the OpenCV baselines."""
+"""Trackers on rendered sequences: roi_kalman (ROI detection + Kalman) and the OpenCV baselines."""
 
 from __future__ import annotations
 
@@ -7,8 +7,10 @@ import math
 import numpy as np
 import pytest
 
+from needled.vision.cvtrack import CvTracker
 from needled.vision.measure import JointSolver, points_from_observations
-from needled.vision.track import CvTracker, OursTracker, make_tracker
+from needled.vision.track import RoiKalmanTracker
+from needled.vision.trackers import make_tracker
 
 
 def _sequence(r, n: int, speed_m_s: float = 0.01):
@@ -18,12 +20,12 @@ def _sequence(r, n: int, speed_m_s: float = 0.01):
     return [r.render(k / 30.0, q, k) for k in range(n)], q
 
 
-def test_ours_follows_moving_joints_accurately(
+def test_roi_kalman_follows_moving_joints_accurately(
     renderer_factory, markers, classes, bands, vcfg
 ) -> None:
     r = renderer_factory(seed=21, occlusion_probability=0.0)
     frames, q = _sequence(r, 30)
-    tracker = OursTracker(classes, bands, vcfg.detect, vcfg.measure, vcfg.track)
+    tracker = RoiKalmanTracker(classes, bands, vcfg.detect, vcfg.measure, vcfg.track)
     solver = JointSolver(markers, vcfg.pairs, vcfg.measure)
     radius = {s.name: s.radius_m for s in markers.specs}
     errors = []
@@ -37,13 +39,13 @@ def test_ours_follows_moving_joints_accurately(
 
 
 @pytest.mark.parametrize("frac", [0.35, 0.2])
-def test_ours_coasts_through_a_partial_occlusion(
+def test_roi_kalman_coasts_through_a_partial_occlusion(
     renderer_factory, classes, bands, vcfg, frac: float
 ) -> None:
     # 0.35 of the diameter hides a quarter of the disc. 0.2 hides only 7 % (the area test
     # lets it through) yet drags the centroid by 0.7 px (~0.3 mm): the shape test holds.
     r = renderer_factory(seed=22, occlusion_probability=0.0)
-    tracker = OursTracker(classes, bands, vcfg.detect, vcfg.measure, vcfg.track)
+    tracker = RoiKalmanTracker(classes, bands, vcfg.detect, vcfg.measure, vcfg.track)
     first = tracker.update(r.render(0.0, lambda t: {}, 0))["Joint_3_1"]
     r.occlude("Joint_3_1", angle_rad=0.5, frac=frac, until_s=0.2)
     hidden = [tracker.update(r.render(k / 30.0, lambda t: {}, k))["Joint_3_1"] for k in range(1, 5)]
@@ -79,7 +81,7 @@ def test_a_lost_marker_is_not_replaced_by_a_similar_neighbour(
     # Ref_1 and Ref_2 are both blue and only 9 % apart in size.
     r = renderer_factory(seed=24, occlusion_probability=0.0)
     tcfg = vcfg.track.model_copy(update={"search_every_frames": 1})
-    tracker = OursTracker(classes, bands, vcfg.detect, vcfg.measure, tcfg)
+    tracker = RoiKalmanTracker(classes, bands, vcfg.detect, vcfg.measure, tcfg)
     first = tracker.update(r.render(0.0, lambda t: {}, 0))
     del tracker.tracks["Ref_2"]  # as if it had been lost
     again = tracker.update(r.render(1 / 30, lambda t: {}, 1))
@@ -104,7 +106,7 @@ def test_a_coasting_track_does_not_take_a_neighbour_of_its_colour(
     # hidden) grows its search region until it covers Joint_1_1's disc; taking that disc
     # would read Joint_1_1's marker as Joint_3_1's from then on (seen in calibration).
     r = renderer_factory(seed=25, occlusion_probability=0.0)
-    tracker = OursTracker(classes, bands, vcfg.detect, vcfg.measure, vcfg.track)
+    tracker = RoiKalmanTracker(classes, bands, vcfg.detect, vcfg.measure, vcfg.track)
     first = tracker.update(r.render(0.0, lambda t: {}, 0))
     j31, j11 = tracker.tracks["Joint_3_1"], first["Joint_1_1"]
     # As if coasted for a while: predicted between the two discs, 40 px uncertain.
@@ -132,7 +134,7 @@ def test_a_disc_that_looks_different_after_a_move_is_measured_not_coasted(
         f = min(t / 2.0, 1.0)  # 2 s from home to far, then at rest
         return {j: f * v for j, v in far.items()}
 
-    tracker = OursTracker(classes, bands, vcfg.detect, vcfg.measure, vcfg.track)
+    tracker = RoiKalmanTracker(classes, bands, vcfg.detect, vcfg.measure, vcfg.track)
     seen = [tracker.update(r.render(k / 30.0, q, k)) for k in range(80)]
     at_rest = [s["Joint_1_1"].status for s in seen[-15:]]
     assert at_rest == ["ok"] * 15

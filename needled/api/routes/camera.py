@@ -16,7 +16,7 @@ BOUNDARY = "needled-frame"
 
 
 def _pipeline(request: Request) -> object:
-    vision = request.app.state.daemon.vision
+    vision = request.app.state.ctx.vision
     if vision is None or vision.pipeline is None:
         raise HTTPException(409, "vision is disabled in this configuration")
     return vision.pipeline

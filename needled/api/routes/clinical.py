@@ -62,7 +62,7 @@ class InsertionView(ApiModel):
 
 
 def _service(request: Request) -> Any:
-    return request.app.state.daemon.service
+    return request.app.state.ctx.service
 
 
 @router.post("/calibration", status_code=202, response_model=CalibrationView)

@@ -48,7 +48,7 @@ async def events(
 ) -> StreamingResponse:
     """SSE stream of bus events under ``topic`` (all when empty). Needs any valid token."""
     authenticate_request(request, token)
-    bus = request.app.state.daemon.bus
+    bus = request.app.state.ctx.bus
     sub = bus.subscribe(topic, maxsize=512)
 
     async def stream() -> AsyncIterator[bytes]:

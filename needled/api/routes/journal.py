@@ -39,7 +39,7 @@ async def query(
     after_id: int = Query(0, ge=0),
     limit: int = Query(200, ge=1, le=1000),
 ) -> JournalPage:
-    journal = request.app.state.daemon.journal
+    journal = request.app.state.ctx.journal
     rows = await journal.query(
         since_unix_s=since_unix_s,
         until_unix_s=until_unix_s,
@@ -59,7 +59,7 @@ async def export(
     _: Planner,
 ) -> StreamingResponse:
     """Every record, one JSON object per line, streamed in pages so memory stays flat."""
-    journal = request.app.state.daemon.journal
+    journal = request.app.state.ctx.journal
 
     async def lines() -> AsyncIterator[bytes]:
         after = 0

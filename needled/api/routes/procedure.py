@@ -32,7 +32,7 @@ class StopRequest(ApiModel):
 
 
 def _view(request: Request, principal: Principal) -> ProcedureView:
-    m = request.app.state.daemon.procedure
+    m = request.app.state.ctx.service.machine
     actions = [t for t in allowed_triggers(m.state) if principal.role in transition(t).roles]
     if m.state.value in ("FAULT", "ESTOP") and principal.at_least("clinician"):
         actions.append("reset")
@@ -81,19 +81,17 @@ async def stop(request: Request) -> ProcedureView:
     It latches before it reads anything it could choke on: no token, a wrong one, any body
     (any size, any content type, malformed) are all a STOP. The body's ``reason`` and the
     token's role, where there are any, only go to the journal with the caller's address."""
-    daemon = request.app.state.daemon
+    svc = request.app.state.ctx.service
     address = f"{request.client.host}:{request.client.port}" if request.client else "unknown"
     first = f"STOP via REST from {address}"
-    shutdown = daemon.service.trip("estop", first, "rest", details={"address": address})
+    shutdown = svc.trip("estop", first, "rest", details={"address": address})
     principal = _principal_or_none(request)
     reason = await _stop_reason(request)
     # Latched already; now the reason can say what the caller said, and who it was.
     who = f"{principal.role} {principal.token_id}" if principal else "no valid token"
-    daemon.procedure.refine_latched_reason(
-        f"rest: {first}", f"rest: {reason} (from {address}, {who})"
-    )
+    svc.machine.refine_latched_reason(f"rest: {first}", f"rest: {reason} (from {address}, {who})")
     await asyncio.shield(shutdown)
-    await daemon.journal.append(
+    await svc.journal.append(
         "stop.request",
         {
             "interface": "rest",
@@ -140,5 +138,5 @@ async def reset(
     principal: Clinician,
 ) -> ProcedureView:
     """Leave FAULT/ESTOP: READY if the position is still known, else UNCALIBRATED."""
-    await request.app.state.daemon.service.reset(principal.role)
+    await request.app.state.ctx.service.reset(principal.role)
     return _view(request, principal)

@@ -32,7 +32,7 @@ class FaultRequest(ApiModel):
 
 
 def _sim(request: Request) -> Any:
-    sim = getattr(request.app.state, "sim", None)
+    sim = request.app.state.ctx.sim
     if sim is None:
         raise HTTPException(409, "the simulated robot is not running")
     return sim
@@ -69,5 +69,5 @@ async def inject(request: Request, body: FaultRequest, _: Service) -> Any:
     args = body.model_dump(exclude_none=True)
     kind = args.pop("kind")
     reply = await _ask(request, "fault", kind=kind, **args)
-    await request.app.state.daemon.journal.append("sim.fault", body.model_dump())
+    await request.app.state.ctx.journal.append("sim.fault", body.model_dump())
     return reply

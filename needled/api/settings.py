@@ -1,0 +1,34 @@
+"""Configuration sections ``[api]`` (where the REST API and the panel listen) and ``[auth]``
+(bearer tokens, stored as SHA-256 hashes, mapped to the procedure's roles)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field, field_validator
+
+from needled.procedure.machine import Role
+from needled.settings_base import Section
+
+
+class ApiConfig(Section):
+    host: str = Field(default="127.0.0.1", min_length=1)
+    port: int = Field(default=8470, ge=0, le=65535)
+    static_dir: Path = Path("static")
+
+
+class TokenConfig(Section):
+    role: Role
+    sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
+
+
+class AuthConfig(Section):
+    tokens: tuple[TokenConfig, ...] = ()
+
+    @field_validator("tokens")
+    @classmethod
+    def _unique_hashes(cls, tokens: tuple[TokenConfig, ...]) -> tuple[TokenConfig, ...]:
+        seen = [t.sha256 for t in tokens]
+        if len(seen) != len(set(seen)):
+            raise ValueError("the same token hash is listed twice")
+        return tokens

@@ -1,0 +1,94 @@
+"""The simulated camera's optics: where it sits and looks, and the correlated noise fields
+its sensor and depth unit are drawn from."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from needled.sim.settings import SimCameraConfig
+
+
+def camera_pose(cfg: SimCameraConfig) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """(R_robot_camera, t_robot_camera in m): camera looking down, then tilted."""
+
+    def rot(axis: int, deg: float) -> NDArray[np.float64]:
+        a = math.radians(deg)
+        c, s = math.cos(a), math.sin(a)
+        i, j = [(1, 2), (0, 2), (0, 1)][axis]
+        r = np.eye(3)
+        r[i, i], r[j, j] = c, c
+        r[i, j], r[j, i] = (-s, s) if axis != 1 else (s, -s)
+        return r
+
+    down = np.diag([1.0, -1.0, -1.0])
+    R = down @ rot(0, cfg.tilt_x_deg) @ rot(1, cfg.tilt_y_deg) @ rot(2, cfg.yaw_deg)
+    return R, np.asarray(cfg.position_mm, dtype=float) / 1000.0
+
+
+def smooth_field(rng: np.random.Generator, shape: tuple[int, int], sigma_px: float) -> NDArray:
+    """Unit-variance Gaussian noise with a Gaussian correlation of ``sigma_px``."""
+    f: NDArray[Any] = rng.standard_normal(shape).astype(np.float32)
+    if sigma_px > 0:
+        f = cv2.GaussianBlur(f, (0, 0), sigma_px)
+        f = f / max(float(f.std()), 1e-9)
+    return f
+
+
+NOISE_BANK = 4
+NOISE_PAD = 64
+
+
+class SensorNoise:
+    """Pre-drawn banks of colour noise and correlated depth noise (drawn once: a frame takes
+    a random window of one), and the D435's depth error model applied per frame."""
+
+    def __init__(self, cfg: SimCameraConfig, rng: np.random.Generator, h: int, w: int) -> None:
+        self.cfg = cfg
+        self._rng = rng
+        bank = (
+            rng.standard_normal((NOISE_BANK, h + NOISE_PAD, w + NOISE_PAD, 3))
+            * cfg.pixel_noise_8bit
+        ).round()
+        self._noise_pos = np.clip(bank, 0, 255).astype(np.uint8)
+        self._noise_neg = np.clip(-bank, 0, 255).astype(np.uint8)
+        self._depth_fields = np.stack(
+            [
+                smooth_field(rng, (h + NOISE_PAD, w + NOISE_PAD), cfg.depth_correlation_px)
+                for _ in range(NOISE_BANK)
+            ]
+        )
+        # Intel: RMS (mm) = z^2 * subpixel / (f * baseline), z in mm.
+        self._depth_k = cfg.depth_subpixel / (cfg.depth_fx_px * cfg.depth_baseline_mm)
+
+    def add_pixel_noise(self, colour: NDArray[Any]) -> None:
+        if self.cfg.pixel_noise_8bit <= 0:
+            return
+        h, w = colour.shape[:2]
+        k = int(self._rng.integers(NOISE_BANK))
+        oy, ox = (int(v) for v in self._rng.integers(0, NOISE_PAD, 2))
+        cv2.add(colour, self._noise_pos[k, oy : oy + h, ox : ox + w], dst=colour)
+        cv2.subtract(colour, self._noise_neg[k, oy : oy + h, ox : ox + w], dst=colour)
+
+    def depth(self, depth_mm: NDArray[Any]) -> NDArray[Any]:
+        cfg = self.cfg
+        h, w = depth_mm.shape
+        k = int(self._rng.integers(NOISE_BANK))
+        oy, ox = (int(v) for v in self._rng.integers(0, NOISE_PAD, 2))
+        field = self._depth_fields[k, oy : oy + h, ox : ox + w]
+        noisy = depth_mm * depth_mm
+        noisy *= np.float32(self._depth_k)
+        noisy *= field
+        noisy += depth_mm
+        # The unit's systematic scale error, then counts of depth_unit_mm.
+        noisy *= np.float32((1.0 + cfg.depth_scale_error_frac) / cfg.depth_unit_mm)
+        out = np.clip(np.rint(noisy), 0, 65535).astype(np.uint16)
+        n_bad = int(cfg.depth_invalid_frac * h * w)
+        if n_bad:
+            idx = self._rng.integers(0, h * w, n_bad)
+            out.reshape(-1)[idx] = 0
+        return out
