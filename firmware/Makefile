@@ -1,6 +1,6 @@
 # needled firmware: AVR build (default) and host build of the portable core.
 #   make            build/needled.hex for the Arduino Mega 2560 (avr-gcc, avr-libc), sizes
-#   make host       build/host/core_test and build/host/fw_pty (gcc, for tests)
+#   make host       build/host/core_test, fw_pty and fw_script (gcc, for tests)
 #   make simavr     build/sim/harness (simavr + uart_pty)
 #   make wdt-test   build/wdt_test.elf: hangs once after 300 ms (hardware watchdog test)
 #   make gen        regenerate src/protocol_gen.h and the host table from protocol.toml
@@ -42,11 +42,15 @@ $(BUILD)/wdt_test.elf: $(SRC) $(HDR)
 	@mkdir -p $(BUILD)
 	$(AVRCXX) $(AVRFLAGS) -DNEEDLED_TEST_HANG_MS=300 -o $@ $(SRC)
 
-host: $(BUILD)/host/core_test $(BUILD)/host/fw_pty
+host: $(BUILD)/host/core_test $(BUILD)/host/fw_pty $(BUILD)/host/fw_script
 
 $(BUILD)/host/core_test: host/core_test.cpp src/core.cpp $(HDR)
 	@mkdir -p $(BUILD)/host
 	$(HOSTCXX) $(HOSTFLAGS) -o $@ host/core_test.cpp src/core.cpp
+
+$(BUILD)/host/fw_script: host/fw_script.cpp src/core.cpp $(HDR)
+	@mkdir -p $(BUILD)/host
+	$(HOSTCXX) $(HOSTFLAGS) -o $@ host/fw_script.cpp src/core.cpp
 
 $(BUILD)/host/fw_pty: host/fw_pty.cpp src/core.cpp $(HDR)
 	@mkdir -p $(BUILD)/host
