@@ -71,16 +71,24 @@ class SimWorld:
         vis = cfg.vision
         ids = vis.aruco.ids if vis.marker_type == "aruco" else None
         markers = MarkerModel.from_robot_model(self.kin.model)
-        self.camera = SimCamera(
-            sim.camera,
-            lambda: SimRenderer(
-                sim.camera, markers, sim.seed, aruco_ids=ids, aruco_dictionary=vis.aruco.dictionary
-            ),
-            lambda: self._truth,
-            paths.frames,
-            sim.seed,
-            active=lambda: self.control.clients > 0,
-        )
+        # The cart has a camera only where the config reads one ([vision] enabled): a world
+        # without one renders nothing (most tests, a motion-only bench).
+        self.camera: SimCamera | None = None
+        if vis.enabled:
+            self.camera = SimCamera(
+                sim.camera,
+                lambda: SimRenderer(
+                    sim.camera,
+                    markers,
+                    sim.seed,
+                    aruco_ids=ids,
+                    aruco_dictionary=vis.aruco.dictionary,
+                ),
+                lambda: self._truth,
+                paths.frames,
+                sim.seed,
+                active=lambda: self.control.clients > 0,
+            )
         self.control = ControlServer(
             {
                 "hello": self._hello,
@@ -110,12 +118,14 @@ class SimWorld:
             tmp.unlink()
         os.symlink(self.mcu.port_path, tmp)
         os.replace(tmp, self.paths.tty)
-        self.camera.start()
+        if self.camera is not None:
+            self.camera.start()
         tasks = [
             asyncio.create_task(self._follow_truth(), name="sim.truth"),
             asyncio.create_task(self._keep_saved(), name="sim.save"),
         ]
-        await loop.run_in_executor(None, self.camera.wait_ready, CAMERA_READY_TIMEOUT_S)
+        if self.camera is not None:
+            await loop.run_in_executor(None, self.camera.wait_ready, CAMERA_READY_TIMEOUT_S)
         await self.control.start()
         write_atomic(
             self.paths.endpoint,
@@ -146,7 +156,8 @@ class SimWorld:
                 t.cancel()
             await asyncio.gather(*tasks, return_exceptions=True)
             await self.control.stop()
-            await loop.run_in_executor(None, self.camera.stop)
+            if self.camera is not None:
+                await loop.run_in_executor(None, self.camera.stop)
             await self.mcu.stop()
             self._save()
             for p in (self.paths.endpoint, self.paths.tty):
@@ -208,7 +219,7 @@ class SimWorld:
             "seed": self.cfg.sim.seed,
             "orphan_timeout_s": self.orphan_timeout_s,
             "restored": self.restored,
-            "camera_error": self.camera.error,
+            "camera_error": self.camera.error if self.camera is not None else None,
             "uptime_s": time.monotonic() - self._started_s,
         }
 
@@ -232,7 +243,7 @@ class SimWorld:
             "moving_mask": self.mcu.logic.moving_mask(),
             "mcu_uptime_ms": self.mcu.uptime_ms,
             "mcu_resets": self.mcu.resets,
-            "camera_frames": self.camera.frames,
+            "camera_frames": self.camera.frames if self.camera is not None else 0,
             "needle_tip_mm": self.needle_tip_mm,
         }
 
