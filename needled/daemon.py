@@ -348,6 +348,8 @@ class Daemon:
         health: dict[str, dict[str, Any]] = {
             "journal": {"ok": True, "detail": f"{self.journal.appended} records appended"},
         }
+        if self.sim is not None:
+            health["sim"] = self.sim.health()
         for component in [*self.components, *([self.api] if self.api else [])]:
             probe = getattr(component, "health", None)
             entry = probe() if callable(probe) else {"ok": component in self._started}

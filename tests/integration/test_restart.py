@@ -304,3 +304,45 @@ async def test_a_journal_ending_mid_procedure_restarts_safe_in_process(
             assert d.service.machine.recovery["clean_stop"] is False
         finally:
             await d.stop()
+
+
+@pytest.mark.asyncio
+@pytest.mark.timeout(120)
+async def test_a_daemon_finds_a_simulator_started_by_hand_and_leaves_it_on(
+    test_config: config.Config, tmp_path: Path
+) -> None:
+    """``needled sim`` first, as a researcher would run it: the daemon attaches to it (it is
+    the robot), and a clean daemon stop leaves it on, as it leaves hardware on."""
+    import json as _json
+    import sys
+
+    spec = tmp_path / "spec.json"
+    spec.write_text(_json.dumps({"config": test_config.model_dump(mode="json"), "base_dir": None}))
+    sim = await asyncio.create_subprocess_exec(
+        sys.executable,
+        "-m",
+        "needled",
+        "sim",
+        "--spec",
+        str(spec),
+        stdout=asyncio.subprocess.DEVNULL,
+        stderr=asyncio.subprocess.DEVNULL,
+    )
+    try:
+        device = SimDevice(test_config, None)
+        async with asyncio.timeout(60):
+            while device.paths.read_endpoint() is None:  # noqa: ASYNC110 - another process
+                await asyncio.sleep(0.1)
+        d = Daemon(test_config)
+        await d.start()
+        try:
+            assert d.sim is not None and d.sim.pid == sim.pid and not d.sim.started_here
+            assert d.component_health()["sim"]["ok"]
+        finally:
+            await d.stop()
+        assert sim.returncode is None  # still on
+        assert device.paths.read_endpoint() is not None
+    finally:
+        sim.terminate()
+        assert await asyncio.wait_for(sim.wait(), 10) == 0
+    assert device.paths.read_endpoint() is None  # it says it is gone
