@@ -11,6 +11,7 @@ import signal
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -46,6 +47,15 @@ def write_config(folder: Path, api_port: int, igtl_port: int) -> Path:
     path = folder / "needled.toml"
     path.write_text(text)
     return path
+
+
+def _running(pid: int) -> bool:
+    """Alive and not a zombie (an orphan's parent may never reap it in a container)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
 
 
 class DaemonProcess:
@@ -103,10 +113,22 @@ class DaemonProcess:
         if self.proc is not None and self.proc.poll() is None:
             self.proc.kill()
             self.proc.wait(10)
-        endpoint = SimPaths(self.folder / "sim").read_endpoint()
+        paths = SimPaths(self.folder / "sim")
+        endpoint = paths.read_endpoint()
         if endpoint is not None:
+            # Switched off as a robot is: SIGTERM (its world saved, its frame ring removed),
+            # SIGKILL only if it does not go.
+            pid = int(endpoint["pid"])
             with contextlib.suppress(ProcessLookupError):
-                os.kill(int(endpoint["pid"]), signal.SIGKILL)
+                os.kill(pid, signal.SIGTERM)
+                for _ in range(100):
+                    if not _running(pid):
+                        break
+                    time.sleep(0.05)
+                else:
+                    os.kill(pid, signal.SIGKILL)
+        with contextlib.suppress(FileNotFoundError):
+            paths.frames.unlink()
 
     def sim_pid(self) -> int | None:
         endpoint = SimPaths(self.folder / "sim").read_endpoint()
