@@ -1,7 +1,8 @@
 """The 3D view as a daemon component: it follows the bus, never asks anyone for state.
 
 - ``vision.joints``: the measured robot (the camera's valid readings, passive joints solved
-  from the needle line they hold), at most ``MEASURED_HZ``;
+  from the needle line they hold), at most ``MEASURED_HZ``, and the camera's frustum where
+  its own marker measurements put it;
 - ``procedure.plan``: the planned needle line, target, entry, depth, the workspace at the
   plan's depth, and the commanded pose as a ghost; cleared with the plan;
 - ``procedure.state``: the needle as inserted (INSERTING / INSERTED: along the planned line
@@ -27,6 +28,7 @@ from needled.kinematics.workspace import sample_tips
 from needled.procedure.machine import STATE_TOPIC, State
 from needled.procedure.plan import PLAN_TOPIC, Plan
 from needled.view.scene import RequestHandler, RobotScene
+from needled.vision.markers import MarkerModel
 from needled.vision.pipeline import VISION_JOINTS
 
 log = logging.getLogger(__name__)
@@ -54,6 +56,7 @@ class ViewComponent:
         self._on_request = on_request
         self.scene: RobotScene | None = None
         self._line: NeedleLine | None = None
+        self._markers: MarkerModel | None = None
         self._plan: Plan | None = None
         self._tasks: list[asyncio.Task[None]] = []
         self.updates = 0  # measured poses pushed (tests, health)
@@ -63,6 +66,7 @@ class ViewComponent:
         if model is None:
             raise RuntimeError("the 3D view needs the kinematics component started first")
         self._line = NeedleLine(self._kinematics)
+        self._markers = MarkerModel.from_robot_model(model)
         # Subscribed before the scene exists: nothing published meanwhile is missed.
         subs = (
             self._bus.subscribe(VISION_JOINTS.name, maxsize=4),
@@ -108,8 +112,38 @@ class ViewComponent:
         if not actuated:
             return
         self._last_measured_s = now
-        self.scene.set_measured_joints(self._full_joints(actuated))
+        full = self._full_joints(actuated)
+        self.scene.set_measured_joints(full)
         self.updates += 1
+        pose = self._camera_pose(m, full)
+        if pose is not None and m.intrinsics is not None:
+            intr = m.intrinsics
+            fov_rad = 2.0 * float(np.arctan2(intr.height_px / 2.0, intr.fy_px))
+            self.scene.set_camera(pose[0], pose[1], fov_rad, intr.width_px / intr.height_px)
+
+    def _camera_pose(
+        self, m: Any, joints: dict[str, float]
+    ) -> tuple[np.ndarray, np.ndarray] | None:
+        """Where the camera is in the robot frame, as its own measurements say: the rigid
+        fit (Kabsch) of the seen markers' camera-frame centres to where the URDF puts them
+        at the measured joints. None with fewer than three seen markers."""
+        if self._markers is None:
+            return None
+        hidden = set(m.markers_hidden)
+        seen = [(n, x, y, z) for n, x, y, z in m.marker_points_mm if n not in hidden]
+        if len(seen) < 3:
+            return None
+        model_m = self._markers.centres_m(joints)
+        pairs = [(model_m[n], np.array([x, y, z]) / 1e3) for n, x, y, z in seen if n in model_m]
+        if len(pairs) < 3:
+            return None
+        p = np.array([a for a, _ in pairs])
+        q = np.array([b for _, b in pairs])
+        pc, qc = p.mean(axis=0), q.mean(axis=0)
+        u, _, vt = np.linalg.svd((q - qc).T @ (p - pc))
+        d = np.sign(np.linalg.det(vt.T @ u.T))
+        r = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+        return r, pc - r @ qc
 
     def _full_joints(self, actuated: dict[str, float]) -> dict[str, float]:
         """The passive joints solved from the line the actuated ones hold, the needle tip at

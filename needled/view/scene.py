@@ -57,6 +57,7 @@ class RobotScene:
         self.measured: dict[str, float] = {}
         self.commanded: dict[str, float] | None = None
         self.needle: tuple[list[float], list[float]] | None = None
+        self.camera_pose: tuple[np.ndarray, np.ndarray] | None = None
 
     # --------------------------------------------------------------- lifecycle
     async def start(self) -> None:
@@ -232,6 +233,35 @@ class RobotScene:
                     "/plan/workspace", segs, colors=(90, 200, 90), thickness=0.0006
                 )
             self._handles["plan"] = hs
+
+    def set_camera(
+        self,
+        r_robot_camera: np.ndarray,
+        t_robot_camera_m: np.ndarray,
+        fov_rad: float,
+        aspect: float,
+    ) -> None:
+        """The camera's frustum at its pose in the robot frame (camera z = optical axis)."""
+        with self._lock:
+            self.camera_pose = (np.asarray(r_robot_camera), np.asarray(t_robot_camera_m))
+            if self._server is None:
+                return
+            x, y, z, w = pin.Quaternion(np.asarray(r_robot_camera)).coeffs()
+            position = tuple(float(v) for v in t_robot_camera_m)
+            handle = self._handles.setdefault("camera", {}).get("frustum")
+            if handle is None:
+                self._handles["camera"]["frustum"] = self._server.scene.add_camera_frustum(
+                    "/camera",
+                    fov=fov_rad,
+                    aspect=aspect,
+                    scale=0.05,
+                    color=(90, 90, 90),
+                    wxyz=(w, x, y, z),
+                    position=position,
+                )
+            else:  # moved, not rebuilt: 10 updates a second
+                handle.wxyz = (w, x, y, z)
+                handle.position = position
 
     def set_needle(self, line_mm: tuple[PointMm, PointMm] | None) -> None:
         """The needle as inserted, hub (top guide) to tip (mm); None: no needle in."""

@@ -24,7 +24,7 @@ import cv2
 from needled.events import EventBus, Topic
 from needled.vision.camera import Camera
 from needled.vision.detect import ArucoDetector, ColourBands, MarkerClass
-from needled.vision.frame import Frame
+from needled.vision.frame import Frame, Intrinsics
 from needled.vision.markers import MarkerModel
 from needled.vision.measure import JointReading, JointSolver, points_from_observations
 from needled.vision.settings import VisionConfig
@@ -48,6 +48,8 @@ class JointMeasurement:
     marker_points_mm: tuple[tuple[str, float, float, float], ...] = ()
     # Markers not seen in this frame (out of view, hidden, or only predicted).
     markers_hidden: tuple[str, ...] = ()
+    # What the camera reports of itself for this frame (the view draws its frustum).
+    intrinsics: Intrinsics | None = None
 
     def reading(self, joint: str) -> JointReading | None:
         return next((j for j in self.joints if j.joint == joint), None)
@@ -219,6 +221,7 @@ class VisionPipeline:
                     for n, p in sorted(points.items())
                 ),
                 tuple(sorted(n for n in markers.names if n not in obs or n in coasting)),
+                frame.intrinsics,
             )
             self._hand(self._deliver, m)
             if cfg.jpeg_max_hz > 0 and done >= next_jpeg:

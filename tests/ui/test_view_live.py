@@ -105,3 +105,8 @@ async def test_the_view_follows_ready_planned_positioned(
         tol = 0.01 if joint == "Joint_0" else 0.5e-3  # rad, m: the camera's accuracy
         assert abs(shown[joint] - value) < tol, (joint, shown[joint], value)
     assert any(abs(shown[j] - ready_pose[j]) > 1e-3 for j in true)
+    # The frustum sits where the camera's own marker measurements put it: near where the
+    # simulated camera is mounted (the test knows the simulator's config; the view does not).
+    assert view.scene.camera_pose is not None
+    mounted_m = np.asarray(d.cfg.sim.camera.position_mm) / 1e3
+    assert np.linalg.norm(view.scene.camera_pose[1] - mounted_m) < 0.01
