@@ -4,8 +4,14 @@ from __future__ import annotations
 
 import asyncio
 import functools
+import json
 import logging
+import os
+import sqlite3
+import subprocess
+import sys
 import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
@@ -121,8 +127,6 @@ class BusyLoad:
         self._procs: list[Any] = []
 
     def __enter__(self) -> BusyLoad:
-        import subprocess
-        import sys
 
         self._procs = [
             subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(self.n)
@@ -137,7 +141,6 @@ class BusyLoad:
 
 def process_cpu_s(pid: int) -> float | None:
     """User + system CPU seconds of process ``pid`` so far (None once it is gone)."""
-    import os
 
     try:
         with open(f"/proc/{pid}/stat") as f:
@@ -159,14 +162,12 @@ class CpuMeter:
         self._pid: int | None = None
 
     def begin(self, d: Daemon) -> None:
-        import time
 
         self._pid = d.sim.pid if d.sim is not None else None
         self._t0, self._daemon0 = time.monotonic(), time.process_time()
         self._sim0 = (process_cpu_s(self._pid) or 0.0) if self._pid else 0.0
 
     def end(self) -> None:
-        import time
 
         self.wall_s += time.monotonic() - self._t0
         self.daemon_cpu_s += time.process_time() - self._daemon0
@@ -185,8 +186,6 @@ class CpuMeter:
 def fault_reasons(journal_path: Path) -> list[str]:
     """Every FAULT the shutdown path journaled in a run (source: cause), read back from the
     run's journal once the daemon has stopped."""
-    import json
-    import sqlite3
 
     db = sqlite3.connect(journal_path)
     try:

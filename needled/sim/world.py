@@ -225,9 +225,10 @@ class SimWorld:
 
     async def _truth_op(self, req: dict[str, Any]) -> dict[str, Any]:
         joints = self.motors.joint_positions()
+        motors = self.motors.truth()
         return {
             "joints_si": joints,
-            "units": {t.joint: t.unit for t in self.motors.truth()},
+            "units": {t.joint: t.unit for t in motors},
             "motors": [
                 {
                     "channel": t.channel,
@@ -236,7 +237,7 @@ class SimWorld:
                     "rack_steps": t.steps,
                     "lost_steps": t.lost_steps,
                 }
-                for t in self.motors.truth()
+                for t in motors
             ],
             "steps_total": self.mcu.steps_total,
             "last_step_s": self.mcu.last_step_s if self.mcu.steps_total else None,

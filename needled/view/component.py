@@ -60,6 +60,7 @@ class ViewComponent:
         self._plan: Plan | None = None
         self._tasks: list[asyncio.Task[None]] = []
         self.updates = 0  # measured poses pushed (tests, health)
+        self._last_measured_s = 0.0
 
     async def start(self) -> None:
         model = self._kinematics.model
@@ -102,8 +103,6 @@ class ViewComponent:
             self.scene = None
 
     # ----------------------------------------------------------------- handlers
-    _last_measured_s = 0.0
-
     def _measured(self, m: Any) -> None:
         now = asyncio.get_running_loop().time()
         if now - self._last_measured_s < 1.0 / MEASURED_HZ or self.scene is None:
