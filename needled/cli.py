@@ -23,6 +23,8 @@ EXIT_CONFIG = 2
 DELEGATED = {
     "workspace": "needled.kinematics.workspace",
     "record": "needled.tools.record",
+    "calibrate-camera": "needled.tools.calibrate_camera",
+    "identify": "needled.tools.identify",
 }
 
 

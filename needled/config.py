@@ -99,6 +99,12 @@ def parse(data: dict[str, Any], path: Path = Path("<memory>")) -> Config:
     journal = cfg.journal.path
     if not journal.is_absolute():
         cfg = cfg.model_copy(update={"journal": JournalConfig(path=(base / journal).resolve())})
+    cal = cfg.vision.camera.calibration_path
+    if cal and not Path(cal).is_absolute():
+        camera = cfg.vision.camera.model_copy(
+            update={"calibration_path": str((base / cal).resolve())}
+        )
+        cfg = cfg.model_copy(update={"vision": cfg.vision.model_copy(update={"camera": camera})})
     return cfg
 
 

@@ -31,6 +31,7 @@ from needled.kinematics.service import Kinematics
 from needled.lagprobe import LoopLagProbe
 from needled.metrics import MetricsRegistry, Sample
 from needled.motion.component import MotionComponent
+from needled.procedure.identify import IdentificationRunner, IdentifySetup
 from needled.procedure.machine import ProcedureMachine, State
 from needled.procedure.service import ProcedureService
 from needled.sdnotify import SystemdNotifier
@@ -118,6 +119,10 @@ class Daemon:
             camera=self.vision is not None,
             true_tip=self._sim_true_tip if self.sim is not None else None,
         )
+        if self.vision is not None:
+            self.service.identification = IdentificationRunner(
+                self.service, identify_setup(cfg, base_dir)
+            )
         self.components.append(self.service)
         self.igtl: IgtlServer | None = None
         if cfg.igtl.enabled:
@@ -383,3 +388,17 @@ class Daemon:
                 "counter",
             ),
         ]
+
+
+def identify_setup(cfg: Config, base_dir: Path | None) -> IdentifySetup:
+    """Where a new identification goes: ``[procedure.identify] output_path``, else the
+    ``[kinematics] identification_path`` (the next start loads it), else beside the
+    journal; relative paths from the config's folder."""
+    base = base_dir or Path.cwd()
+    name = cfg.procedure.identify.output_path or cfg.kinematics.identification_path
+    path = Path(name) if name else cfg.journal.path.parent / "identification.json"
+    if not path.is_absolute():
+        path = base / path
+    return IdentifySetup(
+        path, cfg.vision.camera.calibration_path, cfg.vision.measure.marker_position_sigma_mm
+    )

@@ -19,7 +19,16 @@ from fastapi.staticfiles import StaticFiles
 from needled import __version__
 from needled.api.auth import TokenAuth
 from needled.api.context import ApiContext
-from needled.api.routes import camera, clinical, events, journal, procedure, sim, system
+from needled.api.routes import (
+    camera,
+    clinical,
+    events,
+    identify,
+    journal,
+    procedure,
+    sim,
+    system,
+)
 from needled.motion.controller import MotionError
 from needled.procedure.errors import RequestError
 from needled.procedure.machine import WrongState
@@ -49,7 +58,7 @@ def create_app(ctx: ApiContext) -> FastAPI:
     app.state.ctx = ctx
     app.state.auth = TokenAuth(ctx.tokens)
     machine = ctx.service.machine
-    for module in (system, procedure, clinical, journal, events, camera):
+    for module in (system, procedure, clinical, identify, journal, events, camera):
         app.include_router(module.router)
     if ctx.sim is not None:
         # Ground truth and fault injection exist only in simulation, never with hardware.

@@ -51,6 +51,10 @@ class Status(ApiModel):
     recovery: str | None = None
     faults: list[FaultInfo]
     components: dict[str, ComponentHealth]
+    # The robot model in use: the identification loaded at start (None: the URDF and
+    # motor config as given) and the camera's calibration file ("" = its own values).
+    identification: dict[str, Any] | None = None
+    camera_calibration: str = ""
 
 
 class ErrorBody(ApiModel):

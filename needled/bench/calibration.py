@@ -18,14 +18,13 @@ import time
 from pathlib import Path
 from typing import Any
 
-from needled.bench import simrun
+from needled.bench import asbuilt, simrun
 from needled.daemon import Daemon
 
 
 async def _run(
-    seed: int, tmp: Path, lag: simrun.LagRecorder, cpu: simrun.CpuMeter, faults: list[str]
+    cfg: Any, seed: int, lag: simrun.LagRecorder, cpu: simrun.CpuMeter, faults: list[str]
 ) -> dict[str, Any]:
-    cfg = simrun.bench_config(seed, tmp)
     d = Daemon(cfg)
     await d.start()
     lag_task = asyncio.get_running_loop().create_task(lag.run())
@@ -73,21 +72,7 @@ def _figures(runs: list[dict[str, Any]], key: str) -> dict[str, float]:
     }
 
 
-async def _main(args: argparse.Namespace) -> dict[str, Any]:
-    simrun.quiet()
-    runs: list[dict[str, Any]] = []
-    failures: list[str] = []
-    faults: list[str] = []
-    lag = simrun.LagRecorder()
-    cpu = simrun.CpuMeter()
-    with simrun.temp_dir() as tmp, simrun.BusyLoad(args.busy):
-        for i in range(args.runs):
-            try:
-                runs.append(await _run(args.seed + i, Path(tmp), lag, cpu, faults))
-            except Exception as exc:  # a failed calibration is a result, not a crash
-                failures.append(f"seed {args.seed + i}: {exc}")
-            if not args.json:
-                print(f"run {i + 1}/{args.runs} done", file=sys.stderr)
+def _row(runs: list[dict[str, Any]], failures: list[str]) -> dict[str, Any]:
     if not runs:
         return {"runs": 0, "failures": failures}
     per_joint = {
@@ -101,17 +86,60 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
         "runs": len(runs),
         **_figures(runs, "errors"),
         "failures": failures,
-        "faults": faults,
-        "busy_loops": args.busy,
-        "loop_lag_p99_ms": round(simrun.pct(lag.samples_ms, 99), 2),
-        "loop_lag_max_ms": round(max(lag.samples_ms, default=float("nan")), 2),
-        **cpu.figures(),
         "per_joint": per_joint,
         "mean_duration_s": sum(r["duration_s"] for r in runs) / len(runs),
         "baseline": {
             "name": "thesis policy: zero = the whole step nearest the zero reading",
             **_figures(runs, "baseline"),
         },
+    }
+
+
+ROWS = {
+    "nominal": "the URDF as given and the camera's own report",
+    "ours": "camera calibration (ChArUco) + identification, learned per robot",
+}
+
+
+async def _main(args: argparse.Namespace) -> dict[str, Any]:
+    simrun.quiet()
+    rows = [r for r in args.rows.split(",") if r]
+    if not rows or set(rows) - set(ROWS):
+        raise SystemExit(f"needled bench calibration: --rows from {', '.join(ROWS)}")
+    runs: dict[str, list[dict[str, Any]]] = {r: [] for r in rows}
+    failures: dict[str, list[str]] = {r: [] for r in rows}
+    faults: list[str] = []
+    lag = simrun.LagRecorder()
+    cpu = simrun.CpuMeter()
+    with simrun.temp_dir() as tmp, simrun.BusyLoad(args.busy):
+        for i in range(args.runs):
+            seed = args.seed + i
+            nominal, ours = asbuilt.configs(seed, Path(tmp))
+            for row in rows:
+                try:
+                    if row == "ours":
+                        await asbuilt.learn(seed, Path(tmp))
+                    cfg = ours if row == "ours" else nominal
+                    runs[row].append(await _run(cfg, seed, lag, cpu, faults))
+                except Exception as exc:  # a failed calibration is a result, not a crash
+                    failures[row].append(f"seed {seed}: {exc}")
+            if not args.json:
+                print(f"run {i + 1}/{args.runs} done", file=sys.stderr)
+        error_model = asbuilt.error_model(simrun.bench_config(args.seed, Path(tmp)))
+    figures = {row: {"model": ROWS[row], **_row(runs[row], failures[row])} for row in rows}
+    main_row = figures[rows[-1]]
+    if not main_row.get("runs"):
+        return {"runs": 0, "failures": main_row["failures"], "rows": figures}
+    return {
+        **main_row,
+        "row": rows[-1],
+        "rows": figures,
+        "error_model": error_model,
+        "faults": faults,
+        "busy_loops": args.busy,
+        "loop_lag_p99_ms": round(simrun.pct(lag.samples_ms, 99), 2),
+        "loop_lag_max_ms": round(max(lag.samples_ms, default=float("nan")), 2),
+        **cpu.figures(),
         "thesis_reported": "calibration error 1-1.5 mm (std < 1 mm)",
     }
 
@@ -123,6 +151,11 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--json", action="store_true")
     ap.add_argument(
         "--busy", type=int, default=0, help="busy-loop processes competing for the CPU meanwhile"
+    )
+    ap.add_argument(
+        "--rows",
+        default="nominal,ours",
+        help="models of each robot, same robots: nominal (URDF as given), ours (learned)",
     )
     args = ap.parse_args(argv)
     out = asyncio.run(_main(args))

@@ -50,6 +50,7 @@ INTERFACES = ("rest", "igtl", "view", "estop_input", "task_failure")
 MOMENTS = {
     State.CALIBRATING: ("move", "command", "camera"),
     State.POSITIONING: ("move", "command", "camera", "correction"),
+    State.IDENTIFYING: ("move", "command", "camera"),
 }
 
 
@@ -154,6 +155,10 @@ class StopBench:
     # ----------------------------------------------------------------- procedure
     async def _start(self, state: State) -> None:
         svc = self.d.service
+        if state == State.IDENTIFYING:
+            assert svc.identification is not None
+            await svc.identification.start("bench")
+            return
         if state == State.CALIBRATING:
             async with asyncio.timeout(30.0):
                 while True:  # the simulated camera renders its first frames after a moment
@@ -195,7 +200,7 @@ class StopBench:
         if d.state in LATCHED:
             await asyncio.sleep(0.05)  # the MCU reports the released pin
             await d.service.reset("bench")
-        if state == State.POSITIONING:
+        if state in (State.POSITIONING, State.IDENTIFYING):
             if d.state == State.UNCALIBRATED:
                 await simrun.calibrate(d)
             if d.state == State.PLANNED and d.service.plan is not None:

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from needled.bench import simrun
+from needled.bench import asbuilt, simrun
 from needled.daemon import Daemon
 from needled.motion.controller import MotionError
 from needled.procedure.errors import RequestError
@@ -45,14 +45,25 @@ async def _calibrate(d: Daemon, seed: int, failures: list[str]) -> bool:
     return False
 
 
+def _bound_s(d: Daemon, steps: dict[int, int]) -> float:
+    """The least time the move can take: its longest channel's travel at the motors' safe
+    rate, every channel moving at once."""
+    now = d.service.controller.reported_steps or {}
+    rate = d.cfg.motion.max_step_rate_hz
+    return max((abs(s - now.get(c, s)) for c, s in steps.items()), default=0) / rate
+
+
 async def _one_target(d: Daemon, target: tuple[float, float, float]) -> dict[str, Any]:
     """Plan, approve, position, insert (simulated hand) and retract one target."""
     svc = d.service
     plan = await svc.submit_target("robot", target, None, None, "bench")
     if not plan.reachable:
         return {"target_mm": target, "reachable": False, "reason": plan.step_plan.reason}
+    bound_s = _bound_s(d, plan.step_plan.steps)
+    t0 = asyncio.get_running_loop().time()
     await svc.approve(plan.plan_id, "bench")
     state = await simrun.wait_state(d, State.POSITIONING, 120.0)
+    positioning_s = asyncio.get_running_loop().time() - t0
     if state != State.POSITIONED:
         reason = f"{state.value}: {d.service.machine.latched_reason or 'no latched cause'}"
         return {"target_mm": target, "reachable": True, "failed": True, "reason": reason}
@@ -68,6 +79,8 @@ async def _one_target(d: Daemon, target: tuple[float, float, float]) -> dict[str
         "naive_rounding_tip_error_mm": plan.step_plan.naive_tip_error_mm,
         "planned_tip_error_mm": plan.step_plan.tip_error_mm,
         "corrected_steps": svc.last_position.corrections,
+        "positioning_s": positioning_s,
+        "positioning_bound_s": bound_s,
     }
     await svc.insertion("retract", "bench")
     await svc.insertion("retracted", "bench")
@@ -96,15 +109,14 @@ async def _recover(d: Daemon, seed: int, failures: list[str]) -> bool:
 
 
 async def _repetition(
+    cfg: Any,
     seed: int,
-    tmp: Path,
     targets: list[tuple[float, float, float]],
     lag: simrun.LagRecorder,
     calibration_failures: list[str],
     cpu: simrun.CpuMeter,
     faults: list[str],
 ) -> list[dict[str, Any]]:
-    cfg = simrun.bench_config(seed, tmp)
     d = Daemon(cfg)
     await d.start()
     lag_task = asyncio.get_running_loop().create_task(lag.run())
@@ -150,26 +162,10 @@ async def _repetition(
     return out
 
 
-async def _main(args: argparse.Namespace) -> dict[str, Any]:
-    simrun.quiet()
-    targets = target_grid(args.depth_mm)[: args.targets]
-    lag = simrun.LagRecorder()
-    results: list[list[dict[str, Any]]] = []
-    calibration_failures: list[str] = []
-    faults: list[str] = []
-    cpu = simrun.CpuMeter()
-    with simrun.temp_dir() as tmp, simrun.BusyLoad(args.busy):
-        for r in range(args.repetitions):
-            rep = await _repetition(
-                args.seed + r, Path(tmp), targets, lag, calibration_failures, cpu, faults
-            )
-            results.append(rep)
-            # Partial results survive an interrupted run.
-            print(
-                json.dumps({"repetition": r, "results": results[-1]}), file=sys.stderr, flush=True
-            )
-            if not args.json:
-                print(f"repetition {r + 1}/{args.repetitions} done", file=sys.stderr)
+def _row(
+    results: list[list[dict[str, Any]]], targets: list[tuple[float, float, float]]
+) -> dict[str, Any]:
+    """The figures of one row (one model of the robots) over its repetitions."""
     per_target = []
     all_err: list[float] = []
     naive: list[float] = []
@@ -184,36 +180,119 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
                 "reached": len(errs),
                 "mean_error_mm": float(np.mean(errs)) if errs else None,
                 "max_error_mm": float(np.max(errs)) if errs else None,
+                "positioning_s_mean": _mean([o["positioning_s"] for o in done]),
+                "positioning_bound_s_mean": _mean([o["positioning_bound_s"] for o in done]),
             }
         )
-    corrected = sum(o.get("corrected_steps", 0) for rep in results for o in rep)
+    done_all = [o for rep in results for o in rep if "error_mm" in o]
+    pos = [o["positioning_s"] for o in done_all]
     failures = [o["reason"] for rep in results for o in rep if o.get("failed")]
+    return {
+        "insertions": len(all_err),
+        "mean_error_mm": _mean(all_err),
+        "std_error_mm": float(np.std(all_err)) if all_err else None,
+        "p95_error_mm": float(np.percentile(all_err, 95)) if all_err else None,
+        "max_error_mm": float(np.max(all_err)) if all_err else None,
+        "positioning_s": {
+            "p50": float(np.percentile(pos, 50)) if pos else None,
+            "p95": float(np.percentile(pos, 95)) if pos else None,
+        },
+        "positioning_over_bound_p95": float(
+            np.percentile(
+                [o["positioning_s"] / max(o["positioning_bound_s"], 1e-3) for o in done_all], 95
+            )
+        )
+        if done_all
+        else None,
+        "per_target": per_target,
+        "lost_steps_corrected": sum(o.get("corrected_steps", 0) for rep in results for o in rep),
+        "positioning_failures": failures,
+        "naive_mean_tip_error_mm": _mean(naive),
+        "planned_step_aware_mean_tip_error_mm": _mean(
+            [o["planned_tip_error_mm"] for o in done_all]
+        ),
+    }
+
+
+def _mean(values: list[float]) -> float | None:
+    return float(np.mean(values)) if values else None
+
+
+ROWS = {
+    "nominal": "the URDF as given and the camera's own report",
+    "ours": "camera calibration (ChArUco) + identification, learned per robot",
+}
+
+
+async def _main(args: argparse.Namespace) -> dict[str, Any]:
+    simrun.quiet()
+    targets = target_grid(args.depth_mm)[: args.targets]
+    rows = [r for r in args.rows.split(",") if r]
+    unknown = set(rows) - set(ROWS)
+    if unknown or not rows:
+        raise SystemExit(f"needled bench targets: --rows from {', '.join(ROWS)}")
+    lag = simrun.LagRecorder()
+    results: dict[str, list[list[dict[str, Any]]]] = {r: [] for r in rows}
+    calibration_failures: list[str] = []
+    learn_failures: list[str] = []
+    faults: list[str] = []
+    cpu = simrun.CpuMeter()
+    with simrun.temp_dir() as tmp, simrun.BusyLoad(args.busy):
+        for r in range(args.repetitions):
+            seed = args.seed + r
+            nominal, ours = asbuilt.configs(seed, Path(tmp))
+            for row in rows:
+                cfg = nominal
+                if row == "ours":
+                    cfg = ours
+                    try:
+                        await asbuilt.learn(seed, Path(tmp))
+                    except Exception as exc:  # a robot that could not be learned: a result
+                        learn_failures.append(f"seed {seed}: {exc!r}")
+                        continue
+                rep = await _repetition(cfg, seed, targets, lag, calibration_failures, cpu, faults)
+                results[row].append(rep)
+                # Partial results survive an interrupted run.
+                print(
+                    json.dumps({"repetition": r, "row": row, "results": rep}),
+                    file=sys.stderr,
+                    flush=True,
+                )
+            if not args.json:
+                print(f"repetition {r + 1}/{args.repetitions} done", file=sys.stderr)
+    figures = {row: _row(res, targets) for row, res in results.items()}
+    main_row = figures[rows[-1]]
+    every = [o for res in results.values() for rep in res for o in rep]
     return {
         "targets": len(targets),
         "repetitions": args.repetitions,
         "depth_mm": args.depth_mm,
-        "mean_error_mm": float(np.mean(all_err)),
-        "std_error_mm": float(np.std(all_err)),
-        "max_error_mm": float(np.max(all_err)),
-        "per_target": per_target,
+        "row": rows[-1],
+        **{
+            k: main_row[k]
+            for k in ("mean_error_mm", "std_error_mm", "p95_error_mm", "max_error_mm")
+        },
+        "per_target": main_row["per_target"],
+        "positioning_s": main_row["positioning_s"],
+        "rows": {row: {"model": ROWS[row], **f} for row, f in figures.items()},
+        "error_model": asbuilt.error_model(simrun.bench_config(args.seed, Path(tmp))),
         "loop_lag_p99_ms": simrun.pct(lag.samples_ms, 99),
         "loop_lag_max_ms": max(lag.samples_ms),
         "faults": faults,
         "busy_loops": args.busy,
         **cpu.figures(),
-        "camera_fps_mean": float(np.mean([o["camera_fps"] for rep in results for o in rep])),
-        "lost_steps_corrected": corrected,
-        "positioning_failures": failures,
+        "camera_fps_mean": float(np.mean([o["camera_fps"] for o in every])) if every else 0.0,
+        "lost_steps_corrected": main_row["lost_steps_corrected"],
+        "positioning_failures": main_row["positioning_failures"],
         "calibration_failures": calibration_failures,
+        "learn_failures": learn_failures,
         "baseline": {
             "name": "same plans with every joint rounded to its nearest step (tip error "
             "of the plan alone, before needle play and hand depth error)",
-            "mean_tip_error_mm": float(np.mean(naive)),
-            "planned_step_aware_mean_tip_error_mm": float(
-                np.mean(
-                    [o["planned_tip_error_mm"] for rep in results for o in rep if "error_mm" in o]
-                )
-            ),
+            "mean_tip_error_mm": main_row["naive_mean_tip_error_mm"],
+            "planned_step_aware_mean_tip_error_mm": main_row[
+                "planned_step_aware_mean_tip_error_mm"
+            ],
         },
         "thesis_reported": "mean error 1-3 mm per target, up to 4-5 mm",
     }
@@ -228,6 +307,11 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--json", action="store_true")
     ap.add_argument(
         "--busy", type=int, default=0, help="busy-loop processes competing for the CPU meanwhile"
+    )
+    ap.add_argument(
+        "--rows",
+        default="nominal,ours",
+        help="models of each robot, same robots: nominal (URDF as given), ours (learned)",
     )
     args = ap.parse_args(argv)
     out = asyncio.run(_main(args))

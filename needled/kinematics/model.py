@@ -13,9 +13,11 @@ answers without code changes.
 
 from __future__ import annotations
 
+import copy
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pinocchio as pin
@@ -79,6 +81,10 @@ class RobotModel:
         self.collision_model = collision_model
         self.visual_model = visual_model
         self.markers = markers
+        # Identified corrections (``identified``): marker offsets in their own frames (m)
+        # and how well each marker's place is known (mm, 1 sigma).
+        self.marker_offsets_m: dict[str, np.ndarray] = {}
+        self.marker_sigma_mm: dict[str, float] = {}
         self.joints: dict[str, JointInfo] = {}
         for jid in range(1, model.njoints):
             jm = model.joints[jid]
@@ -114,6 +120,21 @@ class RobotModel:
                 raise ValueError(f"{path}: required frame {name!r} missing")
         markers = _read_markers(path, model, visual)
         return cls(path, model, collision, visual, markers)
+
+    def identified(self, ident: Any) -> RobotModel:
+        """This model with an identification's marker places (same kinematics)."""
+        out = copy.copy(self)
+        out.marker_offsets_m = {
+            n: np.asarray(m.offset_mm, dtype=float) / 1000.0
+            for n, m in ident.markers.items()
+            if n in self.markers
+        }
+        out.marker_sigma_mm = {
+            n: float(np.sqrt(np.mean(np.square(m.std_mm))))
+            for n, m in ident.markers.items()
+            if n in self.markers
+        }
+        return out
 
     # ------------------------------------------------------------------ helpers
     def new_data(self) -> pin.Data:

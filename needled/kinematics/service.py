@@ -9,11 +9,13 @@ and two requests never share buffers. Inputs in mm (robot frame); joints in URDF
 from __future__ import annotations
 
 import asyncio
+import logging
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, TypeVar
 
 from needled.kinematics.geometry import UnsupportedGeometry
+from needled.kinematics.identified import Identification, with_identified_steps
 from needled.kinematics.ik import ClosedFormIK, IkResult, PointMm
 from needled.kinematics.model import DEFAULT_URDF, RobotModel
 from needled.kinematics.numik import NumericalIK
@@ -22,6 +24,7 @@ from needled.kinematics.stepplan import StepPlan, StepPlanner
 from needled.kinematics.steps import StepModel
 from needled.kinematics.targetonly import TargetOnlyPlanner
 
+log = logging.getLogger(__name__)
 T = TypeVar("T")
 
 
@@ -52,6 +55,7 @@ class Kinematics:
         self.planner: StepPlanner | None = None
         self.numeric: NumericalIK | None = None
         self.closed_form_unsupported = ""
+        self.identification: Identification | None = None
 
     async def start(self) -> None:
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="kinematics")
@@ -80,8 +84,23 @@ class Kinematics:
         self._build()
 
     def _build(self) -> None:
-        model = RobotModel.load(resolve_urdf(self.cfg, self.base_dir))
-        steps = StepModel.from_config(self.cfg, model)
+        urdf = resolve_urdf(self.cfg, self.base_dir)
+        model = RobotModel.load(urdf)
+        motors_cfg = self.cfg
+        if self.cfg.identification_path:
+            # This robot as identified: its markers' places and its racks' pitch.
+            path = Path(self.cfg.identification_path)
+            if not path.is_absolute():
+                path = (self.base_dir or Path.cwd()) / path
+            if path.exists():
+                ident = Identification.load(path, urdf)
+                self.identification = ident
+                model = model.identified(ident)
+                motors_cfg = with_identified_steps(self.cfg, ident)
+            else:
+                # Not identified yet (identification writes this file): the URDF as given.
+                log.warning("no identification yet", extra={"path": str(path)})
+        steps = StepModel.from_config(motors_cfg, model)
         self.model, self.steps = model, steps
         self.numeric = NumericalIK(model, self.cfg)
         try:

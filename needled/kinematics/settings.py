@@ -56,6 +56,9 @@ class KinematicsConfig(Section):
     numeric_seed: int = Field(default=0, ge=0)
     step_search_window_steps: int = Field(default=60, ge=1, le=1000)
     step_tie_tolerance_mm: float = Field(default=0.01, ge=0.0, le=1.0)
+    # This robot's identification (`needled identify`): marker places and step pitch as
+    # measured; relative to the config file's folder; "" = the URDF and motors as given.
+    identification_path: str = ""
     motors: list[MotorConfig] = Field(default_factory=_default_motors, min_length=1)
 
     @model_validator(mode="after")

@@ -84,6 +84,43 @@ class JointObserver:
             sub.close()
         return {j: _robust_mean(j, values) for j, values in samples.items()}
 
+    async def measure_points(
+        self, frames: int, timeout_s: float, settle_s: float = 0.3
+    ) -> dict[str, tuple[float, float, float]]:
+        """Each marker's camera-frame centre (mm), the per-axis median over ``frames`` frames
+        captured ``settle_s`` from now in which it was seen (not predicted); markers seen in
+        fewer than half of them are left out."""
+        loop = asyncio.get_running_loop()
+        start_s = loop.time() + settle_s
+        sub = self._bus.subscribe(VISION_JOINTS.name, maxsize=frames * 4 + 16)
+        seen: dict[str, list[tuple[float, float, float]]] = {}
+        taken = 0
+        self.measuring += 1
+        try:
+            async with asyncio.timeout(timeout_s):
+                while taken < frames:
+                    m: JointMeasurement = (await sub.get()).payload
+                    if m.capture_s < start_s:
+                        continue
+                    taken += 1
+                    hidden = set(m.markers_hidden)
+                    for name, x, y, z in m.marker_points_mm:
+                        if name not in hidden:
+                            seen.setdefault(name, []).append((x, y, z))
+        except TimeoutError:
+            raise MeasurementError(
+                f"camera gave {taken} of {frames} frames in {timeout_s:.1f} s"
+            ) from None
+        finally:
+            self.measuring -= 1
+            sub.close()
+        out = {}
+        for name, pts in seen.items():
+            if len(pts) * 2 >= frames:
+                xs, ys, zs = zip(*pts, strict=True)
+                out[name] = (statistics.median(xs), statistics.median(ys), statistics.median(zs))
+        return out
+
 
 def _robust_mean(joint: str, values: list[float]) -> Averaged:
     """Mean of the frames after dropping outliers (beyond 5 robust sigmas of the median):

@@ -28,6 +28,7 @@ from needled.motion.controller import MotionController, MotionError, MoveStopped
 from needled.procedure.calibrate import CalibrationError, CalibrationResult, Calibrator
 from needled.procedure.errors import RequestError
 from needled.procedure.frames import ScannerRegistration
+from needled.procedure.identify import IdentificationRunner
 from needled.procedure.insert import Insertion, NeedleGeometry, TrueTip
 from needled.procedure.machine import ProcedureMachine, State, WrongState
 from needled.procedure.observe import JointObserver, MeasurementError
@@ -86,6 +87,8 @@ class ProcedureService:
         self.calibration: CalibrationResult | None = None
         self.calibration_error: str | None = None
         self.last_position: PositionResult | None = None
+        # The identification sweep (the daemon sets it up where a camera is configured).
+        self.identification: IdentificationRunner | None = None
         # Set by a fiducial registration or by OpenIGTLink CLB.
         self.frames = ScannerRegistration()
         self.needle = NeedleGeometry(kinematics)
@@ -126,6 +129,14 @@ class ProcedureService:
 
     def health(self) -> dict[str, Any]:
         return {"ok": self.machine.state != State.FAULT, "detail": self.machine.state.value}
+
+    def model_in_use(self) -> dict[str, Any]:
+        ident = self._kin.identification
+        runner = self.identification
+        return {
+            "identification": ident.summary() if ident is not None else None,
+            "camera_calibration": runner.setup.camera_calibration if runner else "",
+        }
 
     @property
     def journal(self) -> Journal:

@@ -12,6 +12,23 @@ def _thesis_order() -> list[list[str]]:
     return [["Joint_0"], ["Joint_1_1", "Joint_3_1"], ["Joint_1_2"]]
 
 
+class IdentifyConfig(Section):
+    """``[procedure.identify]``: the identification sweep (service role)."""
+
+    # Each channel is swept to six stops across this fraction of its travel (the rotation
+    # over a smaller one: its markers leave the view), then four mixed stops.
+    travel_frac: float = Field(default=0.85, gt=0.1, le=0.98)
+    rotation_travel_frac: float = Field(default=0.6, gt=0.1, le=0.98)
+    mixed_stops: int = Field(default=4, ge=0, le=50)
+    # Frames per stop (the median of each marker over them is used).
+    frames: int = Field(default=15, ge=3, le=300)
+    # A fit that misses the camera by more than this (RMS, mm) is refused.
+    max_residual_mm: float = Field(default=0.5, gt=0.0, le=10.0)
+    # Where a new identification is written; relative to the config's folder; "" = the
+    # [kinematics] identification_path (so the next start loads it), else beside the journal.
+    output_path: str = ""
+
+
 class ProcedureConfig(Section):
     calibration_order: list[list[str]] = Field(default_factory=_thesis_order, min_length=1)
     # Step rate of calibration and positioning moves (steps/s); at most motion.max_step_rate_hz.
@@ -50,6 +67,7 @@ class ProcedureConfig(Section):
     # A shutdown cancels the running calibration or positioning task and waits this long
     # for it to end (s); motion is latched meanwhile, so a task that hangs cannot move.
     task_end_timeout_s: float = Field(default=2.0, gt=0.0, le=30.0)
+    identify: IdentifyConfig = IdentifyConfig()
 
     @field_validator("calibration_order")
     @classmethod

@@ -26,6 +26,7 @@ class State(StrEnum):
     UNCALIBRATED = "UNCALIBRATED"
     CALIBRATING = "CALIBRATING"
     READY = "READY"
+    IDENTIFYING = "IDENTIFYING"
     PLANNED = "PLANNED"
     POSITIONING = "POSITIONING"
     POSITIONED = "POSITIONED"
@@ -39,7 +40,7 @@ class State(StrEnum):
 ALL = frozenset(State)
 LATCHED = frozenset({State.FAULT, State.ESTOP})
 # States in which the robot may be commanded to move (calibration or positioning).
-MOVING = frozenset({State.CALIBRATING, State.POSITIONING})
+MOVING = frozenset({State.CALIBRATING, State.IDENTIFYING, State.POSITIONING})
 # States with a needle (possibly) in the patient: nothing may move the robot there.
 NEEDLE_IN = frozenset({State.INSERTING, State.INSERTED})
 
@@ -55,6 +56,7 @@ class Transition:
 
 
 _CLIN = frozenset({"clinician", "service"})
+_SERVICE = frozenset({"service"})
 _PLAN = frozenset({"planner", "clinician", "service"})
 _ANY = frozenset({"planner", "clinician", "service"})
 _INTERNAL: frozenset[str] = frozenset()
@@ -80,6 +82,27 @@ TABLE: tuple[Transition, ...] = (
         State.UNCALIBRATED,
         _INTERNAL,
         "zeroing failed; nothing left moving",
+    ),
+    Transition(
+        "identify",
+        frozenset({State.READY}),
+        State.IDENTIFYING,
+        _SERVICE,
+        "identification sweep of every channel under the camera (moves the robot; service)",
+    ),
+    Transition(
+        "identification_done",
+        frozenset({State.IDENTIFYING}),
+        State.READY,
+        _INTERNAL,
+        "sweep back at zero; the identified model is saved (used from the next start)",
+    ),
+    Transition(
+        "identification_failed",
+        frozenset({State.IDENTIFYING}),
+        State.READY,
+        _INTERNAL,
+        "sweep or fit failed; the robot holds where it stopped, its position still known",
     ),
     Transition(
         "plan",

@@ -91,7 +91,7 @@ class Watch:
                     "camera vs MCU following error",
                     "steps",
                     # Only once calibrated: before that the camera's zero is unknown.
-                    active_in=frozenset({State.POSITIONING}),
+                    active_in=frozenset({State.POSITIONING, State.IDENTIFYING}),
                     # The motors are not where the MCU counted them: the zero is gone.
                     position_lost=True,
                 )

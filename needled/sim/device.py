@@ -126,6 +126,17 @@ class SimDevice:
             await asyncio.sleep(0.05)
         raise RuntimeError(f"the simulator did not serve within {START_TIMEOUT_S:.0f} s")
 
+    @property
+    def spawned(self) -> bool:
+        """Whether this object started the simulator process (not found it running)."""
+        return self._proc is not None
+
+    async def detach(self) -> None:
+        """Let go of the simulator, leaving it as it is (a tool beside a running daemon)."""
+        client, self.client = self.client, None
+        if client is not None:
+            await client.close()
+
     async def stop(self) -> None:
         client, self.client = self.client, None
         if client is None:

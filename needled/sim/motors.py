@@ -18,7 +18,7 @@ Read-only accessor for other simulators (vision renders markers at the TRUE join
 
 from __future__ import annotations
 
-from collections.abc import Collection, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -59,10 +59,16 @@ class SimMotors:
         units: Sequence[str],
         zero_offset_steps: Sequence[float],
         signs: Sequence[int],
+        pitch_scale: Sequence[Sequence[float]] | None = None,
+        upper_stop_frac: Mapping[int, float] | None = None,
     ) -> None:
         """Per-channel sequences: motors on the channel, SI step size, the (lower, upper)
         travel in firmware steps (joint limits), the joint, its SI unit, and the step
-        model's zero offset and sign (joint = sign * (steps - zero_offset) * step)."""
+        model's zero offset and sign (joint = sign * (steps - zero_offset) * step).
+
+        As built (``[sim.build]``): ``pitch_scale`` is each motor's true step over the
+        nominal one (its rack's pitch error); ``upper_stop_frac`` ends a channel's travel
+        early, at that fraction of it from the lower end (a joint that cannot reach)."""
         n = len(motors_per_channel)
         lengths = {
             len(x) for x in (step_size_si, travel_steps, joints, units, zero_offset_steps, signs)
@@ -78,6 +84,14 @@ class SimMotors:
         self._travel = tuple((int(a), int(b)) for a, b in travel_steps)
         self._joints = tuple(joints)
         self._units = tuple(units)
+        self._pitch = (
+            tuple(tuple(float(v) for v in row) for row in pitch_scale)
+            if pitch_scale is not None
+            else tuple((1.0,) * m for m in self._motors)
+        )
+        if [len(r) for r in self._pitch] != list(self._motors):
+            raise ValueError("pitch_scale needs one entry per motor")
+        self._upper_frac = dict(upper_stop_frac or {})
         self._steps: list[list[int]] = [[0] * m for m in self._motors]
         self._mech_phase: list[list[int]] = [[0] * m for m in self._motors]
         self._lost: list[list[int]] = [[0] * m for m in self._motors]
@@ -101,6 +115,7 @@ class SimMotors:
         for ch, count in enumerate(self._motors):
             k = c.power_up_offset_max_steps
             lo, hi = self._travel[ch]
+            hi = min(hi, self._stops(ch)[1])
             base = self._zero[ch] + int(self._rng.integers(-k, k + 1))
             for m in range(count):
                 off = 0
@@ -145,8 +160,7 @@ class SimMotors:
         the rack in the new phase) above the rate threshold with the configured
         probability, or into an end stop.
         """
-        lo = self._travel[channel][0] - self._cfg.end_stop_margin_steps
-        hi = self._travel[channel][1] + self._cfg.end_stop_margin_steps
+        lo, hi = self._stops(channel)
         for m in range(self._motors[channel]):
             diff = (phase - self._mech_phase[channel][m]) % 4
             self._mech_phase[channel][m] = phase % 4
@@ -168,11 +182,21 @@ class SimMotors:
     def slip(self, channel: int, steps: int) -> None:
         """Fault injection: every motor of ``channel`` slips ``steps`` on its rack with no
         valve change (a load that beats the piston): steps lost that the MCU never knows."""
-        lo = self._travel[channel][0] - self._cfg.end_stop_margin_steps
-        hi = self._travel[channel][1] + self._cfg.end_stop_margin_steps
+        lo, hi = self._stops(channel)
         for m in range(self._motors[channel]):
             self._steps[channel][m] = int(np.clip(self._steps[channel][m] + steps, lo, hi))
             self._lost[channel][m] += abs(steps)
+
+    def _stops(self, channel: int) -> tuple[int, int]:
+        """The mechanical end stops (true steps): beyond the travel by the margin, the upper
+        one early where the build says so."""
+        lo = self._travel[channel][0] - self._cfg.end_stop_margin_steps
+        hi = self._travel[channel][1] + self._cfg.end_stop_margin_steps
+        frac = self._upper_frac.get(channel)
+        if frac is not None:
+            lo_travel, hi_travel = self._travel[channel]
+            hi = lo_travel + int(frac * (hi_travel - lo_travel))
+        return lo, hi
 
     def truth(self) -> list[MotorTruth]:
         """Every motor's true state (read-only snapshot)."""
@@ -182,7 +206,7 @@ class SimMotors:
                 m,
                 self._joints[ch],
                 self._steps[ch][m],
-                self._to_joint(ch, self._steps[ch][m]),
+                self._to_joint(ch, self._steps[ch][m], m),
                 self._units[ch],
                 self._lost[ch][m],
             )
@@ -190,16 +214,27 @@ class SimMotors:
             for m in range(self._motors[ch])
         ]
 
-    def joint_positions(self) -> dict[str, float]:
-        """True joint value per channel's joint (SI): the mean of a coupled pair's motors."""
+    def joint_positions(self, racks: Sequence[Sequence[int]] | None = None) -> dict[str, float]:
+        """True joint value per channel's joint (SI): where the carriage's centre is, the
+        mean of a coupled pair's two racks (their difference skews it: ``motor_positions``)."""
         return {
-            self._joints[ch]: self._to_joint(ch, float(np.mean(self._steps[ch])))
-            for ch in range(self.channels)
+            self._joints[ch]: float(np.mean(row))
+            for ch, row in enumerate(self.motor_positions(racks))
         }
 
-    def _to_joint(self, ch: int, steps: float) -> float:
+    def motor_positions(self, racks: Sequence[Sequence[int]] | None = None) -> list[list[float]]:
+        """Each motor's true rack position in its joint's SI unit, per channel (``racks``:
+        at those rack steps instead of the present ones)."""
+        steps = self._steps if racks is None else racks
+        return [
+            [self._to_joint(ch, s, m) for m, s in enumerate(steps[ch])]
+            for ch in range(self.channels)
+        ]
+
+    def _to_joint(self, ch: int, steps: float, motor: int) -> float:
         grid = self.grid_offset_steps[ch]
-        return self._sign[ch] * (steps + grid - self._zero[ch]) * self._step[ch]
+        step = self._step[ch] * self._pitch[ch][motor]
+        return self._sign[ch] * (steps + grid - self._zero[ch]) * step
 
     @classmethod
     def from_robot(
@@ -208,11 +243,13 @@ class SimMotors:
         rng: np.random.Generator,
         step_model: StepModel,
         model: RobotModel,
+        **as_built: Any,
     ) -> SimMotors:
         """Motors laid out as the robot's design says: channels 0..n-1 of the step model
-        built from its config, each joint's unit from its URDF type."""
+        built from its config, each joint's unit from its URDF type; ``as_built`` as for
+        the constructor (pitch_scale, upper_stop_frac)."""
         revolute = {j.name for j in model.joints.values() if j.kind == "revolute"}
-        return cls.from_step_model(config, rng, step_model, revolute)
+        return cls.from_step_model(config, rng, step_model, revolute, **as_built)
 
     @classmethod
     def from_step_model(
@@ -221,6 +258,7 @@ class SimMotors:
         rng: np.random.Generator,
         step_model: StepModel,
         revolute: Collection[str],
+        **as_built: Any,
     ) -> SimMotors:
         """Motors laid out as ``step_model`` says; ``revolute`` joints are in radians."""
         specs = [step_model.channels[c] for c in sorted(step_model.channels)]
@@ -236,6 +274,7 @@ class SimMotors:
             units=["rad" if s.joint in revolute else "m" for s in specs],
             zero_offset_steps=[s.zero_offset_steps for s in specs],
             signs=[s.sign for s in specs],
+            **as_built,
         )
 
     @classmethod

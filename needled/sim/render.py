@@ -20,6 +20,9 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from needled.sim.board import HeldBoard
+from needled.sim.clutter import Cable, draw_cables, draw_drape_clutter, draw_gloves, paint_cable
+from needled.sim.lens import Lens
 from needled.sim.optics import SensorNoise, camera_pose, smooth_field
 from needled.sim.scene import BodyFace, body_faces, face_points_robot
 from needled.sim.settings import SimCameraConfig
@@ -49,9 +52,16 @@ class SimRenderer:
         faces: list[BodyFace] | None = None,
         aruco_ids: Mapping[str, int] | None = None,
         aruco_dictionary: str = "DICT_4X4_50",
+        lens: Lens | None = None,
+        depth_bias: tuple[float, float] | None = None,
     ) -> None:
         """``aruco_ids`` (marker name -> id) prints ArUco squares of side 2 x URDF radius
-        with a white quiet zone instead of coloured discs (``marker_type = "aruco"``)."""
+        with a white quiet zone instead of coloured discs (``marker_type = "aruco"``).
+
+        ``lens`` is the camera's TRUE optics (as built); frames report ``cfg``'s
+        intrinsics and distortion, as a camera reports its factory calibration. Without
+        one the lens is exactly what the camera reports. ``depth_bias`` = (mm at 450 mm,
+        correlation px) of the depth unit's fixed spatial bias."""
         self.cfg = cfg
         self._aruco: dict[str, NDArray[Any]] = {}
         if aruco_ids:
@@ -62,8 +72,18 @@ class SimRenderer:
         self.markers = markers
         self.faces = body_faces(markers, markers.urdf_text) if faces is None else faces
         self.intrinsics = Intrinsics(
-            cfg.width_px, cfg.height_px, cfg.fx_px, cfg.fy_px, cfg.cx_px, cfg.cy_px
+            cfg.width_px,
+            cfg.height_px,
+            cfg.fx_px,
+            cfg.fy_px,
+            cfg.cx_px,
+            cfg.cy_px,
+            cfg.distortion,
         )
+        self.lens = lens if lens is not None else Lens.of(self.intrinsics)
+        # A calibration board someone holds in view (set from another thread: one read).
+        self.board: HeldBoard | None = None
+        self._depth_bias = depth_bias
         self.R_rc, self.t_rc = camera_pose(cfg)
         self._rng = np.random.default_rng(seed)
         self._occ: _Occlusion | None = None
@@ -75,80 +95,28 @@ class SimRenderer:
         cfg, rng = self.cfg, self._rng
         h, w = cfg.height_px, cfg.width_px
         u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-        d_cam = np.stack([(u - cfg.cx_px) / cfg.fx_px, (v - cfg.cy_px) / cfg.fy_px], axis=-1)
+        xr, yr = self.lens.rays(u, v)
         # Ray (x, y, 1) in camera frame -> robot z component; drape is the plane z = 0.
-        dz = self.R_rc[2, 0] * d_cam[..., 0] + self.R_rc[2, 1] * d_cam[..., 1] + self.R_rc[2, 2]
+        dz = self.R_rc[2, 0] * xr + self.R_rc[2, 1] * yr + self.R_rc[2, 2]
         self._drape_z_mm = (-self.t_rc[2] / dz * 1000.0).astype(np.float32)
         ang = rng.uniform(0, 2 * np.pi)
         ramp = (np.cos(ang) * (2 * u / w - 1) + np.sin(ang) * (2 * v / h - 1)) / math.sqrt(2)
-        self._illum = (1.0 + cfg.light_gradient_frac * ramp).astype(np.float32)
+        self.illumination = self._illum = (1.0 + cfg.light_gradient_frac * ramp).astype(np.float32)
         texture = 6.0 * smooth_field(rng, (h, w), 1.5) + 8.0 * smooth_field(rng, (h, w), 25.0)
         tint = np.array([1.08, 1.04, 0.92], dtype=np.float32)  # faint blue-green drape
         drape = (cfg.drape_8bit + texture)[..., None] * tint * self._illum[..., None]
         self._drape = np.clip(drape, 0, 255).astype(np.uint8)
-        self._draw_clutter()
+        draw_drape_clutter(self, self._drape, rng)
         self._noise = SensorNoise(cfg, rng, h, w)
-
-    def _keep_out(self) -> NDArray[Any]:
-        """Image mask of the robot (all body faces at zero and at the side ranges)."""
-        h, w = self.cfg.height_px, self.cfg.width_px
-        mask = np.zeros((h, w), np.uint8)
-        for joints in ({}, {"Joint_0": 1.0}, {"Joint_0": -1.0}):
-            try:
-                pts = face_points_robot(self.markers, self.faces, joints)
-            except KeyError:
-                pts = face_points_robot(self.markers, self.faces, {})
-            for p in pts:
-                uv = self.project(p)[0]
-                cv2.fillConvexPoly(mask, np.round(uv).astype(np.int32), 255)
-        return cv2.dilate(mask, np.ones((61, 61), np.uint8))
-
-    def _draw_clutter(self) -> None:
-        cfg, rng = self.cfg, self._rng
-        keep_out = self._keep_out()
-        h, w = cfg.height_px, cfg.width_px
-        specs = self.markers.specs
-        f_px = cfg.fx_px / (cfg.position_mm[2] / 1000.0)  # px per m on the drape, roughly
-        r_min = min(s.radius_m for s in specs) * f_px
-        r_max = max(s.radius_m for s in specs) * f_px
-        placed = 0
-        for _ in range(cfg.clutter_count * 20):
-            if placed >= cfg.clutter_count:
-                break
-            x, y = int(rng.uniform(0, w)), int(rng.uniform(0, h))
-            if keep_out[y, x]:
-                continue
-            if rng.random() < cfg.clutter_marker_colour_frac:
-                rgba = specs[int(rng.integers(len(specs)))].rgba
-                bgr = tuple(float(c * 255 * cfg.marker_albedo) for c in rgba[2::-1])
-            else:
-                g = rng.uniform(40, 230)
-                bgr = (g * rng.uniform(0.8, 1.2), g, g * rng.uniform(0.8, 1.2))
-            ill = float(self._illum[y, x])
-            colour = tuple(min(255.0, c * ill) for c in bgr)
-            kind = rng.integers(4)
-            if kind == 0:  # circle too small or too large to be a marker
-                rad = (
-                    rng.uniform(0.25, 0.55) * r_min
-                    if rng.random() < 0.5
-                    else rng.uniform(1.5, 3.0) * r_max
-                )
-                cv2.circle(self._drape, (x, y), max(1, int(rad)), colour, -1, cv2.LINE_AA)
-            else:  # marker-sized square, thin strip or triangle: not circular
-                s = rng.uniform(0.9, 1.1) * (r_min + r_max)
-                a = rng.uniform(0, np.pi)
-                if kind == 1:
-                    local = np.array([[-s, -s], [s, -s], [s, s], [-s, s]]) * 0.9
-                elif kind == 2:
-                    local = np.array(
-                        [[-3 * s, -0.3 * s], [3 * s, -0.3 * s], [3 * s, 0.3 * s], [-3 * s, 0.3 * s]]
-                    )
-                else:
-                    local = np.array([[0, -1.3 * s], [1.2 * s, 0.9 * s], [-1.2 * s, 0.9 * s]])
-                rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
-                pts = (local @ rot.T + [x, y]) * 16
-                cv2.fillConvexPoly(self._drape, pts.astype(np.int32), colour, cv2.LINE_AA, shift=4)
-            placed += 1
+        # Drawn after the older scene parts, so a seed's drape and noise stay as they were.
+        draw_gloves(self, self._drape, rng)
+        self._cables = draw_cables(self, rng)
+        self._bias_per_mm2: NDArray[Any] | None = None
+        if self._depth_bias is not None and self._depth_bias[0] > 0:
+            # Bias grows with z^2 like the unit's error: b(z) = field * b_450 * (z / 450)^2.
+            mm_at_450, corr_px = self._depth_bias
+            field = smooth_field(rng, (h, w), corr_px)
+            self._bias_per_mm2 = (field * (mm_at_450 / 450.0**2)).astype(np.float32)
 
     # ----- geometry ---------------------------------------------------------------------
     def to_camera(self, p_robot_m: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -158,15 +126,7 @@ class SimRenderer:
     def project(self, p_robot_m: NDArray[np.float64]) -> tuple[NDArray, NDArray]:
         """Robot-frame points -> (pixels N x 2, camera depth N in m)."""
         pc = self.to_camera(p_robot_m)
-        z = pc[:, 2]
-        uv = np.stack(
-            [
-                self.cfg.fx_px * pc[:, 0] / z + self.cfg.cx_px,
-                self.cfg.fy_px * pc[:, 1] / z + self.cfg.cy_px,
-            ],
-            axis=1,
-        )
-        return uv, z
+        return self.lens.project(pc), pc[:, 2]
 
     def true_pixel_centres(self, joints: Mapping[str, float]) -> dict[str, NDArray]:
         """Projected marker centres (px) at ``joints`` (for tests and diagnostics)."""
@@ -201,8 +161,7 @@ class SimRenderer:
         off = (np.arange(n) + 0.5) / n - 0.5
         us = (np.arange(u0, u1)[:, None] + off[None, :]).ravel()
         vs = (np.arange(v0, v1)[:, None] + off[None, :]).ravel()
-        xs = ((us - cfg.cx_px) / cfg.fx_px)[None, :]
-        ys = ((vs - cfg.cy_px) / cfg.fy_px)[:, None]
+        xs, ys = self.lens.rays(us[None, :], vs[:, None])
         cov_m = np.zeros((v1 - v0, u1 - u0))
         cov_h = np.zeros_like(cov_m)
         depth = np.zeros_like(cov_m)
@@ -294,6 +253,8 @@ class SimRenderer:
         for i, pts in enumerate(face_points_robot(self.markers, self.faces, mid)):
             uv, z = self.project(pts)
             items.append((float(pts[:, 2].mean()), 0, (uv, z, self.faces[i].rgb)))
+        for cable in self._cables:
+            items.append((float(cable.points_m[0, 2]), 2, cable))
         for m in range(len(self.markers.specs)):
             samples = [poses[m] for poses in sub_poses]
             items.append((float(samples[len(samples) // 2].centre_m[2]) + 1e-4, 1, samples))
@@ -309,15 +270,48 @@ class SimRenderer:
                 pts16 = np.round(uv * 16).astype(np.int32)
                 cv2.fillConvexPoly(colour, pts16, bgr, cv2.LINE_AA, shift=4)
                 cv2.fillConvexPoly(depth_mm, pts16, float(z.mean() * 1000.0), cv2.LINE_8, 4)
+            elif kind == 2:
+                paint_cable(self, colour, depth_mm, cast(Cable, item))
             else:
                 self._composite_marker(colour, depth_mm, item, occ)  # type: ignore[arg-type]
+        board = self.board
+        if board is not None:
+            board.render_into(colour, depth_mm, self.lens, self._illum)
         gain = 1.0 + cfg.light_swing_frac * math.sin(2 * math.pi * t_s / cfg.light_period_s)
         lut = np.clip(np.arange(256) * gain, 0, 255).astype(np.uint8)
         cv2.LUT(colour, lut, dst=colour)
         self._noise.add_pixel_noise(colour)
+        if self._bias_per_mm2 is not None:
+            depth_mm += self._bias_per_mm2 * depth_mm * depth_mm
         return Frame(
             seq, t_s, colour, self._noise.depth(depth_mm), self.intrinsics, cfg.depth_unit_mm
         )
+
+    def _specular(
+        self, pose: MarkerPose, u0: int, v0: int, ph: int, pw: int
+    ) -> NDArray[Any] | None:
+        """The lamp's mirror image on a glossy disc (law of reflection: the point of the
+        disc's plane on the line from the lamp to the camera mirrored in that plane), as a
+        spot of weight 0..gain over the patch; None when it is nowhere near the disc."""
+        cfg = self.cfg
+        if cfg.specular_gain <= 0:
+            return None
+        n, c = pose.normal, pose.centre_m
+        lamp = np.asarray(cfg.light_position_mm, dtype=np.float64) / 1000.0
+        cam_mirror = self.t_rc - 2.0 * float((self.t_rc - c) @ n) * n
+        denom = float((cam_mirror - lamp) @ n)
+        if abs(denom) < 1e-9:
+            return None
+        mirror = lamp + float((c - lamp) @ n) / denom * (cam_mirror - lamp)
+        spot_m = cfg.specular_spot_frac * pose.radius_m
+        if np.linalg.norm(mirror - c) > pose.radius_m + 4.0 * spot_m:
+            return None
+        uv, z = self.project(mirror)
+        sigma_px = max(self.cfg.fx_px * spot_m / float(z[0]), 0.5)
+        uu = np.arange(u0, u0 + pw)[None, :] - uv[0, 0]
+        vv = np.arange(v0, v0 + ph)[:, None] - uv[0, 1]
+        weight = cfg.specular_gain * np.exp(-(uu * uu + vv * vv) / (2.0 * sigma_px**2))
+        return np.minimum(weight, 1.0).astype(np.float32)
 
     def _composite_marker(
         self,
@@ -357,6 +351,9 @@ class SimRenderer:
         ch = (cov_h * (1 - cov_o))[..., None]
         out = bg * (1 - cm - ch - cov_o[..., None]) + (mcol * cm + hcol * ch) * ill
         out += cov_o[..., None] * 45.0 * ill
+        spot = self._specular(samples[len(samples) // 2], u0, v0, ph, pw)
+        if spot is not None:
+            out += (cm * spot[..., None]) * (255.0 * ill - out)
         colour[v0 : v0 + ph, u0 : u0 + pw] = np.clip(out, 0, 255).astype(np.uint8)
         dpatch = depth_mm[v0 : v0 + ph, u0 : u0 + pw]
         solid = (cov_m + cov_h) > 0.5

@@ -97,6 +97,70 @@ class SimCameraConfig(Section):
     # Transport: frames lost and the delay from exposure to delivery.
     drop_probability: float = Field(default=0.01, ge=0.0, le=0.9)
     latency_ms: float = Field(default=45.0, ge=0.0, le=2000.0)
+    # The lens distortion the camera REPORTS (OpenCV k1, k2, p1, p2, k3), as a RealSense
+    # reports its factory calibration; the true lens differs ([sim.build]). Estimate: a
+    # D435-class 1.9 mm colour lens at 1280 x 720.
+    distortion: tuple[float, float, float, float, float] = (0.10, -0.22, 0.0, 0.0, 0.05)
+    # Specular highlights: a lamp above the table is mirrored by a glossy disc at the point
+    # where lamp, disc plane and camera meet the law of reflection; a marker whose disc holds
+    # (or comes near) that point shows a spot of spot_frac of its radius, blended toward
+    # white by gain (0 = off): a hole for a colour threshold. The lamp sits so that the
+    # mirror point lies mid-workspace at carriage height: some poses shine. Estimate.
+    light_position_mm: tuple[float, float, float] = (-115.0, 28.0, 1100.0)
+    specular_gain: float = Field(default=0.8, ge=0.0, le=2.0)
+    specular_spot_frac: float = Field(default=0.25, gt=0.0, le=2.0)
+    # Clutter ON the robot, not only around it: cables and tubes lying across the frame
+    # (drawn over the frame's low parts, under the raised carriages) and gloves beside it.
+    cables_across: int = Field(default=2, ge=0, le=20)
+    gloves_beside: int = Field(default=1, ge=0, le=10)
+
+
+class SimBuildConfig(Section):
+    """``[sim.build]``: the robot and camera AS BUILT, drawn once per simulated robot from
+    ``[sim] seed``. The simulator renders, steps and scores this robot; needled sees only
+    its pixels and serial bytes and knows only the nominal URDF, config and what the camera
+    reports. Magnitudes are 1-sigma; each names its source or says it is an estimate."""
+
+    enabled: bool = True
+    # Marker discs glued by hand onto printed holders: centre off per axis in its body (mm).
+    # Source: issue 11's bound (>= 0.3 mm); a hand-placed 10-16 mm disc.
+    marker_offset_mm: float = Field(default=0.3, ge=0.0, le=10.0)
+    # ... and its disc tilted on the holder (deg). Estimate.
+    marker_tilt_deg: float = Field(default=0.5, ge=0.0, le=20.0)
+    # Every URDF joint origin (printed links, FDM ~0.2 mm) off per axis (mm, deg), and each
+    # moving joint's axis tilted (deg). Source: issue 11 (>= 0.2 mm, >= 0.2 deg).
+    joint_origin_mm: float = Field(default=0.2, ge=0.0, le=10.0)
+    joint_origin_deg: float = Field(default=0.2, ge=0.0, le=10.0)
+    joint_axis_tilt_deg: float = Field(default=0.2, ge=0.0, le=10.0)
+    # Each motor's rack pitch error (fraction). Source: the thesis's side travels measured
+    # 68.7-70.6 mm for a nominal 70 (-1.9 % to +0.9 %); issue 11: >= 0.7 %.
+    step_pitch_frac: float = Field(default=0.007, ge=0.0, le=0.1)
+    # A coupled pair's two racks this far apart (mm): when their motors disagree by d, the
+    # carriage yaws by d / separation (it is not their mean). Estimate: the platform's
+    # rails sit at y = +-75 mm in the URDF.
+    coupled_rack_separation_mm: float = Field(default=150.0, gt=10.0, le=1000.0)
+    # Optional: one joint whose travel ends early at its upper end (the thesis's middle
+    # joint reached 47-49 of its 62.5 mm: fraction 0.77); "" = none.
+    short_travel_joint: str = ""
+    short_travel_frac: float = Field(default=0.77, gt=0.2, le=1.0)
+    # The camera's true optics vs what it reports: focal length (fraction), principal
+    # point (px), and each distortion coefficient (absolute). Source: issue 11 (>= 0.5 %,
+    # >= 2 px); the distortion spread is an estimate.
+    focal_frac: float = Field(default=0.005, ge=0.0, le=0.2)
+    principal_point_px: float = Field(default=2.0, ge=0.0, le=100.0)
+    distortion_k1: float = Field(default=0.01, ge=0.0, le=1.0)
+    distortion_k2: float = Field(default=0.02, ge=0.0, le=1.0)
+    distortion_p: float = Field(default=0.0005, ge=0.0, le=0.1)
+    # The depth unit's fixed spatial bias (mm at 450 mm, growing with z^2; correlation px):
+    # a stereo unit's fixed pattern, besides its zero-mean noise. Estimate.
+    depth_bias_mm: float = Field(default=0.4, ge=0.0, le=20.0)
+    depth_bias_correlation_px: float = Field(default=120.0, ge=1.0, le=2000.0)
+    # The ChArUco board someone prints for camera calibration: its print's scale error
+    # (fraction; a laser printer, ~0.1 %). The calibration's length reference. Estimate.
+    board_print_scale_frac: float = Field(default=0.001, ge=0.0, le=0.05)
+    # How still a hand holds that board where asked (mm per axis, deg per angle). Estimate.
+    hand_position_mm: float = Field(default=5.0, ge=0.0, le=100.0)
+    hand_angle_deg: float = Field(default=2.0, ge=0.0, le=30.0)
 
 
 class SimConfig(Section):
@@ -115,3 +179,4 @@ class SimConfig(Section):
     motors: SimMotorsConfig = SimMotorsConfig()
     camera: SimCameraConfig = SimCameraConfig()
     needle: SimNeedleConfig = SimNeedleConfig()
+    build: SimBuildConfig = SimBuildConfig()

@@ -26,10 +26,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pinocchio as pin
 
 from needled.config import Config
-from needled.kinematics.needle_line import NeedleLine
 from needled.kinematics.service import Kinematics
+from needled.sim.asbuilt import ChannelLayout, TrueNeedleLine, draw_as_built
+from needled.sim.bench_ops import BenchOps
 from needled.sim.camera import SimCamera
 from needled.sim.control import ControlServer, SimError
 from needled.sim.mcu import SimMcu
@@ -54,23 +56,45 @@ class SimWorld:
         self.paths = paths
         self.orphan_timeout_s = orphan_timeout_s
         sim = cfg.sim
-        # The robot as designed: its own copy of the URDF and the motor layout.
-        self.kin = Kinematics(cfg.kinematics, base_dir=base_dir)
+        # The robot as designed (its own copy of the URDF and the motor layout), then the
+        # robot as built from it: that one is rendered, stepped and scored.
+        # (Never the daemon's identification: the simulator is the robot, not a model of it.)
+        nominal = cfg.kinematics.model_copy(update={"identification_path": ""})
+        self.kin = Kinematics(nominal, base_dir=base_dir)
         self.kin.build()
         assert self.kin.model is not None and self.kin.steps is not None
-        self.line = NeedleLine(self.kin)
-        seeds = np.random.SeedSequence(sim.seed).spawn(3)
+        seeds = np.random.SeedSequence(sim.seed).spawn(5)
+        self.hand_rng = np.random.default_rng(seeds[4])
+        steps = self.kin.steps
+        layout = [
+            ChannelLayout(steps.channels[c].joint, len(steps.channels[c].motors))
+            for c in sorted(steps.channels)
+        ]
+        self.built = draw_as_built(
+            sim.build,
+            sim.camera,
+            Path(self.kin.model.urdf_path).read_text(),
+            layout,
+            np.random.default_rng(seeds[3]),
+        )
+        self.line = TrueNeedleLine(self.built.urdf_text)
         self.motors = SimMotors.from_robot(
-            sim.motors, np.random.default_rng(seeds[0]), self.kin.steps, self.kin.model
+            sim.motors,
+            np.random.default_rng(seeds[0]),
+            steps,
+            self.kin.model,
+            pitch_scale=self.built.pitch_scale,
+            upper_stop_frac=self.built.upper_stop_frac,
         )
         self.needle_tip_mm: list[float] | None = None
         self.restored = self._restore()
         self.mcu = SimMcu(sim.motors, np.random.default_rng(seeds[1]), self.motors)
         self.needle = SimNeedle(sim.needle, np.random.default_rng(seeds[2]))
-        self._truth: dict[str, float] = dict(self.motors.joint_positions())
+        self._truth: dict[str, float] = self._built_joints()
         vis = cfg.vision
         ids = vis.aruco.ids if vis.marker_type == "aruco" else None
-        markers = MarkerModel.from_robot_model(self.kin.model)
+        text = self.built.urdf_text
+        markers = MarkerModel(pin.buildModelFromXML(text), text)
         # The cart has a camera only where the config reads one ([vision] enabled): a world
         # without one renders nothing (most tests, a motion-only bench).
         self.camera: SimCamera | None = None
@@ -83,16 +107,24 @@ class SimWorld:
                     sim.seed,
                     aruco_ids=ids,
                     aruco_dictionary=vis.aruco.dictionary,
+                    lens=self.built.lens,
+                    depth_bias=(sim.build.depth_bias_mm, sim.build.depth_bias_correlation_px)
+                    if sim.build.enabled
+                    else None,
                 ),
                 lambda: self._truth,
                 paths.frames,
                 sim.seed,
                 active=lambda: self.control.clients > 0,
             )
+        self._ops = BenchOps(self)
         self.control = ControlServer(
             {
                 "hello": self._hello,
                 "truth": self._truth_op,
+                "build": self._ops.build,
+                "board": self._ops.board,
+                "markers_at_counts": self._ops.markers_at_counts,
                 "fault": self._fault,
                 "slip": self._slip,
                 "steps_after": self._steps_after,
@@ -168,8 +200,15 @@ class SimWorld:
     async def _follow_truth(self) -> None:
         while True:
             # Replaced whole, never mutated: the camera thread sees one snapshot.
-            self._truth = dict(self.motors.joint_positions())
+            self._truth = self._built_joints()
             await asyncio.sleep(TRUTH_PERIOD_S)
+
+    def _built_joints(self) -> dict[str, float]:
+        """The as-built robot's joints: each carriage's centre and each coupled one's skew."""
+        return {
+            **self.motors.joint_positions(),
+            **self.built.skews(self.motors.motor_positions()),
+        }
 
     async def _keep_saved(self) -> None:
         while True:
@@ -317,10 +356,10 @@ class SimWorld:
             raise SimError("insert_needle needs push_from_top_guide_m in (0, 1) m")
         if not isinstance(planned, dict):
             raise SimError("planned_joints must be an object of joint values")
-        top_mm, bottom_mm = self.line.held_line_mm(
-            self.motors.joint_positions(), {str(k): float(v) for k, v in planned.items()}
+        top_m, bottom_m = self.line.guides_m(
+            self._built_joints(), {str(k): float(v) for k, v in planned.items()}
         )
-        tip = self.needle.insert(top_mm / 1e3, bottom_mm / 1e3, float(push))
+        tip = self.needle.insert(top_m, bottom_m, float(push))
         self.needle_tip_mm = [float(v * 1e3) for v in tip]
         return {"tip_mm": self.needle_tip_mm}
 

@@ -27,6 +27,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from needled.vision.calibration import CameraCalibration
 from needled.vision.frame import Frame, Intrinsics
 from needled.vision.settings import CameraConfig, VisionConfig
 
@@ -126,7 +127,13 @@ class RealSenseSource(FrameSource):
             raise CameraError(f"RealSense start failed: {exc}") from exc
         self._unit_mm = profile.get_device().first_depth_sensor().get_depth_scale() * 1000.0
         ci = profile.get_stream(rs.stream.color).as_video_stream_profile().get_intrinsics()
-        self.intrinsics = Intrinsics(ci.width, ci.height, ci.fx, ci.fy, ci.ppx, ci.ppy)
+        # Brown-Conrady coefficients are OpenCV's; other models (the D435 colour stream's
+        # "inverse" one maps the other way) are not, and are left to a calibration file.
+        brown = ci.model == rs.distortion.brown_conrady and len(ci.coeffs) == 5
+        k = tuple(float(c) for c in ci.coeffs) if brown else (0.0,) * 5
+        self.intrinsics = Intrinsics(
+            ci.width, ci.height, ci.fx, ci.fy, ci.ppx, ci.ppy, (k[0], k[1], k[2], k[3], k[4])
+        )
         self._align = rs.align(rs.stream.color)
         self._pipe = pipe
 
@@ -235,8 +242,12 @@ class Camera:
         factory: Callable[[], FrameSource],
         cfg: CameraConfig,
         clock: Callable[[], float] = time.monotonic,
+        calibration: CameraCalibration | None = None,
     ) -> None:
+        """``calibration``: this camera's own (``needled calibrate-camera``); its frames then
+        carry its intrinsics, distortion and depth scale instead of the device's."""
         self._factory = factory
+        self.calibration = calibration
         self.cfg = cfg
         self._clock = clock
         self._src: FrameSource | None = None
@@ -274,6 +285,13 @@ class Camera:
             except Exception as exc:  # any failure to open is a status, never a crash
                 self._fail(f"open failed: {exc}")
                 return None
+            cal = self.calibration
+            size = (src.intrinsics.width_px, src.intrinsics.height_px) if src.intrinsics else None
+            if cal is not None and size != (cal.intrinsics.width_px, cal.intrinsics.height_px):
+                with contextlib.suppress(Exception):
+                    src.close()
+                self._fail(f"calibration file is for another image size than {size}")
+                return None
             if self.status == CameraStatus.DISCONNECTED:
                 self.reconnects += 1
             self._src, self._last_frame_s = src, now
@@ -293,6 +311,8 @@ class Camera:
             return None
         self._last_frame_s = now
         self._returned_seq = frame.seq
+        if self.calibration is not None:
+            frame = self.calibration.apply(frame)
         self.latest = frame
         self.frames += 1
         self.status, self.detail = CameraStatus.STREAMING, ""
@@ -300,7 +320,9 @@ class Camera:
 
     @property
     def intrinsics(self) -> Intrinsics | None:
-        return self._src.intrinsics if self._src is not None else None
+        if self._src is None:
+            return None
+        return self.calibration.intrinsics if self.calibration else self._src.intrinsics
 
     def close(self) -> None:
         if self._src is not None:
@@ -328,5 +350,12 @@ def source_factory(cfg: CameraConfig) -> Callable[[], FrameSource]:
 
 
 def build_camera(vcfg: VisionConfig) -> Camera:
-    """The configured camera, ready for ``VisionPipeline`` (the daemon's one call)."""
-    return Camera(source_factory(vcfg.camera), vcfg.camera)
+    """The configured camera, ready for ``VisionPipeline`` (the daemon's one call), with its
+    calibration file when the config names one (CalibrationFileError if it is unusable)."""
+    path = vcfg.camera.calibration_path
+    cal = CameraCalibration.load(Path(path)) if path else None
+    if cal is not None:
+        log.info(
+            "camera calibration loaded", extra={"path": path, "rms_px": cal.reprojection_rms_px}
+        )
+    return Camera(source_factory(vcfg.camera), vcfg.camera, calibration=cal)

@@ -11,7 +11,8 @@ from numpy.typing import NDArray
 
 @dataclass(frozen=True)
 class Intrinsics:
-    """Pinhole intrinsics of the colour image (pixels; distortion already removed)."""
+    """Intrinsics of the colour image (pixels) and its lens distortion, OpenCV's
+    (k1, k2, p1, p2, k3) model; all zero for an image whose distortion is already removed."""
 
     width_px: int
     height_px: int
@@ -19,13 +20,29 @@ class Intrinsics:
     fy_px: float
     cx_px: float
     cy_px: float
+    distortion: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)
+
+    @property
+    def distorted(self) -> bool:
+        return any(c != 0.0 for c in self.distortion)
+
+    def undistort_px(self, u_px: float, v_px: float) -> tuple[float, float]:
+        """Where pixel (u, v) would be in a distortion-free image of the same fx, fy, cx, cy."""
+        if not self.distorted:
+            return u_px, v_px
+        xn, yn = undistort_normalised(
+            np.array([(u_px - self.cx_px) / self.fx_px]),
+            np.array([(v_px - self.cy_px) / self.fy_px]),
+            self.distortion,
+        )
+        return float(xn[0]) * self.fx_px + self.cx_px, float(yn[0]) * self.fy_px + self.cy_px
 
     def matrix(self) -> NDArray[np.float64]:
         return np.array(
             [[self.fx_px, 0.0, self.cx_px], [0.0, self.fy_px, self.cy_px], [0.0, 0.0, 1.0]]
         )
 
-    def to_dict(self) -> dict[str, float | int]:
+    def to_dict(self) -> dict[str, Any]:
         return {
             "width_px": self.width_px,
             "height_px": self.height_px,
@@ -33,10 +50,11 @@ class Intrinsics:
             "fy_px": self.fy_px,
             "cx_px": self.cx_px,
             "cy_px": self.cy_px,
+            "distortion": list(self.distortion),
         }
 
     @classmethod
-    def from_dict(cls, d: dict[str, float | int]) -> Intrinsics:
+    def from_dict(cls, d: dict[str, Any]) -> Intrinsics:
         return cls(
             width_px=int(d["width_px"]),
             height_px=int(d["height_px"]),
@@ -44,7 +62,48 @@ class Intrinsics:
             fy_px=float(d["fy_px"]),
             cx_px=float(d["cx_px"]),
             cy_px=float(d["cy_px"]),
+            distortion=_five(d.get("distortion", (0.0,) * 5)),
         )
+
+
+def _five(values: Any) -> tuple[float, float, float, float, float]:
+    k = [float(v) for v in values]
+    if len(k) != 5:
+        raise ValueError("distortion needs five coefficients (k1, k2, p1, p2, k3)")
+    return (k[0], k[1], k[2], k[3], k[4])
+
+
+Distortion = tuple[float, float, float, float, float]
+
+
+def distort_normalised(
+    x: NDArray[np.float64], y: NDArray[np.float64], k: Distortion
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Ideal normalised image coordinates -> distorted ones (OpenCV's Brown-Conrady)."""
+    k1, k2, p1, p2, k3 = k
+    r2 = x * x + y * y
+    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    return (
+        x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x),
+        y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y,
+    )
+
+
+def undistort_normalised(
+    xd: NDArray[np.float64], yd: NDArray[np.float64], k: Distortion, iterations: int = 8
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Inverse of :func:`distort_normalised` by fixed-point iteration (as OpenCV's
+    undistortPoints): converges to far below a micro-pixel for a lens of a few per cent."""
+    k1, k2, p1, p2, k3 = k
+    x, y = xd.copy(), yd.copy()
+    for _ in range(iterations):
+        r2 = x * x + y * y
+        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        dx = 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+        dy = p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+        x = (xd - dx) / radial
+        y = (yd - dy) / radial
+    return x, y
 
 
 @dataclass(frozen=True, eq=False)

@@ -106,9 +106,16 @@ class MarkerModel:
     """
 
     def __init__(
-        self, model: pin.Model, urdf_text: str, specs: tuple[MarkerSpec, ...] | None = None
+        self,
+        model: pin.Model,
+        urdf_text: str,
+        specs: tuple[MarkerSpec, ...] | None = None,
+        position_sigma_mm: Mapping[str, float] | None = None,
     ) -> None:
+        """``position_sigma_mm``: how well each marker's place is known (identification);
+        markers not named use the measurement config's default."""
         self.model = model
+        self.position_sigma_mm = dict(position_sigma_mm or {})
         self.urdf_text = urdf_text
         self._data = model.createData()
         if specs is None:
@@ -131,21 +138,23 @@ class MarkerModel:
     @classmethod
     def from_robot_model(cls, robot: Any) -> MarkerModel:
         """From the kinematics ``RobotModel`` (its markers' frame origin is the face centre)."""
+        offsets = getattr(robot, "marker_offsets_m", {})
         specs = tuple(
             MarkerSpec(
                 name,
                 robot.model.getFrameId(m.frame),
                 float(m.radius_m),
                 tuple(m.rgba),
-                pin.SE3.Identity(),
+                pin.SE3(np.eye(3), np.asarray(offsets.get(name, np.zeros(3)), dtype=float)),
             )
             for name, m in sorted(robot.markers.items())
         )
-        return cls(robot.model, Path(robot.urdf_path).read_text(), specs)
+        sigma = getattr(robot, "marker_sigma_mm", {})
+        return cls(robot.model, Path(robot.urdf_path).read_text(), specs, sigma)
 
     def copy(self) -> MarkerModel:
         """Same geometry, own scratch data (for another thread)."""
-        return MarkerModel(self.model, self.urdf_text, self.specs)
+        return MarkerModel(self.model, self.urdf_text, self.specs, self.position_sigma_mm)
 
     @property
     def names(self) -> tuple[str, ...]:

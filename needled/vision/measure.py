@@ -103,7 +103,10 @@ def _corr_area(cfg: MeasureConfig) -> float:
 
 
 def deproject_mm(intr: Intrinsics, u_px: float, v_px: float, z_mm: float) -> NDArray[np.float64]:
-    """Pixel + depth -> camera-frame point (mm): x right, y down, z along the optical axis."""
+    """Pixel + depth -> camera-frame point (mm): x right, y down, z along the optical axis.
+    The pixel is first undistorted with the lens model the camera (or its calibration
+    file) gives: a marker 300 px off centre moves ~1-4 px under a D435-like lens."""
+    u_px, v_px = intr.undistort_px(u_px, v_px)
     return np.array(
         [(u_px - intr.cx_px) * z_mm / intr.fx_px, (v_px - intr.cy_px) * z_mm / intr.fy_px, z_mm]
     )
@@ -229,7 +232,18 @@ class JointSolver:
             for p, js in dep.items()
             if not js and np.linalg.norm(c0[p[0]] - c0[p[1]]) > 0.02
         }
+        # How well the model knows where each marker is (mm, 1 sigma per axis): a
+        # hand-placed disc before identification, the fit's error after. A pair's model
+        # distance is off by about sqrt(sa^2 + sb^2): weighed in like noise, so a short
+        # pair of misplaced markers neither sets the scale nor fails a consistent reading.
+        sigma = markers.position_sigma_mm
+        self._model_var = {
+            n: (sigma.get(n, cfg.marker_position_sigma_mm)) ** 2 for n in markers.names
+        }
         self.reset()
+
+    def _pair_model_var(self, a: str, b: str) -> float:
+        return self._model_var[a] + self._model_var[b]
 
     def reset(self) -> None:
         """Forget the learned scale (a new camera, a new placement)."""
@@ -253,7 +267,8 @@ class JointSolver:
             diff = pa.p_mm - pb.p_mm
             d = float(np.linalg.norm(diff))
             unit = diff / max(d, 1e-9)
-            var = float(unit @ (pa.cov_mm2 + pb.cov_mm2) @ unit) / d_model**2 + 1e-12
+            var = float(unit @ (pa.cov_mm2 + pb.cov_mm2) @ unit) + self._pair_model_var(a, b)
+            var = var / d_model**2 + 1e-12
             num += (d / d_model) / var
             den += 1.0 / var
         if den == 0.0:
@@ -287,6 +302,7 @@ class JointSolver:
                 d = float(np.linalg.norm(diff))
                 unit = diff / max(d, 1e-9)
                 var = float(unit @ (pa.cov_mm2 + pb.cov_mm2) @ unit) / k_scale**2 + 1e-12
+                var += self._pair_model_var(c.a, c.b)
                 d /= k_scale
                 if self.cfg.scale_from_rigid_pairs and math.isfinite(self.scale_sigma):
                     var += (d * self.scale_sigma) ** 2

@@ -71,6 +71,10 @@ class CameraConfig(Section):
     replay_loop: bool = True
     # type "shm": the frame-ring file a camera process writes (needled/vision/shm.py).
     shm_path: str = ""
+    # This camera's calibration (`needled calibrate-camera`): its intrinsics, distortion and
+    # depth scale replace what the device reports. Relative to the config file's folder;
+    # "" = use the device's own (a RealSense's factory values).
+    calibration_path: str = ""
 
 
 class ArucoConfig(Section):
@@ -176,6 +180,10 @@ class MeasureConfig(Section):
     # distance misses the model's at the fitted value by more than this (mm) and by more
     # than 5 sigma: one marker is then not where the model says it can be (taken for
     # another of its colour, or half hidden).
+    # How well the model knows each marker's place on its body (mm, 1 sigma per axis) when
+    # no identification says better: a disc glued by hand onto a printed holder. Measured
+    # distances are weighed with it, so model error is not taken for a misread marker.
+    marker_position_sigma_mm: float = Field(default=0.4, ge=0.0, le=10.0)
     max_pair_residual_mm: float = Field(default=1.0, gt=0.0, le=100.0)
 
 

@@ -12,6 +12,7 @@ Layout (little-endian)::
 
     header  magic u32 | version u32 | width u32 | height u32 | slots u32 | pid u32
             fx f64 | fy f64 | cx f64 | cy f64 | depth_unit_mm f64 | latest_seq i64
+            k1 f64 | k2 f64 | p1 f64 | p2 f64 | k3 f64   (the lens distortion it reports)
     slot i  seq_begin i64 | seq_end i64 | capture_s f64 | pad 8 | colour | depth
 """
 
@@ -32,12 +33,12 @@ from needled.vision.camera import CameraError, FrameSource
 from needled.vision.frame import Frame, Intrinsics
 
 MAGIC = 0x4E44_4C46  # "NDLF"
-VERSION = 1
+VERSION = 2
 SLOTS = 3
-_HEADER = struct.Struct("<6I5dq")
+_HEADER = struct.Struct("<6I5dq5d")
 _HEADER_BYTES = 128
 _SLOT_HEAD = struct.Struct("<qqd8x")
-_LATEST_OFFSET = _HEADER.size - 8
+_LATEST_OFFSET = struct.calcsize("<6I5d")
 # How often a reader looks for the next frame: well under a frame period, cheap (one read).
 _POLL_S = 0.001
 
@@ -94,6 +95,7 @@ class FrameRingWriter:
             intrinsics.cy_px,
             depth_unit_mm,
             -1,
+            *intrinsics.distortion,
         )
         # Readers open the final name only once the header is complete.
         os.replace(tmp, path)
@@ -144,12 +146,14 @@ class ShmSource(FrameSource):
             mm = mmap.mmap(fd, size, prot=mmap.PROT_READ)
         finally:
             os.close(fd)
-        magic, version, w, h, slots, _pid, fx, fy, cx, cy, unit, latest = _HEADER.unpack_from(mm, 0)
+        head = _HEADER.unpack_from(mm, 0)
+        magic, version, w, h, slots, _pid, fx, fy, cx, cy, unit, latest = head[:12]
         if magic != MAGIC or version != VERSION or slots != SLOTS or size != file_bytes(w, h):
             mm.close()
             raise CameraError(f"{self.path}: unknown frame-ring layout")
         self._mm, self._w, self._h, self._unit_mm = mm, w, h, unit
-        self.intrinsics = Intrinsics(w, h, fx, fy, cx, cy)
+        k1, k2, p1, p2, k3 = head[12:]
+        self.intrinsics = Intrinsics(w, h, fx, fy, cx, cy, (k1, k2, p1, p2, k3))
         # Start at the newest frame, as a camera that was just opened does.
         self._last_seq = latest - 1 if latest >= 0 else -1
 

@@ -12,7 +12,9 @@ pytestmark = [pytest.mark.slow, pytest.mark.timeout(240)]
 
 
 def test_target_bench_prints_the_issue_figures(capsys: pytest.CaptureFixture[str]) -> None:
-    assert targets.main(["--json", "--repetitions", "1", "--targets", "2"]) == 0
+    # The nominal row only: the learned one (camera calibration + identification, ~3 min a
+    # robot) is the bench's to run.
+    assert targets.main(["--json", "--repetitions", "1", "--targets", "2", "--rows", "nominal"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["targets"] == 2 and out["repetitions"] == 1
     assert len(out["per_target"]) == 2
@@ -23,7 +25,7 @@ def test_target_bench_prints_the_issue_figures(capsys: pytest.CaptureFixture[str
 
 
 def test_calibration_bench_prints_the_issue_figures(capsys: pytest.CaptureFixture[str]) -> None:
-    assert calibration.main(["--json", "--runs", "1"]) == 0
+    assert calibration.main(["--json", "--runs", "1", "--rows", "nominal"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["runs"] == 1 and out["failures"] == []
     assert 0.0 <= out["translation_mean_error_mm"] <= out["translation_max_error_mm"] < 0.5

@@ -41,7 +41,7 @@ async def bench(tmp_path: Path) -> AsyncIterator[StopBench]:
 
 def test_the_walk_covers_every_state_from_which_the_table_moves_the_robot() -> None:
     # The states a motion trigger leads to are exactly the states walked here.
-    moving = {t.target for t in TABLE if t.trigger in ("calibrate", "approve")}
+    moving = {t.target for t in TABLE if t.trigger in ("calibrate", "approve", "identify")}
     assert moving == set(MOMENTS)
 
 
@@ -94,6 +94,23 @@ async def test_stop_during_calibration_stops_every_motor_from_every_interface(
     shutdowns = await d.journal.query(kind="shutdown", limit=1000)
     sources = {r.payload["source"] for r in shutdowns}
     assert {"rest", "igtl", "view", "estop_input", "bench.crash"} <= sources
+
+
+@pytest.mark.asyncio
+async def test_stop_during_identification_stops_every_motor_from_every_interface(
+    bench: StopBench,
+) -> None:
+    await simrun.calibrate(bench.d)
+    trials = await _walk(bench, State.IDENTIFYING)
+    bad = _judge(trials)
+    assert not bad, "\n".join(bad)
+    assert len(trials) == len(MOMENTS[State.IDENTIFYING]) * len(INTERFACES)
+    # No identification outlived its stop: none was saved, and what ended the last one is
+    # on record.
+    runner = bench.d.service.identification
+    assert runner is not None and runner.last is None
+    records = await bench.d.journal.query(kind="identification", limit=100)
+    assert [r.kind for r in records if r.kind == "identification.result"] == []
 
 
 @pytest.mark.asyncio

@@ -36,6 +36,10 @@ def test_markers_land_where_fk_projects_them(renderer_factory, classes, bands) -
         depth_subpixel=0.0,
         occlusion_probability=0.0,
         depth_scale_error_frac=0.0,
+        # A highlight or a cable beside a disc moves a colour centroid by ~0.1 px (tested
+        # on their own in tests/sim/test_as_built.py): this checks the geometry alone.
+        specular_gain=0.0,
+        cables_across=0,
     )
     frame = r.render(0.0, lambda t: Q)
     cfg = VisionConfig()

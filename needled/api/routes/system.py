@@ -40,6 +40,7 @@ async def status(request: Request) -> Status:
         recovery=m.recovery["note"] if m.recovery else None,
         faults=faults,
         components=system.component_health(),
+        **ctx.service.model_in_use(),
     )
 
 

@@ -1,0 +1,139 @@
+"""Benchmarks on as-built robots: each repetition a fresh simulated robot ([sim.build] drawn
+from its seed), learned as a user would learn it (``needled calibrate-camera`` with the
+simulator's hand holding the board, then a calibration and ``needled identify`` through the
+daemon), so a bench can run the same robot as "ours" (camera calibration +
+identification) and as "nominal" (the URDF and the camera's own report)."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from needled import config
+from needled.bench import simrun
+from needled.daemon import Daemon
+from needled.procedure.errors import RequestError
+from needled.procedure.machine import State
+from needled.sim.device import SimDevice
+from needled.vision.camcal import SimHand, calibrate
+from needled.vision.camera import Camera, source_factory
+from needled.vision.charuco import BoardSpec
+
+
+@dataclass
+class LearnedRobot:
+    seed: int
+    camera_path: Path
+    identification_path: Path
+    camera: dict[str, Any]
+    identification: dict[str, Any]
+    timings_s: dict[str, float]
+    # Simulator truth taken while the robot was still powered (its MCU counts match): the
+    # build, and where each marker truly was at each stop of the sweep (camera frame, mm).
+    build: dict[str, Any]
+    markers_at_stops: list[dict[str, Any]]
+
+
+def configs(seed: int, folder: Path) -> tuple[config.Config, config.Config]:
+    """(nominal, ours) configs of one simulated robot: same world, same seed."""
+    nominal = simrun.bench_config(seed, folder)
+    cam = nominal.vision.camera.model_copy(
+        update={"calibration_path": str(folder / f"camera-{seed}.json")}
+    )
+    ours = nominal.model_copy(
+        update={
+            "vision": nominal.vision.model_copy(update={"camera": cam}),
+            "kinematics": nominal.kinematics.model_copy(
+                update={"identification_path": str(folder / f"identification-{seed}.json")}
+            ),
+        }
+    )
+    return nominal, ours
+
+
+async def calibrate_camera(cfg: config.Config, out: Path) -> dict[str, Any]:
+    """The board views in this robot's simulator (started for it, left on for the daemon)."""
+    device = SimDevice(cfg, simrun.REPO)
+    await device.start()
+    assert device.client is not None
+    cam_cfg = cfg.vision.camera.model_copy(
+        update={"type": "shm", "shm_path": device.frames_path, "calibration_path": ""}
+    )
+    cam = Camera(source_factory(cam_cfg), cam_cfg)
+    try:
+        res = await calibrate(cam, SimHand(device.client), BoardSpec(), person=False)
+    finally:
+        cam.close()
+        await device.detach()
+    res["calibration"].save(out)
+    return res["calibration"].to_dict()
+
+
+async def identify(d: Daemon, timeout_s: float = 600.0) -> dict[str, Any]:
+    runner = d.service.identification
+    assert runner is not None
+    await runner.start("bench")
+    state = await simrun.wait_state(d, State.IDENTIFYING, timeout_s)
+    if state != State.READY or runner.last is None:
+        why = runner.error or d.service.machine.latched_reason or "no cause recorded"
+        raise RuntimeError(f"identification ended in {state.value}: {why}")
+    return dict(runner.last)
+
+
+async def learn(seed: int, folder: Path) -> LearnedRobot:
+    """Camera calibration, calibration and identification of robot ``seed``; the daemon
+    that identified it is stopped (its world saved) so the next one loads the result."""
+    _nominal, ours = configs(seed, folder)
+    timings = {}
+    t0 = time.monotonic()
+    camera = await calibrate_camera(ours, Path(ours.vision.camera.calibration_path))
+    timings["camera_calibration_s"] = time.monotonic() - t0
+    d = Daemon(ours)
+    await d.start()
+    try:
+        t0 = time.monotonic()
+        await simrun.calibrate(d)
+        timings["calibration_s"] = time.monotonic() - t0
+        t0 = time.monotonic()
+        result = await identify(d)
+        timings["identification_s"] = time.monotonic() - t0
+        assert d.sim is not None and d.sim.client is not None
+        client = d.sim.client
+        build = await client.request("build")
+        truth = [
+            (await client.request("markers_at_counts", counts=s))["markers_camera_mm"]
+            for s in result["fit"]["stop_counts"]
+        ]
+    finally:
+        await d.stop()
+    return LearnedRobot(
+        seed,
+        Path(ours.vision.camera.calibration_path),
+        Path(ours.kinematics.identification_path),
+        camera,
+        result,
+        timings,
+        build,
+        truth,
+    )
+
+
+async def started(cfg: config.Config) -> Daemon:
+    d = Daemon(cfg)
+    await d.start()
+    return d
+
+
+def error_model(cfg: config.Config) -> dict[str, Any]:
+    """The error model a bench ran under (what each JSON states)."""
+    return {
+        "sim_build": cfg.sim.build.model_dump(),
+        "marker_placement_prior_mm": cfg.vision.measure.marker_position_sigma_mm,
+        "needle_clearance_mm_per_guide": cfg.sim.needle.clearance_mm_per_guide,
+        "depth_scale_error_frac": cfg.sim.camera.depth_scale_error_frac,
+    }
+
+
+__all__ = ["LearnedRobot", "RequestError", "configs", "error_model", "identify", "learn"]

@@ -1,0 +1,116 @@
+"""``needled bench identify --json --robots 10``: identification against simulator truth.
+
+Each robot is a fresh as-built simulated robot. It is learned as a user would (camera
+calibration with the simulator's hand, calibration, identification through the daemon),
+then the identification is scored against the simulator's truth:
+
+- ``marker_error_mm``: where the identified model (its marker offsets, pitch, zeros, joint
+  origin rotations and fitted camera pose) puts each marker at every stop of the sweep,
+  against where the simulator truly had it (camera frame), over all markers and stops; the
+  nominal model, with the camera pose fitted to it alone, is scored the same way beside it;
+- ``pitch_error_pct``: identified pitch scale against the true one (a coupled pair's mean).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from needled.bench import asbuilt, simrun
+from needled.kinematics.identify_fit import IdentificationFit, Stop
+from needled.kinematics.model import RobotModel
+from needled.kinematics.steps import StepModel
+
+
+def _score(cfg: Any, learned: asbuilt.LearnedRobot) -> dict[str, list[float]]:
+    build, truth = learned.build, learned.markers_at_stops
+    fit_info = learned.identification["fit"]
+    robot = RobotModel.load(simrun.REPO / cfg.kinematics.urdf_path)
+    steps = StepModel.from_config(cfg.kinematics, robot)
+    fit = IdentificationFit(robot, steps, 0.4, free_scale=False)
+    x = np.array(fit_info["parameters"])
+    if len(x) != fit.layout.n:  # fitted with a free camera scale: that layout instead
+        fit = IdentificationFit(robot, steps, 0.4, free_scale=True)
+    errors = []
+    for counts, true in zip(fit_info["stop_counts"], truth, strict=True):
+        stop = Stop({int(c): int(n) for c, n in counts.items()}, {n: np.zeros(3) for n in true})
+        pred = fit.predict_mm(x, stop)
+        errors += [float(np.linalg.norm(pred[n] - np.asarray(true[n]))) for n in pred]
+    pitch = []
+    joint_channel = {s.joint: c for c, s in steps.channels.items()}
+    for j, p in learned.identification["pitch_scale"].items():
+        true_scale = float(np.mean(build["pitch_scale"][joint_channel[j]]))
+        pitch.append((p["scale"] / true_scale - 1.0) * 100.0)
+    return {"marker_errors_mm": errors, "pitch_errors_pct": pitch}
+
+
+def _rms_max(values: list[float]) -> dict[str, float]:
+    arr = np.abs(np.asarray(values))
+    return {"rms": round(float(np.sqrt(np.mean(arr**2))), 4), "max": round(float(arr.max()), 4)}
+
+
+async def _main(args: argparse.Namespace) -> dict[str, Any]:
+    simrun.quiet()
+    scores, failures, robots = [], [], []
+    t_start = time.monotonic()
+    with simrun.temp_dir() as tmp:
+        for i in range(args.robots):
+            seed = args.seed + i
+            try:
+                learned = await asbuilt.learn(seed, Path(tmp))
+                _nominal, ours = asbuilt.configs(seed, Path(tmp))
+                scores.append(_score(ours, learned))
+                fit = learned.identification["fit"]
+                robots.append(
+                    {
+                        "seed": seed,
+                        "residual_rms_mm": fit["residual_rms_mm"],
+                        "stops": fit["stops"],
+                        "unobservable": len(fit["unobservable"]),
+                        "camera_rms_px": round(learned.camera["reprojection_rms_px"], 3),
+                        **{k: round(v, 1) for k, v in learned.timings_s.items()},
+                    }
+                )
+            except Exception as exc:  # a failed robot is a result, not a crash
+                failures.append(f"seed {seed}: {exc!r}")
+            if not args.json:
+                print(f"robot {i + 1}/{args.robots} done", file=sys.stderr)
+    cfg = simrun.bench_config(args.seed, Path("/tmp"))
+    out: dict[str, Any] = {
+        "robots": len(scores),
+        "failures": failures,
+        "duration_s": round(time.monotonic() - t_start, 1),
+        "error_model": asbuilt.error_model(cfg),
+        "length_reference": "camera calibration (ChArUco board, its print scale drawn)",
+        "per_robot": robots,
+    }
+    if scores:
+        out["marker_error_mm"] = _rms_max([e for s in scores for e in s["marker_errors_mm"]])
+        out["pitch_error_pct"] = _rms_max([e for s in scores for e in s["pitch_errors_pct"]])
+        out["identification_s_mean"] = round(
+            sum(r["identification_s"] for r in robots) / len(robots), 1
+        )
+    return out
+
+
+def main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="needled bench identify", description=__doc__)
+    ap.add_argument("--robots", type=int, default=10)
+    ap.add_argument("--seed", type=int, default=3000)
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args(argv)
+    out = asyncio.run(_main(args))
+    print(json.dumps(out) if args.json else json.dumps(out, indent=2))
+    return 0 if out.get("robots") and not math.isnan(out.get("duration_s", 0.0)) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

@@ -1,0 +1,172 @@
+"""The robot as identified (``needled identify``): what the camera showed of this assembled
+robot that its URDF and motor config get wrong, as a versioned file tied to the URDF.
+
+- each marker's offset from its URDF place, in its own frame (mm), with its standard error;
+- each channel's step pitch as a fraction of the configured step, with its standard error.
+
+Loaded at start (``[kinematics] identification_path``), it changes the model everyone uses:
+vision measures with the identified marker places (and their errors), step planning and the
+workspace use the identified steps. A file made for another URDF (its SHA-256 differs) is
+refused: it describes another robot.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from needled.kinematics.settings import KinematicsConfig
+
+FORMAT = "needled.identification"
+
+
+class IdentificationFileError(ValueError):
+    """An identification file that cannot be used, with the reason."""
+
+
+def urdf_sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+@dataclass(frozen=True)
+class MarkerFix:
+    offset_mm: tuple[float, float, float]  # in the marker's own (URDF) frame
+    std_mm: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class PitchFix:
+    scale: float  # true step / configured step
+    std: float
+
+
+@dataclass(frozen=True)
+class Identification:
+    version: int
+    urdf_sha256: str
+    markers: dict[str, MarkerFix]
+    pitch: dict[str, PitchFix]  # by joint
+    length_reference: str
+    fit: dict[str, Any] = field(default_factory=dict)
+    created: str = ""
+
+    def summary(self) -> dict[str, Any]:
+        """What /status shows."""
+        return {
+            "version": self.version,
+            "created": self.created,
+            "urdf_sha256": self.urdf_sha256[:16],
+            "length_reference": self.length_reference,
+            "residual_rms_mm": self.fit.get("residual_rms_mm"),
+            "pitch_scale": {j: round(p.scale, 5) for j, p in self.pitch.items()},
+            "marker_offset_max_mm": round(
+                max((math.hypot(*m.offset_mm) for m in self.markers.values()), default=0.0), 3
+            ),
+        }
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "format": FORMAT,
+            "version": self.version,
+            "created": self.created,
+            "urdf_sha256": self.urdf_sha256,
+            "length_reference": self.length_reference,
+            "markers": {
+                n: {"offset_mm": list(m.offset_mm), "std_mm": list(m.std_mm)}
+                for n, m in sorted(self.markers.items())
+            },
+            "pitch_scale": {
+                j: {"scale": p.scale, "std": p.std} for j, p in sorted(self.pitch.items())
+            },
+            "fit": self.fit,
+        }
+
+    def save(self, path: Path) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".new")
+        tmp.write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+        tmp.replace(path)
+
+    @classmethod
+    def load(cls, path: Path, urdf: Path) -> Identification:
+        try:
+            data = json.loads(path.read_text())
+        except OSError as exc:
+            raise IdentificationFileError(f"{path}: cannot read: {exc.strerror}") from None
+        except ValueError as exc:
+            raise IdentificationFileError(f"{path}: not JSON: {exc}") from None
+        if not isinstance(data, dict) or data.get("format") != FORMAT:
+            raise IdentificationFileError(f"{path}: not a needled identification")
+        digest = urdf_sha256(urdf)
+        if data.get("urdf_sha256") != digest:
+            raise IdentificationFileError(
+                f"{path}: made for another URDF (sha256 {str(data.get('urdf_sha256'))[:12]}..., "
+                f"{urdf.name} is {digest[:12]}...): identify this robot again"
+            )
+        try:
+            markers = {
+                str(n): MarkerFix(_three(m["offset_mm"]), _three(m["std_mm"]))
+                for n, m in data["markers"].items()
+            }
+            pitch = {
+                str(j): PitchFix(float(p["scale"]), float(p["std"]))
+                for j, p in data["pitch_scale"].items()
+            }
+            version = int(data["version"])
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+            raise IdentificationFileError(f"{path}: malformed: {exc!r}") from None
+        for j, p in pitch.items():
+            if not (math.isfinite(p.scale) and 0.8 < p.scale < 1.25):
+                raise IdentificationFileError(
+                    f"{path}: pitch scale of {j} = {p.scale} is implausible"
+                )
+        for n, m in markers.items():
+            if not all(math.isfinite(v) and abs(v) < 10.0 for v in m.offset_mm):
+                raise IdentificationFileError(
+                    f"{path}: marker {n} offset {m.offset_mm} mm is implausible"
+                )
+        return cls(
+            version,
+            digest,
+            markers,
+            pitch,
+            str(data.get("length_reference", "")),
+            dict(data.get("fit", {})),
+            str(data.get("created", "")),
+        )
+
+
+def _three(values: Any) -> tuple[float, float, float]:
+    v = [float(x) for x in values]
+    if len(v) != 3:
+        raise ValueError("three values expected")
+    return (v[0], v[1], v[2])
+
+
+def with_identified_steps(cfg: KinematicsConfig, ident: Identification) -> KinematicsConfig:
+    """The motor config with each identified joint's step scaled by its measured pitch."""
+    motors = []
+    for m in cfg.motors:
+        fix = ident.pitch.get(m.joint)
+        if fix is None:
+            motors.append(m)
+            continue
+        update: dict[str, float] = {}
+        if m.step_mm is not None:
+            update["step_mm"] = m.step_mm * fix.scale
+        if m.step_rad is not None:
+            update["step_rad"] = m.step_rad * fix.scale
+        motors.append(m.model_copy(update=update))
+    return cfg.model_copy(update={"motors": motors})
+
+
+def next_version(path: Path) -> int:
+    """The version a new file at ``path`` gets: one more than the file there now."""
+    try:
+        return int(json.loads(path.read_text()).get("version", 0)) + 1
+    except (OSError, ValueError, AttributeError):
+        return 1

@@ -1,0 +1,266 @@
+"""Robot identification: a least-squares fit of what the camera saw at a sweep's stops.
+
+Model: the camera sees marker i at stop k at ``kappa * (R p + t)``, where p is the marker
+as the URDF places it on its body, moved by its offset ``d_i`` (its own frame), at the joint
+values ``q_c = sign * step * s_c * (count - z_c)`` of each channel c (step pitch scale s_c,
+zero count z_c), and (R, t) is the camera's pose. Unknowns: every d_i, s_c, z_c, the pose
+and, without a calibrated camera, its scale kappa.
+
+What the data cannot tell apart is named, not guessed: a joint's zero and the offsets of
+the markers it carries along its axis move the images identically (and so do the camera's
+pose and the base's markers). Those directions are held by the prior that a marker sits
+within its placement tolerance of its URDF place, so they stay as uncertain as that prior
+says; the fit reports them. Without a calibrated camera the length reference is the
+configured step pitch (their mean scale is held at 1) instead of the board.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+from numpy.typing import NDArray
+from scipy.optimize import least_squares
+
+from needled.kinematics.model import RobotModel
+from needled.kinematics.steps import StepModel
+
+# Measurement error of a marker point averaged over a stop's frames (mm, 1 sigma): across
+# the image and along the depth axis (the D435's depth is ~5x noisier than its pixels).
+SIGMA_XY_MM = 0.08
+SIGMA_Z_MM = 0.3
+
+
+@dataclass(frozen=True)
+class Stop:
+    """One stop of a sweep: the MCU's counts and the marker points seen (camera frame, mm)."""
+
+    counts: Mapping[int, int]
+    points_mm: Mapping[str, NDArray[np.float64]]
+
+
+@dataclass(frozen=True)
+class FitResult:
+    offsets_mm: dict[str, NDArray[np.float64]]
+    offsets_std_mm: dict[str, NDArray[np.float64]]
+    pitch_scale: dict[str, float]  # by joint
+    pitch_std: dict[str, float]
+    zero_counts: dict[int, float]
+    camera_scale: float
+    residual_rms_mm: float
+    residual_max_mm: float
+    per_marker_rms_mm: dict[str, float]
+    points: int
+    unobservable: list[str]
+    camera_R: NDArray[np.float64]
+    camera_t_mm: NDArray[np.float64]
+    x: NDArray[np.float64]  # every parameter (IdentificationFit.predict_mm takes it)
+
+
+class IdentificationRefused(ValueError):
+    """The data do not make an identification, with the reason."""
+
+
+class _Layout:
+    def __init__(self, markers: Sequence[str], channels: Sequence[int], free_scale: bool) -> None:
+        self.markers = list(markers)
+        self.channels = list(channels)
+        self.free_scale = free_scale
+        m, c = len(self.markers), len(self.channels)
+        self.i_pitch = 3 * m
+        self.i_zero = 3 * m + c
+        self.i_pose = 3 * m + 2 * c
+        self.i_scale = self.i_pose + 6
+        self.i_tilt = self.i_scale + (1 if free_scale else 0)
+        self.n = self.i_tilt + 3 * c
+
+    def names(self, joint_of: Mapping[int, str]) -> list[str]:
+        out = [f"{n} offset {a}" for n in self.markers for a in "xyz"]
+        out += [f"{joint_of[c]} pitch" for c in self.channels]
+        out += [f"{joint_of[c]} zero" for c in self.channels]
+        out += [f"camera {k}" for k in ("rx", "ry", "rz", "x", "y", "z")]
+        out += ["camera scale"] if self.free_scale else []
+        return out + [f"{joint_of[c]} origin r{a}" for c in self.channels for a in "xyz"]
+
+
+class IdentificationFit:
+    def __init__(
+        self,
+        robot: RobotModel,
+        steps: StepModel,
+        placement_sigma_mm: float,
+        free_scale: bool,
+    ) -> None:
+        self.robot = robot
+        self.steps = steps
+        self.sigma_place = placement_sigma_mm
+        # A private copy of the model whose actuated joints' placements the fit rotates (an
+        # origin's rotation, which also tilts the joint's axis).
+        self._model = pin.Model(robot.model)
+        self._data = self._model.createData()
+        self._joint_ids = [
+            self._model.getJointId(steps.channels[c].joint) for c in sorted(steps.channels)
+        ]
+        self._placements = [pin.SE3(self._model.jointPlacements[j]) for j in self._joint_ids]
+        self._frames = {n: robot.model.getFrameId(m.frame) for n, m in robot.markers.items()}
+        self.layout = _Layout(sorted(robot.markers), sorted(steps.channels), free_scale)
+
+    # ------------------------------------------------------------------ model
+    def _joints(self, x: NDArray[np.float64], counts: Mapping[int, int]) -> dict[str, float]:
+        lay, out = self.layout, {}
+        for k, c in enumerate(lay.channels):
+            spec = self.steps.channels[c]
+            s, z = x[lay.i_pitch + k], x[lay.i_zero + k]
+            out[spec.joint] = spec.sign * spec.step * s * (counts[c] - z)
+        return out
+
+    def predict_mm(self, x: NDArray[np.float64], stop: Stop) -> dict[str, NDArray[np.float64]]:
+        lay, model, d = self.layout, self._model, self._data
+        for k, jid in enumerate(self._joint_ids):
+            r = x[lay.i_tilt + 3 * k : lay.i_tilt + 3 * k + 3]
+            model.jointPlacements[jid] = self._placements[k] * pin.SE3(pin.exp3(r), np.zeros(3))
+        pin.forwardKinematics(model, d, self.robot.q_from_joints(self._joints(x, stop.counts)))
+        rot = pin.exp3(x[lay.i_pose : lay.i_pose + 3])
+        t = x[lay.i_pose + 3 : lay.i_pose + 6]
+        kappa = x[lay.i_scale] if lay.free_scale else 1.0
+        out = {}
+        for i, name in enumerate(lay.markers):
+            if name not in stop.points_mm:
+                continue
+            placement = pin.updateFramePlacement(model, d, self._frames[name])
+            p_m = placement.rotation @ (x[3 * i : 3 * i + 3] / 1000.0) + placement.translation
+            out[name] = kappa * (rot @ (p_m * 1000.0) + t)
+        return out
+
+    def _residuals(self, x: NDArray[np.float64], stops: Sequence[Stop], x0: NDArray) -> NDArray:
+        lay = self.layout
+        res = []
+        w = np.array([1 / SIGMA_XY_MM, 1 / SIGMA_XY_MM, 1 / SIGMA_Z_MM])
+        for stop in stops:
+            pred = self.predict_mm(x, stop)
+            for name, p in pred.items():
+                res.append((p - stop.points_mm[name]) * w)
+        prior = [x[: 3 * len(lay.markers)] / self.sigma_place]
+        prior.append((x[lay.i_pitch : lay.i_zero] - 1.0) / 0.05)
+        prior.append((x[lay.i_zero : lay.i_pose] - x0[lay.i_zero : lay.i_pose]) / 5.0)
+        prior.append(x[lay.i_tilt :] / math.radians(0.5))
+        if lay.free_scale:
+            # The length reference: the configured pitch, on average over the channels.
+            mean_pitch = float(np.mean(x[lay.i_pitch : lay.i_zero]))
+            prior.append(np.array([(mean_pitch - 1.0) / 1e-5]))
+        return np.concatenate([np.concatenate(res), *prior])
+
+    # ------------------------------------------------------------------ fit
+    def initial(self, stops: Sequence[Stop]) -> NDArray[np.float64]:
+        """Nominal model, the step model's zeros and a camera pose fitted (Kabsch) to the
+        first stop with at least three markers seen."""
+        lay = self.layout
+        x = np.zeros(lay.n)
+        x[lay.i_pitch : lay.i_zero] = 1.0
+        for k, c in enumerate(lay.channels):
+            x[lay.i_zero + k] = self.steps.channels[c].zero_offset_steps
+        if lay.free_scale:
+            x[lay.i_scale] = 1.0
+        first = next((s for s in stops if len(s.points_mm) >= 3), None)
+        if first is None:
+            raise IdentificationRefused("no stop saw three markers")
+        x[lay.i_pose : lay.i_pose + 6] = 0.0
+        model_pts = self.predict_mm(x, first)  # camera at identity: the model's own frame
+        names = sorted(model_pts)
+        a = np.array([model_pts[n] for n in names])
+        b = np.array([first.points_mm[n] for n in names])
+        ca, cb = a.mean(axis=0), b.mean(axis=0)
+        u, _s, vt = np.linalg.svd((a - ca).T @ (b - cb))
+        dfix = np.diag([1.0, 1.0, np.sign(np.linalg.det(vt.T @ u.T))])
+        rot = vt.T @ dfix @ u.T
+        x[lay.i_pose : lay.i_pose + 3] = pin.log3(rot)
+        x[lay.i_pose + 3 : lay.i_pose + 6] = cb - rot @ ca
+        return x
+
+    def fit(self, stops: Sequence[Stop], max_residual_mm: float) -> FitResult:
+        if len(stops) < 8:
+            raise IdentificationRefused(f"{len(stops)} stops; at least 8 needed")
+        x0 = self.initial(stops)
+        sol = least_squares(
+            self._residuals, x0, args=(stops, x0), method="trf", loss="soft_l1", f_scale=3.0
+        )
+        x = sol.x
+        lay = self.layout
+        # Data residuals in mm (unweighted), per marker.
+        errs: dict[str, list[float]] = {n: [] for n in lay.markers}
+        for stop in stops:
+            for name, p in self.predict_mm(x, stop).items():
+                errs[name].append(float(np.linalg.norm(p - stop.points_mm[name])))
+        flat = [e for v in errs.values() for e in v]
+        rms = math.sqrt(float(np.mean(np.square(flat))))
+        if not math.isfinite(rms) or rms > max_residual_mm:
+            raise IdentificationRefused(
+                f"the model misses the camera by {rms:.3f} mm RMS (limit {max_residual_mm} mm):"
+                " a marker misread, the robot moved during a stop, or steps lost"
+            )
+        jac = sol.jac
+        n_data = len(flat) * 3
+        unobservable = self._null_directions(jac[:n_data], self.layout.names(self.joint_of()))
+        dof = max(n_data - lay.n, 1)
+        chi2 = float(np.sum(sol.fun[:n_data] ** 2)) / dof
+        cov = np.linalg.pinv(jac.T @ jac) * max(chi2, 1.0)
+        std = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+        joint_of = self.joint_of()
+        return FitResult(
+            offsets_mm={n: x[3 * i : 3 * i + 3].copy() for i, n in enumerate(lay.markers)},
+            offsets_std_mm={n: std[3 * i : 3 * i + 3].copy() for i, n in enumerate(lay.markers)},
+            pitch_scale={
+                joint_of[c]: float(x[lay.i_pitch + k]) for k, c in enumerate(lay.channels)
+            },
+            pitch_std={
+                joint_of[c]: float(std[lay.i_pitch + k]) for k, c in enumerate(lay.channels)
+            },
+            zero_counts={c: float(x[lay.i_zero + k]) for k, c in enumerate(lay.channels)},
+            camera_scale=float(x[lay.i_scale]) if lay.free_scale else 1.0,
+            residual_rms_mm=rms,
+            residual_max_mm=max(flat),
+            per_marker_rms_mm={
+                n: math.sqrt(float(np.mean(np.square(v)))) for n, v in errs.items() if v
+            },
+            points=len(flat),
+            unobservable=unobservable,
+            camera_R=pin.exp3(x[lay.i_pose : lay.i_pose + 3]),
+            camera_t_mm=x[lay.i_pose + 3 : lay.i_pose + 6].copy(),
+            x=x.copy(),
+        )
+
+    def joint_of(self) -> dict[int, str]:
+        return {c: s.joint for c, s in self.steps.channels.items()}
+
+    @staticmethod
+    def _null_directions(jac: NDArray[np.float64], names: list[str]) -> list[str]:
+        """The parameter combinations the data alone do not determine, each named by the
+        parameters that weigh most in it."""
+        scale = np.linalg.norm(jac, axis=0)
+        scale[scale == 0] = 1.0
+        _u, s, vt = np.linalg.svd(jac / scale, full_matrices=False)
+        out = []
+        for k in np.nonzero(s < 1e-6 * s[0])[0]:
+            v = vt[k] / scale
+            v /= np.linalg.norm(v)
+            top = np.argsort(-np.abs(v))[:4]
+            out.append(" ~ ".join(names[i] for i in top if abs(v[i]) > 0.2))
+        return out
+
+
+def fit_in_process(
+    urdf_path: str,
+    steps: StepModel,
+    placement_sigma_mm: float,
+    free_scale: bool,
+    stops: Sequence[Stop],
+    max_residual_mm: float,
+) -> tuple[FitResult, list[str]]:
+    """The fit with its own model, for a worker process: a second or two of Python-heavy
+    CPU that, in a thread, would hold the GIL the daemon's camera and control loop need.
+    Returns the result and the parameters' names."""
+    fit = IdentificationFit(RobotModel.load(urdf_path), steps, placement_sigma_mm, free_scale)
+    return fit.fit(stops, max_residual_mm), fit.layout.names(fit.joint_of())

@@ -1,0 +1,234 @@
+"""Robot identification (service role, once per assembled robot and after any repair):
+sweep each channel over its travel under the camera, take the median of every marker at
+each stop, and fit what the data identify (needled/kinematics/identify_fit.py).
+
+Runs from READY (calibrated: the sweep's stops are placed in the joint's travel) as the
+IDENTIFYING state, a moving state like calibration: STOP and every safety monitor end it.
+The result is a versioned file tied to the URDF; the next start loads it. It is refused
+with the reason when the fit does not fit.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from needled import realtime
+from needled.kinematics.identified import (
+    Identification,
+    MarkerFix,
+    PitchFix,
+    next_version,
+    urdf_sha256,
+)
+from needled.kinematics.identify_fit import IdentificationRefused, Stop, fit_in_process
+from needled.motion.controller import MotionError, MoveStopped
+from needled.procedure.errors import RequestError
+from needled.procedure.machine import WrongState
+from needled.procedure.observe import MeasurementError
+from needled.procedure.tasks import Ticket
+
+if TYPE_CHECKING:
+    from needled.procedure.service import ProcedureService
+
+log = logging.getLogger(__name__)
+TASK = "procedure.identification"
+
+
+@dataclass(frozen=True)
+class IdentifySetup:
+    """What the daemon tells identification: where to write, and the camera's calibration
+    (the length reference; "" = none, the configured pitch is the reference then)."""
+
+    output_path: Path
+    camera_calibration: str
+    placement_sigma_mm: float
+
+
+def sweep_plan(svc: ProcedureService) -> list[dict[int, int]]:
+    """Stop counts: all at zero, then each channel alone over its travel, then mixed."""
+    cfg = svc.cfg.identify
+    steps = svc.controller.steps
+    model = svc._kin.model
+    assert model is not None
+    zero = {c: 0 for c in steps.channels}
+    plan = [dict(zero)]
+    halves = {}
+    for c, spec in steps.channels.items():
+        lo, hi = steps.channel_limits_steps[c]
+        revolute = model.joints[spec.joint].kind == "revolute"
+        frac = cfg.rotation_travel_frac if revolute else cfg.travel_frac
+        halves[c] = (lo, hi, frac)
+        for f in (-1.0, -0.6, -0.2, 0.25, 0.65, 1.0):
+            mid, half = (lo + hi) / 2.0, (hi - lo) / 2.0
+            plan.append({**zero, c: round(mid + f * frac * half)})
+    rng = np.random.default_rng(len(plan))  # a fixed pattern: reruns are comparable
+    for _ in range(cfg.mixed_stops):
+        stop = {}
+        for c, (lo, hi, frac) in halves.items():
+            mid, half = (lo + hi) / 2.0, (hi - lo) / 2.0
+            stop[c] = round(mid + rng.uniform(-0.6, 0.6) * frac * half)
+        plan.append(stop)
+    return plan
+
+
+class IdentificationRunner:
+    def __init__(self, svc: ProcedureService, setup: IdentifySetup) -> None:
+        self._svc = svc
+        self.setup = setup
+        self.last: dict[str, Any] | None = None
+        self.error: str | None = None
+        self.progress: tuple[int, int] | None = None
+
+    async def start(self, actor: str) -> None:
+        svc = self._svc
+        if not svc.machine.can("identify"):
+            raise WrongState(svc.machine.state, "identify")
+        svc._require_motion_ready()
+        if not svc.controller.calibrated:
+            raise RequestError("the robot is not calibrated: calibrate before identifying")
+        await svc.machine.fire("identify", f"requested by {actor}", actor)
+        self.error = None
+        await svc.tasks.spawn(TASK, self._run(svc.tasks.ticket()))
+
+    async def _run(self, ticket: Ticket) -> None:
+        svc = self._svc
+        loop = asyncio.get_running_loop()
+        t0 = loop.time()
+        try:
+            stops = await self._sweep()
+            result = await self._fit(stops)
+        except MoveStopped:
+            return  # STOP or a fault ended it; that path has set the state
+        except (IdentificationRefused, MeasurementError, MotionError) as exc:
+            if not svc.tasks.still_current(ticket):
+                return
+            self.error = str(exc)
+            await svc._journal.append("identification.failed", {"reason": str(exc)})
+            try:
+                await svc._halt(str(exc))
+            finally:
+                await svc.tasks.fire_if_current(ticket, "identification_failed", str(exc))
+            return
+        finally:
+            self.progress = None
+        if not svc.tasks.still_current(ticket):
+            return
+        result.fit["duration_s"] = round(loop.time() - t0, 1)
+        path = self.setup.output_path
+        result.save(path)
+        self.last = {"file": str(path), **result.to_dict()}
+        await svc._journal.append("identification.result", self.last)
+        await svc.tasks.fire_if_current(
+            ticket, "identification_done", f"version {result.version} saved to {path}"
+        )
+
+    async def _sweep(self) -> list[Stop]:
+        svc, cfg = self._svc, self._svc.cfg.identify
+        plan = [*sweep_plan(svc), {c: 0 for c in svc.controller.steps.channels}]
+        stops = []
+        for k, counts in enumerate(plan):
+            self.progress = (k, len(plan))
+            await svc.controller.move_steps(counts, rate_hz=svc.cfg.move_rate_hz)
+            points = await svc._observer.measure_points(
+                cfg.frames, svc.cfg.measurement_timeout_s + cfg.frames / 10.0
+            )
+            reported = svc.controller.reported_steps
+            if reported is None:
+                raise MeasurementError("no state report from the MCU")
+            stops.append(Stop(dict(reported), {n: np.array(p) for n, p in points.items()}))
+        return stops
+
+    async def _fit(self, stops: list[Stop]) -> Identification:
+        """The fit, in a worker process (its CPU must not starve the camera thread or the
+        control loop of the GIL), and its file."""
+        svc, setup = self._svc, self.setup
+        model, base = svc._kin.model, svc.controller.steps
+        assert model is not None
+        calibrated_camera = bool(setup.camera_calibration)
+        loop = asyncio.get_running_loop()
+        # The worker starts at normal priority whatever this thread runs at (SCHED_RR on the
+        # cart): a real-time fit would starve everything else on the PC.
+        ctx = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(1, mp_context=ctx, initializer=realtime.reset_to_normal) as pool:
+            r, names = await loop.run_in_executor(
+                pool,
+                fit_in_process,
+                str(model.urdf_path),
+                base,
+                setup.placement_sigma_mm,
+                not calibrated_camera,
+                stops,
+                svc.cfg.identify.max_residual_mm,
+            )
+        reference = (
+            f"the camera's calibration ({setup.camera_calibration}: the ChArUco board's squares)"
+            if calibrated_camera
+            else "the configured step pitch (the channels' mean pitch held at nominal); "
+            "calibrate the camera for a length reference of its own"
+        )
+        return Identification(
+            version=next_version(setup.output_path),
+            urdf_sha256=urdf_sha256(Path(model.urdf_path)),
+            markers={
+                n: MarkerFix(_three(r.offsets_mm[n]), _three(r.offsets_std_mm[n]))
+                for n in r.offsets_mm
+            },
+            pitch={j: PitchFix(r.pitch_scale[j], r.pitch_std[j]) for j in r.pitch_scale},
+            length_reference=reference,
+            fit={
+                "stops": len(stops),
+                "points": r.points,
+                "residual_rms_mm": round(r.residual_rms_mm, 4),
+                "residual_max_mm": round(r.residual_max_mm, 4),
+                "per_marker_rms_mm": {n: round(v, 4) for n, v in r.per_marker_rms_mm.items()},
+                "camera_scale": r.camera_scale,
+                "zero_counts": {str(c): round(z, 4) for c, z in r.zero_counts.items()},
+                "unobservable": r.unobservable,
+                "unobservable_note": (
+                    "each named combination moves the images identically; it is held by the"
+                    " markers' placement prior, so its parts stay as uncertain as that prior"
+                    " (joint zeros stay calibration's; the guides carry no marker and are"
+                    " not identified)"
+                ),
+                "stop_counts": [{str(c): n for c, n in s.counts.items()} for s in stops],
+                "stop_points_mm": [
+                    {n: [round(float(v), 4) for v in p] for n, p in s.points_mm.items()}
+                    for s in stops
+                ],
+                # Every fitted parameter (camera pose and origin rotations included), so a
+                # bench can predict what the model expects the camera to see.
+                "parameters": [float(v) for v in r.x],
+                "parameter_names": names,
+            },
+            created=datetime.now(UTC).isoformat(timespec="seconds"),
+        )
+
+    def status(self) -> dict[str, Any]:
+        kin = self._svc._kin
+        loaded = kin.identification.summary() if kin.identification is not None else None
+        running = self._svc.tasks.running == TASK
+        return {
+            "running": running,
+            "progress": list(self.progress) if self.progress else None,
+            "loaded": loaded,
+            "output_path": str(self.setup.output_path),
+            "last": self.last,
+            "error": self.error,
+        }
+
+
+def _three(v: Any) -> tuple[float, float, float]:
+    a = [float(x) for x in v]
+    if not all(math.isfinite(x) for x in a):
+        raise IdentificationRefused("the fit gave a non-finite value")
+    return (a[0], a[1], a[2])

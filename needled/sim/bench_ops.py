@@ -1,0 +1,78 @@
+"""The simulator's bench and calibration ops (its control channel): the robot as built,
+where its markers truly are at given counts, and the hand that holds a calibration board.
+Truth for benches and tests, never for the daemon's control."""
+
+from __future__ import annotations
+
+import asyncio
+from typing import TYPE_CHECKING, Any
+
+from needled.sim.board import held_where_asked
+from needled.sim.control import SimError
+
+if TYPE_CHECKING:
+    from needled.sim.world import SimWorld
+
+
+class BenchOps:
+    def __init__(self, world: SimWorld) -> None:
+        self._w = world
+
+    async def build(self, req: dict[str, Any]) -> dict[str, Any]:
+        """The robot as built (truth, for benches): what was drawn, and the URDF."""
+        return {
+            "enabled": self._w.cfg.sim.build.enabled,
+            "seed": self._w.cfg.sim.seed,
+            **self._w.built.offsets,
+            "urdf": self._w.built.urdf_text if req.get("urdf") else None,
+        }
+
+    async def board(self, req: dict[str, Any]) -> dict[str, Any]:
+        """A person holds the calibration board where asked (``pose``, camera frame), as
+        steadily as a hand does, or takes it away (``pose`` null)."""
+        renderer = self._w.camera.renderer if self._w.camera is not None else None
+        if renderer is None:
+            raise SimError("this simulator has no camera (or it has not started)")
+        if req.get("pose") is None:
+            renderer.board = None
+            return {"held": None}
+        try:
+            board = held_where_asked(
+                req, self._w.cfg.sim.build, self._w.built.board_print_scale, self._w.hand_rng
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            raise SimError(f"board: {exc}") from None
+        shape = (self._w.cfg.sim.camera.height_px, self._w.cfg.sim.camera.width_px)
+        await asyncio.get_running_loop().run_in_executor(None, board.prepare, renderer.lens, shape)
+        renderer.board = board
+        return {"held": board.pose.to_dict(), "print_scale": board.scale}
+
+    async def markers_at_counts(self, req: dict[str, Any]) -> dict[str, Any]:
+        """Truth for benches: where the camera would truly see each marker (its frame, mm)
+        if the MCU's counts were ``counts`` (channel -> count), the racks keeping their
+        present offsets from the counts (no steps lost on the way)."""
+        renderer = self._w.camera.renderer if self._w.camera is not None else None
+        if renderer is None:
+            raise SimError("this simulator has no camera (or it has not started)")
+        try:
+            counts = {int(c): int(n) for c, n in req["counts"].items()}
+            racks = [
+                [
+                    n + counts[ch] - self._w.mcu.logic.ch[ch].position
+                    for n in self._w.motors.true_steps(ch)
+                ]
+                for ch in range(self._w.motors.channels)
+            ]
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+            raise SimError(f"markers_at_counts needs counts for every channel: {exc!r}") from None
+        joints = {
+            **self._w.motors.joint_positions(racks),
+            **self._w.built.skews(self._w.motors.motor_positions(racks)),
+        }
+        markers = renderer.markers.copy().centres_m(joints)
+        return {
+            "markers_camera_mm": {
+                n: [float(v) for v in renderer.to_camera(p)[0] * 1000.0] for n, p in markers.items()
+            },
+            "joints_si": joints,
+        }

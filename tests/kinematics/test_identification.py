@@ -1,0 +1,178 @@
+"""Identification: the fit recovers an as-built robot from camera points at a sweep's stops
+(synthetic points from the simulator's as-built model, noise added), names what it cannot
+observe, refuses data that do not fit; the file is tied to its URDF and changes the model."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from needled.kinematics.identified import (
+    Identification,
+    IdentificationFileError,
+    MarkerFix,
+    PitchFix,
+    urdf_sha256,
+    with_identified_steps,
+)
+from needled.kinematics.identify_fit import IdentificationFit, IdentificationRefused, Stop
+from needled.kinematics.model import DEFAULT_URDF, RobotModel
+from needled.kinematics.service import Kinematics
+from needled.kinematics.settings import KinematicsConfig
+from needled.kinematics.steps import StepModel
+from needled.sim.asbuilt import ChannelLayout, draw_as_built
+from needled.sim.optics import camera_pose
+from needled.sim.settings import SimBuildConfig, SimCameraConfig
+from needled.vision.markers import MarkerModel
+
+LAYOUT = [
+    ChannelLayout("Joint_0", 1),
+    ChannelLayout("Joint_1_1", 2),
+    ChannelLayout("Joint_1_2", 2),
+    ChannelLayout("Joint_3_1", 1),
+]
+HALF = {0: 170, 1: 56, 2: 56, 3: 50}
+
+
+def _plan(rng: np.random.Generator) -> list[dict[int, int]]:
+    out = [{0: 0, 1: 0, 2: 0, 3: 0}]
+    frac = {0: 0.6, 1: 0.85, 2: 0.85, 3: 0.85}
+    for c in range(4):
+        for f in (-1, -0.6, -0.2, 0.25, 0.65, 1.0):
+            out.append({**{k: 0 for k in range(4)}, c: round(f * frac[c] * HALF[c])})
+    out += [{c: int(rng.uniform(-0.6, 0.6) * HALF[c]) for c in range(4)} for _ in range(4)]
+    return out
+
+
+def _synthetic(seed: int, noise_mm: float, **build: object):  # type: ignore[no-untyped-def]
+    built = draw_as_built(
+        SimBuildConfig(**build),
+        SimCameraConfig(),
+        DEFAULT_URDF.read_text(),
+        LAYOUT,
+        np.random.default_rng(seed),
+    )
+    truth = MarkerModel(pin.buildModelFromXML(built.urdf_text), built.urdf_text)
+    robot = RobotModel.load()
+    steps = StepModel.from_config(KinematicsConfig(), robot)
+    r_rc, t_rc = camera_pose(SimCameraConfig())
+    rng = np.random.default_rng(seed + 100)
+    zero = {0: 0.3, 1: -0.2, 2: 0.4, 3: 0.1}  # calibration's zeros, a fraction of a step off
+    pitch = {c: float(np.mean(built.pitch_scale[c])) for c in range(4)}
+
+    def true_mm(counts: dict[int, int]) -> dict[str, np.ndarray]:
+        joints = {
+            s.joint: s.sign * s.step * pitch[c] * (counts[c] - zero[c])
+            for c, s in steps.channels.items()
+        }
+        return {n: ((p - t_rc) @ r_rc) * 1000.0 for n, p in truth.centres_m(joints).items()}
+
+    stops = []
+    for counts in _plan(rng):
+        pts = {
+            n: p + rng.normal(0.0, [noise_mm, noise_mm, 4 * noise_mm])
+            for n, p in true_mm(counts).items()
+        }
+        stops.append(Stop(counts, pts))
+    return robot, steps, stops, true_mm, pitch
+
+
+@pytest.mark.parametrize("seed", [1, 7])
+def test_the_fit_recovers_an_as_built_robot(seed: int) -> None:
+    robot, steps, stops, true_mm, pitch = _synthetic(seed, 0.05)
+    fit = IdentificationFit(robot, steps, 0.4, free_scale=False)
+    r = fit.fit(stops, max_residual_mm=0.5)
+    assert r.residual_rms_mm < 0.3  # the injected noise: ~0.21 mm RMS in 3D
+    # What the identified model predicts the camera sees, against the truth (no noise).
+    err = [
+        np.linalg.norm(fit.predict_mm(r.x, s)[n] - true_mm(dict(s.counts))[n])
+        for s in stops
+        for n in s.points_mm
+    ]
+    assert float(np.sqrt(np.mean(np.square(err)))) < 0.08
+    for c, joint in ((0, "Joint_0"), (1, "Joint_1_1"), (2, "Joint_1_2"), (3, "Joint_3_1")):
+        assert abs(r.pitch_scale[joint] / pitch[c] - 1.0) < 0.003, joint
+    # The nominal model (no fit but the camera pose) misses by far more.
+    x0 = fit.initial(stops)
+    err0 = [
+        np.linalg.norm(fit.predict_mm(x0, s)[n] - true_mm(dict(s.counts))[n])
+        for s in stops
+        for n in s.points_mm
+    ]
+    assert float(np.sqrt(np.mean(np.square(err0)))) > 3 * float(np.sqrt(np.mean(np.square(err))))
+    # Joint zeros against the markers they carry, along the joint's axis: named, not guessed.
+    assert any("Joint_1_2 zero" in u and "Joint_1_2 offset x" in u for u in r.unobservable)
+
+
+def test_data_that_do_not_fit_are_refused() -> None:
+    robot, steps, stops, _true, _pitch = _synthetic(3, 0.05)
+    # A marker taken for another in half the stops (their points swapped).
+    bad = [
+        Stop(
+            s.counts, {**s.points_mm, "Ref_1": s.points_mm["Ref_2"], "Ref_2": s.points_mm["Ref_1"]}
+        )
+        if k % 2
+        else s
+        for k, s in enumerate(stops)
+    ]
+    with pytest.raises(IdentificationRefused, match="misses the camera by"):
+        IdentificationFit(robot, steps, 0.4, free_scale=False).fit(bad, max_residual_mm=0.5)
+    with pytest.raises(IdentificationRefused, match="at least 8"):
+        IdentificationFit(robot, steps, 0.4, free_scale=False).fit(stops[:5], max_residual_mm=0.5)
+
+
+def _ident(sha: str) -> Identification:
+    return Identification(
+        version=3,
+        urdf_sha256=sha,
+        markers={"Joint_1_1": MarkerFix((0.31, -0.12, 0.05), (0.03, 0.03, 0.08))},
+        pitch={"Joint_1_1": PitchFix(1.0083, 0.0004)},
+        length_reference="test",
+    )
+
+
+def test_the_file_is_tied_to_its_urdf_and_changes_the_model(tmp_path: Path) -> None:
+    path = tmp_path / "ident.json"
+    _ident(urdf_sha256(DEFAULT_URDF)).save(path)
+    loaded = Identification.load(path, DEFAULT_URDF)
+    assert loaded.pitch["Joint_1_1"].scale == 1.0083 and loaded.version == 3
+    other = tmp_path / "other.urdf"
+    other.write_text(DEFAULT_URDF.read_text().replace("<robot", "<!-- changed -->\n<robot", 1))
+    with pytest.raises(IdentificationFileError, match="made for another URDF"):
+        Identification.load(path, other)
+    data = json.loads(path.read_text())
+    data["pitch_scale"]["Joint_1_1"]["scale"] = 1.7
+    path.write_text(json.dumps(data))
+    with pytest.raises(IdentificationFileError, match="implausible"):
+        Identification.load(path, DEFAULT_URDF)
+    _ident(urdf_sha256(DEFAULT_URDF)).save(path)
+    # Loaded at start: the steps of both coupled motors and the marker's place change.
+    cfg = KinematicsConfig(urdf_path=str(DEFAULT_URDF), identification_path=str(path))
+    kin = Kinematics(cfg)
+    kin.build()
+    assert kin.identification is not None and kin.steps is not None and kin.model is not None
+    ch = kin.steps.joint_channels["Joint_1_1"][0]
+    assert kin.steps.channels[ch].step == pytest.approx(0.000625 * 1.0083)
+    assert with_identified_steps(KinematicsConfig(), loaded).motors[1].step_mm == pytest.approx(
+        0.625 * 1.0083
+    )
+    plain = MarkerModel.from_robot_model(RobotModel.load()).centres_m({})["Joint_1_1"]
+    moved = MarkerModel.from_robot_model(kin.model).centres_m({})["Joint_1_1"]
+    assert np.allclose(
+        (moved - plain) * 1000.0, (0.31, -0.12, 0.05), atol=1e-9
+    )  # marker frame = link axes
+    assert MarkerModel.from_robot_model(kin.model).position_sigma_mm["Joint_1_1"] == pytest.approx(
+        np.sqrt((0.03**2 * 2 + 0.08**2) / 3)
+    )
+    # A missing file: not identified yet, the URDF as given.
+    none = Kinematics(
+        KinematicsConfig(
+            urdf_path=str(DEFAULT_URDF), identification_path=str(tmp_path / "none.json")
+        )
+    )
+    none.build()
+    assert none.identification is None

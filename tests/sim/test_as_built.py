@@ -1,0 +1,192 @@
+"""The simulated robot is built, not copied ([sim.build]): its URDF, racks, carriages and
+camera differ from the nominal ones by the drawn errors, and the renderer, the motors and
+the true needle use the robot as built."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from needled.kinematics.model import DEFAULT_URDF
+from needled.kinematics.needle_line import NeedleLine
+from needled.kinematics.service import Kinematics
+from needled.kinematics.settings import KinematicsConfig
+from needled.sim.asbuilt import SKEW_SUFFIX, ChannelLayout, TrueNeedleLine, draw_as_built
+from needled.sim.lens import Lens
+from needled.sim.motors import SimMotors
+from needled.sim.render import SimRenderer
+from needled.sim.settings import SimBuildConfig, SimCameraConfig, SimMotorsConfig
+from needled.vision.frame import Intrinsics
+from needled.vision.markers import MarkerModel
+
+NOMINAL = DEFAULT_URDF.read_text()
+LAYOUT = [
+    ChannelLayout("Joint_0", 1),
+    ChannelLayout("Joint_1_1", 2),
+    ChannelLayout("Joint_1_2", 2),
+    ChannelLayout("Joint_3_1", 1),
+]
+CAMERA = SimCameraConfig()
+
+
+def _build(seed: int, **cfg: object):  # type: ignore[no-untyped-def]
+    return draw_as_built(
+        SimBuildConfig(**cfg), CAMERA, NOMINAL, LAYOUT, np.random.default_rng(seed)
+    )
+
+
+def _marker_centres(urdf_text: str) -> dict[str, np.ndarray]:
+    return MarkerModel(pin.buildModelFromXML(urdf_text), urdf_text).centres_m({})
+
+
+def test_disabled_is_the_nominal_robot_exactly() -> None:
+    b = _build(1, enabled=False)
+    assert b.urdf_text == NOMINAL and b.skew_joints == {} and b.upper_stop_frac == {}
+    assert all(s == 1.0 for row in b.pitch_scale for s in row)
+    assert b.lens == Lens.of(
+        Intrinsics(
+            1280, 720, CAMERA.fx_px, CAMERA.fy_px, CAMERA.cx_px, CAMERA.cy_px, CAMERA.distortion
+        )
+    )
+
+
+def test_markers_joints_and_racks_are_off_by_the_drawn_magnitudes() -> None:
+    nominal = _marker_centres(NOMINAL)
+    marker_mm, pitch = [], []
+    for seed in range(20):
+        b = _build(seed)
+        built = _marker_centres(b.urdf_text)
+        # Ref_0 sits on the base, so only its own placement moves it: 0.3 mm per axis.
+        marker_mm.append((built["Ref_0"] - nominal["Ref_0"]) * 1000.0)
+        pitch += [s - 1.0 for row in b.pitch_scale for s in row]
+        tilts = [j["axis_tilt_deg"] for j in b.offsets["joints"].values() if "axis_tilt_deg" in j]
+        assert len(tilts) == 9 and 0.0 < max(tilts) < 2.0  # 9 moving joints, 0.2 deg sigma
+    sd = float(np.std(np.concatenate(marker_mm)))
+    assert 0.2 < sd < 0.4, sd
+    assert 0.005 < float(np.std(pitch)) < 0.009
+    # Every seed draws another robot; the same seed the same one.
+    assert _build(3).urdf_text == _build(3).urdf_text != _build(4).urdf_text
+
+
+def test_coupled_carriages_skew_when_their_motors_disagree() -> None:
+    b = _build(1)
+    assert b.skew_joints == {1: "Joint_1_1" + SKEW_SUFFIX, 2: "Joint_1_2" + SKEW_SUFFIX}
+    model = pin.buildModelFromXML(b.urdf_text)
+    assert model.existJointName("Joint_1_1" + SKEW_SUFFIX)
+    # Two racks 150 mm apart, 1.25 mm apart in travel: the carriage yaws 8.3 mrad.
+    skew = b.skews([[0.0], [0.010, 0.01125], [0.0, 0.0], [0.0]])
+    assert skew["Joint_1_1" + SKEW_SUFFIX] == pytest.approx(-0.00125 / 0.150, rel=1e-3)
+    assert skew["Joint_1_2" + SKEW_SUFFIX] == 0.0
+    mm = MarkerModel(model, b.urdf_text)
+    straight = mm.centres_m({"Joint_1_1": 0.0105})["Joint_1_1"]
+    skewed = mm.centres_m({"Joint_1_1": 0.0105, **skew})["Joint_1_1"]
+    # The marker sits 45 mm off the carriage's centre line: ~0.37 mm of yaw at it.
+    assert 0.2e-3 < float(np.linalg.norm(skewed - straight)) < 0.6e-3
+
+
+def test_motors_step_with_their_own_pitch_and_a_short_joint_stops_early() -> None:
+    kin = Kinematics(KinematicsConfig())
+    kin.build()
+    assert kin.steps is not None and kin.model is not None
+    b = _build(2, short_travel_joint="Joint_3_1")
+    motors = SimMotors.from_robot(
+        SimMotorsConfig(
+            power_up_offset_max_steps=0,
+            coupled_mismatch_max_steps=0,
+            grid_offset_max_steps=0.0,
+            lost_step_probability_any_rate=0.0,
+        ),
+        np.random.default_rng(1),
+        kin.steps,
+        kin.model,
+        pitch_scale=b.pitch_scale,
+        upper_stop_frac=b.upper_stop_frac,
+    )
+    for phase in (1, 2, 3, 0) * 10:  # 40 steps forward on every channel
+        for ch in range(4):
+            motors.apply_phase(ch, phase, 4.0)
+    pos = motors.motor_positions()
+    assert pos[1][0] == pytest.approx(40 * 0.000625 * b.pitch_scale[1][0])
+    assert pos[1][1] == pytest.approx(40 * 0.000625 * b.pitch_scale[1][1])
+    # The middle joint (50 steps of travel each way) stops 0.77 of its 100 steps from the
+    # lower end: at +27 steps, not +40.
+    assert motors.true_steps(3) == (27,)
+
+
+def test_true_needle_line_on_the_nominal_robot_is_the_closed_forms() -> None:
+    kin = Kinematics(KinematicsConfig())
+    kin.build()
+    joints = {"Joint_0": 0.3, "Joint_1_1": 0.012, "Joint_1_2": -0.008, "Joint_3_1": 0.006}
+    top, bottom = NeedleLine(kin).line_mm(joints)  # type: ignore[misc]
+    t_top, t_bottom = TrueNeedleLine(NOMINAL).guides_m(joints, {})
+    assert np.allclose(t_top * 1e3, top, atol=1e-6) and np.allclose(
+        t_bottom * 1e3, bottom, atol=1e-6
+    )
+    # As built, the guides are elsewhere by the drawn tenths of a millimetre.
+    b_top, _b_bottom = TrueNeedleLine(_build(1).urdf_text).guides_m(joints, {})
+    assert 0.05 < float(np.linalg.norm(b_top * 1e3 - top)) < 3.0
+
+
+def test_lens_matches_opencv_and_rays_invert_it() -> None:
+    lens = _build(5).lens
+    pts = np.random.default_rng(0).uniform([-0.15, -0.1, 0.3], [0.15, 0.1, 0.5], (50, 3))
+    uv = lens.project(pts)
+    k = np.array([[lens.fx_px, 0, lens.cx_px], [0, lens.fy_px, lens.cy_px], [0, 0, 1.0]])
+    ref, _ = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), k, np.array(lens.distortion))
+    assert np.allclose(uv, ref.reshape(-1, 2), atol=1e-6)
+    xs, ys = lens.rays(uv[:, 0], uv[:, 1])
+    assert np.allclose(xs, pts[:, 0] / pts[:, 2], atol=1e-9)
+    assert np.allclose(ys, pts[:, 1] / pts[:, 2], atol=1e-9)
+    # The camera reports other optics than it has.
+    assert abs(lens.fx_px - CAMERA.fx_px) > 0.0 and lens.distortion != CAMERA.distortion
+
+
+def _renderer(**cam: object) -> SimRenderer:
+    markers = MarkerModel(pin.buildModelFromXML(NOMINAL), NOMINAL)
+    base = {"pixel_noise_8bit": 0.0, "occlusion_probability": 0.0, "clutter_count": 0}
+    return SimRenderer(SimCameraConfig(**{**base, **cam}), markers, seed=2)
+
+
+def test_a_marker_under_the_lamps_mirror_point_shines() -> None:
+    r = _renderer(cables_across=0, gloves_beside=0)
+    # Find where the mirror point lies at the middle marker's height, put the marker there.
+    joints = {"Joint_1_1": 0.0, "Joint_3_1": -0.008}
+    shiny = r.render(0.0, lambda t: joints).colour_bgr
+    matte = _renderer(cables_across=0, gloves_beside=0, specular_gain=0.0)
+    plain = matte.render(0.0, lambda t: joints).colour_bgr
+    u, v = (round(c) for c in r.true_pixel_centres(joints)["Joint_3_1"])
+    patch = (slice(v - 6, v + 7), slice(u - 6, u + 7))
+    hsv_shiny = cv2.cvtColor(shiny[patch], cv2.COLOR_BGR2HSV)[..., 1]
+    hsv_plain = cv2.cvtColor(plain[patch], cv2.COLOR_BGR2HSV)[..., 1]
+    assert int(hsv_shiny.min()) < int(hsv_plain.min()) - 40  # a desaturated spot on the disc
+    far = r.true_pixel_centres(joints)["Ref_0"]
+    uf, vf = (round(c) for c in far)
+    far_patch = (slice(vf - 4, vf + 5), slice(uf - 4, uf + 5))
+    assert np.array_equal(shiny[far_patch], plain[far_patch])  # a disc far from it does not
+
+
+def test_cables_lie_across_the_robot() -> None:
+    with_cables = _renderer(cables_across=2, gloves_beside=0).render(0.0, lambda t: {})
+    without = _renderer(cables_across=0, gloves_beside=0).render(0.0, lambda t: {})
+    r = _renderer(cables_across=0, gloves_beside=0)
+    from needled.sim.clutter import robot_mask
+
+    inside = robot_mask(r, 1) > 0
+    changed = (
+        np.abs(with_cables.colour_bgr.astype(int) - without.colour_bgr.astype(int)).sum(axis=2) > 30
+    )
+    assert int((changed & inside).sum()) > 500  # over the robot's own parts, not only beside
+
+
+def test_undistorting_a_pixel_inverts_the_lens() -> None:
+    lens = _build(7).lens
+    intr = Intrinsics(1280, 720, lens.fx_px, lens.fy_px, lens.cx_px, lens.cy_px, lens.distortion)
+    p = np.array([[0.12, -0.07, 0.4]])
+    u, v = lens.project(p)[0]
+    uu, vv = intr.undistort_px(float(u), float(v))
+    assert math.isclose(uu, lens.fx_px * 0.3 + lens.cx_px, abs_tol=1e-6)
+    assert math.isclose(vv, lens.fy_px * -0.175 + lens.cy_px, abs_tol=1e-6)

@@ -1,0 +1,158 @@
+"""Camera calibration: the file format, how a camera applies it, and `needled calibrate-camera`
+against the simulator's true (as-built) lens."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from needled import config
+from needled.sim.device import SimDevice
+from needled.vision.calibration import CalibrationFileError, CameraCalibration
+from needled.vision.camera import Camera, FrameSource
+from needled.vision.frame import Frame, Intrinsics
+from needled.vision.settings import CameraConfig
+
+REPO = Path(__file__).resolve().parents[2]
+INTR = Intrinsics(1280, 720, 921.5, 920.7, 638.2, 357.9, (0.07, -0.21, 1e-4, -2e-4, 0.05))
+
+
+def _cal(**kw: object) -> CameraCalibration:
+    base: dict[str, object] = {
+        "intrinsics": INTR,
+        "depth_scale": 0.996,
+        "reprojection_rms_px": 0.08,
+        "views": 19,
+        "board": {"columns": 9},
+    }
+    return CameraCalibration(**{**base, **kw})  # type: ignore[arg-type]
+
+
+def test_file_round_trip_and_refusals(tmp_path: Path) -> None:
+    path = tmp_path / "cam.json"
+    _cal().save(path)
+    again = CameraCalibration.load(path)
+    assert again.intrinsics == INTR and again.depth_scale == 0.996
+    data = json.loads(path.read_text())
+    for bad, why in (
+        ({**data, "format": "x"}, "not a needled camera calibration"),
+        ({**data, "version": 9}, "version 9 unknown"),
+        ({**data, "depth_scale": 1.7}, "not plausible"),
+        ({**data, "intrinsics": {**data["intrinsics"], "fx_px": float("nan")}}, "finite"),
+        ({k: v for k, v in data.items() if k != "intrinsics"}, "malformed"),
+    ):
+        path.write_text(json.dumps(bad))
+        with pytest.raises(CalibrationFileError, match=why):
+            CameraCalibration.load(path)
+    path.write_text("{not json")
+    with pytest.raises(CalibrationFileError, match="not JSON"):
+        CameraCalibration.load(path)
+
+
+class _Source(FrameSource):
+    def __init__(self, intr: Intrinsics) -> None:
+        self.intrinsics = intr
+        self.seq = 0
+
+    def open(self) -> None:
+        pass
+
+    def read(self, timeout_s: float) -> Frame | None:
+        self.seq += 1
+        colour = np.zeros((self.intrinsics.height_px, self.intrinsics.width_px, 3), np.uint8)
+        return Frame(self.seq, 0.0, colour, None, self.intrinsics, 1.0)
+
+    def close(self) -> None:
+        pass
+
+
+def test_a_calibrated_camera_delivers_its_own_optics() -> None:
+    reported = Intrinsics(1280, 720, 920.0, 920.0, 640.0, 360.0)
+    cam = Camera(lambda: _Source(reported), CameraConfig(), calibration=_cal())
+    frame = cam.read_fresh(0.1)
+    assert frame is not None and frame.intrinsics == INTR
+    assert frame.depth_unit_mm == pytest.approx(0.996)
+    assert cam.intrinsics == INTR
+    # A file for another image size is refused: the camera reports why and delivers nothing.
+    small = Camera(
+        lambda: _Source(Intrinsics(640, 480, 460, 460, 320, 240)),
+        CameraConfig(),
+        calibration=_cal(),
+    )
+    assert small.read_fresh(0.1) is None
+    assert "another image size" in small.detail
+
+
+def test_calibrate_camera_finds_the_simulated_lens(
+    full_config: config.Config, tmp_path: Path
+) -> None:
+    """The simulator's hand holds the board where the tool asks; the tool's intrinsics must
+    match the simulator's TRUE lens (not what its camera reports) to issue 11's bounds."""
+    cfg_path = tmp_path / "needled.toml"
+    text = (REPO / "config.toml").read_text()
+    text = text.replace(
+        'urdf_path = "urdf/needle_robot.urdf"', f'urdf_path = "{REPO}/urdf/needle_robot.urdf"'
+    )
+    text = text.replace('path = "var/journal.sqlite3"', f'path = "{tmp_path}/journal.sqlite3"')
+    cfg_path.write_text(text)
+    cfg, _ = config.load(cfg_path)
+    import asyncio
+
+    async def truth() -> dict[str, object]:
+        device = SimDevice(cfg, tmp_path)
+        await device.start()
+        assert device.client is not None
+        built = await device.client.request("build")
+        await device.detach()
+        return built
+
+    built = asyncio.run(truth())
+    out = tmp_path / "cam.json"
+    try:
+        run = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "needled",
+                "calibrate-camera",
+                "--config",
+                str(cfg_path),
+                "--out",
+                str(out),
+                "--json",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+    finally:
+
+        async def off() -> None:
+            device = SimDevice(cfg, tmp_path)
+            await device.start()
+            await device.stop()
+
+        asyncio.run(off())
+    assert run.returncode == 0, run.stderr[-2000:]
+    cal = CameraCalibration.load(out)
+    true = built["camera_true"]
+    reported = built["camera_reported"]
+    assert isinstance(true, dict) and isinstance(reported, dict)
+    i = cal.intrinsics
+    assert cal.reprojection_rms_px <= 0.3
+    for key in ("fx_px", "fy_px"):
+        assert abs(i.to_dict()[key] / true[key] - 1.0) <= 0.002, (key, i, true)
+    for key in ("cx_px", "cy_px"):
+        assert abs(i.to_dict()[key] - true[key]) <= 1.0, (key, i, true)
+    # ... and it is the calibration that is right, not the camera's report.
+    assert abs(reported["fx_px"] / true["fx_px"] - 1.0) > abs(i.fx_px / true["fx_px"] - 1.0)
+    # Depth: the unit reads [sim.camera] depth_scale_error_frac long, the board's print is
+    # the length reference (its scale error stays in the estimate).
+    expected = (1.0 / built["board_print_scale"]) / (1.0 + cfg.sim.camera.depth_scale_error_frac)  # type: ignore[operator]
+    assert math.isclose(cal.depth_scale, expected, abs_tol=0.0015), (cal.depth_scale, expected)
