@@ -14,7 +14,9 @@ pytestmark = [pytest.mark.slow, pytest.mark.timeout(240)]
 def test_target_bench_prints_the_issue_figures(capsys: pytest.CaptureFixture[str]) -> None:
     # The nominal row only: the learned one (camera calibration + identification, ~3 min a
     # robot) is the bench's to run.
-    assert targets.main(["--json", "--repetitions", "1", "--targets", "2", "--rows", "nominal"]) == 0
+    assert (
+        targets.main(["--json", "--repetitions", "1", "--targets", "2", "--rows", "nominal"]) == 0
+    )
     out = json.loads(capsys.readouterr().out)
     assert out["targets"] == 2 and out["repetitions"] == 1
     assert len(out["per_target"]) == 2
