@@ -34,6 +34,18 @@ def full_config(tmp_path: Path) -> config.Config:
 
 
 @pytest.fixture
+def exact_config(full_config: config.Config) -> config.Config:
+    """As ``full_config`` with the simulated robot built exactly to its URDF and camera
+    ([sim.build] off): for tests of the procedure's own resolution (a fraction of a step),
+    which the as-built robot's model error would hide. The as-built robot is tested in
+    tests/sim/test_as_built.py, by camera calibration and identification, and benched."""
+    build = full_config.sim.build.model_copy(update={"enabled": False})
+    return full_config.model_copy(
+        update={"sim": full_config.sim.model_copy(update={"build": build})}
+    )
+
+
+@pytest.fixture
 def test_config(full_config: config.Config) -> config.Config:
     """As ``full_config`` without the camera: its 30 fps rendering costs a core, and most
     tests do not look."""

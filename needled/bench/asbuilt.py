@@ -6,6 +6,7 @@ identification) and as "nominal" (the URDF and the camera's own report)."""
 
 from __future__ import annotations
 
+import asyncio
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -97,14 +98,21 @@ async def learn(seed: int, folder: Path) -> LearnedRobot:
         await simrun.calibrate(d)
         timings["calibration_s"] = time.monotonic() - t0
         t0 = time.monotonic()
-        result = await identify(d)
-        timings["identification_s"] = time.monotonic() - t0
         assert d.sim is not None and d.sim.client is not None
         client = d.sim.client
+        racks = RackRecorder(d)
+        recorder = asyncio.get_running_loop().create_task(racks.run())
+        try:
+            result = await identify(d)
+        finally:
+            recorder.cancel()
+        timings["identification_s"] = time.monotonic() - t0
         build = await client.request("build")
+        # Each stop's truth at the racks as they were then: a step lost later in the sweep
+        # moved the counts against the racks, not the stop's markers.
         truth = [
-            (await client.request("markers_at_counts", counts=s))["markers_camera_mm"]
-            for s in result["fit"]["stop_counts"]
+            (await client.request("markers_at_counts", racks=r))["markers_camera_mm"]
+            for r in racks.at_stops(result["fit"]["stop_counts"])
         ]
     finally:
         await d.stop()
@@ -118,6 +126,42 @@ async def learn(seed: int, folder: Path) -> LearnedRobot:
         build,
         truth,
     )
+
+
+class RackRecorder:
+    """The simulator's true rack steps beside the MCU's counts while the robot is still,
+    sampled through the sweep (truth for scoring each stop)."""
+
+    def __init__(self, d: Daemon) -> None:
+        self._d = d
+        self.samples: list[tuple[dict[int, int], list[list[int]]]] = []
+
+    async def run(self) -> None:
+        d = self._d
+        assert d.sim is not None and d.sim.client is not None
+        while True:
+            truth = await d.sim.client.truth()
+            counts = d.service.controller.reported_steps
+            if counts is not None and truth["moving_mask"] == 0:
+                racks: dict[int, list[int]] = {}
+                for m in truth["motors"]:
+                    racks.setdefault(int(m["channel"]), []).append(int(m["rack_steps"]))
+                self.samples.append((dict(counts), [racks[c] for c in sorted(racks)]))
+            await asyncio.sleep(0.1)
+
+    def at_stops(self, stops: list[dict[str, int]]) -> list[list[list[int]]]:
+        """The racks recorded at each stop's counts, in order."""
+        out, i = [], 0
+        for stop in stops:
+            want = {int(c): int(n) for c, n in stop.items()}
+            while i < len(self.samples) and self.samples[i][0] != want:
+                i += 1
+            if i == len(self.samples):
+                raise RuntimeError(f"no rack sample at the stop's counts {want}")
+            out.append(self.samples[i][1])
+            while i < len(self.samples) and self.samples[i][0] == want:
+                i += 1
+        return out
 
 
 async def started(cfg: config.Config) -> Daemon:

@@ -37,11 +37,22 @@ def _score(cfg: Any, learned: asbuilt.LearnedRobot) -> dict[str, list[float]]:
     steps = StepModel.from_config(cfg.kinematics, robot)
     fit = IdentificationFit(robot, steps, 0.4, free_scale=False)
     x = np.array(fit_info["parameters"])
+    stops = [
+        Stop(
+            {int(c): int(n) for c, n in counts.items()},
+            {n: np.zeros(3) for n in true},
+            {int(c): int(g) for c, g in seg.items()},
+        )
+        for counts, seg, true in zip(
+            fit_info["stop_counts"], fit_info["stop_segments"], truth, strict=True
+        )
+    ]
+    fit.use_segments(stops)
     if len(x) != fit.layout.n:  # fitted with a free camera scale: that layout instead
         fit = IdentificationFit(robot, steps, 0.4, free_scale=True)
+        fit.use_segments(stops)
     errors = []
-    for counts, true in zip(fit_info["stop_counts"], truth, strict=True):
-        stop = Stop({int(c): int(n) for c, n in counts.items()}, {n: np.zeros(3) for n in true})
+    for stop, true in zip(stops, truth, strict=True):
         pred = fit.predict_mm(x, stop)
         errors += [float(np.linalg.norm(pred[n] - np.asarray(true[n]))) for n in pred]
     pitch = []

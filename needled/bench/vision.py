@@ -178,11 +178,11 @@ def run(args: argparse.Namespace) -> dict[str, object]:
     ]
     radius = {s.name: s.radius_m for s in model.specs}
     solver = JointSolver(model, vcfg.pairs, vcfg.measure)
-    # Every joint crosses its whole range in sweep_s; fewer frames cover part of it at the
-    # same speed (a quick run stays realistic).
-    duration = args.sweep_s
+    # Every joint steps at the rate the motors really hold loaded (8 steps/s: a side crosses
+    # its range in 14 s, the rotation in 42 s); fewer frames cover part of it at that speed.
     steps = {SIDE: args.side_steps, MIDDLE: args.middle_steps, ROT: args.rotation_steps}
-    profiles = {j: stepper_profile(*model.joint_range(j), steps[j], duration) for j in steps}
+    duration = {j: steps[j] / args.step_rate_hz for j in steps}
+    profiles = {j: stepper_profile(*model.joint_range(j), steps[j], duration[j]) for j in steps}
     trackers = [t for t in args.trackers.split(",") if t]
     res: dict[str, dict[str, list]] = {
         t: {"err": [], "times": [], "fails": [], "own": []} for t in trackers
@@ -286,7 +286,7 @@ def run(args: argparse.Namespace) -> dict[str, object]:
             "frames_per_run": args.frames,
             "frame_px": [cam0.width_px, cam0.height_px],
             "fps_hz": cam0.fps_hz,
-            "step_rate_hz": {j: steps[j] / duration for j in steps},
+            "step_rate_hz": {j: steps[j] / duration[j] for j in steps},
             "markers_tracked": {
                 "translation": list(TRANSLATION_MARKERS),
                 "rotation": list(ROTATION_MARKERS),
@@ -320,10 +320,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--runs", type=int, default=7, help="runs per group (thesis: 7)")
     ap.add_argument("--frames", type=int, default=120, help="frames per run (30 fps)")
     ap.add_argument(
-        "--sweep-s",
+        "--step-rate-hz",
         type=float,
-        default=4.0,
-        help="time for a joint to cross its range (s); 4 s = 28 steps/s side",
+        default=8.0,
+        help="steps per second of every joint (the T-26 holds full force to ~8 Hz)",
     )
     ap.add_argument("--trackers", default=",".join(TRACKERS))
     ap.add_argument(

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import pinocchio as pin
@@ -36,10 +36,13 @@ SIGMA_Z_MM = 0.3
 
 @dataclass(frozen=True)
 class Stop:
-    """One stop of a sweep: the MCU's counts and the marker points seen (camera frame, mm)."""
+    """One stop of a sweep: the MCU's counts and the marker points seen (camera frame, mm).
+    ``segment``: per channel, how many lost steps were found before this stop (its zero,
+    and a coupled carriage's skew, are fitted anew after each)."""
 
     counts: Mapping[int, int]
     points_mm: Mapping[str, NDArray[np.float64]]
+    segment: Mapping[int, int] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -65,7 +68,14 @@ class IdentificationRefused(ValueError):
 
 
 class _Layout:
-    def __init__(self, markers: Sequence[str], channels: Sequence[int], free_scale: bool) -> None:
+    def __init__(
+        self,
+        markers: Sequence[str],
+        channels: Sequence[int],
+        free_scale: bool,
+        segments: Mapping[int, int] | None = None,
+        coupled: frozenset[int] = frozenset(),
+    ) -> None:
         self.markers = list(markers)
         self.channels = list(channels)
         self.free_scale = free_scale
@@ -75,7 +85,16 @@ class _Layout:
         self.i_pose = 3 * m + 2 * c
         self.i_scale = self.i_pose + 6
         self.i_tilt = self.i_scale + (1 if free_scale else 0)
-        self.n = self.i_tilt + 3 * c
+        # After a lost step: the channel's zero moves, and a coupled carriage (one of its two
+        # motors lost it) yaws; one parameter each per segment after the first.
+        self.extra: dict[tuple[int, int, str], int] = {}
+        i = self.i_tilt + 3 * c
+        for ch in self.channels:
+            for seg in range(1, (segments or {}).get(ch, 1)):
+                for kind in ("zero", "skew") if ch in coupled else ("zero",):
+                    self.extra[(ch, seg, kind)] = i
+                    i += 1
+        self.n = i
 
     def names(self, joint_of: Mapping[int, str]) -> list[str]:
         out = [f"{n} offset {a}" for n in self.markers for a in "xyz"]
@@ -83,7 +102,8 @@ class _Layout:
         out += [f"{joint_of[c]} zero" for c in self.channels]
         out += [f"camera {k}" for k in ("rx", "ry", "rz", "x", "y", "z")]
         out += ["camera scale"] if self.free_scale else []
-        return out + [f"{joint_of[c]} origin r{a}" for c in self.channels for a in "xyz"]
+        out += [f"{joint_of[c]} origin r{a}" for c in self.channels for a in "xyz"]
+        return out + [f"{joint_of[c]} {kind} after loss {s}" for (c, s, kind) in self.extra]
 
 
 class IdentificationFit:
@@ -106,23 +126,45 @@ class IdentificationFit:
         ]
         self._placements = [pin.SE3(self._model.jointPlacements[j]) for j in self._joint_ids]
         self._frames = {n: robot.model.getFrameId(m.frame) for n, m in robot.markers.items()}
+        self._coupled = frozenset(c for c, s in steps.channels.items() if len(s.motors) > 1)
+        self._free_scale = free_scale
         self.layout = _Layout(sorted(robot.markers), sorted(steps.channels), free_scale)
 
+    def use_segments(self, stops: Sequence[Stop]) -> None:
+        """Lay the parameters out for the stops' segments (lost steps found in them)."""
+        segments = {
+            c: 1 + max((s.segment.get(c, 0) for s in stops), default=0) for c in self.steps.channels
+        }
+        self.layout = _Layout(
+            sorted(self.robot.markers),
+            sorted(self.steps.channels),
+            self._free_scale,
+            segments,
+            self._coupled,
+        )
+
     # ------------------------------------------------------------------ model
-    def _joints(self, x: NDArray[np.float64], counts: Mapping[int, int]) -> dict[str, float]:
+    def _joints(self, x: NDArray[np.float64], stop: Stop) -> dict[str, float]:
         lay, out = self.layout, {}
         for k, c in enumerate(lay.channels):
             spec = self.steps.channels[c]
             s, z = x[lay.i_pitch + k], x[lay.i_zero + k]
-            out[spec.joint] = spec.sign * spec.step * s * (counts[c] - z)
+            seg = stop.segment.get(c, 0)
+            if seg:
+                z += x[lay.extra[(c, seg, "zero")]]
+            out[spec.joint] = spec.sign * spec.step * s * (stop.counts[c] - z)
         return out
 
     def predict_mm(self, x: NDArray[np.float64], stop: Stop) -> dict[str, NDArray[np.float64]]:
         lay, model, d = self.layout, self._model, self._data
         for k, jid in enumerate(self._joint_ids):
-            r = x[lay.i_tilt + 3 * k : lay.i_tilt + 3 * k + 3]
-            model.jointPlacements[jid] = self._placements[k] * pin.SE3(pin.exp3(r), np.zeros(3))
-        pin.forwardKinematics(model, d, self.robot.q_from_joints(self._joints(x, stop.counts)))
+            r = pin.exp3(x[lay.i_tilt + 3 * k : lay.i_tilt + 3 * k + 3])
+            c = lay.channels[k]
+            seg = stop.segment.get(c, 0)
+            if seg and (c, seg, "skew") in lay.extra:
+                r = r @ pin.exp3(np.array([0.0, 0.0, x[lay.extra[(c, seg, "skew")]]]))
+            model.jointPlacements[jid] = self._placements[k] * pin.SE3(r, np.zeros(3))
+        pin.forwardKinematics(model, d, self.robot.q_from_joints(self._joints(x, stop)))
         rot = pin.exp3(x[lay.i_pose : lay.i_pose + 3])
         t = x[lay.i_pose + 3 : lay.i_pose + 6]
         kappa = x[lay.i_scale] if lay.free_scale else 1.0
@@ -146,7 +188,10 @@ class IdentificationFit:
         prior = [x[: 3 * len(lay.markers)] / self.sigma_place]
         prior.append((x[lay.i_pitch : lay.i_zero] - 1.0) / 0.05)
         prior.append((x[lay.i_zero : lay.i_pose] - x0[lay.i_zero : lay.i_pose]) / 5.0)
-        prior.append(x[lay.i_tilt :] / math.radians(0.5))
+        prior.append(x[lay.i_tilt : lay.i_tilt + 3 * len(lay.channels)] / math.radians(0.5))
+        for (_c, _s, kind), i in lay.extra.items():
+            # Loose: a lost step moves a zero by 0.5-1 step, a carriage's yaw by ~4 mrad.
+            prior.append(np.array([x[i] / (2.0 if kind == "zero" else 0.02)]))
         if lay.free_scale:
             # The length reference: the configured pitch, on average over the channels.
             mean_pitch = float(np.mean(x[lay.i_pitch : lay.i_zero]))
@@ -183,6 +228,7 @@ class IdentificationFit:
     def fit(self, stops: Sequence[Stop], max_residual_mm: float) -> FitResult:
         if len(stops) < 8:
             raise IdentificationRefused(f"{len(stops)} stops; at least 8 needed")
+        self.use_segments(stops)
         x0 = self.initial(stops)
         sol = least_squares(
             self._residuals, x0, args=(stops, x0), method="trf", loss="soft_l1", f_scale=3.0
@@ -249,6 +295,60 @@ class IdentificationFit:
             top = np.argsort(-np.abs(v))[:4]
             out.append(" ~ ".join(names[i] for i in top if abs(v[i]) > 0.2))
         return out
+
+
+def find_lost_steps(
+    stops: Sequence[Stop],
+    readings: Sequence[Mapping[str, float]],
+    steps: StepModel,
+    threshold_steps: float = 0.3,
+) -> tuple[list[Stop], list[dict[str, object]]]:
+    """Segment the stops at lost steps. The motors lose a step now and then, which shifts
+    every later count against the rack; the camera's joint readings show it as a jump of
+    the zero they imply (count - reading / step) at a stop its channel moved to, beyond the
+    smooth drift a nominal model's error gives (fitted away: quadratic in the count). A
+    channel that did not move cannot have lost one. Returns the stops with their segments
+    and each loss found."""
+    segments: list[dict[int, int]] = [{} for _ in stops]
+    losses: list[dict[str, object]] = []
+    for c, spec in steps.channels.items():
+        ks = [k for k in range(len(stops)) if spec.joint in readings[k]]
+        if len(ks) < 5:
+            continue
+        n = np.array([stops[k].counts[c] for k in ks], dtype=float)
+        z = n - spec.sign * np.array([readings[k][spec.joint] for k in ks]) / spec.step
+        seg = np.zeros(len(ks), dtype=int)
+        for _ in range(8):
+            cols = [(seg == s).astype(float) for s in range(int(seg.max()) + 1)]
+            design = np.column_stack([*cols, n / 100.0, (n / 100.0) ** 2])
+            coef, *_ = np.linalg.lstsq(design, z, rcond=None)
+            res = z - design @ coef
+            best: tuple[int, float] | None = None
+            for i in range(1, len(ks)):
+                if n[i] == n[i - 1] or seg[i] != seg[i - 1]:
+                    continue
+                jump = float(res[i] - res[i - 1])
+                if best is None or abs(jump) > abs(best[1]):
+                    best = (i, jump)
+            if best is None or abs(best[1]) < threshold_steps:
+                break
+            seg[best[0] :] += 1
+            losses.append(
+                {
+                    "joint": spec.joint,
+                    "channel": c,
+                    "at_stop": ks[best[0]],
+                    "jump_steps": round(best[1], 3),
+                }
+            )
+        for i, k in enumerate(ks):
+            segments[k][c] = int(seg[i])
+        # A stop without a reading of this joint keeps the segment of the one before it.
+        last = 0
+        for k in range(len(stops)):
+            last = segments[k].setdefault(c, last)
+    out = [Stop(s.counts, s.points_mm, seg) for s, seg in zip(stops, segments, strict=True)]
+    return out, losses
 
 
 def fit_in_process(

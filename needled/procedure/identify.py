@@ -30,7 +30,12 @@ from needled.kinematics.identified import (
     next_version,
     urdf_sha256,
 )
-from needled.kinematics.identify_fit import IdentificationRefused, Stop, fit_in_process
+from needled.kinematics.identify_fit import (
+    IdentificationRefused,
+    Stop,
+    find_lost_steps,
+    fit_in_process,
+)
 from needled.motion.controller import MotionError, MoveStopped
 from needled.procedure.errors import RequestError
 from needled.procedure.machine import WrongState
@@ -105,8 +110,10 @@ class IdentificationRunner:
         loop = asyncio.get_running_loop()
         t0 = loop.time()
         try:
-            stops = await self._sweep()
+            stops, readings = await self._sweep()
+            stops, losses = find_lost_steps(stops, readings, svc.controller.steps)
             result = await self._fit(stops)
+            result.fit["lost_steps_found"] = losses
         except MoveStopped:
             return  # STOP or a fault ended it; that path has set the state
         except (IdentificationRefused, MeasurementError, MotionError) as exc:
@@ -132,21 +139,22 @@ class IdentificationRunner:
             ticket, "identification_done", f"version {result.version} saved to {path}"
         )
 
-    async def _sweep(self) -> list[Stop]:
+    async def _sweep(self) -> tuple[list[Stop], list[dict[str, float]]]:
         svc, cfg = self._svc, self._svc.cfg.identify
         plan = [*sweep_plan(svc), {c: 0 for c in svc.controller.steps.channels}]
-        stops = []
+        stops, readings = [], []
         for k, counts in enumerate(plan):
             self.progress = (k, len(plan))
             await svc.controller.move_steps(counts, rate_hz=svc.cfg.move_rate_hz)
-            points = await svc._observer.measure_points(
+            points, joints = await svc._observer.measure_points(
                 cfg.frames, svc.cfg.measurement_timeout_s + cfg.frames / 10.0
             )
             reported = svc.controller.reported_steps
             if reported is None:
                 raise MeasurementError("no state report from the MCU")
             stops.append(Stop(dict(reported), {n: np.array(p) for n, p in points.items()}))
-        return stops
+            readings.append(joints)
+        return stops, readings
 
     async def _fit(self, stops: list[Stop]) -> Identification:
         """The fit, in a worker process (its CPU must not starve the camera thread or the
@@ -201,6 +209,7 @@ class IdentificationRunner:
                     " not identified)"
                 ),
                 "stop_counts": [{str(c): n for c, n in s.counts.items()} for s in stops],
+                "stop_segments": [{str(c): n for c, n in s.segment.items()} for s in stops],
                 "stop_points_mm": [
                     {n: [round(float(v), 4) for v in p] for n, p in s.points_mm.items()}
                     for s in stops

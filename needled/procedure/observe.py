@@ -9,6 +9,7 @@ seen as valid in each.
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import math
 import statistics
 from collections.abc import Sequence
@@ -32,6 +33,9 @@ class Averaged:
     spread: float  # standard deviation of the single frames kept
     frames: int  # frames averaged
     rejected: int = 0  # outlying frames left out
+    # How far the model itself may be off here (1 sigma, m or rad): a bias that averaging
+    # frames does not remove (the markers' places as the model knows them).
+    model_sigma: float = 0.0
 
 
 class JointObserver:
@@ -52,6 +56,7 @@ class JointObserver:
         start_s = loop.time() + settle_s
         sub = self._bus.subscribe(VISION_JOINTS.name, maxsize=frames * 4 + 16)
         samples: dict[str, list[float]] = {j: [] for j in joints}
+        sigmas: dict[str, list[float]] = {j: [] for j in joints}
         missing: dict[str, int] = dict.fromkeys(joints, 0)
         hidden: tuple[str, ...] = ()
         self.measuring += 1
@@ -70,6 +75,7 @@ class JointObserver:
                         if r is not None and r.measured:
                             if len(samples[j]) < frames:
                                 samples[j].append(r.q)
+                                sigmas[j].append(r.q_sigma)
                         else:
                             missing[j] += 1
         except TimeoutError:
@@ -82,18 +88,25 @@ class JointObserver:
         finally:
             self.measuring -= 1
             sub.close()
-        return {j: _robust_mean(j, values) for j, values in samples.items()}
+        return {
+            j: dataclasses.replace(
+                _robust_mean(j, values), model_sigma=statistics.median(sigmas[j])
+            )
+            for j, values in samples.items()
+        }
 
     async def measure_points(
         self, frames: int, timeout_s: float, settle_s: float = 0.3
-    ) -> dict[str, tuple[float, float, float]]:
+    ) -> tuple[dict[str, tuple[float, float, float]], dict[str, float]]:
         """Each marker's camera-frame centre (mm), the per-axis median over ``frames`` frames
-        captured ``settle_s`` from now in which it was seen (not predicted); markers seen in
-        fewer than half of them are left out."""
+        captured ``settle_s`` from now in which it was seen (not predicted), and each joint's
+        median reading over the same frames; markers or joints seen in fewer than half of
+        them are left out."""
         loop = asyncio.get_running_loop()
         start_s = loop.time() + settle_s
         sub = self._bus.subscribe(VISION_JOINTS.name, maxsize=frames * 4 + 16)
         seen: dict[str, list[tuple[float, float, float]]] = {}
+        readings: dict[str, list[float]] = {}
         taken = 0
         self.measuring += 1
         try:
@@ -107,6 +120,9 @@ class JointObserver:
                     for name, x, y, z in m.marker_points_mm:
                         if name not in hidden:
                             seen.setdefault(name, []).append((x, y, z))
+                    for r in m.joints:
+                        if r.measured:
+                            readings.setdefault(r.joint, []).append(r.q)
         except TimeoutError:
             raise MeasurementError(
                 f"camera gave {taken} of {frames} frames in {timeout_s:.1f} s"
@@ -119,7 +135,8 @@ class JointObserver:
             if len(pts) * 2 >= frames:
                 xs, ys, zs = zip(*pts, strict=True)
                 out[name] = (statistics.median(xs), statistics.median(ys), statistics.median(zs))
-        return out
+        joints = {j: statistics.median(v) for j, v in readings.items() if len(v) * 2 >= frames}
+        return out, joints
 
 
 def _robust_mean(joint: str, values: list[float]) -> Averaged:

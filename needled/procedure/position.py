@@ -67,10 +67,17 @@ class Positioner:
         self._obs = observer
         self._cfg = cfg
 
-    def _tolerance(self, steps: StepModel, channel: int) -> float:
-        coupled = len(steps.channels[channel].motors) > 1
+    def _tolerance(self, steps: StepModel, channel: int, model_sigma: float) -> float:
+        """Lost steps are told from the camera's reading only beyond what the model's own
+        error could explain: a robot whose markers are known to 0.4 mm (not identified)
+        reads a joint up to a step or two off, and "correcting" that would move it off
+        its target (2.5 sigma of that error, else the configured tolerance)."""
+        spec = steps.channels[channel]
         cfg = self._cfg
-        return cfg.coupled_tolerance_steps if coupled else cfg.lost_step_tolerance_steps
+        base = (
+            cfg.coupled_tolerance_steps if len(spec.motors) > 1 else cfg.lost_step_tolerance_steps
+        )
+        return max(base, 2.5 * model_sigma / spec.step)
 
     async def run(self, plan: StepPlan) -> PositionResult:
         cfg = self._cfg
@@ -85,7 +92,10 @@ class Positioner:
             cam = camera_counts(steps, measured)
             counts = self._ctl.reported_steps or {}
             deviation = {c: counts[c] - cam[c] for c in targets}
-            lost = {c: d for c, d in deviation.items() if abs(d) > self._tolerance(steps, c)}
+            sigma = {c: seen[steps.channels[c].joint].model_sigma for c in targets}
+            lost = {
+                c: d for c, d in deviation.items() if abs(d) > self._tolerance(steps, c, sigma[c])
+            }
             if not lost:
                 return PositionResult(targets, deviation, measured, corrected, attempt + 1)
             if attempt == cfg.max_corrections:

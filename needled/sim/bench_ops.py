@@ -50,25 +50,32 @@ class BenchOps:
     async def markers_at_counts(self, req: dict[str, Any]) -> dict[str, Any]:
         """Truth for benches: where the camera would truly see each marker (its frame, mm)
         if the MCU's counts were ``counts`` (channel -> count), the racks keeping their
-        present offsets from the counts (no steps lost on the way)."""
+        present offsets from the counts (no steps lost on the way); or at ``racks`` (per
+        channel, per motor: true rack steps a bench recorded)."""
         renderer = self._w.camera.renderer if self._w.camera is not None else None
         if renderer is None:
             raise SimError("this simulator has no camera (or it has not started)")
+        motors = self._w.motors
         try:
-            counts = {int(c): int(n) for c, n in req["counts"].items()}
-            racks = [
-                [
-                    n + counts[ch] - self._w.mcu.logic.ch[ch].position
-                    for n in self._w.motors.true_steps(ch)
+            if "racks" in req:
+                racks = [[int(n) for n in row] for row in req["racks"]]
+            else:
+                counts = {int(c): int(n) for c, n in req["counts"].items()}
+                racks = [
+                    [
+                        n + counts[ch] - self._w.mcu.logic.ch[ch].position
+                        for n in motors.true_steps(ch)
+                    ]
+                    for ch in range(motors.channels)
                 ]
-                for ch in range(self._w.motors.channels)
-            ]
-        except (KeyError, TypeError, ValueError, AttributeError) as exc:
-            raise SimError(f"markers_at_counts needs counts for every channel: {exc!r}") from None
-        joints = {
-            **self._w.motors.joint_positions(racks),
-            **self._w.built.skews(self._w.motors.motor_positions(racks)),
-        }
+            joints = {
+                **motors.joint_positions(racks),
+                **self._w.built.skews(motors.motor_positions(racks)),
+            }
+        except (KeyError, TypeError, ValueError, AttributeError, IndexError) as exc:
+            raise SimError(
+                f"markers_at_counts needs counts (or racks) of every channel: {exc!r}"
+            ) from None
         markers = renderer.markers.copy().centres_m(joints)
         return {
             "markers_camera_mm": {

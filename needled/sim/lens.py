@@ -54,3 +54,35 @@ class Lens:
             "cy_px": self.cy_px,
             "distortion": list(self.distortion),
         }
+
+
+class RayField:
+    """The lens's rays at every pixel centre, undistorted once, and their gradients: a
+    patch's sub-sample rays are then a linearisation inside each pixel (the field's
+    curvature moves a ray by far under a micro-pixel), not a fresh undistortion per frame."""
+
+    def __init__(self, lens: Lens, width_px: int, height_px: int) -> None:
+        u = np.arange(width_px, dtype=np.float64)
+        v = np.arange(height_px, dtype=np.float64)
+        self._x, self._y = lens.rays(u[None, :], v[:, None])
+        self._x_du = np.gradient(self._x, axis=1)
+        self._x_dv = np.gradient(self._x, axis=0)
+        self._y_du = np.gradient(self._y, axis=1)
+        self._y_dv = np.gradient(self._y, axis=0)
+
+    def subsamples(
+        self, u0: int, u1: int, v0: int, v1: int, n: int
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Rays of n x n sub-samples per pixel of [v0, v1) x [u0, u1): arrays of
+        (v1 - v0) * n rows by (u1 - u0) * n columns."""
+        off = (np.arange(n) + 0.5) / n - 0.5
+        out = []
+        for f, d_u, d_v in ((self._x, self._x_du, self._x_dv), (self._y, self._y_du, self._y_dv)):
+            c, a, b = f[v0:v1, u0:u1], d_u[v0:v1, u0:u1], d_v[v0:v1, u0:u1]
+            sub = (
+                c[:, None, :, None]
+                + off[None, :, None, None] * b[:, None, :, None]
+                + off[None, None, None, :] * a[:, None, :, None]
+            )
+            out.append(sub.reshape((v1 - v0) * n, (u1 - u0) * n))
+        return out[0], out[1]

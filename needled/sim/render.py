@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 
 from needled.sim.board import HeldBoard
 from needled.sim.clutter import Cable, draw_cables, draw_drape_clutter, draw_gloves, paint_cable
-from needled.sim.lens import Lens
+from needled.sim.lens import Lens, RayField
 from needled.sim.optics import SensorNoise, camera_pose, smooth_field
 from needled.sim.scene import BodyFace, body_faces, face_points_robot
 from needled.sim.settings import SimCameraConfig
@@ -95,6 +95,7 @@ class SimRenderer:
         cfg, rng = self.cfg, self._rng
         h, w = cfg.height_px, cfg.width_px
         u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+        self._rays = RayField(self.lens, w, h)
         xr, yr = self.lens.rays(u, v)
         # Ray (x, y, 1) in camera frame -> robot z component; drape is the plane z = 0.
         dz = self.R_rc[2, 0] * xr + self.R_rc[2, 1] * yr + self.R_rc[2, 2]
@@ -158,10 +159,7 @@ class SimRenderer:
             z = np.zeros((0, 0))
             return u0, v0, z, z, z
         n = SUPERSAMPLE
-        off = (np.arange(n) + 0.5) / n - 0.5
-        us = (np.arange(u0, u1)[:, None] + off[None, :]).ravel()
-        vs = (np.arange(v0, v1)[:, None] + off[None, :]).ravel()
-        xs, ys = self.lens.rays(us[None, :], vs[:, None])
+        xs, ys = self._rays.subsamples(u0, u1, v0, v1, n)
         cov_m = np.zeros((v1 - v0, u1 - u0))
         cov_h = np.zeros_like(cov_m)
         depth = np.zeros_like(cov_m)

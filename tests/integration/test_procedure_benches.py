@@ -21,8 +21,12 @@ def test_target_bench_prints_the_issue_figures(capsys: pytest.CaptureFixture[str
     assert out["targets"] == 2 and out["repetitions"] == 1
     assert len(out["per_target"]) == 2
     assert out["positioning_failures"] == [] and out["calibration_failures"] == []
-    # True tip vs target, needle play and hand depth error included (issue: max <= 1 mm).
-    assert 0.0 < out["mean_error_mm"] <= out["max_error_mm"] < 1.5
+    # True tip vs target on an as-built robot taken as its URDF (the nominal row): the
+    # model's own error is in it, a few millimetres (the learned row is the bench's figure);
+    # this bounds gross failures (a wrong frame, a mirrored target: tens of mm).
+    assert out["row"] == "nominal" and set(out["rows"]) == {"nominal"}
+    assert 0.0 < out["mean_error_mm"] <= out["max_error_mm"] < 5.0
+    assert out["positioning_s"]["p50"] > 0.0
     assert out["loop_lag_p99_ms"] > 0.0 and 20.0 < out["camera_fps_mean"] <= 31.0
 
 
@@ -30,5 +34,8 @@ def test_calibration_bench_prints_the_issue_figures(capsys: pytest.CaptureFixtur
     assert calibration.main(["--json", "--runs", "1", "--rows", "nominal"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["runs"] == 1 and out["failures"] == []
-    assert 0.0 <= out["translation_mean_error_mm"] <= out["translation_max_error_mm"] < 0.5
-    assert 0.0 <= out["rotation_mean_error_deg"] <= out["rotation_max_error_deg"] < 0.2
+    # The as-built robot taken as its URDF: its markers' and links' errors are in the zeros
+    # (a millimetre or two); gross failures (a step count off by tens) are not.
+    assert 0.0 <= out["translation_mean_error_mm"] <= out["translation_max_error_mm"] < 5.0
+    assert 0.0 <= out["rotation_mean_error_deg"] <= out["rotation_max_error_deg"] < 2.0
+    assert out["error_model"]["sim_build"]["enabled"] is True

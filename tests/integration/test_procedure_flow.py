@@ -21,8 +21,10 @@ pytestmark = [pytest.mark.slow, pytest.mark.timeout(180)]
 
 
 @pytest_asyncio.fixture
-async def sim(full_config: config.Config) -> AsyncIterator[tuple[Daemon, httpx.AsyncClient]]:
-    d = Daemon(full_config)
+async def sim(exact_config: config.Config) -> AsyncIterator[tuple[Daemon, httpx.AsyncClient]]:
+    # A robot built exactly to its URDF: the flow's checks are of the procedure's own
+    # resolution (0.2 mm); the as-built robot's are the benches' (nominal and ours rows).
+    d = Daemon(exact_config)
     await d.start()
     async with httpx.AsyncClient(base_url=f"http://127.0.0.1:{d.api.port}", timeout=10) as c:
         yield d, c

@@ -16,9 +16,10 @@ PLANNER = {"Authorization": "Bearer planner-dev"}
 
 @pytest.mark.asyncio
 async def test_camera_measures_the_true_joints_and_serves_jpeg(
-    full_config: config.Config,
+    exact_config: config.Config,
 ) -> None:
-    d = Daemon(full_config)
+    # Built exactly to its URDF, so the camera's reading must match the truth to 0.5 mm.
+    d = Daemon(exact_config)
     sub = d.bus.subscribe(VISION_JOINTS.name)
     await d.start()
     try:

@@ -19,7 +19,12 @@ from needled.kinematics.identified import (
     urdf_sha256,
     with_identified_steps,
 )
-from needled.kinematics.identify_fit import IdentificationFit, IdentificationRefused, Stop
+from needled.kinematics.identify_fit import (
+    IdentificationFit,
+    IdentificationRefused,
+    Stop,
+    find_lost_steps,
+)
 from needled.kinematics.model import DEFAULT_URDF, RobotModel
 from needled.kinematics.service import Kinematics
 from needled.kinematics.settings import KinematicsConfig
@@ -176,3 +181,33 @@ def test_the_file_is_tied_to_its_urdf_and_changes_the_model(tmp_path: Path) -> N
     )
     none.build()
     assert none.identification is None
+
+
+def test_a_lost_step_is_found_and_fitted_around() -> None:
+    robot, steps, stops, _true, pitch = _synthetic(5, 0.05)
+    # Channel 3 (the middle joint) loses a step on the way to stop 20: from there the MCU
+    # counts one step more than the rack went. Readings: the true joint, 0.1 step of error.
+    spec = steps.channels[3]
+    lost = [
+        Stop({**s.counts, 3: s.counts[3] + (1 if k >= 20 else 0)}, s.points_mm)
+        for k, s in enumerate(stops)
+    ]
+    rng = np.random.default_rng(2)
+    readings = []
+    for s in stops:
+        joints = {
+            sp.joint: sp.sign * sp.step * pitch[c] * (s.counts[c] - (0.3, -0.2, 0.4, 0.1)[c])
+            for c, sp in steps.channels.items()
+        }
+        readings.append({j: v + rng.normal(0, 0.02) * spec.step for j, v in joints.items()})
+    segmented, losses = find_lost_steps(lost, readings, steps)
+    assert [(x["joint"], x["at_stop"]) for x in losses] == [("Joint_3_1", 20)]
+    assert abs(losses[0]["jump_steps"]) > 0.8  # type: ignore[arg-type]
+    assert segmented[19].segment[3] == 0 and segmented[20].segment[3] == 1
+    fit = IdentificationFit(robot, steps, 0.4, free_scale=False)
+    r = fit.fit(segmented, max_residual_mm=0.5)
+    assert r.residual_rms_mm < 0.3
+    assert abs(r.pitch_scale["Joint_3_1"] / pitch[3] - 1.0) < 0.003
+    # The lost step is the fitted zero's jump after it.
+    names = fit.layout.names(fit.joint_of())
+    assert r.x[names.index("Joint_3_1 zero after loss 1")] == pytest.approx(1.0, abs=0.15)

@@ -51,7 +51,9 @@ def test_nothing_moves_the_robot_with_a_needle_in_the_patient() -> None:
 
 def test_only_clinicians_start_motion_and_latches_are_left_only_by_reset() -> None:
     for t in TABLE:
-        if t.target in MOVING:
+        if t.target in MOVING and t.trigger == "identify":
+            assert t.roles == {"service"}  # identification is the service role's alone
+        elif t.target in MOVING:
             assert "planner" not in t.roles and "clinician" in t.roles
         if t.sources & LATCHED and t.target not in LATCHED:
             assert t.trigger.startswith("reset_")

@@ -31,8 +31,9 @@ def _free_port() -> int:
 
 
 @pytest_asyncio.fixture
-async def viewed(full_config: config.Config) -> AsyncIterator[tuple[Daemon, Page]]:
-    cfg = full_config.model_copy(
+async def viewed(exact_config: config.Config) -> AsyncIterator[tuple[Daemon, Page]]:
+    # Built exactly to its URDF: the view's robot is checked against the truth to 0.5 mm.
+    cfg = exact_config.model_copy(
         update={"view": config.ViewConfig(enabled=True, port=_free_port())}
     )
     d = Daemon(cfg)

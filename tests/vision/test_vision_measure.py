@@ -101,7 +101,8 @@ def test_zero_and_sign_come_from_the_model(markers: MarkerModel) -> None:
 
 
 def test_uncertainty_tracks_the_actual_error(markers: MarkerModel) -> None:
-    solver = JointSolver(markers, VisionConfig().pairs, MeasureConfig())
+    # The points come from the model itself: no model error to weigh in, noise alone.
+    solver = JointSolver(markers, VisionConfig().pairs, MeasureConfig(marker_position_sigma_mm=0.0))
     rng = np.random.default_rng(7)
     errs, sig = [], []
     for _ in range(200):
