@@ -40,8 +40,13 @@ def exact_config(full_config: config.Config) -> config.Config:
     which the as-built robot's model error would hide. The as-built robot is tested in
     tests/sim/test_as_built.py, by camera calibration and identification, and benched."""
     build = full_config.sim.build.model_copy(update={"enabled": False})
+    # ... and the daemon knows its model is exact (no placement error to weigh in).
+    measure = full_config.vision.measure.model_copy(update={"marker_position_sigma_mm": 0.0})
     return full_config.model_copy(
-        update={"sim": full_config.sim.model_copy(update={"build": build})}
+        update={
+            "sim": full_config.sim.model_copy(update={"build": build}),
+            "vision": full_config.vision.model_copy(update={"measure": measure}),
+        }
     )
 
 

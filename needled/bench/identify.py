@@ -6,8 +6,9 @@ then the identification is scored against the simulator's truth:
 
 - ``marker_error_mm``: where the identified model (its marker offsets, pitch, zeros, joint
   origin rotations and fitted camera pose) puts each marker at every stop of the sweep,
-  against where the simulator truly had it (camera frame), over all markers and stops; the
-  nominal model, with the camera pose fitted to it alone, is scored the same way beside it;
+  against where the simulator truly had it (camera frame), over all markers and stops; beside
+  it the nominal model (markers, pitch and origins as the URDF and config give them) at the
+  same camera pose and zeros;
 - ``pitch_error_pct``: identified pitch scale against the true one (a coupled pair's mean).
 """
 
@@ -51,16 +52,27 @@ def _score(cfg: Any, learned: asbuilt.LearnedRobot) -> dict[str, list[float]]:
     if len(x) != fit.layout.n:  # fitted with a free camera scale: that layout instead
         fit = IdentificationFit(robot, steps, 0.4, free_scale=True)
         fit.use_segments(stops)
-    errors = []
+    lay = fit.layout
+    x_nominal = x.copy()
+    x_nominal[: 3 * len(lay.markers)] = 0.0
+    x_nominal[lay.i_pitch : lay.i_zero] = 1.0
+    x_nominal[lay.i_tilt : lay.i_tilt + 3 * len(lay.channels)] = 0.0
+    errors: list[float] = []
+    nominal: list[float] = []
     for stop, true in zip(stops, truth, strict=True):
-        pred = fit.predict_mm(x, stop)
-        errors += [float(np.linalg.norm(pred[n] - np.asarray(true[n]))) for n in pred]
+        for vec, out in ((x, errors), (x_nominal, nominal)):
+            pred = fit.predict_mm(vec, stop)
+            out += [float(np.linalg.norm(pred[n] - np.asarray(true[n]))) for n in pred]
     pitch = []
     joint_channel = {s.joint: c for c, s in steps.channels.items()}
     for j, p in learned.identification["pitch_scale"].items():
         true_scale = float(np.mean(build["pitch_scale"][joint_channel[j]]))
         pitch.append((p["scale"] / true_scale - 1.0) * 100.0)
-    return {"marker_errors_mm": errors, "pitch_errors_pct": pitch}
+    return {
+        "marker_errors_mm": errors,
+        "nominal_marker_errors_mm": nominal,
+        "pitch_errors_pct": pitch,
+    }
 
 
 def _rms_max(values: list[float]) -> dict[str, float]:
@@ -71,6 +83,7 @@ def _rms_max(values: list[float]) -> dict[str, float]:
 async def _main(args: argparse.Namespace) -> dict[str, Any]:
     simrun.quiet()
     scores, failures, robots = [], [], []
+    learned_all: list[asbuilt.LearnedRobot] = []
     t_start = time.monotonic()
     with simrun.temp_dir() as tmp:
         for i in range(args.robots):
@@ -79,7 +92,9 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
                 learned = await asbuilt.learn(seed, Path(tmp))
                 _nominal, ours = asbuilt.configs(seed, Path(tmp))
                 scores.append(_score(ours, learned))
+                learned_all.append(learned)
                 fit = learned.identification["fit"]
+                cam, true_cam = learned.camera["intrinsics"], learned.build["camera_true"]
                 robots.append(
                     {
                         "seed": seed,
@@ -87,6 +102,14 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
                         "stops": fit["stops"],
                         "unobservable": len(fit["unobservable"]),
                         "camera_rms_px": round(learned.camera["reprojection_rms_px"], 3),
+                        "camera_focal_error_pct": round(
+                            max(abs(cam[k] / true_cam[k] - 1.0) for k in ("fx_px", "fy_px")) * 100,
+                            4,
+                        ),
+                        "camera_principal_point_error_px": round(
+                            max(abs(cam[k] - true_cam[k]) for k in ("cx_px", "cy_px")), 3
+                        ),
+                        "lost_steps_found": len(fit.get("lost_steps_found", [])),
                         **{k: round(v, 1) for k, v in learned.timings_s.items()},
                     }
                 )
@@ -106,6 +129,23 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
     if scores:
         out["marker_error_mm"] = _rms_max([e for s in scores for e in s["marker_errors_mm"]])
         out["pitch_error_pct"] = _rms_max([e for s in scores for e in s["pitch_errors_pct"]])
+        out["nominal"] = {
+            "marker_error_mm": _rms_max([e for s in scores for e in s["nominal_marker_errors_mm"]]),
+            "pitch_error_pct": _rms_max(
+                [
+                    (1.0 / float(np.mean(p)) - 1.0) * 100.0
+                    for lr in learned_all
+                    for p in lr.build["pitch_scale"]
+                ]
+            ),
+        }
+        out["camera_calibration"] = {
+            "reprojection_rms_px_max": max(r["camera_rms_px"] for r in robots),
+            "focal_error_pct_max": max(r["camera_focal_error_pct"] for r in robots),
+            "principal_point_error_px_max": max(
+                r["camera_principal_point_error_px"] for r in robots
+            ),
+        }
         out["identification_s_mean"] = round(
             sum(r["identification_s"] for r in robots) / len(robots), 1
         )

@@ -74,16 +74,30 @@ class SensorNoise:
         cv2.add(colour, self._noise_pos[k, oy : oy + h, ox : ox + w], dst=colour)
         cv2.subtract(colour, self._noise_neg[k, oy : oy + h, ox : ox + w], dst=colour)
 
-    def depth(self, depth_mm: NDArray[Any]) -> NDArray[Any]:
-        cfg = self.cfg
+    def depth(
+        self, depth_mm: NDArray[Any], bias_per_mm2: NDArray[Any] | None = None
+    ) -> NDArray[Any]:
+        """Counts of the depth unit: Intel's error (z^2-scaled correlated noise), the fixed
+        spatial bias ``bias_per_mm2 * z^2`` of this unit if given, its scale error."""
         h, w = depth_mm.shape
         k = int(self._rng.integers(NOISE_BANK))
         oy, ox = (int(v) for v in self._rng.integers(0, NOISE_PAD, 2))
         field = self._depth_fields[k, oy : oy + h, ox : ox + w]
         noisy = depth_mm * depth_mm
+        if bias_per_mm2 is not None and self._depth_k > 0:
+            # One z^2 for both: z^2 * (k * noise + bias) = k * z^2 * (noise + bias / k).
+            field = field + bias_per_mm2 * np.float32(1.0 / self._depth_k)
+        elif bias_per_mm2 is not None:
+            noisy *= bias_per_mm2
+            noisy += depth_mm
+            return self._counts(noisy, h, w)
         noisy *= np.float32(self._depth_k)
         noisy *= field
         noisy += depth_mm
+        return self._counts(noisy, h, w)
+
+    def _counts(self, noisy: NDArray[Any], h: int, w: int) -> NDArray[Any]:
+        cfg = self.cfg
         # The unit's systematic scale error, then counts of depth_unit_mm.
         noisy *= np.float32((1.0 + cfg.depth_scale_error_frac) / cfg.depth_unit_mm)
         out = np.clip(np.rint(noisy), 0, 65535).astype(np.uint16)

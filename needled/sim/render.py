@@ -279,10 +279,13 @@ class SimRenderer:
         lut = np.clip(np.arange(256) * gain, 0, 255).astype(np.uint8)
         cv2.LUT(colour, lut, dst=colour)
         self._noise.add_pixel_noise(colour)
-        if self._bias_per_mm2 is not None:
-            depth_mm += self._bias_per_mm2 * depth_mm * depth_mm
         return Frame(
-            seq, t_s, colour, self._noise.depth(depth_mm), self.intrinsics, cfg.depth_unit_mm
+            seq,
+            t_s,
+            colour,
+            self._noise.depth(depth_mm, self._bias_per_mm2),
+            self.intrinsics,
+            cfg.depth_unit_mm,
         )
 
     def _specular(

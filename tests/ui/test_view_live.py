@@ -33,8 +33,16 @@ def _free_port() -> int:
 @pytest_asyncio.fixture
 async def viewed(exact_config: config.Config) -> AsyncIterator[tuple[Daemon, Page]]:
     # Built exactly to its URDF: the view's robot is checked against the truth to 0.5 mm.
+    # The camera at 15 fps (a D435 mode) with an ideal lens: a software-rendering browser,
+    # the daemon and the simulator share this machine's two cores; the view is under test.
+    camera = exact_config.sim.camera.model_copy(
+        update={"fps_hz": 15.0, "distortion": (0.0, 0.0, 0.0, 0.0, 0.0)}
+    )
     cfg = exact_config.model_copy(
-        update={"view": config.ViewConfig(enabled=True, port=_free_port())}
+        update={
+            "view": config.ViewConfig(enabled=True, port=_free_port()),
+            "sim": exact_config.sim.model_copy(update={"camera": camera}),
+        }
     )
     d = Daemon(cfg)
     await d.start()
@@ -75,6 +83,7 @@ async def test_the_view_follows_ready_planned_positioned(
     d, page = viewed
     view = _view(d)
     assert view.scene is not None
+    assert d.state.value != "FAULT", d.service.machine.latched_reason
     await simrun.calibrate(d)
     async with asyncio.timeout(10):
         while view.updates == 0:  # noqa: ASYNC110 - the view's own counter
@@ -94,7 +103,8 @@ async def test_the_view_follows_ready_planned_positioned(
     assert appeared > max(0.001, 5 * still), appeared  # the line, target, ghost appeared
 
     await d.service.approve(plan.plan_id, "test")
-    assert await simrun.wait_state(d, d.state, 60.0) == "POSITIONED"
+    state = await simrun.wait_state(d, d.state, 60.0)
+    assert state == "POSITIONED", d.service.machine.latched_reason
     positioned = await _shot(page)
     moved = _changed_fraction(planned, positioned)
     assert moved > max(0.001, 5 * still), moved  # the robot moved in the view
