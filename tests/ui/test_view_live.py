@@ -42,6 +42,10 @@ async def viewed(exact_config: config.Config) -> AsyncIterator[tuple[Daemon, Pag
         update={
             "view": config.ViewConfig(enabled=True, port=_free_port()),
             "sim": exact_config.sim.model_copy(update={"camera": camera}),
+            # The loop-lag monitor is tested elsewhere (tests/procedure/test_safety.py); with
+            # a software-rendering browser on the same two cores it tripped this view test
+            # (lag 160-230 ms, the old code too), which is about the view.
+            "procedure": exact_config.procedure.model_copy(update={"loop_lag_limit_ms": 500.0}),
         }
     )
     d = Daemon(cfg)
