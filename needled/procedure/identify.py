@@ -167,7 +167,8 @@ class IdentificationRunner:
         # The worker starts at normal priority whatever this thread runs at (SCHED_RR on the
         # cart): a real-time fit would starve everything else on the PC.
         ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(1, mp_context=ctx, initializer=realtime.reset_to_normal) as pool:
+        pool = ProcessPoolExecutor(1, mp_context=ctx, initializer=realtime.reset_to_normal)
+        try:
             r, names = await loop.run_in_executor(
                 pool,
                 fit_in_process,
@@ -178,6 +179,10 @@ class IdentificationRunner:
                 stops,
                 svc.cfg.identify.max_residual_mm,
             )
+        finally:
+            # Never join the worker here: waiting for its exit stalled the event loop 280 ms
+            # (the loop-lag monitor tripped), and a STOP must not wait for a fit to finish.
+            pool.shutdown(wait=False, cancel_futures=True)
         reference = (
             f"the camera's calibration ({setup.camera_calibration}: the ChArUco board's squares)"
             if calibrated_camera

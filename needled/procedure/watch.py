@@ -91,7 +91,10 @@ class Watch:
                     "camera vs MCU following error",
                     "steps",
                     # Only once calibrated: before that the camera's zero is unknown.
-                    active_in=frozenset({State.POSITIONING, State.IDENTIFYING}),
+                    # Not while identifying: the robot is not yet known to its model there,
+                    # which reads a joint up to a few steps off at the sweep's ends (seen:
+                    # 4.15 steps); a stalled motor shows in the sweep's lost-step check.
+                    active_in=frozenset({State.POSITIONING}),
                     # The motors are not where the MCU counted them: the zero is gone.
                     position_lost=True,
                 )
