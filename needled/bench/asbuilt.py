@@ -15,7 +15,6 @@ from typing import Any
 from needled import config
 from needled.bench import simrun
 from needled.daemon import Daemon
-from needled.procedure.errors import RequestError
 from needled.procedure.machine import State
 from needled.sim.device import SimDevice
 from needled.vision.camcal import SimHand, calibrate
@@ -164,10 +163,18 @@ class RackRecorder:
         return out
 
 
-async def started(cfg: config.Config) -> Daemon:
-    d = Daemon(cfg)
-    await d.start()
-    return d
+ROWS = {
+    "nominal": "the URDF as given and the camera's own report",
+    "ours": "camera calibration (ChArUco) + identification, learned per robot",
+}
+
+
+def parse_rows(prog: str, text: str) -> list[str]:
+    """The ``--rows`` of a bench (comma-separated names of ROWS); SystemExit otherwise."""
+    rows = [r for r in text.split(",") if r]
+    if not rows or set(rows) - set(ROWS):
+        raise SystemExit(f"{prog}: --rows from {', '.join(ROWS)}")
+    return rows
 
 
 def error_model(cfg: config.Config) -> dict[str, Any]:
@@ -178,6 +185,3 @@ def error_model(cfg: config.Config) -> dict[str, Any]:
         "needle_clearance_mm_per_guide": cfg.sim.needle.clearance_mm_per_guide,
         "depth_scale_error_frac": cfg.sim.camera.depth_scale_error_frac,
     }
-
-
-__all__ = ["LearnedRobot", "RequestError", "configs", "error_model", "identify", "learn"]

@@ -95,17 +95,9 @@ def _row(runs: list[dict[str, Any]], failures: list[str]) -> dict[str, Any]:
     }
 
 
-ROWS = {
-    "nominal": "the URDF as given and the camera's own report",
-    "ours": "camera calibration (ChArUco) + identification, learned per robot",
-}
-
-
 async def _main(args: argparse.Namespace) -> dict[str, Any]:
     simrun.quiet()
-    rows = [r for r in args.rows.split(",") if r]
-    if not rows or set(rows) - set(ROWS):
-        raise SystemExit(f"needled bench calibration: --rows from {', '.join(ROWS)}")
+    rows = asbuilt.parse_rows("needled bench calibration", args.rows)
     runs: dict[str, list[dict[str, Any]]] = {r: [] for r in rows}
     failures: dict[str, list[str]] = {r: [] for r in rows}
     faults: list[str] = []
@@ -126,7 +118,7 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
             if not args.json:
                 print(f"run {i + 1}/{args.runs} done", file=sys.stderr)
         error_model = asbuilt.error_model(simrun.bench_config(args.seed, Path(tmp)))
-    figures = {row: {"model": ROWS[row], **_row(runs[row], failures[row])} for row in rows}
+    figures = {row: {"model": asbuilt.ROWS[row], **_row(runs[row], failures[row])} for row in rows}
     main_row = figures[rows[-1]]
     if not main_row.get("runs"):
         return {"runs": 0, "failures": main_row["failures"], "rows": figures}

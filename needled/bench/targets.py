@@ -218,19 +218,10 @@ def _mean(values: list[float]) -> float | None:
     return float(np.mean(values)) if values else None
 
 
-ROWS = {
-    "nominal": "the URDF as given and the camera's own report",
-    "ours": "camera calibration (ChArUco) + identification, learned per robot",
-}
-
-
 async def _main(args: argparse.Namespace) -> dict[str, Any]:
     simrun.quiet()
     targets = target_grid(args.depth_mm)[: args.targets]
-    rows = [r for r in args.rows.split(",") if r]
-    unknown = set(rows) - set(ROWS)
-    if unknown or not rows:
-        raise SystemExit(f"needled bench targets: --rows from {', '.join(ROWS)}")
+    rows = asbuilt.parse_rows("needled bench targets", args.rows)
     lag = simrun.LagRecorder()
     results: dict[str, list[list[dict[str, Any]]]] = {r: [] for r in rows}
     calibration_failures: list[str] = []
@@ -274,7 +265,7 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
         },
         "per_target": main_row["per_target"],
         "positioning_s": main_row["positioning_s"],
-        "rows": {row: {"model": ROWS[row], **f} for row, f in figures.items()},
+        "rows": {row: {"model": asbuilt.ROWS[row], **f} for row, f in figures.items()},
         "error_model": asbuilt.error_model(simrun.bench_config(args.seed, Path(tmp))),
         "loop_lag_p99_ms": simrun.pct(lag.samples_ms, 99),
         "loop_lag_max_ms": max(lag.samples_ms),
