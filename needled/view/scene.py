@@ -23,6 +23,10 @@ import pinocchio as pin
 from needled.kinematics.model import RobotModel
 from needled.kinematics.settings import KinematicsConfig
 
+# Camera pose changes smaller than this are marker noise, not a moved camera (set_camera).
+CAMERA_DEADBAND_M = 0.002
+CAMERA_DEADBAND_RAD = float(np.deg2rad(0.5))
+
 RequestHandler = Callable[[str, dict[str, Any]], None]
 #: A point in mm: a 3-sequence or a numpy array.
 PointMm = Sequence[float] | np.ndarray
@@ -241,9 +245,21 @@ class RobotScene:
         fov_rad: float,
         aspect: float,
     ) -> None:
-        """The camera's frustum at its pose in the robot frame (camera z = optical axis)."""
+        """The camera's frustum at its pose in the robot frame (camera z = optical axis).
+
+        A pose within ``CAMERA_DEADBAND_M`` / ``CAMERA_DEADBAND_RAD`` of the one shown is
+        not drawn: the camera is fixed to the bed, so that much change is the markers'
+        noise (the frustum visibly trembled at 10 updates a second); a bumped camera moves
+        it by far more and is drawn at once."""
+        r_new, t_new = np.asarray(r_robot_camera), np.asarray(t_robot_camera_m)
         with self._lock:
-            self.camera_pose = (np.asarray(r_robot_camera), np.asarray(t_robot_camera_m))
+            if self.camera_pose is not None:
+                r_shown, t_shown = self.camera_pose
+                turned_rad = float(np.linalg.norm(pin.log3(r_shown.T @ r_new)))
+                moved_m = float(np.linalg.norm(t_new - t_shown))
+                if moved_m < CAMERA_DEADBAND_M and turned_rad < CAMERA_DEADBAND_RAD:
+                    return
+            self.camera_pose = (r_new, t_new)
             if self._server is None:
                 return
             x, y, z, w = pin.Quaternion(np.asarray(r_robot_camera)).coeffs()

@@ -5,8 +5,12 @@ from __future__ import annotations
 
 import asyncio
 import io
+import os
+import shutil
 import socket
+import stat
 from collections.abc import AsyncIterator
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -24,6 +28,35 @@ from .test_panel import ARGS, CHROMIUM, pytestmark  # noqa: F401 - same browser,
 VIEW_ARGS = [*ARGS, "--use-angle=swiftshader", "--enable-unsafe-swiftshader"]
 
 
+def _niced_chromium(directory: Path) -> str:
+    """Chromium at nice 19, unable to raise it: its software WebGL renders every frame and,
+    run as root, it lifts its browser and GPU processes to nice -8 (seen in ps), which
+    starved the daemon and the simulator on two cores (loop lag 300-500 ms as the page
+    loaded; an MCU watchdog and a 513 ms old camera frame faulted this test in CI). The
+    browser observes; the robot must not wait for it. Without CAP_SYS_NICE in its bounding
+    set no chromium process can go below the niceness it inherits."""
+    wrapper = directory / "chromium-niced"
+    setpriv = shutil.which("setpriv") or "/usr/bin/setpriv"
+    wrapper.write_text(
+        f'#!/bin/sh\nexec nice -n 19 "{setpriv}" --bounding-set -sys_nice "{CHROMIUM}" "$@"\n'
+    )
+    wrapper.chmod(wrapper.stat().st_mode | stat.S_IXUSR)
+    return str(wrapper)
+
+
+def _nice_playwright_driver() -> None:
+    """Playwright's node driver (our child) to nice 19 too: it relays the browser's traffic
+    and took 40% of a core while the page loaded."""
+    for proc in Path("/proc").iterdir():
+        try:
+            stat_fields = (proc / "stat").read_text().rsplit(")", 1)[1].split()
+            cmdline = (proc / "cmdline").read_bytes()
+        except (OSError, IndexError):
+            continue  # not a process, or gone meanwhile
+        if int(stat_fields[1]) == os.getpid() and b"playwright/driver/node" in cmdline:
+            os.setpriority(os.PRIO_PROCESS, int(proc.name), 19)
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -31,28 +64,35 @@ def _free_port() -> int:
 
 
 @pytest_asyncio.fixture
-async def viewed(exact_config: config.Config) -> AsyncIterator[tuple[Daemon, Page]]:
+async def viewed(exact_config: config.Config, tmp_path: Path) -> AsyncIterator[tuple[Daemon, Page]]:
     # Built exactly to its URDF: the view's robot is checked against the truth to 0.5 mm.
-    # The camera at 15 fps (a D435 mode) with an ideal lens: a software-rendering browser,
+    # The camera at 6 fps (a D435 mode) with an ideal lens: a software-rendering browser,
     # the daemon and the simulator share this machine's two cores; the view is under test.
     camera = exact_config.sim.camera.model_copy(
-        update={"fps_hz": 15.0, "distortion": (0.0, 0.0, 0.0, 0.0, 0.0)}
+        update={"fps_hz": 6.0, "distortion": (0.0, 0.0, 0.0, 0.0, 0.0)}
     )
     cfg = exact_config.model_copy(
         update={
             "view": config.ViewConfig(enabled=True, port=_free_port()),
             "sim": exact_config.sim.model_copy(update={"camera": camera}),
-            # The loop-lag monitor is tested elsewhere (tests/procedure/test_safety.py); with
-            # a software-rendering browser on the same two cores it tripped this view test
-            # (lag 160-230 ms, the old code too), which is about the view.
-            "procedure": exact_config.procedure.model_copy(update={"loop_lag_limit_ms": 500.0}),
+            # The loop-lag and camera-age monitors are tested elsewhere
+            # (tests/procedure/test_safety.py). With a software-rendering browser on the same
+            # two cores, even niced, they tripped this test, which is about the view: loop
+            # lag up to 290 ms, and processed frames 150-380 ms old while moving (sampled
+            # every 20 ms: the pipeline falls behind the simulator's renderer, 577 ms once).
+            "procedure": exact_config.procedure.model_copy(
+                update={"loop_lag_limit_ms": 500.0, "camera_max_age_ms": 1500.0}
+            ),
         }
     )
     d = Daemon(cfg)
     await d.start()
     try:
         async with async_playwright() as pw:
-            browser = await pw.chromium.launch(executable_path=CHROMIUM, args=VIEW_ARGS)
+            _nice_playwright_driver()
+            browser = await pw.chromium.launch(
+                executable_path=_niced_chromium(tmp_path), args=VIEW_ARGS
+            )
             page = await browser.new_page(viewport={"width": 900, "height": 700})
             await page.goto(f"http://127.0.0.1:{cfg.view.port}/")
             await page.wait_for_selector("canvas", timeout=30_000)

@@ -7,6 +7,7 @@ import socket
 import urllib.request
 
 import numpy as np
+import pinocchio as pin
 import pytest
 
 from needled.kinematics.model import RobotModel
@@ -60,3 +61,21 @@ async def test_scene_lifecycle_and_updates() -> None:
     finally:
         await view.stop()
     assert not view.running
+
+
+def test_camera_frustum_ignores_marker_noise_but_follows_a_moved_camera() -> None:
+    view = RobotScene(KinematicsConfig(), RobotModel.load())  # no server: state only
+    r0, t0 = np.eye(3), np.array([0.0, -0.2, 0.4])
+    view.set_camera(r0, t0, 0.9, 1.6)
+    assert view.camera_pose is not None
+    # Marker noise: 0.5 mm and 0.2 degrees keep the frustum where it is drawn.
+    view.set_camera(pin.utils.rotate("x", np.deg2rad(0.2)), t0 + np.array([5e-4, 0, 0]), 0.9, 1.6)
+    np.testing.assert_array_equal(view.camera_pose[1], t0)
+    np.testing.assert_array_equal(view.camera_pose[0], r0)
+    # A bumped camera: 5 mm, or 2 degrees, is drawn.
+    bumped_m = t0 + np.array([5e-3, 0, 0])
+    view.set_camera(r0, bumped_m, 0.9, 1.6)
+    np.testing.assert_allclose(view.camera_pose[1], bumped_m)
+    turned = pin.utils.rotate("z", np.deg2rad(2.0))
+    view.set_camera(turned, bumped_m, 0.9, 1.6)
+    np.testing.assert_allclose(view.camera_pose[0], turned)
