@@ -34,6 +34,8 @@ class LearnedRobot:
     # build, and where each marker truly was at each stop of the sweep (camera frame, mm).
     build: dict[str, Any]
     markers_at_stops: list[dict[str, Any]]
+    # The stops (sweep order) at which a motor's rack truly fell out of step with its count.
+    lost_at_stops: list[int]
 
 
 def configs(seed: int, folder: Path) -> tuple[config.Config, config.Config]:
@@ -109,9 +111,11 @@ async def learn(seed: int, folder: Path) -> LearnedRobot:
         build = await client.request("build")
         # Each stop's truth at the racks as they were then: a step lost later in the sweep
         # moved the counts against the racks, not the stop's markers.
+        stop_counts = result["fit"]["stop_counts"]
+        at_stops = racks.at_stops(stop_counts)
         truth = [
             (await client.request("markers_at_counts", racks=r))["markers_camera_mm"]
-            for r in racks.at_stops(result["fit"]["stop_counts"])
+            for r in at_stops
         ]
     finally:
         await d.stop()
@@ -124,7 +128,19 @@ async def learn(seed: int, folder: Path) -> LearnedRobot:
         timings,
         build,
         truth,
+        lost_at_stops(stop_counts, at_stops),
     )
+
+
+def lost_at_stops(stops: list[dict[str, int]], racks: list[list[list[int]]]) -> list[int]:
+    """The stops at which some motor's count minus its rack changed since the stop before:
+    a step lost (or gained) on the way there, as the simulator's truth has it."""
+
+    def slack(k: int) -> list[int]:
+        counts = [int(stops[k][c]) for c in sorted(stops[k], key=int)]
+        return [counts[c] - r for c, motors in enumerate(racks[k]) for r in motors]
+
+    return [k for k in range(1, len(stops)) if slack(k) != slack(k - 1)]
 
 
 class RackRecorder:

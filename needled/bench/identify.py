@@ -75,6 +75,20 @@ def _score(cfg: Any, learned: asbuilt.LearnedRobot) -> dict[str, list[float]]:
     }
 
 
+def _lost_score(found: list[dict[str, Any]], true_at: list[int]) -> dict[str, Any]:
+    """Lost steps found against the truth: at the stop, or the one after (a step lost
+    arriving at a stop the joint did not move to shows where it next moves)."""
+    found_at = sorted({int(f["at_stop"]) for f in found})
+    hits = [k for k in true_at if k in found_at or k + 1 in found_at]
+    false = [k for k in found_at if k not in true_at and k - 1 not in true_at]
+    return {
+        "lost_true_at_stops": true_at,
+        "lost_found_at_stops": found_at,
+        "lost_missed": len(true_at) - len(hits),
+        "lost_false": len(false),
+    }
+
+
 def _rms_max(values: list[float]) -> dict[str, float]:
     arr = np.abs(np.asarray(values))
     return {"rms": round(float(np.sqrt(np.mean(arr**2))), 4), "max": round(float(arr.max()), 4)}
@@ -110,6 +124,7 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
                             max(abs(cam[k] - true_cam[k]) for k in ("cx_px", "cy_px")), 3
                         ),
                         "lost_steps_found": len(fit.get("lost_steps_found", [])),
+                        **_lost_score(fit.get("lost_steps_found", []), learned.lost_at_stops),
                         **{k: round(v, 1) for k, v in learned.timings_s.items()},
                     }
                 )

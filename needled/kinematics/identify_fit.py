@@ -302,13 +302,18 @@ def find_lost_steps(
     readings: Sequence[Mapping[str, float]],
     steps: StepModel,
     threshold_steps: float = 0.3,
+    min_significance: float = 5.0,
 ) -> tuple[list[Stop], list[dict[str, object]]]:
     """Segment the stops at lost steps. The motors lose a step now and then, which shifts
-    every later count against the rack; the camera's joint readings show it as a jump of
+    every later count against the rack; the camera's joint readings show it as a step in
     the zero they imply (count - reading / step) at a stop its channel moved to, beyond the
     smooth drift a nominal model's error gives (fitted away: quadratic in the count). A
-    channel that did not move cannot have lost one. Returns the stops with their segments
-    and each loss found."""
+    channel that did not move cannot have lost one.
+
+    A step must be at least ``threshold_steps`` (one motor of a coupled pair losing one is
+    half a step of the joint) and ``min_significance`` standard errors (see
+    :func:`_largest_step`). Comparing two neighbouring readings alone made ten
+    false losses a sweep. Returns the stops with their segments and each loss found."""
     segments: list[dict[int, int]] = [{} for _ in stops]
     losses: list[dict[str, object]] = []
     for c, spec in steps.channels.items():
@@ -319,27 +324,13 @@ def find_lost_steps(
         z = n - spec.sign * np.array([readings[k][spec.joint] for k in ks]) / spec.step
         seg = np.zeros(len(ks), dtype=int)
         for _ in range(8):
-            cols = [(seg == s).astype(float) for s in range(int(seg.max()) + 1)]
-            design = np.column_stack([*cols, n / 100.0, (n / 100.0) ** 2])
-            coef, *_ = np.linalg.lstsq(design, z, rcond=None)
-            res = z - design @ coef
-            best: tuple[int, float] | None = None
-            for i in range(1, len(ks)):
-                if n[i] == n[i - 1] or seg[i] != seg[i - 1]:
-                    continue
-                jump = float(res[i] - res[i - 1])
-                if best is None or abs(jump) > abs(best[1]):
-                    best = (i, jump)
-            if best is None or abs(best[1]) < threshold_steps:
+            found = _largest_step(n, z, seg, threshold_steps, min_significance)
+            if found is None:
                 break
-            seg[best[0] :] += 1
+            i, jump = found
+            seg[i:] += 1
             losses.append(
-                {
-                    "joint": spec.joint,
-                    "channel": c,
-                    "at_stop": ks[best[0]],
-                    "jump_steps": round(best[1], 3),
-                }
+                {"joint": spec.joint, "channel": c, "at_stop": ks[i], "jump_steps": round(jump, 3)}
             )
         for i, k in enumerate(ks):
             segments[k][c] = int(seg[i])
@@ -349,6 +340,49 @@ def find_lost_steps(
             last = segments[k].setdefault(c, last)
     out = [Stop(s.counts, s.points_mm, seg) for s, seg in zip(stops, segments, strict=True)]
     return out, losses
+
+
+def _zero_fit(n: np.ndarray, z: np.ndarray, seg: np.ndarray) -> tuple[np.ndarray, float]:
+    """One zero per segment and a quadratic drift in the count, fitted to the implied
+    zeros: (the segments' zeros, residual sum of squares)."""
+    cols = [(seg == s).astype(float) for s in range(int(seg.max()) + 1)]
+    design = np.column_stack([*cols, n / 100.0, (n / 100.0) ** 2])
+    coef, *_ = np.linalg.lstsq(design, z, rcond=None)
+    res = z - design @ coef
+    return coef[: len(cols)], float(res @ res)
+
+
+def _largest_step(
+    n: np.ndarray,
+    z: np.ndarray,
+    seg: np.ndarray,
+    threshold_steps: float,
+    min_significance: float,
+) -> tuple[int, float] | None:
+    """The most significant new segment boundary in the implied zeros ``z`` (at counts
+    ``n``): (index, the zero's step there), or None. Each candidate is the whole fit
+    redone with the boundary, so the step is judged against the drift refitted around it
+    (a local before/after mean took a drift along the sweep for a step, or hid one) and
+    against the readings' scatter left by that fit (likelihood ratio: sqrt of the drop in
+    the residual sum of squares over the residual variance)."""
+    _zeros, rss0 = _zero_fit(n, z, seg)
+    dof = len(n) - (int(seg.max()) + 2) - 2
+    if dof < 3:
+        return None
+    best: tuple[int, float, float] | None = None
+    for i in range(1, len(n)):
+        if n[i] == n[i - 1] or seg[i] != seg[i - 1]:
+            continue
+        split = seg.copy()
+        split[i:] += 1
+        zeros, rss1 = _zero_fit(n, z, split)
+        variance = max(rss1 / dof, 1e-12)
+        significance = float(np.sqrt(max(rss0 - rss1, 0.0) / variance))
+        jump = float(zeros[split[i]] - zeros[split[i] - 1])
+        real = abs(jump) >= threshold_steps and significance >= min_significance
+        if real and (best is None or significance > best[2]):
+            best = (i, jump, significance)
+    return None if best is None else (best[0], best[1])
 
 
 def fit_in_process(

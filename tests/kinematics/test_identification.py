@@ -211,3 +211,42 @@ def test_a_lost_step_is_found_and_fitted_around() -> None:
     # The lost step is the fitted zero's jump after it.
     names = fit.layout.names(fit.joint_of())
     assert r.x[names.index("Joint_3_1 zero after loss 1")] == pytest.approx(1.0, abs=0.15)
+
+
+def _readings(stops, steps, pitch, noise_steps, seed, drift=0.0):  # type: ignore[no-untyped-def]
+    """Joint readings at each stop's counts: the true joint, Gaussian noise of
+    ``noise_steps``, and a smooth nominal-model error of up to ``drift`` steps (a sine of
+    the count, which the detector's quadratic does not fit exactly)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for s in stops:
+        row = {}
+        for c, sp in steps.channels.items():
+            n = s.counts[c] - (0.3, -0.2, 0.4, 0.1)[c]
+            wobble = drift * np.sin(s.counts[c] / 40.0)
+            row[sp.joint] = sp.sign * sp.step * (pitch[c] * n + wobble + rng.normal(0, noise_steps))
+        out.append(row)
+    return out
+
+
+@pytest.mark.parametrize("seed", [3, 4, 5])
+def test_camera_noise_and_model_error_are_not_taken_for_lost_steps(seed: int) -> None:
+    # A camera's joint reading scatters ~0.1 step and the nominal model errs smoothly by a
+    # few tenths: neither is a lost step (the old two-reading test found ~10 a sweep).
+    _robot, steps, stops, _true, pitch = _synthetic(seed, 0.05)
+    readings = _readings(stops, steps, pitch, noise_steps=0.12, seed=seed, drift=0.4)
+    _segmented, losses = find_lost_steps(stops, readings, steps)
+    assert losses == []
+
+
+def test_half_a_step_lost_by_one_motor_of_a_pair_is_found_in_noise() -> None:
+    # One motor of channel 1's pair slips a step on the way to stop 10 (mid-sweep): from
+    # there the joint sits half a step short of what the counts say.
+    _robot, steps, stops, _true, pitch = _synthetic(6, 0.05)
+    readings = _readings(stops, steps, pitch, noise_steps=0.08, seed=6, drift=0.3)
+    spec = steps.channels[1]
+    for row in readings[10:]:
+        row[spec.joint] -= spec.sign * 0.5 * spec.step
+    _segmented, losses = find_lost_steps(stops, readings, steps)
+    assert [(x["channel"], x["at_stop"]) for x in losses] == [(1, 10)]
+    assert losses[0]["jump_steps"] == pytest.approx(0.5, abs=0.15)
