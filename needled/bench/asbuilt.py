@@ -12,6 +12,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from needled import config
 from needled.bench import simrun
 from needled.daemon import Daemon
@@ -36,6 +38,11 @@ class LearnedRobot:
     markers_at_stops: list[dict[str, Any]]
     # The stops (sweep order) at which a motor's rack truly fell out of step with its count.
     lost_at_stops: list[int]
+
+
+# A 300 mm vernier caliper across the board's 270 mm (1 sigma, mm): +-0.03 mm resolution,
+# and where the squares' edges are on paper (an estimate).
+CALIPER_MM = 0.05
 
 
 def configs(seed: int, folder: Path) -> tuple[config.Config, config.Config]:
@@ -65,7 +72,14 @@ async def calibrate_camera(cfg: config.Config, out: Path) -> dict[str, Any]:
     )
     cam = Camera(source_factory(cam_cfg), cam_cfg)
     try:
-        res = await calibrate(cam, SimHand(device.client), BoardSpec(), person=False)
+        board = BoardSpec()
+        # The person measures the printed board with a caliper, as `calibrate-camera`
+        # asks; the simulator's print is what they measure, the caliper's error theirs.
+        printed = float((await device.client.request("build"))["board_print_scale"])
+        caliper = np.random.default_rng(cfg.sim.seed + 7000)
+        width_mm = board.columns * board.square_mm * printed + caliper.normal(0, CALIPER_MM)
+        board = board.measured(width_mm)
+        res = await calibrate(cam, SimHand(device.client), board, person=False)
     finally:
         cam.close()
         await device.detach()
@@ -200,4 +214,5 @@ def error_model(cfg: config.Config) -> dict[str, Any]:
         "marker_placement_prior_mm": cfg.vision.measure.marker_position_sigma_mm,
         "needle_clearance_mm_per_guide": cfg.sim.needle.clearance_mm_per_guide,
         "depth_scale_error_frac": cfg.sim.camera.depth_scale_error_frac,
+        "board_caliper_sigma_mm": CALIPER_MM,
     }

@@ -138,7 +138,10 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
         "failures": failures,
         "duration_s": round(time.monotonic() - t_start, 1),
         "error_model": asbuilt.error_model(cfg),
-        "length_reference": "camera calibration (ChArUco board, its print scale drawn)",
+        "length_reference": (
+            "camera calibration: the ChArUco board (print scale drawn), its width measured"
+            f" by caliper (sigma {asbuilt.CALIPER_MM} mm over 270 mm)"
+        ),
         "per_robot": robots,
     }
     if scores:

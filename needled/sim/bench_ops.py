@@ -83,3 +83,20 @@ class BenchOps:
             },
             "joints_si": joints,
         }
+
+    async def depth_bias_at(self, req: dict[str, Any]) -> dict[str, Any]:
+        """Truth for tests and benches: the depth unit's true fixed bias at ``pixels``
+        ([[u, v], ...]) as ``bias_mm = bias_per_mm2 * z^2`` (zeros with no bias drawn)."""
+        renderer = self._w.camera.renderer if self._w.camera is not None else None
+        if renderer is None:
+            raise SimError("this simulator has no camera (or it has not started)")
+        field = renderer.depth_bias_per_mm2
+        try:
+            pixels = [(int(u), int(v)) for u, v in req["pixels"]]
+        except (KeyError, TypeError, ValueError) as exc:
+            raise SimError(f"depth_bias_at needs pixels [[u, v], ...]: {exc!r}") from None
+        h, w = renderer.shape
+        if any(not (0 <= u < w and 0 <= v < h) for u, v in pixels):
+            raise SimError(f"depth_bias_at: pixels must lie in the {w} x {h} image")
+        values = [0.0 if field is None else float(field[v, u]) for u, v in pixels]
+        return {"bias_per_mm2": values}

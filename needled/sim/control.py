@@ -101,6 +101,12 @@ class SimClient:
             self._timeout_s,
         )
 
+    def _drop(self) -> None:
+        """Forget this connection at once (no wait): the next request opens a new one."""
+        if self._writer is not None:
+            self._writer.close()
+        self._reader = self._writer = None
+
     async def close(self) -> None:
         if self._writer is not None:
             self._writer.close()
@@ -121,6 +127,12 @@ class SimClient:
             except (OSError, TimeoutError) as exc:
                 await self.close()
                 raise SimError(f"simulator not reachable: {exc!r}") from exc
+            except asyncio.CancelledError:
+                # Cancelled between the request and its reply: the reply still comes, and
+                # the next request would read it as its own (a bench's cancelled poller
+                # once handed "truth" to "markers_at_counts"). A new connection instead.
+                self._drop()
+                raise
             if not line:
                 await self.close()
                 raise SimError("simulator closed the control channel")

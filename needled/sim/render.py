@@ -119,6 +119,16 @@ class SimRenderer:
             field = smooth_field(rng, (h, w), corr_px)
             self._bias_per_mm2 = (field * (mm_at_450 / 450.0**2)).astype(np.float32)
 
+    @property
+    def depth_bias_per_mm2(self) -> NDArray[Any] | None:
+        """The depth unit's true fixed bias field (H x W; bias mm = value * z^2), or None."""
+        return self._bias_per_mm2
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(height, width) of the images rendered, px."""
+        return (self.cfg.height_px, self.cfg.width_px)
+
     # ----- geometry ---------------------------------------------------------------------
     def to_camera(self, p_robot_m: NDArray[np.float64]) -> NDArray[np.float64]:
         """Robot-frame points (N x 3, m) -> camera frame (N x 3, m)."""

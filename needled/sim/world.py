@@ -125,6 +125,7 @@ class SimWorld:
                 "build": self._ops.build,
                 "board": self._ops.board,
                 "markers_at_counts": self._ops.markers_at_counts,
+                "depth_bias_at": self._ops.depth_bias_at,
                 "fault": self._fault,
                 "slip": self._slip,
                 "steps_after": self._steps_after,

@@ -23,6 +23,20 @@ from needled.vision.charuco import BoardSpec
 
 
 async def _run(args: argparse.Namespace, cfg: config.Config, base: Path) -> int:
+    board = BoardSpec()
+    if args.board_width_mm is not None:
+        try:
+            board = board.measured(args.board_width_mm)
+        except ValueError as exc:
+            print(f"needled calibrate-camera: {exc}", file=sys.stderr)
+            return 2
+    else:
+        print(
+            "needled calibrate-camera: the board's nominal size is the length reference"
+            " (a print is ~0.1 % off: 0.45 mm at the robot); measure it and pass"
+            " --board-width-mm",
+            file=sys.stderr,
+        )
     device = None
     cam_cfg = cfg.vision.camera
     holder: Holder = Person()
@@ -37,7 +51,7 @@ async def _run(args: argparse.Namespace, cfg: config.Config, base: Path) -> int:
     cam = Camera(source_factory(cam_cfg), cam_cfg)
     out = Path(args.out or cfg.vision.camera.calibration_path or base / "camera-calibration.json")
     try:
-        res = await calibrate(cam, holder, BoardSpec(), person=device is None)
+        res = await calibrate(cam, holder, board, person=device is None)
     except CalibrationRefused as exc:
         print(f"needled calibrate-camera: refused: {exc}", file=sys.stderr)
         return 1
@@ -60,6 +74,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--config", default=None)
     ap.add_argument(
         "--out", default=None, help="file to write (default: the config's calibration_path)"
+    )
+    ap.add_argument(
+        "--board-width-mm",
+        type=float,
+        default=None,
+        help="the printed board measured across its squares' outer edges along the long side"
+        " (nominal 270 mm), e.g. with a caliper: the calibration's length reference",
     )
     ap.add_argument("--json", action="store_true", help="one line of JSON on stdout")
     args = ap.parse_args(argv)

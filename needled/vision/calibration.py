@@ -3,9 +3,11 @@ depth scale measured from views of a ChArUco board, saved as a file the config p
 (``[vision.camera] calibration_path``).
 
 With a file, every frame the camera delivers carries the file's intrinsics and distortion
-instead of the ones the device reports, and its depth unit is scaled by the measured depth
-scale (true distance / reported). Without one, the device's own values are used (a
-RealSense's factory calibration). A file made for another image size is refused.
+instead of the ones the device reports, its depth unit is scaled by the measured depth
+scale (true distance / reported), and it carries the unit's measured bias map
+(:mod:`needled.vision.depthbias`), which marker depths are corrected with. Without one,
+the device's own values are used (a RealSense's factory calibration). A file made for
+another image size is refused.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from needled.vision.depthbias import DepthBias, DepthBiasError
 from needled.vision.frame import Frame, Intrinsics
 
 FORMAT = "needled.camera-calibration"
@@ -39,6 +42,8 @@ class CameraCalibration:
     intrinsics_std_px: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
     depth_scale_std: float = 0.0
     created: str = ""
+    # The depth unit's spatial bias (inverse-depth offsets), None in files made before it.
+    depth_bias: DepthBias | None = None
 
     def apply(self, frame: Frame) -> Frame:
         """The frame as this calibration describes it (same pixels)."""
@@ -52,6 +57,7 @@ class CameraCalibration:
             frame,
             intrinsics=self.intrinsics,
             depth_unit_mm=frame.depth_unit_mm * self.depth_scale,
+            depth_bias=self.depth_bias,
         )
 
     def to_dict(self) -> dict[str, Any]:
@@ -66,6 +72,7 @@ class CameraCalibration:
             "reprojection_rms_px": self.reprojection_rms_px,
             "views": self.views,
             "board": self.board,
+            "depth_bias": None if self.depth_bias is None else self.depth_bias.to_dict(),
         }
 
     def save(self, path: Path) -> None:
@@ -90,8 +97,14 @@ class CameraCalibration:
             scale = float(data["depth_scale"])
             rms = float(data["reprojection_rms_px"])
             std = tuple(float(v) for v in data.get("intrinsics_std_px", (0, 0, 0, 0)))
+            bias_data = data.get("depth_bias")
+            bias = None if bias_data is None else DepthBias.from_dict(bias_data)
+        except DepthBiasError as exc:
+            raise CalibrationFileError(f"{path}: {exc}") from None
         except (KeyError, TypeError, ValueError) as exc:
             raise CalibrationFileError(f"{path}: malformed: {exc!r}") from None
+        if bias is not None and (bias.width_px, bias.height_px) != (intr.width_px, intr.height_px):
+            raise CalibrationFileError(f"{path}: depth bias map is for another image size")
         values = [intr.fx_px, intr.fy_px, intr.cx_px, intr.cy_px, scale, rms, *intr.distortion]
         if not all(math.isfinite(v) for v in values) or intr.fx_px <= 0 or intr.fy_px <= 0:
             raise CalibrationFileError(f"{path}: intrinsics must be finite, focal > 0")
@@ -108,4 +121,5 @@ class CameraCalibration:
             (std[0], std[1], std[2], std[3]),
             float(data.get("depth_scale_std", 0.0)),
             str(data.get("created", "")),
+            bias,
         )

@@ -1,6 +1,7 @@
 """Camera calibration from views of a ChArUco board: intrinsics and lens distortion by
 OpenCV's calibrateCamera over the board's detected corners, then the depth unit's scale
-from where those views put the board against where the depth image puts it.
+and spatial bias map (:mod:`needled.vision.depthbias`) from where those views put the
+board against where the depth image puts it.
 
 The board's printed square size is the length reference: the intrinsics and the depth
 scale are only as right as its print (a laser printer scales a sheet by ~0.1 %).
@@ -23,7 +24,11 @@ from numpy.typing import NDArray
 from needled.vision.calibration import CameraCalibration
 from needled.vision.camera import Camera
 from needled.vision.charuco import BoardPose, BoardSpec, guided_poses
+from needled.vision.depthbias import DepthBias, fit_depth_model
 from needled.vision.frame import Frame, Intrinsics, undistort_normalised
+
+# Pixels of a view's board that sample the depth model (a view has ~100 000).
+DEPTH_SAMPLES_PER_VIEW = 4000
 
 MIN_CORNERS = 8
 # A fit whose corners miss their model by more than this (RMS) is refused: a board moved
@@ -125,7 +130,7 @@ class BoardViews:
             float(k[1, 2]),
             (d[0], d[1], d[2], d[3], d[4]),
         )
-        scale, scale_std, used = self._depth_scale(intr, obj, rvecs, tvecs)
+        scale, scale_std, used, bias = self._depth_model(intr, rvecs, tvecs)
         std = [float(x) for x in np.asarray(std_in).ravel()[:4]]
         return CameraCalibration(
             intrinsics=intr,
@@ -136,21 +141,24 @@ class BoardViews:
             intrinsics_std_px=(std[0], std[1], std[2], std[3]),
             depth_scale_std=scale_std,
             created=datetime.now(UTC).isoformat(timespec="seconds"),
+            depth_bias=bias,
         )
 
-    def _depth_scale(
-        self, intr: Intrinsics, obj: list[Any], rvecs: Any, tvecs: Any
-    ) -> tuple[float, float, int]:
-        """True / reported depth: per view, the board plane from the fit against a plane
-        fitted to the depth pixels inside the board's corners (1/z is linear in the
-        undistorted image coordinates for a plane), compared at the corners."""
-        ratios = []
-        for v, o, rv, tv in zip(self.views, obj, rvecs, tvecs, strict=True):
+    def _depth_model(
+        self, intr: Intrinsics, rvecs: Any, tvecs: Any
+    ) -> tuple[float, float, int, DepthBias | None]:
+        """The depth unit's scale and bias map against the board: per view, the true depth
+        at each pixel inside the board's corners is where its ray meets the board's plane
+        (from the fitted pose), the reported one the frames' average there. Returns
+        (scale, its standard error from the views' spread, views used, map or None)."""
+        samples, ratios = [], []
+        rng = np.random.default_rng(0)  # which pixels sample a view: any, reproducibly
+        for v, rv, tv in zip(self.views, rvecs, tvecs, strict=True):
             if not v.depth_frames:
                 continue
             r, _ = cv2.Rodrigues(rv)
-            cam = (r @ o.reshape(-1, 3).T.astype(np.float64)).T + np.asarray(tv).reshape(1, 3)
-            z_fit_mm = cam[:, 2] * 1000.0
+            normal = r[:, 2]
+            origin_mm = np.asarray(tv, dtype=np.float64).reshape(3) * 1000.0
             hull = cv2.convexHull(v.corners_px.astype(np.float32)).astype(np.int32)
             h, w = v.depth_frames[0].depth.shape  # type: ignore[union-attr]
             mask = np.zeros((h, w), np.uint8)
@@ -158,23 +166,25 @@ class BoardViews:
             vv, uu = np.nonzero(cv2.erode(mask, np.ones((9, 9), np.uint8)))
             if uu.size < 200:
                 continue
+            pick = rng.choice(uu.size, size=min(uu.size, DEPTH_SAMPLES_PER_VIEW), replace=False)
+            uu, vv = uu[pick], vv[pick]
             stack = np.array([f.depth[vv, uu] for f in v.depth_frames], dtype=np.float64)  # type: ignore[index]
             # Average each pixel over the frames that have depth there (0 = no depth).
             counts = (stack > 0).sum(axis=0)
             ok = counts > 0
-            depth = stack.sum(axis=0)[ok] / counts[ok]
-            unit = v.depth_frames[0].depth_unit_mm
-            xs, ys = _normalised(intr, uu[ok].astype(np.float64), vv[ok].astype(np.float64))
-            a = np.column_stack([xs, ys, np.ones_like(xs)])
-            coef, *_ = np.linalg.lstsq(a, 1.0 / (depth * unit), rcond=None)
-            cx, cy = _normalised(intr, v.corners_px[:, 0], v.corners_px[:, 1])
-            z_depth_mm = 1.0 / (coef[0] * cx + coef[1] * cy + coef[2])
-            ratios.append(float(np.median(z_fit_mm / z_depth_mm)))
-        if not ratios:
-            return 1.0, 0.0, 0
+            reported_mm = stack.sum(axis=0)[ok] / counts[ok] * v.depth_frames[0].depth_unit_mm
+            u_ok, v_ok = uu[ok].astype(np.float64), vv[ok].astype(np.float64)
+            xs, ys = _normalised(intr, u_ok, v_ok)
+            # The ray (xs, ys, 1) meets the plane n . p = n . origin at depth z.
+            true_mm = float(normal @ origin_mm) / (normal[0] * xs + normal[1] * ys + normal[2])
+            samples.append((u_ok, v_ok, reported_mm, true_mm))
+            ratios.append(float(np.median(true_mm / reported_mm)))
+        if not samples:
+            return 1.0, 0.0, 0, None
         arr = np.array(ratios)
         std = float(arr.std(ddof=1) / math.sqrt(arr.size)) if arr.size > 1 else 0.0
-        return float(np.median(arr)), std, int(arr.size)
+        scale, bias, _rms_mm = fit_depth_model(samples, intr.width_px, intr.height_px)
+        return scale, std, len(samples), bias
 
 
 def _normalised(

@@ -8,6 +8,8 @@ y along the rows (down the print), z into the board (away from a camera that see
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -35,6 +37,20 @@ class BoardSpec:
     @property
     def height_m(self) -> float:
         return self.rows * self.square_mm / 1000.0
+
+    def measured(self, width_mm: float) -> BoardSpec:
+        """This board as printed: ``width_mm`` measured across its squares' outer edges
+        along its long side (nominal ``columns * square_mm``). A printer scales a sheet by
+        ~0.1 %, and the board is the calibration's length reference: a caliper's reading
+        is ten times better than the nominal size."""
+        nominal_mm = self.columns * self.square_mm
+        if not (math.isfinite(width_mm) and abs(width_mm / nominal_mm - 1.0) < 0.02):
+            raise ValueError(
+                f"a board {width_mm} mm wide is not this one ({nominal_mm:.1f} mm nominal,"
+                " within 2 %)"
+            )
+        k = width_mm / nominal_mm
+        return dataclasses.replace(self, square_mm=self.square_mm * k, marker_mm=self.marker_mm * k)
 
     def board(self) -> Any:
         d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
@@ -109,7 +125,7 @@ class BoardPose:
 def guided_poses(distance_m: float = 0.32) -> list[BoardPose]:
     """The views a person is asked for: square-on near and far, tilted both ways about
     both axes (what separates focal length from distance), and moved into the image's
-    corners (what the lens distortion shows in). 19 views."""
+    corners (what the lens distortion shows in), and far. 22 views."""
     poses = [
         BoardPose((0.0, 0.0, distance_m)),
         BoardPose((0.0, 0.0, distance_m * 0.8), roll_deg=90.0),
@@ -127,4 +143,9 @@ def guided_poses(distance_m: float = 0.32) -> list[BoardPose]:
             BoardPose((sx * 0.19 * z, sy * 0.11 * z, z), float(-12 * sy), float(12 * sx), 0.0)
         )
     poses.append(BoardPose((0.0, 0.0, distance_m * 0.9), 30.0, -15.0, -20.0))
+    # Far, near where the robot's markers are seen (0.43 m at the default): what separates
+    # the depth unit's scale from its bias (an inverse-depth offset), which views over a
+    # narrow range of distance cannot (0.1 mm of bias at 450 mm was left without them).
+    for tx, ty in ((0, 0), (25, 0), (0, -25)):
+        poses.append(BoardPose((0.0, 0.0, distance_m * 1.35), float(tx), float(ty), 3.0))
     return poses

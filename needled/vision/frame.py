@@ -8,6 +8,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from needled.vision.depthbias import DepthBias
+
 
 @dataclass(frozen=True)
 class Intrinsics:
@@ -113,6 +115,8 @@ class Frame:
 
     ``capture_s`` is the exposure mid-point on the monotonic clock of this process;
     ``seq`` is the source's frame counter, so a gap in ``seq`` is a dropped frame.
+    ``depth_bias``: the depth unit's measured bias map (a camera calibration's), which the
+    depth measurements correct for; None: depth taken as delivered.
     """
 
     seq: int
@@ -121,3 +125,4 @@ class Frame:
     depth: NDArray[Any] | None
     intrinsics: Intrinsics
     depth_unit_mm: float = 1.0
+    depth_bias: DepthBias | None = None

@@ -61,7 +61,7 @@ def marker_depth_mm(
     if cfg.depth_mode == "median":
         med = float(np.median(z))
         s = 1.2533 * float(np.std(z)) / math.sqrt(max(n / _corr_area(cfg), 1.0))
-        return med, s
+        return _unbiased(frame, med, u_px, v_px), s
     uu = np.broadcast_to(du, sel.shape)[sel]
     vv = np.broadcast_to(dv, sel.shape)[sel]
     try:
@@ -82,7 +82,16 @@ def marker_depth_mm(
     # Standard error of the plane's value at the centroid (~ the marker centre): one
     # independent sample per correlation area.
     sigma = s_res * math.sqrt(_corr_area(cfg) / n)
-    return float(coef[0]), max(sigma, 0.5 * frame.depth_unit_mm / math.sqrt(n))
+    depth_mm = _unbiased(frame, float(coef[0]), u_px, v_px)
+    return depth_mm, max(sigma, 0.5 * frame.depth_unit_mm / math.sqrt(n))
+
+
+def _unbiased(frame: Frame, depth_mm: float, u_px: float, v_px: float) -> float:
+    """The depth with the unit's measured bias at this pixel taken out (a calibration's
+    map; unchanged without one)."""
+    if frame.depth_bias is None:
+        return depth_mm
+    return frame.depth_bias.correct_mm(depth_mm, u_px, v_px)
 
 
 def _plane(

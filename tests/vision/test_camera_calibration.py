@@ -16,6 +16,7 @@ from needled import config
 from needled.sim.device import SimDevice
 from needled.vision.calibration import CalibrationFileError, CameraCalibration
 from needled.vision.camera import Camera, FrameSource
+from needled.vision.depthbias import DepthBias
 from needled.vision.frame import Frame, Intrinsics
 from needled.vision.settings import CameraConfig
 
@@ -36,20 +37,29 @@ def _cal(**kw: object) -> CameraCalibration:
 
 def test_file_round_trip_and_refusals(tmp_path: Path) -> None:
     path = tmp_path / "cam.json"
-    _cal().save(path)
+    grid = np.zeros((19, 33))
+    grid[9, 16] = 1.5e-6
+    _cal(depth_bias=DepthBias(40, 1280, 720, grid)).save(path)
     again = CameraCalibration.load(path)
     assert again.intrinsics == INTR and again.depth_scale == 0.996
+    assert again.depth_bias is not None and again.depth_bias.at(640.0, 360.0) == 1.5e-6
     data = json.loads(path.read_text())
+    small = DepthBias(40, 640, 480, np.zeros((13, 17))).to_dict()
     for bad, why in (
         ({**data, "format": "x"}, "not a needled camera calibration"),
         ({**data, "version": 9}, "version 9 unknown"),
         ({**data, "depth_scale": 1.7}, "not plausible"),
         ({**data, "intrinsics": {**data["intrinsics"], "fx_px": float("nan")}}, "finite"),
         ({k: v for k, v in data.items() if k != "intrinsics"}, "malformed"),
+        ({**data, "depth_bias": {**data["depth_bias"], "cell_px": 20}}, "does not fit"),
+        ({**data, "depth_bias": small}, "another image size"),
     ):
         path.write_text(json.dumps(bad))
         with pytest.raises(CalibrationFileError, match=why):
             CameraCalibration.load(path)
+    # A file from before the bias map loads, without one.
+    path.write_text(json.dumps({k: v for k, v in data.items() if k != "depth_bias"}))
+    assert CameraCalibration.load(path).depth_bias is None
     path.write_text("{not json")
     with pytest.raises(CalibrationFileError, match="not JSON"):
         CameraCalibration.load(path)
@@ -104,15 +114,19 @@ def test_calibrate_camera_finds_the_simulated_lens(
     cfg, _ = config.load(cfg_path)
     import asyncio
 
-    async def truth() -> dict[str, object]:
+    # The image's middle, where the robot's markers are seen.
+    pixels = [[u, v] for u in range(300, 1000, 40) for v in range(150, 580, 40)]
+
+    async def truth() -> tuple[dict[str, object], list[float]]:
         device = SimDevice(cfg, tmp_path)
         await device.start()
         assert device.client is not None
         built = await device.client.request("build")
+        bias = (await device.client.request("depth_bias_at", pixels=pixels))["bias_per_mm2"]
         await device.detach()
-        return built
+        return built, bias
 
-    built = asyncio.run(truth())
+    built, true_bias_per_mm2 = asyncio.run(truth())
     out = tmp_path / "cam.json"
     try:
         run = subprocess.run(
@@ -156,3 +170,28 @@ def test_calibrate_camera_finds_the_simulated_lens(
     # the length reference (its scale error stays in the estimate).
     expected = (1.0 / built["board_print_scale"]) / (1.0 + cfg.sim.camera.depth_scale_error_frac)  # type: ignore[operator]
     assert math.isclose(cal.depth_scale, expected, abs_tol=0.0015), (cal.depth_scale, expected)
+    # The depth unit's bias, fitted from the board at 0.26-0.43 m, at the robot's 450 mm.
+    assert cal.depth_bias is not None
+    z_mm = 450.0
+    true_mm = np.array(true_bias_per_mm2) * z_mm**2
+    fitted_mm = np.array([cal.depth_bias.bias_mm(z_mm, u, v) for u, v in pixels])
+    left_rms = float(np.sqrt(np.mean((fitted_mm - true_mm) ** 2)))
+    true_rms = float(np.sqrt(np.mean(true_mm**2)))
+    mean_mm = float(np.mean(fitted_mm - true_mm))
+    print(f"depth bias at 450 mm: {true_rms:.3f} mm RMS, {left_rms:.3f} left ({mean_mm:.3f} mean)")
+    assert true_rms > 0.15  # there is a bias to find (config: 0.4 mm at 450 mm)
+    # Seen: 0.239 mm RMS, 0.086 left, most of it a mean offset (-0.076 mm) the scale took.
+    assert left_rms < 0.45 * true_rms, (left_rms, true_rms)
+
+
+def test_a_measured_board_is_the_length_reference() -> None:
+    from needled.vision.charuco import BoardSpec
+
+    nominal = BoardSpec()
+    printed = nominal.measured(270.45)  # a caliper across the 9 squares: 0.17 % large
+    assert printed.square_mm == pytest.approx(30.05)
+    assert printed.marker_mm == pytest.approx(22.0 * 270.45 / 270.0)
+    assert printed.columns == nominal.columns and printed.dictionary == nominal.dictionary
+    for wrong in (250.0, float("nan")):  # another board, or no number
+        with pytest.raises(ValueError, match="is not this one"):
+            nominal.measured(wrong)

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
 
+from needled.vision.depthbias import DepthBias
 from needled.vision.frame import Frame, Intrinsics
 from needled.vision.markers import MarkerModel
 from needled.vision.measure import (
@@ -37,6 +39,23 @@ def test_plane_fit_reads_depth_at_the_centre_and_ignores_holes() -> None:
     z, s = marker_depth_mm(f, 110.3, 90.7, 15.0, MeasureConfig(depth_correlation_px=0.0))
     expected = 400.0 + 0.2 * 10.3 - 0.1 * (-9.3)
     assert abs(z - expected) < 3 * s and s < 0.05
+
+
+def test_a_calibrated_depth_bias_is_taken_out_of_the_marker_depth() -> None:
+    # The unit reads 0.5 mm long around (110, 91) at 400 mm: 1/d = 1/z + e, e < 0.
+    f = _plane_frame(np.random.default_rng(1), 0.0)
+    expected = 400.0 + 0.2 * 10.3 - 0.1 * (-9.3)
+    e_per_mm = 1.0 / (expected + 0.5) - 1.0 / expected
+    biased = dataclasses.replace(
+        f,
+        depth=np.rint(f.depth.astype(np.float64) + 5.0).astype(np.uint16),  # type: ignore[union-attr]
+        depth_bias=DepthBias(40, 200, 200, np.full((6, 6), e_per_mm)),
+    )
+    cfg = MeasureConfig(depth_correlation_px=0.0)
+    raw, _ = marker_depth_mm(dataclasses.replace(biased, depth_bias=None), 110.3, 90.7, 15.0, cfg)
+    corrected, _ = marker_depth_mm(biased, 110.3, 90.7, 15.0, cfg)
+    assert raw - expected == pytest.approx(0.5, abs=0.05)
+    assert corrected == pytest.approx(expected, abs=0.05)
 
 
 def test_median_is_biased_off_centre_on_a_tilted_marker() -> None:
