@@ -302,7 +302,7 @@ def find_lost_steps(
     readings: Sequence[Mapping[str, float]],
     steps: StepModel,
     threshold_steps: float = 0.3,
-    min_significance: float = 5.0,
+    min_significance: float = 3.0,
 ) -> tuple[list[Stop], list[dict[str, object]]]:
     """Segment the stops at lost steps. The motors lose a step now and then, which shifts
     every later count against the rack; the camera's joint readings show it as a step in
@@ -312,7 +312,9 @@ def find_lost_steps(
 
     A step must be at least ``threshold_steps`` (one motor of a coupled pair losing one is
     half a step of the joint) and ``min_significance`` standard errors (see
-    :func:`_largest_step`). Comparing two neighbouring readings alone made ten
+    :func:`_largest_step`). 3, not 5: a loss missed bends its channel's pitch (5 missed 4
+    of 6 on two robots, pitch RMS 0.61 %; 3 missed 2 and added 4 false, 0.17 %), while a
+    false one only costs the fit one more zero. Comparing two neighbouring readings alone made ten
     false losses a sweep. Returns the stops with their segments and each loss found."""
     segments: list[dict[int, int]] = [{} for _ in stops]
     losses: list[dict[str, object]] = []
