@@ -42,8 +42,9 @@ class BenchOps:
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise SimError(f"board: {exc}") from None
-        shape = (self._w.cfg.sim.camera.height_px, self._w.cfg.sim.camera.width_px)
-        await asyncio.get_running_loop().run_in_executor(None, board.prepare, renderer.lens, shape)
+        await asyncio.get_running_loop().run_in_executor(
+            None, board.prepare, renderer.lens, renderer.rays, renderer.shape
+        )
         renderer.board = board
         return {"held": board.pose.to_dict(), "print_scale": board.scale}
 

@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from needled.sim.lens import Lens
+from needled.sim.lens import Lens, RayField
 from needled.sim.settings import SimBuildConfig
 from needled.vision.charuco import BoardPose, BoardSpec
 
@@ -42,10 +42,15 @@ class HeldBoard:
         return np.asarray(self._c + local @ self._R.T, dtype=np.float64)
 
     def render_into(
-        self, colour: NDArray[Any], depth_mm: NDArray[Any], lens: Lens, illum: NDArray[Any]
+        self,
+        colour: NDArray[Any],
+        depth_mm: NDArray[Any],
+        lens: Lens,
+        rays: RayField,
+        illum: NDArray[Any],
     ) -> None:
         if self._patch is None:
-            self.prepare(lens, depth_mm.shape)
+            self.prepare(lens, rays, depth_mm.shape)
         assert self._patch is not None
         u0, v0, cover, grey, z_mm = self._patch
         if cover.size == 0:
@@ -59,13 +64,14 @@ class HeldBoard:
         solid = cover > 0.5
         dpatch[solid] = z_mm[solid]
 
-    def prepare(self, lens: Lens, shape: tuple[int, ...]) -> None:
+    def prepare(self, lens: Lens, rays: RayField, shape: tuple[int, ...]) -> None:
         """Compute the board's image once (a second or two: do it before handing the board
-        to a renderer, so the camera never stalls on it)."""
-        self._patch = self._compute(lens, shape)
+        to a renderer, so the camera never stalls on it). ``rays``: the renderer's own
+        sub-sample ray field of ``lens``."""
+        self._patch = self._compute(lens, rays, shape)
 
     def _compute(
-        self, lens: Lens, shape: tuple[int, ...]
+        self, lens: Lens, rays: RayField, shape: tuple[int, ...]
     ) -> tuple[int, int, NDArray[Any], NDArray[Any], NDArray[Any]]:
         """(u0, v0, coverage, grey level 0-1, depth mm) of the board's image patch."""
         empty = np.zeros((0, 0))
@@ -85,15 +91,15 @@ class HeldBoard:
         # Blocks of rows keep the sub-sample arrays to a few tens of MB.
         for r0 in range(v0, v1, ROWS_PER_BLOCK):
             r1 = min(r0 + ROWS_PER_BLOCK, v1)
-            c, g, z = self._rows(lens, u0, u1, r0, r1)
+            c, g, z = self._rows(rays, u0, u1, r0, r1)
             cover[r0 - v0 : r1 - v0], grey[r0 - v0 : r1 - v0], z_mm[r0 - v0 : r1 - v0] = c, g, z
         return u0, v0, cover, grey, z_mm
 
     def _rows(
-        self, lens: Lens, u0: int, u1: int, v0: int, v1: int
+        self, rays: RayField, u0: int, u1: int, v0: int, v1: int
     ) -> tuple[NDArray[Any], NDArray[Any], NDArray[Any]]:
         n = SUPERSAMPLE
-        xs, ys = _subsample_rays(lens, u0, u1, v0, v1, n)
+        xs, ys = rays.subsamples(u0, u1, v0, v1, n)
         nrm = self._R[:, 2]
         t = float(nrm @ self._c) / (nrm[0] * xs + nrm[1] * ys + nrm[2])
         # Board-local coordinates of each sub-sample (m from the board centre).
@@ -114,30 +120,6 @@ class HeldBoard:
         grey = (value * on_plate).reshape(shape).mean(axis=(1, 3))
         z_mm = (t * 1000.0).reshape(shape).mean(axis=(1, 3))
         return cover, grey, z_mm
-
-
-def _subsample_rays(
-    lens: Lens, u0: int, u1: int, v0: int, v1: int, n: int
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Rays of n x n sub-samples per pixel, rows (v1 - v0) * n by columns (u1 - u0) * n:
-    the lens is undistorted at pixel centres only and the smooth ray field is linearised
-    inside each pixel (its curvature moves a ray by far under a micro-pixel)."""
-    us = np.arange(u0 - 1, u1 + 1, dtype=np.float64)
-    vs = np.arange(v0 - 1, v1 + 1, dtype=np.float64)
-    xc, yc = lens.rays(us[None, :], vs[:, None])
-    off = (np.arange(n) + 0.5) / n - 0.5
-    out = []
-    for f in (xc, yc):
-        centre = f[1:-1, 1:-1]
-        d_u = (f[1:-1, 2:] - f[1:-1, :-2]) / 2.0
-        d_v = (f[2:, 1:-1] - f[:-2, 1:-1]) / 2.0
-        sub = (
-            centre[:, None, :, None]
-            + off[None, :, None, None] * d_v[:, None, :, None]
-            + off[None, None, None, :] * d_u[:, None, :, None]
-        )
-        out.append(sub.reshape((v1 - v0) * n, (u1 - u0) * n))
-    return out[0], out[1]
 
 
 def held_where_asked(

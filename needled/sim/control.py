@@ -108,11 +108,11 @@ class SimClient:
         self._reader = self._writer = None
 
     async def close(self) -> None:
-        if self._writer is not None:
-            self._writer.close()
+        writer = self._writer
+        self._drop()
+        if writer is not None:
             with contextlib.suppress(Exception):
-                await self._writer.wait_closed()
-        self._reader = self._writer = None
+                await writer.wait_closed()
 
     async def request(self, op: str, **args: Any) -> dict[str, Any]:
         """The reply's fields; SimError with the simulator's reason when it refuses."""

@@ -125,6 +125,11 @@ class SimRenderer:
         return self._bias_per_mm2
 
     @property
+    def rays(self) -> RayField:
+        """The lens's sub-sample ray field (for things drawn into this renderer's frames)."""
+        return self._rays
+
+    @property
     def shape(self) -> tuple[int, int]:
         """(height, width) of the images rendered, px."""
         return (self.cfg.height_px, self.cfg.width_px)
@@ -284,7 +289,7 @@ class SimRenderer:
                 self._composite_marker(colour, depth_mm, item, occ)  # type: ignore[arg-type]
         board = self.board
         if board is not None:
-            board.render_into(colour, depth_mm, self.lens, self._illum)
+            board.render_into(colour, depth_mm, self.lens, self._rays, self._illum)
         gain = 1.0 + cfg.light_swing_frac * math.sin(2 * math.pi * t_s / cfg.light_period_s)
         lut = np.clip(np.arange(256) * gain, 0, 255).astype(np.uint8)
         cv2.LUT(colour, lut, dst=colour)
