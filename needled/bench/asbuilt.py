@@ -79,7 +79,7 @@ async def calibrate_camera(cfg: config.Config, out: Path) -> dict[str, Any]:
         caliper = np.random.default_rng(cfg.sim.seed + 7000)
         width_mm = board.columns * board.square_mm * printed + caliper.normal(0, CALIPER_MM)
         board = board.measured(width_mm)
-        res = await calibrate(cam, SimHand(device.client), board, person=False)
+        res = await calibrate(cam, SimHand(device.client, BoardSpec()), board, person=False)
     finally:
         cam.close()
         await device.detach()

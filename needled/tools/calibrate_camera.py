@@ -47,7 +47,7 @@ async def _run(args: argparse.Namespace, cfg: config.Config, base: Path) -> int:
         await device.start()
         cam_cfg = cam_cfg.model_copy(update={"type": "shm", "shm_path": device.frames_path})
         assert device.client is not None
-        holder = SimHand(device.client)
+        holder = SimHand(device.client, BoardSpec())
     cam = Camera(source_factory(cam_cfg), cam_cfg)
     out = Path(args.out or cfg.vision.camera.calibration_path or base / "camera-calibration.json")
     try:

@@ -206,13 +206,20 @@ class Holder(Protocol):
 
 
 class SimHand:
-    """The simulator's hand: holds the board where asked."""
+    """The simulator's hand: holds its board where asked. The board it holds is ``design``
+    (the file the simulator's print was made from; the simulator applies its printer's
+    scale), whatever size the calibration was told it measures: the hand holds the board
+    it has, and a measured spec handed on would apply the print's scale twice."""
 
-    def __init__(self, client: Any) -> None:
+    def __init__(self, client: Any, design: BoardSpec) -> None:
         self._client = client
+        self._design = design
 
     async def hold(self, pose: BoardPose, spec: BoardSpec) -> None:
-        await self._client.request("board", pose=pose.to_dict(), spec=spec.to_dict())
+        d = self._design
+        if (spec.columns, spec.rows, spec.dictionary) != (d.columns, d.rows, d.dictionary):
+            raise ValueError(f"the simulator holds a {d.columns} x {d.rows} {d.dictionary} board")
+        await self._client.request("board", pose=pose.to_dict(), spec=d.to_dict())
 
     async def release(self) -> None:
         await self._client.request("board", pose=None)

@@ -140,6 +140,11 @@ def test_calibrate_camera_finds_the_simulated_lens(
                 "--out",
                 str(out),
                 "--json",
+                # The person's caliper reads the print exactly here: the print's scale
+                # must then leave the depth scale (the simulator's hand holds the board
+                # it has, not the size it is told; a told size counted the scale twice).
+                "--board-width-mm",
+                f"{270.0 * float(built['board_print_scale']):.4f}",  # type: ignore[arg-type]
             ],
             capture_output=True,
             text=True,
@@ -166,10 +171,10 @@ def test_calibrate_camera_finds_the_simulated_lens(
         assert abs(i.to_dict()[key] - true[key]) <= 1.0, (key, i, true)
     # ... and it is the calibration that is right, not the camera's report.
     assert abs(reported["fx_px"] / true["fx_px"] - 1.0) > abs(i.fx_px / true["fx_px"] - 1.0)
-    # Depth: the unit reads [sim.camera] depth_scale_error_frac long, the board's print is
-    # the length reference (its scale error stays in the estimate).
-    expected = (1.0 / built["board_print_scale"]) / (1.0 + cfg.sim.camera.depth_scale_error_frac)  # type: ignore[operator]
-    assert math.isclose(cal.depth_scale, expected, abs_tol=0.0015), (cal.depth_scale, expected)
+    # Depth: the unit reads [sim.camera] depth_scale_error_frac long; the measured board is
+    # the length reference. 0.05 %: 0.2 mm at the robot (seen: 0.01-0.04 % over seeds).
+    expected = 1.0 / (1.0 + cfg.sim.camera.depth_scale_error_frac)
+    assert math.isclose(cal.depth_scale, expected, rel_tol=0.0005), (cal.depth_scale, expected)
     # The depth unit's bias, fitted from the board at 0.26-0.43 m, at the robot's 450 mm.
     assert cal.depth_bias is not None
     z_mm = 450.0
@@ -180,7 +185,7 @@ def test_calibrate_camera_finds_the_simulated_lens(
     mean_mm = float(np.mean(fitted_mm - true_mm))
     print(f"depth bias at 450 mm: {true_rms:.3f} mm RMS, {left_rms:.3f} left ({mean_mm:.3f} mean)")
     assert true_rms > 0.15  # there is a bias to find (config: 0.4 mm at 450 mm)
-    # Seen: 0.239 mm RMS, 0.086 left, most of it a mean offset (-0.076 mm) the scale took.
+    # Seen: 0.239 mm RMS, 0.067 left (-0.056 mm of it a mean offset the scale took).
     assert left_rms < 0.45 * true_rms, (left_rms, true_rms)
 
 
