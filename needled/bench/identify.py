@@ -5,10 +5,16 @@ calibration with the simulator's hand, calibration, identification through the d
 then the identification is scored against the simulator's truth:
 
 - ``marker_error_mm``: where the identified model (its marker offsets, pitch, zeros, joint
-  origin rotations and fitted camera pose) puts each marker at every stop of the sweep,
-  against where the simulator truly had it (camera frame), over all markers and stops; beside
-  it the nominal model (markers, pitch and origins as the URDF and config give them) at the
-  same camera pose and zeros;
+  origin rotations) puts each marker at every stop of the sweep, against where the simulator
+  truly had it, over all markers and stops, in the robot's frame: the two point sets are
+  first brought together by the one rigid motion that fits them best (per robot). That
+  motion is the fitted camera pose's error, a gauge of the fit, not of the robot: the
+  camera calibration's principal-point error shifts every measured point alike (0.4 px is
+  0.18 mm at 450 mm), and nothing measured against the robot's own base sees it. Beside it
+  the nominal model (markers, pitch and origins as the URDF and config give them) at the
+  same zeros, aligned the same way;
+- ``marker_error_camera_frame_mm``: the same without the alignment (the fitted camera
+  pose as it is), which carries that shift;
 - ``pitch_error_pct``: identified pitch scale against the true one (a coupled pair's mean).
 """
 
@@ -57,22 +63,37 @@ def _score(cfg: Any, learned: asbuilt.LearnedRobot) -> dict[str, list[float]]:
     x_nominal[: 3 * len(lay.markers)] = 0.0
     x_nominal[lay.i_pitch : lay.i_zero] = 1.0
     x_nominal[lay.i_tilt : lay.i_tilt + 3 * len(lay.channels)] = 0.0
-    errors: list[float] = []
-    nominal: list[float] = []
+    pred: dict[str, list[np.ndarray]] = {"ours": [], "nominal": []}
+    true_mm: list[np.ndarray] = []
     for stop, true in zip(stops, truth, strict=True):
-        for vec, out in ((x, errors), (x_nominal, nominal)):
-            pred = fit.predict_mm(vec, stop)
-            out += [float(np.linalg.norm(pred[n] - np.asarray(true[n]))) for n in pred]
+        for vec, key in ((x, "ours"), (x_nominal, "nominal")):
+            at = fit.predict_mm(vec, stop)
+            pred[key] += [np.asarray(at[n], dtype=np.float64) for n in at]
+        true_mm += [np.asarray(true[n], dtype=np.float64) for n in fit.predict_mm(x, stop)]
+    t = np.array(true_mm)
+    camera_frame = np.linalg.norm(np.array(pred["ours"]) - t, axis=1)
     pitch = []
     joint_channel = {s.joint: c for c, s in steps.channels.items()}
     for j, p in learned.identification["pitch_scale"].items():
         true_scale = float(np.mean(build["pitch_scale"][joint_channel[j]]))
         pitch.append((p["scale"] / true_scale - 1.0) * 100.0)
     return {
-        "marker_errors_mm": errors,
-        "nominal_marker_errors_mm": nominal,
+        "marker_errors_mm": _aligned_errors(np.array(pred["ours"]), t).tolist(),
+        "marker_errors_camera_frame_mm": camera_frame.tolist(),
+        "nominal_marker_errors_mm": _aligned_errors(np.array(pred["nominal"]), t).tolist(),
         "pitch_errors_pct": pitch,
     }
+
+
+def _aligned_errors(pred_mm: np.ndarray, true_mm: np.ndarray) -> np.ndarray:
+    """Distances (mm) between matched points (N x 3) after the least-squares rigid motion
+    of ``pred_mm`` onto ``true_mm`` (Kabsch: rotation from the SVD of the covariance, a
+    reflection ruled out)."""
+    pc, tc = pred_mm.mean(axis=0), true_mm.mean(axis=0)
+    u, _s, vt = np.linalg.svd((pred_mm - pc).T @ (true_mm - tc))
+    d = float(np.sign(np.linalg.det(vt.T @ u.T)))
+    r = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+    return np.asarray(np.linalg.norm((pred_mm - pc) @ r.T + tc - true_mm, axis=1))
 
 
 def _lost_score(found: list[dict[str, Any]], true_at: list[int]) -> dict[str, Any]:
@@ -112,6 +133,10 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
                 robots.append(
                     {
                         "seed": seed,
+                        **{
+                            f"{k}_rms_mm": _rms_max(scores[-1][f"{k}s_mm"])["rms"]
+                            for k in ("marker_error", "marker_error_camera_frame")
+                        },
                         "residual_rms_mm": fit["residual_rms_mm"],
                         "stops": fit["stops"],
                         "unobservable": len(fit["unobservable"]),
@@ -146,6 +171,9 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
     }
     if scores:
         out["marker_error_mm"] = _rms_max([e for s in scores for e in s["marker_errors_mm"]])
+        out["marker_error_camera_frame_mm"] = _rms_max(
+            [e for s in scores for e in s["marker_errors_camera_frame_mm"]]
+        )
         out["pitch_error_pct"] = _rms_max([e for s in scores for e in s["pitch_errors_pct"]])
         out["nominal"] = {
             "marker_error_mm": _rms_max([e for s in scores for e in s["nominal_marker_errors_mm"]]),
