@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
+from fastapi import HTTPException
 from pydantic import BaseModel, ConfigDict
 
 
@@ -59,3 +60,11 @@ class Status(ApiModel):
 
 class ErrorBody(ApiModel):
     detail: Any
+
+
+def unprocessable(message: str, loc: tuple[str, ...] = ("body",)) -> HTTPException:
+    """A 422 for a request whose fields are valid alone but not together (degenerate
+    fiducials, a fault the simulator refuses), in the shape FastAPI gives field errors and
+    the OpenAPI declares for 422: ``{"detail": [{"loc", "msg", "type"}]}``, so a client
+    reads every 422 one way."""
+    return HTTPException(422, [{"loc": list(loc), "msg": message, "type": "value_error"}])

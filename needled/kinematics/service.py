@@ -69,7 +69,9 @@ class Kinematics:
     def health(self) -> dict[str, Any]:
         if self.model is None:
             return {"ok": False, "detail": "model not loaded"}
-        return {"ok": True, "detail": str(self.model.urdf_path)}
+        # The file's name, not its path: /status is public, and a path tells a caller on
+        # the network how the cart is laid out.
+        return {"ok": True, "detail": self.model.urdf_path.name}
 
     def use_step_model(self, steps: StepModel) -> None:
         """Plan with ``steps`` from now on (calibration measured the zeros). A plan being

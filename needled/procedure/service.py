@@ -15,6 +15,7 @@ import dataclasses
 import logging
 import time
 import uuid
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -135,7 +136,10 @@ class ProcedureService:
         runner = self.identification
         return {
             "identification": ident.summary() if ident is not None else None,
-            "camera_calibration": runner.setup.camera_calibration if runner else "",
+            # Its file name (a path would show a public caller the cart's layout).
+            "camera_calibration": Path(runner.setup.camera_calibration).name
+            if runner and runner.setup.camera_calibration
+            else "",
         }
 
     @property

@@ -211,3 +211,36 @@ async def test_every_role_gets_exactly_what_it_may(
             assert r.status_code not in (401, 403), (role, path, r.text)
             assert r.status_code < 500
     assert (await client.request(method, path)).status_code == 401
+
+
+@pytest.mark.asyncio
+async def test_journal_after_id_past_sqlite_range_is_422(client: httpx.AsyncClient) -> None:
+    """SQLite ids are signed 64-bit: 2^63 used to reach SQLite and come back as a 500."""
+    for too_big in (2**63, 2**64):
+        r = await client.get(f"/api/v1/journal?after_id={too_big}", headers=PLANNER)
+        assert r.status_code == 422, (too_big, r.text)
+        assert r.json()["detail"][0]["loc"] == ["query", "after_id"]
+    r = await client.get(f"/api/v1/journal?after_id={2**63 - 1}", headers=PLANNER)
+    assert r.status_code == 200 and r.json()["records"] == []
+
+
+@pytest.mark.asyncio
+async def test_a_refused_sim_fault_is_a_422_in_the_declared_shape(
+    client: httpx.AsyncClient,
+) -> None:
+    r = await client.post("/api/v1/sim/faults", headers=SERVICE, json={"kind": "motor_stall"})
+    assert r.status_code == 422, r.text
+    [err] = r.json()["detail"]
+    assert set(err) == {"loc", "msg", "type"} and err["msg"], err
+    schema = (await client.get("/openapi.json")).json()
+    declared = schema["paths"]["/api/v1/sim/faults"]["post"]["responses"]["422"]
+    assert declared["content"]["application/json"]["schema"]["$ref"].endswith("HTTPValidationError")
+
+
+@pytest.mark.asyncio
+async def test_public_status_shows_no_file_paths(daemon: Daemon, client: httpx.AsyncClient) -> None:
+    """/status needs no token: it names the URDF and calibration files, not where they lie."""
+    text = (await client.get("/api/v1/status")).text
+    urdf = daemon.kinematics.model.urdf_path  # type: ignore[union-attr]
+    assert urdf.name in text
+    assert str(urdf.parent) not in text, text

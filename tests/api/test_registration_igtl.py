@@ -58,7 +58,10 @@ async def test_degenerate_or_missing_registration_is_refused(
         headers=PLANNER,
         json={"frame": "scanner_ras", "fiducials": collinear},
     )
-    assert r.status_code == 422 and "collinear" in r.json()["detail"]
+    assert r.status_code == 422
+    # The shape the OpenAPI declares for every 422 (FastAPI's field errors), not a string.
+    [err] = r.json()["detail"]
+    assert err["loc"] == ["body", "fiducials"] and "collinear" in err["msg"], err
     assert daemon.service.frames.T_robot_ras is None  # nothing changed
     r = await client.post(
         "/api/v1/targets", headers=PLANNER, json={"frame": "scanner_ras", "target_mm": [0, 0, -30]}

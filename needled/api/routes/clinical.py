@@ -9,11 +9,11 @@ from __future__ import annotations
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from fastapi import APIRouter, HTTPException, Path, Request
+from fastapi import APIRouter, Path, Request
 from pydantic import Field
 
 from needled.api.auth import Clinician, Planner
-from needled.api.schemas import ApiModel
+from needled.api.schemas import ApiModel, unprocessable
 from needled.kinematics.registration import expected_fre, register_rigid
 
 router = APIRouter(prefix="/api/v1", tags=["procedure"])
@@ -139,7 +139,7 @@ async def register(request: Request, body: RegistrationRequest, principal: Plann
     try:
         reg = register_rigid(src, dst)
     except ValueError as exc:  # DegenerateFiducials included
-        raise HTTPException(422, f"registration refused: {exc}") from None
+        raise unprocessable(f"registration refused: {exc}", ("body", "fiducials")) from None
     svc = _service(request)
     await svc.set_registration(reg.T_dst_src, f"fiducials by {principal.role}", body.frame)
     return {

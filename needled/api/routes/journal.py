@@ -36,7 +36,8 @@ async def query(
     since_unix_s: float | None = Query(None, ge=0, allow_inf_nan=False),
     until_unix_s: float | None = Query(None, ge=0, allow_inf_nan=False),
     kind: str | None = Query(None, pattern=r"^[a-z][a-z0-9_.]*$", max_length=64),
-    after_id: int = Query(0, ge=0),
+    # SQLite's rowid is a signed 64-bit integer: beyond it is no record, and no query.
+    after_id: int = Query(0, ge=0, le=2**63 - 1),
     limit: int = Query(200, ge=1, le=1000),
 ) -> JournalPage:
     journal = request.app.state.ctx.journal

@@ -11,7 +11,7 @@ from fastapi import APIRouter, HTTPException, Request
 from pydantic import Field
 
 from needled.api.auth import Planner, Service
-from needled.api.schemas import ApiModel
+from needled.api.schemas import ApiModel, unprocessable
 
 router = APIRouter(prefix="/api/v1/sim", tags=["simulation"])
 
@@ -42,8 +42,9 @@ async def _ask(request: Request, op: str, **args: Any) -> dict[str, Any]:
     try:
         reply: dict[str, Any] = await _sim(request).request(op, **args)
     except Exception as exc:  # the simulator refused (bad arguments) or is gone
-        status = 503 if "not reachable" in str(exc) or "closed" in str(exc) else 422
-        raise HTTPException(status, str(exc)) from None
+        if "not reachable" in str(exc) or "closed" in str(exc):
+            raise HTTPException(503, str(exc)) from None
+        raise unprocessable(str(exc)) from None
     return reply
 
 
