@@ -14,6 +14,7 @@ import logging
 import re
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
 from needled import __version__, config, logs
 
@@ -28,7 +29,7 @@ DELEGATED = {
 }
 
 
-def _load_config(path: str | None) -> tuple[config.Config, object] | None:
+def _load_config(path: str | None) -> tuple[config.Config, Path] | None:
     try:
         return config.load(path)
     except config.ConfigError as exc:
@@ -36,12 +37,26 @@ def _load_config(path: str | None) -> tuple[config.Config, object] | None:
         return None
 
 
+def _refused(cfg: config.Config, path: Path) -> bool:
+    """Print what ``run`` would refuse in this config (needled/preflight.py); True if any."""
+    from needled import preflight
+
+    problems = preflight.check(cfg, path)
+    if problems:
+        print(f"needled: {path}: {len(problems)} problem(s)", file=sys.stderr)
+        for p in problems:
+            print(f"  {p}", file=sys.stderr)
+    return bool(problems)
+
+
 def cmd_check_config(args: argparse.Namespace) -> int:
     loaded = _load_config(args.path or args.config)
     if loaded is None:
         return EXIT_CONFIG
     cfg, path = loaded
-    print(config.summary(cfg, path))  # type: ignore[arg-type]
+    if _refused(cfg, path):
+        return EXIT_CONFIG
+    print(config.summary(cfg, path))
     return 0
 
 
@@ -52,8 +67,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     if loaded is None:
         return EXIT_CONFIG
     cfg, path = loaded
+    if _refused(cfg, path):
+        return EXIT_CONFIG
     logs.setup(cfg.daemon.log_level)
-    daemon = Daemon(cfg, config_path=path)  # type: ignore[arg-type]
+    daemon = Daemon(cfg, config_path=path)
     try:
         asyncio.run(daemon.run_until_stopped())
     except Exception as exc:
@@ -89,17 +106,20 @@ def cmd_bench(args: argparse.Namespace) -> int:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="needled", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"needled {__version__}")
-    parser.add_argument(
-        "--config", metavar="PATH", help="config file (default: $NEEDLED_CONFIG or ./config.toml)"
-    )
+    config_help = "config file (default: $NEEDLED_CONFIG or ./config.toml)"
+    parser.add_argument("--config", metavar="PATH", help=config_help)
     sub = parser.add_subparsers(dest="command", required=True)
     run = sub.add_parser("run", help="run the daemon in the foreground")
+    # Users type it either side of the command; SUPPRESS keeps a leading --config when the
+    # command is not given one.
+    run.add_argument("--config", metavar="PATH", help=config_help, default=argparse.SUPPRESS)
     run.set_defaults(func=cmd_run)
     sim = sub.add_parser("sim", help="run the simulated robot (the daemon starts one itself)")
     sim.add_argument("rest", nargs=argparse.REMAINDER)
     sim.set_defaults(func=cmd_sim)
     check = sub.add_parser("check-config", help="validate a config file and summarise it")
     check.add_argument("path", nargs="?", help="file to check (default as --config)")
+    check.add_argument("--config", metavar="PATH", help=config_help, default=argparse.SUPPRESS)
     check.set_defaults(func=cmd_check_config)
     bench = sub.add_parser("bench", help="run a benchmark: needled bench NAME --json")
     bench.add_argument("name")

@@ -99,6 +99,11 @@ def parse(data: dict[str, Any], path: Path = Path("<memory>")) -> Config:
     journal = cfg.journal.path
     if not journal.is_absolute():
         cfg = cfg.model_copy(update={"journal": JournalConfig(path=(base / journal).resolve())})
+    static = cfg.api.static_dir
+    if not static.is_absolute():
+        cfg = cfg.model_copy(
+            update={"api": cfg.api.model_copy(update={"static_dir": (base / static).resolve()})}
+        )
     cal = cfg.vision.camera.calibration_path
     if cal and not Path(cal).is_absolute():
         camera = cfg.vision.camera.model_copy(

@@ -233,8 +233,11 @@ class Daemon:
                 log.error("simulator stop failed", extra={"reason": repr(exc)})
         await self.supervisor.stop(timeout_s / 2)
         try:
-            await self.service.machine.flush()
-            await self.journal.append("daemon.stop", {"faults": len(self.faults)})
+            # A journal that never opened (the start failed on it) has nothing to close: an
+            # append would only bury that start's error under "journal is not open".
+            if self.journal.is_open:
+                await self.service.machine.flush()
+                await self.journal.append("daemon.stop", {"faults": len(self.faults)})
         finally:
             await self.journal.stop()
             realtime.leave(self._previous_sched)
@@ -314,8 +317,6 @@ class Daemon:
     # ----------------------------------------------------------------- read side
     def api_context(self) -> ApiContext:
         """What the API gets: the procedure, the bus, the journal, this process read-only."""
-        base = self.config_path.parent if self.config_path is not None else Path.cwd()
-        static = self.cfg.api.static_dir
         return ApiContext(
             service=self.service,
             bus=self.bus,
@@ -323,7 +324,8 @@ class Daemon:
             system=self,
             name=self.cfg.daemon.name,
             tokens=self.cfg.auth.tokens,
-            static_dir=static if static.is_absolute() else base / static,
+            # Made absolute from the config file's folder when it was read (config.parse).
+            static_dir=self.cfg.api.static_dir,
             vision=self.vision,
             sim=self.sim.client if self.sim is not None else None,
         )

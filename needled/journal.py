@@ -75,7 +75,10 @@ class JournalStore:
         self._sync_full = True
 
     def open(self) -> None:
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise JournalError(f"{self.path}: cannot create its folder: {exc.strerror}") from exc
         try:
             # check_same_thread=False: the connection is created on the caller's thread but
             # then used only by the single writer thread of ``Journal``.
@@ -98,6 +101,10 @@ class JournalStore:
         except sqlite3.Error as exc:
             raise JournalError(f"{self.path}: cannot open journal: {exc}") from exc
         self._conn = conn
+
+    @property
+    def is_open(self) -> bool:
+        return self._conn is not None
 
     def close(self) -> None:
         if self._conn is not None:
@@ -202,7 +209,17 @@ class Journal:
 
     async def start(self) -> None:
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="journal")
-        await self._run(self._store.open)
+        try:
+            await self._run(self._store.open)
+        except BaseException:
+            self._executor.shutdown(wait=False)
+            self._executor = None
+            raise
+
+    @property
+    def is_open(self) -> bool:
+        """Started and open: appends can succeed."""
+        return self._executor is not None and self._store.is_open
 
     async def stop(self) -> None:
         if self._executor is None:

@@ -24,6 +24,9 @@ class TokenConfig(Section):
 
 class AuthConfig(Section):
     tokens: tuple[TokenConfig, ...] = ()
+    # The development tokens config.toml ships with are refused when the API listens beyond
+    # loopback (needled/preflight.py); true allows them there, e.g. on an isolated lab net.
+    allow_development_tokens: bool = False
 
     @field_validator("tokens")
     @classmethod

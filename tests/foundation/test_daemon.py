@@ -182,10 +182,12 @@ def _free_port() -> int:
 def test_run_serves_health_quickly_and_exits_0_on_signal(tmp_path: Path, sig: int) -> None:
     port = _free_port()
     cfg_file = tmp_path / "c.toml"
-    # Every section has safe defaults, so a file naming only what differs is a full config.
+    # Every section has safe defaults, so a file naming only what differs is a full config
+    # (but for a token: a daemon no client could even STOP is refused).
     cfg_file.write_text(
         f"[api]\nport = {port}\n[view]\nenabled = false\n[igtl]\nenabled = false\n"
         f'[journal]\npath = "{tmp_path / "j.sqlite3"}"\n'
+        f'[[auth.tokens]]\nrole = "planner"\nsha256 = "{"0" * 64}"\n'
     )
     start = time.monotonic()
     proc = subprocess.Popen(
