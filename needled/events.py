@@ -64,9 +64,17 @@ class Subscription:
         return self._queue.popleft() if self._queue else None
 
     async def get(self) -> Event[Any]:
+        event = await self.next_or_none()
+        if event is None:
+            raise asyncio.CancelledError("subscription closed")
+        return event
+
+    async def next_or_none(self) -> Event[Any] | None:
+        """The next event, or None once the subscription is closed and drained (a reader
+        that must end cleanly when its publisher goes, not be cancelled)."""
         while not self._queue:
             if self.closed:
-                raise asyncio.CancelledError("subscription closed")
+                return None
             self._waiter.clear()
             await self._waiter.wait()
         return self._queue.popleft()

@@ -56,6 +56,7 @@ def create_app(ctx: ApiContext) -> FastAPI:
         openapi_url="/openapi.json",
     )
     app.state.ctx = ctx
+    app.state.streams = set()  # open event streams' subscriptions (routes/events.py)
     app.state.auth = TokenAuth(ctx.tokens)
     machine = ctx.service.machine
     for module in (system, procedure, clinical, identify, journal, events, camera):

@@ -58,6 +58,10 @@ class ApiServer:
         if self._server is None or self._task is None:
             return
         self._supervisor.retire(self._task)
+        # Event streams never end on their own: end them, or uvicorn waits out the grace
+        # below and then cancels them mid-response (an ERROR traceback per stream).
+        for sub in list(getattr(self._app.state, "streams", ())):
+            sub.close()
         self._server.should_exit = True
         try:
             await asyncio.wait_for(asyncio.shield(self._task), timeout=3.0)

@@ -205,4 +205,5 @@ class ViewComponent:
 
     def health(self) -> dict[str, Any]:
         up = self.scene is not None and self.scene.running
-        return {"ok": up, "detail": f"http://{self.host}:{self.port}" if up else "down"}
+        port = self.scene.port if self.scene is not None else self.port  # 0: as bound
+        return {"ok": up, "detail": f"http://{self.host}:{port}" if up else "down"}

@@ -82,6 +82,15 @@ class RobotScene:
         import viser
 
         server = viser.ViserServer(host=self.host, port=self.port, verbose=False)
+        actual = int(server.get_port())
+        if self.port and actual != self.port:
+            # viser moves to the next free port without a word: the panel's link and
+            # /status would name a port nobody serves (or another program's).
+            server.stop()
+            raise RuntimeError(
+                f"3D view: cannot listen on {self.host}:{self.port} (in use; [view] port)"
+            )
+        self.port = actual
         scene = server.scene
         scene.set_up_direction("+z")
         # Start close to the robot (it is 0.26 m wide): viser's default camera sits metres away.

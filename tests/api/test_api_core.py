@@ -244,3 +244,37 @@ async def test_public_status_shows_no_file_paths(daemon: Daemon, client: httpx.A
     urdf = daemon.kinematics.model.urdf_path  # type: ignore[union-attr]
     assert urdf.name in text
     assert str(urdf.parent) not in text, text
+
+
+@pytest.mark.asyncio
+async def test_stopping_with_an_event_stream_open_is_clean(
+    test_config: object, caplog: pytest.LogCaptureFixture
+) -> None:
+    """The stream ends with the daemon (a last comment, then EOF): no ERROR, no traceback,
+    and the stop does not wait out the server's 3 s grace."""
+    import logging
+    import time
+
+    d = Daemon(test_config)  # type: ignore[arg-type]
+    await d.start()
+    stopped_s = 0.0
+    try:
+        async with (
+            httpx.AsyncClient(base_url=f"http://127.0.0.1:{d.api.port}", timeout=10.0) as c,
+            c.stream("GET", "/api/v1/events?token=planner-dev") as s,
+        ):
+            lines = s.aiter_lines()
+            assert await anext(lines) == ": connected"
+            caplog.clear()
+            with caplog.at_level(logging.WARNING):
+                t0 = time.monotonic()
+                stop = asyncio.create_task(d.stop())
+                rest = [line async for line in lines]
+                await stop
+                stopped_s = time.monotonic() - t0
+            assert ": daemon stopping" in rest, rest
+    finally:
+        await d.stop()
+    errors = [r for r in caplog.records if r.levelno >= logging.ERROR or r.exc_info]
+    assert not errors, [(r.name, r.getMessage()) for r in errors]
+    assert stopped_s < 2.5, stopped_s

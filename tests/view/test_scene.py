@@ -79,3 +79,16 @@ def test_camera_frustum_ignores_marker_noise_but_follows_a_moved_camera() -> Non
     turned = pin.utils.rotate("z", np.deg2rad(2.0))
     view.set_camera(turned, bumped_m, 0.9, 1.6)
     np.testing.assert_allclose(view.camera_pose[0], turned)
+
+
+@pytest.mark.asyncio
+async def test_a_busy_view_port_fails_the_start_instead_of_moving() -> None:
+    """viser took the next free port without a word, /status naming the configured one."""
+    with socket.socket() as held:
+        held.bind(("127.0.0.1", 0))
+        held.listen()
+        port = held.getsockname()[1]
+        view = RobotScene(KinematicsConfig(), RobotModel.load(), port=port)
+        with pytest.raises(RuntimeError, match=f"cannot listen on 127.0.0.1:{port}"):
+            await view.start()
+        assert not view.running

@@ -16,7 +16,7 @@ from fastapi import APIRouter, Query, Request
 from fastapi.responses import StreamingResponse
 
 from needled.api.auth import authenticate_request
-from needled.events import Event
+from needled.events import Event, Subscription
 
 router = APIRouter(prefix="/api/v1", tags=["events"])
 
@@ -50,18 +50,26 @@ async def events(
     authenticate_request(request, token)
     bus = request.app.state.ctx.bus
     sub = bus.subscribe(topic, maxsize=512)
+    # The server closes these when it stops (ApiServer.stop): each stream then ends itself,
+    # instead of being cancelled mid-response after the server's grace period.
+    streams: set[Subscription] = request.app.state.streams
+    streams.add(sub)
 
     async def stream() -> AsyncIterator[bytes]:
         try:
             yield b": connected\n\n"
             while True:
                 try:
-                    event = await asyncio.wait_for(sub.get(), KEEPALIVE_S)
+                    event = await asyncio.wait_for(sub.next_or_none(), KEEPALIVE_S)
                 except TimeoutError:
                     yield b": keepalive\n\n"
                     continue
+                if event is None:
+                    yield b": daemon stopping\n\n"
+                    return
                 yield encode_sse(event)
         finally:
+            streams.discard(sub)
             sub.close()
 
     return StreamingResponse(
