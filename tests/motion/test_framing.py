@@ -22,6 +22,21 @@ def test_crc_check_value() -> None:
     assert crc16(b"123456789") == 0x29B1  # CRC-16/CCITT-FALSE catalogue value
 
 
+def _crc16_bitwise(data: bytes, crc: int = 0xFFFF) -> int:
+    """The firmware's algorithm (firmware/src), bit by bit: what crc_hqx must agree with."""
+    for b in data:
+        crc ^= b << 8
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1021) if crc & 0x8000 else (crc << 1)
+        crc &= 0xFFFF
+    return crc
+
+
+@given(st.binary(max_size=300), st.integers(0, 0xFFFF))
+def test_crc_matches_the_bitwise_algorithm(data: bytes, init: int) -> None:
+    assert crc16(data, init) == _crc16_bitwise(data, init)
+
+
 @given(st.binary(max_size=600))
 def test_cobs_round_trip_has_no_zeros(data: bytes) -> None:
     enc = cobs_encode(data)
