@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import logging
+import os
 import sys
 import time
+from collections.abc import Mapping
 
 # Attributes every LogRecord has; anything else came in through ``extra=`` and is printed.
 _STANDARD = set(vars(logging.LogRecord("", 0, "", 0, "", None, None)))
@@ -18,8 +20,36 @@ def _quote(value: object) -> str:
     return text
 
 
+# syslog priorities (sd-daemon(3)): journald reads a "<N>" line prefix as the priority, so
+# `journalctl -p err` finds errors; without it every line is "info".
+_PRIORITY = {"DEBUG": 7, "INFO": 6, "WARNING": 4, "ERROR": 3, "CRITICAL": 2}
+
+
+def stderr_is_journal(environ: Mapping[str, str] = os.environ, fd: int = 2) -> bool:
+    """True when ``fd`` is the stream systemd connected to the journal: JOURNAL_STREAM
+    names its device and inode (a child that inherited the variable but writes elsewhere
+    must not prefix)."""
+    value = environ.get("JOURNAL_STREAM", "")
+    dev, _, ino = value.partition(":")
+    try:
+        st = os.fstat(fd)
+        return st.st_dev == int(dev) and st.st_ino == int(ino)
+    except (OSError, ValueError):
+        return False
+
+
 class LogfmtFormatter(logging.Formatter):
+    def __init__(self, priority_prefix: bool = False) -> None:
+        super().__init__()
+        self.priority_prefix = priority_prefix
+
     def format(self, record: logging.LogRecord) -> str:
+        line = self._logfmt(record)
+        if self.priority_prefix:
+            return f"<{_PRIORITY.get(record.levelname, 6)}>{line}"
+        return line
+
+    def _logfmt(self, record: logging.LogRecord) -> str:
         stamp = time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(record.created))
         parts = [
             f"ts={stamp}.{int(record.msecs):03d}Z",
@@ -37,7 +67,7 @@ class LogfmtFormatter(logging.Formatter):
 
 def setup(level: str = "INFO") -> None:
     handler = logging.StreamHandler(sys.stderr)
-    handler.setFormatter(LogfmtFormatter())
+    handler.setFormatter(LogfmtFormatter(priority_prefix=stderr_is_journal()))
     root = logging.getLogger()
     root.handlers[:] = [handler]
     root.setLevel(level)

@@ -101,7 +101,10 @@ def create_app(ctx: ApiContext) -> FastAPI:
             response = JSONResponse(
                 {"detail": "internal error", "error_id": error_id}, status_code=500
             )
-        log.info(
+        # Served requests at DEBUG (an open panel polls: ~7,200 INFO lines an hour); a
+        # refused one at INFO: someone tried something. Commands are journaled anyway.
+        log.log(
+            logging.DEBUG if response.status_code < 400 else logging.INFO,
             "request",
             extra={
                 "method": request.method,
