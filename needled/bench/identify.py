@@ -126,33 +126,34 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
             try:
                 learned = await asbuilt.learn(seed, Path(tmp))
                 _nominal, ours = asbuilt.configs(seed, Path(tmp))
-                scores.append(_score(ours, learned))
-                learned_all.append(learned)
+                score = _score(ours, learned)
                 fit = learned.identification["fit"]
                 cam, true_cam = learned.camera["intrinsics"], learned.build["camera_true"]
-                robots.append(
-                    {
-                        "seed": seed,
-                        **{
-                            f"{k}_rms_mm": _rms_max(scores[-1][f"{k}s_mm"])["rms"]
-                            for k in ("marker_error", "marker_error_camera_frame")
-                        },
-                        "residual_rms_mm": fit["residual_rms_mm"],
-                        "stops": fit["stops"],
-                        "unobservable": len(fit["unobservable"]),
-                        "camera_rms_px": round(learned.camera["reprojection_rms_px"], 3),
-                        "camera_focal_error_pct": round(
-                            max(abs(cam[k] / true_cam[k] - 1.0) for k in ("fx_px", "fy_px")) * 100,
-                            4,
-                        ),
-                        "camera_principal_point_error_px": round(
-                            max(abs(cam[k] - true_cam[k]) for k in ("cx_px", "cy_px")), 3
-                        ),
-                        "lost_steps_found": len(fit.get("lost_steps_found", [])),
-                        **_lost_score(fit.get("lost_steps_found", []), learned.lost_at_stops),
-                        **{k: round(v, 1) for k, v in learned.timings_s.items()},
-                    }
-                )
+                row = {
+                    "seed": seed,
+                    "marker_error_rms_mm": _rms_max(score["marker_errors_mm"])["rms"],
+                    "marker_error_camera_frame_rms_mm": _rms_max(
+                        score["marker_errors_camera_frame_mm"]
+                    )["rms"],
+                    "residual_rms_mm": fit["residual_rms_mm"],
+                    "stops": fit["stops"],
+                    "unobservable": len(fit["unobservable"]),
+                    "camera_rms_px": round(learned.camera["reprojection_rms_px"], 3),
+                    "camera_focal_error_pct": round(
+                        max(abs(cam[k] / true_cam[k] - 1.0) for k in ("fx_px", "fy_px")) * 100,
+                        4,
+                    ),
+                    "camera_principal_point_error_px": round(
+                        max(abs(cam[k] - true_cam[k]) for k in ("cx_px", "cy_px")), 3
+                    ),
+                    "lost_steps_found": len(fit.get("lost_steps_found", [])),
+                    **_lost_score(fit.get("lost_steps_found", []), learned.lost_at_stops),
+                    **{k: round(v, 1) for k, v in learned.timings_s.items()},
+                }
+                # Only a robot scored whole counts: a failure part-way leaves no half row.
+                scores.append(score)
+                learned_all.append(learned)
+                robots.append(row)
             except Exception as exc:  # a failed robot is a result, not a crash
                 failures.append(f"seed {seed}: {exc!r}")
             if not args.json:
@@ -169,7 +170,7 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
         ),
         "per_robot": robots,
     }
-    if scores:
+    if robots:
         out["marker_error_mm"] = _rms_max([e for s in scores for e in s["marker_errors_mm"]])
         out["marker_error_camera_frame_mm"] = _rms_max(
             [e for s in scores for e in s["marker_errors_camera_frame_mm"]]
