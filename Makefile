@@ -7,9 +7,12 @@ STAMP := $(VENV)/.installed
 # Debian packages the tests need: the AVR toolchain and simavr for the firmware, chromium for the
 # clinician-panel browser tests.
 DEBIAN_PACKAGES := gcc-avr avr-libc binutils-avr simavr libsimavr-dev libsimavrparts1 libelf-dev \
-                   make gcc chromium
+                   make gcc chromium systemd git
+# Where `make install` puts the daemon on the cart; DESTDIR stages it (tests, packages).
+PREFIX ?= /opt/needled
+DESTDIR ?=
 
-.PHONY: run test lint debian-deps venv firmware clean
+.PHONY: run test lint debian-deps venv firmware clean install
 
 run: $(STAMP)
 	$(BIN)/needled run
@@ -49,3 +52,34 @@ debian-deps:
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache firmware/build
+
+# Once per cart, by a service engineer, as root: the code at $(PREFIX) with its own venv, the
+# unit (hardened, see deploy/needled.service), udev rules, the needled user, its state folder,
+# and /etc/needled/config.toml for the hardware (kept if there is one: it is the cart's).
+# With DESTDIR set only the files are staged: no venv, no user, nothing activated.
+install:
+	install -d $(DESTDIR)$(PREFIX) $(DESTDIR)/etc/systemd/system $(DESTDIR)/etc/udev/rules.d \
+	    $(DESTDIR)/usr/lib/sysusers.d $(DESTDIR)/usr/lib/tmpfiles.d $(DESTDIR)/etc/needled
+	git archive --format=tar HEAD | tar -x -C $(DESTDIR)$(PREFIX)
+	sed 's#@PREFIX@#$(PREFIX)#g' deploy/needled.service > $(DESTDIR)/etc/systemd/system/needled.service
+	install -m 0644 deploy/needled-failed.service $(DESTDIR)/etc/systemd/system/
+	install -m 0644 deploy/99-needled.rules $(DESTDIR)/etc/udev/rules.d/
+	install -m 0644 deploy/needled.sysusers $(DESTDIR)/usr/lib/sysusers.d/needled.conf
+	install -m 0644 deploy/needled.tmpfiles $(DESTDIR)/usr/lib/tmpfiles.d/needled.conf
+	test -e $(DESTDIR)/etc/needled/config.toml || sed \
+	    -e 's#^urdf_path = "urdf/#urdf_path = "$(PREFIX)/urdf/#' \
+	    -e 's#^static_dir = "static"#static_dir = "$(PREFIX)/static"#' \
+	    -e 's#^path = "var/journal.sqlite3"#path = "/var/lib/needled/journal.sqlite3"#' \
+	    -e 's#^port = "/dev/ttyACM0"#port = "/dev/needled-mcu"#' \
+	    -e '/^\[sim\]/,/^enabled = / s#^enabled = true#enabled = false#' \
+	    config.toml > $(DESTDIR)/etc/needled/config.toml
+	if [ -z "$(DESTDIR)" ]; then \
+	    $(PYTHON) -m venv $(PREFIX)/.venv && \
+	    $(PREFIX)/.venv/bin/pip install --quiet '$(PREFIX)[realsense]' && \
+	    systemd-sysusers && systemd-tmpfiles --create needled.conf && \
+	    udevadm control --reload && udevadm trigger --subsystem-match=tty --subsystem-match=usb && \
+	    systemctl daemon-reload && \
+	    $(PREFIX)/.venv/bin/needled check-config /etc/needled/config.toml && \
+	    echo "installed: replace the development tokens in /etc/needled/config.toml," \
+	         "then systemctl enable --now needled"; \
+	fi
