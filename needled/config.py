@@ -14,6 +14,7 @@ from typing import Any, Literal
 from pydantic import Field, ValidationError
 
 from needled.api.settings import ApiConfig, AuthConfig
+from needled.igtl.settings import IgtlConfig
 from needled.kinematics.settings import KinematicsConfig
 from needled.motion.settings import MotionConfig
 from needled.procedure.settings import ProcedureConfig
@@ -40,12 +41,6 @@ class ViewConfig(Section):
     enabled: bool = True
     host: str = Field(default="127.0.0.1", min_length=1)
     port: int = Field(default=8471, ge=0, le=65535)
-
-
-class IgtlConfig(Section):
-    enabled: bool = True
-    host: str = Field(default="127.0.0.1", min_length=1)
-    port: int = Field(default=18944, ge=0, le=65535)
 
 
 class JournalConfig(Section):

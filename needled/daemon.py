@@ -126,7 +126,7 @@ class Daemon:
         self.components.append(self.service)
         self.igtl: IgtlServer | None = None
         if cfg.igtl.enabled:
-            self.igtl = IgtlServer(BrpHandler(self.service), cfg.igtl.host, cfg.igtl.port)
+            self.igtl = IgtlServer(BrpHandler(self.service), cfg.igtl.host, cfg.igtl.port, cfg.igtl)
             self.components.append(self.igtl)
         if cfg.view.enabled:
             from needled.view.component import ViewComponent

@@ -36,13 +36,13 @@ class BrpHandler:
     def __init__(self, service: ProcedureService) -> None:
         self._service = service
 
-    async def command(self, workphase: str, peer: str = "") -> Reply:
+    async def command(self, workphase: str, peer: str = "", role: str = "planner") -> Reply:
         svc = self._service
         if workphase in ("STOP", "EMERGENCY"):
             await svc.emergency_stop(
                 f"OpenIGTLink {workphase} from {peer or 'unknown peer'}",
                 "igtl",
-                {"interface": "igtl", "address": peer, "role": "planner"},
+                {"interface": "igtl", "address": peer, "role": role},
             )
             return Reply(message=f"stopped: {svc.machine.state.value}")
         if workphase == "MOVE_TO_TARGET":

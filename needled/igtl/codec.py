@@ -72,7 +72,7 @@ def _unfixed(raw: bytes) -> str:
     return raw.split(b"\0", 1)[0].decode("ascii", errors="replace")
 
 
-def decode_header(raw: bytes) -> Header:
+def decode_header(raw: bytes, max_body_bytes: int = MAX_BODY_BYTES) -> Header:
     if len(raw) != HEADER_SIZE:
         raise CodecError(f"header needs {HEADER_SIZE} bytes, got {len(raw)}")
     version, mtype, device, stamp, size, crc = HEADER.unpack(raw)
@@ -81,8 +81,8 @@ def decode_header(raw: bytes) -> Header:
     name = _unfixed(mtype)
     if not name or not all(c.isalnum() or c == "_" for c in name):
         raise CodecError(f"bad message type {mtype!r}")
-    if size > MAX_BODY_BYTES:
-        raise CodecError(f"body of {size} bytes exceeds {MAX_BODY_BYTES}")
+    if size > max_body_bytes:
+        raise CodecError(f"body of {size} bytes exceeds {max_body_bytes}")
     seconds, fraction = stamp >> 32, stamp & 0xFFFFFFFF
     return Header(version, name, _unfixed(device), seconds + fraction / 2**32, size, crc)
 

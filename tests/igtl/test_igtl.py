@@ -62,7 +62,7 @@ class FakeRobot:
         self.commands: list[str] = []
         self.registered: np.ndarray | None = None
 
-    async def command(self, workphase: str, peer: str = "") -> Reply:
+    async def command(self, workphase: str, peer: str = "", role: str = "planner") -> Reply:
         self.commands.append(workphase)
         if workphase == "MOVE_TO_TARGET":
             return Reply(codec.STATUS_ACCESS_DENIED, "APPROVAL", "approve at the panel")
