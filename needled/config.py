@@ -32,6 +32,9 @@ class DaemonConfig(Section):
     name: str = Field(default="needled", min_length=1, max_length=64)
     loop_lag_probe_interval_ms: float = Field(default=50.0, ge=5.0, le=1000.0)
     shutdown_timeout_s: float = Field(default=4.0, gt=0.0, le=30.0)
+    # How long systemd's READY waits for the MCU and the camera (then it is sent anyway,
+    # with the missing part in STATUS=, so the API stays up for STOP and diagnosis).
+    ready_timeout_s: float = Field(default=30.0, gt=0.0, le=300.0)
     log_level: LogLevel = "INFO"
     # SCHED_RR priority of the control loop's threads (needled/realtime.py); 0 = normal.
     realtime_priority: int = Field(default=10, ge=0, le=99)

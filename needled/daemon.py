@@ -142,6 +142,7 @@ class Daemon:
         self._start_monotonic_s = time.monotonic()
         self._stop_requested = asyncio.Event()
         self._previous_sched: realtime.Previous | None = None
+        self.ready_after_s: float | None = None  # since start, once ready
         self.metrics.register(self._collect)
 
     # ----------------------------------------------------------------- lifecycle
@@ -172,11 +173,48 @@ class Daemon:
         )
         await self.api.start()
         self.lifecycle = "RUNNING"
-        self.notifier.notify("READY=1")
+        # Alive now (/health); ready, for systemd and /ready, once the devices are.
+        self.supervisor.spawn("readiness", self._announce_ready(), forever=False)
         log.info(
-            "needled ready",
+            "needled serving",
             extra={"api": f"http://{self.cfg.api.host}:{self.api.port}", "state": self.state},
         )
+
+    def readiness(self) -> dict[str, str]:
+        """What the daemon still waits for before it can do what it is asked (empty: ready):
+        the MCU identified on its link, the camera streaming. Liveness is /health's."""
+        missing: dict[str, str] = {}
+        if self.lifecycle != "RUNNING":
+            missing["daemon"] = self.lifecycle.lower()
+        stack = self.motion.stack
+        if stack is None or not stack.controller.link.connected.is_set():
+            missing["mcu"] = "not identified on its link yet"
+        if self.vision is not None:
+            s = self.vision.pipeline.status if self.vision.pipeline is not None else None
+            if s is None or s.camera != "streaming":
+                missing["camera"] = "not streaming yet" if s is None else f"{s.camera}: {s.detail}"
+        return missing
+
+    async def _announce_ready(self) -> None:
+        """READY=1 to systemd when nothing is missing; after ready_timeout_s without that,
+        READY=1 all the same (the API must stay up for STOP and diagnosis, not be killed by
+        a start timeout) with a STATUS= saying what is missing, and an error logged."""
+        deadline_s = time.monotonic() + self.cfg.daemon.ready_timeout_s
+        while True:
+            # Polled: readiness joins the link's and the camera's states, which signal
+            # nothing in common; 50 ms is far below the seconds either takes.
+            missing = self.readiness()
+            if not missing or time.monotonic() >= deadline_s:
+                break
+            await asyncio.sleep(0.05)
+        if missing:
+            why = "; ".join(f"{k}: {v}" for k, v in missing.items())
+            log.error("needled not ready", extra={"missing": why})
+            self.notifier.notify(f"READY=1\nSTATUS=not ready: {why}")
+            return
+        self.ready_after_s = round(time.monotonic() - self._start_monotonic_s, 3)
+        self.notifier.notify("READY=1\nSTATUS=ready")
+        log.info("needled ready", extra={"after_s": self.ready_after_s, "state": self.state})
 
     async def _recover(self) -> None:
         """Read where the last run left off; record an unclean stop as such."""

@@ -17,6 +17,12 @@ class Health(ApiModel):
     state: str
 
 
+class Readiness(ApiModel):
+    ready: bool
+    # What is still missing, by part ("mcu", "camera", "daemon"): empty when ready.
+    missing: dict[str, str]
+
+
 class LoopLag(ApiModel):
     last_ms: float
     p50_ms: float

@@ -278,3 +278,26 @@ async def test_stopping_with_an_event_stream_open_is_clean(
     errors = [r for r in caplog.records if r.levelno >= logging.ERROR or r.exc_info]
     assert not errors, [(r.name, r.getMessage()) for r in errors]
     assert stopped_s < 2.5, stopped_s
+
+
+@pytest.mark.asyncio
+async def test_ready_is_the_mcu_and_camera_health_is_the_process(
+    client: httpx.AsyncClient,
+) -> None:
+    """The panel and systemd wait for /ready; /health stays 200 while the process lives."""
+    deadline = asyncio.get_running_loop().time() + 10.0
+    while (r := await client.get("/api/v1/ready")).status_code != 200:
+        assert asyncio.get_running_loop().time() < deadline, r.text
+        await asyncio.sleep(0.05)
+    assert r.json() == {"ready": True, "missing": {}}
+    # The MCU's link goes silent (every byte dropped): not ready, still alive.
+    fault = {"kind": "link_bytes", "drop_probability": 1.0}
+    assert (await client.post("/api/v1/sim/faults", headers=SERVICE, json=fault)).status_code == 200
+    deadline = asyncio.get_running_loop().time() + 10.0
+    while (r := await client.get("/api/v1/ready")).status_code != 503:
+        assert asyncio.get_running_loop().time() < deadline, r.text
+        await asyncio.sleep(0.05)
+    assert r.json()["ready"] is False and "mcu" in r.json()["missing"], r.text
+    assert (await client.get("/api/v1/health")).status_code == 200
+    fault["drop_probability"] = 0.0
+    await client.post("/api/v1/sim/faults", headers=SERVICE, json=fault)

@@ -206,6 +206,14 @@ def test_run_serves_health_quickly_and_exits_0_on_signal(tmp_path: Path, sig: in
                     break
             except httpx.TransportError:
                 time.sleep(0.1)
+        # Alive is not ready: /ready waits for the MCU and the (simulated) camera.
+        while (
+            r := httpx.get(f"http://127.0.0.1:{port}/api/v1/ready", timeout=1.0)
+        ).status_code != 200:
+            assert r.status_code == 503 and r.json()["missing"], r.text
+            assert time.monotonic() - start < 30.0, f"not ready within 30 s: {r.text}"
+            time.sleep(0.1)
+        assert r.json() == {"ready": True, "missing": {}}
         proc.send_signal(sig)
         t_sig = time.monotonic()
         rc = proc.wait(timeout=10)

@@ -87,7 +87,9 @@ class DaemonProcess:
                 while True:
                     assert self.proc.poll() is None, self.log_tail()
                     try:
-                        if (await c.get("/api/v1/health")).status_code == 200:
+                        # Ready, not only alive: the MCU identified and the camera
+                        # streaming, so a calibration asked for next is accepted.
+                        if (await c.get("/api/v1/ready")).status_code == 200:
                             return
                     except httpx.TransportError:
                         pass
@@ -150,13 +152,9 @@ async def wait_state(c: httpx.AsyncClient, leave: str, timeout_s: float = 90.0) 
 
 
 async def start_calibration(c: httpx.AsyncClient) -> None:
-    async with asyncio.timeout(30):
-        while True:  # the simulated camera needs a moment to render its first frames
-            r = await c.post("/api/v1/calibration", headers=CLINICIAN)
-            if r.status_code == 202:
-                return
-            assert r.status_code == 409 and "camera" in r.json()["detail"], r.text
-            await asyncio.sleep(0.3)
+    # No retry: a daemon that said it is ready (/ready, DaemonProcess.start) has a camera.
+    r = await c.post("/api/v1/calibration", headers=CLINICIAN)
+    assert r.status_code == 202, r.text
 
 
 async def calibrate(c: httpx.AsyncClient) -> None:

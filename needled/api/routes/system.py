@@ -6,11 +6,11 @@ from dataclasses import asdict
 from typing import Any
 
 from fastapi import APIRouter, Request
-from fastapi.responses import PlainTextResponse
+from fastapi.responses import JSONResponse, PlainTextResponse
 
 from needled import __version__
 from needled.api.auth import Service
-from needled.api.schemas import FaultInfo, Health, Status
+from needled.api.schemas import FaultInfo, Health, Readiness, Status
 
 router = APIRouter()
 
@@ -19,6 +19,21 @@ router = APIRouter()
 async def health(request: Request) -> Health:
     """200 while the process serves requests (also in FAULT: the process is alive)."""
     return Health(status="ok", state=request.app.state.ctx.service.machine.state)
+
+
+@router.get(
+    "/api/v1/ready",
+    response_model=Readiness,
+    responses={503: {"model": Readiness, "description": "alive but not ready: what is missing"}},
+    tags=["system"],
+)
+async def ready(request: Request) -> JSONResponse:
+    """200 once the daemon can do what it is asked (the MCU identified, the camera
+    streaming), 503 with what is missing before that; /health says only that it is alive.
+    systemd's READY waits for the same."""
+    missing = request.app.state.ctx.system.readiness()
+    body = Readiness(ready=not missing, missing=missing)
+    return JSONResponse(body.model_dump(), status_code=503 if missing else 200)
 
 
 @router.get("/api/v1/status", response_model=Status, tags=["system"])
