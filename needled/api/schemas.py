@@ -65,7 +65,26 @@ class Status(ApiModel):
 
 
 class ErrorBody(ApiModel):
-    detail: Any
+    """Every refusal but a 422 (whose ``detail`` is FastAPI's list of field errors)."""
+
+    detail: str
+    # 409: the procedure's state when the request was refused.
+    state: str | None = None
+    # 500: the id under which the failure was logged.
+    error_id: str | None = None
+
+
+ERROR_DESCRIPTIONS = {
+    401: "no bearer token, or one that is not configured",
+    403: "the token's role may not do this (the role needed is named)",
+    409: "refused in the procedure's current state (named in `state`); nothing changed",
+    503: "what the request needs is not there (the simulator, a camera frame, a component)",
+}
+
+
+def errors(*codes: int) -> dict[int | str, dict[str, Any]]:
+    """OpenAPI ``responses`` for a route's refusals, all in :class:`ErrorBody`'s shape."""
+    return {c: {"model": ErrorBody, "description": ERROR_DESCRIPTIONS[c]} for c in codes}
 
 
 def unprocessable(message: str, loc: tuple[str, ...] = ("body",)) -> HTTPException:
@@ -74,3 +93,86 @@ def unprocessable(message: str, loc: tuple[str, ...] = ("body",)) -> HTTPExcepti
     the OpenAPI declares for 422: ``{"detail": [{"loc", "msg", "type"}]}``, so a client
     reads every 422 one way."""
     return HTTPException(422, [{"loc": list(loc), "msg": message, "type": "value_error"}])
+
+
+# ---------------------------------------------------------------- procedure responses
+Matrix4 = list[list[float]]
+
+
+class RegistrationInfo(ApiModel):
+    """A loaded registration: where it came from, and ``T_robot_scanner_ras`` (mm)."""
+
+    source: str
+    frame: str
+    time_unix_s: float
+    T_robot_scanner_ras: Matrix4
+
+
+class PlanView(ApiModel):
+    """A plan as the planner found it. ``target_mm``/``entry_mm`` are the request as sent
+    (in ``frame``), ``registration`` what took them to the robot's frame (None for robot
+    requests), ``zero_offsets_steps`` the step model's zero counts (channel -> count at
+    joint zero) the ``steps`` count from: enough for a client to check the plan alone."""
+
+    plan_id: str
+    created_unix_s: float
+    frame: str
+    target_mm: list[float]
+    entry_mm: list[float] | None
+    registration: RegistrationInfo | None
+    zero_offsets_steps: dict[str, float]
+    target_robot_mm: list[float]
+    entry_robot_mm: list[float] | None
+    reachable: bool
+    reason: str | None
+    # Reachable plans only:
+    steps: dict[str, int] | None = None
+    joints: dict[str, float] | None = None
+    insertion_depth_mm: float | None = None
+    predicted_tip_error_mm: float | None = None
+    entry_deviation_mm: float | None = None
+
+
+class CurrentPlan(ApiModel):
+    plan: PlanView | None
+
+
+class PlanAction(ApiModel):
+    """The procedure's state after an approve or a cancel."""
+
+    state: str
+    plan_id: str | None = None
+
+
+class RegistrationResult(ApiModel):
+    frame: str
+    fiducials: int
+    fre_mm: float
+    expected_fre_mm: float
+    residuals_mm: list[float]
+    predicted_tre_at_robot_origin_mm: float
+    T_robot_scanner: Matrix4
+
+
+class RegistrationView(ApiModel):
+    loaded: bool
+    source: str | None = None
+    frame: str | None = None
+    time_unix_s: float | None = None
+    T_robot_scanner_ras: Matrix4 | None = None
+
+
+class MotorTruth(ApiModel):
+    channel: int
+    motor: int
+    joint: str
+    rack_steps: int
+    lost_steps: int
+
+
+class TruthView(ApiModel):
+    """Simulation only: the true joints (unit in each key), motors and needle tip."""
+
+    joints: dict[str, float]
+    motors: list[MotorTruth]
+    needle_tip_mm: list[float] | None

@@ -22,6 +22,14 @@ class Plan:
     step_plan: StepPlan = field(repr=False)
     # The joints measured in radians (from the URDF's joint types): how values are named.
     revolute: frozenset[str] = frozenset()
+    # What a planning client needs to check the plan on its own: the target (and entry) as
+    # it sent them, in its frame; the registration that took them to the robot's frame
+    # (None for robot-frame requests); the step model's zero counts the steps count from
+    # (fractional once calibrated: channel -> count at joint zero).
+    requested_target_mm: tuple[float, float, float] | None = None
+    requested_entry_mm: tuple[float, float, float] | None = None
+    registration: dict[str, Any] | None = None
+    zero_offsets_steps: dict[int, float] = field(default_factory=dict)
 
     @property
     def reachable(self) -> bool:
@@ -33,6 +41,12 @@ class Plan:
             "plan_id": self.plan_id,
             "created_unix_s": self.created_unix_s,
             "frame": self.frame,
+            "target_mm": list(self.requested_target_mm or self.target_robot_mm),
+            "entry_mm": _listed(self.requested_entry_mm)
+            if self.requested_target_mm
+            else _listed(self.entry_robot_mm),
+            "registration": self.registration,
+            "zero_offsets_steps": {str(c): z for c, z in sorted(self.zero_offsets_steps.items())},
             "target_robot_mm": list(self.target_robot_mm),
             "entry_robot_mm": list(self.entry_robot_mm) if self.entry_robot_mm else None,
             "reachable": sp.reachable,
@@ -50,6 +64,10 @@ class Plan:
                 else round(sp.entry_deviation_mm, 4),
             )
         return out
+
+
+def _listed(point: tuple[float, float, float] | None) -> list[float] | None:
+    return list(point) if point is not None else None
 
 
 @dataclass(frozen=True)

@@ -306,15 +306,23 @@ class ProcedureService:
         rule: str | None,
         actor: str,
     ) -> Plan:
+        requested_target_mm, requested_entry_mm = target_mm, entry_mm
+        registration = None
         if frame != "robot":
             target_mm = self.frames.to_robot_point(target_mm, frame)
             if entry_mm is not None:
                 entry_mm = self.frames.to_robot_point(entry_mm, frame)
+            assert self.frames.T_robot_ras is not None  # to_robot_point refused without
+            registration = {
+                **(self.frames.info or {}),
+                "T_robot_scanner_ras": self.frames.T_robot_ras.tolist(),
+            }
         if not self.machine.can("plan"):
             raise WrongState(self.machine.state, "plan")
         current = None
         if self._motion.controller is not None:
             current = self.controller.reported_joints()
+        steps = self._kin.steps  # the zeros the planner counts from (read before it runs)
         if entry_mm is None:
             step_plan = await self._kin.plan_target(target_mm, current, rule)
         else:
@@ -327,6 +335,12 @@ class ProcedureService:
             entry_mm,
             step_plan,
             self._revolute(),
+            requested_target_mm=requested_target_mm,
+            requested_entry_mm=requested_entry_mm,
+            registration=registration,
+            zero_offsets_steps={}
+            if steps is None
+            else {c: float(spec.zero_offset_steps) for c, spec in steps.channels.items()},
         )
         await self._journal.append(
             "plan.created" if plan.reachable else "plan.unreachable",

@@ -301,3 +301,35 @@ async def test_ready_is_the_mcu_and_camera_health_is_the_process(
     assert (await client.get("/api/v1/health")).status_code == 200
     fault["drop_probability"] = 0.0
     await client.post("/api/v1/sim/faults", headers=SERVICE, json=fault)
+
+
+@pytest.mark.asyncio
+async def test_every_refusal_a_route_gives_is_in_its_openapi(client: httpx.AsyncClient) -> None:
+    """Each route called without a token, then with the planner's (the lowest role): any
+    401, 403 or 409 it answers must be declared for it, in the one error shape."""
+    spec = (await client.get("/openapi.json")).json()
+    fill = {"{plan_id}": "0123456789ab", "{action}": "start"}
+    seen: dict[str, set[str]] = {}
+    for path, ops in spec["paths"].items():
+        url = path
+        for k, v in fill.items():
+            url = url.replace(k, v)
+        for method, op in ops.items():
+            if path in ("/api/v1/stop", "/api/v1/events", "/api/v1/camera/stream.mjpeg"):
+                continue  # STOP latches for anyone; streams never end (their 401 is below)
+            for headers in ({}, PLANNER):
+                r = await client.request(method.upper(), url, headers=headers, json={})
+                if r.status_code in (401, 403, 409):
+                    assert str(r.status_code) in op["responses"], (method, path, r.status_code)
+                    body = r.json()
+                    assert isinstance(body["detail"], str), (path, body)
+                    assert set(body) <= {"detail", "state", "error_id"}, (path, body)
+                    seen.setdefault(str(r.status_code), set()).add(path)
+    assert {"401", "403", "409"} <= set(seen), seen  # the probe reached every kind
+    ref = "#/components/schemas/ErrorBody"
+    for path in ("/api/v1/events", "/api/v1/camera/stream.mjpeg"):
+        r = await client.get(path)
+        assert r.status_code == 401 and "401" in spec["paths"][path]["get"]["responses"]
+    for status, body in spec["paths"]["/api/v1/reset"]["post"]["responses"].items():
+        if status in ("401", "403", "409"):
+            assert body["content"]["application/json"]["schema"]["$ref"] == ref

@@ -7,6 +7,7 @@ from collections.abc import AsyncIterator
 from typing import Any
 
 import httpx
+import numpy as np
 import pytest
 import pytest_asyncio
 
@@ -106,8 +107,45 @@ async def test_calibrate_plan_approve_position_insert_retract(
     finally:
         svc.watch.latest_seen = latest
 
+    # A scanner-frame plan carries what a planning client needs to check it alone: its
+    # request as sent, the registration used, and the calibration's fractional zeros.
+    a = np.radians(20.0)
+    rot = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1.0]])
+    shift = np.array([40.0, -25.0, 300.0])  # robot = rot @ scanner + shift
+    robot_pts = np.array([[0, 0, 0], [60, 0, 0], [0, 60, 0], [0, 0, -60], [30, 30, 10.0]])
+    fiducials = [{"robot_mm": list(p), "scanner_mm": list(rot.T @ (p - shift))} for p in robot_pts]
+    r = await c.post(
+        "/api/v1/registration",
+        headers=PLANNER,
+        json={"frame": "scanner_ras", "fiducials": fiducials},
+    )
+    assert r.status_code == 200, r.text
+    target_scanner = rot.T @ (np.array([12.0, -6.0, -40.0]) - shift)
+    r = await c.post(
+        "/api/v1/targets",
+        headers=PLANNER,
+        json={"frame": "scanner_ras", "target_mm": list(target_scanner)},
+    )
+    scanner_plan = r.json()
+    assert r.status_code == 200 and scanner_plan["reachable"], scanner_plan
+    assert scanner_plan["frame"] == "scanner_ras"
+    assert np.allclose(scanner_plan["target_mm"], target_scanner, atol=1e-9)
+    T = np.array(scanner_plan["registration"]["T_robot_scanner_ras"])
+    recomputed = T @ np.array([*scanner_plan["target_mm"], 1.0])
+    assert np.allclose(recomputed[:3], scanner_plan["target_robot_mm"], atol=1e-6)
+    assert np.allclose(recomputed[:3], [12.0, -6.0, -40.0], atol=1e-6)
+    zeros = {int(ch): z for ch, z in scanner_plan["zero_offsets_steps"].items()}
+    assert zeros == {
+        ch: spec.zero_offset_steps
+        for ch, spec in d.kinematics.steps.channels.items()  # type: ignore[union-attr]
+    }
+    assert any(z != round(z) for z in zeros.values())  # calibrated: fractional
+    r = await c.post(f"/api/v1/plans/{scanner_plan['plan_id']}/cancel", headers=PLANNER)
+    assert r.status_code == 200, r.text
+
     plan = await _plan(c, [12, -6, -40])
     assert plan["reachable"] and plan["predicted_tip_error_mm"] < 0.1
+    assert plan["registration"] is None and plan["target_mm"] == [12, -6, -40]
     # The planner may plan but never approve; approval names the exact plan.
     r = await c.post(f"/api/v1/plans/{plan['plan_id']}/approve", headers=PLANNER)
     assert r.status_code == 403

@@ -9,6 +9,7 @@ from fastapi import APIRouter, HTTPException, Query, Request
 from fastapi.responses import Response, StreamingResponse
 
 from needled.api.auth import Planner, authenticate_request
+from needled.api.schemas import errors
 
 router = APIRouter(prefix="/api/v1/camera", tags=["camera"])
 
@@ -22,7 +23,7 @@ def _pipeline(request: Request) -> object:
     return vision.pipeline
 
 
-@router.get("/frame.jpg", response_class=Response)
+@router.get("/frame.jpg", response_class=Response, responses=errors(401, 409, 503))
 async def frame(request: Request, _: Planner) -> Response:
     """The latest annotated frame (JPEG)."""
     jpeg = getattr(_pipeline(request), "latest_jpeg", None)
@@ -31,7 +32,7 @@ async def frame(request: Request, _: Planner) -> Response:
     return Response(jpeg, media_type="image/jpeg", headers={"Cache-Control": "no-store"})
 
 
-@router.get("/stream.mjpeg")
+@router.get("/stream.mjpeg", responses=errors(401, 409))
 async def stream(
     request: Request,
     token: str | None = Query(None, max_length=256),

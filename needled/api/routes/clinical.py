@@ -13,7 +13,16 @@ from fastapi import APIRouter, Path, Request
 from pydantic import Field
 
 from needled.api.auth import Clinician, Planner
-from needled.api.schemas import ApiModel, unprocessable
+from needled.api.schemas import (
+    ApiModel,
+    CurrentPlan,
+    PlanAction,
+    PlanView,
+    RegistrationResult,
+    RegistrationView,
+    errors,
+    unprocessable,
+)
 from needled.kinematics.registration import expected_fre, register_rigid
 
 router = APIRouter(prefix="/api/v1", tags=["procedure"])
@@ -65,14 +74,16 @@ def _service(request: Request) -> Any:
     return request.app.state.ctx.service
 
 
-@router.post("/calibration", status_code=202, response_model=CalibrationView)
+@router.post(
+    "/calibration", status_code=202, response_model=CalibrationView, responses=errors(401, 403, 409)
+)
 async def start_calibration(request: Request, principal: Clinician) -> CalibrationView:
     """Start vision-guided zeroing (the robot moves). Poll GET or watch the events."""
     await _service(request).start_calibration(principal.role)
     return await get_calibration(request, principal)
 
 
-@router.get("/calibration", response_model=CalibrationView)
+@router.get("/calibration", response_model=CalibrationView, responses=errors(401))
 async def get_calibration(request: Request, _: Planner) -> CalibrationView:
     svc = _service(request)
     return CalibrationView(
@@ -83,7 +94,7 @@ async def get_calibration(request: Request, _: Planner) -> CalibrationView:
     )
 
 
-@router.post("/targets")
+@router.post("/targets", response_model=PlanView, responses=errors(401, 409))
 async def submit_target(request: Request, body: TargetRequest, principal: Planner) -> Any:
     """Plan a needle line to a target. Reachable → PLANNED, awaiting the clinician's
     approval; unreachable → the reason, and nothing changes."""
@@ -93,32 +104,37 @@ async def submit_target(request: Request, body: TargetRequest, principal: Planne
     return plan.as_dict()
 
 
-@router.get("/plans/current")
+@router.get("/plans/current", response_model=CurrentPlan, responses=errors(401))
 async def current_plan(request: Request, _: Planner) -> Any:
     plan = _service(request).plan
     return {"plan": plan.as_dict() if plan else None}
 
 
-@router.post("/plans/{plan_id}/approve", status_code=202)
+@router.post(
+    "/plans/{plan_id}/approve",
+    status_code=202,
+    response_model=PlanAction,
+    responses=errors(401, 403, 409),
+)
 async def approve(request: Request, plan_id: PlanId, principal: Clinician) -> Any:
     """The clinician approves exactly this plan: the robot moves to it."""
     await _service(request).approve(plan_id, principal.role)
     return {"state": _service(request).machine.state.value, "plan_id": plan_id}
 
 
-@router.post("/plans/{plan_id}/cancel")
+@router.post("/plans/{plan_id}/cancel", response_model=PlanAction, responses=errors(401, 409))
 async def cancel(request: Request, plan_id: PlanId, principal: Planner) -> Any:
     await _service(request).cancel_plan(plan_id, principal.role)
     return {"state": _service(request).machine.state.value}
 
 
-@router.get("/insertion", response_model=InsertionView)
+@router.get("/insertion", response_model=InsertionView, responses=errors(401))
 async def insertion(request: Request, _: Planner) -> InsertionView:
     svc = _service(request)
     return InsertionView(state=svc.machine.state.value, guidance=svc.guidance())
 
 
-@router.post("/insertion/{action}", response_model=InsertionView)
+@router.post("/insertion/{action}", response_model=InsertionView, responses=errors(401, 403, 409))
 async def insertion_action(
     request: Request,
     action: Literal["start", "complete", "retract", "retracted"],
@@ -130,7 +146,7 @@ async def insertion_action(
     return InsertionView(state=svc.machine.state.value, guidance=svc.guidance())
 
 
-@router.post("/registration")
+@router.post("/registration", response_model=RegistrationResult, responses=errors(401))
 async def register(request: Request, body: RegistrationRequest, principal: Planner) -> Any:
     """Rigid point registration scanner → robot from fiducial pairs (SVD, reflection-safe).
     Degenerate fiducials (duplicates, collinear) are refused and nothing changes."""
@@ -156,7 +172,7 @@ async def register(request: Request, body: RegistrationRequest, principal: Plann
     }
 
 
-@router.get("/registration")
+@router.get("/registration", response_model=RegistrationView, responses=errors(401))
 async def get_registration(request: Request, _: Planner) -> Any:
     svc = _service(request)
     if svc.frames.T_robot_ras is None:

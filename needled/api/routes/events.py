@@ -16,6 +16,7 @@ from fastapi import APIRouter, Query, Request
 from fastapi.responses import StreamingResponse
 
 from needled.api.auth import authenticate_request
+from needled.api.schemas import errors
 from needled.events import Event, Subscription
 
 router = APIRouter(prefix="/api/v1", tags=["events"])
@@ -40,7 +41,7 @@ def encode_sse(event: Event[Any]) -> bytes:
     return f"event: {event.topic}\ndata: {data}\n\n".encode()
 
 
-@router.get("/events")
+@router.get("/events", responses=errors(401))
 async def events(
     request: Request,
     topic: str = Query("", pattern=r"^[a-z0-9_.]*$", max_length=64),

@@ -7,6 +7,7 @@ from typing import Any
 from fastapi import APIRouter, HTTPException, Request
 
 from needled.api.auth import Planner, Service
+from needled.api.schemas import errors
 
 router = APIRouter(prefix="/api/v1", tags=["identification"])
 
@@ -18,7 +19,7 @@ def _runner(request: Request) -> Any:
     return runner
 
 
-@router.post("/identification", status_code=202)
+@router.post("/identification", status_code=202, responses=errors(401, 403, 409, 503))
 async def start_identification(request: Request, principal: Service) -> Any:
     """Sweep every channel under the camera and fit the robot as built (the robot moves,
     ~3 min; from READY, calibrated). The result is saved as a new version of the
@@ -28,7 +29,7 @@ async def start_identification(request: Request, principal: Service) -> Any:
     return runner.status()
 
 
-@router.get("/identification")
+@router.get("/identification", responses=errors(401, 503))
 async def get_identification(request: Request, _: Planner) -> Any:
     """The identification in use (loaded at start), the sweep's progress, the last result
     or why it failed."""

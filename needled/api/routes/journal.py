@@ -10,7 +10,7 @@ from fastapi import APIRouter, Query, Request
 from fastapi.responses import StreamingResponse
 
 from needled.api.auth import Planner
-from needled.api.schemas import ApiModel
+from needled.api.schemas import ApiModel, errors
 
 router = APIRouter(prefix="/api/v1/journal", tags=["journal"])
 
@@ -29,7 +29,7 @@ class JournalPage(ApiModel):
     next_after_id: int | None
 
 
-@router.get("", response_model=JournalPage)
+@router.get("", response_model=JournalPage, responses=errors(401))
 async def query(
     request: Request,
     _: Planner,
@@ -54,7 +54,7 @@ async def query(
     )
 
 
-@router.get("/export")
+@router.get("/export", responses=errors(401))
 async def export(
     request: Request,
     _: Planner,

@@ -9,7 +9,7 @@ from typing import Any
 from fastapi import APIRouter, Request
 
 from needled.api.auth import Clinician, Planner, Principal, authenticate_request
-from needled.api.schemas import ApiModel
+from needled.api.schemas import ApiModel, errors
 from needled.procedure.machine import allowed_triggers, table_json, transition
 
 router = APIRouter(prefix="/api/v1", tags=["procedure"])
@@ -46,7 +46,7 @@ def _view(request: Request, principal: Principal) -> ProcedureView:
     )
 
 
-@router.get("/procedure", response_model=ProcedureView)
+@router.get("/procedure", response_model=ProcedureView, responses=errors(401))
 async def get_procedure(
     request: Request,
     principal: Planner,
@@ -54,7 +54,7 @@ async def get_procedure(
     return _view(request, principal)
 
 
-@router.get("/procedure/table")
+@router.get("/procedure/table", responses=errors(401))
 async def get_table(_: Planner) -> Any:
     """The transition table the daemon enforces (states, triggers, roles)."""
     return json.loads(table_json())
@@ -132,7 +132,7 @@ async def _stop_reason(request: Request) -> str:
         return "STOP (request body unreadable)"
 
 
-@router.post("/reset", response_model=ProcedureView)
+@router.post("/reset", response_model=ProcedureView, responses=errors(401, 403, 409))
 async def reset(
     request: Request,
     principal: Clinician,

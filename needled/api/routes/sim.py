@@ -11,7 +11,7 @@ from fastapi import APIRouter, HTTPException, Request
 from pydantic import Field
 
 from needled.api.auth import Planner, Service
-from needled.api.schemas import ApiModel, unprocessable
+from needled.api.schemas import ApiModel, TruthView, errors, unprocessable
 
 router = APIRouter(prefix="/api/v1/sim", tags=["simulation"])
 
@@ -48,7 +48,7 @@ async def _ask(request: Request, op: str, **args: Any) -> dict[str, Any]:
     return reply
 
 
-@router.get("/truth")
+@router.get("/truth", response_model=TruthView, responses=errors(401, 409, 503))
 async def truth(request: Request, _: Planner) -> Any:
     """True joint values, motor positions and lost steps; the true needle tip once inserted
     (from the simulator's control channel)."""
@@ -64,7 +64,7 @@ async def truth(request: Request, _: Planner) -> Any:
     }
 
 
-@router.post("/faults")
+@router.post("/faults", responses=errors(401, 403, 409, 503))
 async def inject(request: Request, body: FaultRequest, _: Service) -> Any:
     """Inject a fault (service role: it can fault a running procedure)."""
     args = body.model_dump(exclude_none=True)

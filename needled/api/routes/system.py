@@ -10,7 +10,7 @@ from fastapi.responses import JSONResponse, PlainTextResponse
 
 from needled import __version__
 from needled.api.auth import Service
-from needled.api.schemas import FaultInfo, Health, Readiness, Status
+from needled.api.schemas import FaultInfo, Health, Readiness, Status, errors
 
 router = APIRouter()
 
@@ -67,7 +67,7 @@ async def metrics(request: Request) -> PlainTextResponse:
     )
 
 
-@router.get("/api/v1/config", tags=["system"])
+@router.get("/api/v1/config", tags=["system"], responses=errors(401, 403))
 async def get_config(request: Request, _: Service) -> Any:
     """The configuration in force (service role). Token hashes are not shown."""
     return request.app.state.ctx.system.config_view()
