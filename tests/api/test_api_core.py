@@ -333,3 +333,14 @@ async def test_every_refusal_a_route_gives_is_in_its_openapi(client: httpx.Async
     for status, body in spec["paths"]["/api/v1/reset"]["post"]["responses"].items():
         if status in ("401", "403", "409"):
             assert body["content"]["application/json"]["schema"]["$ref"] == ref
+
+
+@pytest.mark.asyncio
+async def test_the_journal_export_documents_its_ndjson(client: httpx.AsyncClient) -> None:
+    spec = (await client.get("/openapi.json")).json()
+    ok = spec["paths"]["/api/v1/journal/export"]["get"]["responses"]["200"]["content"]
+    assert ok["application/x-ndjson"]["schema"]["$ref"] == "#/components/schemas/JournalRecord"
+    assert "JournalRecord" in spec["components"]["schemas"]  # the $ref resolves
+    r = await client.get("/api/v1/journal/export", headers=PLANNER)
+    first = json.loads(r.text.splitlines()[0])
+    assert set(first) == set(spec["components"]["schemas"]["JournalRecord"]["properties"])

@@ -54,7 +54,23 @@ async def query(
     )
 
 
-@router.get("/export", responses=errors(401))
+@router.get(
+    "/export",
+    response_class=StreamingResponse,
+    responses={
+        **errors(401),
+        200: {
+            "description": "every record, oldest first: one JSON JournalRecord per line",
+            "content": {
+                "application/x-ndjson": {
+                    "schema": {"$ref": "#/components/schemas/JournalRecord"},
+                    "example": '{"id":1,"time_unix_s":1765000000.0,"kind":"daemon.start",'
+                    '"source":"daemon","payload":{}}\n',
+                }
+            },
+        },
+    },
+)
 async def export(
     request: Request,
     _: Planner,
