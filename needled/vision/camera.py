@@ -100,6 +100,22 @@ class UvcSource(FrameSource):
         self._cap = None
 
 
+def capture_monotonic_s(stamp_ms: float, domain: str, wall_s: float, mono_s: float) -> float:
+    """A RealSense frame's capture time on our monotonic clock. The SDK stamps a frame in
+    one of three clock domains: ``system_time`` and ``global_time`` are the host's wall
+    clock (ms), so the frame's age is wall minus stamp; ``hardware_clock`` is the camera's
+    own counter since it started, which says nothing about the host's clock: taken as wall
+    time it made every frame look about its uptime old (freshness checks then fault). Such
+    a frame is stamped at arrival: its true age (a frame time and the transfer, ~35 ms at
+    30 fps) is not known, and a stamp that is too fresh is the safe side of no stamp."""
+    if domain.rsplit(".", 1)[-1] not in ("system_time", "global_time"):
+        return mono_s
+    age_s = wall_s - stamp_ms / 1000.0
+    # A clock step on the host (NTP) must not make a frame look seconds old or from the
+    # future: clamped to [0, 1] s.
+    return mono_s - min(max(age_s, 0.0), 1.0)
+
+
 class RealSenseSource(FrameSource):
     """Intel RealSense (pyrealsense2, the ``[realsense]`` extra): colour + depth aligned to
     colour, intrinsics and depth unit from the SDK."""
@@ -150,10 +166,13 @@ class RealSenseSource(FrameSource):
         colour, depth = frames.get_color_frame(), frames.get_depth_frame()
         if not colour or not depth:
             return None
-        # SDK timestamps are system-clock ms: move them onto our monotonic clock.
-        age_s = time.time() - colour.get_timestamp() / 1000.0
         assert self.intrinsics is not None  # set by open()
-        t = time.monotonic() - min(max(age_s, 0.0), 1.0)
+        t = capture_monotonic_s(
+            colour.get_timestamp(),
+            str(colour.get_frame_timestamp_domain()),
+            time.time(),
+            time.monotonic(),
+        )
         return Frame(
             int(colour.get_frame_number()),
             t,

@@ -216,3 +216,21 @@ def test_missing_hardware_is_a_camera_error_not_a_crash() -> None:
     except ImportError:
         with pytest.raises(CameraError, match="pyrealsense2"):
             RealSenseSource(CameraConfig(type="realsense")).open()
+
+
+def test_realsense_stamps_follow_their_clock_domain() -> None:
+    """A hardware-clock stamp (the camera's own ms counter) is not a wall time: read as one
+    it made every frame look ~its uptime old."""
+    from needled.vision.camera import capture_monotonic_s
+
+    wall, mono = 1_765_000_000.0, 5_000.0
+    # The host's wall clock, 40 ms ago: 40 ms old on the monotonic clock.
+    t = capture_monotonic_s((wall - 0.040) * 1000.0, "timestamp_domain.system_time", wall, mono)
+    assert t == pytest.approx(mono - 0.040)
+    t = capture_monotonic_s((wall - 0.040) * 1000.0, "timestamp_domain.global_time", wall, mono)
+    assert t == pytest.approx(mono - 0.040)
+    # The camera's counter at 123 s after its start: stamped at arrival, not 56 years old.
+    assert capture_monotonic_s(123_000.0, "timestamp_domain.hardware_clock", wall, mono) == mono
+    # A host clock step never makes a frame older than 1 s or newer than now.
+    assert capture_monotonic_s((wall + 5.0) * 1000.0, "system_time", wall, mono) == mono
+    assert capture_monotonic_s((wall - 9.0) * 1000.0, "system_time", wall, mono) == mono - 1.0

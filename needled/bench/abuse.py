@@ -1,0 +1,216 @@
+"""``needled bench abuse --json``: the daemon under a crowd and a flood (issue 14's figures).
+
+One simulated daemon (the shipped config: camera at 30 fps, link at 50 Hz), idle (no task
+moves the robot). From a separate process, as clients on the network would be:
+
+- ``rest_clients`` (default 50) HTTP clients polling what a panel polls (status, procedure,
+  journal, insertion) as fast as they are answered;
+- in the ``flood`` phase, also ``igtl_connections`` (default 1,100) OpenIGTLink connections
+  opened and held idle (the server keeps its ``[igtl] max_connections`` and closes the rest);
+- throughout, a STOP (POST /api/v1/stop, no token) every 0.5 s, timed to its answer, then a
+  reset by the clinician's token.
+
+Figures per phase: REST STOP latency (p50, p99, max), the event loop's lag (every sample,
+p50/p99/max), requests served per second, and any FAULT (an idle robot must have none).
+The ``crowd`` phase (REST clients only) is the baseline beside ``flood``, same process.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import multiprocessing as mp
+import os
+import socket
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import httpx
+
+from needled import config
+from needled.bench import simrun
+from needled.daemon import Daemon
+from needled.procedure.machine import State
+
+POLLED = ("/api/v1/status", "/api/v1/procedure", "/api/v1/journal?limit=50", "/api/v1/insertion")
+PLANNER = {"Authorization": "Bearer planner-dev"}
+CLINICIAN = {"Authorization": "Bearer clinician-dev"}
+STOP_EVERY_S = 0.5
+
+
+def abuse_config(seed: int, folder: Path) -> config.Config:
+    cfg = simrun.bench_config(seed, folder)
+    return cfg.model_copy(update={"igtl": cfg.igtl.model_copy(update={"enabled": True, "port": 0})})
+
+
+# ------------------------------------------------------------------- the clients' process
+async def _poller(base: str, stop_at: float, served: list[int]) -> None:
+    async with httpx.AsyncClient(base_url=base, timeout=10.0, headers=PLANNER) as c:
+        k = 0
+        while time.monotonic() < stop_at:
+            try:
+                r = await c.get(POLLED[k % len(POLLED)])
+                if r.status_code < 500:
+                    served[0] += 1
+            except httpx.HTTPError:
+                served[1] += 1
+            k += 1
+
+
+async def _stopper(base: str, stop_at: float, stops_ms: list[float], errors: list[str]) -> None:
+    async with httpx.AsyncClient(base_url=base, timeout=10.0) as c:
+        while time.monotonic() < stop_at:
+            t0 = time.perf_counter()
+            try:
+                r = await c.post("/api/v1/stop", json={"reason": "bench abuse"})
+                if r.status_code == 200 and r.json()["state"] == "ESTOP":
+                    stops_ms.append((time.perf_counter() - t0) * 1000.0)
+                else:
+                    errors.append(f"STOP answered {r.status_code}: {r.text[:120]}")
+                await c.post("/api/v1/reset", headers=CLINICIAN)
+            except httpx.HTTPError as exc:
+                errors.append(f"STOP failed: {exc!r}")
+            await asyncio.sleep(STOP_EVERY_S)
+
+
+def _flood(port: int, n: int) -> list[socket.socket]:
+    """``n`` OpenIGTLink connections, held open and silent; refused ones count too."""
+    held = []
+    for _ in range(n):
+        s = socket.socket()
+        s.setblocking(False)
+        try:
+            s.connect_ex(("127.0.0.1", port))
+            held.append(s)
+        except OSError:  # out of descriptors on this side: that is as many as it can hold
+            s.close()
+            break
+    return held
+
+
+async def _clients(spec: dict[str, Any]) -> dict[str, Any]:
+    stop_at = time.monotonic() + spec["duration_s"]
+    held = _flood(spec["igtl_port"], spec["igtl_connections"]) if spec["igtl_connections"] else []
+    served = [0, 0]
+    stops_ms: list[float] = []
+    errors: list[str] = []
+    t0 = time.monotonic()
+    await asyncio.gather(
+        _stopper(spec["base"], stop_at, stops_ms, errors),
+        *(_poller(spec["base"], stop_at, served) for _ in range(spec["rest_clients"])),
+    )
+    elapsed_s = time.monotonic() - t0
+    for s in held:
+        s.close()
+    return {
+        "requests_per_s": round(served[0] / elapsed_s, 1),
+        "request_errors": served[1],
+        "stops_ms": stops_ms,
+        "stop_errors": errors[:10],
+        "igtl_connections_opened": len(held),
+    }
+
+
+def _client_process(spec: dict[str, Any], out: Any) -> None:
+    import resource
+
+    # The attacker's own descriptors must not be what limits the flood.
+    _soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    resource.setrlimit(resource.RLIMIT_NOFILE, (min(hard, 8192), hard))
+    out.put(asyncio.run(_clients(spec)))
+
+
+# ------------------------------------------------------------------- the daemon's side
+async def _phase(d: Daemon, name: str, args: argparse.Namespace) -> dict[str, Any]:
+    assert d.igtl is not None
+    spec = {
+        "base": f"http://127.0.0.1:{d.api.port}",
+        "igtl_port": d.igtl.port,
+        "igtl_connections": args.igtl_connections if name == "flood" else 0,
+        "rest_clients": args.rest_clients,
+        "duration_s": args.duration_s,
+    }
+    lag = simrun.LagRecorder()
+    lag_task = asyncio.create_task(lag.run())
+    refused0, faults0 = d.igtl.refused, len(d.faults)
+    ctx = mp.get_context("spawn")
+    queue = ctx.Queue()
+    proc = ctx.Process(target=_client_process, args=(spec, queue), daemon=True)
+    proc.start()
+    try:
+        res = await asyncio.to_thread(queue.get, True, args.duration_s + 120.0)
+    finally:
+        lag_task.cancel()
+        await asyncio.to_thread(proc.join, 10.0)
+    stops = res.pop("stops_ms")
+    faults = [f"{f.source}: {f.reason}" for f in d.faults[faults0:]]
+    return {
+        "stop_ms": {
+            "n": len(stops),
+            "p50": round(simrun.pct(stops, 50), 2),
+            "p99": round(simrun.pct(stops, 99), 2),
+            "max": round(max(stops), 2) if stops else None,
+        },
+        "loop_lag_ms": {
+            "p50": round(simrun.pct(lag.samples_ms, 50), 2),
+            "p99": round(simrun.pct(lag.samples_ms, 99), 2),
+            "max": round(max(lag.samples_ms), 2) if lag.samples_ms else None,
+        },
+        "igtl_refused": d.igtl.refused - refused0,
+        "igtl_held_by_server": len(d.igtl._clients),
+        "faults": faults,
+        "state_after": d.state,
+        "load_avg_1min": round(os.getloadavg()[0], 2),
+        **res,
+    }
+
+
+async def _main(args: argparse.Namespace) -> dict[str, Any]:
+    simrun.quiet()
+    out: dict[str, Any] = {"phases": {}, "failures": []}
+    with simrun.temp_dir() as tmp:
+        d = Daemon(abuse_config(args.seed, Path(tmp)))
+        await d.start()
+        try:
+            async with asyncio.timeout(60.0):
+                while d.readiness():  # noqa: ASYNC110 - the devices' states, polled
+                    await asyncio.sleep(0.1)
+            for name in ("crowd", "flood"):
+                try:
+                    out["phases"][name] = await _phase(d, name, args)
+                except Exception as exc:  # a failed phase is a result, not a crash
+                    out["failures"].append(f"{name}: {exc!r}")
+                if d.state == State.FAULT:
+                    out["failures"].append(f"{name}: FAULT {d.service.machine.latched_reason}")
+                    break
+        finally:
+            await d.stop()
+    out["setup"] = {
+        "rest_clients": args.rest_clients,
+        "igtl_connections": args.igtl_connections,
+        "duration_s": args.duration_s,
+        "stop_every_s": STOP_EVERY_S,
+        "cpus": os.cpu_count(),
+        "clients": "one separate process (spawned): asyncio + httpx",
+    }
+    return out
+
+
+def main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="needled bench abuse", description=__doc__)
+    ap.add_argument("--rest-clients", type=int, default=50)
+    ap.add_argument("--igtl-connections", type=int, default=1100)
+    ap.add_argument("--duration-s", type=float, default=20.0)
+    ap.add_argument("--seed", type=int, default=5000)
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args(argv)
+    out = asyncio.run(_main(args))
+    print(json.dumps(out) if args.json else json.dumps(out, indent=2))
+    return 0 if out["phases"] and not out["failures"] else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
