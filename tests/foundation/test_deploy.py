@@ -20,11 +20,24 @@ REPO = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")
-def staged(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def prefix(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """An installed prefix as far as the staged files look: its needled (this Python's,
+    so systemd-analyze finds an executable), its URDF and its panel."""
+    where = tmp_path_factory.mktemp("opt") / "needled"
+    (where / ".venv/bin").mkdir(parents=True)
+    script = where / ".venv/bin/needled"
+    script.write_text(f'#!/bin/sh\nexec {sys.executable} -m needled "$@"\n')
+    script.chmod(0o755)
+    for name in ("urdf", "static"):
+        (where / name).symlink_to(REPO / name)
+    return where
+
+
+@pytest.fixture(scope="module")
+def staged(tmp_path_factory: pytest.TempPathFactory, prefix: Path) -> Path:
     root = tmp_path_factory.mktemp("root")
-    # PREFIX is this checkout, so ExecStart names a needled that exists for verify.
     run = subprocess.run(
-        ["make", "-s", "install", f"DESTDIR={root}", f"PREFIX={REPO}"],
+        ["make", "-s", "install", f"DESTDIR={root}", f"PREFIX={prefix}"],
         cwd=REPO,
         capture_output=True,
         text=True,
@@ -34,10 +47,10 @@ def staged(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return root
 
 
-def test_the_unit_passes_systemd_analyze_verify(staged: Path) -> None:
+def test_the_unit_passes_systemd_analyze_verify(staged: Path, prefix: Path) -> None:
     units = staged / "etc/systemd/system"
     unit = (units / "needled.service").read_text()
-    assert "@PREFIX@" not in unit and f"ExecStart={REPO}/.venv/bin/needled run" in unit
+    assert "@PREFIX@" not in unit and f"ExecStart={prefix}/.venv/bin/needled run" in unit
     for key in ("LimitNOFILE=", "OnFailure=needled-failed.service", "ProtectHome=true"):
         assert key in unit, key
     for key in ("PrivateTmp=true", "DevicePolicy=closed", "RestrictAddressFamilies="):
@@ -92,12 +105,12 @@ def test_udev_gives_the_mcu_the_name_the_config_uses(staged: Path) -> None:
     assert any(r.get("ATTRS{idVendor}") == "8086" for r in rules)  # the RealSense
 
 
-def test_the_installed_config_is_for_the_hardware(staged: Path) -> None:
+def test_the_installed_config_is_for_the_hardware(staged: Path, prefix: Path) -> None:
     path = staged / "etc/needled/config.toml"
     cfg, _ = config.load(path)
     assert not cfg.sim.enabled
     assert cfg.journal.path == Path("/var/lib/needled/journal.sqlite3")
-    assert tomllib.loads(path.read_text())["kinematics"]["urdf_path"].startswith(str(REPO))
+    assert tomllib.loads(path.read_text())["kinematics"]["urdf_path"].startswith(str(prefix))
     problems = {p.key for p in preflight.check(cfg, path, probe_ports=False)}
     # Only what this machine lacks: the MCU (and pyrealsense2 unless installed).
     assert "motion.port" in problems
