@@ -45,13 +45,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--config", default=None)
     ap.add_argument("--frames", type=int, default=90, help="frames to record")
     ap.add_argument("--timeout-s", type=float, default=30.0, help="give up after this long")
+    ap.add_argument(
+        "--png-compression",
+        type=int,
+        default=3,
+        choices=range(10),
+        metavar="0-9",
+        help="zlib level of the lossless PNGs (default 3; 0 fastest and largest)",
+    )
     args = ap.parse_args(argv)
     try:
         cfg, path = config.load(args.config)
     except config.ConfigError as exc:
         print(f"needled record: {exc}", file=sys.stderr)
         return 2
-    recorder = Recorder(args.out, "sim" if cfg.sim.enabled else cfg.vision.camera.type)
+    recorder = Recorder(
+        args.out, "sim" if cfg.sim.enabled else cfg.vision.camera.type, args.png_compression
+    )
     if (recorder.folder / "frames.jsonl").exists():
         print(f"needled record: {args.out} already holds a recording", file=sys.stderr)
         return 2
@@ -68,7 +78,11 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         cam.close()
         _switch_off(cfg, path.parent, device)
-    print(f"recorded {n} frames to {args.out} (camera {cam_cfg.type}, status {cam.status.value})")
+    per_frame_mb = recorder.bytes_written / max(n, 1) / 1e6
+    print(
+        f"recorded {n} frames to {args.out} ({per_frame_mb:.2f} MB a frame; camera"
+        f" {cam_cfg.type}, status {cam.status.value})"
+    )
     return 0 if n == args.frames else 1
 
 

@@ -153,21 +153,29 @@ def test_a_frame_overwritten_while_copied_is_never_returned(tmp_path) -> None:
 
 def test_record_then_replay_gives_the_same_frames(tmp_path, renderer_factory) -> None:
     r = renderer_factory()
-    frames = [r.render(k / 30.0, lambda t: {}, k) for k in range(3)]
-    with Recorder(tmp_path / "rec", "sim") as rec:
-        for f in frames:
-            rec.write(f)
-    src = ReplaySource(tmp_path / "rec", loop=False)
-    src.open()
-    assert src.intrinsics == frames[0].intrinsics
-    for f in frames:
-        g = src.read(1.0)
-        assert g is not None and g.seq == f.seq
-        assert np.array_equal(g.colour_bgr, f.colour_bgr)
-        assert np.array_equal(g.depth, f.depth)
-    assert src.read(0.01) is None
-    with pytest.raises(FileExistsError), Recorder(tmp_path / "rec", "sim"):
+    frames = [r.render(k / 30.0, lambda t: {}, k) for k in range(6)]
+    sizes = {}
+    for level in (0, 6):
+        folder = tmp_path / f"rec{level}"
+        # Encoded on worker threads, at most 2 waiting: the index keeps the frames' order.
+        with Recorder(folder, "sim", png_compression=level, workers=3, max_pending=2) as rec:
+            for f in frames:
+                rec.write(f)
+        sizes[level] = rec.bytes_written
+        src = ReplaySource(folder, loop=False)
+        src.open()
+        assert src.intrinsics == frames[0].intrinsics
+        for f in frames:  # lossless at any level
+            g = src.read(1.0)
+            assert g is not None and g.seq == f.seq
+            assert np.array_equal(g.colour_bgr, f.colour_bgr)
+            assert np.array_equal(g.depth, f.depth)
+        assert src.read(0.01) is None
+    assert sizes[6] < 0.8 * sizes[0], sizes
+    with pytest.raises(FileExistsError), Recorder(tmp_path / "rec0", "sim"):
         pass
+    with pytest.raises(ValueError, match="not 0-9"):
+        Recorder(tmp_path / "x", "sim", png_compression=10)
 
 
 def test_factory_needs_what_each_type_needs() -> None:
