@@ -225,7 +225,8 @@ def test_run_serves_health_quickly_and_exits_0_on_signal(tmp_path: Path, sig: in
     err = proc.stderr.read()
     assert rc == 0, err
     assert stop_s < 5.0
-    assert "needled ready" in err and "stop requested" in err
+    # "needled ready" may not be logged yet: the announcer polls, /ready answers at once.
+    assert "needled serving" in err and "stop requested" in err
 
 
 @pytest.mark.asyncio
