@@ -364,6 +364,7 @@ class Daemon:
             tokens=self.cfg.auth.tokens,
             # Made absolute from the config file's folder when it was read (config.parse).
             static_dir=self.cfg.api.static_dir,
+            max_concurrent_requests=self.cfg.api.max_concurrent_requests,
             vision=self.vision,
             sim=self.sim.client if self.sim is not None else None,
         )

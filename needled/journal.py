@@ -74,6 +74,18 @@ class JournalStore:
         self._conn: sqlite3.Connection | None = None
         self._sync_full = True
 
+    def open_reader(self) -> None:
+        """A read-only connection to a journal the writer has opened (WAL: it reads every
+        committed record without ever waiting for, or holding up, the writer)."""
+        try:
+            conn = sqlite3.connect(
+                f"file:{self.path}?mode=ro", uri=True, isolation_level=None, check_same_thread=False
+            )
+            conn.execute("SELECT 1 FROM records LIMIT 1").fetchall()
+        except sqlite3.Error as exc:
+            raise JournalError(f"{self.path}: cannot open journal for reading: {exc}") from exc
+        self._conn = conn
+
     def open(self) -> None:
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -195,12 +207,17 @@ class JournalStore:
 
 
 class Journal:
-    """Async journal: all SQLite work happens on one dedicated thread, in submission order."""
+    """Async journal: appends on one dedicated writer thread, in submission order; reads on a
+    thread and connection of their own, so a crowd of readers (panels, planning clients
+    paging the journal) never queues in front of an append that acknowledges a command
+    (a STOP's answer waited up to 1.1 s behind 50 pollers' queries on one thread)."""
 
     def __init__(self, path: Path, on_failure: Callable[[str], None] | None = None) -> None:
         self.path = Path(path)
         self._store = JournalStore(self.path)
+        self._reader = JournalStore(self.path)
         self._executor: ThreadPoolExecutor | None = None
+        self._read_executor: ThreadPoolExecutor | None = None
         self.appended = 0
         # Told (on the loop) when an append fails after one that succeeded: the daemon
         # latches FAULT. Edge-triggered, so the fault's own record failing does not loop.
@@ -209,11 +226,14 @@ class Journal:
 
     async def start(self) -> None:
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="journal")
+        self._read_executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="journal-read")
         try:
             await self._run(self._store.open)
+            await self._read(self._reader.open_reader)
         except BaseException:
-            self._executor.shutdown(wait=False)
-            self._executor = None
+            for ex in (self._executor, self._read_executor):
+                ex.shutdown(wait=False)
+            self._executor = self._read_executor = None
             raise
 
     @property
@@ -224,6 +244,10 @@ class Journal:
     async def stop(self) -> None:
         if self._executor is None:
             return
+        if self._read_executor is not None:
+            await self._read(self._reader.close)
+            self._read_executor.shutdown(wait=True)
+            self._read_executor = None
         await self._run(self._store.close)
         self._executor.shutdown(wait=True)
         self._executor = None
@@ -232,6 +256,11 @@ class Journal:
         if self._executor is None:
             raise JournalError("journal is not started")
         return await asyncio.get_running_loop().run_in_executor(self._executor, fn, *args)
+
+    async def _read(self, fn: Any, *args: Any) -> Any:
+        if self._read_executor is None:
+            raise JournalError("journal is not started")
+        return await asyncio.get_running_loop().run_in_executor(self._read_executor, fn, *args)
 
     async def append(
         self, kind: str, payload: dict[str, Any], source: str = "daemon", durable: bool = True
@@ -247,12 +276,13 @@ class Journal:
         self.appended += 1
         return int(record_id)
 
+    # Reads see every append that has returned (each commits before it returns).
     async def last(self, *kinds: str) -> Record | None:
-        record: Record | None = await self._run(self._store.last, kinds)
+        record: Record | None = await self._read(self._reader.last, kinds)
         return record
 
     async def query(self, **kwargs: Any) -> list[Record]:
-        return list(await self._run(lambda: self._store.query(**kwargs)))
+        return list(await self._read(lambda: self._reader.query(**kwargs)))
 
     async def count(self) -> int:
-        return int(await self._run(self._store.count))
+        return int(await self._read(self._reader.count))

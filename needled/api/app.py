@@ -5,12 +5,9 @@ from __future__ import annotations
 
 import logging
 import math
-import time
-import uuid
-from collections.abc import Awaitable, Callable
 from typing import Any
 
-from fastapi import FastAPI, Request, Response
+from fastapi import FastAPI, Request
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
@@ -19,6 +16,7 @@ from fastapi.staticfiles import StaticFiles
 from needled import __version__
 from needled.api.auth import TokenAuth
 from needled.api.context import ApiContext
+from needled.api.gate import RequestGate
 from needled.api.routes import (
     camera,
     clinical,
@@ -85,35 +83,8 @@ def create_app(ctx: ApiContext) -> FastAPI:
             {"detail": f"motion: {exc}", "state": machine.state.value}, status_code=409
         )
 
-    @app.middleware("http")
-    async def log_requests(
-        request: Request, call_next: Callable[[Request], Awaitable[Response]]
-    ) -> Response:
-        start = time.perf_counter()
-        try:
-            response = await call_next(request)
-        except Exception:
-            error_id = uuid.uuid4().hex[:12]
-            log.exception(
-                "request failed",
-                extra={"method": request.method, "path": request.url.path, "error_id": error_id},
-            )
-            response = JSONResponse(
-                {"detail": "internal error", "error_id": error_id}, status_code=500
-            )
-        # Served requests at DEBUG (an open panel polls: ~7,200 INFO lines an hour); a
-        # refused one at INFO: someone tried something. Commands are journaled anyway.
-        log.log(
-            logging.DEBUG if response.status_code < 400 else logging.INFO,
-            "request",
-            extra={
-                "method": request.method,
-                "path": request.url.path,
-                "status": response.status_code,
-                "duration_ms": round((time.perf_counter() - start) * 1000.0, 2),
-            },
-        )
-        return response
+    # Outermost: logs, 500s and the concurrency gate (needled/api/gate.py).
+    app.add_middleware(RequestGate, limit=ctx.max_concurrent_requests)
 
     static = ctx.static_dir
     if static.is_dir():

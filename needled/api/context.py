@@ -55,6 +55,7 @@ class ApiContext:
     static_dir: Path
     vision: VisionComponent | None = None
     sim: SimControl | None = None
+    max_concurrent_requests: int = 8
 
     @property
     def mode(self) -> str:

@@ -15,6 +15,9 @@ class ApiConfig(Section):
     host: str = Field(default="127.0.0.1", min_length=1)
     port: int = Field(default=8470, ge=0, le=65535)
     static_dir: Path = Path("static")
+    # Ordinary requests handled at once; more wait at the door (needled/api/gate.py).
+    # STOP and the event/camera streams never wait.
+    max_concurrent_requests: int = Field(default=8, ge=1, le=256)
 
 
 class TokenConfig(Section):

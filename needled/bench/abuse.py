@@ -7,7 +7,8 @@ moves the robot). From a separate process, as clients on the network would be:
   journal, insertion) as fast as they are answered;
 - in the ``flood`` phase, also ``igtl_connections`` (default 1,100) OpenIGTLink connections
   opened and held idle (the server keeps its ``[igtl] max_connections`` and closes the rest);
-- throughout, a STOP (POST /api/v1/stop, no token) every 0.5 s, timed to its answer, then a
+- throughout, from a process of its own (so its timing is the daemon's, not a busy client
+  loop's), a STOP (POST /api/v1/stop, no token) every 0.5 s, timed to its answer, then a
   reset by the clinician's token.
 
 Figures per phase: REST STOP latency (p50, p99, max), the event loop's lag (every sample,
@@ -41,9 +42,13 @@ CLINICIAN = {"Authorization": "Bearer clinician-dev"}
 STOP_EVERY_S = 0.5
 
 
-def abuse_config(seed: int, folder: Path) -> config.Config:
+def abuse_config(seed: int, folder: Path, max_concurrent: int | None = None) -> config.Config:
     cfg = simrun.bench_config(seed, folder)
-    return cfg.model_copy(update={"igtl": cfg.igtl.model_copy(update={"enabled": True, "port": 0})})
+    api = cfg.api
+    if max_concurrent is not None:
+        api = api.model_copy(update={"max_concurrent_requests": max_concurrent})
+    igtl = cfg.igtl.model_copy(update={"enabled": True, "port": 0})
+    return cfg.model_copy(update={"igtl": igtl, "api": api})
 
 
 # ------------------------------------------------------------------- the clients' process
@@ -91,36 +96,42 @@ def _flood(port: int, n: int) -> list[socket.socket]:
     return held
 
 
-async def _clients(spec: dict[str, Any]) -> dict[str, Any]:
+async def _crowd(spec: dict[str, Any]) -> dict[str, Any]:
     stop_at = time.monotonic() + spec["duration_s"]
     held = _flood(spec["igtl_port"], spec["igtl_connections"]) if spec["igtl_connections"] else []
     served = [0, 0]
-    stops_ms: list[float] = []
-    errors: list[str] = []
     t0 = time.monotonic()
     await asyncio.gather(
-        _stopper(spec["base"], stop_at, stops_ms, errors),
-        *(_poller(spec["base"], stop_at, served) for _ in range(spec["rest_clients"])),
+        *(_poller(spec["base"], stop_at, served) for _ in range(spec["rest_clients"]))
     )
-    elapsed_s = time.monotonic() - t0
+    elapsed_s = max(time.monotonic() - t0, 1e-9)
     for s in held:
         s.close()
     return {
         "requests_per_s": round(served[0] / elapsed_s, 1),
         "request_errors": served[1],
-        "stops_ms": stops_ms,
-        "stop_errors": errors[:10],
         "igtl_connections_opened": len(held),
     }
 
 
-def _client_process(spec: dict[str, Any], out: Any) -> None:
+async def _stops(spec: dict[str, Any]) -> dict[str, Any]:
+    # Starts a moment after the crowd and ends before it: every STOP meets the full load.
+    await asyncio.sleep(1.0)
+    stops_ms: list[float] = []
+    errors: list[str] = []
+    await _stopper(spec["base"], time.monotonic() + spec["duration_s"] - 2.0, stops_ms, errors)
+    return {"stops_ms": stops_ms, "stop_errors": errors[:10]}
+
+
+def _client_process(role: str, spec: dict[str, Any], out: Any) -> None:
+    """One client process: the crowd (its pollers, its flood), or the one who presses STOP
+    (alone in its process, so its timing is the daemon's answer, not its own loop's)."""
     import resource
 
     # The attacker's own descriptors must not be what limits the flood.
     _soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
     resource.setrlimit(resource.RLIMIT_NOFILE, (min(hard, 8192), hard))
-    out.put(asyncio.run(_clients(spec)))
+    out.put((role, asyncio.run(_crowd(spec) if role == "crowd" else _stops(spec))))
 
 
 # ------------------------------------------------------------------- the daemon's side
@@ -138,13 +149,21 @@ async def _phase(d: Daemon, name: str, args: argparse.Namespace) -> dict[str, An
     refused0, faults0 = d.igtl.refused, len(d.faults)
     ctx = mp.get_context("spawn")
     queue = ctx.Queue()
-    proc = ctx.Process(target=_client_process, args=(spec, queue), daemon=True)
-    proc.start()
+    procs = [
+        ctx.Process(target=_client_process, args=(role, spec, queue), daemon=True)
+        for role in ("crowd", "stop")
+    ]
+    for p in procs:
+        p.start()
+    res: dict[str, Any] = {}
     try:
-        res = await asyncio.to_thread(queue.get, True, args.duration_s + 120.0)
+        for _ in procs:
+            _role, part = await asyncio.to_thread(queue.get, True, args.duration_s + 120.0)
+            res.update(part)
     finally:
         lag_task.cancel()
-        await asyncio.to_thread(proc.join, 10.0)
+        for p in procs:
+            await asyncio.to_thread(p.join, 10.0)
     stops = res.pop("stops_ms")
     faults = [f"{f.source}: {f.reason}" for f in d.faults[faults0:]]
     return {
@@ -172,7 +191,7 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
     simrun.quiet()
     out: dict[str, Any] = {"phases": {}, "failures": []}
     with simrun.temp_dir() as tmp:
-        d = Daemon(abuse_config(args.seed, Path(tmp)))
+        d = Daemon(abuse_config(args.seed, Path(tmp), args.max_concurrent_requests))
         await d.start()
         try:
             async with asyncio.timeout(60.0):
@@ -193,8 +212,9 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
         "igtl_connections": args.igtl_connections,
         "duration_s": args.duration_s,
         "stop_every_s": STOP_EVERY_S,
+        "max_concurrent_requests": d.cfg.api.max_concurrent_requests,
         "cpus": os.cpu_count(),
-        "clients": "one separate process (spawned): asyncio + httpx",
+        "clients": "the crowd in one spawned process, STOP in another (asyncio + httpx)",
     }
     return out
 
@@ -205,6 +225,12 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--igtl-connections", type=int, default=1100)
     ap.add_argument("--duration-s", type=float, default=20.0)
     ap.add_argument("--seed", type=int, default=5000)
+    ap.add_argument(
+        "--max-concurrent-requests",
+        type=int,
+        default=None,
+        help="[api] max_concurrent_requests for this run (default: the config's)",
+    )
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     out = asyncio.run(_main(args))

@@ -117,3 +117,33 @@ def test_acknowledged_records_survive_sigkill(tmp_path: Path) -> None:
     assert set(acked) <= present
     assert acked == list(range(1, len(acked) + 1))  # acknowledged in order, no gaps
     store.close()
+
+
+@pytest.mark.asyncio
+async def test_an_append_does_not_queue_behind_readers(tmp_path: Path) -> None:
+    """Reads have their own thread and connection: an append (a STOP's acknowledgement)
+    issued behind 40 page reads completes before most of them, and they all see it."""
+    import asyncio
+
+    j = Journal(tmp_path / "j.sqlite3")
+    await j.start()
+    try:
+        for i in range(300):
+            await j.append("command.test", {"i": i, "pad": "x" * 300}, durable=False)
+        done: list[str] = []
+
+        async def read(k: int) -> None:
+            await j.query(limit=1000)
+            done.append(f"read{k}")
+
+        async def write() -> None:
+            await j.append("stop.request", {"interface": "test"})
+            done.append("append")
+
+        reads = [asyncio.create_task(read(k)) for k in range(40)]
+        await asyncio.sleep(0)  # the reads are submitted first
+        await asyncio.gather(write(), *reads)
+        assert done.index("append") < 20, done  # was 40: after every read, on one thread
+        assert (await j.last("stop.request")) is not None
+    finally:
+        await j.stop()
