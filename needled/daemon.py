@@ -142,7 +142,6 @@ class Daemon:
         self._start_monotonic_s = time.monotonic()
         self._stop_requested = asyncio.Event()
         self._previous_sched: realtime.Previous | None = None
-        self.ready_after_s: float | None = None  # since start, once ready
         self.metrics.register(self._collect)
 
     # ----------------------------------------------------------------- lifecycle
@@ -212,9 +211,9 @@ class Daemon:
             log.error("needled not ready", extra={"missing": why})
             self.notifier.notify(f"READY=1\nSTATUS=not ready: {why}")
             return
-        self.ready_after_s = round(time.monotonic() - self._start_monotonic_s, 3)
+        after_s = round(time.monotonic() - self._start_monotonic_s, 3)
         self.notifier.notify("READY=1\nSTATUS=ready")
-        log.info("needled ready", extra={"after_s": self.ready_after_s, "state": self.state})
+        log.info("needled ready", extra={"after_s": after_s, "state": self.state})
 
     async def _recover(self) -> None:
         """Read where the last run left off; record an unclean stop as such."""

@@ -210,7 +210,7 @@ class Journal:
     """Async journal: appends on one dedicated writer thread, in submission order; reads on a
     thread and connection of their own, so a crowd of readers (panels, planning clients
     paging the journal) never queues in front of an append that acknowledges a command
-    (a STOP's answer waited up to 1.1 s behind 50 pollers' queries on one thread)."""
+    (on one thread, an append sent behind 40 page reads finished after all of them)."""
 
     def __init__(self, path: Path, on_failure: Callable[[str], None] | None = None) -> None:
         self.path = Path(path)
@@ -253,14 +253,10 @@ class Journal:
         self._executor = None
 
     async def _run(self, fn: Any, *args: Any) -> Any:
-        if self._executor is None:
-            raise JournalError("journal is not started")
-        return await asyncio.get_running_loop().run_in_executor(self._executor, fn, *args)
+        return await _on(self._executor, fn, *args)
 
     async def _read(self, fn: Any, *args: Any) -> Any:
-        if self._read_executor is None:
-            raise JournalError("journal is not started")
-        return await asyncio.get_running_loop().run_in_executor(self._read_executor, fn, *args)
+        return await _on(self._read_executor, fn, *args)
 
     async def append(
         self, kind: str, payload: dict[str, Any], source: str = "daemon", durable: bool = True
@@ -286,3 +282,10 @@ class Journal:
 
     async def count(self) -> int:
         return int(await self._read(self._reader.count))
+
+
+async def _on(executor: ThreadPoolExecutor | None, fn: Any, *args: Any) -> Any:
+    """``fn(*args)`` on the journal's ``executor`` (its writer's or its reader's thread)."""
+    if executor is None:
+        raise JournalError("journal is not started")
+    return await asyncio.get_running_loop().run_in_executor(executor, fn, *args)

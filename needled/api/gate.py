@@ -3,10 +3,11 @@
 as a 500 with an id, and at most ``limit`` ordinary requests handled at once.
 
 Why the limit: the daemon's one event loop serves the API, and each await a request makes
-waits a full round of every other request's callbacks. Under 50 clients polling as fast as
-they were answered, a STOP (a dozen awaits: the body, the halt's MCU round trip, the
-journal) took up to 1.4 s to be answered. Ordinary requests now queue at the gate, outside
-the loop's rounds; STOP and the long-lived streams pass it at once.
+waits a round of every other request's callbacks in flight. Ordinary requests beyond the
+limit queue at the gate, outside the loop's rounds; STOP and the long-lived streams pass it
+at once. Measured (``needled bench abuse``, 50 unpaced clients, 2 cores): against no limit,
+loop lag p99 45-51 ms instead of 67-72 and 16 % more requests served; STOP p99 ~100 ms
+either way, a difference within the noise of 20 STOPs.
 """
 
 from __future__ import annotations
@@ -34,7 +35,6 @@ UNGATED = frozenset({"/api/v1/stop", "/api/v1/events", "/api/v1/camera/stream.mj
 class RequestGate:
     def __init__(self, app: ASGIApp, limit: int) -> None:
         self.app = app
-        self.limit = limit
         self._slots = asyncio.Semaphore(limit)
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
