@@ -2,11 +2,15 @@
 robot that its URDF and motor config get wrong, as a versioned file tied to the URDF.
 
 - each marker's offset from its URDF place, in its own frame (mm), with its standard error;
-- each channel's step pitch as a fraction of the configured step, with its standard error.
+- each channel's step pitch as a fraction of the configured step, with its standard error;
+- each actuated joint's origin rotation (its placement on the part before it, which tilts
+  its axis and turns what it carries; for a coupled carriage also its yaw when its two
+  racks sit apart), with its standard error.
 
 Loaded at start (``[kinematics] identification_path``), it changes the model everyone uses:
-vision measures with the identified marker places (and their errors), step planning and the
-workspace use the identified steps. A file made for another URDF (its SHA-256 differs) is
+vision measures with the identified marker places and origins (and their errors), step
+planning and the workspace use the identified steps, and plans are corrected for the origins
+(``kinematics/compensate.py``). A file made for another URDF (its SHA-256 differs) is
 refused: it describes another robot.
 """
 
@@ -45,6 +49,18 @@ class PitchFix:
 
 
 @dataclass(frozen=True)
+class OriginFix:
+    # Rotation vector (rad) that turns the joint's placement: placement * exp(rotation).
+    rotation_rad: tuple[float, float, float]
+    std_rad: tuple[float, float, float]
+
+
+# An origin rotation beyond this is not a printing or assembly error (~2.9 degrees): a file
+# that claims one describes another robot, or a failed fit.
+MAX_ORIGIN_ROTATION_RAD = 0.05
+
+
+@dataclass(frozen=True)
 class Identification:
     version: int
     urdf_sha256: str
@@ -53,6 +69,7 @@ class Identification:
     length_reference: str
     fit: dict[str, Any] = field(default_factory=dict)
     created: str = ""
+    origins: dict[str, OriginFix] = field(default_factory=dict)  # by joint
 
     def summary(self) -> dict[str, Any]:
         """What /status shows."""
@@ -66,6 +83,10 @@ class Identification:
             "marker_offset_max_mm": round(
                 max((math.hypot(*m.offset_mm) for m in self.markers.values()), default=0.0), 3
             ),
+            "origin_rotation_deg": {
+                j: round(math.degrees(math.hypot(*o.rotation_rad)), 4)
+                for j, o in self.origins.items()
+            },
         }
 
     def to_dict(self) -> dict[str, Any]:
@@ -81,6 +102,10 @@ class Identification:
             },
             "pitch_scale": {
                 j: {"scale": p.scale, "std": p.std} for j, p in sorted(self.pitch.items())
+            },
+            "origin_rotations": {
+                j: {"rotation_rad": list(o.rotation_rad), "std_rad": list(o.std_rad)}
+                for j, o in sorted(self.origins.items())
             },
             "fit": self.fit,
         }
@@ -116,6 +141,11 @@ class Identification:
                 str(j): PitchFix(float(p["scale"]), float(p["std"]))
                 for j, p in data["pitch_scale"].items()
             }
+            # Files from before origins were identified have none: the URDF's origins.
+            origins = {
+                str(j): OriginFix(_three(o["rotation_rad"]), _three(o["std_rad"]))
+                for j, o in data.get("origin_rotations", {}).items()
+            }
             version = int(data["version"])
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise IdentificationFileError(f"{path}: malformed: {exc!r}") from None
@@ -129,6 +159,13 @@ class Identification:
                 raise IdentificationFileError(
                     f"{path}: marker {n} offset {m.offset_mm} mm is implausible"
                 )
+        for j, o in origins.items():
+            if not all(math.isfinite(v) for v in o.rotation_rad) or (
+                math.hypot(*o.rotation_rad) > MAX_ORIGIN_ROTATION_RAD
+            ):
+                raise IdentificationFileError(
+                    f"{path}: origin rotation of {j} = {o.rotation_rad} rad is implausible"
+                )
         return cls(
             version,
             digest,
@@ -137,6 +174,7 @@ class Identification:
             str(data.get("length_reference", "")),
             dict(data.get("fit", {})),
             str(data.get("created", "")),
+            origins,
         )
 
 

@@ -51,6 +51,9 @@ class FitResult:
     offsets_std_mm: dict[str, NDArray[np.float64]]
     pitch_scale: dict[str, float]  # by joint
     pitch_std: dict[str, float]
+    # Each actuated joint's placement rotation (rotation vector, rad), by joint.
+    origin_rotations_rad: dict[str, NDArray[np.float64]]
+    origin_std_rad: dict[str, NDArray[np.float64]]
     zero_counts: dict[int, float]
     camera_scale: float
     residual_rms_mm: float
@@ -263,6 +266,14 @@ class IdentificationFit:
             },
             pitch_std={
                 joint_of[c]: float(std[lay.i_pitch + k]) for k, c in enumerate(lay.channels)
+            },
+            origin_rotations_rad={
+                joint_of[c]: x[lay.i_tilt + 3 * k : lay.i_tilt + 3 * k + 3].copy()
+                for k, c in enumerate(lay.channels)
+            },
+            origin_std_rad={
+                joint_of[c]: std[lay.i_tilt + 3 * k : lay.i_tilt + 3 * k + 3].copy()
+                for k, c in enumerate(lay.channels)
             },
             zero_counts={c: float(x[lay.i_zero + k]) for k, c in enumerate(lay.channels)},
             camera_scale=float(x[lay.i_scale]) if lay.free_scale else 1.0,

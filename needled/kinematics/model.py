@@ -85,6 +85,10 @@ class RobotModel:
         # and how well each marker's place is known (mm, 1 sigma).
         self.marker_offsets_m: dict[str, np.ndarray] = {}
         self.marker_sigma_mm: dict[str, float] = {}
+        # The actuated joints' identified origin rotations (rotation vectors, rad) and the
+        # model as the URDF gives it (the closed form's design: it needs parallel axes).
+        self.origin_rotations_rad: dict[str, np.ndarray] = {}
+        self.design: RobotModel = self
         self.joints: dict[str, JointInfo] = {}
         for jid in range(1, model.njoints):
             jm = model.joints[jid]
@@ -122,8 +126,26 @@ class RobotModel:
         return cls(path, model, collision, visual, markers)
 
     def identified(self, ident: Any) -> RobotModel:
-        """This model with an identification's marker places (same kinematics)."""
+        """This model with an identification's marker places and origin rotations: each
+        rotated joint's placement on its parent becomes ``placement * exp(rotation)`` (what
+        the fit rotated), so everything it carries (markers, guides, collision shapes)
+        turns with it. ``design`` stays the URDF as given."""
         out = copy.copy(self)
+        origins = {
+            j: np.asarray(o.rotation_rad, dtype=float)
+            for j, o in getattr(ident, "origins", {}).items()
+            if j in self.joints
+        }
+        if origins:
+            model = pin.Model(self.model)
+            for j, r in origins.items():
+                jid = model.getJointId(j)
+                model.jointPlacements[jid] = model.jointPlacements[jid] * pin.SE3(
+                    pin.exp3(r), np.zeros(3)
+                )
+            out.model = model
+            out._data = model.createData()
+        out.origin_rotations_rad = origins
         out.marker_offsets_m = {
             n: np.asarray(m.offset_mm, dtype=float) / 1000.0
             for n, m in ident.markers.items()

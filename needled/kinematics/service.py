@@ -14,6 +14,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, TypeVar
 
+from needled.kinematics.compensate import CompensatedPlanner
 from needled.kinematics.geometry import UnsupportedGeometry
 from needled.kinematics.identified import Identification, with_identified_steps
 from needled.kinematics.ik import ClosedFormIK, IkResult, PointMm
@@ -26,6 +27,8 @@ from needled.kinematics.targetonly import TargetOnlyPlanner
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
+# The design's planner, or it corrected for an identified robot (same interface).
+Planner = StepPlanner | CompensatedPlanner
 
 
 def resolve_urdf(cfg: KinematicsConfig, base_dir: Path | None) -> Path:
@@ -52,7 +55,7 @@ class Kinematics:
         self.model: RobotModel | None = None
         self.ik: ClosedFormIK | None = None
         self.steps: StepModel | None = None
-        self.planner: StepPlanner | None = None
+        self.planner: Planner | None = None
         self.numeric: NumericalIK | None = None
         self.closed_form_unsupported = ""
         self.identification: Identification | None = None
@@ -79,7 +82,16 @@ class Kinematics:
         if self.ik is None:
             raise RuntimeError("kinematics component not started")
         self.steps = steps
-        self.planner = StepPlanner(self.ik, steps, TargetOnlyPlanner(self.ik))
+        self.planner = self._planner(self.ik, steps)
+
+    def _planner(self, ik: ClosedFormIK, steps: StepModel) -> Planner:
+        """The design's step planner, corrected for the identified origins when there are
+        some (the closed form covers the design, not its turned joints)."""
+        planner = StepPlanner(ik, steps, TargetOnlyPlanner(ik))
+        model = self.model
+        if model is None or not model.origin_rotations_rad:
+            return planner
+        return CompensatedPlanner(planner, model)
 
     def build(self) -> None:
         """Load the model now, in this thread (a process that plans nothing: the simulator)."""
@@ -106,20 +118,21 @@ class Kinematics:
         self.model, self.steps = model, steps
         self.numeric = NumericalIK(model, self.cfg)
         try:
-            ik = ClosedFormIK(model, self.cfg)
+            # The closed form on the design; the identified model corrects its plans.
+            ik = ClosedFormIK(model.design, self.cfg)
         except UnsupportedGeometry as exc:
             # A design outside the closed form's family: only the numerical solver applies.
             self.closed_form_unsupported = str(exc)
             return
         self.ik = ik
-        self.planner = StepPlanner(ik, steps, TargetOnlyPlanner(ik))
+        self.planner = self._planner(ik, steps)
 
     async def _run(self, fn: Any, *args: Any) -> Any:
         if self._pool is None:
             raise RuntimeError("kinematics component not started")
         return await asyncio.get_running_loop().run_in_executor(self._pool, fn, *args)
 
-    def _ready(self) -> StepPlanner:
+    def _ready(self) -> Planner:
         if self.planner is None:
             if self.closed_form_unsupported:
                 raise RuntimeError(

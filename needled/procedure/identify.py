@@ -26,6 +26,7 @@ from needled import realtime
 from needled.kinematics.identified import (
     Identification,
     MarkerFix,
+    OriginFix,
     PitchFix,
     next_version,
     urdf_sha256,
@@ -197,6 +198,12 @@ class IdentificationRunner:
                 for n in r.offsets_mm
             },
             pitch={j: PitchFix(r.pitch_scale[j], r.pitch_std[j]) for j in r.pitch_scale},
+            # The marker offsets were fitted with these rotations: one without the other
+            # misplaces the markers by 0.2-0.3 mm RMS (two robots, seeds 3000-3001).
+            origins={
+                j: OriginFix(_three(r.origin_rotations_rad[j]), _three(r.origin_std_rad[j]))
+                for j in r.origin_rotations_rad
+            },
             length_reference=reference,
             fit={
                 "stops": len(stops),
