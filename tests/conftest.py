@@ -42,10 +42,14 @@ def exact_config(full_config: config.Config) -> config.Config:
     build = full_config.sim.build.model_copy(update={"enabled": False})
     # ... and the daemon knows its model is exact (no placement error to weigh in).
     measure = full_config.vision.measure.model_copy(update={"marker_position_sigma_mm": 0.0})
+    # A robot built exactly has no carriage to skew: squaring its coupled pairs in their end
+    # stops (10-20 s a calibration) buys nothing. It is tested in test_squaring.py.
+    procedure = full_config.procedure.model_copy(update={"square_overdrive_steps": 0})
     return full_config.model_copy(
         update={
             "sim": full_config.sim.model_copy(update={"build": build}),
             "vision": full_config.vision.model_copy(update={"measure": measure}),
+            "procedure": procedure,
         }
     )
 

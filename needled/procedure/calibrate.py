@@ -4,6 +4,10 @@ The motors have no encoder; the MCU counts steps from wherever the robot powered
 each group of joints, in the configured order (the thesis's: rotation; top side with
 middle; bottom side), calibration:
 
+0. first squares each coupled pair: two motors on one valve pair power up a few steps
+   apart and skew their carriage (a fixed ~1 mm on the camera's reading of the joint), so
+   the pair is driven past its travel into the nearer end stop, where each motor stops on
+   its own, and back (``square_overdrive_steps``);
 1. reads the joint from the camera and steps towards its zero, coarsely, until within
    1.5 steps;
 2. estimates the zero count ``z`` (fractional: the rack's teeth need not sit on the joint's
@@ -232,8 +236,33 @@ class Calibrator:
                     "calibration stopped with the robot holding"
                 )
 
+    async def _square(self) -> None:
+        """Drive every coupled pair into its nearer end stop and back (see the module's
+        docstring). Where the stop is comes from the camera's reading of the joint against
+        the configured travel, so the overdrive also covers the reading's error."""
+        over = self._cfg.square_overdrive_steps
+        pairs = [j for j, c in self._channel.items() if len(self._steps.channels[c].motors) > 1]
+        if over <= 0 or not pairs:
+            return
+        est = await self._zero_estimates(pairs, self._cfg.coarse_frames)
+        counts = self._counts()
+        implausible = self._implausible(est, counts)
+        if implausible:
+            raise CalibrationError("cannot square the coupled pairs: " + "; ".join(implausible))
+        out: dict[int, int] = {}
+        for j, (z, _) in est.items():
+            c = self._channel[j]
+            zero = self._steps.channels[c].zero_offset_steps
+            lo, hi = (n - zero for n in self._steps.channel_limits_steps[c])
+            seen = counts[c] - z  # steps from the joint's zero, in count direction
+            up, down = hi - seen, seen - lo
+            out[c] = counts[c] + round(up + over if up <= down else -(down + over))
+        await self._move(out)
+        await self._move({c: counts[c] for c in out})
+
     async def run(self, clock_s: float) -> CalibrationResult:
         """Zero every group in order; ``clock_s`` is the loop time at the start."""
+        await self._square()
         zeros: dict[str, JointZero] = {}
         for group in self._cfg.calibration_order:
             zeros.update(await self._group(list(group)))

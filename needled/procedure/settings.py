@@ -43,6 +43,11 @@ class ProcedureConfig(Section):
     verify_tolerance_steps: float = Field(default=0.5, gt=0.0, le=5.0)
     # A group whose verification fails (a lost step) is zeroed again, up to this many times.
     verify_attempts: int = Field(default=3, ge=1, le=10)
+    # Before zeroing, each coupled pair (two motors on one valve pair) is driven this many
+    # steps past the end of its travel, into its mechanical end stop, and back: each motor
+    # stops there on its own, so the pair starts square (motors that powered up apart skew
+    # their carriage, which the camera reads as up to ~1 mm on the joint). 0 = never.
+    square_overdrive_steps: int = Field(default=6, ge=0, le=30)
     # Positioning: a channel this far (steps) from where the camera says it is has lost
     # steps; it is corrected up to max_corrections times, then the move FAULTs.
     lost_step_tolerance_steps: float = Field(default=0.5, gt=0.0, le=5.0)

@@ -54,3 +54,27 @@ async def test_an_impossible_reading_is_measured_again_never_moved_on(steps: Ste
     with pytest.raises(CalibrationError, match="Joint_3_1 reads"):
         await _calibrator(robot).run(0.0)
     assert all(3 not in m for m in robot.moves)
+
+
+@pytest.mark.asyncio
+async def test_coupled_pairs_are_driven_into_the_nearer_end_stop_and_back(
+    steps: StepModel,
+) -> None:
+    # Channel 1 powered up 20 steps above its zero (nearer its upper end), channel 2 30
+    # below (nearer its lower end); the others are single motors and are not squared.
+    robot = FakeRobot(steps, {1: 20.0, 2: -30.0})
+    cfg = ProcedureConfig()
+    await Calibrator(robot, robot, robot.steps, cfg, frozenset({"Joint_0"})).run(0.0)  # type: ignore[arg-type]
+    over = cfg.square_overdrive_steps
+    hi1 = steps.channel_limits_steps[1][1]
+    lo2 = steps.channel_limits_steps[2][0]
+    # First move: both pairs at once, each past its nearer end by the overdrive (from the
+    # camera's reading: the MCU counts from 0 at power-up); then back where they were.
+    assert robot.moves[0] == {1: hi1 - 20 + over, 2: lo2 + 30 - over}
+    assert robot.moves[1] == {1: 0, 2: 0}
+    assert all(0 not in m and 3 not in m for m in robot.moves[:2])
+    # Off: the first move is the rotation's coarse approach.
+    robot = FakeRobot(steps, {1: 20.0, 2: -30.0, 0: 5.0})
+    off = cfg.model_copy(update={"square_overdrive_steps": 0})
+    await Calibrator(robot, robot, robot.steps, off, frozenset({"Joint_0"})).run(0.0)  # type: ignore[arg-type]
+    assert set(robot.moves[0]) == {0}
