@@ -41,13 +41,14 @@ async def _run(
         result = d.service.calibration
         assert result is not None
         # Thesis policy on the same run: the zero is the whole step nearest the camera's
-        # zero reading, so its error is the true zero's distance to that whole step.
+        # zero reading (the fraction of a step the host keeps is dropped), so its error is
+        # ours plus that fraction.
         steps = d.service.controller.steps
         baseline = {}
         for joint, z in result.zeros.items():
             spec = steps.channels[z.channel]
-            exact_zero_count = spec.zero_offset_steps - errors[joint] / (spec.sign * spec.step)
-            baseline[joint] = (round(exact_zero_count) - exact_zero_count) * spec.step
+            kept = spec.zero_offset_steps - round(spec.zero_offset_steps)
+            baseline[joint] = errors[joint] + spec.sign * spec.step * kept
         return {
             "seed": seed,
             "errors": errors,
