@@ -299,6 +299,14 @@ class MotionController:
         self.calibrated = False
         self.position_lost = True
 
+    async def release_limits(self) -> None:
+        """Calibration is about to drive past the travel, into the end stops, where motors
+        lose steps: the counts stop vouching for the position (as before any calibration),
+        and the MCU gets the window it allows before one (one full travel either side)."""
+        self._refuse_if_latched()
+        self.forget_position()
+        await self._send_limits()
+
     async def reset_fault(self) -> None:
         """Clinician reset: clear latched faults here and on the MCU (position stays lost)."""
         await self._send("CLEAR_FAULTS")

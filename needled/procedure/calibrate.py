@@ -244,6 +244,9 @@ class Calibrator:
         pairs = [j for j, c in self._channel.items() if len(self._steps.channels[c].motors) > 1]
         if over <= 0 or not pairs:
             return
+        # A calibrated robot (calibrated again) has the travel as its limits: the stops lie
+        # beyond them, and once there the counts no longer say where the motors are.
+        await self._ctl.release_limits()
         est = await self._zero_estimates(pairs, self._cfg.coarse_frames)
         counts = self._counts()
         implausible = self._implausible(est, counts)

@@ -71,3 +71,8 @@ async def test_calibration_leaves_every_coupled_pair_square(daemon: Daemon) -> N
     errors = await simrun.calibration_errors(d)
     for c in pairs:
         assert abs(errors[d.service.controller.steps.channels[c].joint]) < 2e-3
+    # Calibrated again from READY: the travel limits the MCU holds then are released for
+    # the end stops (they were refused: OUT_OF_RANGE), and the position is not trusted
+    # from the first step into a stop.
+    await simrun.calibrate(d)
+    assert d.service.calibration is not None and d.service.controller.calibrated

@@ -21,6 +21,7 @@ class FakeRobot:
         self.camera: Callable[[str, float], float] = lambda joint, seen: seen
         self.moves: list[dict[int, int]] = []
         self.declared: list[dict[int, int]] = []
+        self.released = 0  # calls of release_limits (before squaring a coupled pair)
 
     # the controller's interface
     @property
@@ -32,6 +33,9 @@ class FakeRobot:
         for c, t in targets.items():
             self.true[c] += t - self.counts[c]
             self.counts[c] = t
+
+    async def release_limits(self) -> None:
+        self.released += 1
 
     async def declare_position(
         self, counts: dict[int, int], step_model: StepModel | None = None

@@ -73,8 +73,9 @@ async def test_coupled_pairs_are_driven_into_the_nearer_end_stop_and_back(
     assert robot.moves[0] == {1: hi1 - 20 + over, 2: lo2 + 30 - over}
     assert robot.moves[1] == {1: 0, 2: 0}
     assert all(0 not in m and 3 not in m for m in robot.moves[:2])
+    assert robot.released == 1  # the travel limits released first: the stops lie beyond
     # Off: the first move is the rotation's coarse approach.
     robot = FakeRobot(steps, {1: 20.0, 2: -30.0, 0: 5.0})
     off = cfg.model_copy(update={"square_overdrive_steps": 0})
     await Calibrator(robot, robot, robot.steps, off, frozenset({"Joint_0"})).run(0.0)  # type: ignore[arg-type]
-    assert set(robot.moves[0]) == {0}
+    assert set(robot.moves[0]) == {0} and robot.released == 0
