@@ -115,7 +115,7 @@ static void test_cobs_crc(int iters) {
  * never execute a frame it was not sent, never execute one twice, and never crash. */
 static void test_fuzz(int iters) {
     static struct Core c;
-    core_init(&c, RESET_POWER_ON);
+    core_init(&c, RESET_POWER_ON, 1);
     identify(&c, 100);
     static struct Out out[64];
     drain(&c, out, 64);
@@ -173,13 +173,24 @@ static void test_rules(void) {
     static struct Core c;
     static struct Out out[64];
     uint8_t w[64];
-    core_init(&c, RESET_POWER_ON);
+    core_init(&c, RESET_POWER_ON, 1);
     struct msg_move_t mv = {0, 3, 800};
     feed(&c, w, frame(MSG_MOVE, 5, &mv, sizeof mv, w, NULL));
     int k = drain(&c, out, 64);
     CHECK(k == 1 && out[0].type == MSG_NAK && answer(out, k)->body[1] == ERR_NOT_IDENTIFIED, "no session");
     identify(&c, 10);
-    drain(&c, out, 64);
+    k = drain(&c, out, 64);
+    {
+        struct msg_identify_reply_t r;
+        memcpy(&r, answer(out, k)->body, sizeof r);
+        CHECK(answer(out, k)->type == MSG_IDENTIFY_REPLY && r.boot_id == 1, "boot id reported");
+    }
+    /* The IDENTIFY's own seq is taken: a command with it is stale, never executed. */
+    feed(&c, w, frame(MSG_MOVE, 10, &mv, sizeof mv, w, NULL));
+    k = drain(&c, out, 64);
+    CHECK(answer(out, k)->type == MSG_NAK && answer(out, k)->body[1] == ERR_STALE_SEQ &&
+              c.cmd_count == 0,
+          "seq of the IDENTIFY");
     uint16_t n = frame(MSG_MOVE, 11, &mv, sizeof mv, w, NULL);
     feed(&c, w, n);
     feed(&c, w, n); /* duplicate */
@@ -196,6 +207,30 @@ static void test_rules(void) {
     feed(&c, w, frame(0x55, 13, &mv, sizeof mv, w, NULL));
     k = drain(&c, out, 64);
     CHECK(answer(out, k)->type == MSG_NAK && answer(out, k)->body[1] == ERR_UNKNOWN_MESSAGE, "unknown");
+    /* Intact frames of 48 and 49 bytes: the longest a frame may be is answered (BAD_LENGTH
+     * for a MOVE), one byte longer is dropped and counted, never answered. */
+    for (uint16_t len = PROTO_MAX_FRAME_BYTES; len <= PROTO_MAX_FRAME_BYTES + 1; len++) {
+        uint8_t raw[PROTO_MAX_FRAME_BYTES + 1] = {MSG_MOVE, 13, 0};
+        uint16_t crc = core_crc16(raw, (uint16_t)(len - 2), 0xFFFF);
+        raw[len - 2] = (uint8_t)crc;
+        raw[len - 1] = (uint8_t)(crc >> 8);
+        uint8_t wire[64];
+        uint16_t m = core_cobs_encode(raw, len, wire);
+        wire[m++] = 0;
+        uint16_t errors = c.rx_errors;
+        feed(&c, wire, m);
+        k = drain(&c, out, 64);
+        if (len == PROTO_MAX_FRAME_BYTES)
+            CHECK(answer(out, k)->type == MSG_NAK && answer(out, k)->body[1] == ERR_BAD_LENGTH,
+                  "48-byte frame answered");
+        else
+            CHECK(answer(out, k)->type == 0xFF && c.rx_errors == errors + 1, "49-byte frame dropped");
+    }
+    /* A STOP is never refused: mask bits 4-7 (no such channels) are ignored. */
+    struct msg_stop_t high = {0xF0};
+    feed(&c, w, frame(MSG_STOP, 13, &high, sizeof high, w, NULL));
+    k = drain(&c, out, 64);
+    CHECK(answer(out, k)->type == MSG_ACK, "STOP with bits 4-7 acknowledged");
     /* 3 steps at 8 steps/s: the first at once, then every 125 ms. Gray code, one valve
      * changing per step. */
     uint8_t prev = core_valves(&c);

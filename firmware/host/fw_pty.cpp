@@ -33,7 +33,9 @@ int main(void) {
     fflush(stdout);
 
     static struct Core core;
-    core_init(&core, RESET_POWER_ON);
+    /* The AVR build's EEPROM boot counter, kept here for this process's lifetime. */
+    uint16_t boot_id = 1;
+    core_init(&core, RESET_POWER_ON, boot_id);
     uint32_t t0 = now_ms(), done = 0;
     int estop = 0;
     uint8_t valves = core_valves(&core);
@@ -58,7 +60,7 @@ int main(void) {
                 if (!strcmp(line, "estop 1")) estop = 1;
                 else if (!strcmp(line, "estop 0")) estop = 0;
                 else if (!strcmp(line, "reset")) {
-                    core_init(&core, RESET_EXTERNAL);
+                    core_init(&core, RESET_EXTERNAL, ++boot_id);
                     t0 = now_ms();
                     done = 0;
                 } else if (!strcmp(line, "quit")) return 0;

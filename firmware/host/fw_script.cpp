@@ -3,7 +3,7 @@
  * so a run is a pure function of its script.
  *
  * stdin, one command per line:
- *   init <reset_cause>            core_init
+ *   init <reset_cause> <boot_id>  core_init
  *   rx <hex bytes>                core_rx_byte for each byte
  *   ticks <from_ms> <to_ms> <e>   core_tick for every ms from..to, e-stop level e
  * stdout, after each command: "v <ms> <valves hex>" for every valve change during it, then
@@ -45,11 +45,13 @@ static int hexval(char c) {
 
 int main(void) {
     static char line[1 << 16];
-    core_init(&core, RESET_POWER_ON);
+    core_init(&core, RESET_POWER_ON, 0);
     while (fgets(line, sizeof line, stdin)) {
         if (!strncmp(line, "init ", 5)) {
             n_sent = 0; /* a reset loses what the UART had not sent */
-            core_init(&core, (uint8_t)strtoul(line + 5, NULL, 0));
+            char *end;
+            uint8_t cause = (uint8_t)strtoul(line + 5, &end, 0);
+            core_init(&core, cause, (uint16_t)strtoul(end, NULL, 0));
         } else if (!strncmp(line, "rx ", 3)) {
             for (const char *p = line + 3; hexval(p[0]) >= 0 && hexval(p[1]) >= 0; p += 2)
                 core_rx_byte(&core, (uint8_t)(hexval(p[0]) * 16 + hexval(p[1])));

@@ -112,6 +112,8 @@ static void send_state(struct Core *c) {
         s.position_steps[i] = c->ch[i].position;
         s.target_steps[i] = c->ch[i].target;
     }
+    s.boot_id = c->boot_id;
+    s.tx_dropped = c->tx_dropped;
     tx_frame(c, MSG_STATE, c->report_seq++, &s, sizeof s);
     c->last_report_ms = c->now_ms;
     c->report_now = 0;
@@ -137,9 +139,10 @@ static void shutdown(struct Core *c, uint8_t fault, uint8_t reason) {
     stop_channels(c, 0xFF, reason);
 }
 
-void core_init(struct Core *c, uint8_t reset_cause) {
+void core_init(struct Core *c, uint8_t reset_cause, uint16_t boot_id) {
     memset(c, 0, sizeof *c);
     c->reset_cause = reset_cause;
+    c->boot_id = boot_id;
     for (uint8_t i = 0; i < PROTO_CHANNELS; i++) {
         c->ch[i].min_steps = DEFAULT_MIN_STEPS;
         c->ch[i].max_steps = DEFAULT_MAX_STEPS;
@@ -276,6 +279,7 @@ uint8_t core_handle_frame(struct Core *c, const uint8_t *f, uint16_t len) {
         r.report_period_ms = PROTO_REPORT_PERIOD_MS;
         r.host_watchdog_ms = PROTO_HOST_WATCHDOG_MS;
         r.reset_cause = c->reset_cause;
+        r.boot_id = c->boot_id;
         if (id.host_protocol_version == PROTO_VERSION) {
             c->identified = 1;
             c->last_seq = seq;
@@ -329,7 +333,9 @@ void core_rx_byte(struct Core *c, uint8_t b) {
     } else if (c->rx_len > 0) {
         uint8_t frame[CORE_RX_ENC_MAX];
         uint16_t n = core_cobs_decode(c->rx_buf, c->rx_len, frame);
-        if (n == 0)
+        /* The buffer holds one byte more than the longest encoding of a 48-byte frame;
+         * a longer frame that fits it is as malformed as one that does not. */
+        if (n == 0 || n > PROTO_MAX_FRAME_BYTES)
             c->rx_errors++;
         else
             core_handle_frame(c, frame, n);

@@ -36,7 +36,8 @@ struct Core {
     uint16_t last_seq;        /* last accepted sequenced command */
     uint16_t cmd_count;       /* sequenced commands executed */
     uint16_t rx_errors;       /* framing / CRC / overflow errors, counted, never acted on */
-    uint16_t tx_dropped;
+    uint16_t tx_dropped;      /* frames not queued (transmit ring full), reported in STATE */
+    uint16_t boot_id;         /* differs on every boot (AVR: an EEPROM counter) */
     uint8_t identified;       /* a session exists (IDENTIFY seen since boot) */
     uint8_t faults;           /* FAULT_* bits, latched */
     uint8_t stop_reason;
@@ -57,7 +58,8 @@ struct Core {
     uint16_t tx_tail;
 };
 
-void core_init(struct Core *c, uint8_t reset_cause);
+/* boot_id: a value this boot does not share with the one before it (see PROTOCOL.md). */
+void core_init(struct Core *c, uint8_t reset_cause, uint16_t boot_id);
 /* One received byte. */
 void core_rx_byte(struct Core *c, uint8_t b);
 /* Advance time to now_ms (called every millisecond); estop_active = 1 while the e-stop is pressed (AVR: input high). */

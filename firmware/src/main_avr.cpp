@@ -4,6 +4,7 @@
  * core's queue), Timer1 as a 1 kHz tick, the valve port, the e-stop input and the AVR
  * hardware watchdog. All protocol and motion logic is in core.cpp.
  */
+#include <avr/eeprom.h>
 #include <avr/interrupt.h>
 #include <avr/io.h>
 #include <avr/wdt.h>
@@ -74,9 +75,20 @@ static uint8_t reset_cause(uint8_t mcusr) {
     return r;
 }
 
+/* The boot counter in EEPROM: one more on every boot, so a host that sees it change knows
+ * the MCU rebooted (positions and session lost) without guessing from uptimes. A write
+ * per boot is far inside the EEPROM's 100,000 cycles. */
+static uint16_t *const BOOT_COUNTER = (uint16_t *)0;
+
+static uint16_t next_boot_id(void) {
+    uint16_t id = (uint16_t)(eeprom_read_word(BOOT_COUNTER) + 1u);
+    eeprom_update_word(BOOT_COUNTER, id);
+    return id;
+}
+
 int main(void) {
     hw_init();
-    core_init(&core, reset_cause(mcusr_at_boot));
+    core_init(&core, reset_cause(mcusr_at_boot), next_boot_id());
     /* 120 ms: the main loop runs every few microseconds; only a hang trips it, and a hung
      * MCU must stop driving valves long before the host watchdog's 500 ms. */
     wdt_enable(WDTO_120MS);

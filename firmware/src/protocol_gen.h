@@ -9,9 +9,9 @@
 #define PROTO_STATIC_ASSERT _Static_assert
 #endif
 
-#define PROTO_VERSION 1u
-#define PROTO_TABLE_CRC 0x395Fu
-#define PROTO_FIRMWARE_VERSION 0x0100u
+#define PROTO_VERSION 2u
+#define PROTO_TABLE_CRC 0xAA5Du
+#define PROTO_FIRMWARE_VERSION 0x0200u
 #define PROTO_CHANNELS 4u
 #define PROTO_MAX_FRAME_BYTES 48u
 #define PROTO_HOST_WATCHDOG_MS 500u
@@ -82,7 +82,7 @@ PROTO_STATIC_ASSERT(sizeof(struct msg_set_limits_t) == MSG_SET_LIMITS_LEN, "SET_
 
 /* Answer to IDENTIFY; seq echoes the IDENTIFY's seq. */
 #define MSG_IDENTIFY_REPLY 0x81u
-#define MSG_IDENTIFY_REPLY_LEN 13u
+#define MSG_IDENTIFY_REPLY_LEN 15u
 #define MSG_IDENTIFY_REPLY_SEQUENCED 0
 struct __attribute__((packed)) msg_identify_reply_t {
     uint16_t protocol_version;
@@ -93,6 +93,7 @@ struct __attribute__((packed)) msg_identify_reply_t {
     uint8_t report_period_ms;
     uint16_t host_watchdog_ms;
     uint8_t reset_cause;
+    uint16_t boot_id;
 };
 PROTO_STATIC_ASSERT(sizeof(struct msg_identify_reply_t) == MSG_IDENTIFY_REPLY_LEN, "IDENTIFY_REPLY size");
 
@@ -118,7 +119,7 @@ PROTO_STATIC_ASSERT(sizeof(struct msg_nak_t) == MSG_NAK_LEN, "NAK size");
 
 /* Periodic state report; seq is a report counter. */
 #define MSG_STATE 0x84u
-#define MSG_STATE_LEN 30u
+#define MSG_STATE_LEN 34u
 #define MSG_STATE_SEQUENCED 0
 struct __attribute__((packed)) msg_state_t {
     uint32_t uptime_ms;
@@ -131,6 +132,8 @@ struct __attribute__((packed)) msg_state_t {
     uint8_t valves;
     int16_t position_steps[4];
     int16_t target_steps[4];
+    uint16_t boot_id;
+    uint16_t tx_dropped;
 };
 PROTO_STATIC_ASSERT(sizeof(struct msg_state_t) == MSG_STATE_LEN, "STATE size");
 

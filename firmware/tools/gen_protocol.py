@@ -27,6 +27,8 @@ CTYPES = {
     "u32": "uint32_t",
     "i32": "int32_t",
 }
+# The value tables the fingerprint covers, besides the messages and the [protocol] constants.
+CANON_TABLES = ("errors", "faults", "stop_reasons", "reset_causes")
 STRUCT = {"u8": "B", "i8": "b", "u16": "H", "i16": "h", "u32": "I", "i32": "i"}
 
 
@@ -61,18 +63,26 @@ def load() -> dict:
         msg["size"] = size
         if size + 5 > spec["protocol"]["max_frame_bytes"]:
             raise SystemExit(f"{msg['name']} exceeds max_frame_bytes")
-    # The table's fingerprint: both sides report it, so an edited table without a rebuild
-    # of the other side fails the IDENTIFY handshake.
+    spec["table_crc"] = fingerprint(spec)
+    return spec
+
+
+def fingerprint(spec: dict) -> int:
+    """The table's fingerprint: both sides report it, so an edited table without a rebuild
+    of the other side fails the IDENTIFY handshake. It covers every message, every value
+    table and every constant both sides act on; the firmware's own version is not one (a
+    firmware fix on the same table stays compatible)."""
     canon = ";".join(
         f"{m['name']}={m['id']}:{m['dir']}:{int(m['sequenced'])}:"
         + ",".join(f"{n}/{t}" for n, t in m["fields"])
         for m in spec["message"]
     )
-    canon += "|" + ",".join(f"{k}={v}" for k, v in spec["errors"].items())
-    canon += "|" + ",".join(f"{k}={v}" for k, v in spec["faults"].items())
-    canon += f"|v{spec['protocol']['version']}"
-    spec["table_crc"] = crc16(canon.encode())
-    return spec
+    for table in CANON_TABLES:
+        canon += "|" + ",".join(f"{k}={v}" for k, v in spec[table].items())
+    canon += "|" + ",".join(
+        f"{k}={v}" for k, v in sorted(spec["protocol"].items()) if k != "firmware_version"
+    )
+    return crc16(canon.encode())
 
 
 def gen_c(spec: dict) -> str:

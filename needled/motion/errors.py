@@ -38,3 +38,5 @@ class LinkStats:
     reconnects: int = 0
     mcu_resets: int = 0
     states: int = 0
+    # The MCU's own count of frames its full transmit ring dropped (its latest report).
+    mcu_tx_dropped: int = 0

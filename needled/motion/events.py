@@ -23,6 +23,8 @@ class McuState:
     position_steps: tuple[int, ...]
     target_steps: tuple[int, ...]
     received_s: float  # event-loop time the report arrived (s)
+    boot_id: int = 0  # changes on every MCU boot
+    tx_dropped: int = 0  # the MCU's frames lost to a full transmit ring (replies, reports)
 
     @property
     def moving(self) -> bool:

@@ -107,6 +107,7 @@ class FrameDecoder:
 
     def __init__(self, max_frame_bytes: int = MAX_FRAME_BYTES) -> None:
         self._buf = bytearray()
+        self._max_frame = max_frame_bytes
         self._max_encoded = max_frame_bytes + 2
         self._overflow = False
         self.errors = 0
@@ -125,7 +126,12 @@ class FrameDecoder:
                 self.errors += 1
             elif self._buf:
                 try:
-                    frames.append(parse_frame(cobs_decode(bytes(self._buf))))
+                    raw = cobs_decode(bytes(self._buf))
+                    # The buffer holds one byte more than the longest frame's encoding: a
+                    # longer frame that fits it is as malformed as one that does not.
+                    if len(raw) > self._max_frame:
+                        raise ValueError(f"frame of {len(raw)} bytes")
+                    frames.append(parse_frame(raw))
                     self.frames += 1
                 except ValueError:
                     self.errors += 1

@@ -8,8 +8,9 @@ Rules (firmware/PROTOCOL.md): a heartbeat feeds the MCU's 500 ms watchdog; damag
 unknown frames are counted in ``stats.parse_errors`` and never acted upon. No answer after
 ``max_retransmits``, no STATE for ``state_timeout_ms`` or a closed port = link lost:
 everything pending fails with :class:`LinkDown` and the link reconnects with exponential
-backoff. An MCU reset (uptime going back, or NOT_IDENTIFIED) is reported as a ``mcu_reset``
-event. A protocol or table mismatch at IDENTIFY latches ``fault`` and stops reconnecting.
+backoff. An MCU reset (a new boot id in IDENTIFY_REPLY or STATE, or NOT_IDENTIFIED) is
+reported as a ``mcu_reset`` event. A protocol or table mismatch at IDENTIFY latches
+``fault`` and stops reconnecting.
 """
 
 from __future__ import annotations
@@ -94,7 +95,10 @@ class McuLink:
         self._lost: asyncio.Future[str] | None = None
         self._tasks: set[asyncio.Task[None]] = set()
         self._crash: asyncio.Task[None] | None = None
-        self._last_uptime: tuple[int, float] | None = None  # (MCU ms, loop s) last seen
+        # The MCU's boot id as this link last saw it: it changes on every MCU boot, so a
+        # reset while connected or while we were away shows without guessing from uptimes.
+        self.boot_id: int | None = None
+        self._handshaken = False  # this connection's IDENTIFY answered
 
     # --- lifecycle ------------------------------------------------------------------
     async def start(self) -> None:
@@ -254,8 +258,9 @@ class McuLink:
         self._lost = loop.create_future()
         self._decoder = FrameDecoder()
         # Reports of an earlier connection say nothing about this one (the MCU may have
-        # reset meanwhile: the first report is checked against _last_uptime instead).
+        # reset meanwhile: the IDENTIFY_REPLY's boot id says).
         self.state = None
+        self._handshaken = False
         reading = self._spawn(self._read(reader), "link.read")
         helpers: list[asyncio.Task[None]] = [reading]
         try:
@@ -301,9 +306,17 @@ class McuLink:
                 "flash the firmware built from this tree"
             )
             return
+        if self.boot_id is not None and reply["boot_id"] != self.boot_id:
+            self.stats.mcu_resets += 1
+            self._publish(
+                "mcu_reset",
+                f"MCU rebooted while disconnected (boot id {self.boot_id} -> {reply['boot_id']})",
+            )
+        self.boot_id = reply["boot_id"]
         self.identity = reply
         self.session += 1
         self.state = None
+        self._handshaken = True
 
     async def _read(self, reader: asyncio.StreamReader) -> None:
         while True:
@@ -324,8 +337,11 @@ class McuLink:
                 try:
                     msg = proto.decode(frame)
                 except ValueError:
-                    self.stats.parse_errors += 1
-                    continue
+                    foreign = proto.decode_foreign_identify(frame)
+                    if foreign is None:
+                        self.stats.parse_errors += 1
+                        continue
+                    msg = foreign  # another firmware's reply: the handshake names it
                 await self._dispatch(msg)
 
     async def _dispatch(self, msg: proto.Message) -> None:
@@ -343,18 +359,13 @@ class McuLink:
     async def _on_state(self, msg: proto.Message) -> None:
         f = msg.fields
         now = asyncio.get_running_loop().time()
-        if self.state is not None and f["uptime_ms"] < self.state.uptime_ms:
-            self._last_uptime = (f["uptime_ms"], now)
-            self._mcu_reset("MCU uptime went back")
+        if not self._handshaken:
+            return  # before IDENTIFY's answer: which boot it comes from is not known yet
+        if f["boot_id"] != self.boot_id:
+            # A report from another boot: the MCU reset under us (its counts are gone).
+            seen, self.boot_id = self.boot_id, f["boot_id"]
+            self._mcu_reset(f"MCU rebooted (boot id {seen} -> {f['boot_id']})")
             return
-        if self.state is None and self._last_uptime is not None:
-            # First report of a new session: an MCU that kept running has counted at least
-            # the time we were away (1 s allowance for clock drift and report phase).
-            up_ms, seen_s = self._last_uptime
-            if f["uptime_ms"] < up_ms + (now - seen_s) * 1000.0 - 1000.0:
-                self.stats.mcu_resets += 1
-                self._publish("mcu_reset", "MCU uptime shows a reset while disconnected")
-        self._last_uptime = (f["uptime_ms"], now)
         st = ev.McuState(
             uptime_ms=f["uptime_ms"],
             last_seq=f["last_seq"],
@@ -367,8 +378,11 @@ class McuLink:
             position_steps=tuple(f["position_steps"]),
             target_steps=tuple(f["target_steps"]),
             received_s=now,
+            boot_id=f["boot_id"],
+            tx_dropped=f["tx_dropped"],
         )
         self.stats.states += 1
+        self.stats.mcu_tx_dropped = f["tx_dropped"]
         async with self._state_cond:
             self.state = st
             self._state_cond.notify_all()

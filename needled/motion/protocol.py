@@ -77,6 +77,19 @@ def encode(name: str, seq: int, **values: Any) -> tuple[bytes, int]:
     return pack_frame(SPECS[name].id, seq, body(name, **values))
 
 
+def decode_foreign_identify(frame: Frame) -> Message | None:
+    """An IDENTIFY_REPLY of another table (its body another length): its first two fields,
+    protocol_version and table_crc, lead every version's reply, so the host can still say
+    which firmware it met instead of waiting for a reply it cannot decode. None otherwise."""
+    spec = SPECS["IDENTIFY_REPLY"]
+    if frame.type != spec.id or len(frame.body) < 4 or len(frame.body) == spec.codec.size:
+        return None
+    version, table_crc = struct.unpack_from("<HH", frame.body)
+    return Message(
+        spec.name, frame.seq, {"protocol_version": version, "table_crc": table_crc}, frame.crc
+    )
+
+
 def decode(frame: Frame) -> Message:
     """Decode an intact frame; raises ValueError for an unknown type or wrong length."""
     spec = BY_ID.get(frame.type)

@@ -5,9 +5,9 @@ The host's copy of the message table; a test checks it against the table.
 
 from __future__ import annotations
 
-PROTOCOL_VERSION = 1
-TABLE_CRC = 0x395F
-FIRMWARE_VERSION = 0x0100
+PROTOCOL_VERSION = 2
+TABLE_CRC = 0xAA5D
+FIRMWARE_VERSION = 0x0200
 CHANNELS = 4
 MAX_FRAME_BYTES = 48
 HOST_WATCHDOG_MS = 500
@@ -101,7 +101,7 @@ MESSAGES: dict[str, tuple[int, str, bool, str, tuple[str, ...], tuple[int, ...]]
         0x81,
         "m2h",
         False,
-        "<HHHBHBHB",
+        "<HHHBHBHBH",
         (
             "protocol_version",
             "table_crc",
@@ -111,8 +111,10 @@ MESSAGES: dict[str, tuple[int, str, bool, str, tuple[str, ...], tuple[int, ...]]
             "report_period_ms",
             "host_watchdog_ms",
             "reset_cause",
+            "boot_id",
         ),
         (
+            1,
             1,
             1,
             1,
@@ -155,7 +157,7 @@ MESSAGES: dict[str, tuple[int, str, bool, str, tuple[str, ...], tuple[int, ...]]
         0x84,
         "m2h",
         False,
-        "<IHHHBBBB4h4h",
+        "<IHHHBBBB4h4hHH",
         (
             "uptime_ms",
             "last_seq",
@@ -167,6 +169,8 @@ MESSAGES: dict[str, tuple[int, str, bool, str, tuple[str, ...], tuple[int, ...]]
             "valves",
             "position_steps",
             "target_steps",
+            "boot_id",
+            "tx_dropped",
         ),
         (
             1,
@@ -179,6 +183,8 @@ MESSAGES: dict[str, tuple[int, str, bool, str, tuple[str, ...], tuple[int, ...]]
             1,
             4,
             4,
+            1,
+            1,
         ),
     ),
 }

@@ -18,7 +18,7 @@ import serial_asyncio
 
 from needled.motion import protocol as proto
 from needled.motion import protocol_table as T
-from needled.motion.framing import FrameDecoder, pack_frame
+from needled.motion.framing import FrameDecoder, cobs_encode, crc16, pack_frame
 from needled.sim.targets import Target
 
 E = T.ERRORS
@@ -307,16 +307,48 @@ async def unknown_messages(c: RawClient, t: Target) -> None:
 
 
 async def mcu_reset(c: RawClient, t: Target) -> None:
-    await c.identify()
+    boot = (await c.identify())["boot_id"]
     c.heartbeat_forever()
     assert (await c.command("SET_ZERO", channel=2, position_steps=12)).name == "ACK"
-    up = (await c.fresh_state())["uptime_ms"]
+    assert (await c.fresh_state())["boot_id"] == boot
     t.reset()
-    st = await c.state_where(lambda m: m["uptime_ms"] < up)
+    # The boot id tells the reports of the new boot from the old (no uptime guessing).
+    st = await c.state_where(lambda m: m["boot_id"] != boot)
     assert st["position_steps"] == (0, 0, 0, 0), "a reset loses the position"
     assert nak(await c.command("STOP", channel_mask=0xFF), "NOT_IDENTIFIED")
     r = await c.identify()
+    assert r["boot_id"] == st["boot_id"]
     assert r["reset_cause"] != T.RESET_CAUSES["POWER_ON"] or t.name == "simavr"
+
+
+def _intact_frame(msg_type: int, seq: int, length: int) -> bytes:
+    """A frame of ``length`` decoded bytes (zero body), CRC right, on the wire."""
+    raw = bytes([msg_type, seq & 0xFF, seq >> 8]) + bytes(length - 5)
+    return cobs_encode(raw + crc16(raw).to_bytes(2, "little")) + b"\x00"
+
+
+async def oversize_and_odd_frames(c: RawClient, t: Target) -> None:
+    """Frames at the length limit and past it, a STOP naming no channel, and the IDENTIFY's
+    own seq (PROTOCOL.md's rules for each)."""
+    seq0 = c.next_seq()
+    c.send("IDENTIFY", seq0, host_protocol_version=T.PROTOCOL_VERSION)
+    await c.expect(lambda m: m.name == "IDENTIFY_REPLY" and m.seq == seq0)
+    c.heartbeat_forever()
+    # The IDENTIFY's seq is taken: a command with it is stale, never executed.
+    c.send("SET_ZERO", seq0, channel=1, position_steps=9)
+    assert nak(await c.answer(seq0), "STALE_SEQ")
+    # 48 bytes decoded (the limit): answered; 49: dropped and counted, never answered.
+    seq = c.next_seq()
+    c.send_raw(_intact_frame(proto.SPECS["MOVE"].id, seq, T.MAX_FRAME_BYTES))
+    assert nak(await c.answer(seq), "BAD_LENGTH")
+    before = int((await c.fresh_state())["rx_errors"])
+    c.send_raw(_intact_frame(proto.SPECS["MOVE"].id, c.next_seq(), T.MAX_FRAME_BYTES + 1))
+    st = await c.state_where(lambda m: int(m["rx_errors"]) > before)
+    assert st["rx_errors"] == before + 1
+    # A STOP is never refused: mask bits of channels that do not exist are ignored.
+    assert (await c.command("STOP", channel_mask=0xF0)).name == "ACK"
+    st = await c.fresh_state()
+    assert st["cmd_count"] == 1 and st["tx_dropped"] == 0
 
 
 Scenario = Callable[[RawClient, Target], Awaitable[None]]
@@ -333,6 +365,7 @@ SCENARIOS: dict[str, Scenario] = {
         out_of_range,
         unknown_messages,
         mcu_reset,
+        oversize_and_odd_frames,
     )
 }
 

@@ -5,7 +5,7 @@ garbage, frames split across reads, the e-stop, host silence past the watchdog, 
 and runs each through both, the C core through its script host build
 (firmware/build/host/fw_script), comparing every transmitted byte and every valve change.
 
-A script is a list of steps: ``("init", cause)``, ``("rx", bytes)``, ``("ticks", from_ms,
+A script is a list of steps: ``("init", cause, boot_id)``, ``("rx", bytes)``, ``("ticks", from_ms,
 to_ms, estop)``. Each step's output is the valve changes during it and the bytes queued.
 """
 
@@ -19,6 +19,7 @@ import numpy as np
 
 from needled.motion import protocol as proto
 from needled.motion import protocol_table as T
+from needled.motion.framing import cobs_encode, crc16
 from needled.sim.mcu_logic import McuLogic
 from needled.sim.targets import FIRMWARE_DIR
 
@@ -29,7 +30,8 @@ Output = tuple[tuple[tuple[int, int], ...], bytes]
 
 def draw_session(rng: np.random.Generator, events: int = 120) -> list[Step]:
     """One session: connect, then ``events`` random host actions with time between them."""
-    steps: list[Step] = [("init", T.RESET_CAUSES["POWER_ON"])]
+    boot_id = int(rng.integers(0, 0x10000))
+    steps: list[Step] = [("init", T.RESET_CAUSES["POWER_ON"], boot_id)]
     now = 0
     seq = 0
     last_frame = b""
@@ -120,6 +122,12 @@ def draw_session(rng: np.random.Generator, events: int = 120) -> list[Step]:
             bad = bytearray(last_frame)
             bad[int(rng.integers(0, len(bad) - 1))] ^= 1 << int(rng.integers(0, 8))
             steps.append(("rx", bytes(bad)))
+        elif kind == "garbage" and rng.random() < 0.3:
+            # An intact frame one byte longer than any frame may be: dropped, not answered.
+            head = bytes([proto.SPECS["MOVE"].id, seq & 0xFF, seq >> 8])
+            raw = head + bytes(T.MAX_FRAME_BYTES - 4)
+            raw += crc16(raw).to_bytes(2, "little")
+            steps.append(("rx", cobs_encode(raw) + b"\x00"))
         elif kind == "garbage":
             steps.append(("rx", bytes(rng.integers(0, 256, int(rng.integers(1, 40))).tolist())))
         elif kind == "split":
@@ -137,7 +145,8 @@ def draw_session(rng: np.random.Generator, events: int = 120) -> list[Step]:
             ticks(T.HOST_WATCHDOG_MS + int(rng.integers(1, 200)), beats=False)
             send("CLEAR_FAULTS")
         elif kind == "reset":
-            steps.append(("init", T.RESET_CAUSES["EXTERNAL"]))
+            boot_id = (boot_id + 1) & 0xFFFF
+            steps.append(("init", T.RESET_CAUSES["EXTERNAL"], boot_id))
             now = 0
             ticks(int(rng.integers(1, 20)))
             connect()
@@ -153,7 +162,7 @@ def run_python(steps: list[Step]) -> list[Output]:
     for step in steps:
         changes: list[tuple[int, int]] = []
         if step[0] == "init":
-            logic = McuLogic(int(step[1]))
+            logic = McuLogic(int(step[1]), boot_id=int(step[2]))
         elif step[0] == "rx":
             logic.rx(bytes(step[1]))
         else:
@@ -175,7 +184,7 @@ def run_c(steps: list[Step], host: Path = SCRIPT_HOST) -> list[Output]:
     lines = []
     for step in steps:
         if step[0] == "init":
-            lines.append(f"init {int(step[1])}")
+            lines.append(f"init {int(step[1])} {int(step[2])}")
         elif step[0] == "rx":
             lines.append(f"rx {bytes(step[1]).hex()}")
         else:

@@ -62,8 +62,14 @@ class SimMcu:
     """Simulated Arduino Mega valve controller. Only the event loop touches it."""
 
     def __init__(
-        self, config: SimMotorsConfig, rng: np.random.Generator, motors: SimMotors
+        self,
+        config: SimMotorsConfig,
+        rng: np.random.Generator,
+        motors: SimMotors,
+        last_boot_id: int | None = None,
     ) -> None:
+        """``last_boot_id``: the boot counter as the previous boot left it (the world's
+        saved "EEPROM"); a fresh MCU's counter starts anywhere."""
         self._cfg = config
         self._rng = rng
         self.motors = motors
@@ -77,7 +83,10 @@ class SimMcu:
             drop_probability=config.link_drop_byte_probability,
             corrupt_probability=config.link_corrupt_byte_probability,
         )
-        self.logic = McuLogic(T.RESET_CAUSES["POWER_ON"], self._on_phase)
+        # The firmware's EEPROM boot counter: one more on every boot (power-up, reset).
+        start = int(rng.integers(0, 0x10000)) if last_boot_id is None else last_boot_id
+        self.boot_id = (start + 1) & 0xFFFF
+        self.logic = McuLogic(T.RESET_CAUSES["POWER_ON"], self._on_phase, boot_id=self.boot_id)
         self.port_path: str | None = None
         self.resets = 0
         #: Called with (uptime ms, valve byte) on every valve change (tests, the sim API).
@@ -137,7 +146,8 @@ class SimMcu:
     def reset(self) -> None:
         """MCU reset (brown-out, watchdog): session and positions lost, valves to phase 0."""
         self.resets += 1
-        self.logic = McuLogic(T.RESET_CAUSES["EXTERNAL"], self._on_phase)
+        self.boot_id = (self.boot_id + 1) & 0xFFFF
+        self.logic = McuLogic(T.RESET_CAUSES["EXTERNAL"], self._on_phase, boot_id=self.boot_id)
         for ch in range(T.CHANNELS):
             self.motors.apply_phase(ch, 0, 0.0)
         self._t0 = asyncio.get_running_loop().time()

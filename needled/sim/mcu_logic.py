@@ -42,7 +42,11 @@ PhaseHook = Callable[[int, int, float], None]
 class McuLogic:
     """Protocol and stepping state of one MCU; bytes in, bytes out, time by tick()."""
 
-    def __init__(self, reset_cause: int, on_phase: PhaseHook | None = None) -> None:
+    def __init__(
+        self, reset_cause: int, on_phase: PhaseHook | None = None, *, boot_id: int = 1
+    ) -> None:
+        self.boot_id = boot_id & 0xFFFF
+        self.tx_dropped = 0  # the firmware's full transmit ring; this port queues unbounded
         self.ch = [ChannelState() for _ in range(T.CHANNELS)]
         self.now_ms = 0
         self.last_valid_ms = 0
@@ -92,6 +96,8 @@ class McuLogic:
             valves=self.valves(),
             position_steps=[c.position for c in self.ch],
             target_steps=[c.target for c in self.ch],
+            boot_id=self.boot_id,
+            tx_dropped=self.tx_dropped,
         )
         self.report_seq = (self.report_seq + 1) & 0xFFFF
         self.last_report_ms = self.now_ms
@@ -210,6 +216,7 @@ class McuLogic:
                 report_period_ms=T.REPORT_PERIOD_MS,
                 host_watchdog_ms=T.HOST_WATCHDOG_MS,
                 reset_cause=self.reset_cause,
+                boot_id=self.boot_id,
             )
             return
         if not self.identified:

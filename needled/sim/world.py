@@ -87,8 +87,12 @@ class SimWorld:
             upper_stop_frac=self.built.upper_stop_frac,
         )
         self.needle_tip_mm: list[float] | None = None
+        self._last_boot_id: int | None = None
         self.restored = self._restore()
-        self.mcu = SimMcu(sim.motors, np.random.default_rng(seeds[1]), self.motors)
+        # A simulator started again is the robot powered up again: its MCU boots anew.
+        self.mcu = SimMcu(
+            sim.motors, np.random.default_rng(seeds[1]), self.motors, self._last_boot_id
+        )
         self.needle = SimNeedle(sim.needle, np.random.default_rng(seeds[2]))
         self._truth: dict[str, float] = self._built_joints()
         vis = cfg.vision
@@ -234,6 +238,7 @@ class SimWorld:
                 "seed": self.cfg.sim.seed,
                 "motors": self.motors.state(),
                 "needle_tip_mm": self.needle_tip_mm,
+                "mcu_boot_id": self.mcu.boot_id,
             }
         )
         if text != self._saved:
@@ -250,6 +255,8 @@ class SimWorld:
             return False
         tip = data.get("needle_tip_mm")
         self.needle_tip_mm = [float(v) for v in tip] if tip else None
+        boot = data.get("mcu_boot_id")
+        self._last_boot_id = int(boot) if isinstance(boot, int) else None
         return True
 
     # ----------------------------------------------------------------- control ops
@@ -284,6 +291,7 @@ class SimWorld:
             "moving_mask": self.mcu.logic.moving_mask(),
             "mcu_uptime_ms": self.mcu.uptime_ms,
             "mcu_resets": self.mcu.resets,
+            "mcu_boot_id": self.mcu.boot_id,
             "camera_frames": self.camera.frames if self.camera is not None else 0,
             "needle_tip_mm": self.needle_tip_mm,
         }

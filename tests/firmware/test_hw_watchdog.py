@@ -28,15 +28,18 @@ async def test_hung_firmware_is_reset_by_the_hardware_watchdog() -> None:
     try:
         await client.open()
         # The test build hangs 300 ms after boot; 120 ms later the watchdog resets it.
-        up = (await client.state_where(lambda m: True))["uptime_ms"]
+        first = await client.state_where(lambda m: True)
+        up, boot = first["uptime_ms"], first["boot_id"]
         while True:
             st = await client.state_where(lambda m: True, 2.0)
-            if st["uptime_ms"] < up:
-                break  # reset: uptime started again
+            if st["boot_id"] != boot:
+                break  # reset: the EEPROM boot counter moved on
             up = st["uptime_ms"]
+        assert st["boot_id"] == (boot + 1) & 0xFFFF and st["uptime_ms"] < up
         assert 300 - 20 <= up < 300, "the last report came just before the hang"
         reply = await client.identify()
         assert reply["reset_cause"] & T.RESET_CAUSES["WATCHDOG"]
+        assert reply["boot_id"] == st["boot_id"]
         await asyncio.sleep(0.5)  # and it runs on normally after the reset
         st2 = await client.fresh_state()
         assert st2["uptime_ms"] > st["uptime_ms"] + 300

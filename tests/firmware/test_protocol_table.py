@@ -41,3 +41,34 @@ def test_header_and_host_table_agree() -> None:
         assert value[f"ERR_{k}"] == v
     for k, v in T.FAULTS.items():
         assert value[f"FAULT_{k}"] == v
+
+
+def _generator():  # type: ignore[no-untyped-def]
+    import importlib.util
+
+    path = ROOT / "firmware" / "tools" / "gen_protocol.py"
+    spec = importlib.util.spec_from_file_location("gen_protocol", path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_fingerprint_covers_every_table_and_constant_both_sides_use() -> None:
+    import copy
+
+    gen = _generator()
+    table = gen.load()
+    assert gen.fingerprint(table) == T.TABLE_CRC
+    changed = []
+    for section in ("errors", "faults", "stop_reasons", "reset_causes", "protocol"):
+        for key in table[section]:
+            edited = copy.deepcopy(table)
+            edited[section][key] += 1
+            if gen.fingerprint(edited) == T.TABLE_CRC:
+                changed.append(f"{section}.{key}")
+    # Only the firmware's own version may change without the host noticing.
+    assert changed == ["protocol.firmware_version"]
+    edited = copy.deepcopy(table)
+    edited["message"][0]["fields"] = [["host_protocol_version", "u8"]]
+    assert gen.fingerprint(edited) != T.TABLE_CRC

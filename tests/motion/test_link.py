@@ -109,6 +109,37 @@ async def test_mcu_reset_is_reported_and_link_recovers() -> None:
 
 
 @pytest.mark.asyncio
+async def test_a_reset_while_the_link_was_down_is_told_by_the_boot_id() -> None:
+    mcu = sim_mcu()
+    await mcu.start(pty=False)
+    link = memory_link(mcu)
+    events: list[str] = []
+    link.listeners.append(lambda e: events.append(f"{e.kind}: {e.reason}"))
+    await link.start()
+    try:
+        await link.wait_connected(2)
+        first = link.boot_id
+        st = await link.wait_state(lambda s: True, 1)
+        assert first == mcu.boot_id == st.boot_id
+        # The line goes dead, the MCU reboots meanwhile; nothing of it reaches the host
+        # until the link identifies the MCU again.
+        mcu.tx_faults.drop_probability = 1.0
+        await asyncio.sleep(0.5)
+        assert not link.connected.is_set()
+        mcu.reset()
+        mcu.tx_faults.drop_probability = 0.0
+        await link.wait_connected(3)
+        resets = [e for e in events if e.startswith("mcu_reset")]
+        assert resets == [
+            f"mcu_reset: MCU rebooted while disconnected (boot id {first} -> {mcu.boot_id})"
+        ], events
+        assert link.boot_id == mcu.boot_id != first and link.stats.mcu_resets == 1
+    finally:
+        await link.stop()
+        await mcu.stop()
+
+
+@pytest.mark.asyncio
 async def test_silent_mcu_fails_pending_and_reconnects() -> None:
     mcu = sim_mcu()
     await mcu.start(pty=False)
@@ -137,18 +168,19 @@ async def test_silent_mcu_fails_pending_and_reconnects() -> None:
 class _WrongFirmware:
     """A port whose 'MCU' answers IDENTIFY with another protocol table."""
 
-    def __init__(self, reader: asyncio.StreamReader) -> None:
+    def __init__(self, reader: asyncio.StreamReader, old: bool = False) -> None:
         self.reader = reader
+        self.old = old
 
     def write(self, data: bytes) -> None:
-        from needled.motion.framing import FrameDecoder
+        from needled.motion.framing import FrameDecoder, pack_frame
 
         for f in FrameDecoder().feed(data):
             if f.type == proto.SPECS["IDENTIFY"].id:
                 reply, _ = proto.encode(
                     "IDENTIFY_REPLY",
                     f.seq,
-                    protocol_version=T.PROTOCOL_VERSION,
+                    protocol_version=1 if self.old else T.PROTOCOL_VERSION,
                     table_crc=T.TABLE_CRC ^ 0x1234,
                     firmware_version=0x0100,
                     channels=4,
@@ -156,7 +188,13 @@ class _WrongFirmware:
                     report_period_ms=20,
                     host_watchdog_ms=500,
                     reset_cause=1,
+                    boot_id=7,
                 )
+                if self.old:
+                    # Version 1's reply: the same fields but the boot id (2 bytes shorter).
+                    frame = FrameDecoder().feed(reply)[0]
+                    body = frame.body[:-2]
+                    reply = pack_frame(frame.type, frame.seq, body)[0]
                 self.reader.feed_data(reply)
 
     async def drain(self) -> None:
@@ -167,10 +205,11 @@ class _WrongFirmware:
 
 
 @pytest.mark.asyncio
-async def test_version_mismatch_latches_fault() -> None:
+@pytest.mark.parametrize("old", [False, True], ids=["other table", "version 1 reply"])
+async def test_version_mismatch_latches_fault(old: bool) -> None:
     async def opener():  # type: ignore[no-untyped-def]
         reader = asyncio.StreamReader()
-        return reader, _WrongFirmware(reader)
+        return reader, _WrongFirmware(reader, old)
 
     link = McuLink(FAST, opener=opener)
     kinds: list[str] = []
@@ -179,6 +218,7 @@ async def test_version_mismatch_latches_fault() -> None:
     try:
         await asyncio.sleep(0.2)
         assert link.fault is not None and "table" in link.fault
+        assert ("MCU protocol v1" in link.fault) == old and "flash the firmware" in link.fault
         assert kinds == ["fault"]
         with pytest.raises(LinkDown):
             await link.command("STOP", channel_mask=0xFF)
@@ -235,4 +275,27 @@ async def test_duplicated_and_delayed_bytes_still_execute_once() -> None:
         assert mcu.rx_faults.duplicated + mcu.tx_faults.duplicated > 0
     finally:
         await link.stop()
+        await mcu.stop()
+
+
+@pytest.mark.asyncio
+async def test_the_simulated_mcu_counts_its_boots_like_the_firmware_eeprom() -> None:
+    from needled.motion.framing import FrameDecoder
+    from needled.sim.mcu import SimMcu
+    from needled.sim.motors import SimMotors
+    from needled.sim.settings import SimMotorsConfig
+
+    cfg, rng = SimMotorsConfig(), np.random.default_rng(3)
+    motors = SimMotors.of_default_robot(cfg, rng)
+    # Started again on a saved world: the boot after the saved one (a u16, as the EEPROM's).
+    mcu = SimMcu(cfg, rng, motors, last_boot_id=0xFFFF)
+    assert mcu.boot_id == 0 == mcu.logic.boot_id
+    mcu.logic.tick(20, False)
+    report = proto.decode(FrameDecoder().feed(mcu.logic.tx.popleft())[0])
+    assert report.name == "STATE" and report["boot_id"] == 0
+    await mcu.start(pty=False)
+    try:
+        mcu.reset()
+        assert mcu.boot_id == 1 == mcu.logic.boot_id
+    finally:
         await mcu.stop()
