@@ -40,6 +40,9 @@ def write_config(folder: Path, api_port: int, igtl_port: int) -> Path:
         (r'(?m)^path = "var/journal.sqlite3"$', f'path = "{folder / "journal.sqlite3"}"'),
         (r'(?m)^urdf_path = "urdf/', f'urdf_path = "{REPO}/urdf/'),
         (r"(?ms)^(\[view\][^\[]*?)^enabled = true$", r"\1enabled = false"),
+        # These daemons test processes, signals and restarts, each calibrating many times:
+        # squaring the coupled pairs (10-20 s a calibration) is tested in test_squaring.py.
+        (r"(?m)^square_overdrive_steps = 6$", "square_overdrive_steps = 0"),
     ]
     for pattern, repl in subs:
         text, n = re.subn(pattern, repl, text, count=1)

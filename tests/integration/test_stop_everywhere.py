@@ -28,15 +28,24 @@ WATCH_S = 0.6
 
 
 @pytest_asyncio.fixture
-async def bench(tmp_path: Path) -> AsyncIterator[StopBench]:
+async def bench(tmp_path: Path, request: pytest.FixtureRequest) -> AsyncIterator[StopBench]:
     cfg = stop_config(11, tmp_path)
+    # The calibration walk runs the shipped calibration, whose first move squares the
+    # coupled pairs in their end stops: its STOPs land in that move. The other walks only
+    # need a calibrated robot; without squaring each of their calibrations is 10-20 s less.
+    squaring = request.node.name.startswith("test_stop_during_calibration")
     # This walk tests STOP, on a robot that is not identified: its URDF-as-given model
     # reads the as-built middle joint up to ~3 steps off, and the correction moment's
     # 1-step slip on top tripped the 4-step following-error FAULT before the moment
     # (4.011 steps, 3 tries in a row, once in a full suite). The monitor itself is tested
     # at the shipped limit in test_procedure_flow.py (a stalled motor mid-move) and its
     # threshold logic in tests/procedure/test_safety.py.
-    procedure = cfg.procedure.model_copy(update={"following_error_max_steps": 6.0})
+    procedure = cfg.procedure.model_copy(
+        update={
+            "following_error_max_steps": 6.0,
+            **({} if squaring else {"square_overdrive_steps": 0}),
+        }
+    )
     d = Daemon(cfg.model_copy(update={"procedure": procedure}))
     await d.start()
     b = StopBench(d, np.random.default_rng(11), WATCH_S)
