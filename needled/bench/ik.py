@@ -7,6 +7,11 @@
 - Ours and the numerical solver (Levenberg–Marquardt on the Pinocchio model with random
   restarts, TRAC-IK style) solve the same requests; per-request ``perf_counter_ns``,
   warm-up excluded. Both include FK verification and the collision check.
+- ``trac_ik``: TRAC-IK itself (``pytracik``, Speed and Distance) on the first
+  ``--trac-ik-requests``, one pose and two end effectors as the thesis used it, beside ours
+  timed again on the same requests; both judged by one FK check (see
+  :mod:`needled.bench.tracik`). ``speedup_vs_trac_ik`` is TRAC-IK Speed over ours, median and
+  p99. TRAC-IK checks no collisions; ours does, and its time without is given beside.
 - ``cross_check``: random (entry, target) pairs in a box larger than the workspace (target
   ±70 mm in x/y, 0…80 mm deep; entry within ±15 mm of it at the skin). Every "reachable"
   answer of ours is re-checked by an independent FK + limit check; every refusal is given
@@ -25,6 +30,7 @@ import time
 
 import numpy as np
 
+from needled.bench import tracik
 from needled.kinematics.ik import ClosedFormIK
 from needled.kinematics.model import RobotModel
 from needled.kinematics.numik import NumericalIK
@@ -38,11 +44,18 @@ _ACT = ("Joint_0", "Joint_1_1", "Joint_1_2", "Joint_3_1")
 
 def reachable_requests(ik: ClosedFormIK, n: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
     """``n`` (entry_mm, target_mm) pairs built by FK from in-limit joints."""
+    return [(e, t) for e, t, _ in drawn_requests(ik, n, seed)]
+
+
+def drawn_requests(
+    ik: ClosedFormIK, n: int, seed: int
+) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """``n`` (entry_mm, target_mm, q) triples: the line and the Pinocchio ``q`` it came from."""
     g, lo, hi = ik.geo, ik.geo.lower, ik.geo.upper
     rng = np.random.default_rng(seed)
     model = ik.model
     data, gdata = model.new_data(), ik.collision.new_data()
-    out: list[tuple[np.ndarray, np.ndarray]] = []
+    out: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
     while len(out) < n:
         j = {k: float(rng.uniform(lo[k], hi[k])) for k in _ACT}
         v = g.top_v0_m + g.s_y_top * j["Joint_3_1"]  # bottom slider follows the needle
@@ -65,7 +78,7 @@ def reachable_requests(ik: ClosedFormIK, n: int, seed: int) -> list[tuple[np.nda
         q[model.joints["Joint_4_2"].index_q] = g.s_ins_bot * ins2
         if ik.cfg.collision_check and ik.collision.check_q(q, data, gdata) is not None:
             continue
-        out.append((skin * 1e3, target * 1e3))
+        out.append((skin * 1e3, target * 1e3, q))
     return out
 
 
@@ -86,6 +99,47 @@ def _independent_ok(ik: ClosedFormIK, joints: dict[str, float], t: np.ndarray) -
     )
 
 
+def _trac_ik(
+    ik: ClosedFormIK, drawn: list[tuple[np.ndarray, np.ndarray, np.ndarray]]
+) -> dict[str, object]:
+    """TRAC-IK rows on these requests beside ours timed again on the same ones, both judged
+    by one FK check (:func:`needled.bench.tracik.check_solution`)."""
+    reqs = tracik.pose_requests(ik.model, [q for *_, q in drawn], [(e, t) for e, t, _ in drawn])
+    rows = tracik.trac_ik_rows(ik.model, reqs)
+    if "missing" in rows:
+        return {"trac_ik": rows, "speedup_vs_trac_ik": None}
+    tol_mm = rows["settings"]["success_tolerance_mm"]
+    ns, answers = [], []
+    for e, t, _ in drawn:
+        t0 = time.perf_counter_ns()
+        answers.append(ik.solve_line(t, e))
+        ns.append(time.perf_counter_ns() - t0)
+    ok = sum(
+        res.reachable and not tracik.check_solution(ik.model, res.joints, r, tol_mm)
+        for res, r in zip(answers, reqs, strict=True)
+    )
+    no_coll = []  # TRAC-IK checks no collisions: ours without that check, for comparison
+    for e, t, _ in drawn:
+        t0 = time.perf_counter_ns()
+        ik.solve_line(t, e, check_collision=False)
+        no_coll.append(time.perf_counter_ns() - t0)
+    om, o99 = float(np.median(ns)) / 1e3, float(np.percentile(ns, 99)) / 1e3
+    sp = rows["speed"]
+    return {
+        "trac_ik": {
+            **rows,
+            "ours_same_requests": {
+                "requests": len(reqs),
+                "median_us": om,
+                "p99_us": o99,
+                "success_rate": ok / len(reqs),
+                "median_us_without_collision_check": float(np.median(no_coll)) / 1e3,
+            },
+        },
+        "speedup_vs_trac_ik": {"median": sp["median_us"] / om, "p99": sp["p99_us"] / o99},
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="needled bench ik", description=__doc__.split("\n")[0])
     ap.add_argument("--requests", type=int, default=10_000)
@@ -94,6 +148,12 @@ def main(argv: list[str] | None = None) -> int:
         type=int,
         default=None,
         help="numerical solver on the first N requests only (default: all)",
+    )
+    ap.add_argument(
+        "--trac-ik-requests",
+        type=int,
+        default=2000,
+        help="TRAC-IK (pytracik) Speed and Distance on the first N requests (0: skip)",
     )
     ap.add_argument("--cross-check", type=int, default=100, help="random box requests")
     ap.add_argument("--step-requests", type=int, default=500)
@@ -104,7 +164,8 @@ def main(argv: list[str] | None = None) -> int:
     model = RobotModel.load()
     ik = ClosedFormIK(model, cfg)
     num = NumericalIK(ik.model, ik.cfg, seed=a.seed)
-    reqs = reachable_requests(ik, a.requests, a.seed)
+    drawn = drawn_requests(ik, a.requests, a.seed)
+    reqs = [(e, t) for e, t, _ in drawn]
     for e, t in reqs[:200]:  # warm-up
         ik.solve_line(t, e)
     ours_ns, ok, worst = [], 0, 0.0
@@ -122,6 +183,7 @@ def main(argv: list[str] | None = None) -> int:
         r = num.solve_line(t, e)
         base_ns.append(time.perf_counter_ns() - t0)
         base_ok += r.reachable
+    trac = _trac_ik(ik, drawn[: a.trac_ik_requests]) if a.trac_ik_requests > 0 else None
     # Cross-check on a box much larger than the workspace.
     rng = np.random.default_rng(a.seed + 1)
     n_reach = bad_reach = refused = numeric_found = 0
@@ -160,6 +222,7 @@ def main(argv: list[str] | None = None) -> int:
             "success_rate": base_ok / nb if nb else float("nan"),
         },
         "speedup_median": bm / om,
+        **(trac or {}),
         "cross_check": {
             "requests": a.cross_check,
             "ours_reachable": n_reach,

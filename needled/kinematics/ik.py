@@ -80,6 +80,30 @@ class IkResult:
     def actuated(self) -> dict[str, float]:
         return {n: self.joints[n] for n in ACTUATED if n in self.joints}
 
+    @classmethod
+    def solved(
+        cls,
+        joints: dict[str, float],
+        insertion_depth_mm: float,
+        tilt_rad: float,
+        branch: str,
+        line_error_mm: float,
+    ) -> IkResult:
+        """A reachable answer for the hot path: the same frozen object, filled without the
+        generated ``__init__``'s one ``object.__setattr__`` per field (1.8 -> 0.6 us)."""
+        r = object.__new__(cls)
+        r.__dict__.update(
+            reachable=True,
+            reason="",
+            joints=joints,
+            insertion_depth_mm=insertion_depth_mm,
+            tilt_rad=tilt_rad,
+            branch=branch,
+            line_error_mm=line_error_mm,
+            violations=(),
+        )
+        return r
+
 
 def _wrap(a: float) -> float:
     a = math.fmod(a + math.pi, _TWO_PI)
@@ -114,6 +138,31 @@ class ClosedFormIK:
         self._q = np.zeros(pm.nq)
         self._identity_order = self._idx == list(range(pm.nq))
         self._bounds = list(zip(self._lo, self._hi, strict=True))
+        # The hot path reads its constants from one tuple (a frozen dataclass's attributes
+        # cost ~40 ns a read, ~20 reads a branch) and limits with the slack already applied.
+        self._consts = (
+            g.u_angle0_rad,
+            g.centre_xy_m[0],
+            g.centre_xy_m[1],
+            g.top_height_m,
+            g.bot_height_m,
+            g.s_rot,
+            g.top_u0_m,
+            g.s_tilt_top,
+            g.s_y_top,
+            g.top_v0_m,
+            g.s_ins_top,
+            g.tip_dist_top_m,
+            g.s_x_bot,
+            g.bot_u0_m,
+            g.s_tilt_bot,
+            g.s_y_bot,
+            g.bot_v0_m,
+            g.s_ins_bot,
+            g.tip_dist_bot_m,
+        )
+        self._lo_tol = tuple(v - _LIMIT_TOL for v in self._lo)
+        self._hi_tol = tuple(v + _LIMIT_TOL for v in self._hi)
         self.tol_m = cfg.line_tolerance_mm / 1000.0
         self.max_depth_m = cfg.max_insertion_mm / 1000.0
         self._needle_m = self.geo.needle_length_m
@@ -128,36 +177,50 @@ class ClosedFormIK:
         """Joint values (ORDER) of the line through target ``t`` (m) with unit downward
         direction ``d`` at platform angle ``psi``; also the depth and top-guide distance (m).
         Assumes ``d`` lies in the tilt plane at ``psi`` (the caller chose ``psi`` so)."""
-        g = self.geo
-        gam = g.u_angle0_rad + psi
+        u0, cx, cy, h_top, h_bot, s_rot, top_u0, s_tilt_top, s_y_top, top_v0 = self._consts[:10]
+        s_ins_top, tip_top, s_x_bot, bot_u0, s_tilt_bot, s_y_bot, bot_v0, s_ins_bot, tip_bot = (
+            self._consts[10:]
+        )
+        gam = u0 + psi
         c, s = math.cos(gam), math.sin(gam)
-        rx, ry = t[0] - g.centre_xy_m[0], t[1] - g.centre_xy_m[1]
+        rx, ry = t[0] - cx, t[1] - cy
         pu, pv = rx * c + ry * s, ry * c - rx * s
         du, dz = d[0] * c + d[1] * s, d[2]
         alpha = math.atan2(-du, -dz)
         k = du / dz
         tz = t[2]
-        d_top = (g.top_height_m - tz) / -dz
-        d_bot = (g.bot_height_m - tz) / -dz
+        d_top = (h_top - tz) / -dz
+        d_bot = (h_bot - tz) / -dz
         q = [
-            g.s_rot * psi,
-            pu + (g.top_height_m - tz) * k - g.top_u0_m,
-            g.s_tilt_top * alpha,
-            g.s_y_top * (pv - g.top_v0_m),
-            g.s_ins_top * (d_top - g.tip_dist_top_m),
-            g.s_x_bot * (pu + (g.bot_height_m - tz) * k - g.bot_u0_m),
-            g.s_tilt_bot * alpha,
-            g.s_y_bot * (pv - g.bot_v0_m),
-            g.s_ins_bot * (d_bot - g.tip_dist_bot_m),
+            s_rot * psi,
+            pu + (h_top - tz) * k - top_u0,
+            s_tilt_top * alpha,
+            s_y_top * (pv - top_v0),
+            s_ins_top * (d_top - tip_top),
+            s_x_bot * (pu + (h_bot - tz) * k - bot_u0),
+            s_tilt_bot * alpha,
+            s_y_bot * (pv - bot_v0),
+            s_ins_bot * (d_bot - tip_bot),
         ]
         return q, tz / dz, d_top
 
     def within_limits(self, q: list[float], depth_m: float, d_top_m: float) -> bool:
-        """Fast form of ``not violations(...)`` for the hot path."""
+        """Fast form of ``not violations(...)`` for the hot path (unrolled: a generator over
+        nine joints cost more than the branch's maths)."""
         if depth_m > self.max_depth_m + _LIMIT_TOL or d_top_m > self._needle_m + _LIMIT_TOL:
             return False
-        tol = _LIMIT_TOL
-        return all(lo - tol <= v <= hi + tol for v, (lo, hi) in zip(q, self._bounds, strict=True))
+        lo, hi = self._lo_tol, self._hi_tol
+        return (
+            lo[0] <= q[0] <= hi[0]
+            and lo[1] <= q[1] <= hi[1]
+            and lo[2] <= q[2] <= hi[2]
+            and lo[3] <= q[3] <= hi[3]
+            and lo[4] <= q[4] <= hi[4]
+            and lo[5] <= q[5] <= hi[5]
+            and lo[6] <= q[6] <= hi[6]
+            and lo[7] <= q[7] <= hi[7]
+            and lo[8] <= q[8] <= hi[8]
+        )
 
     def violations(self, q: list[float], depth_m: float, d_top_m: float) -> list[LimitViolation]:
         """Every limit broken by a candidate: joints, insertion depth, needle length."""
@@ -323,12 +386,7 @@ class ClosedFormIK:
                         f"(penetration {hit.penetration_mm:.3f} mm)"
                     )
                     continue
-            return IkResult(
-                True,
-                joints=dict(zip(ORDER, q, strict=True)),
-                insertion_depth_mm=depth * 1e3,
-                tilt_rad=q[2],
-                branch=name,
-                line_error_mm=err * 1e3,
+            return IkResult.solved(
+                dict(zip(ORDER, q, strict=True)), depth * 1e3, q[2], name, err * 1e3
             )
         return IkResult(False, "; ".join(reasons))

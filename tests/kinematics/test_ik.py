@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
 
-from needled.kinematics.ik import ClosedFormIK
+from needled.kinematics.ik import ClosedFormIK, IkResult
 from needled.kinematics.model import RobotModel
 from needled.kinematics.numik import NumericalIK
 from needled.kinematics.settings import KinematicsConfig
@@ -182,3 +183,19 @@ def test_bottom_side_limit_named(ik: ClosedFormIK) -> None:
     r = ik.solve_line((0.0, 0.0, -10.0), (40.0, 0.0, 0.0), {"Joint_0": 0.0})
     assert not r.reachable
     assert "Joint_1_2" in {x.name for x in r.violations}
+
+
+def test_the_hot_paths_result_is_the_same_frozen_answer(ik: ClosedFormIK) -> None:
+    r = ik.solve_line((8.0, -4.0, -45.0), (5.0, -2.0, 0.0))
+    assert r.reachable
+    same = IkResult(
+        True,
+        joints=dict(r.joints),
+        insertion_depth_mm=r.insertion_depth_mm,
+        tilt_rad=r.tilt_rad,
+        branch=r.branch,
+        line_error_mm=r.line_error_mm,
+    )
+    assert r == same and r.reason == "" and r.violations == ()
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        r.reachable = False  # type: ignore[misc]

@@ -32,7 +32,17 @@ def test_workspace_beyond_max_insertion_is_empty(capsys: pytest.CaptureFixture[s
 
 def test_bench_ik_json_contract(capsys: pytest.CaptureFixture[str]) -> None:
     rc = bench_ik.main(
-        ["--requests", "150", "--step-requests", "10", "--cross-check", "6", "--json"]
+        [
+            "--requests",
+            "150",
+            "--step-requests",
+            "10",
+            "--cross-check",
+            "6",
+            "--trac-ik-requests",
+            "40",
+            "--json",
+        ]
     )
     assert rc == 0
     out = json.loads(capsys.readouterr().out)
@@ -45,6 +55,11 @@ def test_bench_ik_json_contract(capsys: pytest.CaptureFixture[str]) -> None:
         "naive_rounding_p95_tip_error_mm",
     }
     assert out["speedup_median"] > 1.0
+    trac = out["trac_ik"]
+    assert trac["ours_same_requests"]["requests"] == 40
+    assert trac["ours_same_requests"]["success_rate"] == 1.0
+    assert {"speed", "distance", "settings"} <= set(trac)
+    assert set(out["speedup_vs_trac_ik"]) == {"median", "p99"}
     cc = out["cross_check"]
     assert cc["ours_reachable_failing_independent_fk"] == 0
     assert cc["numeric_solved_where_ours_refused"] == 0
