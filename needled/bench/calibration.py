@@ -54,6 +54,7 @@ async def _run(
             "errors": errors,
             "baseline": baseline,
             "duration_s": duration,
+            "travel_bound_s": result.travel_bound_s,
             "units": units,
         }
     finally:
@@ -89,6 +90,13 @@ def _row(runs: list[dict[str, Any]], failures: list[str]) -> dict[str, Any]:
         "failures": failures,
         "per_joint": per_joint,
         "mean_duration_s": sum(r["duration_s"] for r in runs) / len(runs),
+        # The least time the travel each calibration needed could take (all channels at once,
+        # at the move rate), and how far we are from it.
+        "mean_travel_bound_s": sum(r["travel_bound_s"] for r in runs) / len(runs),
+        "duration_over_bound": {
+            "mean": sum(r["duration_s"] / r["travel_bound_s"] for r in runs) / len(runs),
+            "max": max(r["duration_s"] / r["travel_bound_s"] for r in runs),
+        },
         "baseline": {
             "name": "thesis policy: zero = the whole step nearest the zero reading",
             **_figures(runs, "baseline"),

@@ -1,8 +1,8 @@
 """Vision-guided zeroing: where is each joint's zero in motor steps?
 
 The motors have no encoder; the MCU counts steps from wherever the robot powered up. For
-each group of joints, in the configured order (the thesis's: rotation; top side with
-middle; bottom side), calibration:
+each group of joints, in the configured order (by default one group: every joint at once;
+the thesis's was rotation; top side with middle; bottom side), calibration:
 
 0. first squares each coupled pair: two motors on one valve pair power up a few steps
    apart and skew their carriage (a fixed ~1 mm on the camera's reading of the joint), so
@@ -72,6 +72,10 @@ class CalibrationResult:
     declared_steps: dict[int, int]
     zero_offsets_steps: dict[int, float]
     duration_s: float
+    # The least time the travel this calibration needed could take: per channel, squaring's
+    # round trip to the end stop, the approach from power-up to the zero and the verify
+    # move's round trip, at the move rate, every channel at once (the longest one's).
+    travel_bound_s: float = float("nan")
 
     def as_dict(self) -> dict[str, object]:
         return {
@@ -79,6 +83,7 @@ class CalibrationResult:
             "declared_steps": {str(c): s for c, s in self.declared_steps.items()},
             "zero_offsets_steps": {str(c): round(z, 4) for c, z in self.zero_offsets_steps.items()},
             "duration_s": round(self.duration_s, 2),
+            "travel_bound_s": round(self.travel_bound_s, 2),
         }
 
 
@@ -97,6 +102,7 @@ class Calibrator:
         self._steps = steps
         self._cfg = cfg
         self._channel: dict[str, int] = {}
+        self._square_travel: dict[int, int] = {}  # steps, there and back, per channel
         for joint, chans in steps.joint_channels.items():
             if len(chans) != 1:
                 # A decoupled pair needs one marker per motor to be zeroed separately.
@@ -260,11 +266,14 @@ class Calibrator:
             seen = counts[c] - z  # steps from the joint's zero, in count direction
             up, down = hi - seen, seen - lo
             out[c] = counts[c] + round(up + over if up <= down else -(down + over))
+            self._square_travel[c] = 2 * abs(out[c] - counts[c])
         await self._move(out)
         await self._move({c: counts[c] for c in out})
 
     async def run(self, clock_s: float) -> CalibrationResult:
         """Zero every group in order; ``clock_s`` is the loop time at the start."""
+        start = self._counts()
+        self._square_travel = {}
         await self._square()
         zeros: dict[str, JointZero] = {}
         for group in self._cfg.calibration_order:
@@ -281,6 +290,16 @@ class Calibrator:
         # The controller takes the calibrated zeros only with its SET_ZEROs, under its latch:
         # a calibration stopped here changes neither.
         await self._ctl.declare_position(declared, self._steps.calibrated(offsets))
+        travel = {
+            c: self._square_travel.get(c, 0)
+            + abs(round(zeros[j].zero_steps) - start[c])
+            + 2 * self._cfg.verify_offset_steps
+            for j, c in self._channel.items()
+        }
         return CalibrationResult(
-            zeros, declared, offsets, asyncio.get_running_loop().time() - clock_s
+            zeros,
+            declared,
+            offsets,
+            asyncio.get_running_loop().time() - clock_s,
+            max(travel.values(), default=0) / self._cfg.move_rate_hz,
         )
