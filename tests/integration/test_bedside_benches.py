@@ -1,0 +1,60 @@
+"""``needled bench planning`` and ``needled bench cpu``: each prints its figures as JSON,
+measured from a client in a process of its own against a whole simulated daemon."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from needled import config
+from needled.bench import cpu, planning, simrun
+
+pytestmark = [pytest.mark.slow]
+
+
+@pytest.fixture
+def no_squaring(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The shipped config without squaring the coupled pairs (10-20 s a calibration, tested
+    in test_squaring.py): these benches measure planning and CPU, not calibration."""
+    shipped = simrun.bench_config
+
+    def bench_config(seed: int, journal_dir: Path) -> config.Config:
+        cfg = shipped(seed, journal_dir)
+        proc = cfg.procedure.model_copy(update={"square_overdrive_steps": 0})
+        return cfg.model_copy(update={"procedure": proc})
+
+    monkeypatch.setattr(simrun, "bench_config", bench_config)
+
+
+@pytest.mark.timeout(240)
+def test_planning_bench_times_rest_submissions(
+    no_squaring: None, capsys: pytest.CaptureFixture[str]
+) -> None:
+    rc = planning.main(["--rows", "nominal", "--requests", "12", "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 0, out
+    row = out["rows"]["nominal"]
+    assert row["requests"] == 12 and row["failures"] == [] and row["faults"] == []
+    assert 0 < row["reachable"] <= 12  # targets in and around the workspace
+    lat = row["latency_ms"]
+    assert 0 < lat["p50"] <= lat["p99"] <= lat["max"]
+    assert out["error_model"]["sim_build"]
+
+
+@pytest.mark.timeout(180)
+def test_cpu_bench_measures_the_daemon_apart_from_the_simulator(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    rc = cpu.main(["--duration-s", "12", "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 0, out
+    assert out["faults"] == []
+    assert 0 < out["daemon_cpu_percent_of_one_core"] < 200
+    assert out["sim_cpu_percent_of_one_core"] > 0  # the renderer runs in its own process
+    assert 7.5 <= out["measured_wall_s"] <= 10.0
+    # The panel's traffic really flowed: frames over MJPEG, the status polls answered.
+    panel = out["panel"]
+    assert panel["mjpeg_frames"] > 10 and panel["polls_ok"] >= 10 and panel["polls_failed"] == 0
+    assert out["camera_fps_processed"] > 5
