@@ -32,12 +32,18 @@ class Intrinsics:
         """Where pixel (u, v) would be in a distortion-free image of the same fx, fy, cx, cy."""
         if not self.distorted:
             return u_px, v_px
-        xn, yn = undistort_normalised(
-            np.array([(u_px - self.cx_px) / self.fx_px]),
-            np.array([(v_px - self.cy_px) / self.fy_px]),
-            self.distortion,
-        )
-        return float(xn[0]) * self.fx_px + self.cx_px, float(yn[0]) * self.fy_px + self.cy_px
+        # One point: the same iteration as undistort_normalised in floats (a marker a frame
+        # each: on one-element arrays numpy's call overhead was ~6 % of the daemon's CPU).
+        k1, k2, p1, p2, k3 = self.distortion
+        xd, yd = (u_px - self.cx_px) / self.fx_px, (v_px - self.cy_px) / self.fy_px
+        x, y = xd, yd
+        for _ in range(UNDISTORT_ITERATIONS):
+            r2 = x * x + y * y
+            radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+            dx = 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+            dy = p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+            x, y = (xd - dx) / radial, (yd - dy) / radial
+        return x * self.fx_px + self.cx_px, y * self.fy_px + self.cy_px
 
     def matrix(self) -> NDArray[np.float64]:
         return np.array(
@@ -91,8 +97,14 @@ def distort_normalised(
     )
 
 
+UNDISTORT_ITERATIONS = 8
+
+
 def undistort_normalised(
-    xd: NDArray[np.float64], yd: NDArray[np.float64], k: Distortion, iterations: int = 8
+    xd: NDArray[np.float64],
+    yd: NDArray[np.float64],
+    k: Distortion,
+    iterations: int = UNDISTORT_ITERATIONS,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Inverse of :func:`distort_normalised` by fixed-point iteration (as OpenCV's
     undistortPoints): converges to far below a micro-pixel for a lens of a few per cent."""

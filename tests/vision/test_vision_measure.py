@@ -183,3 +183,22 @@ def test_a_camera_scale_error_is_learned_from_rigid_pairs(markers: MarkerModel) 
         markers, VisionConfig().pairs, MeasureConfig(scale_from_rigid_pairs=False)
     ).solve(pts)
     assert abs(unscaled["Joint_1_1"].q - 0.03) > 5e-4
+
+
+def test_one_point_undistortion_inverts_the_lens_as_the_array_form_does() -> None:
+    from needled.vision.frame import distort_normalised, undistort_normalised
+
+    k = (-0.12, 0.05, 0.001, -0.0008, -0.01)  # a few per cent at the corners
+    intr = Intrinsics(1280, 720, 910.0, 905.0, 641.5, 362.0, k)
+    x = np.array([-0.6, -0.2, 0.0, 0.3, 0.65])
+    y = np.array([-0.35, 0.1, 0.0, -0.2, 0.38])
+    xd, yd = distort_normalised(x, y, k)
+    ux, uy = undistort_normalised(xd, yd, k)
+    for i in range(len(x)):
+        u_px, v_px = xd[i] * intr.fx_px + intr.cx_px, yd[i] * intr.fy_px + intr.cy_px
+        got = intr.undistort_px(float(u_px), float(v_px))
+        ideal = (x[i] * intr.fx_px + intr.cx_px, y[i] * intr.fy_px + intr.cy_px)
+        assert got == pytest.approx(ideal, abs=1e-3)  # px: the lens undone
+        assert got == pytest.approx(
+            (ux[i] * intr.fx_px + intr.cx_px, uy[i] * intr.fy_px + intr.cy_px), abs=1e-9
+        )
