@@ -52,6 +52,10 @@ class StepPlan:
     continuous: IkResult | None = None
 
 
+#: Whole-step candidates verified by FK and collision, best first, before a plan gives up.
+VERIFY_CANDIDATES = 20
+
+
 class StepPlanner:
     """Whole-step plans for line and target-only requests."""
 
@@ -136,7 +140,7 @@ class StepPlanner:
         """Verify candidates in ``order`` by FK (+ collision); first that passes wins."""
         pm, data = self.ik.model.model, self._data
         fids = self.ik.frame_ids
-        for k in order[:20]:
+        for k in order[:VERIFY_CANDIDATES]:
             joints = {name: float(q[name][k]) for name in ORDER}
             qv = self.ik.model.q_from_joints(joints)
             pin.forwardKinematics(pm, data, qv)
@@ -200,7 +204,8 @@ class StepPlanner:
         n = [a.ravel() for a in np.meshgrid(*axes, indexing="ij")]
         err, dev, ok, q, depth, _ = self._evaluate(n, t, e)
         score = np.where(ok, err, np.inf)
-        order = [int(k) for k in np.argsort(score) if np.isfinite(score[k])]
+        ranked = np.argsort(score)
+        order = ranked[np.isfinite(score[ranked])][:VERIFY_CANDIDATES].tolist()
         return self._finish(order, err, dev, q, depth, n, t, e, cont, self._naive(cont, t, e))
 
     def plan_target(
@@ -264,6 +269,10 @@ class StepPlanner:
             return StepPlan(False, "no whole-step combination within limits", continuous=cont)
         tied = err_ok <= max(best, self.tie_m) + 1e-12
         # Tied candidates by rule preference first, then the rest by tip error.
-        order = [int(k) for k in np.lexsort((pref, ~tied))][: int(tied.sum())]
-        order += [int(k) for k in np.argsort(err_ok) if not tied[k] and np.isfinite(err_ok[k])]
+        # Only the first VERIFY_CANDIDATES are ever verified: rank in numpy and keep those
+        # (walking every candidate in Python took 33 of a target-only plan's 52 ms).
+        first = np.lexsort((pref, ~tied))[: int(tied.sum())]
+        rest = np.argsort(err_ok)
+        rest = rest[~tied[rest] & np.isfinite(err_ok[rest])]
+        order = np.concatenate([first, rest])[:VERIFY_CANDIDATES].tolist()
         return self._finish(order, err, dev, q, depth, n, t, e, cont, self._naive(cont, t, e))
