@@ -18,6 +18,25 @@ import uvicorn
 from needled.supervisor import Supervisor
 
 
+def listening_socket(host: str, port: int) -> socket.socket:
+    """A TCP listener whose accepted connections get TCP_NODELAY. asyncio sets it only on
+    sockets whose ``proto`` is IPPROTO_TCP, and ``socket.create_server`` leaves it 0: the
+    response's headers and body then went out as two writes under Nagle, and every request
+    on a kept-alive connection waited out the client's delayed ACK (44 ms a request, against
+    1.2 ms on a fresh connection)."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        sock.bind((host, port))
+        sock.listen(128)
+    except OSError:
+        sock.close()
+        raise
+    return sock
+
+
 class _EmbeddedServer(uvicorn.Server):
     @contextlib.contextmanager
     def capture_signals(self) -> Generator[None, None, None]:
@@ -37,9 +56,8 @@ class ApiServer:
         self._task: asyncio.Task[Any] | None = None
 
     async def start(self) -> None:
-        family = socket.AF_INET6 if ":" in self.host else socket.AF_INET
         try:
-            sock = socket.create_server((self.host, self.port), family=family, backlog=128)
+            sock = listening_socket(self.host, self.port)
         except OSError as exc:
             raise RuntimeError(f"API cannot listen on {self.host}:{self.port}: {exc}") from exc
         self.port = sock.getsockname()[1]

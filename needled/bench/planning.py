@@ -33,6 +33,7 @@ WARMUP = 5
 async def _planner(spec: dict[str, Any]) -> dict[str, Any]:
     rng = random.Random(spec["seed"])
     latency_ms: list[float] = []
+    kinds: list[str] = []
     reachable = 0
     errors: list[str] = []
     async with httpx.AsyncClient(base_url=spec["base"], timeout=30.0, headers=PLANNER) as c:
@@ -50,13 +51,23 @@ async def _planner(spec: dict[str, Any]) -> dict[str, Any]:
             plan = r.json()
             if k >= WARMUP:
                 latency_ms.append(elapsed_ms)
+                kinds.append("line" if "entry_mm" in body else "target_only")
                 reachable += bool(plan["reachable"])
             if plan["reachable"]:
                 rc = await c.post(f"/api/v1/plans/{plan['plan_id']}/cancel")
                 if rc.status_code != 200:
                     errors.append(f"cancel {k}: {rc.status_code} {rc.text[:160]}")
                     break  # the daemon is not READY: the next plan would be refused
-    return {"latency_ms": latency_ms, "reachable": reachable, "errors": errors}
+    return {"latency_ms": latency_ms, "kinds": kinds, "reachable": reachable, "errors": errors}
+
+
+def _figures(lat: list[float]) -> dict[str, Any]:
+    return {
+        "n": len(lat),
+        "p50": round(simrun.pct(lat, 50), 2),
+        "p99": round(simrun.pct(lat, 99), 2),
+        "max": round(max(lat), 2) if lat else None,
+    }
 
 
 async def _row(cfg: Any, seed: int, requests: int) -> dict[str, Any]:
@@ -73,14 +84,16 @@ async def _row(cfg: Any, seed: int, requests: int) -> dict[str, Any]:
         await d.stop()
     if "client_error" in res:
         return {"failures": [res["client_error"]]}
-    lat = res["latency_ms"]
+    lat, kinds = res["latency_ms"], res["kinds"]
     return {
         "requests": len(lat),
         "reachable": res["reachable"],
-        "latency_ms": {
-            "p50": round(simrun.pct(lat, 50), 2),
-            "p99": round(simrun.pct(lat, 99), 2),
-            "max": round(max(lat), 2) if lat else None,
+        "latency_ms": _figures(lat),
+        # With an entry point the line is fixed; target-only, the planner searches the
+        # family of lines through the target.
+        "by_request": {
+            k: _figures([x for x, kk in zip(lat, kinds, strict=True) if kk == k])
+            for k in ("line", "target_only")
         },
         "loop_lag_p99_ms": round(simrun.pct(lag.samples_ms, 99), 2),
         "failures": res["errors"][:10],
