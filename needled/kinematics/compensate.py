@@ -76,14 +76,21 @@ class CompensatedPlanner:
         hi = [self.actual.joints[n].upper for n in names]
         x0 = np.clip([joints[n] for n in names], lo, hi)
         pm, d = self.actual.model, self._data
+        q0 = self.actual.q_from_joints(joints)
+        free_q = [self.actual.joints[n].index_q for n in names]
 
+        # Called some 300 times a plan by the numerical derivatives: q is patched in place
+        # and the cross product written out (np.cross and a dict per call were 2/3 of it).
         def residual(x: Vec) -> Vec:
-            q = self.actual.q_from_joints({**joints, **dict(zip(names, x, strict=True))})
+            q = q0.copy()
+            q[free_q] = x
             pin.forwardKinematics(pm, d, q)
             top, bottom, tip1, tip2 = (pin.updateFramePlacement(pm, d, f) for f in self._fids)
             d1, d2 = tip1.rotation[:, 2], tip2.rotation[:, 2]  # the needle's axis, each chain
             gap = (bottom.translation - top.translation) * 1e3
-            return np.concatenate([gap - (gap @ d1) * d1, np.cross(d1, d2) * 10.0])
+            (a1, a2, a3), (b1, b2, b3) = d1.tolist(), d2.tolist()
+            twist = (a2 * b3 - a3 * b2, a3 * b1 - a1 * b3, a1 * b2 - a2 * b1)
+            return np.concatenate([gap - (gap @ d1) * d1, np.multiply(twist, 10.0)])
 
         fit = least_squares(residual, x0, bounds=(lo, hi), xtol=1e-12, ftol=1e-12)
         return {**joints, **{n: float(v) for n, v in zip(names, fit.x, strict=True)}}
