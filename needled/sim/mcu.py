@@ -31,6 +31,9 @@ from needled.sim.motors import SimMotors
 from needled.sim.settings import SimMotorsConfig
 
 _TICK_S = 0.002  # how often the loop catches the firmware clock up (2 ms)
+# A catch-up longer than this (ms) means the simulator itself did not run (see
+# SimMcu._catch_up_stall); the host's heartbeat period is 100 ms.
+_STALL_MS = 50
 
 
 class _MemoryWriter:
@@ -185,6 +188,7 @@ class SimMcu:
         data = self.rx_faults.apply(data)
         if not data:
             return
+        self._catch_up_stall()
         if self.rx_faults.delay_s > 0:
             asyncio.get_running_loop().call_later(self.rx_faults.delay_s, self.logic.rx, data)
         else:
@@ -198,8 +202,26 @@ class SimMcu:
             with contextlib.suppress(BlockingIOError, OSError):
                 os.write(self._master, data)
 
+    def _catch_up_stall(self) -> None:
+        """Bytes that waited in the pty while this process did not run (a busy machine,
+        seen starving the simulator past 500 ms while a browser started): a UART takes them
+        as they come, so the firmware's clock is brought to now with the host heard, and
+        only then are they read. Read after a plain catch-up, they were stamped late and the
+        host watchdog faulted a host that had sent every heartbeat on time. A gap no longer
+        than the clock's own tick is no stall."""
+        now_ms = int((asyncio.get_running_loop().time() - self._t0) * 1000.0)
+        if now_ms - self._done_ms <= _STALL_MS:
+            return
+        while self._done_ms < now_ms:
+            self._done_ms += 1
+            self.logic.tick(self._done_ms, self._estop, host_heard=True)
+
     def _advance(self, now: float) -> None:
         now_ms = int((now - self._t0) * 1000.0)
+        if now_ms - self._done_ms > _STALL_MS and self._master is not None:
+            # This clock ran late (the loop stalled): what the host sent meanwhile is read
+            # first, as a UART would have taken it (see _catch_up_stall).
+            self._on_readable()
         while self._done_ms < now_ms:
             self._done_ms += 1
             self.logic.tick(self._done_ms, self._estop)

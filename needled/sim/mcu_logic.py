@@ -265,12 +265,16 @@ class McuLogic:
             self.stop_reason = SR["REACHED"]
             self.report_now = True
 
-    def tick(self, now_ms: int, estop_active: bool) -> None:
-        """One millisecond of firmware time (call once per ms, in order)."""
+    def tick(self, now_ms: int, estop_active: bool, host_heard: bool = False) -> None:
+        """One millisecond of firmware time (call once per ms, in order). ``host_heard``:
+        the host's bytes for this millisecond are known to be waiting (the simulator itself
+        did not run meanwhile), so the host watchdog must not count it as silence."""
         self.now_ms = now_ms
         self.estop_active = estop_active
         if estop_active:
             self._shutdown(T.FAULTS["ESTOP"], SR["ESTOP"])
+        if host_heard:
+            self.last_valid_ms = max(self.last_valid_ms, now_ms - T.HOST_WATCHDOG_MS + 1)
         if self.identified and now_ms - self.last_valid_ms >= T.HOST_WATCHDOG_MS:
             self._shutdown(T.FAULTS["WATCHDOG"], SR["WATCHDOG"])
         for i in range(T.CHANNELS):

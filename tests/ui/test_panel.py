@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import shutil
 from collections.abc import AsyncIterator
 from pathlib import Path
 
@@ -14,28 +13,17 @@ from playwright.async_api import Page, async_playwright
 from needled import config
 from needled.daemon import Daemon
 
-CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
-
-pytestmark = pytest.mark.skipif(
-    not Path(CHROMIUM).exists(), reason="Debian's chromium is not installed (make debian-deps)"
-)
-
-ARGS = [
-    "--headless=new",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
+from .browser import ARGS, nice_playwright_driver, niced_chromium, pytestmark  # noqa: F401
 
 
 @pytest_asyncio.fixture
-async def page(daemon: Daemon) -> AsyncIterator[Page]:
+async def page(daemon: Daemon, tmp_path: Path) -> AsyncIterator[Page]:
     async with async_playwright() as pw:
-        browser = await pw.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        # Niced, as in test_view_live.py: as root chromium lifts itself to nice -8, and its
+        # start starved the daemon's heartbeat past the MCU's 500 ms watchdog (a FAULT at
+        # sign-in, 2 of 2 full suites on 2026-12-18).
+        nice_playwright_driver()
+        browser = await pw.chromium.launch(executable_path=niced_chromium(tmp_path), args=ARGS)
         context = await browser.new_context(viewport={"width": 1280, "height": 900})
         page = await context.new_page()
         errors: list[str] = []
@@ -107,12 +95,15 @@ async def test_wrong_token_shows_login_again(page: Page) -> None:
 
 
 @pytest_asyncio.fixture
-async def sim_page(full_config: config.Config) -> AsyncIterator[tuple[Page, Daemon]]:
+async def sim_page(
+    full_config: config.Config, tmp_path: Path
+) -> AsyncIterator[tuple[Page, Daemon]]:
     d = Daemon(full_config)
     await d.start()
     try:
         async with async_playwright() as pw:
-            browser = await pw.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+            nice_playwright_driver()
+            browser = await pw.chromium.launch(executable_path=niced_chromium(tmp_path), args=ARGS)
             page = await (
                 await browser.new_context(viewport={"width": 1280, "height": 1400})
             ).new_page()

@@ -5,10 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import io
-import os
-import shutil
 import socket
-import stat
 from collections.abc import AsyncIterator
 from pathlib import Path
 
@@ -22,39 +19,10 @@ from needled.bench import simrun
 from needled.daemon import Daemon
 from needled.view.component import ViewComponent
 
-from .test_panel import ARGS, CHROMIUM, pytestmark  # noqa: F401 - same browser, same skip
+from .browser import ARGS, nice_playwright_driver, niced_chromium, pytestmark  # noqa: F401
 
 # WebGL without a GPU: chromium's software renderer.
 VIEW_ARGS = [*ARGS, "--use-angle=swiftshader", "--enable-unsafe-swiftshader"]
-
-
-def _niced_chromium(directory: Path) -> str:
-    """Chromium at nice 19, unable to raise it: its software WebGL renders every frame and,
-    run as root, it lifts its browser and GPU processes to nice -8 (seen in ps), which
-    starved the daemon and the simulator on two cores (loop lag 300-500 ms as the page
-    loaded; an MCU watchdog and a 513 ms old camera frame faulted this test in CI). The
-    browser observes; the robot must not wait for it. Without CAP_SYS_NICE in its bounding
-    set no chromium process can go below the niceness it inherits."""
-    wrapper = directory / "chromium-niced"
-    setpriv = shutil.which("setpriv") or "/usr/bin/setpriv"
-    wrapper.write_text(
-        f'#!/bin/sh\nexec nice -n 19 "{setpriv}" --bounding-set -sys_nice "{CHROMIUM}" "$@"\n'
-    )
-    wrapper.chmod(wrapper.stat().st_mode | stat.S_IXUSR)
-    return str(wrapper)
-
-
-def _nice_playwright_driver() -> None:
-    """Playwright's node driver (our child) to nice 19 too: it relays the browser's traffic
-    and took 40% of a core while the page loaded."""
-    for proc in Path("/proc").iterdir():
-        try:
-            stat_fields = (proc / "stat").read_text().rsplit(")", 1)[1].split()
-            cmdline = (proc / "cmdline").read_bytes()
-        except (OSError, IndexError):
-            continue  # not a process, or gone meanwhile
-        if int(stat_fields[1]) == os.getpid() and b"playwright/driver/node" in cmdline:
-            os.setpriority(os.PRIO_PROCESS, int(proc.name), 19)
 
 
 def _free_port() -> int:
@@ -89,9 +57,9 @@ async def viewed(exact_config: config.Config, tmp_path: Path) -> AsyncIterator[t
     await d.start()
     try:
         async with async_playwright() as pw:
-            _nice_playwright_driver()
+            nice_playwright_driver()
             browser = await pw.chromium.launch(
-                executable_path=_niced_chromium(tmp_path), args=VIEW_ARGS
+                executable_path=niced_chromium(tmp_path), args=VIEW_ARGS
             )
             page = await browser.new_page(viewport={"width": 900, "height": 700})
             await page.goto(f"http://127.0.0.1:{cfg.view.port}/")

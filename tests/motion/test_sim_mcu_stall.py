@@ -1,0 +1,61 @@
+"""The simulated MCU's host watchdog judges the host, not the simulator's own scheduling."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import threading
+import time
+
+import pytest
+
+from needled.motion import protocol as proto
+from needled.motion import protocol_table as T
+
+from .helpers import sim_mcu
+
+
+class _Host(threading.Thread):
+    """A host on the pty's far side, in a thread of its own: IDENTIFY, then a HEARTBEAT every
+    100 ms (as the link sends them) until ``quiet`` is set, whatever the simulator's loop does."""
+
+    def __init__(self, port: str) -> None:
+        super().__init__(daemon=True)
+        self.fd = os.open(port, os.O_RDWR | os.O_NOCTTY)
+        self.quiet = threading.Event()
+        self.done = threading.Event()
+
+    def run(self) -> None:
+        os.write(self.fd, proto.encode("IDENTIFY", 0, host_protocol_version=T.PROTOCOL_VERSION)[0])
+        beat = proto.encode("HEARTBEAT", 0)[0]
+        while not self.done.is_set():
+            if not self.quiet.is_set():
+                os.write(self.fd, beat)
+            time.sleep(0.1)
+        os.close(self.fd)
+
+
+@pytest.mark.asyncio
+async def test_a_stalled_simulator_does_not_fault_a_host_that_kept_beating() -> None:
+    mcu = sim_mcu()
+    await mcu.start(pty=True)
+    assert mcu.port_path is not None
+    host = _Host(mcu.port_path)
+    host.start()
+    try:
+        async with asyncio.timeout(3):
+            while not mcu.logic.identified:  # noqa: ASYNC110 - the firmware's own flag
+                await asyncio.sleep(0.01)
+        # The simulator's process does not run for 700 ms (its loop blocked, as a starved
+        # process is): the heartbeats wait in the pty meanwhile.
+        time.sleep(0.7)  # noqa: ASYNC251 - the stall is what is tested
+        await asyncio.sleep(0.3)
+        assert not mcu.logic.faults & T.FAULTS["WATCHDOG"]
+        # The watchdog still watches the host: silent for 700 ms, it faults.
+        host.quiet.set()
+        await asyncio.sleep(0.7)
+        assert mcu.logic.faults & T.FAULTS["WATCHDOG"]
+    finally:
+        host.done.set()
+        host.join(2)
+        await mcu.stop()
