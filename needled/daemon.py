@@ -161,15 +161,20 @@ class Daemon:
         )
         if self.sim is not None:
             await self.sim.start()
+        # The API is built before the MCU is reached: FastAPI's app and uvicorn's loading
+        # took ~0.5 s of the loop on this 2-core machine, and done after the motion link had
+        # said IDENTIFY they kept its heartbeat from running past the MCU's 500 ms watchdog
+        # (a FAULT at start, seen in a full suite's restart test).
+        self.api = ApiServer(
+            create_app(self.api_context()), self.cfg.api.host, self.cfg.api.port, self.supervisor
+        )
+        self.api.prepare()
         for component in self.components:
             log.info("starting component", extra={"component": component.name})
             await component.start()
             self._started.append(component)
         self.supervisor.spawn("loop_lag_probe", self.lag_probe.run())
         self.supervisor.spawn("systemd_watchdog", self.notifier.watchdog_loop())
-        self.api = ApiServer(
-            create_app(self.api_context()), self.cfg.api.host, self.cfg.api.port, self.supervisor
-        )
         await self.api.start()
         self.lifecycle = "RUNNING"
         # Alive now (/health); ready, for systemd and /ready, once the devices are.

@@ -54,6 +54,16 @@ class ApiServer:
         self._supervisor = supervisor
         self._server: _EmbeddedServer | None = None
         self._task: asyncio.Task[Any] | None = None
+        self._config = uvicorn.Config(
+            app, log_config=None, access_log=False, lifespan="off", ws="websockets-sansio"
+        )
+
+    def prepare(self) -> None:
+        """uvicorn's own loading (its protocol modules, the app's wrapping), done before the
+        MCU link starts: on the loop after it, it kept the heartbeat from running (see
+        Daemon.start)."""
+        if not self._config.loaded:
+            self._config.load()
 
     async def start(self) -> None:
         try:
@@ -61,10 +71,8 @@ class ApiServer:
         except OSError as exc:
             raise RuntimeError(f"API cannot listen on {self.host}:{self.port}: {exc}") from exc
         self.port = sock.getsockname()[1]
-        config = uvicorn.Config(
-            self._app, log_config=None, access_log=False, lifespan="off", ws="websockets-sansio"
-        )
-        self._server = _EmbeddedServer(config)
+        self.prepare()
+        self._server = _EmbeddedServer(self._config)
         self._task = self._supervisor.spawn("api", self._server.serve(sockets=[sock]))
         while not self._server.started:
             if self._task.done():

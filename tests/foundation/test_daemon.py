@@ -160,6 +160,29 @@ async def test_failed_start_component_is_not_stopped_and_start_raises(
 
 
 @pytest.mark.asyncio
+async def test_the_api_is_built_before_the_mcu_link_starts(
+    test_config: config.Config, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # Built after the link's IDENTIFY, FastAPI's app and uvicorn's loading (~0.5 s of the
+    # loop here) kept the heartbeat from running past the MCU's 500 ms watchdog.
+    d = Daemon(test_config)
+    motion = next(c for c in d.components if c.name == "motion")
+    seen: list[bool] = []
+    start = motion.start
+
+    async def recording_start() -> None:
+        seen.append(d.api is not None and d.api._config.loaded)
+        await start()
+
+    monkeypatch.setattr(motion, "start", recording_start)
+    await d.start()
+    try:
+        assert seen == [True]
+    finally:
+        await d.stop()
+
+
+@pytest.mark.asyncio
 async def test_busy_port_fails_start_clearly(test_config: config.Config) -> None:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
