@@ -37,7 +37,7 @@ from needled.daemon import Daemon
 from needled.procedure.machine import State
 
 POLLED = ("/api/v1/status", "/api/v1/procedure", "/api/v1/journal?limit=50", "/api/v1/insertion")
-PLANNER = {"Authorization": "Bearer planner-dev"}
+PLANNER = simrun.PLANNER
 CLINICIAN = {"Authorization": "Bearer clinician-dev"}
 STOP_EVERY_S = 0.5
 
@@ -194,9 +194,7 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
         d = Daemon(abuse_config(args.seed, Path(tmp), args.max_concurrent_requests))
         await d.start()
         try:
-            async with asyncio.timeout(60.0):
-                while d.readiness():  # noqa: ASYNC110 - the devices' states, polled
-                    await asyncio.sleep(0.1)
+            await simrun.wait_ready(d)
             for name in ("crowd", "flood"):
                 try:
                     out["phases"][name] = await _phase(d, name, args)

@@ -28,7 +28,7 @@ from needled.bench import clientproc, simrun
 from needled.daemon import Daemon
 from needled.motion.protocol_table import REPORT_PERIOD_MS
 
-PLANNER = {"Authorization": "Bearer planner-dev"}
+PLANNER = simrun.PLANNER
 TOKEN = "planner-dev"
 
 
@@ -92,9 +92,7 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
         cpu = simrun.CpuMeter()
         lag = simrun.LagRecorder()
         try:
-            async with asyncio.timeout(60.0):
-                while d.readiness():  # noqa: ASYNC110 - the devices' states, polled
-                    await asyncio.sleep(0.1)
+            await simrun.wait_ready(d)
             frames0 = _frames(d)
             lag_task = asyncio.get_running_loop().create_task(lag.run())
             spec = {"base": f"http://127.0.0.1:{d.api.port}", "duration_s": args.duration_s}

@@ -26,7 +26,7 @@ import httpx
 from needled.bench import asbuilt, clientproc, simrun
 from needled.daemon import Daemon
 
-PLANNER = {"Authorization": "Bearer planner-dev"}
+PLANNER = simrun.PLANNER
 WARMUP = 5
 
 

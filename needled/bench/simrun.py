@@ -82,6 +82,17 @@ async def calibration_errors(d: Daemon) -> dict[str, float]:
     return {j: host[j] - true[j] for j in true}
 
 
+#: The development config's planner token, as the benches' HTTP clients send it.
+PLANNER = {"Authorization": "Bearer planner-dev"}
+
+
+async def wait_ready(d: Daemon, timeout_s: float = 60.0) -> None:
+    """Until the daemon's devices are ready (MCU identified, camera streaming)."""
+    async with asyncio.timeout(timeout_s):
+        while d.readiness():  # noqa: ASYNC110 - the devices' states, polled
+            await asyncio.sleep(0.1)
+
+
 def quiet() -> None:
     logging.getLogger().setLevel(logging.ERROR)
 

@@ -210,11 +210,14 @@ class SimMcu:
         host watchdog faulted a host that had sent every heartbeat on time. A gap no longer
         than the clock's own tick is no stall."""
         now_ms = int((asyncio.get_running_loop().time() - self._t0) * 1000.0)
-        if now_ms - self._done_ms <= _STALL_MS:
-            return
+        if now_ms - self._done_ms > _STALL_MS:
+            self._tick_to(now_ms, host_heard=True)
+
+    def _tick_to(self, now_ms: int, host_heard: bool = False) -> None:
+        """The firmware's clock, one millisecond at a time, up to ``now_ms``."""
         while self._done_ms < now_ms:
             self._done_ms += 1
-            self.logic.tick(self._done_ms, self._estop, host_heard=True)
+            self.logic.tick(self._done_ms, self._estop, host_heard)
 
     def _advance(self, now: float) -> None:
         now_ms = int((now - self._t0) * 1000.0)
@@ -222,9 +225,7 @@ class SimMcu:
             # This clock ran late (the loop stalled): what the host sent meanwhile is read
             # first, as a UART would have taken it (see _catch_up_stall).
             self._on_readable()
-        while self._done_ms < now_ms:
-            self._done_ms += 1
-            self.logic.tick(self._done_ms, self._estop)
+        self._tick_to(now_ms)
         # UART pacing: 10 bits per byte (8N1). A UART cannot bank the time it sat idle, so
         # line time is credited only while bytes were waiting; otherwise a burst after a
         # quiet spell would leave with no serialisation time at all.
