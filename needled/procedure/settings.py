@@ -7,11 +7,11 @@ from pydantic import Field, field_validator
 from needled.settings_base import Section
 
 
-def _all_at_once() -> list[list[str]]:
-    # One group: each joint's reading is a marker distance only its own motion changes, so
-    # the joints are zeroed together (the thesis zeroed rotation; top side with middle;
-    # bottom side, in turn: ~1.4x the time, see config.toml).
-    return [["Joint_0", "Joint_1_1", "Joint_3_1", "Joint_1_2"]]
+def _thesis_order() -> list[list[str]]:
+    # Rotation; top side with middle; bottom side, in turn (the thesis's order). All at once
+    # takes ~0.7x the time but moves every joint together through poses where the robot
+    # hides its own markers (see config.toml).
+    return [["Joint_0"], ["Joint_1_1", "Joint_3_1"], ["Joint_1_2"]]
 
 
 class IdentifyConfig(Section):
@@ -32,7 +32,7 @@ class IdentifyConfig(Section):
 
 
 class ProcedureConfig(Section):
-    calibration_order: list[list[str]] = Field(default_factory=_all_at_once, min_length=1)
+    calibration_order: list[list[str]] = Field(default_factory=_thesis_order, min_length=1)
     # Step rate of calibration and positioning moves (steps/s); at most motion.max_step_rate_hz.
     move_rate_hz: float = Field(default=8.0, gt=0.0, le=30.0)
     # Frames averaged for a coarse reading, and for a fine one (zero estimate, final check).

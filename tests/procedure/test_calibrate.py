@@ -74,17 +74,19 @@ async def test_coupled_pairs_are_driven_into_the_nearer_end_stop_and_back(
     assert robot.moves[1] == {1: 0, 2: 0}
     assert all(0 not in m and 3 not in m for m in robot.moves[:2])
     assert robot.released == 1  # the travel limits released first: the stops lie beyond
-    # Off: the first move is the coarse approach of every joint off its zero, all at once.
+    # Off, every joint in one group: the first move is the coarse approach of every joint
+    # off its zero, all at once.
     robot = FakeRobot(steps, {1: 20.0, 2: -30.0, 0: 5.0})
-    off = cfg.model_copy(update={"square_overdrive_steps": 0})
+    every = [["Joint_0", "Joint_1_1", "Joint_3_1", "Joint_1_2"]]
+    off = cfg.model_copy(update={"square_overdrive_steps": 0, "calibration_order": every})
     result = await Calibrator(robot, robot, robot.steps, off, frozenset({"Joint_0"})).run(0.0)  # type: ignore[arg-type]
     assert set(robot.moves[0]) == {0, 1, 2} and robot.released == 0
     # The least time that travel allows: the longest channel (30 steps to its zero, then the
     # verify move out and back) at the move rate.
     assert result.travel_bound_s == pytest.approx((30 + 2 * off.verify_offset_steps) / 8.0)
-    # Groups in turn, as the thesis zeroed: the rotation first, alone.
-    order = [["Joint_0"], ["Joint_1_1", "Joint_3_1"], ["Joint_1_2"]]
+    # Groups in turn, as the thesis zeroed (the default): the rotation first, alone.
     robot = FakeRobot(steps, {1: 20.0, 2: -30.0, 0: 5.0})
-    thesis = off.model_copy(update={"calibration_order": order})
+    thesis = off.model_copy(update={"calibration_order": ProcedureConfig().calibration_order})
+    assert thesis.calibration_order == [["Joint_0"], ["Joint_1_1", "Joint_3_1"], ["Joint_1_2"]]
     await Calibrator(robot, robot, robot.steps, thesis, frozenset({"Joint_0"})).run(0.0)  # type: ignore[arg-type]
     assert set(robot.moves[0]) == {0}
