@@ -24,7 +24,8 @@ from needled import __version__, realtime
 from needled.api.context import ApiContext
 from needled.config import Config
 from needled.events import EventBus, Topic
-from needled.igtl.brp import BrpHandler
+from needled.igtl.brp import Brp
+from needled.igtl.procedure_robot import ProcedureRobot
 from needled.igtl.server import IgtlServer
 from needled.journal import Journal
 from needled.kinematics.service import Kinematics
@@ -126,7 +127,8 @@ class Daemon:
         self.components.append(self.service)
         self.igtl: IgtlServer | None = None
         if cfg.igtl.enabled:
-            self.igtl = IgtlServer(BrpHandler(self.service), cfg.igtl.host, cfg.igtl.port, cfg.igtl)
+            brp = Brp(ProcedureRobot(self.service, self.bus), cfg.igtl.position_push_hz)
+            self.igtl = IgtlServer(brp, cfg.igtl.host, cfg.igtl.port, cfg.igtl)
             self.components.append(self.igtl)
         if cfg.view.enabled:
             from needled.view.component import ViewComponent

@@ -144,7 +144,8 @@ class StopBench:
                 while True:
                     header = codec.decode_header(await reader.readexactly(codec.HEADER_SIZE))
                     body = await reader.readexactly(header.body_size)
-                    if header.type == "STATUS":
+                    # The STOP workphase's own STATUS (state-change pushes may come first).
+                    if header.type == "STATUS" and header.device == "STOP":
                         status = codec.decode_status(codec.content_of(header, body))
                         if status.code != codec.STATUS_OK:
                             raise RuntimeError(f"OpenIGTLink STOP answered {status}")

@@ -15,6 +15,7 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+from fastcrc import crc64 as _fast_crc64
 
 HEADER = struct.Struct(">H12s20sQQQ")
 HEADER_SIZE = HEADER.size  # 58
@@ -39,12 +40,20 @@ def _crc_table() -> list[int]:
 _TABLE = _crc_table()
 
 
-def crc64(data: bytes) -> int:
-    """CRC-64/ECMA-182 as OpenIGTLink uses it (init 0, not reflected, no final xor)."""
+def crc64_python(data: bytes) -> int:
+    """CRC-64/ECMA-182 byte by byte from a table, in Python: the definition that
+    :func:`crc64` is checked against, and the baseline of ``needled bench igtl`` (53 ms a
+    300 kB body: a loop stall, which is why it is not what the server uses)."""
     crc = 0
     for b in data:
         crc = _TABLE[((crc >> 56) ^ b) & 0xFF] ^ ((crc << 8) & _MASK)
     return crc
+
+
+def crc64(data: bytes) -> int:
+    """CRC-64/ECMA-182 as OpenIGTLink uses it (init 0, not reflected, no final xor), in
+    compiled code (fastcrc): a fraction of a millisecond for the largest body accepted."""
+    return int(_fast_crc64.ecma_182(data))
 
 
 class CodecError(ValueError):
@@ -166,6 +175,7 @@ def decode_transform(content: bytes) -> np.ndarray:
 STATUS_HEAD = struct.Struct(">Hq20s")
 STATUS_OK = 1
 STATUS_UNKNOWN_ERROR = 2
+STATUS_PANICK_MODE = 3  # the spec's spelling: "panic mode (emergency)"
 STATUS_NOT_FOUND = 4
 STATUS_ACCESS_DENIED = 5
 STATUS_CHECKSUM_ERROR = 9

@@ -1,10 +1,10 @@
-"""OpenIGTLink server following the BRP robot convention used with 3D Slicer.
+"""OpenIGTLink server: connections, framing, checksums and who may connect; what the
+messages mean is the handler's (the BRP convention, needled/igtl/brp.py).
 
 Per connection, messages are handled strictly in arrival order, so a burst of commands is
-answered in full and in order: every ``CMD_<id>`` STRING gets its ``ACK_<id>`` at once, then a
-``CURRENT_STATUS`` STATUS when the request has been handled. ``CLB_<id>`` and ``TGT_<id>``
-TRANSFORMs are echoed as ``ACK_<id>``; a target is answered with ``REACHABLE_TARGET`` and a
-STATUS. ``CURRENT_POSITION`` is sent on request (GET_TRANS) and pushed on change.
+answered in full and in order. What the handler pushes unasked (state changes, positions
+during motion) goes to every client between those answers, a whole message at a time; a
+client that does not read has its pushes dropped (counted) rather than buffered without end.
 
 OpenIGTLink carries no credentials: the server binds to loopback by default and its peers get
 the planner role. They may register, target and STOP, never approve a move: that stays with
@@ -17,42 +17,28 @@ import asyncio
 import contextlib
 import ipaddress
 import logging
+import socket
 import time
-from dataclasses import dataclass
+from collections.abc import AsyncIterator
 from typing import Protocol
 
-import numpy as np
-
 from needled.igtl import codec
+from needled.igtl.brp import Out, Peer, Send, status
 from needled.igtl.settings import IgtlConfig
 
 log = logging.getLogger(__name__)
 
 
-@dataclass(frozen=True)
-class Reply:
-    """What a handler says: OpenIGTLink status code, short error name and a message."""
-
-    code: int = codec.STATUS_OK
-    error_name: str = ""
-    message: str = ""
-
-    @property
-    def ok(self) -> bool:
-        return self.code == codec.STATUS_OK
-
-
-class BrpHandler(Protocol):
-    async def command(self, workphase: str, peer: str = "", role: str = "planner") -> Reply: ...
-
-    async def registration(self, T_scanner_robot_mm: np.ndarray) -> Reply: ...
-
-    async def target(self, T_scanner_target_mm: np.ndarray) -> tuple[np.ndarray | None, Reply]:
-        """The reachable needle pose (scanner frame) for a target pose, and the status."""
+class Handler(Protocol):
+    async def handle(
+        self, mtype: str, device: str, content: bytes, peer: Peer, send: Send
+    ) -> list[Out]:
+        """The answers to one intact message, in order: any sent at once through ``send``,
+        then those returned."""
         ...
 
-    def current_position(self) -> np.ndarray | None:
-        """The needle pose now (scanner frame when registered, else robot frame)."""
+    def pushes(self) -> AsyncIterator[list[Out]]:
+        """Messages for every client, as they arise."""
         ...
 
 
@@ -63,8 +49,6 @@ def _address(peer: object) -> str:
     return str(peer or "")
 
 
-# What an observer may send: queries, and STOP (anyone who can see the robot may stop it).
-OBSERVER_COMMANDS = {"STOP", "EMERGENCY"}
 REFUSAL_LOG_EVERY_S = 10.0  # refused connections are counted, logged at most this often
 
 
@@ -90,7 +74,7 @@ class IgtlServer:
 
     def __init__(
         self,
-        handler: BrpHandler,
+        handler: Handler,
         host: str = "127.0.0.1",
         port: int = 18944,
         cfg: IgtlConfig | None = None,
@@ -107,6 +91,8 @@ class IgtlServer:
         self.refused = 0  # connections closed at once: over the limit, or not allowed
         self.timed_out = 0  # connections closed for a message that stopped half-way
         self._refusal_logged_s = -REFUSAL_LOG_EVERY_S
+        self.pushes_dropped = 0  # pushes not sent to a client that was not reading
+        self._push_task: asyncio.Task[None] | None = None
 
     async def start(self) -> None:
         try:
@@ -115,15 +101,24 @@ class IgtlServer:
             msg = f"OpenIGTLink cannot listen on {self.host}:{self.port}: {exc}"
             raise RuntimeError(msg) from exc
         self.port = self._server.sockets[0].getsockname()[1]
+        self._push_task = asyncio.create_task(self._push_loop(), name="igtl.pushes")
 
     async def stop(self) -> None:
         if self._server is None:
             return
+        if self._push_task is not None:
+            self._push_task.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await self._push_task
+            self._push_task = None
         self._server.close()
         for w in list(self._clients):
             w.close()
-        for t in list(self._conn_tasks):
-            t.cancel()
+        # Closed, each connection's task ends on its own; cancelled only if it does not.
+        if self._conn_tasks:
+            _done, stuck = await asyncio.wait(list(self._conn_tasks), timeout=1.0)
+            for t in stuck:
+                t.cancel()
         with contextlib.suppress(Exception):
             await asyncio.wait_for(self._server.wait_closed(), 2.0)
         self._server = None
@@ -162,6 +157,12 @@ class IgtlServer:
         assert task is not None
         self._conn_tasks.add(task)
         self._clients.add(writer)
+        who = Peer(_address(peer), role)
+        sock = writer.get_extra_info("socket")
+        if sock is not None:
+            # The kernel's share of a client's unread pushes is bounded too (Linux doubles
+            # it): a deaf client costs a fixed amount, however long it stays connected.
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, self.cfg.max_push_backlog_bytes)
         log.info("OpenIGTLink client connected", extra={"peer": str(peer), "role": role})
         timeout_s = self.cfg.message_timeout_s
         try:
@@ -180,16 +181,18 @@ class IgtlServer:
                 except codec.CodecError as exc:
                     # The stream has lost its framing: there is no safe way to resync.
                     self.errors += 1
-                    self._send(
+                    self._write(
                         writer,
-                        "STATUS",
-                        "CURRENT_STATUS",
-                        codec.encode_status(codec.STATUS_UNKNOWN_ERROR, "BAD_HEADER", str(exc)),
+                        [
+                            status(
+                                "CURRENT_STATUS", codec.STATUS_UNKNOWN_ERROR, "BAD_HEADER", str(exc)
+                            )
+                        ],
                     )
                     return
                 body = await asyncio.wait_for(reader.readexactly(header.body_size), timeout_s)
                 self.messages_in += 1
-                await self._dispatch(writer, header, body, role)
+                self._write(writer, await self._dispatch(writer, header, body, who))
                 await writer.drain()
         except TimeoutError:
             self.timed_out += 1
@@ -205,107 +208,56 @@ class IgtlServer:
             writer.close()
             log.info("OpenIGTLink client left", extra={"peer": str(peer)})
 
-    def _send(self, writer: asyncio.StreamWriter, mtype: str, device: str, content: bytes) -> None:
-        writer.write(codec.encode(mtype, device, content))
-
-    def _status(self, writer: asyncio.StreamWriter, reply: Reply) -> None:
-        self._send(
-            writer,
-            "STATUS",
-            "CURRENT_STATUS",
-            codec.encode_status(reply.code, reply.error_name, reply.message),
-        )
+    def _write(self, writer: asyncio.StreamWriter, messages: list[Out]) -> None:
+        for m in messages:
+            writer.write(codec.encode(m.type, m.device, m.content))
 
     async def _dispatch(
-        self, writer: asyncio.StreamWriter, header: codec.Header, body: bytes, role: str
-    ) -> None:
+        self, writer: asyncio.StreamWriter, header: codec.Header, body: bytes, peer: Peer
+    ) -> list[Out]:
         if codec.crc64(body) != header.crc:
             self.errors += 1
-            self._status(
-                writer,
-                Reply(
+            return [
+                status(
+                    "CURRENT_STATUS",
                     codec.STATUS_CHECKSUM_ERROR,
                     "CRC",
                     f"{header.type} {header.device}: CRC mismatch, ignored",
-                ),
-            )
-            return
+                )
+            ]
         try:
             content = codec.content_of(header, body)
-            await self._handle(writer, header.type, header.device, content, role)
+            return await self._handler.handle(
+                header.type, header.device, content, peer, lambda m: self._write(writer, m)
+            )
         except codec.CodecError as exc:
             self.errors += 1
-            self._status(writer, Reply(codec.STATUS_CONFIG_ERROR, "BAD_MESSAGE", str(exc)))
+            return [status("CURRENT_STATUS", codec.STATUS_CONFIG_ERROR, "BAD_MESSAGE", str(exc))]
         except Exception as exc:
             # A handler bug must not cost the peer its connection or its answer.
             self.errors += 1
             log.exception("OpenIGTLink handler failed", extra={"type": header.type})
-            self._status(writer, Reply(codec.STATUS_UNKNOWN_ERROR, "INTERNAL", repr(exc)))
+            return [status("CURRENT_STATUS", codec.STATUS_UNKNOWN_ERROR, "INTERNAL", repr(exc))]
 
-    async def _handle(
-        self, writer: asyncio.StreamWriter, mtype: str, device: str, content: bytes, role: str
-    ) -> None:
-        prefix, _, ident = device.partition("_")
-        if mtype == "STRING" and prefix == "CMD" and ident:
-            text = codec.decode_string(content)
-            self._send(writer, "STRING", f"ACK_{ident}", codec.encode_string(text))
-            phase = text.strip().upper()
-            if role == "observer" and phase not in OBSERVER_COMMANDS:
-                self._status(writer, _observer_refusal(f"CMD {phase}"))
-                return
-            peer = _address(writer.get_extra_info("peername"))
-            self._status(writer, await self._handler.command(phase, peer, role))
-        elif mtype == "TRANSFORM" and prefix in ("CLB", "TGT") and ident:
-            matrix = codec.decode_transform(content)
-            self._send(writer, "TRANSFORM", f"ACK_{ident}", content)
-            if role == "observer":
-                self._status(writer, _observer_refusal(prefix))
-                return
-            if prefix == "CLB":
-                self._status(writer, await self._handler.registration(matrix))
-            else:
-                pose, reply = await self._handler.target(matrix)
-                if pose is not None:
-                    self._send(
-                        writer, "TRANSFORM", "REACHABLE_TARGET", codec.encode_transform(pose)
-                    )
-                self._status(writer, reply)
-        elif mtype == "GET_TRANS":  # GET_TRANSFORM, as the 12-byte type field spells it
-            self._send_position(writer)
-        else:
-            self._status(
-                writer,
-                Reply(
-                    codec.STATUS_UNKNOWN_INSTRUCTION,
-                    "UNKNOWN",
-                    f"{mtype} {device!r} is not part of the BRP convention",
-                ),
-            )
+    # ----------------------------------------------------------------- pushes
+    async def _push_loop(self) -> None:
+        try:
+            async for messages in self._handler.pushes():
+                self.broadcast(messages)
+        except asyncio.CancelledError:
+            raise
+        except Exception:
+            # Pushes are a courtesy to Slicer: their failure must not cost the requests.
+            log.exception("OpenIGTLink pushes ended")
 
-    def _send_position(self, writer: asyncio.StreamWriter) -> None:
-        pose = self._handler.current_position()
-        if pose is None:
-            self._status(
-                writer,
-                Reply(
-                    codec.STATUS_NOT_READY,
-                    "NO_POSITION",
-                    "needle position unknown until calibrated",
-                ),
-            )
-        else:
-            self._send(writer, "TRANSFORM", "CURRENT_POSITION", codec.encode_transform(pose))
-
-    def push_position(self) -> None:
-        """Send CURRENT_POSITION to every client (call when the pose changes)."""
+    def broadcast(self, messages: list[Out]) -> None:
+        """Send to every client; one whose unread bytes pass ``max_push_backlog_bytes``
+        misses these (it is not reading: buffering for it would grow without end)."""
+        limit = self.cfg.max_push_backlog_bytes
         for writer in list(self._clients):
-            if not writer.is_closing():
-                self._send_position(writer)
-
-
-def _observer_refusal(what: str) -> Reply:
-    return Reply(
-        codec.STATUS_ACCESS_DENIED,
-        "OBSERVER",
-        f"{what}: this peer's role is observer ([igtl] peers): queries and STOP only",
-    )
+            if writer.is_closing():
+                continue
+            if writer.transport.get_write_buffer_size() > limit:
+                self.pushes_dropped += len(messages)
+                continue
+            self._write(writer, messages)

@@ -36,6 +36,11 @@ class IgtlConfig(Section):
     port: int = Field(default=18944, ge=0, le=65535)
     max_connections: int = Field(default=8, ge=1, le=256)
     message_timeout_s: float = Field(default=5.0, gt=0.0, le=60.0)
-    max_body_bytes: int = Field(default=65536, ge=1024, le=1 << 20)
+    # BRP's largest message is a version 2 TRANSFORM with metadata: a few hundred bytes.
+    max_body_bytes: int = Field(default=4096, ge=256, le=65536)
+    # CURRENT_POSITION pushes while the motors move (Hz); the MCU reports at 50 Hz.
+    position_push_hz: float = Field(default=10.0, ge=1.0, le=50.0)
+    # A client with this many bytes unread misses pushes until it reads again.
+    max_push_backlog_bytes: int = Field(default=65536, ge=1024)
     loopback_role: IgtlRole = "planner"
     peers: tuple[IgtlPeer, ...] = ()

@@ -88,27 +88,39 @@ async def _read(reader: asyncio.StreamReader) -> tuple[codec.Header, bytes]:
     return h, await reader.readexactly(h.body_size)
 
 
+async def _status(reader: asyncio.StreamReader) -> tuple[str, codec.Status]:
+    h, body = await _read(reader)
+    assert h.type == "STATUS", h
+    return h.device, codec.decode_status(body)
+
+
 @pytest.mark.asyncio
 async def test_slicer_over_openigtlink(daemon: Daemon) -> None:
     assert daemon.igtl is not None
     reader, writer = await asyncio.open_connection("127.0.0.1", daemon.igtl.port)
     writer.write(codec.encode("STRING", "CMD_1", codec.encode_string("MOVE_TO_TARGET")))
     assert (await _read(reader))[0].device == "ACK_1"
-    status = codec.decode_status((await _read(reader))[1])
-    assert status.code == codec.STATUS_ACCESS_DENIED  # only the clinician approves moves
+    assert (await _status(reader))[1].error_name == "MOVE_TO_TARGET"  # the workphase entered
+    name, status = await _status(reader)
+    # Nothing to move to, and only the clinician ever approves a move.
+    assert (name, status.code, status.error_name) == ("MOVE_TO_TARGET", 5, "NO_PLAN")
+    name, status = await _status(reader)
+    assert (name, status.error_name) == ("CURRENT_POSITION", "NO_POSITION")  # not zeroed
     reg = np.eye(4)
     reg[:3, 3] = [10.0, 20.0, 30.0]
     writer.write(codec.encode("TRANSFORM", "CLB_2", codec.encode_transform(reg)))
     assert (await _read(reader))[0].device == "ACK_2"
-    assert codec.decode_status((await _read(reader))[1]).code == codec.STATUS_OK
+    name, status = await _status(reader)
+    assert (name, status.code) == ("CALIBRATION", codec.STATUS_OK)
     assert daemon.service.frames.T_robot_ras is not None
     assert np.allclose(daemon.service.frames.T_robot_ras[:3, 3], [-10.0, -20.0, -30.0])
     writer.write(codec.encode("TRANSFORM", "TGT_3", codec.encode_transform(np.eye(4))))
     assert (await _read(reader))[0].device == "ACK_3"
-    status = codec.decode_status((await _read(reader))[1])
-    assert status.error_name == "NOT_READY" and "UNCALIBRATED" in status.message
+    name, status = await _status(reader)
+    assert (name, status.error_name) == ("TARGET", "NOT_READY")
+    assert "UNCALIBRATED" in status.message
     writer.write(codec.encode("STRING", "CMD_4", codec.encode_string("STOP")))
-    assert (await _read(reader))[0].device == "ACK_4"
+    assert (await _read(reader))[0].device == "ACK_4"  # at once, before the stop's pushes
     await _read(reader)
     assert daemon.state == "ESTOP"
     writer.close()

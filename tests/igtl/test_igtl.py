@@ -12,7 +12,9 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from needled.igtl import codec
-from needled.igtl.server import IgtlServer, Reply
+from needled.igtl.brp import Brp, Moved, Peer, Refused, StateChanged
+from needled.igtl.server import IgtlServer
+from needled.igtl.settings import IgtlConfig
 
 
 def test_crc64_check_value() -> None:
@@ -58,34 +60,58 @@ def test_header_round_trip_and_version_2_content() -> None:
 
 
 class FakeRobot:
+    """The procedure's side of the convention, set by hand; events fed through a queue."""
+
     def __init__(self) -> None:
-        self.commands: list[str] = []
-        self.registered: np.ndarray | None = None
+        self.state = "READY"
+        self.T_scanner_robot: np.ndarray | None = None
+        self.stops: list[str] = []
+        self.needle_poses: list[np.ndarray] = []
+        self.pose: np.ndarray | None = np.eye(4)
+        self.feed: asyncio.Queue[StateChanged | Moved] = asyncio.Queue()
 
-    async def command(self, workphase: str, peer: str = "", role: str = "planner") -> Reply:
-        self.commands.append(workphase)
-        if workphase == "MOVE_TO_TARGET":
-            return Reply(codec.STATUS_ACCESS_DENIED, "APPROVAL", "approve at the panel")
-        return Reply()
+    @property
+    def registered(self) -> bool:
+        return self.T_scanner_robot is not None
 
-    async def registration(self, T_scanner_robot_mm: np.ndarray) -> Reply:
-        self.registered = T_scanner_robot_mm
-        return Reply()
+    async def stop(self, workphase: str, peer: Peer) -> None:
+        self.stops.append(workphase)
+        self.state = "ESTOP"
 
-    async def target(self, T: np.ndarray) -> tuple[np.ndarray | None, Reply]:
-        if T[2, 3] > 0:
-            return None, Reply(codec.STATUS_CONFIG_ERROR, "UNREACHABLE", "above the skin")
-        return T, Reply()
+    async def register(self, T_scanner_robot_mm: np.ndarray) -> None:
+        self.T_scanner_robot = T_scanner_robot_mm
 
-    def current_position(self) -> np.ndarray | None:
-        return np.eye(4)
+    async def target(
+        self, target_mm: np.ndarray, entry_mm: np.ndarray | None
+    ) -> tuple[np.ndarray, str]:
+        if target_mm[2] > 0:
+            raise Refused(codec.STATUS_CONFIG_ERROR, "UNREACHABLE", "above the skin", sub=3)
+        pose = np.eye(4)
+        pose[:3, 3] = target_mm
+        return pose, "plan 1"
+
+    async def needle_pose(self, T_scanner_needle_mm: np.ndarray, peer: Peer) -> str:
+        self.needle_poses.append(T_scanner_needle_mm)
+        return "needle tip 0.40 mm from plan 1's target"
+
+    def position(self) -> np.ndarray | None:
+        return self.pose
+
+    async def events(self) -> AsyncIterator[StateChanged | Moved]:
+        while True:
+            yield await self.feed.get()
+
+
+async def _start(cfg: IgtlConfig | None = None) -> tuple[IgtlServer, FakeRobot]:
+    robot = FakeRobot()
+    srv = IgtlServer(Brp(robot, position_push_hz=10.0), port=0, cfg=cfg)
+    await srv.start()
+    return srv, robot
 
 
 @pytest_asyncio.fixture
 async def server() -> AsyncIterator[tuple[IgtlServer, FakeRobot]]:
-    robot = FakeRobot()
-    srv = IgtlServer(robot, port=0)
-    await srv.start()
+    srv, robot = await _start()
     yield srv, robot
     await srv.stop()
 
@@ -95,13 +121,19 @@ async def _read(reader: asyncio.StreamReader) -> tuple[codec.Header, bytes]:
     return h, await reader.readexactly(h.body_size)
 
 
+async def _status(reader: asyncio.StreamReader) -> tuple[str, codec.Status]:
+    h, body = await _read(reader)
+    assert h.type == "STATUS", h
+    return h.device, codec.decode_status(body)
+
+
 @pytest.mark.asyncio
 async def test_burst_of_commands_every_one_acknowledged_in_order(
     server: tuple[IgtlServer, FakeRobot],
 ) -> None:
     srv, robot = server
     reader, writer = await asyncio.open_connection("127.0.0.1", srv.port)
-    phases = ["START_UP", "PLANNING", "CALIBRATION", "TARGETING", "STOP"] * 40
+    phases = ["START_UP", "PLANNING", "CALIBRATION", "PLANNING", "STOP"] * 40
     writer.write(
         b"".join(
             codec.encode("STRING", f"CMD_{i:04d}", codec.encode_string(p))
@@ -110,14 +142,20 @@ async def test_burst_of_commands_every_one_acknowledged_in_order(
     )
     await writer.drain()
     acks = []
-    for _ in range(len(phases)):
+    for phase in phases:
         h, body = await _read(reader)
         assert h.type == "STRING"
         acks.append((h.device, codec.decode_string(body)))
-        h, body = await _read(reader)
-        assert h.type == "STATUS" and codec.decode_status(body).code == codec.STATUS_OK
+        # As the reference robot: the workphase entered, then its own STATUS.
+        name, entered = await _status(reader)
+        assert (name, entered.code, entered.error_name) == ("CURRENT_STATUS", 1, phase)
+        name, ready = await _status(reader)
+        assert name == phase
+        # After the first STOP the fake robot is latched: START_UP says so.
+        latched = robot.stops and phase == "START_UP"
+        assert ready.code == (codec.STATUS_NOT_READY if latched else codec.STATUS_OK), ready
     assert acks == [(f"ACK_{i:04d}", p) for i, p in enumerate(phases)]
-    assert robot.commands == phases
+    assert robot.stops == ["STOP"] * 40
     writer.close()
 
 
@@ -130,30 +168,34 @@ async def test_registration_target_and_position(server: tuple[IgtlServer, FakeRo
     writer.write(codec.encode("TRANSFORM", "CLB_1", codec.encode_transform(reg)))
     h, body = await _read(reader)
     assert h.device == "ACK_1" and np.allclose(codec.decode_transform(body), reg)
-    h, body = await _read(reader)
-    assert codec.decode_status(body).code == codec.STATUS_OK
-    assert robot.registered is not None and np.allclose(robot.registered, reg)
+    name, st = await _status(reader)
+    assert (name, st.code) == ("CALIBRATION", codec.STATUS_OK)
+    assert robot.T_scanner_robot is not None
+    assert np.allclose(robot.T_scanner_robot, reg)
 
     tgt = np.eye(4)
     tgt[:3, 3] = [0, 0, -40]
     writer.write(codec.encode("TRANSFORM", "TGT_2", codec.encode_transform(tgt)))
     assert (await _read(reader))[0].device == "ACK_2"
+    name, st = await _status(reader)
+    assert (name, st.code) == ("TARGET", codec.STATUS_OK)
     h, body = await _read(reader)
     assert h.device == "REACHABLE_TARGET" and np.allclose(codec.decode_transform(body), tgt)
-    assert codec.decode_status((await _read(reader))[1]).code == codec.STATUS_OK
 
     bad = tgt.copy()
     bad[2, 3] = 5.0
     writer.write(codec.encode("TRANSFORM", "TGT_3", codec.encode_transform(bad)))
     assert (await _read(reader))[0].device == "ACK_3"
-    status = codec.decode_status((await _read(reader))[1])
-    assert status.error_name == "UNREACHABLE" and "skin" in status.message
+    name, st = await _status(reader)
+    assert (name, st.code, st.subcode, st.error_name) == ("TARGET", 10, 3, "UNREACHABLE")
+    assert "skin" in st.message
 
-    writer.write(codec.encode("GET_TRANS", "CURRENT_POSITION", b""))
-    h, body = await _read(reader)
-    assert h.device == "CURRENT_POSITION" and np.allclose(codec.decode_transform(body), np.eye(4))
-    srv.push_position()
-    assert (await _read(reader))[0].device == "CURRENT_POSITION"
+    for query in ("GET_TRANS", "GET_TRANSFOR"):  # the spec's 12-byte name, and the short one
+        writer.write(codec.encode(query, "CURRENT_POSITION", b""))
+        h, body = await _read(reader)
+        assert h.device == "CURRENT_POSITION" and np.allclose(
+            codec.decode_transform(body), np.eye(4)
+        )
     writer.close()
 
 
@@ -164,12 +206,12 @@ async def test_corrupt_body_is_reported_not_executed(server: tuple[IgtlServer, F
     msg = bytearray(codec.encode("STRING", "CMD_9", codec.encode_string("EMERGENCY")))
     msg[-1] ^= 0xFF
     writer.write(bytes(msg) + codec.encode("STRING", "CMD_10", codec.encode_string("STOP")))
-    status = codec.decode_status((await _read(reader))[1])
-    assert status.code == codec.STATUS_CHECKSUM_ERROR
+    _, st = await _status(reader)
+    assert st.code == codec.STATUS_CHECKSUM_ERROR
     h, _body = await _read(reader)  # the next, intact message is still served
     assert h.device == "ACK_10"
     await _read(reader)
-    assert robot.commands == ["STOP"]
+    assert robot.stops == ["STOP"]
     writer.close()
 
 

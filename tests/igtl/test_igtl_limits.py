@@ -15,13 +15,7 @@ from needled.igtl.server import IgtlServer, peer_role
 from needled.igtl.settings import IgtlConfig, IgtlPeer
 
 from .test_igtl import FakeRobot, _read
-
-
-async def _server(cfg: IgtlConfig) -> tuple[IgtlServer, FakeRobot]:
-    robot = FakeRobot()
-    srv = IgtlServer(robot, port=0, cfg=cfg)
-    await srv.start()
-    return srv, robot
+from .test_igtl import _start as _server
 
 
 @pytest_asyncio.fixture
@@ -134,14 +128,20 @@ async def test_an_observer_may_query_and_stop_but_not_register_or_target() -> No
         assert (await _read(reader))[0].device == "ACK_1"
         status = codec.decode_status((await _read(reader))[1])
         assert status.code == codec.STATUS_ACCESS_DENIED and status.error_name == "OBSERVER"
-        assert robot.registered is None  # nothing changed
+        assert robot.T_scanner_robot is None  # nothing changed
         writer.write(codec.encode("STRING", "CMD_2", codec.encode_string("TARGETING")))
         await _read(reader)
-        assert codec.decode_status((await _read(reader))[1]).code == codec.STATUS_ACCESS_DENIED
+        h, body = await _read(reader)
+        assert h.device == "TARGETING"
+        assert codec.decode_status(body).code == codec.STATUS_ACCESS_DENIED
+        writer.write(codec.encode("STRING", "RETRACT_NEEDLE", codec.encode_string("")))
+        assert codec.decode_status((await _read(reader))[1]).error_name == "OBSERVER"
+        writer.write(codec.encode("STRING", "CURRENT_STATUS", codec.encode_string("")))
+        assert (await _read(reader))[0].device == "UNDEFINED"  # queries are served
         writer.write(codec.encode("STRING", "CMD_3", codec.encode_string("STOP")))
         await _read(reader)
         assert codec.decode_status((await _read(reader))[1]).code == codec.STATUS_OK
-        assert robot.commands == ["STOP"]
+        assert robot.stops == ["STOP"]
         writer.close()
     finally:
         await srv.stop()
