@@ -149,13 +149,16 @@ class Calibrator:
         motors lose a step now and then: that is why the verification exists)."""
         for attempt in range(1, self._cfg.verify_attempts + 1):
             try:
-                return await self._group_once(joints)
+                # Out the other way on each new attempt: a pose where a marker reads wrong
+                # (partly hidden) spoils one side only; a lost step or a wrong step size
+                # spoils both.
+                return await self._group_once(joints, 1 if attempt % 2 else -1)
             except _VerificationFailed as exc:
                 if attempt == self._cfg.verify_attempts:
                     raise CalibrationError(f"{exc} ({attempt} attempts)") from None
         raise AssertionError("unreachable")
 
-    async def _group_once(self, joints: list[str]) -> dict[str, JointZero]:
+    async def _group_once(self, joints: list[str], direction: int) -> dict[str, JointZero]:
         cfg = self._cfg
         implausible: list[str] = []
         before: dict[str, tuple[int, float]] | None = None  # (count, seen steps) per joint
@@ -186,7 +189,7 @@ class Calibrator:
                 f"{', '.join(joints)}: still more than 1.5 steps from zero after "
                 f"{cfg.max_coarse_iterations} approaches ({why})"
             )
-        k = cfg.verify_offset_steps
+        k = direction * cfg.verify_offset_steps
         home = {self._channel[j]: self._counts()[self._channel[j]] for j in joints}
         rounds = [await self._zero_estimates(joints, cfg.fine_frames)]
         await self._move({c: s + k for c, s in home.items()})
@@ -200,7 +203,7 @@ class Calibrator:
                 raise _VerificationFailed(
                     f"{j}: zero estimates {', '.join(f'{v:.2f}' for v in values)} steps "
                     f"disagree by more than {cfg.verify_tolerance_steps} after moving "
-                    f"{k} steps and back (lost steps or a wrong step size)"
+                    f"{k:+d} steps and back (lost steps or a wrong step size)"
                 )
             sem = math.sqrt(sum(r[j][1] ** 2 for r in rounds)) / len(rounds)
             spec = self._steps.channels[self._channel[j]]

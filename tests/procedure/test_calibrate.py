@@ -90,3 +90,20 @@ async def test_coupled_pairs_are_driven_into_the_nearer_end_stop_and_back(
     assert thesis.calibration_order == [["Joint_0"], ["Joint_1_1", "Joint_3_1"], ["Joint_1_2"]]
     await Calibrator(robot, robot, robot.steps, thesis, frozenset({"Joint_0"})).run(0.0)  # type: ignore[arg-type]
     assert set(robot.moves[0]) == {0}
+
+
+@pytest.mark.asyncio
+async def test_a_pose_that_misreads_is_verified_the_other_way(steps: StepModel) -> None:
+    # Joint_1_2's marker reads 1.4 steps off only beyond +3 steps (partly hidden there):
+    # the verification out to +4 fails, the next attempt goes out to -4 and agrees.
+    robot = FakeRobot(steps, {2: 0.3})
+    robot.camera = lambda j, s: s + 1.4 if j == "Joint_1_2" and s > 3.0 else s
+    result = await _calibrator(robot).run(0.0)
+    assert math.isclose(result.zeros["Joint_1_2"].zero_steps, -0.3, abs_tol=1e-6)
+    assert any(m.get(2, 0) < 0 for m in robot.moves)  # it went the other way
+    # A wrong step size spoils both ways: refused, whichever way it goes out.
+    robot = FakeRobot(steps, {2: 0.3})
+    robot.camera = lambda j, s: s * 1.3 if j == "Joint_1_2" else s
+    with pytest.raises(CalibrationError, match="Joint_1_2: zero estimates"):
+        await _calibrator(robot).run(0.0)
+    assert robot.declared == []
