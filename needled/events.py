@@ -10,6 +10,7 @@ subscribers. Only the event loop publishes; threads hand results over with
 from __future__ import annotations
 
 import asyncio
+import secrets
 from collections import deque
 from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
@@ -28,11 +29,13 @@ class Topic(Generic[T]):
 
 @dataclass(frozen=True)
 class Event(Generic[T]):
-    """One published event: the topic name, its payload and the loop time it was published."""
+    """One published event: the topic name, its payload, the loop time it was published and
+    its place in the bus's order (1, 2, ... since the bus was made)."""
 
     topic: str
     payload: T
     monotonic_s: float
+    seq: int = 0
 
 
 @dataclass(eq=False)
@@ -103,13 +106,22 @@ class Subscription:
 class EventBus:
     """Fan-out of typed events to bounded per-subscriber queues."""
 
-    def __init__(self, default_maxsize: int = 256) -> None:
+    def __init__(self, default_maxsize: int = 256, history_per_prefix: int = 256) -> None:
         if default_maxsize < 1:
             raise ValueError("default_maxsize must be >= 1")
         self.default_maxsize = default_maxsize
         self._subs: list[Subscription] = []
         self.published_total = 0
         self.dropped_total = 0
+        # Names this bus's numbering: a client's "last seen" from another bus (a daemon
+        # before its restart) cannot be resumed, only resynchronised.
+        self.boot = secrets.token_hex(4)
+        # The latest events of each top-level topic ("procedure", "motion", ...), so a
+        # client that lost its stream can be given what it missed; and per prefix, the seq
+        # of the newest event that has fallen out of it (what can no longer be given).
+        self._history_len = history_per_prefix
+        self._recent: dict[str, deque[Event[Any]]] = {}
+        self._evicted_seq: dict[str, int] = {}
 
     def subscribe(self, prefix: str = "", maxsize: int | None = None) -> Subscription:
         """Subscribe to ``prefix`` and its sub-topics (``"motion"`` gets ``"motion.status"``)."""
@@ -127,14 +139,34 @@ class EventBus:
                 f"topic {topic.name!r} carries {topic.payload_type.__name__}, "
                 f"got {type(payload).__name__}"
             )
-        event = Event(topic.name, payload, asyncio.get_running_loop().time())
         self.published_total += 1
+        event = Event(topic.name, payload, asyncio.get_running_loop().time(), self.published_total)
+        head = topic.name.split(".", 1)[0]
+        recent = self._recent.get(head)
+        if recent is None:
+            recent = self._recent[head] = deque(maxlen=self._history_len)
+        if len(recent) == recent.maxlen:
+            self._evicted_seq[head] = recent[0].seq
+        recent.append(event)
         delivered = 0
         for sub in self._subs:
             if sub.matches(topic.name):
                 sub._offer(event)
                 delivered += 1
         return delivered
+
+    def since(self, prefix: str, seq: int) -> list[Event[Any]] | None:
+        """The events under ``prefix`` published after ``seq``, oldest first; None when some
+        of them are no longer held (the caller must resynchronise instead)."""
+        probe = Subscription(prefix=prefix, maxsize=1, _bus=self)
+        out: list[Event[Any]] = []
+        for head, recent in self._recent.items():
+            if not (probe.matches(head) or head == prefix.split(".", 1)[0]):
+                continue
+            if self._evicted_seq.get(head, 0) > seq:
+                return None
+            out.extend(e for e in recent if e.seq > seq and probe.matches(e.topic))
+        return sorted(out, key=lambda e: e.seq)
 
     def _remove(self, sub: Subscription) -> None:
         if sub in self._subs:

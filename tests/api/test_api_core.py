@@ -2,6 +2,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+from collections.abc import Callable
 
 import httpx
 import pytest
@@ -173,6 +174,67 @@ async def test_sse_streams_state_changes(daemon: Daemon, client: httpx.AsyncClie
     assert got[0]["payload"]["state"] == "ESTOP"  # type: ignore[index]
 
 
+async def _sse(
+    client: httpx.AsyncClient,
+    headers: dict[str, str],
+    until: Callable[[list[dict[str, str]]], bool],
+) -> list[dict[str, str]]:
+    """SSE messages (id, event, data) until ``until`` holds of those read."""
+    messages: list[dict[str, str]] = []
+    current: dict[str, str] = {}
+    url = "/api/v1/events?topic=procedure&token=planner-dev"
+    async with client.stream("GET", url, headers=headers) as s:
+        assert s.status_code == 200
+        async for line in s.aiter_lines():
+            if not line:
+                if "event" in current:
+                    messages.append(current)
+                    if until(messages):
+                        return messages
+                current = {}
+                continue
+            field, _, value = line.partition(": ")
+            current[field] = value
+    return messages
+
+
+def _states(messages: list[dict[str, str]]) -> list[str]:
+    return [
+        json.loads(m["data"])["payload"]["state"]
+        for m in messages
+        if m["event"] == "procedure.state"
+    ]
+
+
+@pytest.mark.asyncio
+async def test_sse_ids_resume_after_last_event_id(
+    daemon: Daemon, client: httpx.AsyncClient
+) -> None:
+    first = asyncio.create_task(_sse(client, {}, lambda m: len(_states(m)) == 1))
+    await asyncio.sleep(0.2)
+    await client.post("/api/v1/stop", headers=SERVICE, json={"reason": "one"})
+    stop = (await asyncio.wait_for(first, 5.0))[-1]
+    assert stop["event"] == "procedure.state" and stop["id"].startswith(daemon.bus.boot + "-")
+    # While no client listens: a reset (ESTOP -> UNCALIBRATED) and a second STOP.
+    await client.post("/api/v1/reset", headers=CLINICIAN)
+    await client.post("/api/v1/stop", headers=SERVICE, json={"reason": "two"})
+    # Reconnecting with the last id seen: the missed changes, in order, then the live one.
+    again = asyncio.create_task(
+        _sse(client, {"Last-Event-ID": stop["id"]}, lambda m: len(_states(m)) == 3)
+    )
+    await asyncio.sleep(0.3)
+    await client.post("/api/v1/reset", headers=CLINICIAN)
+    messages = await asyncio.wait_for(again, 5.0)
+    states = _states(messages)
+    assert states == ["UNCALIBRATED", "ESTOP", "UNCALIBRATED"], states
+    seqs = [int(m["id"].rsplit("-", 1)[1]) for m in messages]
+    assert seqs == sorted(set(seqs)) and seqs[0] > int(stop["id"].rsplit("-", 1)[1])
+    # Another daemon's id (a restart) or a forged one: told to read the state afresh.
+    for stale in ("0badc0de-3", f"{daemon.bus.boot}-999999999"):
+        [resync] = await asyncio.wait_for(_sse(client, {"Last-Event-ID": stale}, bool), 5.0)
+        assert resync["event"] == "resync"
+
+
 @pytest.mark.asyncio
 async def test_config_is_readable_by_the_service_role_only_and_hides_token_hashes(
     client: httpx.AsyncClient,
@@ -264,7 +326,8 @@ async def test_stopping_with_an_event_stream_open_is_clean(
             c.stream("GET", "/api/v1/events?token=planner-dev") as s,
         ):
             lines = s.aiter_lines()
-            assert await anext(lines) == ": connected"
+            # The reconnection delay first (routes/events.py), then the greeting.
+            assert [await anext(lines), await anext(lines)] == ["retry: 2000", ": connected"]
             caplog.clear()
             with caplog.at_level(logging.WARNING):
                 t0 = time.monotonic()

@@ -2,6 +2,12 @@
 
 Browsers' EventSource cannot send headers, so the token may also come as ``?token=``; request
 logs record paths only, never query strings.
+
+Every event carries an ``id:`` (``<bus>-<seq>``). A client that reconnects with
+``Last-Event-ID`` (EventSource does so by itself) is first given the events it missed, from
+the bus's recent history, then the live stream, with none twice; when they can no longer be
+given (too long away, or the daemon restarted) it gets a ``resync`` event instead and must
+read the state afresh.
 """
 
 from __future__ import annotations
@@ -12,12 +18,12 @@ import json
 from collections.abc import AsyncIterator
 from typing import Any
 
-from fastapi import APIRouter, Query, Request
+from fastapi import APIRouter, Header, Query, Request
 from fastapi.responses import StreamingResponse
 
 from needled.api.auth import authenticate_request
 from needled.api.schemas import errors
-from needled.events import Event, Subscription
+from needled.events import Event, EventBus, Subscription
 
 router = APIRouter(prefix="/api/v1", tags=["events"])
 
@@ -32,13 +38,23 @@ def _jsonable(payload: Any) -> Any:
     return payload
 
 
-def encode_sse(event: Event[Any]) -> bytes:
+def encode_sse(event: Event[Any], boot: str) -> bytes:
     data = json.dumps(
         {"topic": event.topic, "payload": _jsonable(event.payload)},
         separators=(",", ":"),
         default=str,
     )
-    return f"event: {event.topic}\ndata: {data}\n\n".encode()
+    return f"id: {boot}-{event.seq}\nevent: {event.topic}\ndata: {data}\n\n".encode()
+
+
+def _resume_from(last_event_id: str | None, bus: EventBus) -> int | None:
+    """The seq to resume after, or None (no id, another bus's, or not one it has issued)."""
+    if not last_event_id:
+        return None
+    boot, _, seq = last_event_id.strip().rpartition("-")
+    if boot != bus.boot or not seq.isdigit() or int(seq) > bus.published_total:
+        return None
+    return int(seq)
 
 
 @router.get("/events", responses=errors(401))
@@ -46,11 +62,17 @@ async def events(
     request: Request,
     topic: str = Query("", pattern=r"^[a-z0-9_.]*$", max_length=64),
     token: str | None = Query(None, max_length=256),
+    last_event_id: str | None = Header(None, max_length=64),
 ) -> StreamingResponse:
-    """SSE stream of bus events under ``topic`` (all when empty). Needs any valid token."""
+    """SSE stream of bus events under ``topic`` (all when empty), resumed after
+    ``Last-Event-ID`` when given. Needs any valid token."""
     authenticate_request(request, token)
     bus = request.app.state.ctx.bus
+    # Subscribed before the history is read: nothing published in between is lost, and
+    # what both hold is sent once (by seq).
     sub = bus.subscribe(topic, maxsize=512)
+    after = _resume_from(last_event_id, bus)
+    missed = None if after is None else bus.since(topic, after)
     # The server closes these when it stops (ApiServer.stop): each stream then ends itself,
     # instead of being cancelled mid-response after the server's grace period.
     streams: set[Subscription] = request.app.state.streams
@@ -58,7 +80,16 @@ async def events(
 
     async def stream() -> AsyncIterator[bytes]:
         try:
-            yield b": connected\n\n"
+            # Reconnect after 2 s (EventSource's own default is browser-dependent).
+            yield b"retry: 2000\n: connected\n\n"
+            sent = after or 0
+            if last_event_id and missed is None:
+                reason = "daemon restarted" if after is None else "events no longer held"
+                body = json.dumps({"topic": "resync", "payload": {"reason": reason}})
+                yield f"event: resync\ndata: {body}\n\n".encode()
+            for event in missed or ():
+                sent = event.seq
+                yield encode_sse(event, bus.boot)
             while True:
                 try:
                     event = await asyncio.wait_for(sub.next_or_none(), KEEPALIVE_S)
@@ -68,7 +99,8 @@ async def events(
                 if event is None:
                     yield b": daemon stopping\n\n"
                     return
-                yield encode_sse(event)
+                if event.seq > sent:
+                    yield encode_sse(event, bus.boot)
         finally:
             streams.discard(sub)
             sub.close()
