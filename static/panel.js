@@ -10,7 +10,25 @@ const ACTIONS = {
   insertion_complete: () => post("/insertion/complete"),
   retract: () => post("/insertion/retract"),
   retraction_done: () => post("/insertion/retracted"),
+  release_needle: () => post("/insertion/release"),
+  electrodes_removed: () => post("/electrodes/removed"),
   reset: () => post("/reset"),
+};
+
+// Each state's tone (its colour) and what to do next, in words.
+const NEXT = {
+  UNCALIBRATED: ["idle", "Calibrate the robot (it moves) before planning."],
+  CALIBRATING: ["moving", "Calibrating: the robot moves. STOP halts it."],
+  READY: ["ok", "Plan a target (here or from the planning software)."],
+  IDENTIFYING: ["moving", "Identification sweep: the robot moves. STOP halts it."],
+  PLANNED: ["ok", "Check the plan, then Approve & move."],
+  POSITIONING: ["moving", "Moving to the plan. STOP halts it."],
+  POSITIONED: ["ok", "At the plan: Start insertion, then insert the needle by hand."],
+  INSERTING: ["needle", "Insert to the depth shown, then Insertion complete."],
+  INSERTED: ["needle", "Needle at depth. Retract when the treatment is done."],
+  RETRACTED: ["needle", "Withdraw the needle, then confirm Needle out. The robot stays still."],
+  FAULT: ["bad", "FAULT: the robot has stopped. Read the reason; a clinician resets."],
+  ESTOP: ["bad", "STOPPED: the robot holds still. A clinician resets when it is safe."],
 };
 
 let token = sessionStorage.getItem("needled-token") || "";
@@ -72,6 +90,9 @@ function render(proc, status) {
 function renderProcedure(proc) {
   $("#state").textContent = proc.state;
   $("#state").dataset.state = proc.state;
+  const [tone, next] = NEXT[proc.state] || ["idle", ""];
+  $("#state-area").dataset.tone = tone;
+  $("#next").textContent = next;
   const latched = $("#latched");
   latched.hidden = !proc.latched_reason || !["FAULT", "ESTOP"].includes(proc.state);
   latched.textContent = proc.latched_reason ? `Reason: ${proc.latched_reason}` : "";
@@ -83,6 +104,10 @@ function renderProcedure(proc) {
     b.disabled = !allowed.includes(b.dataset.action);
   }
   $("#role").textContent = proc.role;
+  const inside = proc.electrodes_in_patient || [];
+  $("#electrodes").hidden = inside.length === 0;
+  $("#electrodes").textContent = `${inside.length} electrode(s) in the patient: `
+    + `${inside.join(", ")}. Every move keeps clear of them; calibration waits until they are out.`;
   const guiding = ["POSITIONED", "INSERTING", "INSERTED"].includes(proc.state);
   $("#guidance").hidden = !guiding;
   if (guiding) showGuidance();
@@ -96,6 +121,9 @@ async function showGuidance() {
     $("#depth").textContent = `${g.insertion_depth_mm.toFixed(1)} mm`;
     $("#tip-error").textContent =
       g.predicted_tip_error_mm === null ? "not measured" : `${g.predicted_tip_error_mm.toFixed(2)} mm`;
+    // What the camera cannot see is in the bound, never only in the small print.
+    $("#tip-bound").textContent = `within ${g.tip_error_bound_95_mm.toFixed(1)} mm `
+      + `(95 %: ${g.bound_includes.join(", ")})`;
   } catch (_) { /* shown again on the next refresh */ }
 }
 
@@ -119,11 +147,81 @@ function renderPlan(p) {
     el.append(div);
     return;
   }
-  const rows = Object.entries(p.joints).map(([k, v]) => `<tr><th>${k}</th><td>${v}</td></tr>`);
-  el.innerHTML = `<table><tr><th>plan</th><td>${p.plan_id}</td></tr>${rows.join("")}
-    <tr><th>insertion depth</th><td>${p.insertion_depth_mm.toFixed(1)} mm</td></tr>
+  el.innerHTML = `<div id="plan-summary"></div><div id="plan-views"></div>
+    <details><summary>Joints</summary><table>
+    <tr><th>plan</th><td>${p.plan_id}</td></tr>
+    ${Object.entries(p.joints).map(([k, v]) => `<tr><th>${k}</th><td>${v}</td></tr>`).join("")}
     <tr><th>predicted tip error</th><td>${p.predicted_tip_error_mm.toFixed(3)} mm</td></tr>
-    </table>`;
+    </table></details>`;
+  call("GET", `/plans/${p.plan_id}/picture`).then(drawPlan).catch((e) => say(e.message, true));
+}
+
+const SVG = "http://www.w3.org/2000/svg";
+
+function svgEl(name, attrs, parent) {
+  const e = document.createElementNS(SVG, name);
+  for (const [k, v] of Object.entries(attrs)) e.setAttribute(k, v);
+  if (parent) parent.append(e);
+  return e;
+}
+
+// One view: points are [u, v] in mm (v up); the view fits them with a margin.
+function view(title, id, points, draw) {
+  const us = points.map((q) => q[0]), vs = points.map((q) => q[1]);
+  const pad = 8;
+  const [u0, u1, v0, v1] = [Math.min(...us) - pad, Math.max(...us) + pad,
+    Math.min(...vs) - pad, Math.max(...vs) + pad];
+  const svg = svgEl("svg", { id, viewBox: `${u0} ${-v1} ${u1 - u0} ${v1 - v0}`,
+    role: "img", "aria-label": title });
+  svgEl("title", {}, svg).textContent = title;
+  draw(svg, (q) => [q[0], -q[1]]);
+  return svg;
+}
+
+function line(svg, a, b, cls) {
+  return svgEl("line", { x1: a[0], y1: a[1], x2: b[0], y2: b[1], class: cls }, svg);
+}
+
+function drawPlan(pic) {
+  const box = $("#plan-views");
+  if (!box || !plan || pic.plan_id !== plan.plan_id) return;  // a newer plan is on screen
+  const time = pic.move_time_estimate_s === null ? "unknown"
+    : `about ${Math.ceil(pic.move_time_estimate_s)} s`;
+  $("#plan-summary").innerHTML = `<span id="plan-tilt">${pic.tilt_from_vertical_deg.toFixed(1)}°</span>
+    from vertical · <span id="plan-depth">${pic.depth_mm.toFixed(1)} mm</span> deep ·
+    move <span id="plan-time">${time}</span>`;
+  // Top view (x, y): the reachable tips at this depth, the needle's shadow, entry, target.
+  const xy = (q) => [q[0], q[1]];
+  const hull = pic.workspace_at_depth_mm;
+  const top = view("Top view: workspace at this depth, needle, entry and target", "plan-top",
+    [...hull, xy(pic.top_guide_mm), xy(pic.tip_mm)], (svg, f) => {
+      if (hull.length) {
+        svgEl("polygon", { points: hull.map((q) => f(q).join(",")).join(" "), class: "ws" }, svg);
+      }
+      line(svg, f(xy(pic.top_guide_mm)), f(xy(pic.tip_mm)), "needle");
+      const e = f(xy(pic.skin_mm)), t = f(xy(pic.target_mm));
+      svgEl("circle", { cx: e[0], cy: e[1], r: 1.5, class: "entry" }, svg);
+      svgEl("circle", { cx: t[0], cy: t[1], r: 2, class: "target" }, svg);
+    });
+  // Side view, in the needle's own vertical plane: along its lean (mm) against height.
+  const d = [pic.tip_mm[0] - pic.top_guide_mm[0], pic.tip_mm[1] - pic.top_guide_mm[1]];
+  const n = Math.hypot(d[0], d[1]) || 1;
+  const side = (q) => [((q[0] - pic.top_guide_mm[0]) * d[0] + (q[1] - pic.top_guide_mm[1]) * d[1]) / n,
+    q[2]];
+  const pts = [pic.top_guide_mm, pic.bottom_guide_mm, pic.tip_mm, pic.target_mm].map(side);
+  const sideView = view("Side view: skin, guides, needle and target", "plan-side", pts,
+    (svg, f) => {
+      const us = pts.map((q) => q[0]);
+      line(svg, f([Math.min(...us) - 20, 0]), f([Math.max(...us) + 20, 0]), "skin");
+      line(svg, f(side(pic.top_guide_mm)), f(side(pic.tip_mm)), "needle");
+      for (const g of [pic.top_guide_mm, pic.bottom_guide_mm]) {
+        const q = f(side(g));
+        svgEl("rect", { x: q[0] - 3, y: q[1] - 1, width: 6, height: 2, class: "guide" }, svg);
+      }
+      const t = f(side(pic.target_mm));
+      svgEl("circle", { cx: t[0], cy: t[1], r: 2, class: "target" }, svg);
+    });
+  box.replaceChildren(top, sideView);
 }
 
 async function refresh() {
@@ -150,7 +248,15 @@ function openEvents() {
     $("#log").prepend(li);
     refresh();
   });
-  events.onerror = () => { events.close(); events = null; };
+  // The daemon sends what was missed on reconnection (EventSource sends Last-Event-ID by
+  // itself); when it cannot (a restart, or away too long) it says resync: read it all anew.
+  events.addEventListener("resync", () => refresh());
+  events.onopen = () => refresh();
+  events.onerror = () => {
+    if (events.readyState === EventSource.CLOSED) { events = null; }  // refused (token): refresh reopens
+    $("#conn").textContent = "reconnecting";
+    $("#conn").className = "pill off";
+  };
 }
 
 function num(form, name) {

@@ -44,7 +44,10 @@ def exact_config(full_config: config.Config) -> config.Config:
     measure = full_config.vision.measure.model_copy(update={"marker_position_sigma_mm": 0.0})
     # A robot built exactly has no carriage to skew: squaring its coupled pairs in their end
     # stops (10-20 s a calibration) buys nothing. It is tested in test_squaring.py.
-    procedure = full_config.procedure.model_copy(update={"square_overdrive_steps": 0})
+    procedure = full_config.procedure.model_copy(
+        # ... and no model error at the tip for the guidance's bound to allow for.
+        update={"square_overdrive_steps": 0, "model_tip_sigma_mm": 0.0}
+    )
     return full_config.model_copy(
         update={
             "sim": full_config.sim.model_copy(update={"build": build}),

@@ -20,6 +20,7 @@ from needled.api.gate import RequestGate
 from needled.api.routes import (
     camera,
     clinical,
+    electrodes,
     events,
     identify,
     journal,
@@ -57,7 +58,7 @@ def create_app(ctx: ApiContext) -> FastAPI:
     app.state.streams = set()  # open event streams' subscriptions (routes/events.py)
     app.state.auth = TokenAuth(ctx.tokens)
     machine = ctx.service.machine
-    for module in (system, procedure, clinical, identify, journal, events, camera):
+    for module in (system, procedure, clinical, electrodes, identify, journal, events, camera):
         app.include_router(module.router)
     if ctx.sim is not None:
         # Ground truth and fault injection exist only in simulation, never with hardware.

@@ -125,6 +125,7 @@ class PlanView(ApiModel):
     entry_robot_mm: list[float] | None
     reachable: bool
     reason: str | None
+    electrode: str | None = None  # "<set>/<n>" when the plan positions one of a set
     # Reachable plans only:
     steps: dict[str, int] | None = None
     joints: dict[str, float] | None = None

@@ -18,7 +18,7 @@ from typing import Any
 from needled import config
 from needled.daemon import Daemon
 from needled.procedure.errors import RequestError
-from needled.procedure.machine import State
+from needled.procedure.machine import LATCHED, State
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -64,6 +64,20 @@ async def calibrate(d: Daemon, timeout_s: float = 120.0) -> None:
     if state != State.READY:
         why = d.service.calibration_error or d.service.machine.latched_reason or "no cause recorded"
         raise RuntimeError(f"calibration ended in {state.value}: {why}")
+
+
+async def clear_procedure(d: Daemon, actor: str = "bench") -> None:
+    """After a failure, as a clinician would: reset a latch, take the needle out, drop the
+    plan. Raises what the daemon refuses."""
+    svc = d.service
+    if d.state in LATCHED:
+        await svc.reset(actor)
+    if d.state in (State.INSERTING, State.INSERTED):
+        await svc.insertion("retract", actor)
+    if d.state == State.RETRACTED:
+        await svc.insertion("retracted", actor)
+    if d.state == State.PLANNED and svc.plan is not None:
+        await svc.cancel_plan(svc.plan.plan_id, actor)
 
 
 async def true_joints(d: Daemon) -> dict[str, float]:

@@ -24,7 +24,7 @@ from needled.bench import asbuilt, simrun
 from needled.daemon import Daemon
 from needled.motion.controller import MotionError
 from needled.procedure.errors import RequestError
-from needled.procedure.machine import LATCHED, State, WrongState
+from needled.procedure.machine import State, WrongState
 
 
 def target_grid(depth_mm: float) -> list[tuple[float, float, float]]:
@@ -67,6 +67,7 @@ async def _one_target(d: Daemon, target: tuple[float, float, float]) -> dict[str
     if state != State.POSITIONED:
         reason = f"{state.value}: {d.service.machine.latched_reason or 'no latched cause'}"
         return {"target_mm": target, "reachable": True, "failed": True, "reason": reason}
+    bound_mm = svc.guidance()["tip_error_bound_95_mm"]  # as the clinician is shown it
     await svc.insertion("start", "bench")
     await svc.insertion("complete", "bench")
     if svc.insert.true_tip_mm is None or svc.last_position is None:
@@ -76,6 +77,7 @@ async def _one_target(d: Daemon, target: tuple[float, float, float]) -> dict[str
         "target_mm": target,
         "reachable": True,
         "error_mm": err,
+        "tip_error_bound_95_mm": bound_mm,
         "naive_rounding_tip_error_mm": plan.step_plan.naive_tip_error_mm,
         "planned_tip_error_mm": plan.step_plan.tip_error_mm,
         "corrected_steps": svc.last_position.corrections,
@@ -90,16 +92,8 @@ async def _one_target(d: Daemon, target: tuple[float, float, float]) -> dict[str
 async def _recover(d: Daemon, seed: int, failures: list[str]) -> bool:
     """After a failed target, as a clinician would: reset, take the needle out, drop the
     plan, recalibrate if the zero is gone. Whether the robot is calibrated again."""
-    svc = d.service
     try:
-        if d.state in LATCHED:
-            await svc.reset("bench")
-        if d.state in (State.INSERTING, State.INSERTED):
-            await svc.insertion("retract", "bench")
-        if d.state == State.RETRACTED:
-            await svc.insertion("retracted", "bench")
-        if d.state == State.PLANNED and svc.plan is not None:
-            await svc.cancel_plan(svc.plan.plan_id, "bench")
+        await simrun.clear_procedure(d)
     except (WrongState, RequestError, MotionError) as exc:
         failures.append(f"seed {seed}: recovery failed in {d.state.value}: {exc}")
         return False
@@ -187,8 +181,12 @@ def _row(
     done_all = [o for rep in results for o in rep if "error_mm" in o]
     pos = [o["positioning_s"] for o in done_all]
     failures = [o["reason"] for rep in results for o in rep if o.get("failed")]
+    inside = [o["error_mm"] <= o["tip_error_bound_95_mm"] for o in done_all]
     return {
         "insertions": len(all_err),
+        # The guidance's 95 % bound held for this fraction of the insertions (target 0.95).
+        "within_stated_bound_fraction": float(np.mean(inside)) if inside else None,
+        "stated_bound_95_mm_mean": _mean([o["tip_error_bound_95_mm"] for o in done_all]),
         "mean_error_mm": _mean(all_err),
         "std_error_mm": float(np.std(all_err)) if all_err else None,
         "p95_error_mm": float(np.percentile(all_err, 95)) if all_err else None,
@@ -261,7 +259,13 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
         "row": rows[-1],
         **{
             k: main_row[k]
-            for k in ("mean_error_mm", "std_error_mm", "p95_error_mm", "max_error_mm")
+            for k in (
+                "mean_error_mm",
+                "std_error_mm",
+                "p95_error_mm",
+                "max_error_mm",
+                "within_stated_bound_fraction",
+            )
         },
         "per_target": main_row["per_target"],
         "positioning_s": main_row["positioning_s"],

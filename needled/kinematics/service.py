@@ -14,6 +14,8 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, TypeVar
 
+from scipy.spatial import ConvexHull
+
 from needled.kinematics.compensate import CompensatedPlanner
 from needled.kinematics.geometry import UnsupportedGeometry
 from needled.kinematics.identified import Identification, with_identified_steps
@@ -24,8 +26,11 @@ from needled.kinematics.settings import KinematicsConfig
 from needled.kinematics.stepplan import StepPlan, StepPlanner
 from needled.kinematics.steps import StepModel
 from needled.kinematics.targetonly import TargetOnlyPlanner
+from needled.kinematics.workspace import sample_tips
 
 log = logging.getLogger(__name__)
+
+OUTLINE_SAMPLES = 3000  # ~50 ms a depth; the hull's edge to within a millimetre or so
 T = TypeVar("T")
 # The design's planner, or it corrected for an identified robot (same interface).
 Planner = StepPlanner | CompensatedPlanner
@@ -59,6 +64,7 @@ class Kinematics:
         self.numeric: NumericalIK | None = None
         self.closed_form_unsupported = ""
         self.identification: Identification | None = None
+        self._outlines: dict[int, list[tuple[float, float]]] = {}
 
     async def start(self) -> None:
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="kinematics")
@@ -153,6 +159,24 @@ class Kinematics:
     ) -> StepPlan:
         """Whole-step plan for a target-only request (line chosen by ``rule``)."""
         return await self._run(self._ready().plan_target, target_mm, current, rule)
+
+    async def workspace_outline_mm(self, depth_mm: float) -> list[tuple[float, float]]:
+        """The reachable tips at ``depth_mm`` below the skin along the needle, as the convex
+        hull of sampled ones (x, y in mm, robot frame; needled/kinematics/workspace.py).
+        Depths are taken to the nearest 2 mm and kept: a picture, not a reachability test."""
+        key = 2 * round(depth_mm / 2)
+        if key not in self._outlines:
+            self._outlines[key] = await self._run(self._outline, float(key))
+        return self._outlines[key]
+
+    def _outline(self, depth_mm: float) -> list[tuple[float, float]]:
+        if self.ik is None:
+            return []
+        tips = sample_tips(self.ik, depth_mm, OUTLINE_SAMPLES)
+        if len(tips) < 3:
+            return []
+        hull = ConvexHull(tips[:, :2])
+        return [(float(tips[i, 0]), float(tips[i, 1])) for i in hull.vertices]
 
     async def solve_line_numeric(
         self, target_mm: PointMm, entry_mm: PointMm, current: dict[str, float] | None = None

@@ -99,6 +99,7 @@ class IdentificationRunner:
         svc = self._svc
         if not svc.machine.can("identify"):
             raise WrongState(svc.machine.state, "identify")
+        svc.require_no_electrodes("identification")
         svc._require_motion_ready()
         if not svc.controller.calibrated:
             raise RequestError("the robot is not calibrated: calibrate before identifying")

@@ -23,11 +23,13 @@ from needled.kinematics.needle_line import NeedleLine
 from needled.kinematics.stepplan import StepPlan
 from needled.procedure.frames import pose_from_line
 from needled.procedure.machine import ProcedureMachine, State, WrongState
+from needled.procedure.tip_bound import TipErrorSources, tip_error_bound_mm
 
 if TYPE_CHECKING:
     from needled.procedure.plan import Plan
 
 GUIDED_STATES = (State.POSITIONED, State.INSERTING, State.INSERTED)
+BOUND_INCLUDES = ("camera-predicted error", "guide play", "hand depth", "model error")
 
 #: In simulation: the simulated hand pushes the needle (planned joints, push from the top
 #: guide in m) and the simulator answers where the tip truly is (robot frame, mm); None out
@@ -64,11 +66,13 @@ class Insertion:
         machine: ProcedureMachine,
         journal: Journal,
         geometry: NeedleGeometry,
+        sources: TipErrorSources,
         true_tip: TrueTip | None = None,
     ) -> None:
         self._machine = machine
         self._journal = journal
         self._geo = geometry
+        self._sources = sources
         self._true_tip = true_tip
         # Where the simulated hand put the tip (robot frame, mm); simulation only.
         self.true_tip_mm: tuple[float, float, float] | None = None
@@ -89,10 +93,26 @@ class Insertion:
             "predicted_tip_error_mm": None
             if positioned_tip_error_mm is None
             else round(positioned_tip_error_mm, 3),
+            "tip_error_bound_95_mm": round(self.bound_mm(plan, positioned_tip_error_mm), 2),
+            "bound_includes": BOUND_INCLUDES,
             "measured_depth_mm": None,  # no needle-hub marker: not measured live
         }
 
-    async def act(self, action: str, actor: str, plan: Plan | None) -> str:
+    def bound_mm(self, plan: Plan, positioned_tip_error_mm: float | None) -> float:
+        """95 % bound on the true tip error: the camera's prediction after the move (the
+        plan's own before it) and what the camera cannot see (needled/procedure/tip_bound.py)."""
+        sp = plan.step_plan
+        line = self._geo.line_mm(sp.joints)
+        if line is None:
+            raise RuntimeError("a plan without a needle line")
+        spacing_mm = float(np.linalg.norm(line[1] - line[0]))
+        below_mm = self._geo.top_to_tip_m(sp.joints) * 1000.0 - spacing_mm
+        seen = sp.tip_error_mm if positioned_tip_error_mm is None else positioned_tip_error_mm
+        return tip_error_bound_mm(seen, spacing_mm, below_mm, self._sources)
+
+    async def act(
+        self, action: str, actor: str, plan: Plan | None, positioned_tip_error_mm: float | None
+    ) -> str:
         """Fire the transition the clinician confirmed; returns its trigger."""
         trigger = {
             "start": "insert",
@@ -102,25 +122,35 @@ class Insertion:
             "retracted": "retraction_done"
             if self._machine.position_known
             else "retraction_done_uncalibrated",
+            # Left in the patient (one of a set); the caller records it as an obstacle.
+            "release": "release_needle"
+            if self._machine.position_known
+            else "release_needle_uncalibrated",
         }[action]
         if not self._machine.can(trigger):
             raise WrongState(self._machine.state, trigger)
         if trigger == "insertion_complete":
             assert plan is not None  # INSERTING is reached only through a plan
-            await self._record_final_needle(plan, actor)
+            await self._record_final_needle(plan, actor, positioned_tip_error_mm)
         await self._machine.fire(trigger, f"{action} confirmed by {actor}", actor)
-        if trigger.startswith("retraction_done"):
+        if trigger.startswith(("retraction_done", "release_needle")):
+            # Out of the robot's guides (withdrawn, or let go of in the patient): the
+            # simulated hand holds no needle in them any more.
             self.true_tip_mm = None
             if self._true_tip is not None:
                 await self._true_tip(None, 0.0)
         return trigger
 
-    async def _record_final_needle(self, plan: Plan, actor: str) -> None:
+    async def _record_final_needle(
+        self, plan: Plan, actor: str, positioned_tip_error_mm: float | None
+    ) -> None:
         sp = plan.step_plan
         record: dict[str, Any] = {
             "plan_id": plan.plan_id,
             "target_robot_mm": list(plan.target_robot_mm),
             "predicted_tip_error_mm": sp.tip_error_mm,
+            "camera_predicted_tip_error_mm": positioned_tip_error_mm,
+            "tip_error_bound_95_mm": self.bound_mm(plan, positioned_tip_error_mm),
             "actor": actor,
         }
         truth = None

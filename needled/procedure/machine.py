@@ -64,6 +64,17 @@ class StateChange:
 
 STATE_TOPIC = Topic("procedure.state", StateChange)
 
+# After these the robot holds no needle in the patient: withdrawn, or let go of there (the
+# electrodes left in are obstacles, kept apart: needled/procedure/electrodes.py).
+NEEDLE_FREED = frozenset(
+    {
+        "retraction_done",
+        "retraction_done_uncalibrated",
+        "release_needle",
+        "release_needle_uncalibrated",
+    }
+)
+
 
 class WrongState(Exception):
     """A request that the current state does not allow (the API answers 409)."""
@@ -115,7 +126,7 @@ class ProcedureMachine:
             self.position_known = True
         if t.target == State.INSERTING:
             self.needle_in = True
-        elif t.trigger in ("retraction_done", "retraction_done_uncalibrated"):
+        elif t.trigger in NEEDLE_FREED:
             self.needle_in = False
             self.recovery = None
         self._bus.publish(STATE_TOPIC, change)
@@ -169,7 +180,7 @@ class ProcedureMachine:
         transition: a restart reads it from the last record alone."""
         if t.target == State.INSERTING:
             needle_in = True
-        elif trigger in ("retraction_done", "retraction_done_uncalibrated"):
+        elif trigger in NEEDLE_FREED:
             needle_in = False
         else:
             needle_in = self.needle_in

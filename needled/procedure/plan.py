@@ -30,6 +30,8 @@ class Plan:
     requested_entry_mm: tuple[float, float, float] | None = None
     registration: dict[str, Any] | None = None
     zero_offsets_steps: dict[int, float] = field(default_factory=dict)
+    # The electrode of a multi-electrode set this plan positions ("<set>/<n>"), if any.
+    electrode: str | None = None
 
     @property
     def reachable(self) -> bool:
@@ -51,6 +53,7 @@ class Plan:
             "entry_robot_mm": list(self.entry_robot_mm) if self.entry_robot_mm else None,
             "reachable": sp.reachable,
             "reason": sp.reason or None,
+            "electrode": self.electrode,
         }
         if sp.reachable:
             out.update(

@@ -22,11 +22,15 @@ import numpy as np
 
 from needled.events import EventBus
 from needled.journal import Journal
+from needled.kinematics.obstacles import Electrode
 from needled.kinematics.service import Kinematics
 from needled.kinematics.steps import StepModel
 from needled.lagprobe import LoopLagProbe
 from needled.motion.controller import MotionController, MotionError, MoveStopped
 from needled.procedure.calibrate import CalibrationError, CalibrationResult, Calibrator
+from needled.procedure.clearance import Clearance
+from needled.procedure.electrode_sets import ElectrodeSets
+from needled.procedure.electrodes import InPatient
 from needled.procedure.errors import RequestError
 from needled.procedure.frames import ScannerRegistration
 from needled.procedure.identify import IdentificationRunner
@@ -39,10 +43,13 @@ from needled.procedure.safety import SafetyMonitors
 from needled.procedure.settings import ProcedureConfig
 from needled.procedure.shutdown import Kind, ShutdownPath
 from needled.procedure.tasks import TaskSlot, Ticket
+from needled.procedure.tip_bound import TipErrorSources
 from needled.procedure.watch import Motion, Watch
 from needled.supervisor import Supervisor
 
 log = logging.getLogger(__name__)
+
+MOVE_OVER_TRAVEL = 1.4  # a move's time over its least travel time, with the camera's checks
 
 
 class _MotionLatch:
@@ -93,7 +100,14 @@ class ProcedureService:
         # Set by a fiducial registration or by OpenIGTLink CLB.
         self.frames = ScannerRegistration()
         self.needle = NeedleGeometry(kinematics)
-        self.insert = Insertion(machine, journal, self.needle, true_tip)
+        sources = TipErrorSources(
+            cfg.guide_clearance_mm, cfg.hand_depth_sigma_mm, cfg.model_tip_sigma_mm
+        )
+        self.insert = Insertion(machine, journal, self.needle, sources, true_tip)
+        # Multi-electrode sets, and the electrodes left in the patient (obstacles).
+        self.in_patient = InPatient(journal)
+        self.clearance = Clearance(kinematics, self.needle, cfg.electrode_clearance_mm)
+        self.electrode_sets = ElectrodeSets(self)
         self._base: StepModel | None = None
         self._camera = camera
         self.tasks = TaskSlot(machine, self._plan_id, supervisor, cfg.task_end_timeout_s)
@@ -104,6 +118,12 @@ class ProcedureService:
     # ----------------------------------------------------------------- lifecycle
     async def start(self) -> None:
         self._base = self._kin.steps
+        await self.in_patient.restore()
+        if self.in_patient.electrodes:
+            log.warning(
+                "electrodes in the patient from before this start",
+                extra={"names": [e.name for e in self.in_patient.electrodes]},
+            )
         self._supervisor.spawn("procedure.safety", self.safety.run())
         if self._camera:
             self._supervisor.spawn("procedure.camera", self.watch.follow_camera())
@@ -242,9 +262,19 @@ class ProcedureService:
                 else f"the camera's last frame is {age_ms:.0f} ms old"
             )
 
+    def require_no_electrodes(self, what: str) -> None:
+        """``what`` sweeps the frame through its travel: never with an electrode in."""
+        names = [e.name for e in self.in_patient.electrodes]
+        if names:
+            raise RequestError(
+                f"{what} sweeps the frame through its travel, and {len(names)} electrode(s) "
+                f"are in the patient ({', '.join(names)}): remove them and confirm it first"
+            )
+
     async def start_calibration(self, actor: str) -> None:
         if not self.machine.can("calibrate"):
             raise WrongState(self.machine.state, "calibrate")
+        self.require_no_electrodes("calibration")
         if self._motion.connected and (self.controller.fault or self.controller.halted):
             # The procedure was reset by a clinician while the MCU was unreachable; this
             # clinician request clears the motion latch that reset could not (refused by the
@@ -305,6 +335,7 @@ class ProcedureService:
         entry_mm: tuple[float, float, float] | None,
         rule: str | None,
         actor: str,
+        electrode: str | None = None,
     ) -> Plan:
         requested_target_mm, requested_entry_mm = target_mm, entry_mm
         registration = None
@@ -327,6 +358,15 @@ class ProcedureService:
             step_plan = await self._kin.plan_target(target_mm, current, rule)
         else:
             step_plan = await self._kin.plan_line(target_mm, entry_mm, current)
+        if step_plan.reachable and self.in_patient.electrodes:
+            clash = await self.clearance.check_move(
+                self.in_patient.electrodes,
+                self._start_steps(),
+                step_plan,
+                self.in_patient.departing,
+            )
+            if clash is not None:
+                step_plan = dataclasses.replace(step_plan, reachable=False, reason=clash.describe())
         plan = Plan(
             uuid.uuid4().hex[:12],
             time.time(),
@@ -341,6 +381,7 @@ class ProcedureService:
             zero_offsets_steps={}
             if steps is None
             else {c: float(spec.zero_offset_steps) for c, spec in steps.channels.items()},
+            electrode=electrode,
         )
         await self._journal.append(
             "plan.created" if plan.reachable else "plan.unreachable",
@@ -385,6 +426,16 @@ class ProcedureService:
         self._require_motion_ready()
         if not self.controller.calibrated:
             raise RequestError("the robot is not calibrated")
+        if self.in_patient.electrodes:
+            # Checked again from where the robot is now, whatever happened since the plan.
+            clash = await self.clearance.check_move(
+                self.in_patient.electrodes,
+                self._start_steps(),
+                plan.step_plan,
+                self.in_patient.departing,
+            )
+            if clash is not None:
+                raise RequestError(f"plan {plan_id} refused: {clash.describe()}")
         await self.machine.fire("approve", f"plan {plan_id} approved by {actor}", actor)
         self.last_position = None
         await self.tasks.spawn("procedure.positioning", self._position(plan, self.tasks.ticket()))
@@ -411,7 +462,42 @@ class ProcedureService:
         await self._journal.append(
             "positioning.result", {"plan_id": plan.plan_id, **result.as_dict()}
         )
+        self.in_patient.departing = None  # the guides have drawn away from it
         await self.tasks.fire_if_current(ticket, "positioning_done", f"plan {plan.plan_id} reached")
+
+    async def plan_picture(self, plan_id: str) -> dict[str, Any]:
+        """What the clinician checks before approving, drawn: the needle line (top guide to
+        tip), where it crosses the skin, the target, the reachable tips at the plan's depth;
+        the needle's tilt, the depth and how long the move will take."""
+        plan = self._current(plan_id)
+        sp = plan.step_plan
+        line = self.needle.line_mm(sp.joints)
+        skin = self.needle.pose_at_skin(sp.joints)
+        if line is None or skin is None:
+            raise RequestError(f"plan {plan_id} has no needle line")
+        top, bottom = line
+        axis = (bottom - top) / np.linalg.norm(bottom - top)
+        tip = self.needle.tip_mm(sp.joints, sp)
+        travel_s = None
+        if self._motion.controller is not None and self.controller.reported_steps:
+            now = self.controller.reported_steps
+            travel = max(abs(n - now.get(ch, n)) for ch, n in sp.steps.items())
+            travel_s = travel / self.cfg.move_rate_hz
+        return {
+            "plan_id": plan.plan_id,
+            "top_guide_mm": top.tolist(),
+            "bottom_guide_mm": bottom.tolist(),
+            "skin_mm": skin[:3, 3].tolist(),
+            "tip_mm": tip.tolist(),
+            "target_mm": list(plan.target_robot_mm),
+            "tilt_from_vertical_deg": float(np.degrees(np.arccos(min(1.0, -axis[2])))),
+            "depth_mm": sp.insertion_depth_mm,
+            # The motors' least time for the travel, and what a move takes with the camera's
+            # checks between steps (positioning took 1.37x its travel at p95: bench targets).
+            "move_travel_s": travel_s,
+            "move_time_estimate_s": None if travel_s is None else MOVE_OVER_TRAVEL * travel_s,
+            "workspace_at_depth_mm": await self._kin.workspace_outline_mm(sp.insertion_depth_mm),
+        }
 
     # ----------------------------------------------------------------- insertion
     def guidance(self) -> dict[str, Any]:
@@ -419,6 +505,50 @@ class ProcedureService:
         return self.insert.guidance(self.plan, pos.predicted_tip_error_mm if pos else None)
 
     async def insertion(self, action: str, actor: str) -> None:
-        trigger = await self.insert.act(action, actor, self.plan)
-        if trigger.startswith("retraction_done"):
+        pos = self.last_position
+        predicted = pos.predicted_tip_error_mm if pos else None
+        if action == "release":
+            await self._leave_in(actor)
+        trigger = await self.insert.act(action, actor, self.plan, predicted)
+        if trigger.startswith(("retraction_done", "release_needle")):
             self.plan = None
+
+    async def _leave_in(self, actor: str) -> None:
+        """Record the inserted needle as left in the patient, before the guides let go of it
+        (from then on a plan must keep clear of it)."""
+        plan = self.plan
+        if plan is None or self.machine.state != State.INSERTED:
+            raise WrongState(self.machine.state, "release_needle")
+        pos = self.last_position
+        joints = pos.measured_joints if pos is not None else plan.step_plan.joints
+        line = self.needle.held_line_mm(joints, plan.step_plan.joints)
+        tip = self.needle.tip_mm(joints, plan.step_plan)
+        name = plan.electrode or f"plan-{plan.plan_id}"
+        electrode = Electrode(name, _point(tip), _point(line[0]))
+        truth = self.insert.true_tip_mm
+        await self.in_patient.left_in(
+            electrode,
+            {
+                "plan_id": plan.plan_id,
+                "target_robot_mm": list(plan.target_robot_mm),
+                "actor": actor,
+                **({"sim_true_tip_mm": list(truth)} if truth is not None else {}),
+            },
+        )
+        if plan.electrode is not None:
+            self.electrode_sets.mark_inserted(plan.electrode)
+
+    async def electrodes_removed(self, actor: str) -> int:
+        """The clinician confirms every electrode is out of the patient."""
+        if self.machine.state in (State.INSERTING, State.INSERTED):
+            raise WrongState(self.machine.state, "electrodes_removed")
+        return await self.in_patient.removed_all(actor)
+
+    def _start_steps(self) -> dict[int, int] | None:
+        if self._motion.controller is None or not self.controller.calibrated:
+            return None
+        return self.controller.reported_steps
+
+
+def _point(p: Any) -> tuple[float, float, float]:
+    return (float(p[0]), float(p[1]), float(p[2]))

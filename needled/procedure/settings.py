@@ -33,6 +33,14 @@ class IdentifyConfig(Section):
 
 class ProcedureConfig(Section):
     calibration_order: list[list[str]] = Field(default_factory=_thesis_order, min_length=1)
+    # What the camera cannot see of the tip (needled/procedure/tip_bound.py): the needle's
+    # radial play in each guide hole, the hand's depth error and the model's error at the
+    # tip per axis (mm), for the 95 % bound shown with the guidance.
+    guide_clearance_mm: float = Field(default=0.25, ge=0.0, le=5.0)
+    hand_depth_sigma_mm: float = Field(default=0.2, ge=0.0, le=10.0)
+    model_tip_sigma_mm: float = Field(default=0.8, ge=0.0, le=10.0)
+    # No part of the robot may come closer than this to an electrode in the patient (mm).
+    electrode_clearance_mm: float = Field(default=3.0, ge=0.5, le=50.0)
     # Step rate of calibration and positioning moves (steps/s); at most motion.max_step_rate_hz.
     move_rate_hz: float = Field(default=8.0, gt=0.0, le=30.0)
     # Frames averaged for a coarse reading, and for a fine one (zero estimate, final check).

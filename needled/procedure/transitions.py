@@ -155,6 +155,21 @@ TABLE: tuple[Transition, ...] = (
         "clinician withdraws the needle",
     ),
     Transition(
+        "release_needle",
+        frozenset({State.INSERTED}),
+        State.READY,
+        _CLIN,
+        "the guides let go of the inserted needle: it stays in the patient, an obstacle to "
+        "every later plan and move (multi-electrode)",
+    ),
+    Transition(
+        "release_needle_uncalibrated",
+        frozenset({State.INSERTED}),
+        State.UNCALIBRATED,
+        _CLIN,
+        "the needle let go of as above; the zero was lost meanwhile",
+    ),
+    Transition(
         "retraction_done",
         frozenset({State.RETRACTED}),
         State.READY,

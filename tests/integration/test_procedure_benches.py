@@ -26,6 +26,9 @@ def test_target_bench_prints_the_issue_figures(capsys: pytest.CaptureFixture[str
     # this bounds gross failures (a wrong frame, a mirrored target: tens of mm).
     assert out["row"] == "nominal" and set(out["rows"]) == {"nominal"}
     assert 0.0 < out["mean_error_mm"] <= out["max_error_mm"] < 5.0
+    # The guidance's stated bound is reported beside the truth (its coverage is a figure).
+    assert 0.0 <= out["within_stated_bound_fraction"] <= 1.0
+    assert out["rows"]["nominal"]["stated_bound_95_mm_mean"] > 0.0
     assert out["positioning_s"]["p50"] > 0.0
     assert out["loop_lag_p99_ms"] > 0.0 and 20.0 < out["camera_fps_mean"] <= 31.0
 

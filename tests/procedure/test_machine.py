@@ -22,6 +22,7 @@ from needled.procedure.machine import (
     WrongState,
     allowed_triggers,
     table_json,
+    transition,
 )
 
 
@@ -145,10 +146,21 @@ async def test_estop_during_a_pending_transition_wins(journal: Journal) -> None:
     assert last.payload["trigger"] == "estop"
 
 
+_CLINICIAN = "clinician"
+
+
 def test_no_path_from_a_needle_in_the_patient_to_motion_without_retraction() -> None:
     """Whatever happens (STOP, FAULT, position lost, reset), motion is reachable from a
-    needle-in state only through a clinician's confirmation that the needle is out."""
-    confirm = {"retraction_done", "retraction_done_uncalibrated"}
+    needle-in state only through a clinician's confirmation that the needle is out of the
+    robot's guides: withdrawn, or let go of in the patient (multi-electrode), where it stays
+    an obstacle that every later move keeps clear of (tests/integration/test_electrodes.py)."""
+    confirm = {
+        "retraction_done",
+        "retraction_done_uncalibrated",
+        "release_needle",
+        "release_needle_uncalibrated",
+    }
+    assert all(_CLINICIAN in transition(t).roles for t in confirm)
     # Over-approximate the runtime: every reset variant is possible from a latch.
     frontier, seen = [State.INSERTING, State.INSERTED], set()
     while frontier:

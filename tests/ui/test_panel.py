@@ -48,6 +48,7 @@ async def test_panel_signs_in_stops_and_resets(page: Page, daemon: Daemon) -> No
     assert await p.is_visible("#login")
     await _sign_in(p, "clinician-dev")
     await p.wait_for_selector("#state[data-state=UNCALIBRATED]")
+    assert "Calibrate" in (await p.text_content("#next") or "")
     assert await p.is_enabled("[data-action=calibrate]")
     assert not await p.is_enabled("[data-action=approve]")
     assert await p.text_content("#role") == "clinician"
@@ -55,6 +56,9 @@ async def test_panel_signs_in_stops_and_resets(page: Page, daemon: Daemon) -> No
     await p.wait_for_selector("#state[data-state=ESTOP]")
     assert daemon.state == "ESTOP"
     assert "clinician panel" in (await p.text_content("#latched") or "")
+    # Coloured as a latch, and the next action in words.
+    assert await p.get_attribute("#state-area", "data-tone") == "bad"
+    assert "resets" in (await p.text_content("#next") or "")
     assert not await p.is_enabled("[data-action=calibrate]")
     await p.click("[data-action=reset]")
     await p.wait_for_selector("#state[data-state=UNCALIBRATED]")
@@ -72,6 +76,32 @@ async def test_stop_works_before_sign_in(page: Page, daemon: Daemon) -> None:
     assert daemon.state == "ESTOP"
     record = (await daemon.journal.query(kind="stop.request"))[-1].payload
     assert record["role"] is None and record["reason"] == "STOP pressed on the clinician panel"
+
+
+@pytest.mark.asyncio
+@pytest.mark.parametrize(
+    "viewport", [(1280, 720), (1280, 900), (768, 1024), (1024, 768)], ids=lambda v: f"{v[0]}x{v[1]}"
+)
+async def test_stop_stays_on_screen_at_any_size_and_scroll(
+    page: Page, daemon: Daemon, viewport: tuple[int, int]
+) -> None:
+    """A laptop, the cart's screen and a tablet either way up: scrolled to the end of the
+    page, STOP is whole in the window, uncovered, and works (before sign-in)."""
+    p = page
+    width, height = viewport
+    await p.set_viewport_size({"width": width, "height": height})
+    await p.evaluate("window.scrollTo(0, document.body.scrollHeight)")
+    assert await p.evaluate("window.scrollY") > 0  # the page is longer than the window
+    box = await p.locator("#stop").bounding_box()
+    assert box is not None
+    assert box["x"] >= 0 and box["y"] >= 0
+    assert box["x"] + box["width"] <= width and box["y"] + box["height"] <= height
+    centre = (box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+    on_top = await p.evaluate("([x, y]) => document.elementFromPoint(x, y).id", list(centre))
+    assert on_top == "stop"
+    await p.mouse.click(*centre)
+    await p.wait_for_selector("#state[data-state=ESTOP]")
+    assert daemon.state == "ESTOP"
 
 
 @pytest.mark.asyncio
@@ -143,8 +173,29 @@ async def test_clinician_calibrates_plans_approves_and_sees_guidance(
     await p.fill("input[name=tz]", "-35")
     await p.click("#target-form button[type=submit]")
     await p.wait_for_selector("#state[data-state=PLANNED]")
-    await p.wait_for_selector("#plan table")  # drawn when the plan request returns
+    await p.wait_for_selector("#plan details")  # drawn when the plan request returns
     assert "predicted tip error" in (await p.text_content("#plan") or "")
+    # The plan as a picture: top view with the workspace at this depth, side view with the
+    # skin; the needle's tilt, the depth and the move's time in words, as the API says.
+    await p.wait_for_selector("#plan-top polygon.ws")
+    await p.wait_for_selector("#plan-side line.skin", state="attached")  # a flat line
+    assert d.service.plan is not None
+    pic = await d.service.plan_picture(d.service.plan.plan_id)
+    assert len(pic["workspace_at_depth_mm"]) >= 3
+    assert await p.text_content("#plan-tilt") == f"{pic['tilt_from_vertical_deg']:.1f}°"
+    assert await p.text_content("#plan-depth") == f"{pic['depth_mm']:.1f} mm"
+    assert (await p.text_content("#plan-time") or "").startswith("about ")
+    # The target lies inside the workspace drawn at its depth.
+    inside = await p.evaluate(
+        """() => {
+          const poly = document.querySelector('#plan-top polygon.ws');
+          const t = document.querySelector('#plan-top circle.target');
+          const pt = poly.ownerSVGElement.createSVGPoint();
+          pt.x = +t.getAttribute('cx'); pt.y = +t.getAttribute('cy');
+          return poly.isPointInFill(pt);
+        }"""
+    )
+    assert inside
     await p.click("[data-action=approve]")
     await p.wait_for_selector("#state[data-state=POSITIONED]", timeout=60_000)
     await p.wait_for_selector("#guidance:not([hidden])")
@@ -154,5 +205,9 @@ async def test_clinician_calibrates_plans_approves_and_sees_guidance(
     assert await p.text_content("#push") == f"{guidance['push_from_top_guide_mm']:.1f} mm"
     tip_error = guidance["predicted_tip_error_mm"]
     assert await p.text_content("#tip-error") == f"{tip_error:.2f} mm"
+    bound = guidance["tip_error_bound_95_mm"]
+    assert bound > tip_error  # the play in the guides and the hand are in it
+    shown = await p.text_content("#tip-bound") or ""
+    assert shown.startswith(f"within {bound:.1f} mm") and "guide play" in shown
     # The annotated camera stream is live in the panel.
     await p.wait_for_function("document.querySelector('#camera').naturalWidth > 0")

@@ -110,6 +110,30 @@ async def current_plan(request: Request, _: Planner) -> Any:
     return {"plan": plan.as_dict() if plan else None}
 
 
+class PlanPicture(ApiModel):
+    """A plan drawn for the clinician (robot frame, mm)."""
+
+    plan_id: str
+    top_guide_mm: list[float]
+    bottom_guide_mm: list[float]
+    skin_mm: list[float] = Field(description="where the needle line crosses the skin (z = 0)")
+    tip_mm: list[float] = Field(description="the tip pushed the planned depth along the line")
+    target_mm: list[float]
+    tilt_from_vertical_deg: float
+    depth_mm: float = Field(description="insertion depth below the skin along the needle")
+    move_travel_s: float | None = Field(description="the motors' least time; None if unknown")
+    move_time_estimate_s: float | None = Field(description="with the camera's checks")
+    workspace_at_depth_mm: list[tuple[float, float]] = Field(
+        description="outline (x, y) of the reachable tips at this depth"
+    )
+
+
+@router.get("/plans/{plan_id}/picture", response_model=PlanPicture, responses=errors(401, 409))
+async def plan_picture(request: Request, plan_id: PlanId, _: Planner) -> Any:
+    """The current plan as the panel draws it: top and side views, tilt, depth, move time."""
+    return await _service(request).plan_picture(plan_id)
+
+
 @router.post(
     "/plans/{plan_id}/approve",
     status_code=202,
@@ -137,7 +161,7 @@ async def insertion(request: Request, _: Planner) -> InsertionView:
 @router.post("/insertion/{action}", response_model=InsertionView, responses=errors(401, 403, 409))
 async def insertion_action(
     request: Request,
-    action: Literal["start", "complete", "retract", "retracted"],
+    action: Literal["start", "complete", "retract", "retracted", "release"],
     principal: Clinician,
 ) -> InsertionView:
     """The clinician confirms each step of the manual insertion."""

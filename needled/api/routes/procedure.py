@@ -7,6 +7,7 @@ import json
 from typing import Any
 
 from fastapi import APIRouter, Request
+from pydantic import Field
 
 from needled.api.auth import Clinician, Planner, Principal, authenticate_request
 from needled.api.schemas import ApiModel, errors
@@ -25,6 +26,8 @@ class ProcedureView(ApiModel):
     # Set after a restart that found the procedure under way (e.g. a needle possibly in
     # the patient): what happened and what it means now.
     recovery: str | None = None
+    # The electrodes left in the patient (obstacles to every move), by name.
+    electrodes_in_patient: list[str] = Field(default_factory=list)
 
 
 class StopRequest(ApiModel):
@@ -32,10 +35,18 @@ class StopRequest(ApiModel):
 
 
 def _view(request: Request, principal: Principal) -> ProcedureView:
-    m = request.app.state.ctx.service.machine
+    svc = request.app.state.ctx.service
+    m = svc.machine
     actions = [t for t in allowed_triggers(m.state) if principal.role in transition(t).roles]
     if m.state.value in ("FAULT", "ESTOP") and principal.at_least("clinician"):
         actions.append("reset")
+    inside = [e.name for e in svc.in_patient.electrodes]
+    if (
+        inside
+        and principal.at_least("clinician")
+        and m.state.value not in ("INSERTING", "INSERTED")
+    ):
+        actions.append("electrodes_removed")
     return ProcedureView(
         role=principal.role,
         state=m.state.value,
@@ -43,6 +54,7 @@ def _view(request: Request, principal: Principal) -> ProcedureView:
         latched_reason=m.latched_reason,
         allowed_actions=actions,
         recovery=m.recovery["note"] if m.recovery else None,
+        electrodes_in_patient=inside,
     )
 
 

@@ -1,0 +1,91 @@
+"""Whether a move keeps the robot clear of the electrodes in the patient: the configurations
+it passes through, as the motors step (every channel at the move rate, each stopping when it
+arrives), and the plan's own, checked against them (needled/kinematics/obstacles.py)."""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import Sequence
+
+import numpy as np
+
+from needled.kinematics.ik import ORDER
+from needled.kinematics.obstacles import Clash, Electrode, ObstacleField
+from needled.kinematics.service import Kinematics
+from needled.kinematics.stepplan import StepPlan
+from needled.procedure.insert import NeedleGeometry
+
+# The parts that hold the needle: the two guide carriages and the needle itself.
+HOLDERS = frozenset({"top_middle_link_0", "bottom_middle_link_0", "needle_1_0"})
+
+
+class Clearance:
+    def __init__(self, kinematics: Kinematics, needle: NeedleGeometry, clearance_mm: float) -> None:
+        self._kin = kinematics
+        self._needle = needle
+        self.clearance_mm = clearance_mm
+        self._field: ObstacleField | None = None
+
+    def _field_for(self, electrodes: tuple[Electrode, ...]) -> ObstacleField:
+        model = self._kin.model
+        if model is None:
+            raise RuntimeError("kinematics not started")
+        if (
+            self._field is None
+            or self._field.electrodes != electrodes
+            or self._field.model is not model
+        ):
+            self._field = ObstacleField(model, electrodes, self.clearance_mm, HOLDERS)
+        return self._field
+
+    async def check_move(
+        self,
+        electrodes: Sequence[Electrode],
+        start_steps: dict[int, int] | None,
+        plan: StepPlan,
+        departing: str | None = None,
+    ) -> Clash | None:
+        """The first clash of the move from ``start_steps`` to ``plan`` and of the plan's
+        configuration (needle inserted), or None."""
+        if not electrodes:
+            return None
+        field = self._field_for(tuple(electrodes))
+        qs = self._path(start_steps, plan) if start_steps else []
+        model = field.model
+        qs.append(model.q_from_joints(plan.joints))
+        return await asyncio.to_thread(field.check_path, qs, departing)
+
+    def _path(self, start: dict[int, int], plan: StepPlan) -> list[np.ndarray]:
+        """The configurations a move passes through, a step of the longest channel apart
+        (the needle's tip at the skin: it is inserted only once the robot is there)."""
+        steps = self._kin.steps
+        if steps is None:
+            raise RuntimeError("kinematics not started")
+        end = plan.steps
+        travel = max((abs(end[c] - start.get(c, end[c])) for c in end), default=0)
+        out = []
+        for k in range(travel + 1):
+            counts = {
+                c: start.get(c, n)
+                + int(np.sign(n - start.get(c, n))) * min(k, abs(n - start.get(c, n)))
+                for c, n in end.items()
+            }
+            q = self.q_at_skin(steps.steps_to_joints(counts))
+            if q is not None:
+                out.append(q)
+        return out
+
+    def q_at_skin(self, actuated: dict[str, float]) -> np.ndarray | None:
+        """The configuration of the actuated joints, the needle's tip at the skin."""
+        ik, model = self._kin.ik, self._kin.model
+        line = self._needle.line_mm(actuated)
+        if ik is None or model is None or line is None:
+            return None
+        top, bottom = (p / 1000.0 for p in line)
+        down = (bottom - top) / np.linalg.norm(bottom - top)
+        if down[2] >= 0.0:
+            return None  # not a line into the patient: no configuration to check
+        at_skin = top + down * (-top[2] / down[2])
+        psi = ik.geo.s_rot * actuated["Joint_0"]
+        q, _depth, _d_top = ik.branch_joints(tuple(at_skin), tuple(down), psi)
+        return model.q_from_joints(dict(zip(ORDER, q, strict=True)))
