@@ -193,10 +193,17 @@ function drawPlan(pic) {
   // Top view (x, y): the reachable tips at this depth, the needle's shadow, entry, target.
   const xy = (q) => [q[0], q[1]];
   const hull = pic.workspace_at_depth_mm;
-  const top = view("Top view: workspace at this depth, needle, entry and target", "plan-top",
-    [...hull, xy(pic.top_guide_mm), xy(pic.tip_mm)], (svg, f) => {
+  const inside = pic.electrodes_in_patient || [];
+  const top = view("Top view: workspace at this depth, needle, entry, target, electrodes in",
+    "plan-top", [...hull, xy(pic.top_guide_mm), xy(pic.tip_mm), ...inside.map((e) => xy(e.tip_mm))],
+    (svg, f) => {
       if (hull.length) {
         svgEl("polygon", { points: hull.map((q) => f(q).join(",")).join(" "), class: "ws" }, svg);
+      }
+      for (const e of inside) {  // already in the patient: the robot keeps clear of them
+        const t = f(xy(e.tip_mm)), u = f(xy(e.up_mm));
+        line(svg, t, u, "electrode");
+        svgEl("circle", { cx: t[0], cy: t[1], r: 1.5, class: "electrode" }, svg);
       }
       line(svg, f(xy(pic.top_guide_mm)), f(xy(pic.tip_mm)), "needle");
       const e = f(xy(pic.skin_mm)), t = f(xy(pic.target_mm));

@@ -13,6 +13,7 @@ from needled import config
 from needled.daemon import Daemon
 
 REPO = Path(__file__).resolve().parents[1]
+ALL_AT_ONCE = [["Joint_0", "Joint_1_1", "Joint_3_1", "Joint_1_2"]]
 
 
 @pytest.fixture
@@ -29,6 +30,11 @@ def full_config(tmp_path: Path) -> config.Config:
             "api": cfg.api.model_copy(update={"host": "127.0.0.1", "port": 0}),
             "view": config.ViewConfig(enabled=False),
             "igtl": config.IgtlConfig(port=0),
+            # Every joint zeroed at once: these tests are of what surrounds calibration, and
+            # calibrate again and again (~10 s each that the thesis's order adds, ~4 min a
+            # suite). The shipped order, group by group, is what test_calibrate.py checks
+            # and what the benches (and their tests) run.
+            "procedure": cfg.procedure.model_copy(update={"calibration_order": ALL_AT_ONCE}),
         }
     )
 

@@ -497,6 +497,7 @@ class ProcedureService:
             "move_travel_s": travel_s,
             "move_time_estimate_s": None if travel_s is None else MOVE_OVER_TRAVEL * travel_s,
             "workspace_at_depth_mm": await self._kin.workspace_outline_mm(sp.insertion_depth_mm),
+            "electrodes_in_patient": self.in_patient.as_list(),
         }
 
     # ----------------------------------------------------------------- insertion

@@ -43,6 +43,12 @@ def write_config(folder: Path, api_port: int, igtl_port: int) -> Path:
         # These daemons test processes, signals and restarts, each calibrating many times:
         # squaring the coupled pairs (10-20 s a calibration) is tested in test_squaring.py.
         (r"(?m)^square_overdrive_steps = 6$", "square_overdrive_steps = 0"),
+        # ... and zero every joint at once (the shipped order is tested in test_calibrate.py
+        # and run by the benches; see tests/conftest.py).
+        (
+            r"(?m)^calibration_order = .*$",
+            'calibration_order = [["Joint_0", "Joint_1_1", "Joint_3_1", "Joint_1_2"]]',
+        ),
     ]
     for pattern, repl in subs:
         text, n = re.subn(pattern, repl, text, count=1)

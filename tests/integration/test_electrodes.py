@@ -117,6 +117,20 @@ async def test_a_pair_inserted_in_turn_each_an_obstacle_after(
     blocked = r.json()
     assert r.status_code == 200 and not blocked["reachable"], blocked
     assert "electrode" in blocked["reason"] and "clearance" in blocked["reason"]
+    # A plan beside them (along y, away from both) is drawn with them in it.
+    r = await c.post(
+        "/api/v1/targets",
+        headers=PLANNER,
+        json={"frame": "robot", "target_mm": [0, -25, -40], "entry_mm": [0, -25, 10]},
+    )
+    beside = r.json()
+    assert beside["reachable"], beside["reason"]
+    pic = (await c.get(f"/api/v1/plans/{beside['plan_id']}/picture", headers=PLANNER)).json()
+    assert [e["name"] for e in pic["electrodes_in_patient"]] == [
+        e["name"] for e in eset["electrodes"]
+    ]
+    r = await c.post(f"/api/v1/plans/{beside['plan_id']}/cancel", headers=PLANNER)
+    assert r.status_code == 200
     assert d.state == "READY"
     view = (await c.get("/api/v1/electrodes", headers=PLANNER)).json()
     assert [e["name"] for e in view["in_patient"]] == [e["name"] for e in eset["electrodes"]]

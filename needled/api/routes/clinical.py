@@ -126,6 +126,9 @@ class PlanPicture(ApiModel):
     workspace_at_depth_mm: list[tuple[float, float]] = Field(
         description="outline (x, y) of the reachable tips at this depth"
     )
+    electrodes_in_patient: list[dict[str, Any]] = Field(
+        default_factory=list, description="each: name, tip_mm, up_mm (a point up its line)"
+    )
 
 
 @router.get("/plans/{plan_id}/picture", response_model=PlanPicture, responses=errors(401, 409))
