@@ -2,7 +2,9 @@
 truth on one as-built simulated robot (the URDF as given), calibrated through the daemon.
 
 ``--plans`` (10) random sets, seeded: 2-6 electrodes (pair, triangle, square, pentagon,
-hexagon), spacing 10-20 mm, a centre 30-50 mm deep, a random turn about the axis, parallel.
+hexagon) 10-20 mm apart, turned at random about the axis; or with ``--rows``, rows of 2-4
+along the guide carriages' travel 15-20 mm apart: what this frame allows, as the polygons'
+refusals show. A centre 30-50 mm deep; parallel.
 Each set is laid out and checked by the daemon; a feasible one is positioned electrode by
 electrode as a clinician would (next, approve, position, insert by the simulated hand, let
 go of), then every electrode is taken out. Reported per plan and in all:
@@ -39,22 +41,27 @@ from needled.procedure.machine import State, WrongState
 PATTERNS = {n: p for p, n in PATTERN_SIZES.items()}
 
 
-def random_sets(seed: int, n: int) -> list[dict[str, Any]]:
+def random_sets(seed: int, n: int, rows: bool) -> list[dict[str, Any]]:
     rng = np.random.default_rng(seed)
     out = []
     for _ in range(n):
-        count = int(rng.integers(2, 7))
+        # Rows: within what this frame allows (the polygons' refusals say why): 2-4 along
+        # the carriages' travel (62 mm), 15-20 mm apart (a carriage is 20 mm long).
+        count = int(rng.integers(2, 5) if rows else rng.integers(2, 7))
+        shape: dict[str, Any] = (
+            {"pattern": "row", "count": count} if rows else {"pattern": PATTERNS[count]}
+        )
         out.append(
             {
                 "frame": "robot",
-                "pattern": PATTERNS[count],
+                **shape,
                 "centre_mm": [
                     float(rng.uniform(-15, 15)),
                     float(rng.uniform(-15, 15)),
                     float(rng.uniform(-50, -30)),
                 ],
-                "spacing_mm": float(rng.uniform(10, 20)),
-                "orientation_deg": float(rng.uniform(-180, 180)),
+                "spacing_mm": float(rng.uniform(15, 20) if rows else rng.uniform(10, 20)),
+                "orientation_deg": 0.0 if rows else float(rng.uniform(-180, 180)),
             }
         )
     return out
@@ -198,7 +205,7 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
         watching = asyncio.get_running_loop().create_task(watch.run())
         try:
             await simrun.calibrate(d)
-            for k, request in enumerate(random_sets(args.seed, args.plans)):
+            for k, request in enumerate(random_sets(args.seed, args.plans, args.rows)):
                 results.append(await _one_set(d, request))
                 print(f"plan {k + 1}/{args.plans}: {json.dumps(results[-1])}", file=sys.stderr)
         finally:
@@ -221,6 +228,7 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
         "clearance_samples": watch.samples,
         "per_plan": results,
         "seed": args.seed,
+        "patterns": "rows" if args.rows else "polygons",
     }
 
 
@@ -228,6 +236,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="needled bench ire", description=__doc__)
     ap.add_argument("--plans", type=int, default=10)
     ap.add_argument("--seed", type=int, default=5100)
+    ap.add_argument(
+        "--rows", action="store_true", help="rows of 2-4 instead of the polygons (pair ... hexagon)"
+    )
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     out = asyncio.run(_main(args))

@@ -44,6 +44,7 @@ class ElectrodeSets:
         *,
         centre_mm: Point | None = None,
         pattern: str | None = None,
+        count: int | None = None,
         spacing_mm: float | None = None,
         targets_mm: list[Point] | None = None,
         entry_mm: Point | None = None,
@@ -65,13 +66,21 @@ class ElectrodeSets:
                 raise RequestError("a set is a pattern, a centre and a spacing, or targets")
             centre = np.asarray(to_robot(centre_mm, frame))
             tips = []
-        if not 2 <= (len(tips) or PATTERN_SIZES.get(pattern or "", 0)) <= 6:
-            raise RequestError("a set has 2 to 6 electrodes")
-        axis = await self._axis(centre, entry)
+        size = len(tips) or (count if pattern == "row" else PATTERN_SIZES.get(pattern or ""))
+        if size is None or not 2 <= size <= 6:
+            raise RequestError("a set has 2 to 6 electrodes (a row: give its count)")
+        axis, along = await self._axis(centre, entry)
         if targets_mm is None:
             assert pattern is not None and spacing_mm is not None
             pairs = layout(
-                centre, axis, PATTERN_SIZES[pattern], spacing_mm, convergence_deg, orientation_deg
+                centre,
+                axis,
+                size,
+                spacing_mm,
+                convergence_deg,
+                orientation_deg,
+                row=pattern == "row",
+                along=along,
             )
         else:
             pairs = [(t, t - ENTRY_BACK_MM * axis) for t in tips]
@@ -121,20 +130,29 @@ class ElectrodeSets:
             )
         return result
 
-    async def _axis(self, centre: np.ndarray, entry: np.ndarray | None) -> np.ndarray:
-        """The set's axis, entry towards the tips: given, or the planner's for the centre."""
+    async def _axis(
+        self, centre: np.ndarray, entry: np.ndarray | None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The set's axis, entry towards the tips (given, or the planner's for the centre),
+        and the way the top guide carriage travels on the centre's plan: the one direction
+        in which this frame can follow an electrode it has left in (patterns turn from it)."""
+        svc = self._svc
         if entry is not None:
             axis = centre - entry
             if np.linalg.norm(axis) < 1.0:
                 raise RequestError("the entry point must lie away from the targets")
-            return axis / np.linalg.norm(axis)
-        svc = self._svc
-        sp = await svc._kin.plan_target(_pt(centre), None)
+            sp = await svc._kin.plan_line(_pt(centre), _pt(entry), None)
+        else:
+            sp = await svc._kin.plan_target(_pt(centre), None)
         line = svc.needle.line_mm(sp.joints) if sp.reachable else None
         if line is None:
             raise RequestError(f"no needle line reaches the set's centre: {sp.reason}")
         top, bottom = line
-        return (bottom - top) / np.linalg.norm(bottom - top)
+        if entry is None:
+            axis = bottom - top
+        moved = svc.needle.line_mm({**sp.joints, "Joint_3_1": sp.joints["Joint_3_1"] + 1e-3})
+        along = (moved[0] - top) if moved is not None else np.array([0.0, 1.0, 0.0])
+        return axis / np.linalg.norm(axis), along
 
     async def _check(
         self, name: str, tip: np.ndarray, entry: np.ndarray, obstacles: list[Electrode]

@@ -3,7 +3,9 @@ another; each inserted electrode is let go of by the guides and stays in the pat
 it is an obstacle to every later plan and move (needled/kinematics/obstacles.py).
 
 Layout: the electrodes' tips lie on a regular polygon (``pair``: two points) of the given
-side (spacing) around the set's centre, in the plane across the set's axis, or are given one
+side (spacing) around the set's centre, in the plane across the set's axis, or in a ``row``
+of 2-6 the spacing apart (along the robot's y unless turned: the guide carriages' travel,
+the one direction this robot's frame can follow an electrode it left in), or are given one
 by one. The axis is the entry-to-centre line when an entry is given, else the line the
 planner chooses for the centre. Electrodes are parallel to the axis, or lean towards it by
 ``convergence_deg`` (their lines meet beyond the tips).
@@ -36,17 +38,20 @@ def layout(
     spacing_mm: float,
     convergence_deg: float = 0.0,
     orientation_deg: float = 0.0,
+    row: bool = False,
+    along: np.ndarray | None = None,
 ) -> list[tuple[np.ndarray, np.ndarray]]:
-    """(tip, entry) of each electrode of a regular-polygon set (robot frame, mm), the first
-    ``orientation_deg`` about the axis from the robot's y axis's direction across it."""
+    """(tip, entry) of each electrode of a regular-polygon set, or of a ``row`` (robot
+    frame, mm), turned ``orientation_deg`` about the axis from ``along`` (default the
+    robot's y) across it."""
     if not 2 <= count <= 6:
         raise ValueError("a set has 2 to 6 electrodes")
     down = axis / np.linalg.norm(axis)  # from entry towards the tip
-    # u: the robot's y across the axis (where the guide carriages travel), v: across both.
-    y = np.array([0.0, 1.0, 0.0])
+    # u: ``along`` across the axis (where the guide carriages travel), v: across both.
+    y = np.array([0.0, 1.0, 0.0]) if along is None else np.asarray(along, dtype=float)
     u = y - (y @ down) * down
     if np.linalg.norm(u) < 1e-6:
-        raise ValueError("the set's axis may not run along the robot's y axis")
+        raise ValueError("the set's axis may not run along its reference direction")
     u /= np.linalg.norm(u)
     v = np.cross(down, u)
     turn = math.radians(orientation_deg)
@@ -54,12 +59,16 @@ def layout(
     radius = spacing_mm / (2.0 * math.sin(math.pi / count))  # side = spacing
     out = []
     for k in range(count):
-        a = 2.0 * math.pi * k / count
-        offset = radius * (math.cos(a) * u + math.sin(a) * v)
+        if row:  # in a line along u, centred, first at the +u end
+            offset = ((count - 1) / 2.0 - k) * spacing_mm * u
+        else:
+            a = 2.0 * math.pi * k / count
+            offset = radius * (math.cos(a) * u + math.sin(a) * v)
         tip = centre_mm + offset
         # Leaning in: the entry moves outwards, so the lines converge below the tips.
         lean = math.tan(math.radians(convergence_deg)) * ENTRY_BACK_MM
-        outward = offset / np.linalg.norm(offset)
+        norm = float(np.linalg.norm(offset))
+        outward = offset / norm if norm > 1e-9 else np.zeros(3)  # a row's middle: upright
         entry = tip - ENTRY_BACK_MM * down + lean * outward
         out.append((tip, entry))
     return out

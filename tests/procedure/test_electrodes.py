@@ -104,3 +104,14 @@ async def test_the_journal_remembers_what_is_in_the_patient(tmp_path: Path) -> N
         assert again.electrodes[0].tip_mm == (1.0, 2.0, -30.0) and again.departing is None
     finally:
         await journal.stop()
+
+
+def test_a_row_lies_along_the_carriages_travel() -> None:
+    pairs = layout(np.array([0.0, 0.0, -40.0]), DOWN, 4, 12.0, row=True)
+    tips = np.array([t for t, _ in pairs])
+    assert np.allclose(tips[:, 0], 0.0) and np.allclose(np.diff(tips[:, 1]), -12.0)
+    assert np.allclose(tips.mean(axis=0), [0.0, 0.0, -40.0])
+    assert spacings_mm(list(tips)) == pytest.approx([12.0] * 4)
+    # Converging with a middle electrode (an odd row): that one stays upright.
+    middle_tip, middle_entry = layout(np.zeros(3), DOWN, 3, 12.0, 5.0, row=True)[1]
+    assert np.allclose(middle_entry - middle_tip, [0.0, 0.0, 50.0])

@@ -17,14 +17,16 @@ from needled.procedure.electrodes import MAX_SPACING_MM, MIN_SPACING_MM, PATTERN
 router = APIRouter(prefix="/api/v1", tags=["electrodes"])
 
 SetId = Annotated[str, Path(pattern=r"^[0-9a-f]{8}$")]
-Pattern = Literal["pair", "triangle", "square", "pentagon", "hexagon"]
+Pattern = Literal["pair", "triangle", "square", "pentagon", "hexagon", "row"]
 
 
 class ElectrodeSetRequest(ApiModel):
     frame: Literal["robot", "scanner_lps", "scanner_ras"]
     pattern: Pattern | None = Field(
-        default=None, description=f"electrodes on a regular polygon: {', '.join(PATTERN_SIZES)}"
+        default=None,
+        description=f"a regular polygon ({', '.join(PATTERN_SIZES)}) or a row of `count`",
     )
+    count: int | None = Field(default=None, ge=2, le=6, description="a row's electrodes")
     centre_mm: Point_mm | None = Field(default=None, description="the pattern's centre")
     spacing_mm: float | None = Field(
         default=None,
@@ -50,6 +52,8 @@ class ElectrodeSetRequest(ApiModel):
             raise ValueError("give either a pattern (with centre_mm and spacing_mm) or targets_mm")
         if by_pattern and (self.centre_mm is None or self.spacing_mm is None):
             raise ValueError("a pattern needs centre_mm and spacing_mm")
+        if (self.pattern == "row") != (self.count is not None):
+            raise ValueError("count goes with a row, and a row needs it")
         return self
 
 
@@ -90,6 +94,7 @@ async def create_set(request: Request, body: ElectrodeSetRequest, principal: Pla
         principal.role,
         centre_mm=body.centre_mm,
         pattern=body.pattern,
+        count=body.count,
         spacing_mm=body.spacing_mm,
         targets_mm=body.targets_mm,
         entry_mm=body.entry_mm,
