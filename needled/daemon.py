@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import logging
 import signal
 import time
@@ -171,10 +172,18 @@ class Daemon:
             create_app(self.api_context()), self.cfg.api.host, self.cfg.api.port, self.supervisor
         )
         self.api.prepare()
+        # What is loaded by now lives as long as the process: collected once, before the
+        # MCU link runs, then frozen out of the collector's sight, and again once every
+        # component has started. A full collection then walks only what came later: in a
+        # test process a full walk took ~100 ms, long enough for the loop-lag monitor to
+        # fault a move (freeze: ~4 ms). Production starts with a smaller heap; same cure.
+        gc.collect()
+        gc.freeze()
         for component in self.components:
             log.info("starting component", extra={"component": component.name})
             await component.start()
             self._started.append(component)
+        gc.freeze()  # no collection here: the link's heartbeat is running
         self.supervisor.spawn("loop_lag_probe", self.lag_probe.run())
         self.supervisor.spawn("systemd_watchdog", self.notifier.watchdog_loop())
         await self.api.start()

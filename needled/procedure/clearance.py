@@ -25,6 +25,9 @@ class Clearance:
         self._needle = needle
         self.clearance_mm = clearance_mm
         self._field: ObstacleField | None = None
+        # One check at a time: the field's Pinocchio and coal buffers are not shared safely
+        # between threads (two plan requests at once would corrupt each other's distances).
+        self._busy = asyncio.Lock()
 
     def _field_for(self, electrodes: tuple[Electrode, ...]) -> ObstacleField:
         model = self._kin.model
@@ -49,11 +52,11 @@ class Clearance:
         configuration (needle inserted), or None."""
         if not electrodes:
             return None
-        field = self._field_for(tuple(electrodes))
-        qs = self._path(start_steps, plan) if start_steps else []
-        model = field.model
-        qs.append(model.q_from_joints(plan.joints))
-        return await asyncio.to_thread(field.check_path, qs, departing)
+        async with self._busy:
+            field = self._field_for(tuple(electrodes))
+            qs = self._path(start_steps, plan) if start_steps else []
+            qs.append(field.model.q_from_joints(plan.joints))
+            return await asyncio.to_thread(field.check_path, qs, departing)
 
     def _path(self, start: dict[int, int], plan: StepPlan) -> list[np.ndarray]:
         """The configurations a move passes through, a step of the longest channel apart
