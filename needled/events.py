@@ -38,6 +38,11 @@ class Event(Generic[T]):
     seq: int = 0
 
 
+def _under(prefix: str, topic: str) -> bool:
+    """``topic`` is ``prefix`` or one of its sub-topics (every topic is under "")."""
+    return prefix == "" or topic == prefix or topic.startswith(prefix + ".")
+
+
 @dataclass(eq=False)
 class Subscription:
     """A subscriber's bounded queue. Iterate it, or ``await get()``."""
@@ -51,7 +56,7 @@ class Subscription:
     closed: bool = False
 
     def matches(self, topic: str) -> bool:
-        return self.prefix == "" or topic == self.prefix or topic.startswith(self.prefix + ".")
+        return _under(self.prefix, topic)
 
     def _offer(self, event: Event[Any]) -> None:
         if len(self._queue) >= self.maxsize:
@@ -158,14 +163,13 @@ class EventBus:
     def since(self, prefix: str, seq: int) -> list[Event[Any]] | None:
         """The events under ``prefix`` published after ``seq``, oldest first; None when some
         of them are no longer held (the caller must resynchronise instead)."""
-        probe = Subscription(prefix=prefix, maxsize=1, _bus=self)
         out: list[Event[Any]] = []
         for head, recent in self._recent.items():
-            if not (probe.matches(head) or head == prefix.split(".", 1)[0]):
+            if not (_under(prefix, head) or head == prefix.split(".", 1)[0]):
                 continue
             if self._evicted_seq.get(head, 0) > seq:
                 return None
-            out.extend(e for e in recent if e.seq > seq and probe.matches(e.topic))
+            out.extend(e for e in recent if e.seq > seq and _under(prefix, e.topic))
         return sorted(out, key=lambda e: e.seq)
 
     def _remove(self, sub: Subscription) -> None:

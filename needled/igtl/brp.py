@@ -55,6 +55,7 @@ from typing import Protocol
 import numpy as np
 
 from needled.igtl import codec
+from needled.procedure.transitions import LATCHED, NEEDLE_IN
 
 WORKPHASES = (
     "START_UP",
@@ -72,9 +73,9 @@ QUERIES = frozenset(
     {"CURRENT_POSITION", "CURRENT_STATUS", "IS_IN_TARGETING_POS", "HAS_REACHED_TARGET"}
 )
 GET_TRANSFORM = frozenset({"GET_TRANS", "GET_TRANSFOR"})
-# Procedure states as BRP sees them (the names of needled.procedure.transitions.State).
-LATCHED_STATES = frozenset({"FAULT", "ESTOP"})
-NEEDLE_IN_STATES = frozenset({"INSERTING", "INSERTED"})
+# Procedure states as BRP sees them, by name (the transition table's sets, and two of its own).
+LATCHED_STATES = frozenset(s.value for s in LATCHED)
+NEEDLE_IN_STATES = frozenset(s.value for s in NEEDLE_IN)
 AT_TARGET_STATES = frozenset({"POSITIONED", "INSERTING", "INSERTED"})
 ZEROED_STATES = frozenset({"READY", "PLANNED", "POSITIONING", "POSITIONED", "IDENTIFYING"})
 SUBCODE_UNREACHABLE = 3  # the reference robot's subcode for "target not reachable"
@@ -169,8 +170,12 @@ class Robot(Protocol):
     def events(self) -> AsyncIterator[StateChanged | Moved]: ...
 
 
-def _flag(value: bool) -> str:
-    return "1" if value else "0"
+def _flags(state: str) -> list[Out]:
+    """The reference robot's two flags, as "0"/"1" STRINGs, for a procedure state."""
+    return [
+        string("IS_IN_TARGETING_POS", "1" if state in AT_TARGET_STATES else "0"),
+        string("HAS_REACHED_TARGET", "1" if state == "INSERTED" else "0"),
+    ]
 
 
 class Brp:
@@ -317,10 +322,8 @@ class Brp:
         state = self._robot.state
         if name == "CURRENT_POSITION":
             return self._position(flags=True)
-        if name == "IS_IN_TARGETING_POS":
-            return [string(name, _flag(state in AT_TARGET_STATES))]
-        if name == "HAS_REACHED_TARGET":
-            return [string(name, _flag(state == "INSERTED"))]
+        if name in ("IS_IN_TARGETING_POS", "HAS_REACHED_TARGET"):
+            return [m for m in _flags(state) if m.device == name]
         code = codec.STATUS_PANICK_MODE if state in LATCHED_STATES else codec.STATUS_OK
         return [status(self.workphase, code, state, f"workphase {self.workphase}, {state}")]
 
@@ -338,11 +341,7 @@ class Brp:
         else:
             out = [transform("CURRENT_POSITION", pose)]
         if flags:
-            state = self._robot.state
-            out += [
-                string("IS_IN_TARGETING_POS", _flag(state in AT_TARGET_STATES)),
-                string("HAS_REACHED_TARGET", _flag(state == "INSERTED")),
-            ]
+            out += _flags(self._robot.state)
         return out
 
     def _retract(self) -> Out:

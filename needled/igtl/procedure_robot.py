@@ -14,7 +14,7 @@ from needled.igtl import codec
 from needled.igtl.brp import Moved, Peer, Refused, StateChanged
 from needled.motion import events as motion_events
 from needled.procedure.errors import RequestError
-from needled.procedure.frames import pose_from_line
+from needled.procedure.frames import as_point, pose_from_line
 from needled.procedure.machine import STATE_TOPIC, WrongState
 
 if TYPE_CHECKING:
@@ -50,14 +50,9 @@ class ProcedureRobot:
         self, target_mm: np.ndarray, entry_mm: np.ndarray | None
     ) -> tuple[np.ndarray, str]:
         svc = self._service
-        t = (float(target_mm[0]), float(target_mm[1]), float(target_mm[2]))
-        e = (
-            None
-            if entry_mm is None
-            else (float(entry_mm[0]), float(entry_mm[1]), float(entry_mm[2]))
-        )
+        entry = None if entry_mm is None else as_point(entry_mm)
         try:
-            plan = await svc.submit_target(FRAME, t, e, None, "igtl")
+            plan = await svc.submit_target(FRAME, as_point(target_mm), entry, None, "igtl")
         except (WrongState, RequestError) as exc:
             raise Refused(codec.STATUS_NOT_READY, "NOT_READY", str(exc)) from None
         if not plan.reachable:

@@ -20,16 +20,11 @@ from needled.procedure.electrodes import (
     spacings_mm,
 )
 from needled.procedure.errors import RequestError
+from needled.procedure.frames import Point, as_point, tilt_from_vertical_deg
 
 if TYPE_CHECKING:
     from needled.procedure.plan import Plan
     from needled.procedure.service import ProcedureService
-
-Point = tuple[float, float, float]
-
-
-def _pt(p: Any) -> Point:
-    return (float(p[0]), float(p[1]), float(p[2]))
 
 
 class ElectrodeSets:
@@ -55,7 +50,7 @@ class ElectrodeSets:
         """Lay out and check a set. Feasible: kept (``set_id``), each electrode's plan
         summary; else every electrode's reason, and nothing kept. Journaled either way."""
         svc = self._svc
-        to_robot = svc.frames.to_robot_point if frame != "robot" else (lambda p, _f: _pt(p))
+        to_robot = svc.frames.to_robot_point if frame != "robot" else (lambda p, _f: as_point(p))
         entry = None if entry_mm is None else np.asarray(to_robot(entry_mm, frame))
         if targets_mm is not None:
             tips = [np.asarray(to_robot(t, frame)) for t in targets_mm]
@@ -121,8 +116,8 @@ class ElectrodeSets:
             self.sets[set_id] = ElectrodeSet(
                 set_id,
                 frame,
-                [_pt(t) for t, _ in pairs],
-                [_pt(e) for _, e in pairs],
+                [as_point(t) for t, _ in pairs],
+                [as_point(e) for _, e in pairs],
                 spacing_mm,
                 convergence_deg,
                 active_tip_mm,
@@ -141,9 +136,9 @@ class ElectrodeSets:
             axis = centre - entry
             if np.linalg.norm(axis) < 1.0:
                 raise RequestError("the entry point must lie away from the targets")
-            sp = await svc._kin.plan_line(_pt(centre), _pt(entry), None)
+            sp = await svc._kin.plan_line(as_point(centre), as_point(entry), None)
         else:
-            sp = await svc._kin.plan_target(_pt(centre), None)
+            sp = await svc._kin.plan_target(as_point(centre), None)
         line = svc.needle.line_mm(sp.joints) if sp.reachable else None
         if line is None:
             raise RequestError(f"no needle line reaches the set's centre: {sp.reason}")
@@ -160,7 +155,7 @@ class ElectrodeSets:
         """Plan one electrode; when reachable and clear, it joins ``obstacles`` as it will
         stand once inserted (the later electrodes are positioned with it in)."""
         svc = self._svc
-        sp = await svc._kin.plan_line(_pt(tip), _pt(entry), None)
+        sp = await svc._kin.plan_line(as_point(tip), as_point(entry), None)
         row: dict[str, Any] = {
             "name": name,
             "target_robot_mm": [round(float(x), 3) for x in tip],
@@ -177,11 +172,10 @@ class ElectrodeSets:
         line = svc.needle.line_mm(sp.joints)
         assert line is not None
         planned_tip = svc.needle.tip_mm(sp.joints, sp)
-        obstacles.append(Electrode(name, _pt(planned_tip), _pt(line[0])))
-        axis = (line[1] - line[0]) / np.linalg.norm(line[1] - line[0])
+        obstacles.append(Electrode(name, as_point(planned_tip), as_point(line[0])))
         row.update(
             insertion_depth_mm=round(sp.insertion_depth_mm, 3),
-            tilt_from_vertical_deg=round(float(np.degrees(np.arccos(min(1.0, -axis[2])))), 2),
+            tilt_from_vertical_deg=round(tilt_from_vertical_deg(line[1] - line[0]), 2),
             predicted_tip_error_mm=round(sp.tip_error_mm, 4),
         )
         return row

@@ -24,6 +24,20 @@ def T_ras_from(frame: str) -> np.ndarray:
     raise RequestError(f"unknown frame {frame!r}")
 
 
+Point = tuple[float, float, float]
+
+
+def as_point(p: Any) -> Point:
+    """Three floats of a point (an array, a list): what requests and records carry."""
+    return (float(p[0]), float(p[1]), float(p[2]))
+
+
+def tilt_from_vertical_deg(direction: np.ndarray) -> float:
+    """How far a needle pointing along ``direction`` (into the patient) leans from -z."""
+    down = direction / np.linalg.norm(direction)
+    return float(np.degrees(np.arccos(min(1.0, -float(down[2])))))
+
+
 def pose_from_line(point_mm: np.ndarray, direction: np.ndarray) -> np.ndarray:
     """4 x 4 pose: origin at ``point_mm``, z along ``direction`` (normalised here)."""
     z = direction / np.linalg.norm(direction)
@@ -72,16 +86,13 @@ class ScannerRegistration:
         self.T_robot_ras = np.asarray(record["T_robot_scanner_ras"], dtype=float)
         self.info = {k: record[k] for k in ("source", "frame", "time_unix_s")}
 
-    def to_robot_point(
-        self, point_mm: tuple[float, float, float], frame: str
-    ) -> tuple[float, float, float]:
+    def to_robot_point(self, point: Point, frame: str) -> Point:
         if self.T_robot_ras is None:
             raise RequestError(
                 f"frame {frame!r} needs a registration to the robot; none is loaded "
                 "(register first, or send coordinates in the robot frame)"
             )
-        p = self.T_robot_ras @ T_ras_from(frame) @ np.array([*point_mm, 1.0])
-        return (float(p[0]), float(p[1]), float(p[2]))
+        return as_point(self.T_robot_ras @ T_ras_from(frame) @ np.array([*point, 1.0]))
 
     def to_scanner(self, pose_robot: np.ndarray, frame: str) -> np.ndarray:
         if self.T_robot_ras is None:

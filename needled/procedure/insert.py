@@ -22,7 +22,7 @@ from needled.journal import Journal
 from needled.kinematics.needle_line import NeedleLine
 from needled.kinematics.stepplan import StepPlan
 from needled.procedure.frames import pose_from_line
-from needled.procedure.machine import ProcedureMachine, State, WrongState
+from needled.procedure.machine import NEEDLE_FREED, ProcedureMachine, State, WrongState
 from needled.procedure.tip_bound import TipErrorSources, tip_error_bound_mm
 
 if TYPE_CHECKING:
@@ -133,7 +133,7 @@ class Insertion:
             assert plan is not None  # INSERTING is reached only through a plan
             await self._record_final_needle(plan, actor, positioned_tip_error_mm)
         await self._machine.fire(trigger, f"{action} confirmed by {actor}", actor)
-        if trigger.startswith(("retraction_done", "release_needle")):
+        if trigger in NEEDLE_FREED:
             # Out of the robot's guides (withdrawn, or let go of in the patient): the
             # simulated hand holds no needle in them any more.
             self.true_tip_mm = None

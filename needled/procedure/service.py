@@ -22,8 +22,9 @@ import numpy as np
 
 from needled.events import EventBus
 from needled.journal import Journal
-from needled.kinematics.obstacles import Electrode
+from needled.kinematics.obstacles import Clash, Electrode
 from needled.kinematics.service import Kinematics
+from needled.kinematics.stepplan import StepPlan
 from needled.kinematics.steps import StepModel
 from needled.lagprobe import LoopLagProbe
 from needled.motion.controller import MotionController, MotionError, MoveStopped
@@ -32,10 +33,10 @@ from needled.procedure.clearance import Clearance
 from needled.procedure.electrode_sets import ElectrodeSets
 from needled.procedure.electrodes import InPatient
 from needled.procedure.errors import RequestError
-from needled.procedure.frames import ScannerRegistration
+from needled.procedure.frames import ScannerRegistration, as_point, tilt_from_vertical_deg
 from needled.procedure.identify import IdentificationRunner
 from needled.procedure.insert import Insertion, NeedleGeometry, TrueTip
-from needled.procedure.machine import ProcedureMachine, State, WrongState
+from needled.procedure.machine import NEEDLE_FREED, NEEDLE_IN, ProcedureMachine, State, WrongState
 from needled.procedure.observe import JointObserver, MeasurementError
 from needled.procedure.plan import PLAN_TOPIC, Plan, PlanChange
 from needled.procedure.position import Positioner, PositioningError, PositionResult
@@ -358,13 +359,8 @@ class ProcedureService:
             step_plan = await self._kin.plan_target(target_mm, current, rule)
         else:
             step_plan = await self._kin.plan_line(target_mm, entry_mm, current)
-        if step_plan.reachable and self.in_patient.electrodes:
-            clash = await self.clearance.check_move(
-                self.in_patient.electrodes,
-                self._start_steps(),
-                step_plan,
-                self.in_patient.departing,
-            )
+        if step_plan.reachable:
+            clash = await self._clash(step_plan)
             if clash is not None:
                 step_plan = dataclasses.replace(step_plan, reachable=False, reason=clash.describe())
         plan = Plan(
@@ -426,16 +422,10 @@ class ProcedureService:
         self._require_motion_ready()
         if not self.controller.calibrated:
             raise RequestError("the robot is not calibrated")
-        if self.in_patient.electrodes:
-            # Checked again from where the robot is now, whatever happened since the plan.
-            clash = await self.clearance.check_move(
-                self.in_patient.electrodes,
-                self._start_steps(),
-                plan.step_plan,
-                self.in_patient.departing,
-            )
-            if clash is not None:
-                raise RequestError(f"plan {plan_id} refused: {clash.describe()}")
+        # Checked again from where the robot is now, whatever happened since the plan.
+        clash = await self._clash(plan.step_plan)
+        if clash is not None:
+            raise RequestError(f"plan {plan_id} refused: {clash.describe()}")
         await self.machine.fire("approve", f"plan {plan_id} approved by {actor}", actor)
         self.last_position = None
         await self.tasks.spawn("procedure.positioning", self._position(plan, self.tasks.ticket()))
@@ -476,7 +466,6 @@ class ProcedureService:
         if line is None or skin is None:
             raise RequestError(f"plan {plan_id} has no needle line")
         top, bottom = line
-        axis = (bottom - top) / np.linalg.norm(bottom - top)
         tip = self.needle.tip_mm(sp.joints, sp)
         travel_s = None
         if self._motion.controller is not None and self.controller.reported_steps:
@@ -490,7 +479,7 @@ class ProcedureService:
             "skin_mm": skin[:3, 3].tolist(),
             "tip_mm": tip.tolist(),
             "target_mm": list(plan.target_robot_mm),
-            "tilt_from_vertical_deg": float(np.degrees(np.arccos(min(1.0, -axis[2])))),
+            "tilt_from_vertical_deg": tilt_from_vertical_deg(bottom - top),
             "depth_mm": sp.insertion_depth_mm,
             # The motors' least time for the travel, and what a move takes with the camera's
             # checks between steps (positioning took 1.37x its travel at p95: bench targets).
@@ -501,17 +490,19 @@ class ProcedureService:
         }
 
     # ----------------------------------------------------------------- insertion
-    def guidance(self) -> dict[str, Any]:
+    def _positioned_tip_error_mm(self) -> float | None:
+        """The tip error the camera predicted after the last move (None before one)."""
         pos = self.last_position
-        return self.insert.guidance(self.plan, pos.predicted_tip_error_mm if pos else None)
+        return pos.predicted_tip_error_mm if pos else None
+
+    def guidance(self) -> dict[str, Any]:
+        return self.insert.guidance(self.plan, self._positioned_tip_error_mm())
 
     async def insertion(self, action: str, actor: str) -> None:
-        pos = self.last_position
-        predicted = pos.predicted_tip_error_mm if pos else None
         if action == "release":
             await self._leave_in(actor)
-        trigger = await self.insert.act(action, actor, self.plan, predicted)
-        if trigger.startswith(("retraction_done", "release_needle")):
+        trigger = await self.insert.act(action, actor, self.plan, self._positioned_tip_error_mm())
+        if trigger in NEEDLE_FREED:
             self.plan = None
 
     async def _leave_in(self, actor: str) -> None:
@@ -525,7 +516,7 @@ class ProcedureService:
         line = self.needle.held_line_mm(joints, plan.step_plan.joints)
         tip = self.needle.tip_mm(joints, plan.step_plan)
         name = plan.electrode or f"plan-{plan.plan_id}"
-        electrode = Electrode(name, _point(tip), _point(line[0]))
+        electrode = Electrode(name, as_point(tip), as_point(line[0]))
         truth = self.insert.true_tip_mm
         await self.in_patient.left_in(
             electrode,
@@ -541,15 +532,16 @@ class ProcedureService:
 
     async def electrodes_removed(self, actor: str) -> int:
         """The clinician confirms every electrode is out of the patient."""
-        if self.machine.state in (State.INSERTING, State.INSERTED):
+        if self.machine.state in NEEDLE_IN:
             raise WrongState(self.machine.state, "electrodes_removed")
         return await self.in_patient.removed_all(actor)
 
-    def _start_steps(self) -> dict[int, int] | None:
-        if self._motion.controller is None or not self.controller.calibrated:
-            return None
-        return self.controller.reported_steps
-
-
-def _point(p: Any) -> tuple[float, float, float]:
-    return (float(p[0]), float(p[1]), float(p[2]))
+    async def _clash(self, step_plan: StepPlan) -> Clash | None:
+        """The move from where the robot is to ``step_plan`` against the electrodes in the
+        patient (None: clear, or none in)."""
+        start = None
+        if self._motion.controller is not None and self.controller.calibrated:
+            start = self.controller.reported_steps
+        return await self.clearance.check_move(
+            self.in_patient.electrodes, start, step_plan, self.in_patient.departing
+        )

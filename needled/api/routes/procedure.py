@@ -11,7 +11,7 @@ from pydantic import Field
 
 from needled.api.auth import Clinician, Planner, Principal, authenticate_request
 from needled.api.schemas import ApiModel, errors
-from needled.procedure.machine import allowed_triggers, table_json, transition
+from needled.procedure.machine import NEEDLE_IN, allowed_triggers, table_json, transition
 
 router = APIRouter(prefix="/api/v1", tags=["procedure"])
 
@@ -41,11 +41,7 @@ def _view(request: Request, principal: Principal) -> ProcedureView:
     if m.state.value in ("FAULT", "ESTOP") and principal.at_least("clinician"):
         actions.append("reset")
     inside = [e.name for e in svc.in_patient.electrodes]
-    if (
-        inside
-        and principal.at_least("clinician")
-        and m.state.value not in ("INSERTING", "INSERTED")
-    ):
+    if inside and principal.at_least("clinician") and m.state not in NEEDLE_IN:
         actions.append("electrodes_removed")
     return ProcedureView(
         role=principal.role,
