@@ -27,9 +27,12 @@ class Previous:
     priority: int
 
 
-def enter(priority: int) -> Previous | None:
+def enter(
+    priority: int, what: str = "control loop", setting: str = "[daemon] realtime_priority"
+) -> Previous | None:
     """Switch this thread to SCHED_RR at ``priority`` (0: leave it as it is). Returns what
-    to restore, or None when nothing changed (off, unsupported, or not permitted)."""
+    to restore, or None when nothing changed (off, unsupported, or not permitted).
+    ``what`` and ``setting`` name the thread and its config key in the log."""
     if priority <= 0 or not hasattr(os, "sched_setscheduler"):
         return None
     before = Previous(os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
@@ -37,12 +40,12 @@ def enter(priority: int) -> Previous | None:
         os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(priority))
     except PermissionError:
         log.warning(
-            "real-time scheduling not permitted: the control loop runs at normal priority "
-            "(grant CAP_SYS_NICE or LimitRTPRIO, or set [daemon] realtime_priority = 0)",
+            f"real-time scheduling not permitted: the {what} runs at normal priority "
+            f"(grant CAP_SYS_NICE or LimitRTPRIO, or set {setting} = 0)",
             extra={"priority": priority},
         )
         return None
-    log.info("control loop scheduled SCHED_RR", extra={"priority": priority})
+    log.info(f"{what} scheduled SCHED_RR", extra={"priority": priority})
     return before
 
 
@@ -53,6 +56,7 @@ def leave(previous: Previous | None) -> None:
 
 
 def reset_to_normal() -> None:
-    """For a child process that is not part of the control loop (the simulator)."""
+    """For a child process that is not part of the control loop (the simulator, which then
+    raises its MCU clock alone: see needled.sim.world)."""
     if hasattr(os, "sched_getscheduler") and os.sched_getscheduler(0) != os.SCHED_OTHER:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))

@@ -8,7 +8,9 @@ import asyncio
 from typing import TYPE_CHECKING, Any
 
 from needled.sim.board import held_where_asked
+from needled.sim.camera import make_renderer
 from needled.sim.control import SimError
+from needled.sim.render import SimRenderer
 
 if TYPE_CHECKING:
     from needled.sim.world import SimWorld
@@ -17,6 +19,20 @@ if TYPE_CHECKING:
 class BenchOps:
     def __init__(self, world: SimWorld) -> None:
         self._w = world
+        self._geometry: SimRenderer | None = None
+        self._geometry_lock = asyncio.Lock()
+
+    async def _camera_geometry(self) -> SimRenderer:
+        """The camera's scene as its process builds it (same spec, same seed: the same lens,
+        pose and depth bias), built here once for truth queries; it never renders a frame."""
+        spec = self._w.camera_spec
+        if spec is None:
+            raise SimError("this simulator has no camera")
+        async with self._geometry_lock:
+            if self._geometry is None:
+                loop = asyncio.get_running_loop()
+                self._geometry = await loop.run_in_executor(None, make_renderer, spec)
+        return self._geometry
 
     async def build(self, req: dict[str, Any]) -> dict[str, Any]:
         """The robot as built (truth, for benches): what was drawn, and the URDF."""
@@ -30,32 +46,31 @@ class BenchOps:
     async def board(self, req: dict[str, Any]) -> dict[str, Any]:
         """A person holds the calibration board where asked (``pose``, camera frame), as
         steadily as a hand does, or takes it away (``pose`` null)."""
-        renderer = self._w.camera.renderer if self._w.camera is not None else None
-        if renderer is None:
-            raise SimError("this simulator has no camera (or it has not started)")
+        camera = self._w.camera
+        if camera is None:
+            raise SimError("this simulator has no camera")
+        loop = asyncio.get_running_loop()
         if req.get("pose") is None:
-            renderer.board = None
+            await loop.run_in_executor(None, camera.hold_board, None)
             return {"held": None}
         try:
-            board = held_where_asked(
+            placement = held_where_asked(
                 req, self._w.cfg.sim.build, self._w.built.board_print_scale, self._w.hand_rng
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise SimError(f"board: {exc}") from None
-        await asyncio.get_running_loop().run_in_executor(
-            None, board.prepare, renderer.lens, renderer.rays, renderer.shape
-        )
-        renderer.board = board
-        return {"held": board.pose.to_dict(), "print_scale": board.scale}
+        try:
+            await loop.run_in_executor(None, camera.hold_board, placement)
+        except RuntimeError as exc:
+            raise SimError(str(exc)) from None
+        return {"held": placement.pose.to_dict(), "print_scale": placement.print_scale}
 
     async def markers_at_counts(self, req: dict[str, Any]) -> dict[str, Any]:
         """Truth for benches: where the camera would truly see each marker (its frame, mm)
         if the MCU's counts were ``counts`` (channel -> count), the racks keeping their
         present offsets from the counts (no steps lost on the way); or at ``racks`` (per
         channel, per motor: true rack steps a bench recorded)."""
-        renderer = self._w.camera.renderer if self._w.camera is not None else None
-        if renderer is None:
-            raise SimError("this simulator has no camera (or it has not started)")
+        renderer = await self._camera_geometry()
         motors = self._w.motors
         try:
             if "racks" in req:
@@ -88,9 +103,7 @@ class BenchOps:
     async def depth_bias_at(self, req: dict[str, Any]) -> dict[str, Any]:
         """Truth for tests and benches: the depth unit's true fixed bias at ``pixels``
         ([[u, v], ...]) as ``bias_mm = bias_per_mm2 * z^2`` (zeros with no bias drawn)."""
-        renderer = self._w.camera.renderer if self._w.camera is not None else None
-        if renderer is None:
-            raise SimError("this simulator has no camera (or it has not started)")
+        renderer = await self._camera_geometry()
         field = renderer.depth_bias_per_mm2
         try:
             pixels = [(int(u), int(v)) for u, v in req["pixels"]]

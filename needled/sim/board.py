@@ -6,6 +6,7 @@ slightly (a printer's error), which is the calibration's length reference error.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -122,9 +123,19 @@ class HeldBoard:
         return cover, grey, z_mm
 
 
+@dataclass(frozen=True)
+class BoardPlacement:
+    """Which board, held where, printed at what scale: what the camera builds its
+    :class:`HeldBoard` from (small enough to hand to the camera's process)."""
+
+    spec: BoardSpec
+    pose: BoardPose
+    print_scale: float
+
+
 def held_where_asked(
     req: dict[str, Any], hand: SimBuildConfig, print_scale: float, rng: np.random.Generator
-) -> HeldBoard:
+) -> BoardPlacement:
     """The board a person holds where ``req["pose"]`` asks (``req["spec"]``: which board),
     off by a hand's unsteadiness (ValueError, KeyError, TypeError: a malformed request)."""
     asked = BoardPose.from_dict(req["pose"])
@@ -137,4 +148,4 @@ def held_where_asked(
         asked.tilt_y_deg + float(rng.normal(0.0, hand.hand_angle_deg)),
         asked.roll_deg + float(rng.normal(0.0, hand.hand_angle_deg)),
     )
-    return HeldBoard(spec, held, print_scale)
+    return BoardPlacement(spec, held, print_scale)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import json
 import logging
 import subprocess
@@ -194,5 +195,10 @@ def main(argv: list[str]) -> int:
         print(f"needled sim: already running (pid {endpoint['pid']})", file=sys.stderr)
         return 1
     world = SimWorld(cfg, base, device.paths, args.orphan_timeout_s)
+    # The world's heap (its robot models, kinematics) is built once: frozen out of the
+    # collector, so the MCU clock's loop never waits on a full collection sweeping it (as
+    # the daemon does, needled/daemon.py).
+    gc.collect()
+    gc.freeze()
     asyncio.run(world.run())
     return 0

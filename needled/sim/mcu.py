@@ -110,6 +110,11 @@ class SimMcu:
         self._tx_credit = 0.0
         self._tx_pending = bytearray()
         self._last_tick = 0.0
+        # How late this process ran its clock (the PC, not the firmware: a real MCU is its own
+        # chip): the longest gap between ticks, and how many passed _STALL_MS. What a STATE
+        # timeout on the host is told apart by (the simulator stalled, or the host did).
+        self.clock_gap_max_ms = 0.0
+        self.clock_stalls = 0
 
     # --- lifecycle ------------------------------------------------------------------
     async def start(self, *, pty: bool = True) -> None:
@@ -252,6 +257,13 @@ class SimMcu:
 
     async def _run(self) -> None:
         loop = asyncio.get_running_loop()
+        before = loop.time()
         while True:
             await asyncio.sleep(_TICK_S)
-            self._advance(loop.time())
+            now = loop.time()
+            gap_ms = (now - before) * 1000.0
+            before = now
+            self.clock_gap_max_ms = max(self.clock_gap_max_ms, gap_ms)
+            if gap_ms > _STALL_MS:
+                self.clock_stalls += 1
+            self._advance(now)

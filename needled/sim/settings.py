@@ -176,6 +176,13 @@ class SimConfig(Section):
     # control channel for this long: it outlives a kill -9 of the daemon, as hardware
     # would, without lingering for ever.
     orphan_timeout_s: float = Field(default=30.0, gt=0.0, le=86_400.0)
+    # SCHED_RR priority of the simulated MCU's clock (its event loop), 0 = normal. The real
+    # MCU is a chip of its own that no PC load can delay; at normal priority, beside its own
+    # camera renderer (a core) and two busy processes, this clock stalled 178 ms and the
+    # daemon faulted on STATE reports a loaded machine, not the robot, had held back. Above
+    # the daemon's own [daemon] realtime_priority: the MCU is never the one to wait. The
+    # renderer stays at normal priority (a late frame is a dropped frame, as on USB).
+    mcu_realtime_priority: int = Field(default=20, ge=0, le=99)
     motors: SimMotorsConfig = SimMotorsConfig()
     camera: SimCameraConfig = SimCameraConfig()
     needle: SimNeedleConfig = SimNeedleConfig()

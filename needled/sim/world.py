@@ -26,20 +26,18 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pinocchio as pin
 
+from needled import realtime
 from needled.config import Config
 from needled.kinematics.service import Kinematics
 from needled.sim.asbuilt import ChannelLayout, TrueNeedleLine, draw_as_built
 from needled.sim.bench_ops import BenchOps
-from needled.sim.camera import SimCamera
+from needled.sim.camera import CameraSpec, SimCamera, TruthShare
 from needled.sim.control import ControlServer, SimError
 from needled.sim.mcu import SimMcu
 from needled.sim.motors import SimMotors
 from needled.sim.needle import SimNeedle
 from needled.sim.paths import SimPaths, write_atomic
-from needled.sim.render import SimRenderer
-from needled.vision.markers import MarkerModel
 
 log = logging.getLogger("needled.sim")
 
@@ -94,31 +92,28 @@ class SimWorld:
             sim.motors, np.random.default_rng(seeds[1]), self.motors, self._last_boot_id
         )
         self.needle = SimNeedle(sim.needle, np.random.default_rng(seeds[2]))
-        self._truth: dict[str, float] = self._built_joints()
         vis = cfg.vision
-        ids = vis.aruco.ids if vis.marker_type == "aruco" else None
-        text = self.built.urdf_text
-        markers = MarkerModel(pin.buildModelFromXML(text), text)
         # The cart has a camera only where the config reads one ([vision] enabled): a world
         # without one renders nothing (most tests, a motion-only bench).
         self.camera: SimCamera | None = None
+        self.camera_spec: CameraSpec | None = None
+        self._truth_share = TruthShare(list(self._built_joints()))
         if vis.enabled:
-            self.camera = SimCamera(
+            self.camera_spec = CameraSpec(
                 sim.camera,
-                lambda: SimRenderer(
-                    sim.camera,
-                    markers,
-                    sim.seed,
-                    aruco_ids=ids,
-                    aruco_dictionary=vis.aruco.dictionary,
-                    lens=self.built.lens,
-                    depth_bias=(sim.build.depth_bias_mm, sim.build.depth_bias_correlation_px)
-                    if sim.build.enabled
-                    else None,
-                ),
-                lambda: self._truth,
-                paths.frames,
+                self.built.urdf_text,
                 sim.seed,
+                self.built.lens,
+                aruco_ids=dict(vis.aruco.ids) if vis.marker_type == "aruco" else None,
+                aruco_dictionary=vis.aruco.dictionary,
+                depth_bias=(sim.build.depth_bias_mm, sim.build.depth_bias_correlation_px)
+                if sim.build.enabled
+                else None,
+            )
+            self.camera = SimCamera(
+                self.camera_spec,
+                self._truth_share,
+                paths.frames,
                 active=lambda: self.control.clients > 0,
             )
         self._ops = BenchOps(self)
@@ -144,6 +139,10 @@ class SimWorld:
 
     # ----------------------------------------------------------------- lifecycle
     async def run(self) -> None:
+        if self.camera is not None:
+            # First: forked before the loop holds signals, a pty or a socket, and at the
+            # process's normal priority, before the clock's rises.
+            self.camera.start()
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, self._done.set)
@@ -155,8 +154,9 @@ class SimWorld:
             tmp.unlink()
         os.symlink(self.mcu.port_path, tmp)
         os.replace(tmp, self.paths.tty)
-        if self.camera is not None:
-            self.camera.start()
+        sched = realtime.enter(
+            self.cfg.sim.mcu_realtime_priority, "simulated MCU clock", "[sim] mcu_realtime_priority"
+        )
         tasks = [
             asyncio.create_task(self._follow_truth(), name="sim.truth"),
             asyncio.create_task(self._keep_saved(), name="sim.save"),
@@ -196,6 +196,7 @@ class SimWorld:
             if self.camera is not None:
                 await loop.run_in_executor(None, self.camera.stop)
             await self.mcu.stop()
+            realtime.leave(sched)
             self._save()
             for p in (self.paths.endpoint, self.paths.tty):
                 with contextlib.suppress(FileNotFoundError):
@@ -204,8 +205,9 @@ class SimWorld:
 
     async def _follow_truth(self) -> None:
         while True:
-            # Replaced whole, never mutated: the camera thread sees one snapshot.
-            self._truth = self._built_joints()
+            self._truth_share.write(self._built_joints())
+            if self.camera is not None:
+                self.camera.follow_active()
             await asyncio.sleep(TRUTH_PERIOD_S)
 
     def _built_joints(self) -> dict[str, float]:
@@ -294,6 +296,8 @@ class SimWorld:
             "mcu_boot_id": self.mcu.boot_id,
             "camera_frames": self.camera.frames if self.camera is not None else 0,
             "needle_tip_mm": self.needle_tip_mm,
+            "mcu_clock_gap_max_ms": self.mcu.clock_gap_max_ms,
+            "mcu_clock_stalls": self.mcu.clock_stalls,
         }
 
     def _channel(self, req: dict[str, Any]) -> int:

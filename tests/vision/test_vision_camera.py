@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from needled.sim.camera import SimCamera
+from needled.sim.camera import CameraSpec, SimCamera, TruthShare
 from needled.sim.settings import SimCameraConfig
 from needled.vision.camera import (
     Camera,
@@ -100,7 +100,7 @@ def test_a_quiet_camera_stalls_then_is_reopened() -> None:
     assert CameraStatus.STALLED in statuses and CameraStatus.DISCONNECTED in statuses
 
 
-def test_the_sim_camera_reaches_vision_through_shared_memory(renderer_factory, tmp_path) -> None:
+def test_the_sim_camera_reaches_vision_through_shared_memory(markers, tmp_path) -> None:
     """The simulator's camera process side writes the ring; the daemon's side reads it as a
     device: its own intrinsics from the header, paced frames, drops leaving seq gaps."""
     ring = tmp_path / "frames"
@@ -108,7 +108,9 @@ def test_the_sim_camera_reaches_vision_through_shared_memory(renderer_factory, t
     with pytest.raises(CameraError, match="no camera"):
         missing.open()  # no camera process yet: a device that is not plugged in
     cfg = SimCameraConfig(fps_hz=60.0, drop_probability=0.3, latency_ms=5.0)
-    cam = SimCamera(cfg, renderer_factory, lambda: {"Joint_1_1": 0.01}, ring, seed=4)
+    truth = TruthShare(["Joint_0", "Joint_1_1", "Joint_3_1", "Joint_1_2"])
+    truth.write({"Joint_0": 0.0, "Joint_1_1": 0.01, "Joint_3_1": 0.0, "Joint_1_2": 0.0})
+    cam = SimCamera(CameraSpec(cfg, markers.urdf_text, 4), truth, ring)
     cam.start()
     try:
         assert cam.wait_ready(30.0) and cam.error is None

@@ -110,17 +110,18 @@ async def test_a_config_that_cannot_work_is_reported_not_silent(renderer_factory
 
 @pytest.mark.asyncio
 async def test_simulated_camera_end_to_end_in_real_time(markers, tmp_path) -> None:
-    """The simulator's camera (its renderer thread and frame ring) into the pipeline, read
+    """The simulator's camera (its renderer process and frame ring) into the pipeline, read
     as a device through shared memory."""
-    from needled.sim.camera import SimCamera
-    from needled.sim.render import SimRenderer
+    from needled.sim.camera import CameraSpec, SimCamera, TruthShare
     from needled.sim.settings import SimCameraConfig
     from needled.vision.camera import build_camera
 
     sim = SimCameraConfig(latency_ms=40.0, drop_probability=0.0)
     truth = {"Joint_0": -0.2, "Joint_1_1": 0.012, "Joint_3_1": -0.008, "Joint_1_2": 0.01}
     ring = tmp_path / "frames"
-    device = SimCamera(sim, lambda: SimRenderer(sim, markers.copy(), 5), lambda: truth, ring, 5)
+    share = TruthShare(list(truth))
+    share.write(truth)
+    device = SimCamera(CameraSpec(sim, markers.urdf_text, 5), share, ring)
     device.start()
     vcfg = VisionConfig()
     vcfg = vcfg.model_copy(
