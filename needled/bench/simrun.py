@@ -17,8 +17,9 @@ from typing import Any
 
 from needled import config
 from needled.daemon import Daemon
+from needled.motion.moves import MotionError
 from needled.procedure.errors import RequestError
-from needled.procedure.machine import LATCHED, State
+from needled.procedure.machine import LATCHED, State, WrongState
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -53,13 +54,23 @@ async def wait_state(d: Daemon, leave: State, timeout_s: float) -> State:
 
 
 async def calibrate(d: Daemon, timeout_s: float = 120.0) -> None:
-    async with asyncio.timeout(30.0):
-        while True:  # the simulated camera renders its first frames after a moment
-            try:
-                await d.service.start_calibration("bench")
-                break
-            except RequestError:
-                await asyncio.sleep(0.2)
+    """Calibrate as a clinician would: a refused start (the camera's first frames not yet
+    rendered, a STOP still in flight pre-empting the fault reset) is pressed again for up to
+    30 s. RuntimeError, with the cause, if it never starts or does not end READY."""
+    refused: Exception | None = None
+    try:
+        async with asyncio.timeout(30.0):
+            while True:
+                try:
+                    await d.service.start_calibration("bench")
+                    break
+                except (RequestError, MotionError) as exc:
+                    refused = exc
+                    await asyncio.sleep(0.2)
+    except TimeoutError:
+        raise RuntimeError(f"calibration refused for 30 s: {refused}") from refused
+    except WrongState as exc:
+        raise RuntimeError(f"calibration refused: {exc}") from exc
     state = await wait_state(d, State.CALIBRATING, timeout_s)
     if state != State.READY:
         why = d.service.calibration_error or d.service.machine.latched_reason or "no cause recorded"

@@ -39,7 +39,7 @@ async def _calibrate(d: Daemon, seed: int, failures: list[str]) -> bool:
         try:
             await simrun.calibrate(d)
             return True
-        except RuntimeError as exc:
+        except (RuntimeError, TimeoutError) as exc:
             print(f"seed {seed}: calibration failed: {exc}", file=sys.stderr, flush=True)
             failures.append(f"seed {seed}: {exc}")
     return False
