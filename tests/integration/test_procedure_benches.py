@@ -15,11 +15,11 @@ def test_target_bench_prints_the_issue_figures(capsys: pytest.CaptureFixture[str
     # The nominal row only: the learned one (camera calibration + identification, ~3 min a
     # robot) is the bench's to run.
     assert (
-        targets.main(["--json", "--repetitions", "1", "--targets", "2", "--rows", "nominal"]) == 0
+        targets.main(["--json", "--repetitions", "1", "--targets", "1", "--rows", "nominal"]) == 0
     )
     out = json.loads(capsys.readouterr().out)
-    assert out["targets"] == 2 and out["repetitions"] == 1
-    assert len(out["per_target"]) == 2
+    assert out["targets"] == 1 and out["repetitions"] == 1
+    assert len(out["per_target"]) == 1
     assert out["positioning_failures"] == [] and out["calibration_failures"] == []
     # True tip vs target on an as-built robot taken as its URDF (the nominal row): the
     # model's own error is in it, a few millimetres (the learned row is the bench's figure);

@@ -25,6 +25,7 @@ pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
 # Long enough for a task left running to reach its next move (a calibration's camera
 # reading takes ~0.5 s, a step at 8 Hz 125 ms).
 WATCH_S = 0.6
+ALL_JOINTS = ["Joint_0", "Joint_1_1", "Joint_3_1", "Joint_1_2"]
 
 
 @pytest_asyncio.fixture
@@ -40,10 +41,14 @@ async def bench(tmp_path: Path, request: pytest.FixtureRequest) -> AsyncIterator
     # (4.011 steps, 3 tries in a row, once in a full suite). The monitor itself is tested
     # at the shipped limit in test_procedure_flow.py (a stalled motor mid-move) and its
     # threshold logic in tests/procedure/test_safety.py.
+    # For the same reason they zero every joint at once (tests/conftest.py); the
+    # calibration walk stops the shipped order's every group.
     procedure = cfg.procedure.model_copy(
         update={
             "following_error_max_steps": 6.0,
-            **({} if squaring else {"square_overdrive_steps": 0}),
+            **(
+                {} if squaring else {"square_overdrive_steps": 0, "calibration_order": [ALL_JOINTS]}
+            ),
         }
     )
     d = Daemon(cfg.model_copy(update={"procedure": procedure}))
