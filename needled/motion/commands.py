@@ -34,6 +34,19 @@ class _Pending:
     crc: int = -1
     answer: asyncio.Future[proto.Message] | None = field(default=None)
 
+    def settle(self, msg: proto.Message | None = None, exc: Exception | None = None) -> None:
+        """Give the caller its answer, unless it stopped waiting: a task cancelled while its
+        command was in flight (a STOP ending the calibration awaiting a MOVE) cancelled
+        this future, and the MCU's answer must then go nowhere. Setting it anyway raised
+        InvalidStateError in the queue's own task, which took the link down mid-STOP."""
+        if self.future.done():
+            return
+        if exc is not None:
+            self.future.set_exception(exc)
+        else:
+            assert msg is not None
+            self.future.set_result(msg)
+
 
 class CommandQueue:
     def __init__(
@@ -79,17 +92,16 @@ class CommandQueue:
             queued = self._queue.popleft()
             if not queued.future.done():
                 self.stats.aborted += 1
-                queued.future.set_exception(CommandAborted(f"{queued.name} pre-empted by STOP"))
+                queued.settle(exc=CommandAborted(f"{queued.name} pre-empted by STOP"))
 
     def fail_all(self, reason: str) -> None:
         """The session ended: everything pending fails with LinkDown."""
         for p in [*self._prio, *self._queue]:
-            if not p.future.done():
-                p.future.set_exception(LinkDown(reason))
+            p.settle(exc=LinkDown(reason))
         self._prio.clear()
         self._queue.clear()
-        if self.inflight is not None and not self.inflight.future.done():
-            self.inflight.future.set_exception(LinkDown(reason))
+        if self.inflight is not None:
+            self.inflight.settle(exc=LinkDown(reason))
         self.inflight = None
 
     def answer(self, msg: proto.Message) -> None:
@@ -117,8 +129,7 @@ class CommandQueue:
             try:
                 ok = await self._exchange(p)
             except asyncio.CancelledError:
-                if not p.future.done():
-                    p.future.set_exception(LinkDown("link lost while waiting for the answer"))
+                p.settle(exc=LinkDown("link lost while waiting for the answer"))
                 raise
             finally:
                 self.inflight = None
@@ -151,10 +162,10 @@ class CommandQueue:
                 return True
             if not p.priority and self._interrupt.is_set():
                 self.stats.aborted += 1
-                p.future.set_exception(CommandAborted(f"{p.name} pre-empted by STOP"))
+                p.settle(exc=CommandAborted(f"{p.name} pre-empted by STOP"))
                 return True
         reason = f"{p.name} unanswered after {self.cfg.max_retransmits} retransmits"
-        p.future.set_exception(LinkDown(reason))
+        p.settle(exc=LinkDown(reason))
         self._lose(reason)
         return False
 
@@ -162,17 +173,17 @@ class CommandQueue:
         if msg.name == "ACK":
             if msg["cmd_crc"] != p.crc:
                 self.stats.wrong_acks += 1
-                p.future.set_exception(
-                    WrongExecution(f"{p.name}: MCU executed frame crc 0x{msg['cmd_crc']:04x}")
+                p.settle(
+                    exc=WrongExecution(f"{p.name}: MCU executed frame crc 0x{msg['cmd_crc']:04x}")
                 )
                 return
             self.stats.acks += 1
-            p.future.set_result(msg)
+            p.settle(msg)
             return
         self.stats.naks += 1
         err = proto.ERROR_NAMES.get(msg["error"], str(msg["error"]))
         if err == "NOT_IDENTIFIED":
-            p.future.set_exception(LinkDown("MCU reset (no session): command not executed"))
+            p.settle(exc=LinkDown("MCU reset (no session): command not executed"))
             self._mcu_reset("MCU answered NOT_IDENTIFIED")
             return
-        p.future.set_exception(CommandRefused(p.name, err))
+        p.settle(exc=CommandRefused(p.name, err))
