@@ -158,6 +158,8 @@ async def test_a_whole_brp_session_from_slicer(
         while (await c.post("/api/v1/calibration", headers=CLINICIAN)).status_code != 202:  # noqa: ASYNC110
             await asyncio.sleep(0.3)  # the simulated camera's first frames
     await _wait_state(d, "READY", 90)
+    # The READY push may still be on its way (the daemon is READY when it sends it).
+    await slicer.expect("CURRENT_STATUS", where=lambda m: m.error_name == "READY")
     changes = [m.error_name for _, m in slicer.named("CURRENT_STATUS")]
     assert changes[-2:] == ["CALIBRATING", "READY"], changes
     slicer.read = len(slicer.log)
