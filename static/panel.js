@@ -108,14 +108,43 @@ function renderProcedure(proc) {
   $("#electrodes").hidden = inside.length === 0;
   $("#electrodes").textContent = `${inside.length} electrode(s) in the patient: `
     + `${inside.join(", ")}. Every move keeps clear of them; calibration waits until they are out.`;
+  showProgress(proc.progress);
   const guiding = ["POSITIONED", "INSERTING", "INSERTED"].includes(proc.state);
   $("#guidance").hidden = !guiding;
   if (guiding) showGuidance();
 }
 
+// The daemon says each stage and each move's exact duration (the MCU steps at a constant
+// rate); the panel counts the move down between its messages.
+let progress = null;
+function showProgress(p) {
+  progress = p || null;
+  $("#progress").hidden = !progress;
+  tickProgress();
+}
+
+function tickProgress() {
+  if (!progress) return;
+  $("#progress-stage").textContent = progress.stage;
+  const bar = $("#progress-bar");
+  if (progress.move_s > 0) {
+    const done = Date.now() / 1000 - progress.move_started_unix_s;
+    const left = Math.max(0, progress.move_s - done);
+    $("#progress-left").textContent = left > 0 ? `— move: ${left.toFixed(0)} s left` : "— move ending";
+    bar.hidden = false;
+    bar.value = Math.min(1, done / progress.move_s);
+  } else {
+    $("#progress-left").textContent = "";
+    bar.hidden = true;
+  }
+}
+setInterval(tickProgress, 250);
+
 async function showGuidance() {
   try {
-    const g = (await call("GET", "/insertion")).guidance;
+    const view = await call("GET", "/insertion");
+    const g = view.guidance;
+    showResult(view.state === "INSERTED" ? view.result : null);
     if (!g.active) return;
     $("#push").textContent = `${g.push_from_top_guide_mm.toFixed(1)} mm`;
     $("#depth").textContent = `${g.insertion_depth_mm.toFixed(1)} mm`;
@@ -125,6 +154,20 @@ async function showGuidance() {
     $("#tip-bound").textContent = `within ${g.tip_error_bound_95_mm.toFixed(1)} mm `
       + `(95 %: ${g.bound_includes.join(", ")})`;
   } catch (_) { /* shown again on the next refresh */ }
+}
+
+// The insertion as confirmed and journaled: what the clinician leaves the patient with.
+function showResult(r) {
+  $("#result").hidden = !r;
+  if (!r) return;
+  const at = new Date(r.time_unix_s * 1000).toLocaleTimeString();
+  const seen = r.camera_predicted_tip_error_mm ?? r.predicted_tip_error_mm;
+  $("#result-text").textContent = `Inserted at ${at} (plan ${r.plan_id}): the tip within `
+    + `${r.tip_error_bound_95_mm.toFixed(1)} mm of the target (95 %), `
+    + `${seen.toFixed(2)} mm predicted from the camera`;
+  // Only a simulator knows where the tip truly is; the label says so.
+  $("#result-truth").textContent = r.sim_true_error_mm === undefined ? ""
+    : `Simulator truth: ${r.sim_true_error_mm.toFixed(2)} mm from the target`;
 }
 
 function startCamera() {
@@ -254,6 +297,9 @@ function openEvents() {
       + `${e.previous} → ${e.state} (${e.trigger}: ${e.cause})`;
     $("#log").prepend(li);
     refresh();
+  });
+  events.addEventListener("procedure.progress", (ev) => {
+    showProgress(JSON.parse(ev.data).payload);
   });
   // The daemon sends what was missed on reconnection (EventSource sends Last-Event-ID by
   // itself); when it cannot (a restart, or away too long) it says resync: read it all anew.

@@ -92,6 +92,8 @@ class MotionController:
         # are told synchronously (the stop benchmark and tests stop at a given moment).
         self.phase = "idle"
         self.phase_listeners: list[Callable[[str], None]] = []
+        # Called with each move's duration (s) once all its channels are sent (progress).
+        self.move_listeners: list[Callable[[float], None]] = []
         self._interrupt: asyncio.Future[str] | None = None
         self._tasks: set[asyncio.Task[None]] = set()
         self._session = SessionSetup(
@@ -203,6 +205,8 @@ class MotionController:
                     await self.link.stop_motion(0xFF)
                 raise
             timeout = longest / rate + self.cfg.move_timeout_margin_ms / 1000.0
+            for listener in list(self.move_listeners):
+                listener(longest / rate)
             self._set_phase("moving")
             await self._wait_stopped(last_seq, timeout)
         finally:

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from needled.kinematics.steps import StepModel
@@ -95,8 +96,11 @@ class Calibrator:
         steps: StepModel,
         cfg: ProcedureConfig,
         revolute: frozenset[str],
+        stage: Callable[[str], None] = lambda _: None,
     ) -> None:
+        """``stage`` hears each stage begin, in words (the clinician's progress)."""
         self._revolute = revolute  # joints whose errors are reported in degrees
+        self._stage = stage
         self._ctl = controller
         self._obs = observer
         self._steps = steps
@@ -253,6 +257,7 @@ class Calibrator:
         pairs = [j for j, c in self._channel.items() if len(self._steps.channels[c].motors) > 1]
         if over <= 0 or not pairs:
             return
+        self._stage(f"squaring {', '.join(pairs)} in their end stops")
         # A calibrated robot (calibrated again) has the travel as its limits: the stops lie
         # beyond them, and once there the counts no longer say where the motors are.
         await self._ctl.release_limits()
@@ -279,7 +284,9 @@ class Calibrator:
         self._square_travel = {}
         await self._square()
         zeros: dict[str, JointZero] = {}
-        for group in self._cfg.calibration_order:
+        order = self._cfg.calibration_order
+        for k, group in enumerate(order, start=1):
+            self._stage(f"zeroing {', '.join(group)} (group {k} of {len(order)})")
             zeros.update(await self._group(list(group)))
         counts = self._counts()
         declared: dict[int, int] = {}

@@ -114,6 +114,7 @@ class IdentificationRunner:
         try:
             stops, readings = await self._sweep()
             stops, losses = find_lost_steps(stops, readings, svc.controller.steps)
+            svc.progress.stage(f"fitting the model to {len(stops)} poses (the robot is still)")
             result = await self._fit(stops)
             result.fit["lost_steps_found"] = losses
         except MoveStopped:
@@ -147,6 +148,9 @@ class IdentificationRunner:
         stops, readings = [], []
         for k, counts in enumerate(plan):
             self.progress = (k, len(plan))
+            svc.progress.stage(
+                f"pose {k + 1} of {len(plan)}" + (" (back to zero)" if k == len(plan) - 1 else "")
+            )
             await svc.controller.move_steps(counts, rate_hz=svc.cfg.move_rate_hz)
             points, joints = await svc._observer.measure_points(
                 cfg.frames, svc.cfg.measurement_timeout_s + cfg.frames / 10.0

@@ -13,6 +13,7 @@ The depth is not measured live: this robot has no needle-hub marker yet, so
 
 from __future__ import annotations
 
+import time
 from collections.abc import Awaitable, Callable
 from typing import TYPE_CHECKING, Any
 
@@ -76,6 +77,9 @@ class Insertion:
         self._true_tip = true_tip
         # Where the simulated hand put the tip (robot frame, mm); simulation only.
         self.true_tip_mm: tuple[float, float, float] | None = None
+        # The insertion's result as journaled (needle.final), shown at INSERTED until the
+        # needle leaves the guides.
+        self.final: dict[str, Any] | None = None
 
     def guidance(
         self, plan: Plan | None, positioned_tip_error_mm: float | None = None
@@ -137,6 +141,7 @@ class Insertion:
             # Out of the robot's guides (withdrawn, or let go of in the patient): the
             # simulated hand holds no needle in them any more.
             self.true_tip_mm = None
+            self.final = None
             if self._true_tip is not None:
                 await self._true_tip(None, 0.0)
         return trigger
@@ -163,3 +168,4 @@ class Insertion:
                 np.linalg.norm(np.subtract(truth, plan.target_robot_mm))
             )
         await self._journal.append("needle.final", record)
+        self.final = {**record, "time_unix_s": time.time()}

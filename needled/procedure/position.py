@@ -10,6 +10,7 @@ POSITIONED is reached only when every channel is within tolerance.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from needled.kinematics.stepplan import StepPlan
@@ -61,8 +62,14 @@ def camera_counts(steps: StepModel, joints: dict[str, float]) -> dict[int, float
 
 class Positioner:
     def __init__(
-        self, controller: MotionController, observer: JointObserver, cfg: ProcedureConfig
+        self,
+        controller: MotionController,
+        observer: JointObserver,
+        cfg: ProcedureConfig,
+        stage: Callable[[str], None] = lambda _: None,
     ) -> None:
+        """``stage`` hears each stage begin, in words (the clinician's progress)."""
+        self._stage = stage
         self._ctl = controller
         self._obs = observer
         self._cfg = cfg
@@ -84,7 +91,14 @@ class Positioner:
         targets = dict(plan.steps)
         corrected = 0
         for attempt in range(cfg.max_corrections + 1):
+            self._stage(
+                "moving to the plan"
+                if attempt == 0
+                else f"moving again after correcting lost steps ({attempt} of "
+                f"at most {cfg.max_corrections})"
+            )
             await self._ctl.move_steps(targets, rate_hz=cfg.move_rate_hz)
+            self._stage("checking the position with the camera")
             steps = self._ctl.steps
             joints = list(steps.joint_channels)
             seen = await self._obs.measure(joints, cfg.fine_frames, cfg.measurement_timeout_s)

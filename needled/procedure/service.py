@@ -40,6 +40,7 @@ from needled.procedure.machine import NEEDLE_FREED, NEEDLE_IN, ProcedureMachine,
 from needled.procedure.observe import JointObserver, MeasurementError
 from needled.procedure.plan import PLAN_TOPIC, Plan, PlanChange
 from needled.procedure.position import Positioner, PositioningError, PositionResult
+from needled.procedure.progress import ProgressReporter
 from needled.procedure.safety import SafetyMonitors
 from needled.procedure.settings import ProcedureConfig
 from needled.procedure.shutdown import Kind, ShutdownPath
@@ -115,10 +116,13 @@ class ProcedureService:
         self.shutdown = ShutdownPath(machine, journal, _MotionLatch(self), self.tasks.end)
         self.watch = Watch(cfg, machine, motion, bus, journal, self.shutdown, camera)
         self.safety = SafetyMonitors(machine, self._safety_trip, self.watch.monitors(lag_probe))
+        self.progress = ProgressReporter(bus, machine)
 
     # ----------------------------------------------------------------- lifecycle
     async def start(self) -> None:
         self._base = self._kin.steps
+        if self._motion.controller is not None:
+            self._motion.controller.move_listeners.append(self.progress.on_move)
         await self.in_patient.restore()
         if self.in_patient.electrodes:
             log.warning(
@@ -295,7 +299,12 @@ class ProcedureService:
         revolute = frozenset(n for n, j in model.joints.items() if j.kind == "revolute")
         try:
             calibrator = Calibrator(
-                self.controller, self._observer, self._base_steps(), self.cfg, revolute
+                self.controller,
+                self._observer,
+                self._base_steps(),
+                self.cfg,
+                revolute,
+                self.progress.stage,
             )
             result = await calibrator.run(t0)
         except MoveStopped:
@@ -432,7 +441,8 @@ class ProcedureService:
 
     async def _position(self, plan: Plan, ticket: Ticket) -> None:
         try:
-            result = await Positioner(self.controller, self._observer, self.cfg).run(plan.step_plan)
+            positioner = Positioner(self.controller, self._observer, self.cfg, self.progress.stage)
+            result = await positioner.run(plan.step_plan)
         except MoveStopped:
             await self.tasks.fire_if_current(ticket, "positioning_stopped", "move ended early")
             return

@@ -13,6 +13,8 @@ import pytest_asyncio
 
 from needled import config
 from needled.daemon import Daemon
+from needled.events import Subscription
+from needled.procedure.progress import Progress
 
 CLINICIAN = {"Authorization": "Bearer clinician-dev"}
 PLANNER = {"Authorization": "Bearer planner-dev"}
@@ -78,7 +80,14 @@ async def test_calibrate_plan_approve_position_insert_retract(
     )
     assert r.status_code == 409 and r.json()["state"] == "UNCALIBRATED"
 
+    progress = d.bus.subscribe("procedure.progress", maxsize=1000)
     cal = await _calibrate(c)
+    said = _drain(progress)
+    # The clinician is told each stage in words, and each move's duration while it runs.
+    assert said[0].stage == "zeroing Joint_0, Joint_1_1, Joint_3_1, Joint_1_2 (group 1 of 1)"
+    assert {p.activity for p in said} == {"CALIBRATING"}
+    assert [p for p in said if p.move_s > 0], said
+    assert (await c.get("/api/v1/procedure", headers=PLANNER)).json()["progress"] is None
     assert [j["joint"] for j in cal["result"]["joints"]] == [
         "Joint_0",
         "Joint_1_1",
@@ -151,15 +160,31 @@ async def test_calibrate_plan_approve_position_insert_retract(
     assert r.status_code == 403
     r = await c.post("/api/v1/plans/0123456789ab/approve", headers=CLINICIAN)
     assert r.status_code == 409 and "not the current plan" in r.json()["detail"]
+    from_steps = dict(d.service.controller.reported_steps or {})
+    assert d.service.plan is not None
+    to_steps = d.service.plan.step_plan.steps
     r = await c.post(f"/api/v1/plans/{plan['plan_id']}/approve", headers=CLINICIAN)
     assert r.status_code == 202
     following: list[float] = []
+    shown: list[dict[str, Any]] = []
     while d.state == "POSITIONING":  # the safety monitor's view while the robot moves
         gap = d.service.watch.following_error_steps()
         if gap is not None:
             following.append(gap)
+        view = (await c.get("/api/v1/procedure", headers=PLANNER)).json()
+        if view["state"] == "POSITIONING" and view["progress"] is not None:
+            shown.append(view["progress"])
         await asyncio.sleep(0.05)
     assert d.state == "POSITIONED"
+    said = _drain(progress)
+    assert said[0].stage == "moving to the plan" and said[0].move_s == 0.0
+    # The move's duration as told is the MCU's: its longest channel at the move's rate.
+    longest = max(abs(to_steps[ch] - from_steps[ch]) for ch in to_steps)
+    rate_hz = min(d.cfg.procedure.move_rate_hz, d.cfg.motion.max_step_rate_hz)
+    assert said[1].move_s == pytest.approx(longest / rate_hz)
+    assert said[-1].stage == "checking the position with the camera"
+    assert shown and {v["activity"] for v in shown} == {"POSITIONING"}
+    assert (await c.get("/api/v1/procedure", headers=PLANNER)).json()["progress"] is None
     # The safety monitor judged the move from the camera throughout, within its limit.
     assert "following_error" in [m.name for m in d.service.safety.monitors]
     assert len(following) > 10 and all(0.0 <= g < 4.0 for g in following)
@@ -185,6 +210,13 @@ async def test_calibrate_plan_approve_position_insert_retract(
     for action, state in (("retract", "RETRACTED"), ("retracted", "READY")):
         r = await c.post(f"/api/v1/insertion/{action}", headers=CLINICIAN)
         assert r.status_code == 200 and r.json()["state"] == state
+
+
+def _drain(sub: Subscription) -> list[Progress]:
+    out = []
+    while (event := sub.get_nowait()) is not None:
+        out.append(event.payload)
+    return out
 
 
 async def _true_joints(c: httpx.AsyncClient) -> dict[str, float]:

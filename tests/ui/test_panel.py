@@ -167,7 +167,16 @@ async def test_clinician_calibrates_plans_approves_and_sees_guidance(
             break
         except Exception:
             continue
+    # While it calibrates: the stage in words, and the move under way counted down.
+    # (The coupled pairs are squared in their end stops first.)
+    await p.wait_for_selector("#progress:not([hidden])")
+    await p.wait_for_function(
+        "document.querySelector('#progress-stage').textContent.endsWith('(group 1 of 1)')"
+        " && document.querySelector('#progress-left').textContent.includes('s left')",
+        timeout=30_000,
+    )
     await p.wait_for_selector("#state[data-state=READY]", timeout=60_000)
+    await p.wait_for_selector("#progress", state="hidden")
     await p.fill("input[name=tx]", "8")
     await p.fill("input[name=ty]", "-4")
     await p.fill("input[name=tz]", "-35")
@@ -197,7 +206,11 @@ async def test_clinician_calibrates_plans_approves_and_sees_guidance(
     )
     assert inside
     await p.click("[data-action=approve]")
+    await p.wait_for_function(
+        "document.querySelector('#progress-stage').textContent === 'moving to the plan'"
+    )
     await p.wait_for_selector("#state[data-state=POSITIONED]", timeout=60_000)
+    await p.wait_for_selector("#progress", state="hidden")
     await p.wait_for_selector("#guidance:not([hidden])")
     await p.wait_for_function("document.querySelector('#push').textContent.endsWith('mm')")
     assert d.service.plan is not None
@@ -211,3 +224,20 @@ async def test_clinician_calibrates_plans_approves_and_sees_guidance(
     assert shown.startswith(f"within {bound:.1f} mm") and "guide play" in shown
     # The annotated camera stream is live in the panel.
     await p.wait_for_function("document.querySelector('#camera').naturalWidth > 0")
+    # Insertion confirmed: the panel shows its result as journaled, the simulator's truth
+    # labelled as such.
+    await p.click("[data-action=insert]")
+    await p.wait_for_selector("#state[data-state=INSERTING]")
+    await p.click("[data-action=insertion_complete]")
+    await p.wait_for_selector("#state[data-state=INSERTED]")
+    await p.wait_for_selector("#result:not([hidden])")
+    final = d.service.insert.final
+    assert final is not None
+    text = await p.text_content("#result-text") or ""
+    assert f"within {final['tip_error_bound_95_mm']:.1f} mm" in text
+    assert f"(plan {final['plan_id']})" in text
+    truth = await p.text_content("#result-truth")
+    assert truth == f"Simulator truth: {final['sim_true_error_mm']:.2f} mm from the target"
+    await p.click("[data-action=retract]")
+    await p.wait_for_selector("#state[data-state=RETRACTED]")
+    await p.wait_for_selector("#result", state="hidden")

@@ -68,6 +68,9 @@ class CalibrationView(ApiModel):
 class InsertionView(ApiModel):
     state: str
     guidance: dict[str, Any]
+    # Once the clinician confirmed the insertion complete (needle.final, as journaled, and
+    # when): until the needle leaves the guides. sim_true_* only in simulation.
+    result: dict[str, Any] | None = None
 
 
 def _service(request: Request) -> Any:
@@ -158,7 +161,9 @@ async def cancel(request: Request, plan_id: PlanId, principal: Planner) -> Any:
 @router.get("/insertion", response_model=InsertionView, responses=errors(401))
 async def insertion(request: Request, _: Planner) -> InsertionView:
     svc = _service(request)
-    return InsertionView(state=svc.machine.state.value, guidance=svc.guidance())
+    return InsertionView(
+        state=svc.machine.state.value, guidance=svc.guidance(), result=svc.insert.final
+    )
 
 
 @router.post("/insertion/{action}", response_model=InsertionView, responses=errors(401, 403, 409))
@@ -170,7 +175,9 @@ async def insertion_action(
     """The clinician confirms each step of the manual insertion."""
     svc = _service(request)
     await svc.insertion(action, principal.role)
-    return InsertionView(state=svc.machine.state.value, guidance=svc.guidance())
+    return InsertionView(
+        state=svc.machine.state.value, guidance=svc.guidance(), result=svc.insert.final
+    )
 
 
 @router.post("/registration", response_model=RegistrationResult, responses=errors(401))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+from dataclasses import asdict
 from typing import Any
 
 from fastapi import APIRouter, Request
@@ -14,6 +15,16 @@ from needled.api.schemas import ApiModel, errors
 from needled.procedure.machine import NEEDLE_IN, allowed_triggers, table_json, transition
 
 router = APIRouter(prefix="/api/v1", tags=["procedure"])
+
+
+class ProgressView(ApiModel):
+    """What the moving state is doing (procedure.progress): its stage in words, and the
+    move under way, ``move_s`` long from ``move_started_unix_s`` (0: between moves)."""
+
+    activity: str
+    stage: str
+    move_s: float
+    move_started_unix_s: float
 
 
 class ProcedureView(ApiModel):
@@ -28,6 +39,8 @@ class ProcedureView(ApiModel):
     recovery: str | None = None
     # The electrodes left in the patient (obstacles to every move), by name.
     electrodes_in_patient: list[str] = Field(default_factory=list)
+    # In CALIBRATING, POSITIONING and IDENTIFYING: the stage and the move under way.
+    progress: ProgressView | None = None
 
 
 class StopRequest(ApiModel):
@@ -51,6 +64,7 @@ def _view(request: Request, principal: Principal) -> ProcedureView:
         allowed_actions=actions,
         recovery=m.recovery["note"] if m.recovery else None,
         electrodes_in_patient=inside,
+        progress=ProgressView(**asdict(p)) if (p := svc.progress.current) is not None else None,
     )
 
 
