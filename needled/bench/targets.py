@@ -25,6 +25,7 @@ from needled.daemon import Daemon
 from needled.motion.controller import MotionError
 from needled.procedure.errors import RequestError
 from needled.procedure.machine import State, WrongState
+from needled.sim.control import SimError
 
 
 def target_grid(depth_mm: float) -> list[tuple[float, float, float]]:
@@ -110,6 +111,7 @@ async def _repetition(
     calibration_failures: list[str],
     cpu: simrun.CpuMeter,
     faults: list[str],
+    clock_gaps_ms: list[float],
 ) -> list[dict[str, Any]]:
     d = Daemon(cfg)
     await d.start()
@@ -151,6 +153,13 @@ async def _repetition(
     finally:
         cpu.end()
         lag_task.cancel()
+        # How late the simulated MCU's own clock ran: a STATE timeout the daemon reported
+        # is the simulator's (a real MCU never stalls) when this is near it.
+        if d.sim is not None and d.sim.client is not None:
+            try:
+                clock_gaps_ms.append(float((await d.sim.client.truth())["mcu_clock_gap_max_ms"]))
+            except (SimError, OSError) as exc:
+                faults.append(f"seed {seed}: simulator truth unreadable: {exc}")
         await d.stop()
         faults += [f"seed {seed}: {f}" for f in simrun.fault_reasons(cfg.journal.path)]
     return out
@@ -225,6 +234,7 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
     calibration_failures: list[str] = []
     learn_failures: list[str] = []
     faults: list[str] = []
+    clock_gaps_ms: list[float] = []
     cpu = simrun.CpuMeter()
     with simrun.temp_dir() as tmp, simrun.BusyLoad(args.busy):
         for r in range(args.repetitions):
@@ -239,7 +249,9 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
                     except Exception as exc:  # a robot that could not be learned: a result
                         learn_failures.append(f"seed {seed}: {exc!r}")
                         continue
-                rep = await _repetition(cfg, seed, targets, lag, calibration_failures, cpu, faults)
+                rep = await _repetition(
+                    cfg, seed, targets, lag, calibration_failures, cpu, faults, clock_gaps_ms
+                )
                 results[row].append(rep)
                 # Partial results survive an interrupted run.
                 print(
@@ -274,6 +286,7 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
         "loop_lag_p99_ms": simrun.pct(lag.samples_ms, 99),
         "loop_lag_max_ms": max(lag.samples_ms),
         "faults": faults,
+        "sim_mcu_clock_gap_max_ms": max(clock_gaps_ms, default=None),
         "busy_loops": args.busy,
         **cpu.figures(),
         "camera_fps_mean": float(np.mean([o["camera_fps"] for o in every])) if every else 0.0,

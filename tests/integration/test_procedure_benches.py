@@ -31,6 +31,8 @@ def test_target_bench_prints_the_issue_figures(capsys: pytest.CaptureFixture[str
     assert out["rows"]["nominal"]["stated_bound_95_mm_mean"] > 0.0
     assert out["positioning_s"]["p50"] > 0.0
     assert out["loop_lag_p99_ms"] > 0.0 and 20.0 < out["camera_fps_mean"] <= 31.0
+    # The simulated MCU's clock ran (ticks every 2 ms), and how late it ever ran is said.
+    assert out["sim_mcu_clock_gap_max_ms"] >= 2.0
 
 
 def test_calibration_bench_prints_the_issue_figures(capsys: pytest.CaptureFixture[str]) -> None:
