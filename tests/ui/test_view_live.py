@@ -48,8 +48,16 @@ async def viewed(exact_config: config.Config, tmp_path: Path) -> AsyncIterator[t
             # two cores, even niced, they tripped this test, which is about the view: loop
             # lag up to 290 ms, and processed frames 150-380 ms old while moving (sampled
             # every 20 ms: the pipeline falls behind the simulator's renderer, 577 ms once).
+            # And the camera's measurement window, in seconds, five times as long as at the
+            # shipped 30 fps: the tracker counts frames (a lost marker searched for every
+            # 10, one judged cut held up to 20), and 15 frames of 18 in 3 s at 6 fps left no
+            # room; "Joint_0, Joint_1_2 not measured in 3.0 s (17 frames)" in one suite.
             "procedure": exact_config.procedure.model_copy(
-                update={"loop_lag_limit_ms": 500.0, "camera_max_age_ms": 1500.0}
+                update={
+                    "loop_lag_limit_ms": 500.0,
+                    "camera_max_age_ms": 1500.0,
+                    "measurement_timeout_s": 15.0,
+                }
             ),
         }
     )
