@@ -20,7 +20,8 @@ def test_target_bench_prints_the_issue_figures(capsys: pytest.CaptureFixture[str
     out = json.loads(capsys.readouterr().out)
     assert out["targets"] == 1 and out["repetitions"] == 1
     assert len(out["per_target"]) == 1
-    assert out["positioning_failures"] == [] and out["calibration_failures"] == []
+    failed = out["positioning_failures"] + out["calibration_failures"] + out["faults"]
+    assert out["positioning_failures"] == [] and out["calibration_failures"] == [], failed
     # True tip vs target on an as-built robot taken as its URDF (the nominal row): the
     # model's own error is in it, a few millimetres (the learned row is the bench's figure);
     # this bounds gross failures (a wrong frame, a mirrored target: tens of mm).
