@@ -25,13 +25,13 @@ class BenchOps:
     async def _camera_geometry(self) -> SimRenderer:
         """The camera's scene as its process builds it (same spec, same seed: the same lens,
         pose and depth bias), built here once for truth queries; it never renders a frame."""
-        spec = self._w.camera_spec
-        if spec is None:
+        camera = self._w.camera
+        if camera is None:
             raise SimError("this simulator has no camera")
         async with self._geometry_lock:
             if self._geometry is None:
                 loop = asyncio.get_running_loop()
-                self._geometry = await loop.run_in_executor(None, make_renderer, spec)
+                self._geometry = await loop.run_in_executor(None, make_renderer, camera.spec)
         return self._geometry
 
     async def build(self, req: dict[str, Any]) -> dict[str, Any]:

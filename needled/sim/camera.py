@@ -117,7 +117,7 @@ def _interp(
 
 
 class SimCamera:
-    """The camera process, as the simulator holds it: ``start`` spawns it (it builds its
+    """The camera process, as the simulator holds it: ``start`` forks it (it builds its
     renderer, ~1-2 s with its noise banks), ``wait_ready`` waits for its first ring, ``stop``
     ends it. ``frames`` counts published frames; ``error`` says why it died, if it did."""
 
@@ -130,9 +130,7 @@ class SimCamera:
     ) -> None:
         """``active``: whether anyone is there to look; while not, no frame is rendered
         (an orphaned simulator would otherwise burn a core on frames nobody reads)."""
-        self.spec = spec
-        self.ring_path = ring_path
-        self._truth = truth
+        self.spec = spec  # also what the simulator's truth queries build their scene from
         self._active_fn = active
         # Forked, not spawned: the child starts with this process's imports (numpy, OpenCV,
         # Pinocchio), 0.6 s sooner, before any thread of the simulator exists but BLAS's.

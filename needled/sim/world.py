@@ -22,6 +22,7 @@ import logging
 import os
 import signal
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -96,10 +97,9 @@ class SimWorld:
         # The cart has a camera only where the config reads one ([vision] enabled): a world
         # without one renders nothing (most tests, a motion-only bench).
         self.camera: SimCamera | None = None
-        self.camera_spec: CameraSpec | None = None
         self._truth_share = TruthShare(list(self._built_joints()))
         if vis.enabled:
-            self.camera_spec = CameraSpec(
+            spec = CameraSpec(
                 sim.camera,
                 self.built.urdf_text,
                 sim.seed,
@@ -111,7 +111,7 @@ class SimWorld:
                 else None,
             )
             self.camera = SimCamera(
-                self.camera_spec,
+                spec,
                 self._truth_share,
                 paths.frames,
                 active=lambda: self.control.clients > 0,
@@ -154,6 +154,10 @@ class SimWorld:
             tmp.unlink()
         os.symlink(self.mcu.port_path, tmp)
         os.replace(tmp, self.paths.tty)
+        # Only this loop is the MCU's clock: the executor's threads (the camera's start and
+        # stop, a board handed over, the truth queries' scene built in 1-2 s of CPU) run at
+        # normal priority, though created by this thread after its priority rose.
+        loop.set_default_executor(ThreadPoolExecutor(initializer=realtime.reset_to_normal))
         sched = realtime.enter(
             self.cfg.sim.mcu_realtime_priority, "simulated MCU clock", "[sim] mcu_realtime_priority"
         )
