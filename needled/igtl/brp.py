@@ -149,6 +149,11 @@ class Robot(Protocol):
 
     async def stop(self, workphase: str, peer: Peer) -> None: ...
 
+    async def stopped(self) -> None:
+        """Return once every shutdown in progress has ended (the MCU holding, or the STOP
+        known undeliverable)."""
+        ...
+
     async def register(self, T_scanner_robot_mm: np.ndarray) -> None:
         """Load the registration; ValueError for a matrix that is not a rigid transform."""
         ...
@@ -364,6 +369,12 @@ class Brp:
             if isinstance(event, StateChanged):
                 positioning = event.state == "POSITIONING"
                 yield self._on_state(event)
+                if event.state in LATCHED_STATES:
+                    # STOP / EMERGENCY OK says the robot stopped: not before the shutdown
+                    # has (the state latches first, the MCU holds a few ms later; a
+                    # navigator told "stopped" in between would see the needle still move).
+                    await self._robot.stopped()
+                    yield [self._latched_status(event)]
                 continue
             # Through the whole move, the camera's checks between its steps included.
             active = event.moving or positioning
@@ -384,8 +395,7 @@ class Brp:
             status("CURRENT_STATUS", code, state, f"{change.previous} -> {state}: {change.cause}")
         ]
         if state in LATCHED_STATES:
-            self.workphase = "STOP" if state == "ESTOP" else "EMERGENCY"
-            out.append(status(self.workphase, codec.STATUS_OK, state, change.cause))
+            self.workphase = "STOP" if state == "ESTOP" else "EMERGENCY"  # its STATUS: pushes()
         elif state == "POSITIONED":
             out.append(status("MOVE_TO_TARGET", codec.STATUS_OK, "", "in the targeting position"))
             out += self._position(flags=True)
@@ -395,6 +405,10 @@ class Brp:
             self._retract_pending = False
             out.append(status("RETRACT_NEEDLE", codec.STATUS_OK, "", change.cause))
         return out
+
+    def _latched_status(self, change: StateChanged) -> Out:
+        phase = "STOP" if change.state == "ESTOP" else "EMERGENCY"
+        return status(phase, codec.STATUS_OK, change.state, change.cause)
 
 
 def _target_of(T: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:

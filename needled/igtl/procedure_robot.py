@@ -43,6 +43,9 @@ class ProcedureRobot:
             {"interface": "igtl", "address": peer.address, "role": peer.role},
         )
 
+    async def stopped(self) -> None:
+        await self._service.shutdown.settled()
+
     async def register(self, T_scanner_robot_mm: np.ndarray) -> None:
         await self._service.set_registration(np.linalg.inv(T_scanner_robot_mm), "igtl CLB", FRAME)
 

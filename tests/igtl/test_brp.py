@@ -187,6 +187,23 @@ async def test_state_changes_and_positions_are_pushed(
 
 
 @pytest.mark.asyncio
+async def test_the_stop_status_is_pushed_once_the_robot_has_stopped_not_when_it_latches(
+    link: tuple[IgtlServer, FakeRobot, asyncio.StreamReader, asyncio.StreamWriter],
+) -> None:
+    _srv, robot, reader, _writer = link
+    robot.halted.clear()  # latched, the MCU's STOP acknowledgment still to come
+    await robot.feed.put(StateChanged("POSITIONING", "ESTOP", "rest: STOP from the panel"))
+    name, st = await _status(reader)
+    assert (name, st.code, st.error_name) == ("CURRENT_STATUS", codec.STATUS_PANICK_MODE, "ESTOP")
+    with pytest.raises(TimeoutError):
+        await asyncio.wait_for(_read(reader), 0.3)  # no "STOP OK" while the motors may move
+    robot.halted.set()
+    name, st = await asyncio.wait_for(_status(reader), 2.0)
+    assert (name, st.code, st.error_name) == ("STOP", OK, "ESTOP")
+    assert st.message == "rest: STOP from the panel"
+
+
+@pytest.mark.asyncio
 async def test_a_client_that_does_not_read_misses_pushes_the_others_get_them() -> None:
     srv, robot = await _start(IgtlConfig(max_push_backlog_bytes=4096))
     deaf = socket.socket()

@@ -69,6 +69,9 @@ class FakeRobot:
         self.needle_poses: list[np.ndarray] = []
         self.pose: np.ndarray | None = np.eye(4)
         self.feed: asyncio.Queue[StateChanged | Moved] = asyncio.Queue()
+        # Set when the shutdown a latch started has ended (the fake's MCU holds).
+        self.halted = asyncio.Event()
+        self.halted.set()
 
     @property
     def registered(self) -> bool:
@@ -77,6 +80,9 @@ class FakeRobot:
     async def stop(self, workphase: str, peer: Peer) -> None:
         self.stops.append(workphase)
         self.state = "ESTOP"
+
+    async def stopped(self) -> None:
+        await self.halted.wait()
 
     async def register(self, T_scanner_robot_mm: np.ndarray) -> None:
         self.T_scanner_robot = T_scanner_robot_mm
