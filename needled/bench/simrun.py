@@ -74,7 +74,23 @@ async def calibrate(d: Daemon, timeout_s: float = 120.0) -> None:
     state = await wait_state(d, State.CALIBRATING, timeout_s)
     if state != State.READY:
         why = d.service.calibration_error or d.service.machine.latched_reason or "no cause recorded"
-        raise RuntimeError(f"calibration ended in {state.value}: {why}")
+        raise RuntimeError(f"calibration ended in {state.value}: {why} ({await lateness(d)})")
+
+
+async def lateness(d: Daemon) -> str:
+    """How late the simulator's MCU clock and the daemon's loop ever ran: which of the two
+    stalled, when a freshness check tripped."""
+    host = f"daemon loop lag max {d.lag_probe.snapshot()['max_ms']:.0f} ms"
+    if d.sim is None or d.sim.client is None:
+        return host
+    try:
+        truth = await d.sim.client.truth()
+    except Exception as exc:  # a diagnostic: never hide the failure it explains
+        return f"{host}; simulator truth unavailable: {exc}"
+    return (
+        f"{host}; simulated MCU clock gap max {truth['mcu_clock_gap_max_ms']:.0f} ms, "
+        f"{truth['mcu_clock_stalls']} stalls"
+    )
 
 
 async def clear_procedure(d: Daemon, actor: str = "bench") -> None:

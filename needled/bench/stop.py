@@ -73,8 +73,11 @@ class StopBench:
         assert self.d.sim is not None and self.d.sim.client is not None
         return self.d.sim.client
 
-    async def _truth(self) -> list[int]:
-        return [int(m["rack_steps"]) for m in (await self.sim.truth())["motors"]]
+    async def _truth(self) -> list[tuple[str, int]]:
+        return [
+            (f"{m['channel']}/{m['motor']}", int(m["rack_steps"]))
+            for m in (await self.sim.truth())["motors"]
+        ]
 
     async def set_estop(self, pressed: bool) -> None:
         await self.sim.fault("estop_pin", pressed=pressed)
@@ -242,7 +245,11 @@ class StopBench:
             last = after["last_step_s"]
             out.stop_ms = 0.0 if last is None else max(0.0, (last - t_req) * 1e3)
             out.steps_after_stop = int(after["count"])
-            out.motors_moved_after_stop = await self._truth() != held
+            now = await self._truth()
+            out.moved = [
+                f"{k}: {a}->{b}" for (k, a), (_, b) in zip(held, now, strict=True) if a != b
+            ]
+            out.motors_moved_after_stop = bool(out.moved)
             out.latched = d.service.machine.latched_reason
             if d.state not in LATCHED:
                 out.failure = f"not latched after the stop: {d.state.value}"

@@ -35,6 +35,8 @@ class Trial:
     ack_ms: float | None = None
     steps_after_stop: int | None = None
     motors_moved_after_stop: bool | None = None
+    # Which true motors moved after the acknowledgment: "channel/motor: before->after".
+    moved: list[str] | None = None
     latched: str | None = None
     failure: str | None = None
 

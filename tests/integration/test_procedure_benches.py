@@ -21,7 +21,11 @@ def test_target_bench_prints_the_issue_figures(capsys: pytest.CaptureFixture[str
     assert out["targets"] == 1 and out["repetitions"] == 1
     assert len(out["per_target"]) == 1
     failed = out["positioning_failures"] + out["calibration_failures"] + out["faults"]
-    assert out["positioning_failures"] == [] and out["calibration_failures"] == [], failed
+    # Which of the two stalled, when a watchdog tripped: the simulator or the daemon.
+    late = f"sim MCU clock gap max {out['sim_mcu_clock_gap_max_ms']} ms, loop lag p99 " + (
+        f"{out['loop_lag_p99_ms']} ms"
+    )
+    assert out["positioning_failures"] == [] and out["calibration_failures"] == [], (failed, late)
     # True tip vs target on an as-built robot taken as its URDF (the nominal row): the
     # model's own error is in it, a few millimetres (the learned row is the bench's figure);
     # this bounds gross failures (a wrong frame, a mirrored target: tens of mm).

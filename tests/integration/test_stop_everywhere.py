@@ -76,7 +76,7 @@ def _judge(trials: list[Trial]) -> list[str]:
         elif t.steps_after_stop or t.motors_moved_after_stop:
             bad.append(
                 f"{where}: {t.steps_after_stop} valve steps after the stop was acknowledged, "
-                f"true motors moved: {t.motors_moved_after_stop}"
+                f"true motors moved: {t.motors_moved_after_stop} {t.moved or ''}"
             )
         elif t.latched is None or not t.latched.strip():
             bad.append(f"{where}: latched without a cause")
