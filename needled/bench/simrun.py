@@ -202,9 +202,36 @@ def process_cpu_s(pid: int) -> float | None:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def _children(pid: int) -> list[int]:
+    out: list[int] = []
+    try:
+        tasks = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return out
+    for tid in tasks:
+        try:
+            with open(f"/proc/{pid}/task/{tid}/children") as f:
+                out += [int(c) for c in f.read().split()]
+        except OSError:
+            continue  # a thread that ended meanwhile
+    return out
+
+
+def process_tree_cpu_s(pid: int) -> float | None:
+    """User + system CPU seconds of ``pid`` and every live process under it (the simulator
+    renders its camera in a child process of its own). None once ``pid`` is gone; a child
+    that ended meanwhile takes its share with it."""
+
+    own = process_cpu_s(pid)
+    if own is None:
+        return None
+    return own + sum(process_tree_cpu_s(c) or 0.0 for c in _children(pid))
+
+
 class CpuMeter:
-    """CPU used by the daemon (this process) and, apart, by its simulator, over the runs
-    measured; shares are % of one core over the wall time measured."""
+    """CPU used by the daemon (this process) and, apart, by its simulator (its camera's
+    process included), over the runs measured; shares are % of one core over the wall time
+    measured."""
 
     def __init__(self) -> None:
         self.wall_s = 0.0
@@ -217,14 +244,14 @@ class CpuMeter:
 
         self._pid = d.sim.pid if d.sim is not None else None
         self._t0, self._daemon0 = time.monotonic(), time.process_time()
-        self._sim0 = (process_cpu_s(self._pid) or 0.0) if self._pid else 0.0
+        self._sim0 = (process_tree_cpu_s(self._pid) or 0.0) if self._pid else 0.0
 
     def end(self) -> None:
 
         self.wall_s += time.monotonic() - self._t0
         self.daemon_cpu_s += time.process_time() - self._daemon0
         if self._pid:
-            self.sim_cpu_s += (process_cpu_s(self._pid) or self._sim0) - self._sim0
+            self.sim_cpu_s += (process_tree_cpu_s(self._pid) or self._sim0) - self._sim0
 
     def figures(self) -> dict[str, float]:
         wall = max(self.wall_s, 1e-9)
