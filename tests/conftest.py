@@ -20,8 +20,9 @@ ALL_AT_ONCE = [["Joint_0", "Joint_1_1", "Joint_3_1", "Joint_1_2"]]
 # shared 2-core VM whose vCPUs lose time to the hypervisor (steal in /proc/stat: 40 % over
 # one 10 s window while a simulated daemon ran, 1 % over another): a process stalled past a
 # 250 ms timeout there is the test bed failing to be real-time, and the watchdogs are right
-# to fault it (a real MCU is its own chip). A test that fails with one of these messages runs once more, and
-# the rerun shows in the summary (-ra). Any other failure, or a second one, fails the run.
+# to fault it (a real MCU is its own chip). A test that fails with one of these messages
+# runs once more, and the rerun shows in the summary (-raR). Any other failure, or a second
+# one, fails the run.
 FRESHNESS_FAULTS = [
     r"no STATE report for \d+ ms",
     r"MCU state report is \d+ ms old",
