@@ -8,6 +8,7 @@ tracker can search a small crop instead of the 1280 x 720 frame.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -23,6 +24,14 @@ from needled.vision.measure import marker_depth_mm
 from needled.vision.settings import ArucoConfig, ColourConfig, DetectConfig, MeasureConfig
 
 Roi = tuple[int, int, int, int]  # u0, v0, u1, v1 (exclusive), full-image pixels
+
+_K3 = np.ones((3, 3), np.uint8)
+
+
+@functools.cache
+def _ellipse(size_px: int) -> NDArray[Any]:
+    # Built once per size: every marker of every frame opens and closes with the same two.
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size_px, size_px))
 
 
 @dataclass(frozen=True)
@@ -82,20 +91,23 @@ def _subpixel(
     colour (projection on their difference), so anti-aliased edge pixels count by their
     coverage and the centroid is sub-pixel and unbiased for any marker/background colours.
     """
-    k = np.ones((3, 3), np.uint8)
-    inner = cv2.erode(blob, k, iterations=2)
-    grown = cv2.dilate(blob, k, iterations=2)
-    ring = cv2.subtract(cv2.dilate(blob, k, iterations=4), grown)
+    inner = cv2.erode(blob, _K3, iterations=2)
+    grown = cv2.dilate(blob, _K3, iterations=2)
+    # Four dilations are two more of the two already done.
+    ring = cv2.subtract(cv2.dilate(grown, _K3, iterations=2), grown)
     if cv2.countNonZero(inner) < 3 or cv2.countNonZero(ring) < 3:
         return None
-    img = bgr.astype(np.float32)
-    fg = np.array(cv2.mean(img, inner)[:3], np.float32)
-    bg = np.array(cv2.mean(img, ring)[:3], np.float32)
+    fg = np.array(cv2.mean(bgr, inner)[:3], np.float32)
+    bg = np.array(cv2.mean(bgr, ring)[:3], np.float32)
     d = fg - bg
     nd = float(d @ d)
     if nd < 100.0:  # marker and background within 10 levels: no contrast to weight by
         return None
-    w = ((img - bg) @ (d / nd)).clip(0.0, 1.0)
+    # (pixel - bg) . d / |d|^2 in one pass: OpenCV's per-pixel affine map, in float32.
+    g = d / np.float32(nd)
+    affine = np.array([[g[0], g[1], g[2], -float(bg @ g)]], np.float32)
+    w = cv2.transform(bgr.astype(np.float32), affine)
+    np.clip(w, 0.0, 1.0, out=w)
     w[grown == 0] = 0.0
     m = cv2.moments(w)
     if m["m00"] <= 0:
@@ -132,11 +144,9 @@ def detect_colour(
     hsv_crop = hsv[v0:v1, u0:u1] if hsv is not None else cv2.cvtColor(crop, cv2.COLOR_BGR2HSV)
     mask = bands.mask(hsv_crop, colour)
     if cfg.open_kernel_px > 1:
-        ko = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (cfg.open_kernel_px,) * 2)
-        mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, ko)
+        mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, _ellipse(cfg.open_kernel_px))
     if cfg.close_kernel_px > 1:
-        kc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (cfg.close_kernel_px,) * 2)
-        mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, kc)
+        mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, _ellipse(cfg.close_kernel_px))
     contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     out: list[Detection] = []
     for cnt in contours:

@@ -50,34 +50,35 @@ def marker_depth_mm(
     v0, v1 = max(int(v_px - r), 0), min(int(v_px + r) + 2, h)
     if u1 <= u0 or v1 <= v0:
         return None
-    patch = depth[v0:v1, u0:u1].astype(np.float64) * frame.depth_unit_mm
+    patch = depth[v0:v1, u0:u1]
     du = np.arange(u0, u1) - u_px
     dv = np.arange(v0, v1)[:, None] - v_px
-    sel = (du * du + dv * dv <= r * r) & (patch > 0)
-    n = int(sel.sum())
+    # The valid pixels inside the disc, as indices: each array below is then one gather.
+    iv, iu = np.nonzero((du * du + dv * dv <= r * r) & (patch > 0))
+    n = len(iv)
     if n < cfg.depth_min_pixels:
         return None
-    z = patch[sel]
+    z = patch[iv, iu] * float(frame.depth_unit_mm)
     if cfg.depth_mode == "median":
         med = float(np.median(z))
-        s = 1.2533 * float(np.std(z)) / math.sqrt(max(n / _corr_area(cfg), 1.0))
+        s = 1.2533 * _std(z) / math.sqrt(max(n / _corr_area(cfg), 1.0))
         return _unbiased(frame, med, u_px, v_px), s
-    uu = np.broadcast_to(du, sel.shape)[sel]
-    vv = np.broadcast_to(dv, sel.shape)[sel]
+    uu, vv = du[iu], dv[iv, 0]
     try:
         coef, res = _plane(uu, vv, z)
     except np.linalg.LinAlgError:  # degenerate support (pixels on a line): no plane
         return None
-    s_res = float(np.std(res))
+    s_res = _std(res)
     keep = np.abs(res) <= 4.0 * s_res + 1e-9
-    if not keep.all() and keep.sum() >= cfg.depth_min_pixels:
+    kept = int(np.count_nonzero(keep))
+    if kept < n and kept >= cfg.depth_min_pixels:
         # One 4-sigma pass drops occluder edges and stereo outliers.
         uu, vv, z = uu[keep], vv[keep], z[keep]
         try:
             coef, res = _plane(uu, vv, z)
         except np.linalg.LinAlgError:
             return None
-        s_res = float(np.std(res))
+        s_res = _std(res)
     n = len(z)
     # Standard error of the plane's value at the centroid (~ the marker centre): one
     # independent sample per correlation area.
@@ -94,16 +95,36 @@ def _unbiased(frame: Frame, depth_mm: float, u_px: float, v_px: float) -> float:
     return frame.depth_bias.correct_mm(depth_mm, u_px, v_px)
 
 
+def _std(x: NDArray[np.floating[Any]]) -> float:
+    """np.std(x) without its generic machinery (~50 us a call on a few hundred pixels)."""
+    d = x - x.mean()
+    return math.sqrt(float(d @ d) / len(x))
+
+
 def _plane(
-    u: NDArray[np.float64], v: NDArray[np.float64], z: NDArray[np.float64]
+    u: NDArray[np.floating[Any]], v: NDArray[np.floating[Any]], z: NDArray[np.floating[Any]]
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Least-squares z = c0 + c1 u + c2 v by the 3 x 3 normal equations (fast on ~500 px)."""
-    n = float(len(z))
-    su, sv, suu, svv, suv = u.sum(), v.sum(), u @ u, v @ v, u @ v
-    a = np.array([[n, su, sv], [su, suu, suv], [sv, suv, svv]])
-    b = np.array([z.sum(), u @ z, v @ z])
-    coef = np.linalg.solve(a, b)
-    return coef, z - (coef[0] + coef[1] * u + coef[2] * v)
+    """Least-squares z = c0 + c1 u + c2 v by the 3 x 3 normal equations (fast on ~500 px):
+    one product gives every sum, and the symmetric 3 x 3 system is solved by its adjugate
+    (np.linalg.solve costs more than the fit itself at this size). LinAlgError where the
+    system is singular, as np.linalg.solve raises it."""
+    x = np.empty((len(z), 4))
+    x[:, 0], x[:, 1], x[:, 2], x[:, 3] = 1.0, u, v, z
+    m = x.T @ x  # [n, su, sv, sz; su, suu, suv, suz; sv, suv, svv, svz; ...]
+    (a, b, c, p), (_, d, e, q), (_, _, f, r) = m[0], m[1], m[2]
+    c00, c01, c02 = d * f - e * e, c * e - b * f, b * e - c * d
+    det = a * c00 + b * c01 + c * c02
+    if det == 0.0:
+        raise np.linalg.LinAlgError("singular plane fit")
+    c11, c12, c22 = a * f - c * c, b * c - a * e, a * d - b * b
+    coef = np.array(
+        [
+            (c00 * p + c01 * q + c02 * r) / det,
+            (c01 * p + c11 * q + c12 * r) / det,
+            (c02 * p + c12 * q + c22 * r) / det,
+        ]
+    )
+    return coef, z - x[:, :3] @ coef
 
 
 def _corr_area(cfg: MeasureConfig) -> float:

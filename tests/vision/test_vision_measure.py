@@ -14,6 +14,7 @@ from needled.vision.markers import MarkerModel
 from needled.vision.measure import (
     JointSolver,
     MarkerPoint,
+    _plane,
     deproject_mm,
     marker_depth_mm,
     point_covariance_mm2,
@@ -202,3 +203,19 @@ def test_one_point_undistortion_inverts_the_lens_as_the_array_form_does() -> Non
         assert got == pytest.approx(
             (ux[i] * intr.fx_px + intr.cx_px, uy[i] * intr.fy_px + intr.cy_px), abs=1e-9
         )
+
+
+def test_the_plane_fit_recovers_a_tilted_plane_and_refuses_a_line_of_pixels() -> None:
+    rng = np.random.default_rng(3)
+    u, v = rng.uniform(-8.0, 8.0, 300), rng.uniform(-8.0, 8.0, 300)
+    z = 452.5 + 0.8 * u - 0.3 * v
+    coef, res = _plane(u, v, z)
+    assert np.allclose(coef, [452.5, 0.8, -0.3], atol=1e-9)
+    assert np.abs(res).max() < 1e-9
+    # The same as numpy's least squares on noisy depth.
+    zn = z + rng.normal(0.0, 0.5, 300)
+    ref = np.linalg.lstsq(np.column_stack([np.ones(300), u, v]), zn, rcond=None)[0]
+    assert np.allclose(_plane(u, v, zn)[0], ref, atol=1e-9)
+    # Pixels on one row (v = 0 for all) support no plane.
+    with pytest.raises(np.linalg.LinAlgError):
+        _plane(u, np.zeros(300), z)
