@@ -16,7 +16,9 @@ REPO = Path(__file__).resolve().parents[1]
 ALL_AT_ONCE = [["Joint_0", "Joint_1_1", "Joint_3_1", "Joint_1_2"]]
 
 # The freshness watchdogs' own words: the link's STATE timeout, the procedure's report and
-# camera ages, the loop-lag limit. The simulated MCU and camera are user-space processes on a
+# camera ages, the loop-lag limit, the MCU's host watchdog (the daemon's heartbeat late), and
+# a camera measurement out of time (frames processed at 6 fps where 30 are rendered, in a
+# suite with a browser open). The simulated MCU and camera are user-space processes on a
 # shared 2-core VM whose vCPUs lose time to the hypervisor (steal in /proc/stat: 40 % over
 # one 10 s window while a simulated daemon ran, 1 % over another): a process stalled past a
 # 250 ms timeout there is the test bed failing to be real-time, and the watchdogs are right
@@ -29,6 +31,8 @@ FRESHNESS_FAULTS = [
     r"camera frame is \d+ ms old",
     r"the camera's last frame is \d+ ms old",
     r"event-loop lag [\d.]+ ms exceeds",
+    r"MCU fault[^:]*: [A-Z_, ]*WATCHDOG",
+    r"camera did not measure [\w, ]+ in [\d.]+ s",
 ]
 
 

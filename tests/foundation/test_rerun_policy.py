@@ -1,0 +1,45 @@
+"""The rerun policy (tests/conftest.py) matches the words the watchdogs really use: reworded,
+a watchdog's fault would fail the suite at once again; and it matches nothing else."""
+
+from __future__ import annotations
+
+import re
+from types import SimpleNamespace
+from typing import Any
+
+from conftest import FRESHNESS_FAULTS  # tests/ is on sys.path: its conftest.py
+
+from needled.procedure.safety import FreshnessMonitor, LoopLagMonitor
+
+
+def _rerun(message: str) -> bool:
+    return any(re.search(p, message) for p in FRESHNESS_FAULTS)
+
+
+def test_every_freshness_watchdogs_message_is_rerun_and_nothing_else() -> None:
+    probe: Any = SimpleNamespace(snapshot=lambda: {"last_ms": 231.5})
+    produced = [
+        FreshnessMonitor("mcu", lambda: 0.0, 400.0, "MCU state report").check(0.411),
+        FreshnessMonitor("camera", lambda: 0.0, 500.0, "camera frame").check(0.514),
+        LoopLagMonitor(probe, 150.0).check(0.0),
+    ]
+    assert all(m is not None for m in produced)
+    # Messages from CI logs and the code's format strings (link.py, watch.py, observe.py,
+    # service.py), as the daemon words them.
+    seen = [
+        "motion: link lost during motion: no STATE report for 250 ms",
+        "mcu: MCU fault: WATCHDOG",
+        "MCU fault during move: ESTOP, WATCHDOG",
+        "positioning: camera did not measure Joint_0 in 15.0 s (missing in 88 frames)",
+        "the camera's last frame is 612 ms old",
+    ]
+    for message in [*produced, *seen]:
+        assert message is not None and _rerun(message), message
+    for other in [
+        "POSITIONING/command/igtl: 0 valve steps after the stop was acknowledged",
+        "mcu: MCU fault: ESTOP",
+        "following error 4.011 steps exceeds 4.000 steps",
+        "calibration ended in FAULT: Joint_0 out of range",
+        "AssertionError: 3.2 < 5.0",
+    ]:
+        assert not _rerun(other), other
