@@ -277,6 +277,10 @@ class McuLink:
             return str(exc)
         finally:
             self.connected.clear()
+            if self._lost.done():
+                # What waits learns why the link went (a STATE timeout, a closed port), not
+                # only that it did: cancelling the sender would fail it with no reason.
+                self._commands.fail_all(self._lost.result())
             for t in helpers:
                 t.cancel()
             # gather, not `suppress(CancelledError): await t`: that would also swallow a

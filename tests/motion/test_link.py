@@ -149,7 +149,8 @@ async def test_silent_mcu_fails_pending_and_reconnects() -> None:
         await link.wait_connected(2)
         mcu.rx_faults.drop_probability = 1.0
         mcu.tx_faults.drop_probability = 1.0
-        with pytest.raises(LinkDown):
+        # The command fails with the link's own reason, whichever watchdog saw it first.
+        with pytest.raises(LinkDown, match=r"no STATE report for \d+ ms|unanswered after"):
             await link.command("STOP", channel_mask=0xFF)
         assert not link.connected.is_set()
         await asyncio.sleep(0.7)  # longer than the MCU's 500 ms host watchdog
