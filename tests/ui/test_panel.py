@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 import pytest_asyncio
 from playwright.async_api import Page, async_playwright
+from playwright.async_api import TimeoutError as PlaywrightTimeout
 
 from needled import config
 from needled.daemon import Daemon
@@ -158,7 +159,13 @@ async def test_clinician_calibrates_plans_approves_and_sees_guidance(
 ) -> None:
     p, d = sim_page
     await _sign_in(p, "clinician-dev")
-    await p.wait_for_selector("#state[data-state=UNCALIBRATED]")
+    try:
+        await p.wait_for_selector("#state[data-state=UNCALIBRATED]")
+    except PlaywrightTimeout:  # the daemon's own cause, not only the page's
+        raise AssertionError(
+            f"panel never showed UNCALIBRATED: daemon {d.state.value}, "
+            f"{d.service.machine.latched_reason or 'no latched cause'}"
+        ) from None
     # The camera needs a moment for its first frames; calibrate is refused until then.
     for _ in range(60):
         await p.click("[data-action=calibrate]")
