@@ -95,6 +95,20 @@ def _changed_fraction(a: np.ndarray, b: np.ndarray) -> float:
     return float((np.abs(a - b).max(axis=2) > 24).mean())
 
 
+async def _shot_until_changed(
+    page: Page, since: np.ndarray, floor: float, timeout_s: float = 12.0
+) -> tuple[np.ndarray, float]:
+    """Shots until the canvas differs from ``since`` by more than ``floor``, or the last after
+    ``timeout_s``: the browser draws what the scene sent once it gets the CPU (a full suite
+    caught a plan a third drawn 1.5 s after it was sent)."""
+    deadline = asyncio.get_running_loop().time() + timeout_s
+    while True:
+        shot = await _shot(page)
+        changed = _changed_fraction(since, shot)
+        if changed > floor or asyncio.get_running_loop().time() > deadline:
+            return shot, changed
+
+
 @pytest.mark.asyncio
 @pytest.mark.timeout(180)
 async def test_the_view_follows_ready_planned_positioned(
@@ -116,18 +130,20 @@ async def test_the_view_follows_ready_planned_positioned(
 
     plan = await d.service.submit_target("robot", (20.0, -8.0, -35.0), None, None, "test")
     assert plan.reachable
-    planned = await _shot(page)
+    # Above the control by a margin: the plan's line, target and ghost are thin (0.32 % of the
+    # canvas), the camera's noise moved the robot's edges by 0.09 % in the same run, so five
+    # times the control (once the margin) failed a plan that was fully drawn.
+    floor = max(0.001, 2 * still)
+    planned, appeared = await _shot_until_changed(page, ready, floor)
     assert view.scene.plan["target"] == plan.target_robot_mm  # the plan came over the bus
     assert view.scene.plan["workspace"] and view.scene.commanded == plan.step_plan.joints
-    appeared = _changed_fraction(ready, planned)
-    assert appeared > max(0.001, 5 * still), appeared  # the line, target, ghost appeared
+    assert appeared > floor, appeared  # the line, target, ghost appeared
 
     await d.service.approve(plan.plan_id, "test")
     state = await simrun.wait_state(d, d.state, 60.0)
     assert state == "POSITIONED", d.service.machine.latched_reason
-    positioned = await _shot(page)
-    moved = _changed_fraction(planned, positioned)
-    assert moved > max(0.001, 5 * still), moved  # the robot moved in the view
+    _positioned, moved = await _shot_until_changed(page, planned, floor)
+    assert moved > floor, moved  # the robot moved in the view
     print(f"view changed: still {still:.5f}, planned {appeared:.4f}, positioned {moved:.4f}")
     # The measured robot in the view is where the simulated robot truly is.
     true = await simrun.true_joints(d)
