@@ -38,6 +38,18 @@ async def page(daemon: Daemon, tmp_path: Path) -> AsyncIterator[Page]:
         assert errors == [], errors
 
 
+async def _until_uncalibrated(page: Page, d: Daemon) -> None:
+    """The panel shows UNCALIBRATED; if it never does, the daemon's own cause (a FAULT while
+    the browser started, say), not only the page's timeout."""
+    try:
+        await page.wait_for_selector("#state[data-state=UNCALIBRATED]")
+    except PlaywrightTimeout:
+        raise AssertionError(
+            f"panel never showed UNCALIBRATED: daemon {d.state.value}, "
+            f"{d.service.machine.latched_reason or 'no latched cause'}"
+        ) from None
+
+
 async def _sign_in(page: Page, token: str) -> None:
     await page.fill("#token", token)
     await page.click("#login-form button")
@@ -48,7 +60,7 @@ async def test_panel_signs_in_stops_and_resets(page: Page, daemon: Daemon) -> No
     p = page
     assert await p.is_visible("#login")
     await _sign_in(p, "clinician-dev")
-    await p.wait_for_selector("#state[data-state=UNCALIBRATED]")
+    await _until_uncalibrated(p, daemon)
     assert "Calibrate" in (await p.text_content("#next") or "")
     assert await p.is_enabled("[data-action=calibrate]")
     assert not await p.is_enabled("[data-action=approve]")
@@ -62,7 +74,7 @@ async def test_panel_signs_in_stops_and_resets(page: Page, daemon: Daemon) -> No
     assert "resets" in (await p.text_content("#next") or "")
     assert not await p.is_enabled("[data-action=calibrate]")
     await p.click("[data-action=reset]")
-    await p.wait_for_selector("#state[data-state=UNCALIBRATED]")
+    await _until_uncalibrated(p, daemon)
     assert daemon.state == "UNCALIBRATED"
     await p.wait_for_selector("#log li")
 
@@ -109,7 +121,7 @@ async def test_stop_stays_on_screen_at_any_size_and_scroll(
 async def test_planner_cannot_calibrate_but_can_stop(page: Page, daemon: Daemon) -> None:
     p = page
     await _sign_in(p, "planner-dev")
-    await p.wait_for_selector("#state[data-state=UNCALIBRATED]")
+    await _until_uncalibrated(p, daemon)
     assert not await p.is_enabled("[data-action=calibrate]")
     assert not await p.is_enabled("[data-action=reset]")
     await p.click("#stop")
@@ -159,13 +171,7 @@ async def test_clinician_calibrates_plans_approves_and_sees_guidance(
 ) -> None:
     p, d = sim_page
     await _sign_in(p, "clinician-dev")
-    try:
-        await p.wait_for_selector("#state[data-state=UNCALIBRATED]")
-    except PlaywrightTimeout:  # the daemon's own cause, not only the page's
-        raise AssertionError(
-            f"panel never showed UNCALIBRATED: daemon {d.state.value}, "
-            f"{d.service.machine.latched_reason or 'no latched cause'}"
-        ) from None
+    await _until_uncalibrated(p, d)
     # The camera needs a moment for its first frames; calibrate is refused until then.
     for _ in range(60):
         await p.click("[data-action=calibrate]")
