@@ -395,7 +395,7 @@ class Brp:
             status("CURRENT_STATUS", code, state, f"{change.previous} -> {state}: {change.cause}")
         ]
         if state in LATCHED_STATES:
-            self.workphase = "STOP" if state == "ESTOP" else "EMERGENCY"  # its STATUS: pushes()
+            self.workphase = _latched_phase(state)  # its STATUS: pushes(), once stopped
         elif state == "POSITIONED":
             out.append(status("MOVE_TO_TARGET", codec.STATUS_OK, "", "in the targeting position"))
             out += self._position(flags=True)
@@ -407,8 +407,12 @@ class Brp:
         return out
 
     def _latched_status(self, change: StateChanged) -> Out:
-        phase = "STOP" if change.state == "ESTOP" else "EMERGENCY"
-        return status(phase, codec.STATUS_OK, change.state, change.cause)
+        return status(_latched_phase(change.state), codec.STATUS_OK, change.state, change.cause)
+
+
+def _latched_phase(state: str) -> str:
+    """The workphase a latched state is told as: STOP for ESTOP, EMERGENCY for FAULT."""
+    return "STOP" if state == "ESTOP" else "EMERGENCY"
 
 
 def _target_of(T: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
