@@ -98,7 +98,10 @@ class ShutdownPath:
         # A STOP is an operator's action (a warning); a FAULT is something that went wrong.
         log.log(
             logging.WARNING if kind == "estop" else logging.ERROR,
-            "shutdown",
+            # The cause in the message too: a test's captured log shows only the message.
+            "shutdown (%s): %s",
+            kind,
+            cause,
             extra={"kind": kind, "cause": cause, "actor": trip.actor},
         )
         task = asyncio.get_running_loop().create_task(self._finish(trip), name=f"shutdown.{kind}")

@@ -12,6 +12,7 @@ import pytest
 import pytest_asyncio
 
 from needled import config
+from needled.bench import simrun
 from needled.daemon import Daemon
 from needled.events import Subscription
 from needled.procedure.progress import Progress
@@ -43,15 +44,26 @@ async def _wait_state(c: httpx.AsyncClient, leave: str, timeout_s: float = 60.0)
             await asyncio.sleep(0.2)
 
 
-async def _calibrate(c: httpx.AsyncClient) -> dict[str, Any]:
+async def _why(d: Daemon) -> str:
+    """A latched state's cause, and which of the simulator and the daemon ran late: what a
+    failed wait says (and what the rerun policy in tests/conftest.py reads)."""
+    cause = d.service.machine.latched_reason or "no latched cause"
+    return f"{d.state.value}: {cause} ({await simrun.lateness(d)})"
+
+
+async def _calibrate(d: Daemon, c: httpx.AsyncClient) -> dict[str, Any]:
     async with asyncio.timeout(20):
         while True:  # the simulated camera needs a moment to render its first frames
             r = await c.post("/api/v1/calibration", headers=CLINICIAN)
             if r.status_code == 202:
                 break
+            if r.status_code == 409 and r.json()["state"] != "UNCALIBRATED":
+                # Latched while the camera started: say why, not only that it is latched.
+                raise AssertionError(await _why(d))
             assert r.status_code == 409 and "camera" in r.json()["detail"], r.json()
             await asyncio.sleep(0.3)
-    assert await _wait_state(c, "CALIBRATING") == "READY"
+    state = await _wait_state(c, "CALIBRATING")
+    assert state == "READY", await _why(d)
     return dict((await c.get("/api/v1/calibration", headers=PLANNER)).json())
 
 
@@ -81,7 +93,7 @@ async def test_calibrate_plan_approve_position_insert_retract(
     assert r.status_code == 409 and r.json()["state"] == "UNCALIBRATED"
 
     progress = d.bus.subscribe("procedure.progress", maxsize=1000)
-    cal = await _calibrate(c)
+    cal = await _calibrate(d, c)
     said = _drain(progress)
     # The clinician is told each stage in words, and each move's duration while it runs.
     assert said[0].stage == "zeroing Joint_0, Joint_1_1, Joint_3_1, Joint_1_2 (group 1 of 1)"
@@ -175,7 +187,7 @@ async def test_calibrate_plan_approve_position_insert_retract(
         if view["state"] == "POSITIONING" and view["progress"] is not None:
             shown.append(view["progress"])
         await asyncio.sleep(0.05)
-    assert d.state == "POSITIONED"
+    assert d.state == "POSITIONED", await _why(d)
     said = _drain(progress)
     assert said[0].stage == "moving to the plan" and said[0].move_s == 0.0
     # The move's duration as told is the MCU's: its longest channel at the move's rate.
@@ -229,7 +241,7 @@ async def _true_joints(c: httpx.AsyncClient) -> dict[str, float]:
 @pytest.mark.asyncio
 async def test_stop_mid_move_holds_and_latches(sim: tuple[Daemon, httpx.AsyncClient]) -> None:
     d, c = sim
-    await _calibrate(c)
+    await _calibrate(d, c)
     plan = await _plan(c, [-20, 15, -35])
     await _approve(c, plan)
     await asyncio.sleep(1.0)  # mid-move
@@ -248,8 +260,8 @@ async def test_stop_mid_move_holds_and_latches(sim: tuple[Daemon, httpx.AsyncCli
 async def test_mcu_reset_mid_move_faults_and_requires_recalibration(
     sim: tuple[Daemon, httpx.AsyncClient],
 ) -> None:
-    _d, c = sim
-    await _calibrate(c)
+    d, c = sim
+    await _calibrate(d, c)
     plan = await _plan(c, [20, 10, -45])
     await _approve(c, plan)
     await asyncio.sleep(0.8)
@@ -273,7 +285,7 @@ async def test_link_loss_mid_move_faults_and_requires_recalibration(
     sim: tuple[Daemon, httpx.AsyncClient],
 ) -> None:
     d, c = sim
-    await _calibrate(c)
+    await _calibrate(d, c)
     plan = await _plan(c, [-15, -10, -40])
     await _approve(c, plan)
     await asyncio.sleep(0.8)
@@ -304,7 +316,7 @@ async def test_stalled_motor_mid_move_trips_following_error_and_loses_the_zero(
     sim: tuple[Daemon, httpx.AsyncClient],
 ) -> None:
     d, c = sim
-    await _calibrate(c)
+    await _calibrate(d, c)
     plan = await _plan(c, [25, 20, -45])
     counts = d.service.controller.reported_steps or {}
     travel = {int(ch): abs(s - counts[int(ch)]) for ch, s in plan["steps"].items()}
@@ -329,7 +341,7 @@ async def test_hardware_estop_while_idle_latches_and_blocks_reset_until_released
     sim: tuple[Daemon, httpx.AsyncClient],
 ) -> None:
     d, c = sim
-    await _calibrate(c)
+    await _calibrate(d, c)
     r = await c.post(
         "/api/v1/sim/faults", headers=SERVICE, json={"kind": "estop_pin", "pressed": True}
     )
