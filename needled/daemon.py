@@ -81,7 +81,11 @@ class Daemon:
         self.bus = EventBus()
         self.metrics = MetricsRegistry()
         self.supervisor = Supervisor(self._on_fault)
-        self.journal = Journal(cfg.journal.path, on_failure=self._journal_failed)
+        self.journal = Journal(
+            cfg.journal.path,
+            on_failure=self._journal_failed,
+            writer_thread_init=realtime.control_thread,
+        )
         self.lag_probe = LoopLagProbe(cfg.daemon.loop_lag_probe_interval_ms)
         self.notifier = SystemdNotifier()
         self.lifecycle: Lifecycle = "STOPPED"

@@ -212,8 +212,16 @@ class Journal:
     paging the journal) never queues in front of an append that acknowledges a command
     (on one thread, an append sent behind 40 page reads finished after all of them)."""
 
-    def __init__(self, path: Path, on_failure: Callable[[str], None] | None = None) -> None:
+    def __init__(
+        self,
+        path: Path,
+        on_failure: Callable[[str], None] | None = None,
+        writer_thread_init: Callable[[], None] | None = None,
+    ) -> None:
+        """``writer_thread_init``: run first on the writer's thread (the daemon's joins its
+        control loop's real-time priority: see needled.realtime)."""
         self.path = Path(path)
+        self._writer_thread_init = writer_thread_init
         self._store = JournalStore(self.path)
         self._reader = JournalStore(self.path)
         self._executor: ThreadPoolExecutor | None = None
@@ -225,7 +233,11 @@ class Journal:
         self._failing = False
 
     async def start(self) -> None:
-        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="journal")
+        # The writer is on the STOP path (its record is acknowledged once durable): a control
+        # thread. The reader serves queries, at normal priority.
+        self._executor = ThreadPoolExecutor(
+            max_workers=1, thread_name_prefix="journal", initializer=self._writer_thread_init
+        )
         self._read_executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="journal-read")
         try:
             await self._run(self._store.open)

@@ -1,19 +1,23 @@
 """Real-time scheduling for the control loop, as the cart's unit grants it.
 
-The daemon's threads (event loop, vision, kinematics) run under SCHED_RR at
+The daemon's control threads (event loop, vision, kinematics, journal) run under SCHED_RR at
 ``[daemon] realtime_priority`` so that other work on the PC (a browser, a busy process,
 the simulator) cannot delay a STOP, a heartbeat or a safety check by a scheduler slice:
 with two busy loops on this machine's 2 cores the loop's lag p99 went from ~12 ms at
 normal priority to ~1 ms. The kernel's RT throttling (95 % of each second) still leaves
 the rest of the machine alive if the daemon ever spins.
 
-Only the calling thread and the threads it creates afterwards are affected; the daemon
-calls :func:`enter` from its loop thread before it starts anything, and child processes
-that are not part of the control loop reset themselves (the simulator does).
+The policy is set with SCHED_RESET_ON_FORK: nothing the loop thread creates inherits it,
+neither a child process (a browser, a firmware simulator, a helper) nor a thread. The
+daemon's own control threads join explicitly with :func:`control_thread` (a thread's first
+call, or a pool's initializer); everything else runs at normal priority without having to
+remember to drop it. Inherited, a browser a test started beside an in-process daemon ran
+at real-time priority, which is why the tests once ran the daemon without it.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 from dataclasses import dataclass
@@ -27,6 +31,11 @@ class Previous:
     priority: int
 
 
+# The priority the process's control loop was granted (None: normal scheduling): what
+# control_thread() joins. Scheduling is per thread, the grant is the process's.
+_granted: int | None = None
+
+
 def enter(
     priority: int, what: str = "control loop", setting: str = "[daemon] realtime_priority"
 ) -> Previous | None:
@@ -35,9 +44,10 @@ def enter(
     ``what`` and ``setting`` name the thread and its config key in the log."""
     if priority <= 0 or not hasattr(os, "sched_setscheduler"):
         return None
+    global _granted
     before = Previous(os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
     try:
-        os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(priority))
+        os.sched_setscheduler(0, os.SCHED_RR | os.SCHED_RESET_ON_FORK, os.sched_param(priority))
     except PermissionError:
         log.warning(
             f"real-time scheduling not permitted: the {what} runs at normal priority "
@@ -46,17 +56,31 @@ def enter(
         )
         return None
     log.info(f"{what} scheduled SCHED_RR", extra={"priority": priority})
+    _granted = priority
     return before
+
+
+def control_thread() -> None:
+    """Join the control loop's priority from a thread of the daemon's own (vision,
+    kinematics, journal): threads do not inherit it (see the module's note). Nothing when
+    the loop runs at normal priority."""
+    priority = _granted
+    if priority is not None:
+        with contextlib.suppress(PermissionError):  # granted to the loop, so not expected
+            os.sched_setscheduler(0, os.SCHED_RR | os.SCHED_RESET_ON_FORK, os.sched_param(priority))
 
 
 def leave(previous: Previous | None) -> None:
     """Restore the scheduling :func:`enter` replaced."""
+    global _granted
     if previous is not None:
         os.sched_setscheduler(0, previous.policy, os.sched_param(previous.priority))
+        _granted = None
 
 
 def reset_to_normal() -> None:
-    """For a child process that is not part of the control loop (the simulator, which then
-    raises its MCU clock alone: see needled.sim.world)."""
+    """For a child process or thread that is not part of the control loop. Since the policy
+    resets on fork this changes nothing for those created after :func:`enter`; it stays for
+    a process started some other way at real-time priority (by hand, with chrt)."""
     if hasattr(os, "sched_getscheduler") and os.sched_getscheduler(0) != os.SCHED_OTHER:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))

@@ -49,9 +49,6 @@ def full_config(tmp_path: Path) -> config.Config:
     cfg, _ = config.load(REPO / "config.toml")
     return cfg.model_copy(
         update={
-            # Normal priority: the test process also runs browsers and firmware simulators,
-            # which must not inherit a real-time policy.
-            "daemon": cfg.daemon.model_copy(update={"realtime_priority": 0}),
             "journal": config.JournalConfig(path=tmp_path / "journal.sqlite3"),
             "api": cfg.api.model_copy(update={"host": "127.0.0.1", "port": 0}),
             "view": config.ViewConfig(enabled=False),

@@ -16,6 +16,7 @@ from typing import Any, TypeVar
 
 from scipy.spatial import ConvexHull
 
+from needled import realtime
 from needled.kinematics.compensate import CompensatedPlanner
 from needled.kinematics.geometry import UnsupportedGeometry
 from needled.kinematics.identified import Identification, with_identified_steps
@@ -67,7 +68,9 @@ class Kinematics:
         self._outlines: dict[int, list[tuple[float, float]]] = {}
 
     async def start(self) -> None:
-        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="kinematics")
+        self._pool = ThreadPoolExecutor(
+            max_workers=1, thread_name_prefix="kinematics", initializer=realtime.control_thread
+        )
         await self._run(self._build)
 
     async def stop(self) -> None:

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import cv2
 
+from needled import realtime
 from needled.events import EventBus, Topic
 from needled.vision.camera import Camera
 from needled.vision.detect import ArucoDetector, ColourBands, MarkerClass
@@ -128,6 +129,8 @@ class VisionPipeline:
 
     # ----- vision thread ---------------------------------------------------------------
     def _run(self) -> None:
+        # A control thread: a starved vision thread is a stale frame, which faults a move.
+        realtime.control_thread()
         try:
             self._loop_body()
         except Exception as exc:  # never die silently: tell the loop

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import asyncio
+import os
+import threading
+from pathlib import Path
 
 import httpx
 import pytest
@@ -58,5 +61,46 @@ async def test_camera_routes_say_when_vision_is_off(test_config: config.Config) 
         async with httpx.AsyncClient(base_url=f"http://127.0.0.1:{d.api.port}") as c:
             r = await c.get("/api/v1/camera/frame.jpg", headers=PLANNER)
             assert r.status_code == 409 and "disabled" in r.json()["detail"]
+    finally:
+        await d.stop()
+
+
+def _children(pid: int) -> list[str]:
+    return Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+
+
+@pytest.mark.asyncio
+async def test_the_control_threads_run_real_time_and_nothing_else_inherits_it(
+    full_config: config.Config,
+) -> None:
+    # Round robin for the loop, vision, kinematics and the journal's writer; the simulator
+    # raises only its MCU clock, and its camera process stays at normal priority.
+    d = Daemon(full_config)
+    await d.start()
+    try:
+        if os.sched_getscheduler(0) & ~os.SCHED_RESET_ON_FORK != os.SCHED_RR:
+            pytest.skip("SCHED_RR not permitted here")
+        assert d.vision is not None and d.vision.pipeline is not None and d.sim is not None
+        vision = d.vision.pipeline._thread
+        assert vision is not None and vision.native_id is not None
+        writers = list(d.journal._executor._threads) if d.journal._executor else []
+        kinematics = list(d.kinematics._pool._threads) if d.kinematics._pool else []
+        assert writers and kinematics
+        control = {"loop": threading.get_native_id(), "vision": vision.native_id}
+        control |= {f"journal {t.name}": t.native_id for t in writers}
+        control |= {f"kinematics {t.name}": t.native_id for t in kinematics}
+        rt = full_config.daemon.realtime_priority
+        for name, tid in control.items():
+            assert tid is not None
+            policy = os.sched_getscheduler(tid) & ~os.SCHED_RESET_ON_FORK
+            assert (policy, os.sched_getparam(tid).sched_priority) == (os.SCHED_RR, rt), name
+        endpoint = d.sim.paths.read_endpoint()
+        assert endpoint is not None
+        sim_pid = int(endpoint["pid"])
+        assert os.sched_getscheduler(sim_pid) & ~os.SCHED_RESET_ON_FORK == os.SCHED_RR
+        children = _children(sim_pid)
+        assert children, "the simulated camera runs in a process of its own"
+        for pid in map(int, children):
+            assert os.sched_getscheduler(pid) == os.SCHED_OTHER, pid
     finally:
         await d.stop()

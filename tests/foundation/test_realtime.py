@@ -1,0 +1,80 @@
+"""Real-time scheduling: the control loop and the threads that join it run SCHED_RR; nothing
+it starts (a child process, any other thread) inherits the policy."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import threading
+from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
+
+import pytest
+
+from needled import realtime
+
+PRIORITY = 7
+
+
+def _policy() -> int:
+    return os.sched_getscheduler(0) & ~os.SCHED_RESET_ON_FORK
+
+
+@pytest.fixture
+def granted() -> Iterator[None]:
+    previous = realtime.enter(PRIORITY, "test thread")
+    if previous is None:
+        pytest.skip("SCHED_RR not permitted here")
+    try:
+        yield
+    finally:
+        realtime.leave(previous)
+
+
+def _in_thread(fn: object) -> tuple[int, int]:
+    out: list[tuple[int, int]] = []
+
+    def run() -> None:
+        if callable(fn):
+            fn()
+        out.append((_policy(), os.sched_getparam(0).sched_priority))
+
+    t = threading.Thread(target=run)
+    t.start()
+    t.join()
+    return out[0]
+
+
+def test_the_loop_thread_runs_round_robin_at_its_priority(granted: None) -> None:
+    assert _policy() == os.SCHED_RR
+    assert os.sched_getparam(0).sched_priority == PRIORITY
+
+
+def test_a_child_process_starts_at_normal_priority(granted: None) -> None:
+    code = "import os; print(os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == [str(os.SCHED_OTHER), "0"]
+
+
+def test_a_thread_runs_normal_unless_it_joins_the_control_loop(granted: None) -> None:
+    assert _in_thread(None) == (os.SCHED_OTHER, 0)
+    assert _in_thread(realtime.control_thread) == (os.SCHED_RR, PRIORITY)
+
+
+def test_a_pool_joins_by_its_initializer(granted: None) -> None:
+    with ThreadPoolExecutor(1, initializer=realtime.control_thread) as pool:
+        policy = pool.submit(_policy).result()
+    assert policy == os.SCHED_RR
+
+
+def test_after_leave_a_thread_that_joins_stays_normal(granted: None) -> None:
+    realtime.leave(realtime.Previous(os.SCHED_OTHER, 0))
+    assert _policy() == os.SCHED_OTHER
+    assert _in_thread(realtime.control_thread) == (os.SCHED_OTHER, 0)
+
+
+def test_priority_zero_changes_nothing() -> None:
+    before = os.sched_getscheduler(0)
+    assert realtime.enter(0) is None
+    assert os.sched_getscheduler(0) == before
