@@ -39,7 +39,6 @@ from needled.kinematics.identify_fit import (
 )
 from needled.motion.controller import MotionError, MoveStopped
 from needled.procedure.errors import RequestError
-from needled.procedure.machine import WrongState
 from needled.procedure.observe import MeasurementError
 from needled.procedure.tasks import Ticket
 
@@ -98,7 +97,7 @@ class IdentificationRunner:
     async def start(self, actor: str) -> None:
         svc = self._svc
         if not svc.machine.can("identify"):
-            raise WrongState(svc.machine.state, "identify")
+            raise svc.machine.refuse("identify")
         svc.require_no_electrodes("identification")
         svc._require_motion_ready()
         if not svc.controller.calibrated:

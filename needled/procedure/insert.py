@@ -23,7 +23,7 @@ from needled.journal import Journal
 from needled.kinematics.needle_line import NeedleLine
 from needled.kinematics.stepplan import StepPlan
 from needled.procedure.frames import pose_from_line
-from needled.procedure.machine import NEEDLE_FREED, ProcedureMachine, State, WrongState
+from needled.procedure.machine import NEEDLE_FREED, ProcedureMachine, State
 from needled.procedure.tip_bound import TipErrorSources, tip_error_bound_mm
 
 if TYPE_CHECKING:
@@ -132,7 +132,7 @@ class Insertion:
             else "release_needle_uncalibrated",
         }[action]
         if not self._machine.can(trigger):
-            raise WrongState(self._machine.state, trigger)
+            raise self._machine.refuse(trigger)
         if trigger == "insertion_complete":
             assert plan is not None  # INSERTING is reached only through a plan
             await self._record_final_needle(plan, actor, positioned_tip_error_mm)

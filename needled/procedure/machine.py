@@ -79,12 +79,16 @@ NEEDLE_FREED = frozenset(
 class WrongState(Exception):
     """A request that the current state does not allow (the API answers 409)."""
 
-    def __init__(self, state: State, trigger: str) -> None:
+    def __init__(self, state: State, trigger: str, latched: str | None = None) -> None:
+        """``latched``: the cause of a latched state, said with it (a planning system told
+        only "FAULT" cannot tell its operator what to fix)."""
         self.state = state
         self.trigger = trigger
         allowed = [t for t in allowed_triggers(state) if transition(t).roles]
+        why = f" ({latched})" if latched else ""
         super().__init__(
-            f"cannot {trigger} in state {state.value}; allowed here: {', '.join(allowed) or 'none'}"
+            f"cannot {trigger} in state {state.value}{why}; "
+            f"allowed here: {', '.join(allowed) or 'none'}"
         )
 
 
@@ -141,7 +145,7 @@ class ProcedureMachine:
             return await self.latch("fault", cause, actor)
         async with self._lock:
             if self.state not in t.sources:
-                raise WrongState(self.state, trigger)
+                raise self.refuse(trigger)
             before = self.state
             try:
                 await self._journal.append(
@@ -158,8 +162,14 @@ class ProcedureMachine:
                 await self._journal.append(
                     "procedure.superseded", {"trigger": trigger, "by_state": self.state.value}
                 )
-                raise WrongState(self.state, trigger)
+                raise self.refuse(trigger)
             return self._apply(t, cause, actor)
+
+    def refuse(self, trigger: str) -> WrongState:
+        """The refusal of ``trigger`` in the current state, a latched state's cause with it."""
+        return WrongState(
+            self.state, trigger, self.latched_reason if self.state in LATCHED else None
+        )
 
     def latch_now(self, trigger: Literal["estop", "fault"], cause: str, actor: str) -> StateChange:
         """Synchronous ESTOP/FAULT, callable from any callback; journaling follows."""
@@ -271,5 +281,5 @@ class ProcedureMachine:
         else:
             trigger = "reset_ready" if self.position_known else "reset_uncalibrated"
         if self.state not in LATCHED:
-            raise WrongState(self.state, "reset")
+            raise self.refuse("reset")
         return await self.fire(trigger, f"reset by {actor}", actor)

@@ -36,7 +36,7 @@ from needled.procedure.errors import RequestError
 from needled.procedure.frames import ScannerRegistration, as_point, tilt_from_vertical_deg
 from needled.procedure.identify import IdentificationRunner
 from needled.procedure.insert import Insertion, NeedleGeometry, TrueTip
-from needled.procedure.machine import NEEDLE_FREED, NEEDLE_IN, ProcedureMachine, State, WrongState
+from needled.procedure.machine import NEEDLE_FREED, NEEDLE_IN, ProcedureMachine, State
 from needled.procedure.observe import JointObserver, MeasurementError
 from needled.procedure.plan import PLAN_TOPIC, Plan, PlanChange
 from needled.procedure.position import Positioner, PositioningError, PositionResult
@@ -235,7 +235,7 @@ class ProcedureService:
 
     async def reset(self, actor: str) -> None:
         if self.machine.state not in (State.FAULT, State.ESTOP):
-            raise WrongState(self.machine.state, "reset")
+            raise self.machine.refuse("reset")
         # The shutdown that latched must have ended its task before motion is unlatched.
         await self.shutdown.settled()
         await self.tasks.end()
@@ -278,7 +278,7 @@ class ProcedureService:
 
     async def start_calibration(self, actor: str) -> None:
         if not self.machine.can("calibrate"):
-            raise WrongState(self.machine.state, "calibrate")
+            raise self.machine.refuse("calibrate")
         self.require_no_electrodes("calibration")
         if self._motion.connected and (self.controller.fault or self.controller.halted):
             # The procedure was reset by a clinician while the MCU was unreachable; this
@@ -359,7 +359,7 @@ class ProcedureService:
                 "T_robot_scanner_ras": self.frames.T_robot_ras.tolist(),
             }
         if not self.machine.can("plan"):
-            raise WrongState(self.machine.state, "plan")
+            raise self.machine.refuse("plan")
         current = None
         if self._motion.controller is not None:
             current = self.controller.reported_joints()
@@ -427,7 +427,7 @@ class ProcedureService:
     async def approve(self, plan_id: str, actor: str) -> None:
         plan = self._current(plan_id)
         if not self.machine.can("approve"):
-            raise WrongState(self.machine.state, "approve")
+            raise self.machine.refuse("approve")
         self._require_motion_ready()
         if not self.controller.calibrated:
             raise RequestError("the robot is not calibrated")
@@ -520,7 +520,7 @@ class ProcedureService:
         (from then on a plan must keep clear of it)."""
         plan = self.plan
         if plan is None or self.machine.state != State.INSERTED:
-            raise WrongState(self.machine.state, "release_needle")
+            raise self.machine.refuse("release_needle")
         pos = self.last_position
         joints = pos.measured_joints if pos is not None else plan.step_plan.joints
         line = self.needle.held_line_mm(joints, plan.step_plan.joints)
@@ -543,7 +543,7 @@ class ProcedureService:
     async def electrodes_removed(self, actor: str) -> int:
         """The clinician confirms every electrode is out of the patient."""
         if self.machine.state in NEEDLE_IN:
-            raise WrongState(self.machine.state, "electrodes_removed")
+            raise self.machine.refuse("electrodes_removed")
         return await self.in_patient.removed_all(actor)
 
     async def _clash(self, step_plan: StepPlan) -> Clash | None:

@@ -160,6 +160,13 @@ async def wait_state(c: httpx.AsyncClient, leave: str, timeout_s: float = 90.0) 
     return now
 
 
+async def why(c: httpx.AsyncClient) -> str:
+    """The daemon's state and, latched in FAULT, its cause: what a failed wait says (and
+    what the rerun policy in tests/conftest.py reads)."""
+    status = (await c.get("/api/v1/status")).json()
+    return f"{status['state']}: {status['fault_reason'] or 'no fault'}"
+
+
 async def start_calibration(c: httpx.AsyncClient) -> None:
     # No retry: a daemon that said it is ready (/ready, DaemonProcess.start) has a camera.
     r = await c.post("/api/v1/calibration", headers=CLINICIAN)
@@ -168,7 +175,7 @@ async def start_calibration(c: httpx.AsyncClient) -> None:
 
 async def calibrate(c: httpx.AsyncClient) -> None:
     await start_calibration(c)
-    assert await wait_state(c, "CALIBRATING") == "READY"
+    assert await wait_state(c, "CALIBRATING") == "READY", await why(c)
 
 
 async def plan(c: httpx.AsyncClient, target_mm: tuple[float, float, float]) -> dict[str, Any]:

@@ -28,6 +28,7 @@ from .daemon_proc import (
     start_calibration,
     state,
     wait_state,
+    why,
 )
 
 pytestmark = [pytest.mark.slow]
@@ -55,7 +56,7 @@ async def _drive(c: httpx.AsyncClient, to: str) -> None:
     if to == "POSITIONING":
         await asyncio.sleep(0.5)
         return
-    assert await wait_state(c, "POSITIONING") == "POSITIONED"
+    assert await wait_state(c, "POSITIONING") == "POSITIONED", await why(c)
     if to == "POSITIONED":
         return
     await insertion(c, "start")
@@ -91,7 +92,7 @@ async def test_kill_9_in_every_state_comes_back_where_it_is_safe(tmp_path: Path)
         for kill_in, latched, expect in WALK:
             async with proc.client() as c:
                 await _drive(c, kill_in)
-                assert await state(c) == kill_in
+                assert await state(c) == kill_in, await why(c)
                 if latched:
                     r = await c.post("/api/v1/stop")
                     assert r.json()["state"] == "ESTOP"

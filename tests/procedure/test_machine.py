@@ -106,10 +106,13 @@ async def test_estop_latches_and_reset_depends_on_position(journal: Journal) -> 
     await m.fire("calibration_done", "t")
     await m.fire("estop", "STOP pressed", actor="planner")
     assert m.state == State.ESTOP and m.latched_reason == "STOP pressed"
-    with pytest.raises(WrongState):
+    # Refused with the latch's cause: a planning system must be able to say what to fix.
+    with pytest.raises(WrongState, match=r"in state ESTOP \(STOP pressed\); allowed here"):
         await m.fire("calibrate", "t")
     await m.reset("clinician")
     assert m.state == State.READY  # zero still known
+    with pytest.raises(WrongState, match=r"cannot reset in state READY; allowed"):
+        await m.reset("clinician")  # no latch, no cause said
     await m.fire("fault", "link lost")
     await m.lose_position("link lost during motion")
     assert m.state == State.FAULT  # stays latched
