@@ -75,7 +75,9 @@ def leave(previous: Previous | None) -> None:
     global _granted
     if previous is not None:
         os.sched_setscheduler(0, previous.policy, os.sched_param(previous.priority))
-        _granted = None
+        # Nested (a second daemon in one thread, as some tests run): the outer grant stands.
+        was_rr = previous.policy & ~os.SCHED_RESET_ON_FORK == os.SCHED_RR
+        _granted = previous.priority if was_rr else None
 
 
 def reset_to_normal() -> None:

@@ -78,3 +78,12 @@ def test_priority_zero_changes_nothing() -> None:
     before = os.sched_getscheduler(0)
     assert realtime.enter(0) is None
     assert os.sched_getscheduler(0) == before
+
+
+def test_a_nested_grant_left_restores_the_outer_one(granted: None) -> None:
+    inner = realtime.enter(PRIORITY + 1, "inner")
+    assert inner is not None
+    assert _in_thread(realtime.control_thread) == (os.SCHED_RR, PRIORITY + 1)
+    realtime.leave(inner)
+    assert os.sched_getparam(0).sched_priority == PRIORITY
+    assert _in_thread(realtime.control_thread) == (os.SCHED_RR, PRIORITY)
