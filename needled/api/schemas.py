@@ -171,9 +171,21 @@ class MotorTruth(ApiModel):
     lost_steps: int
 
 
+class SimLateness(ApiModel):
+    """How late this PC ran the simulated devices since they started: the MCU clock's longest
+    gap between ticks and how many passed 50 ms, and the longest wall time between two
+    camera frames. What a freshness fault is told apart by: the simulator held back, or the
+    daemon fell behind (a real MCU and camera are their own hardware)."""
+
+    mcu_clock_gap_max_ms: float
+    mcu_clock_stalls: int
+    camera_frame_gap_max_ms: float
+
+
 class TruthView(ApiModel):
     """Simulation only: the true joints (unit in each key), motors and needle tip."""
 
     joints: dict[str, float]
     motors: list[MotorTruth]
     needle_tip_mm: list[float] | None
+    lateness: SimLateness

@@ -89,7 +89,8 @@ async def lateness(d: Daemon) -> str:
         return f"{host}; simulator truth unavailable: {exc}"
     return (
         f"{host}; simulated MCU clock gap max {truth['mcu_clock_gap_max_ms']:.0f} ms, "
-        f"{truth['mcu_clock_stalls']} stalls"
+        f"{truth['mcu_clock_stalls']} stalls; simulated camera frame gap max "
+        f"{truth['camera_frame_gap_max_ms']:.0f} ms"
     )
 
 

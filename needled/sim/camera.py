@@ -137,6 +137,10 @@ class SimCamera:
         ctx = multiprocessing.get_context("fork")
         self._active: Synchronized[int] = ctx.Value(ctypes.c_int, 1, lock=False)  # type: ignore[assignment]
         self._frames: Synchronized[int] = ctx.Value(ctypes.c_longlong, 0, lock=False)  # type: ignore[assignment]
+        # The longest wall time between two frames published while someone looked (ms): what
+        # tells a renderer this PC held back from a daemon that fell behind, when the
+        # daemon's camera-freshness check trips (the MCU clock's gap is the link's twin).
+        self._gap_max_ms: Synchronized[float] = ctx.Value(ctypes.c_double, 0.0, lock=False)  # type: ignore[assignment]
         self._error = ctx.RawArray(ctypes.c_char, _ERROR_BYTES)
         self._ready = ctx.Event()
         self._stop = ctx.Event()
@@ -144,7 +148,12 @@ class SimCamera:
         self._proc = ctx.Process(
             target=_camera_main,
             args=(spec, truth, ring_path, self._active, self._frames, self._error),
-            kwargs={"ready": self._ready, "stop": self._stop, "conn": child_conn},
+            kwargs={
+                "ready": self._ready,
+                "stop": self._stop,
+                "conn": child_conn,
+                "gap_max_ms": self._gap_max_ms,
+            },
             name="needled-sim-camera",
             daemon=True,
         )
@@ -170,6 +179,10 @@ class SimCamera:
     @property
     def frames(self) -> int:
         return int(self._frames.value)
+
+    @property
+    def frame_gap_max_ms(self) -> float:
+        return float(self._gap_max_ms.value)
 
     @property
     def error(self) -> str | None:
@@ -204,6 +217,7 @@ def _camera_main(
     ready: Any,
     stop: Any,
     conn: Connection,
+    gap_max_ms: Any,
 ) -> None:
     # A device apart: at normal priority whatever the simulator's clock runs at, and Ctrl-C
     # reaches the simulator, which stops this process in order.
@@ -227,7 +241,7 @@ def _camera_main(
         return
     ready.set()
     try:
-        _render_loop(spec, renderer, ring, truth, active, frames, stop, conn)
+        _render_loop(spec, renderer, ring, truth, active, frames, stop, conn, gap_max_ms)
     except Exception as exc:
         say(f"camera died: {exc!r}")
     finally:
@@ -260,6 +274,7 @@ def _render_loop(
     frames: Any,
     stop: Any,
     conn: Connection,
+    gap_max_ms: Any,
 ) -> None:
     cfg = spec.cfg
     rng = np.random.default_rng(spec.seed)  # which frames drop
@@ -267,6 +282,7 @@ def _render_loop(
     next_s = time.monotonic()
     prev: tuple[float, dict[str, float]] | None = None
     seq = 0
+    published_s: float | None = None  # the last frame's publication while looked at
     parent = os.getppid()
     # Ends with the simulator, even one killed (-9) that could not stop it.
     while not stop.is_set() and os.getppid() == parent:
@@ -277,7 +293,7 @@ def _render_loop(
         t_end = next_s
         next_s += period
         if not active.value:
-            prev = None
+            prev = published_s = None
             continue
         if next_s < time.monotonic() - period:  # fell behind: skip, don't burst
             next_s = time.monotonic() + period
@@ -295,3 +311,7 @@ def _render_loop(
             time.sleep(wait)
         ring.publish(frame.seq, frame.capture_s, frame.colour_bgr, frame.depth)
         frames.value += 1
+        now = time.monotonic()
+        if published_s is not None:
+            gap_max_ms.value = max(gap_max_ms.value, (now - published_s) * 1000.0)
+        published_s = now

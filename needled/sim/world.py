@@ -302,6 +302,7 @@ class SimWorld:
             "needle_tip_mm": self.needle_tip_mm,
             "mcu_clock_gap_max_ms": self.mcu.clock_gap_max_ms,
             "mcu_clock_stalls": self.mcu.clock_stalls,
+            "camera_frame_gap_max_ms": self.camera.frame_gap_max_ms if self.camera else 0.0,
         }
 
     def _channel(self, req: dict[str, Any]) -> int:

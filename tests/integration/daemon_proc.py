@@ -164,7 +164,13 @@ async def why(c: httpx.AsyncClient) -> str:
     """The daemon's state and, latched in FAULT, its cause: what a failed wait says (and
     what the rerun policy in tests/conftest.py reads)."""
     status = (await c.get("/api/v1/status")).json()
-    return f"{status['state']}: {status['fault_reason'] or 'no fault'}"
+    late = (await c.get("/api/v1/sim/truth", headers=PLANNER)).json()["lateness"]
+    return (
+        f"{status['state']}: {status['fault_reason'] or 'no fault'} (daemon loop lag max "
+        f"{status['loop_lag']['max_ms']:.0f} ms; simulated MCU clock gap max "
+        f"{late['mcu_clock_gap_max_ms']:.0f} ms, camera frame gap max "
+        f"{late['camera_frame_gap_max_ms']:.0f} ms)"
+    )
 
 
 async def start_calibration(c: httpx.AsyncClient) -> None:

@@ -49,6 +49,12 @@ async def test_camera_measures_the_true_joints_and_serves_jpeg(
             assert (await c.get("/api/v1/camera/frame.jpg")).status_code == 401
             vision = (await c.get("/api/v1/status")).json()["components"]["vision"]
             assert vision["ok"] and vision["fps_hz"] > 5
+            # The simulator says how late it ran its devices: frames came one period apart
+            # at least (a gap of 0 would be a measure that never ran).
+            late = (await c.get("/api/v1/sim/truth", headers=PLANNER)).json()["lateness"]
+            period_ms = 1000.0 / exact_config.sim.camera.fps_hz
+            assert late["camera_frame_gap_max_ms"] >= 0.9 * period_ms, late
+            assert late["mcu_clock_gap_max_ms"] > 0.0 and late["mcu_clock_stalls"] >= 0, late
     finally:
         await d.stop()
 

@@ -61,6 +61,9 @@ async def truth(request: Request, _: Planner) -> Any:
         },
         "motors": t["motors"],
         "needle_tip_mm": t["needle_tip_mm"],
+        "lateness": {
+            k: t[k] for k in ("mcu_clock_gap_max_ms", "mcu_clock_stalls", "camera_frame_gap_max_ms")
+        },
     }
 
 
