@@ -77,6 +77,13 @@ async def calibrate(d: Daemon, timeout_s: float = 120.0) -> None:
         raise RuntimeError(f"calibration ended in {state.value}: {why} ({await lateness(d)})")
 
 
+async def why(d: Daemon) -> str:
+    """The daemon's state, a latch's cause and which of the simulator and the daemon ran
+    late: what a failed wait says (and what the tests' rerun policy reads)."""
+    cause = d.service.machine.latched_reason if d.state in LATCHED else None
+    return f"{d.state.value}: {cause or 'not latched'} ({await lateness(d)})"
+
+
 async def lateness(d: Daemon) -> str:
     """How late the simulator's MCU clock and the daemon's loop ever ran: which of the two
     stalled, when a freshness check tripped."""

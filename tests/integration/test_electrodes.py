@@ -15,6 +15,7 @@ import pytest
 import pytest_asyncio
 
 from needled import config
+from needled.bench import simrun
 from needled.daemon import Daemon
 
 CLINICIAN = {"Authorization": "Bearer clinician-dev"}
@@ -43,13 +44,13 @@ async def _calibrate(d: Daemon, c: httpx.AsyncClient) -> None:
     async with asyncio.timeout(20):
         while (await c.post("/api/v1/calibration", headers=CLINICIAN)).status_code != 202:  # noqa: ASYNC110
             await asyncio.sleep(0.3)
-    assert await _wait(d, "CALIBRATING") == "READY"
+    assert await _wait(d, "CALIBRATING") == "READY", await simrun.why(d)
 
 
 async def _insert_and_leave(d: Daemon, c: httpx.AsyncClient, plan: dict[str, Any]) -> None:
     r = await c.post(f"/api/v1/plans/{plan['plan_id']}/approve", headers=CLINICIAN)
     assert r.status_code == 202, r.text
-    assert await _wait(d, "POSITIONING") == "POSITIONED"
+    assert await _wait(d, "POSITIONING") == "POSITIONED", await simrun.why(d)
     for action, state in (("start", "INSERTING"), ("complete", "INSERTED"), ("release", "READY")):
         r = await c.post(f"/api/v1/insertion/{action}", headers=CLINICIAN)
         assert r.status_code == 200 and r.json()["state"] == state, r.text
@@ -131,7 +132,7 @@ async def test_a_pair_inserted_in_turn_each_an_obstacle_after(
     ]
     r = await c.post(f"/api/v1/plans/{beside['plan_id']}/cancel", headers=PLANNER)
     assert r.status_code == 200
-    assert d.state == "READY"
+    assert d.state == "READY", await simrun.why(d)
     view = (await c.get("/api/v1/electrodes", headers=PLANNER)).json()
     assert [e["name"] for e in view["in_patient"]] == [e["name"] for e in eset["electrodes"]]
 

@@ -44,13 +44,6 @@ async def _wait_state(c: httpx.AsyncClient, leave: str, timeout_s: float = 60.0)
             await asyncio.sleep(0.2)
 
 
-async def _why(d: Daemon) -> str:
-    """A latched state's cause, and which of the simulator and the daemon ran late: what a
-    failed wait says (and what the rerun policy in tests/conftest.py reads)."""
-    cause = d.service.machine.latched_reason or "no latched cause"
-    return f"{d.state.value}: {cause} ({await simrun.lateness(d)})"
-
-
 async def _calibrate(d: Daemon, c: httpx.AsyncClient) -> dict[str, Any]:
     async with asyncio.timeout(20):
         while True:  # the simulated camera needs a moment to render its first frames
@@ -59,11 +52,11 @@ async def _calibrate(d: Daemon, c: httpx.AsyncClient) -> dict[str, Any]:
                 break
             if r.status_code == 409 and r.json()["state"] != "UNCALIBRATED":
                 # Latched while the camera started: say why, not only that it is latched.
-                raise AssertionError(await _why(d))
+                raise AssertionError(await simrun.why(d))
             assert r.status_code == 409 and "camera" in r.json()["detail"], r.json()
             await asyncio.sleep(0.3)
     state = await _wait_state(c, "CALIBRATING")
-    assert state == "READY", await _why(d)
+    assert state == "READY", await simrun.why(d)
     return dict((await c.get("/api/v1/calibration", headers=PLANNER)).json())
 
 
@@ -187,7 +180,7 @@ async def test_calibrate_plan_approve_position_insert_retract(
         if view["state"] == "POSITIONING" and view["progress"] is not None:
             shown.append(view["progress"])
         await asyncio.sleep(0.05)
-    assert d.state == "POSITIONED", await _why(d)
+    assert d.state == "POSITIONED", await simrun.why(d)
     said = _drain(progress)
     assert said[0].stage == "moving to the plan" and said[0].move_s == 0.0
     # The move's duration as told is the MCU's: its longest channel at the move's rate.
@@ -349,6 +342,10 @@ async def test_hardware_estop_while_idle_latches_and_blocks_reset_until_released
     assert await _wait_state(c, "READY", 5) == "ESTOP"
     proc = (await c.get("/api/v1/procedure", headers=PLANNER)).json()
     assert proc["latched_reason"] == "estop_input: e-stop button pressed (MCU input)"
+    # What a failed wait would say: the latch's cause and how late each side ran.
+    why = await simrun.why(d)
+    assert why.startswith(f"ESTOP: {proc['latched_reason']} (daemon loop lag max "), why
+    assert "simulated MCU clock gap max" in why and "camera frame gap max" in why, why
     r = await c.post("/api/v1/reset", headers=CLINICIAN)
     assert r.status_code == 409 and "ESTOP_ACTIVE" in r.json()["detail"]
     assert d.state == "ESTOP"  # still latched: the button is still pressed

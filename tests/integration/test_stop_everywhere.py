@@ -167,7 +167,7 @@ async def test_a_stale_positioning_task_never_acts_on_the_next_plan(bench: StopB
         plan = await d.service.submit_target("robot", (5.0, 5.0, -35.0), None, None, "test")
         await d.service.approve(plan.plan_id, "test")
         reached = await simrun.wait_state(d, State.POSITIONING, 60.0)
-        assert reached == State.POSITIONED, d.service.machine.latched_reason
+        assert reached == State.POSITIONED, await simrun.why(d)
         last = (await d.journal.query(kind="procedure.transition", limit=5000))[-1]
         assert last.payload["cause"] == f"plan {plan.plan_id} reached"
         assert d.service.last_position is not None

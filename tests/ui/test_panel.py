@@ -12,6 +12,7 @@ from playwright.async_api import Page, async_playwright
 from playwright.async_api import TimeoutError as PlaywrightTimeout
 
 from needled import config
+from needled.bench import simrun
 from needled.daemon import Daemon
 
 from .browser import ARGS, nice_playwright_driver, niced_chromium, pytestmark  # noqa: F401
@@ -45,8 +46,7 @@ async def _until_uncalibrated(page: Page, d: Daemon) -> None:
         await page.wait_for_selector("#state[data-state=UNCALIBRATED]")
     except PlaywrightTimeout:
         raise AssertionError(
-            f"panel never showed UNCALIBRATED: daemon {d.state.value}, "
-            f"{d.service.machine.latched_reason or 'no latched cause'}"
+            f"panel never showed UNCALIBRATED: daemon {await simrun.why(d)}"
         ) from None
 
 
