@@ -9,7 +9,8 @@ the thesis's was rotation; top side with middle; bottom side), calibration:
    the pair is driven past its travel into the nearer end stop, where each motor stops on
    its own, and back (``square_overdrive_steps``);
 1. reads the joint from the camera and steps towards its zero, coarsely, until within
-   1.5 steps;
+   1.5 steps (a reading after a step is a fine one: where it lands close enough, it is
+   step 2's);
 2. estimates the zero count ``z`` (fractional: the rack's teeth need not sit on the joint's
    zero) from the mean of ``fine_frames`` frames: ``z = s - sign * q / step``;
 3. verifies it by a known move ``+k`` steps and back, re-estimating ``z`` each time; the
@@ -166,8 +167,9 @@ class Calibrator:
         cfg = self._cfg
         implausible: list[str] = []
         before: dict[str, tuple[int, float]] | None = None  # (count, seen steps) per joint
+        frames = cfg.coarse_frames
         for _ in range(cfg.max_coarse_iterations):
-            est = await self._zero_estimates(joints, cfg.coarse_frames)
+            est = await self._zero_estimates(joints, frames)
             counts = self._counts()
             implausible = self._implausible(est, counts)
             if implausible:
@@ -187,6 +189,10 @@ class Calibrator:
             if not far:
                 break
             await self._move(far)
+            # An approach lands within reach of the zero: read the landing with the fine
+            # count, so that reading is the verification's first round, not a coarse check
+            # followed by a fine reading of the same pose (~0.5 s a group).
+            frames = cfg.fine_frames
         else:
             why = "; ".join(implausible) or "steps lost or marker misread"
             raise CalibrationError(
@@ -195,7 +201,8 @@ class Calibrator:
             )
         k = direction * cfg.verify_offset_steps
         home = {self._channel[j]: self._counts()[self._channel[j]] for j in joints}
-        rounds = [await self._zero_estimates(joints, cfg.fine_frames)]
+        landed = frames == cfg.fine_frames  # the last reading, at home, was a fine one
+        rounds = [est if landed else await self._zero_estimates(joints, cfg.fine_frames)]
         await self._move({c: s + k for c, s in home.items()})
         rounds.append(await self._zero_estimates(joints, cfg.fine_frames))
         await self._move(home)

@@ -22,6 +22,8 @@ class FakeRobot:
         self.moves: list[dict[int, int]] = []
         self.declared: list[dict[int, int]] = []
         self.released = 0  # calls of release_limits (before squaring a coupled pair)
+        # What was done, in order: ("move", targets) and ("measure", joints, frames).
+        self.log: list[tuple[object, ...]] = []
 
     # the controller's interface
     @property
@@ -30,6 +32,7 @@ class FakeRobot:
 
     async def move_steps(self, targets: dict[int, int], rate_hz: float | None = None) -> None:
         self.moves.append(dict(targets))
+        self.log.append(("move", dict(targets)))
         for c, t in targets.items():
             self.true[c] += t - self.counts[c]
             self.counts[c] = t
@@ -50,6 +53,7 @@ class FakeRobot:
     async def measure(
         self, joints: Sequence[str], frames: int, timeout_s: float
     ) -> dict[str, Averaged]:
+        self.log.append(("measure", tuple(joints), frames))
         out = {}
         for spec in self.steps.channels.values():
             if spec.joint in joints:

@@ -107,3 +107,34 @@ async def test_a_pose_that_misreads_is_verified_the_other_way(steps: StepModel) 
     with pytest.raises(CalibrationError, match="Joint_1_2: zero estimates"):
         await _calibrator(robot).run(0.0)
     assert robot.declared == []
+
+
+@pytest.mark.asyncio
+async def test_a_landed_approach_is_read_once_and_that_reading_is_the_first_round(
+    steps: StepModel,
+) -> None:
+    # Joint_0 powered up 9 steps off: a coarse reading, the approach, then one fine reading
+    # of the landing, the verify move out, a fine reading, back, a fine reading. No pose is
+    # read twice with nothing moved between (each reading is a camera's 0.6-1.4 s).
+    robot = FakeRobot(steps, {0: 9.0})
+    cfg = ProcedureConfig().model_copy(update={"square_overdrive_steps": 0})
+    await Calibrator(robot, robot, robot.steps, cfg, frozenset({"Joint_0"})).run(0.0)  # type: ignore[arg-type]
+    rotation = [e for e in robot.log if (e[0] == "move" and 0 in e[1]) or e[1:2] == (("Joint_0",),)]
+    k = cfg.verify_offset_steps
+    assert rotation == [
+        ("measure", ("Joint_0",), cfg.coarse_frames),
+        ("move", {0: -9}),
+        ("measure", ("Joint_0",), cfg.fine_frames),
+        ("move", {0: -9 + k}),
+        ("measure", ("Joint_0",), cfg.fine_frames),
+        ("move", {0: -9}),
+        ("measure", ("Joint_0",), cfg.fine_frames),
+    ]
+    # A joint already within reach is read coarsely, then finely: the coarse reading's
+    # 6 frames are too few for a zero.
+    robot = FakeRobot(steps, {0: 0.4})
+    await Calibrator(robot, robot, robot.steps, cfg, frozenset({"Joint_0"})).run(0.0)  # type: ignore[arg-type]
+    assert [e[2] for e in robot.log if e[0] == "measure" and e[1] == ("Joint_0",)][:2] == [
+        cfg.coarse_frames,
+        cfg.fine_frames,
+    ]
