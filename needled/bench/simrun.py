@@ -88,6 +88,13 @@ async def lateness(d: Daemon) -> str:
     """How late the simulator's MCU clock and the daemon's loop ever ran: which of the two
     stalled, when a freshness check tripped."""
     host = f"daemon loop lag max {d.lag_probe.snapshot()['max_ms']:.0f} ms"
+    pipeline = d.vision.pipeline if d.vision is not None else None
+    if pipeline is not None:
+        host += (
+            f"; daemon vision: measurements up to {pipeline.delivery_gap_max_ms:.0f} ms apart, "
+            f"a frame processed in up to {pipeline.processing_max_ms:.0f} ms, "
+            f"handed over up to {pipeline.latency_max_ms:.0f} ms after exposure"
+        )
     if d.sim is None or d.sim.client is None:
         return host
     try:

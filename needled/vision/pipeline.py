@@ -88,6 +88,13 @@ class VisionPipeline:
         self.latest: JointMeasurement | None = None
         self.latest_jpeg: bytes | None = None
         self.status: VisionStatus | None = None
+        # Since start, written by the vision thread: the longest wall time between two
+        # measurements handed to the loop, the slowest frame's processing and the oldest
+        # frame at its hand-over (ms). What a stale-camera fault is told apart by: frames
+        # that came late, or frames this thread was slow with (bench.simrun.lateness).
+        self.delivery_gap_max_ms = 0.0
+        self.processing_max_ms = 0.0
+        self.latency_max_ms = 0.0
         self.error: str | None = None  # set if the thread died; the daemon should FAULT
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -211,6 +218,12 @@ class VisionPipeline:
             frames += 1
             proc.append((time.perf_counter() - t0) * 1000.0)
             lat.append((done - frame.capture_s) * 1000.0)
+            if stamps:
+                self.delivery_gap_max_ms = max(
+                    self.delivery_gap_max_ms, (done - stamps[-1]) * 1000.0
+                )
+            self.processing_max_ms = max(self.processing_max_ms, proc[-1])
+            self.latency_max_ms = max(self.latency_max_ms, lat[-1])
             stamps.append(done)
             m = JointMeasurement(
                 frame.seq,
