@@ -346,6 +346,7 @@ async def test_hardware_estop_while_idle_latches_and_blocks_reset_until_released
     why = await simrun.why(d)
     assert why.startswith(f"ESTOP: {proc['latched_reason']} (daemon loop lag max "), why
     assert "simulated MCU clock gap max" in why and "camera frame gap max" in why, why
+    assert "daemon vision: measurements up to" in why, why
     r = await c.post("/api/v1/reset", headers=CLINICIAN)
     assert r.status_code == 409 and "ESTOP_ACTIVE" in r.json()["detail"]
     assert d.state == "ESTOP"  # still latched: the button is still pressed

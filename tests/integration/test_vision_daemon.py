@@ -55,6 +55,11 @@ async def test_camera_measures_the_true_joints_and_serves_jpeg(
             period_ms = 1000.0 / exact_config.sim.camera.fps_hz
             assert late["camera_frame_gap_max_ms"] >= 0.9 * period_ms, late
             assert late["mcu_clock_gap_max_ms"] > 0.0 and late["mcu_clock_stalls"] >= 0, late
+        # ... and the daemon's vision thread how late it was with them.
+        pipeline = d.vision.pipeline
+        assert pipeline is not None
+        assert pipeline.delivery_gap_max_ms >= 0.9 * period_ms
+        assert 0.0 < pipeline.processing_max_ms <= pipeline.latency_max_ms
     finally:
         await d.stop()
 
