@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import re
 from collections.abc import AsyncIterator
 from pathlib import Path
+from typing import Any
 
 import httpx
 import pytest
@@ -40,6 +42,34 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     for item in items:
         if item.get_closest_marker("flaky") is None:
             item.add_marker(pytest.mark.flaky(reruns=1, only_rerun=FRESHNESS_FAULTS))
+
+
+# Why each rerun ran: the summary's RERUN line names only the test.
+_RERUN_CAUSES: list[str] = []
+
+
+def rerun_cause(text: str) -> str:
+    """The failure's line that a freshness pattern matched (the cause, with the lateness
+    the test printed beside it), or the last line."""
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    # pytest's "E   " lines are the error itself; the others quote the source.
+    errors = [ln[1:].strip() for ln in lines if ln.startswith("E ")]
+    for ln in errors + lines:
+        if any(re.search(p, ln) for p in FRESHNESS_FAULTS):
+            return ln[:400]
+    return (errors or lines or ["no message"])[-1][:400]
+
+
+def pytest_runtest_logreport(report: pytest.TestReport) -> None:
+    if report.outcome == "rerun":
+        _RERUN_CAUSES.append(f"{report.nodeid}: {rerun_cause(report.longreprtext)}")
+
+
+def pytest_terminal_summary(terminalreporter: Any) -> None:
+    if _RERUN_CAUSES:
+        terminalreporter.section("why each rerun ran")
+        for line in _RERUN_CAUSES:
+            terminalreporter.line(line)
 
 
 @pytest.fixture

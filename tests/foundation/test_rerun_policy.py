@@ -7,7 +7,7 @@ import re
 from types import SimpleNamespace
 from typing import Any
 
-from conftest import FRESHNESS_FAULTS  # tests/ is on sys.path: its conftest.py
+from conftest import FRESHNESS_FAULTS, rerun_cause  # tests/ is on sys.path: its conftest.py
 
 from needled.procedure.safety import FreshnessMonitor, LoopLagMonitor
 
@@ -43,3 +43,19 @@ def test_every_freshness_watchdogs_message_is_rerun_and_nothing_else() -> None:
         "AssertionError: 3.2 < 5.0",
     ]:
         assert not _rerun(other), other
+
+
+def test_a_rerun_is_summarised_by_the_error_line_that_matched() -> None:
+    report = (
+        "    async def test_x() -> None:\n"
+        '>       raise AssertionError("FAULT: camera: camera frame is 612 ms old")\n'
+        "E       AssertionError: FAULT: camera: camera frame is 612 ms old (lateness)\n"
+        "E       assert 'FAULT' == 'READY'\n"
+        "tests/x.py:3: AssertionError\n"
+    )
+    assert (
+        rerun_cause(report)
+        == "AssertionError: FAULT: camera: camera frame is 612 ms old (lateness)"
+    )
+    assert rerun_cause("E   something else\nE   assert 1 == 2\n") == "assert 1 == 2"
+    assert rerun_cause("") == "no message"
