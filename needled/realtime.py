@@ -47,7 +47,7 @@ def enter(
     global _granted
     before = Previous(os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
     try:
-        os.sched_setscheduler(0, os.SCHED_RR | os.SCHED_RESET_ON_FORK, os.sched_param(priority))
+        _round_robin(priority)
     except PermissionError:
         log.warning(
             f"real-time scheduling not permitted: the {what} runs at normal priority "
@@ -67,7 +67,12 @@ def control_thread() -> None:
     priority = _granted
     if priority is not None:
         with contextlib.suppress(PermissionError):  # granted to the loop, so not expected
-            os.sched_setscheduler(0, os.SCHED_RR | os.SCHED_RESET_ON_FORK, os.sched_param(priority))
+            _round_robin(priority)
+
+
+def _round_robin(priority: int) -> None:
+    """This thread to SCHED_RR at ``priority``, not inherited (see the module's note)."""
+    os.sched_setscheduler(0, os.SCHED_RR | os.SCHED_RESET_ON_FORK, os.sched_param(priority))
 
 
 def leave(previous: Previous | None) -> None:

@@ -12,6 +12,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +21,7 @@ from needled.daemon import Daemon
 from needled.motion.moves import MotionError
 from needled.procedure.errors import RequestError
 from needled.procedure.machine import LATCHED, State, WrongState
+from needled.vision.pipeline import VisionPipeline
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -85,27 +87,41 @@ async def why(d: Daemon) -> str:
 
 
 async def lateness(d: Daemon) -> str:
-    """How late the simulator's MCU clock and the daemon's loop ever ran: which of the two
-    stalled, when a freshness check tripped."""
-    host = f"daemon loop lag max {d.lag_probe.snapshot()['max_ms']:.0f} ms"
-    pipeline = d.vision.pipeline if d.vision is not None else None
-    if pipeline is not None:
-        host += (
-            f"; daemon vision: measurements up to {pipeline.delivery_gap_max_ms:.0f} ms apart, "
-            f"a frame processed in up to {pipeline.processing_max_ms:.0f} ms, "
-            f"handed over up to {pipeline.latency_max_ms:.0f} ms after exposure"
-        )
+    """How late the simulator's MCU clock and camera and the daemon's loop and vision thread
+    ever ran: which of them stalled, when a freshness check tripped."""
+    lag_ms = d.lag_probe.snapshot()["max_ms"]
+    vision = d.vision.pipeline if d.vision is not None else None
     if d.sim is None or d.sim.client is None:
-        return host
+        return describe_lateness(lag_ms, vision=vision)
     try:
         truth = await d.sim.client.truth()
     except Exception as exc:  # a diagnostic: never hide the failure it explains
-        return f"{host}; simulator truth unavailable: {exc}"
-    return (
-        f"{host}; simulated MCU clock gap max {truth['mcu_clock_gap_max_ms']:.0f} ms, "
-        f"{truth['mcu_clock_stalls']} stalls; simulated camera frame gap max "
-        f"{truth['camera_frame_gap_max_ms']:.0f} ms"
-    )
+        return f"{describe_lateness(lag_ms, vision=vision)}; simulator truth unavailable: {exc}"
+    return describe_lateness(lag_ms, truth, vision)
+
+
+def describe_lateness(
+    loop_lag_max_ms: float,
+    sim: Mapping[str, Any] | None = None,
+    vision: VisionPipeline | None = None,
+) -> str:
+    """The lateness figures in words. ``sim``: the simulator's (its truth, or the REST
+    truth's ``lateness`` block: a daemon in another process); ``vision``: the daemon's
+    vision pipeline, where it is at hand."""
+    out = f"daemon loop lag max {loop_lag_max_ms:.0f} ms"
+    if vision is not None:
+        out += (
+            f"; daemon vision: measurements up to {vision.delivery_gap_max_ms:.0f} ms apart, "
+            f"a frame processed in up to {vision.processing_max_ms:.0f} ms, "
+            f"handed over up to {vision.latency_max_ms:.0f} ms after exposure"
+        )
+    if sim is not None:
+        out += (
+            f"; simulated MCU clock gap max {sim['mcu_clock_gap_max_ms']:.0f} ms, "
+            f"{sim['mcu_clock_stalls']} stalls; simulated camera frame gap max "
+            f"{sim['camera_frame_gap_max_ms']:.0f} ms"
+        )
+    return out
 
 
 async def clear_procedure(d: Daemon, actor: str = "bench") -> None:

@@ -17,6 +17,7 @@ from typing import Any
 
 import httpx
 
+from needled.bench import simrun
 from needled.sim.paths import SimPaths
 
 REPO = Path(__file__).resolve().parents[2]
@@ -165,12 +166,8 @@ async def why(c: httpx.AsyncClient) -> str:
     what the rerun policy in tests/conftest.py reads)."""
     status = (await c.get("/api/v1/status")).json()
     late = (await c.get("/api/v1/sim/truth", headers=PLANNER)).json()["lateness"]
-    return (
-        f"{status['state']}: {status['fault_reason'] or 'no fault'} (daemon loop lag max "
-        f"{status['loop_lag']['max_ms']:.0f} ms; simulated MCU clock gap max "
-        f"{late['mcu_clock_gap_max_ms']:.0f} ms, camera frame gap max "
-        f"{late['camera_frame_gap_max_ms']:.0f} ms)"
-    )
+    lateness = simrun.describe_lateness(status["loop_lag"]["max_ms"], late)
+    return f"{status['state']}: {status['fault_reason'] or 'no fault'} ({lateness})"
 
 
 async def start_calibration(c: httpx.AsyncClient) -> None:

@@ -141,7 +141,7 @@ async def test_the_view_follows_ready_planned_positioned(
 
     await d.service.approve(plan.plan_id, "test")
     state = await simrun.wait_state(d, d.state, 60.0)
-    assert state == "POSITIONED", d.service.machine.latched_reason
+    assert state == "POSITIONED", await simrun.why(d)
     _positioned, moved = await _shot_until_changed(page, planned, floor)
     assert moved > floor, moved  # the robot moved in the view
     print(f"view changed: still {still:.5f}, planned {appeared:.4f}, positioned {moved:.4f}")

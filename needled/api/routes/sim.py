@@ -11,7 +11,7 @@ from fastapi import APIRouter, HTTPException, Request
 from pydantic import Field
 
 from needled.api.auth import Planner, Service
-from needled.api.schemas import ApiModel, TruthView, errors, unprocessable
+from needled.api.schemas import ApiModel, SimLateness, TruthView, errors, unprocessable
 
 router = APIRouter(prefix="/api/v1/sim", tags=["simulation"])
 
@@ -61,9 +61,7 @@ async def truth(request: Request, _: Planner) -> Any:
         },
         "motors": t["motors"],
         "needle_tip_mm": t["needle_tip_mm"],
-        "lateness": {
-            k: t[k] for k in ("mcu_clock_gap_max_ms", "mcu_clock_stalls", "camera_frame_gap_max_ms")
-        },
+        "lateness": {k: t[k] for k in SimLateness.model_fields},
     }
 
 
