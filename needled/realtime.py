@@ -20,6 +20,8 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import threading
+import time
 from dataclasses import dataclass
 
 log = logging.getLogger(__name__)
@@ -91,3 +93,80 @@ def reset_to_normal() -> None:
     a process started some other way at real-time priority (by hand, with chrt)."""
     if hasattr(os, "sched_getscheduler") and os.sched_getscheduler(0) != os.SCHED_OTHER:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
+@dataclass(frozen=True)
+class Sample:
+    """One reading of a thread's clocks (ns): wall (monotonic), on a CPU, and runnable but
+    waiting on a run queue."""
+
+    wall_ns: int
+    ran_ns: int
+    runnable_ns: int
+
+
+@dataclass(frozen=True)
+class Stall:
+    """Where a thread's wall time went between two samples (ms). What tells the causes of a
+    late tick apart: it ran (its own work, a garbage collection), it was runnable and got no
+    CPU (other threads of higher or equal priority, RT throttling, a hypervisor's steal of
+    the vCPU), or it was blocked (sleeping, an fsync, waiting for the GIL)."""
+
+    wall_ms: float
+    ran_ms: float
+    runnable_ms: float
+
+    @property
+    def blocked_ms(self) -> float:
+        return max(0.0, self.wall_ms - self.ran_ms - self.runnable_ms)
+
+    def describe(self) -> str:
+        return (
+            f"{self.wall_ms:.0f} ms: ran {self.ran_ms:.0f}, waited for a CPU "
+            f"{self.runnable_ms:.0f}, blocked {self.blocked_ms:.0f}"
+        )
+
+    def to_dict(self) -> dict[str, float]:
+        return {
+            "wall_ms": self.wall_ms,
+            "ran_ms": self.ran_ms,
+            "runnable_ms": self.runnable_ms,
+            "blocked_ms": self.blocked_ms,
+        }
+
+
+class ThreadClock:
+    """The calling thread's clocks, from the kernel's per-thread schedstat (on a CPU, and
+    waiting on a run queue; ~3 us a reading). Make it in the thread it measures. Where
+    /proc has no schedstat, the CPU time comes from the thread's own clock and the wait
+    reads 0 (it is then counted as blocked)."""
+
+    def __init__(self) -> None:
+        try:
+            path = f"/proc/self/task/{threading.get_native_id()}/schedstat"
+            self._fd: int | None = os.open(path, os.O_RDONLY)
+        except OSError:
+            self._fd = None
+
+    def sample(self) -> Sample:
+        wall_ns = time.monotonic_ns()
+        if self._fd is not None:
+            try:
+                ran, runnable = os.pread(self._fd, 96, 0).split()[:2]
+                return Sample(wall_ns, int(ran), int(runnable))
+            except (OSError, ValueError):
+                pass
+        return Sample(wall_ns, time.thread_time_ns(), 0)
+
+    def close(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+
+    @staticmethod
+    def between(before: Sample, after: Sample) -> Stall:
+        return Stall(
+            wall_ms=(after.wall_ns - before.wall_ns) / 1e6,
+            ran_ms=(after.ran_ns - before.ran_ns) / 1e6,
+            runnable_ms=(after.runnable_ns - before.runnable_ns) / 1e6,
+        )

@@ -179,6 +179,9 @@ class SimLateness(ApiModel):
 
     mcu_clock_gap_max_ms: float
     mcu_clock_stalls: int
+    # The longest stall, in parts (ms): wall_ms, ran_ms, runnable_ms (waited for a CPU),
+    # blocked_ms (an fsync, the GIL, sleeping). None: no tick was ever late past 50 ms.
+    mcu_clock_worst_stall: dict[str, float] | None
     camera_frame_gap_max_ms: float
 
 

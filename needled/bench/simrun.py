@@ -16,7 +16,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from needled import config
+from needled import config, realtime
 from needled.daemon import Daemon
 from needled.motion.moves import MotionError
 from needled.procedure.errors import RequestError
@@ -118,9 +118,16 @@ def describe_lateness(
     if sim is not None:
         out += (
             f"; simulated MCU clock gap max {sim['mcu_clock_gap_max_ms']:.0f} ms, "
-            f"{sim['mcu_clock_stalls']} stalls; simulated camera frame gap max "
-            f"{sim['camera_frame_gap_max_ms']:.0f} ms"
+            f"{sim['mcu_clock_stalls']} stalls"
         )
+        worst = sim.get("mcu_clock_worst_stall")
+        if worst:
+            out += (
+                " (the worst "
+                + realtime.Stall(worst["wall_ms"], worst["ran_ms"], worst["runnable_ms"]).describe()
+                + ")"
+            )
+        out += f"; simulated camera frame gap max {sim['camera_frame_gap_max_ms']:.0f} ms"
     return out
 
 

@@ -24,6 +24,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from needled import realtime
 from needled.motion import protocol_table as T
 from needled.sim.faults import ByteFaults
 from needled.sim.mcu_logic import McuLogic
@@ -115,6 +116,9 @@ class SimMcu:
         # timeout on the host is told apart by (the simulator stalled, or the host did).
         self.clock_gap_max_ms = 0.0
         self.clock_stalls = 0
+        # The longest stall's anatomy: whether this clock ran, waited for a CPU or was
+        # blocked (an fsync, the GIL) meanwhile: the cause, not only the size.
+        self.worst_stall: realtime.Stall | None = None
 
     # --- lifecycle ------------------------------------------------------------------
     async def start(self, *, pty: bool = True) -> None:
@@ -257,13 +261,22 @@ class SimMcu:
 
     async def _run(self) -> None:
         loop = asyncio.get_running_loop()
+        clock = realtime.ThreadClock()
         before = loop.time()
-        while True:
-            await asyncio.sleep(_TICK_S)
-            now = loop.time()
-            gap_ms = (now - before) * 1000.0
-            before = now
-            self.clock_gap_max_ms = max(self.clock_gap_max_ms, gap_ms)
-            if gap_ms > _STALL_MS:
-                self.clock_stalls += 1
-            self._advance(now)
+        sampled = clock.sample()
+        try:
+            while True:
+                await asyncio.sleep(_TICK_S)
+                now = loop.time()
+                sample = clock.sample()
+                gap_ms = (now - before) * 1000.0
+                self.clock_gap_max_ms = max(self.clock_gap_max_ms, gap_ms)
+                if gap_ms > _STALL_MS:
+                    self.clock_stalls += 1
+                    stall = clock.between(sampled, sample)
+                    if self.worst_stall is None or stall.wall_ms > self.worst_stall.wall_ms:
+                        self.worst_stall = stall
+                before, sampled = now, sample
+                self._advance(now)
+        finally:
+            clock.close()

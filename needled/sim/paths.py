@@ -12,9 +12,12 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+from needled import realtime
 
 SHM_DIR = Path("/dev/shm") if Path("/dev/shm").is_dir() else Path("/tmp")
 
@@ -70,3 +73,52 @@ def write_atomic(path: Path, text: str) -> None:
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
+
+
+class BackgroundWriter:
+    """Replaces one file whole (:func:`write_atomic`) from a thread of its own, newest text
+        first: the simulated MCU's clock runs on the loop that saves its world, and an fsync on
+        a busy disk must not hold a tick (a real MCU never waits on the PC's disk). The thread
+        runs at normal priority, started by ``start`` (after any fork: a thread does not survive
+    one). ``close`` writes what is still pending and waits for it."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.failure: str | None = None  # why the last write failed; None once one succeeds
+        self._pending: str | None = None
+        self._closed = False
+        self._wake = threading.Condition()
+        self._thread = threading.Thread(target=self._run, name="needled-sim-save", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def submit(self, text: str) -> None:
+        with self._wake:
+            self._pending = text
+            self._wake.notify()
+
+    def close(self) -> None:
+        with self._wake:
+            self._closed = True
+            self._wake.notify()
+        if self._thread.is_alive():
+            self._thread.join()
+        elif self._pending is not None:  # never started: write here
+            write_atomic(self.path, self._pending)
+            self._pending = None
+
+    def _run(self) -> None:
+        realtime.reset_to_normal()
+        while True:
+            with self._wake:
+                while self._pending is None and not self._closed:
+                    self._wake.wait()
+                text, self._pending = self._pending, None
+                if text is None:
+                    return  # closed, nothing left to write
+            try:
+                write_atomic(self.path, text)
+                self.failure = None
+            except OSError as exc:
+                self.failure = f"{self.path}: {exc}"

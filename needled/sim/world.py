@@ -38,7 +38,7 @@ from needled.sim.control import ControlServer, SimError
 from needled.sim.mcu import SimMcu
 from needled.sim.motors import SimMotors
 from needled.sim.needle import SimNeedle
-from needled.sim.paths import SimPaths, write_atomic
+from needled.sim.paths import BackgroundWriter, SimPaths, write_atomic
 
 log = logging.getLogger("needled.sim")
 
@@ -136,6 +136,7 @@ class SimWorld:
         self._done = asyncio.Event()
         self._started_s = time.monotonic()
         self._saved = ""
+        self._saver = BackgroundWriter(self.paths.world)
 
     # ----------------------------------------------------------------- lifecycle
     async def run(self) -> None:
@@ -143,6 +144,7 @@ class SimWorld:
             # First: forked before the loop holds signals, a pty or a socket, and at the
             # process's normal priority, before the clock's rises.
             self.camera.start()
+        self._saver.start()
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, self._done.set)
@@ -202,6 +204,9 @@ class SimWorld:
             await self.mcu.stop()
             realtime.leave(sched)
             self._save()
+            self._saver.close()
+            if self._saver.failure is not None:
+                log.error("world not saved", extra={"error": self._saver.failure})
             for p in (self.paths.endpoint, self.paths.tty):
                 with contextlib.suppress(FileNotFoundError):
                     p.unlink()
@@ -248,7 +253,7 @@ class SimWorld:
             }
         )
         if text != self._saved:
-            write_atomic(self.paths.world, text)
+            self._saver.submit(text)
             self._saved = text
 
     def _restore(self) -> bool:
@@ -302,6 +307,9 @@ class SimWorld:
             "needle_tip_mm": self.needle_tip_mm,
             "mcu_clock_gap_max_ms": self.mcu.clock_gap_max_ms,
             "mcu_clock_stalls": self.mcu.clock_stalls,
+            "mcu_clock_worst_stall": (
+                self.mcu.worst_stall.to_dict() if self.mcu.worst_stall is not None else None
+            ),
             "camera_frame_gap_max_ms": self.camera.frame_gap_max_ms if self.camera else 0.0,
         }
 

@@ -7,6 +7,7 @@ import os
 import subprocess
 import sys
 import threading
+import time
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 
@@ -87,3 +88,22 @@ def test_a_nested_grant_left_restores_the_outer_one(granted: None) -> None:
     realtime.leave(inner)
     assert os.sched_getparam(0).sched_priority == PRIORITY
     assert _in_thread(realtime.control_thread) == (os.SCHED_RR, PRIORITY)
+
+
+def test_a_thread_clock_tells_running_from_blocked() -> None:
+    clock = realtime.ThreadClock()
+    try:
+        start = clock.sample()
+        time.sleep(0.2)
+        slept = clock.between(start, clock.sample())
+        assert slept.wall_ms >= 200.0 and slept.blocked_ms >= 150.0 and slept.ran_ms < 50.0
+        start = clock.sample()
+        until = time.monotonic() + 0.2
+        while time.monotonic() < until:
+            pass
+        busy = clock.between(start, clock.sample())
+        assert busy.wall_ms >= 200.0 and busy.ran_ms + busy.runnable_ms >= 150.0
+        assert busy.blocked_ms < 50.0
+        assert set(busy.to_dict()) == {"wall_ms", "ran_ms", "runnable_ms", "blocked_ms"}
+    finally:
+        clock.close()

@@ -14,10 +14,11 @@ pytestmark = [pytest.mark.slow, pytest.mark.timeout(240)]
 def test_target_bench_prints_the_issue_figures(capsys: pytest.CaptureFixture[str]) -> None:
     # The nominal row only: the learned one (camera calibration + identification, ~3 min a
     # robot) is the bench's to run.
-    assert (
-        targets.main(["--json", "--repetitions", "1", "--targets", "1", "--rows", "nominal"]) == 0
-    )
+    rc = targets.main(["--json", "--repetitions", "1", "--targets", "1", "--rows", "nominal"])
     out = json.loads(capsys.readouterr().out)
+    # The bench's own failures (each with its cause) are the message: what the rerun
+    # policy reads (a freshness fault is rerun once), and what a red run shows first.
+    assert rc == 0, out.get("failures", out)
     assert out["targets"] == 1 and out["repetitions"] == 1
     assert len(out["per_target"]) == 1
     failed = out["positioning_failures"] + out["calibration_failures"] + out["faults"]
@@ -43,8 +44,9 @@ def test_target_bench_prints_the_issue_figures(capsys: pytest.CaptureFixture[str
 
 
 def test_calibration_bench_prints_the_issue_figures(capsys: pytest.CaptureFixture[str]) -> None:
-    assert calibration.main(["--json", "--runs", "1", "--rows", "nominal"]) == 0
+    rc = calibration.main(["--json", "--runs", "1", "--rows", "nominal"])
     out = json.loads(capsys.readouterr().out)
+    assert rc == 0, out.get("failures", out)
     assert out["runs"] == 1 and out["failures"] == []
     # The as-built robot taken as its URDF: its markers' and links' errors are in the zeros
     # (a millimetre or two); gross failures (a step count off by tens) are not.

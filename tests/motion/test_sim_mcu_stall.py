@@ -59,3 +59,32 @@ async def test_a_stalled_simulator_does_not_fault_a_host_that_kept_beating() -> 
         host.done.set()
         host.join(2)
         await mcu.stop()
+
+
+@pytest.mark.asyncio
+async def test_a_stall_says_where_the_clock_s_time_went() -> None:
+    """A late tick's anatomy, from the kernel's own accounting: blocked (the loop's thread
+    slept in a call, as an fsync holds it) is told apart from running (its own work)."""
+    mcu = sim_mcu()
+    await mcu.start(pty=False)
+    try:
+        await asyncio.sleep(0.05)
+        assert mcu.worst_stall is None and mcu.clock_stalls == 0
+        time.sleep(0.3)  # noqa: ASYNC251 - a blocking call on the clock's loop is the case
+        await asyncio.sleep(0.05)
+        blocked = mcu.worst_stall
+        assert blocked is not None and mcu.clock_stalls == 1
+        assert blocked.wall_ms >= 300.0 and blocked.blocked_ms >= 250.0, blocked
+        assert blocked.ran_ms < 50.0, blocked
+        # Busy in its own work for longer: the worst stall is now one that ran.
+        until = time.monotonic() + 0.45
+        while time.monotonic() < until:  # the loop's own work (a tick that ran late)
+            pass
+        await asyncio.sleep(0.05)
+        busy = mcu.worst_stall
+        assert busy is not None and mcu.clock_stalls == 2
+        assert busy.wall_ms >= 450.0 and busy.ran_ms + busy.runnable_ms >= 400.0, busy
+        assert busy.blocked_ms < 50.0, busy
+        assert "ran " in busy.describe() and "blocked" in busy.describe()
+    finally:
+        await mcu.stop()
