@@ -50,6 +50,13 @@ async def _until_uncalibrated(page: Page, d: Daemon) -> None:
         ) from None
 
 
+async def _fixed(page: Page, value: float, digits: int) -> str:
+    """``value`` as the panel writes it (JavaScript's toFixed): it rounds a tie such as
+    135.25 up where Python's format rounds it to even (135.2), so the browser formats the
+    expected text too."""
+    return str(await page.evaluate("([v, n]) => v.toFixed(n)", [value, digits]))
+
+
 async def _sign_in(page: Page, token: str) -> None:
     await page.fill("#token", token)
     await page.click("#login-form button")
@@ -204,8 +211,11 @@ async def test_clinician_calibrates_plans_approves_and_sees_guidance(
     assert d.service.plan is not None
     pic = await d.service.plan_picture(d.service.plan.plan_id)
     assert len(pic["workspace_at_depth_mm"]) >= 3
-    assert await p.text_content("#plan-tilt") == f"{pic['tilt_from_vertical_deg']:.1f}°"
-    assert await p.text_content("#plan-depth") == f"{pic['depth_mm']:.1f} mm"
+    assert (
+        await p.text_content("#plan-tilt")
+        == f"{await _fixed(p, pic['tilt_from_vertical_deg'], 1)}°"
+    )
+    assert await p.text_content("#plan-depth") == f"{await _fixed(p, pic['depth_mm'], 1)} mm"
     assert (await p.text_content("#plan-time") or "").startswith("about ")
     # The target lies inside the workspace drawn at its depth.
     inside = await p.evaluate(
@@ -228,13 +238,14 @@ async def test_clinician_calibrates_plans_approves_and_sees_guidance(
     await p.wait_for_function("document.querySelector('#push').textContent.endsWith('mm')")
     assert d.service.plan is not None
     guidance = d.service.guidance()
-    assert await p.text_content("#push") == f"{guidance['push_from_top_guide_mm']:.1f} mm"
+    push = await _fixed(p, guidance["push_from_top_guide_mm"], 1)
+    assert await p.text_content("#push") == f"{push} mm"
     tip_error = guidance["predicted_tip_error_mm"]
-    assert await p.text_content("#tip-error") == f"{tip_error:.2f} mm"
+    assert await p.text_content("#tip-error") == f"{await _fixed(p, tip_error, 2)} mm"
     bound = guidance["tip_error_bound_95_mm"]
     assert bound > tip_error  # the play in the guides and the hand are in it
     shown = await p.text_content("#tip-bound") or ""
-    assert shown.startswith(f"within {bound:.1f} mm") and "guide play" in shown
+    assert shown.startswith(f"within {await _fixed(p, bound, 1)} mm") and "guide play" in shown
     # The annotated camera stream is live in the panel.
     await p.wait_for_function("document.querySelector('#camera').naturalWidth > 0")
     # Insertion confirmed: the panel shows its result as journaled, the simulator's truth
