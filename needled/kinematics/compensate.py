@@ -59,6 +59,9 @@ class CompensatedPlanner:
         pm = actual.model
         self._fids = [pm.getFrameId(f) for f in (TOP_GUIDE, BOTTOM_GUIDE, TIP_1, TIP_2)]
         self._free = [p for p in FREE if p in actual.joints]
+        # The last settling (its joints, its result): each round of a plan settles the same
+        # joints twice (the plan re-evaluated, then the line it holds).
+        self._last_closed: tuple[tuple[tuple[str, float], ...], dict[str, float]] | None = None
 
     # ------------------------------------------------------------------ the identified model
     def _frames_mm(self, joints: dict[str, float]) -> list[Vec]:
@@ -71,6 +74,14 @@ class CompensatedPlanner:
         settles on the identified robot: through both guide holes, each chain's needle slide
         along it as far as the parts' play allows (a turned joint can leave the chains'
         planes apart by a few mrad; 1 mrad weighs as 0.01 mm)."""
+        key = tuple(sorted(joints.items()))
+        if self._last_closed is not None and self._last_closed[0] == key:
+            return dict(self._last_closed[1])
+        closed = self._settle(joints)
+        self._last_closed = (key, closed)
+        return dict(closed)
+
+    def _settle(self, joints: dict[str, float]) -> dict[str, float]:
         names = self._free
         lo = [self.actual.joints[n].lower for n in names]
         hi = [self.actual.joints[n].upper for n in names]
@@ -92,8 +103,10 @@ class CompensatedPlanner:
             twist = (a2 * b3 - a3 * b2, a3 * b1 - a1 * b3, a1 * b2 - a2 * b1)
             return np.concatenate([gap - (gap @ d1) * d1, np.multiply(twist, 10.0)])
 
-        fit = least_squares(residual, x0, bounds=(lo, hi), xtol=1e-12, ftol=1e-12)
-        return {**joints, **{n: float(v) for n, v in zip(names, fit.x, strict=True)}}
+        x = _gauss_newton(residual, x0, np.asarray(lo), np.asarray(hi))
+        if x is None:  # a limit binds, or no convergence: the bounded solver decides
+            x = least_squares(residual, x0, bounds=(lo, hi), xtol=1e-12, ftol=1e-12).x
+        return {**joints, **{n: float(v) for n, v in zip(names, x, strict=True)}}
 
     def guides_mm(self, joints: dict[str, float]) -> tuple[Vec, Vec]:
         """Top and bottom guide (robot frame, mm) of the identified robot at ``joints``
@@ -217,6 +230,39 @@ class CompensatedPlanner:
         if not held.reachable or held.tip_error_mm >= searched.tip_error_mm:
             return searched
         return held
+
+
+# The settling fit's own solver: Gauss-Newton on a forward-difference Jacobian (scipy's
+# step), in a few hundred microseconds where least_squares' trust region took ~3 ms for the
+# same fit (a plan settles its needle 5-15 times). Converged when a step is below this (rad
+# or m: a tenth of a nanometre; its steps fall 6e-3, 3e-7, 2e-11, then round-off at 1e-12).
+_GN_STEP_TOL = 1e-10
+_GN_ITERATIONS = 12
+_FD_STEP = float(np.sqrt(np.finfo(float).eps))
+
+
+def _gauss_newton(residual: Callable[[Vec], Vec], x0: Vec, lo: Vec, hi: Vec) -> Vec | None:
+    """The least-squares minimum of ``residual`` from ``x0`` if it lies strictly inside
+    ``lo``-``hi`` and Gauss-Newton reaches it; None otherwise (the caller's bounded solver
+    then decides: an active limit is its case, not this one's)."""
+    x = np.array(x0, dtype=np.float64)
+    jac = np.empty((0, 0))
+    for _ in range(_GN_ITERATIONS):
+        r = residual(x)
+        if jac.shape != (r.size, x.size):
+            jac = np.empty((r.size, x.size))
+        for k in range(x.size):
+            h = _FD_STEP * max(1.0, abs(float(x[k])))
+            xh = x.copy()
+            xh[k] += h
+            jac[:, k] = (residual(xh) - r) / h
+        step = np.linalg.lstsq(jac, -r, rcond=None)[0]
+        x = x + step
+        if np.any(x <= lo) or np.any(x >= hi) or not np.all(np.isfinite(x)):
+            return None
+        if float(np.linalg.norm(step)) <= _GN_STEP_TOL:
+            return x
+    return None
 
 
 def _point(p: Vec) -> PointMm:

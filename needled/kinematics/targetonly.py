@@ -20,11 +20,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.optimize import minimize_scalar
 
 from needled.kinematics.ik import ClosedFormIK, IkResult, LimitViolation, PointMm
 
 _GRID = 721
+_ZOOM, _ZOOM_LEVELS = 20, 8
 _MAX_COLLISION_RETRIES = 400  # ≈ 20 µs each (FK + collision)
 
 
@@ -150,18 +150,8 @@ class TargetOnlyPlanner:
         step = float(psi[1] - psi[0])
         p0 = float(psi[order[0]])
 
-        def f(p: float) -> float:
-            _, c = self._costs(t, np.array([p]), current, rule)
-            # The bounded search needs finite values: infeasible = a large penalty.
-            return float(min(c[0], 1e9)) if c is not None else 1e9
-
-        res = minimize_scalar(
-            f,
-            bounds=(max(plo, p0 - step), min(phi, p0 + step)),
-            method="bounded",
-            options={"xatol": 1e-10},
-        )
-        p_best = float(res.x) if res.fun <= cost[order[0]] else p0
+        p_best, c_best = self._refine(t, p0, float(cost[order[0]]), step, plo, phi, current, rule)
+        p_best = p_best if c_best <= cost[order[0]] else p0
         tb, _ = self._costs(t, np.array([p_best]), current, rule)
         r = self._try(t, p_best, float(tb[0]), current)
         if r.reachable:
@@ -180,6 +170,34 @@ class TargetOnlyPlanner:
             if r.reachable:
                 return r
         return IkResult(False, "no collision-free line through the target: " + first_reason)
+
+    def _refine(
+        self,
+        t: tuple[float, float, float],
+        p0: float,
+        c0: float,
+        step: float,
+        plo: float,
+        phi: float,
+        current: dict[str, float] | None,
+        rule: str,
+    ) -> tuple[float, float]:
+        """The grid's best ``psi`` refined within a grid step each side: a finer grid around
+        the best point, zoomed ``_ZOOM`` times over ``_ZOOM_LEVELS`` levels (to ~1e-11 rad),
+        each level one vectorised cost evaluation. (A bounded scalar search took ~25 calls
+        of one point each, most of a target-only plan's time; the cost is piecewise smooth
+        with kinks at limits, where a grid is no worse a bracket than Brent's.)"""
+        best_p, best_c, half = p0, c0, step
+        for _ in range(_ZOOM_LEVELS):
+            ps = np.linspace(max(plo, best_p - half), min(phi, best_p + half), 2 * _ZOOM + 1)
+            _, cs = self._costs(t, ps, current, rule)
+            if cs is None:
+                break
+            k = int(np.argmin(cs))
+            if cs[k] <= best_c:
+                best_p, best_c = float(ps[k]), float(cs[k])
+            half /= _ZOOM
+        return best_p, best_c
 
     def _try(
         self,

@@ -9,6 +9,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
+from needled.kinematics import compensate
 from needled.kinematics.compensate import CompensatedPlanner
 from needled.kinematics.identified import (
     Identification,
@@ -132,3 +133,37 @@ def test_an_implausible_origin_rotation_is_refused(tmp_path: Path) -> None:
     bad.save(path)
     with pytest.raises(IdentificationFileError, match="origin rotation of Joint_0"):
         Identification.load(path, DEFAULT_URDF)
+
+
+def test_the_needle_settles_where_the_bounded_solver_would(
+    identified: Kinematics, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The settling fit's Gauss-Newton (the fast path) lands where scipy's bounded
+    least_squares does, on random joints; where a passive limit binds it hands over."""
+    planner = identified.planner
+    assert isinstance(planner, CompensatedPlanner)
+    rng = np.random.default_rng(11)
+    samples = [
+        {
+            "Joint_0": rng.uniform(-0.3, 0.3),
+            "Joint_1_1": rng.uniform(-0.01, 0.01),
+            "Joint_1_2": rng.uniform(-0.01, 0.01),
+            "Joint_3_1": rng.uniform(-0.005, 0.005),
+            "Joint_2_1": 0.0,
+            "Joint_2_2": 0.0,
+            "Joint_3_2": 0.0,
+        }
+        for _ in range(15)
+    ]
+    ours = [planner._settle(j) for j in samples]
+    with monkeypatch.context() as m:
+        m.setattr(compensate, "_gauss_newton", lambda *a: None)  # the bounded solver only
+        theirs = [planner._settle(j) for j in samples]
+    for a, b in zip(ours, theirs, strict=True):
+        for name in planner._free:
+            assert a[name] == pytest.approx(b[name], abs=1e-9), name
+    # A minimum outside the limits: Gauss-Newton declines, the bounded solver decides.
+    lo, hi = np.array([-1.0, -1.0]), np.array([1.0, 1.0])
+    assert compensate._gauss_newton(lambda x: x - 2.0, np.zeros(2), lo, hi) is None
+    inside = compensate._gauss_newton(lambda x: x - 0.5, np.zeros(2), lo, hi)
+    assert inside is not None and np.allclose(inside, 0.5)

@@ -182,3 +182,44 @@ def test_calibrated_zero_is_fractional_and_limits_stay_inside_the_urdf(model: Ro
         sm.calibrated({1: float("nan")})
     with pytest.raises(KeyError):
         sm.calibrated({9: 0.0})
+
+
+@pytest.mark.parametrize("rule", ["least_motion", "least_tilt"])
+def test_the_refined_platform_angle_is_as_good_as_a_bounded_scalar_search(
+    ik: ClosedFormIK, rule: str
+) -> None:
+    """The grid zoom that replaced scipy's bounded Brent search (one vectorised cost per
+    level instead of ~25 one-point calls) finds a cost no worse than Brent's, on random
+    targets, from a current pose that makes the cost kinked (least motion)."""
+    from scipy.optimize import minimize_scalar
+
+    tp = TargetOnlyPlanner(ik)
+    rng = np.random.default_rng(3)
+    current = {"Joint_0": 0.2, "Joint_1_1": 0.004, "Joint_1_2": -0.006}
+    psi = tp.psi_grid
+    step = float(psi[1] - psi[0])
+    compared = 0
+    for _ in range(30):
+        t = (rng.uniform(-0.035, 0.03), rng.uniform(-0.015, 0.015), rng.uniform(-0.07, -0.02))
+        _, cost = tp._costs(t, psi, current, rule)
+        if cost is None or not np.isfinite(cost).any():
+            continue
+        k = int(np.argmin(cost))
+        p0, lo, hi = float(psi[k]), float(psi.min()), float(psi.max())
+
+        def f(p: float, t: tuple[float, float, float] = t) -> float:
+            _, c = tp._costs(t, np.array([p]), current, rule)
+            return float(min(c[0], 1e9)) if c is not None else 1e9
+
+        brent = minimize_scalar(
+            f,
+            bounds=(max(lo, p0 - step), min(hi, p0 + step)),
+            method="bounded",
+            options={"xatol": 1e-10},
+        )
+        p, c = tp._refine(t, p0, float(cost[k]), step, lo, hi, current, rule)
+        assert abs(p - p0) <= step + 1e-12
+        assert c <= min(float(brent.fun), float(cost[k])) + 1e-9, (t, p, brent.x)
+        assert c == pytest.approx(f(p), abs=1e-12)  # the cost it says is the cost there
+        compared += 1
+    assert compared >= 20
