@@ -33,6 +33,7 @@ WARMUP = 5
 async def _planner(spec: dict[str, Any]) -> dict[str, Any]:
     rng = random.Random(spec["seed"])
     latency_ms: list[float] = []
+    server_ms: list[float] = []
     kinds: list[str] = []
     reachable = 0
     errors: list[str] = []
@@ -51,6 +52,9 @@ async def _planner(spec: dict[str, Any]) -> dict[str, Any]:
             plan = r.json()
             if k >= WARMUP:
                 latency_ms.append(elapsed_ms)
+                server = _server_ms(r.headers.get("server-timing", ""))
+                if server is not None:
+                    server_ms.append(server)
                 kinds.append("line" if "entry_mm" in body else "target_only")
                 reachable += bool(plan["reachable"])
             if plan["reachable"]:
@@ -58,7 +62,21 @@ async def _planner(spec: dict[str, Any]) -> dict[str, Any]:
                 if rc.status_code != 200:
                     errors.append(f"cancel {k}: {rc.status_code} {rc.text[:160]}")
                     break  # the daemon is not READY: the next plan would be refused
-    return {"latency_ms": latency_ms, "kinds": kinds, "reachable": reachable, "errors": errors}
+    return {
+        "latency_ms": latency_ms,
+        "server_ms": server_ms,
+        "kinds": kinds,
+        "reachable": reachable,
+        "errors": errors,
+    }
+
+
+def _server_ms(header: str) -> float | None:
+    """The daemon's own time from its ``Server-Timing: plan;dur=<ms>`` header (None if none)."""
+    for part in header.split(";"):
+        if part.strip().startswith("dur="):
+            return float(part.strip()[4:])
+    return None
 
 
 def _figures(lat: list[float]) -> dict[str, Any]:
@@ -95,6 +113,10 @@ async def _row(cfg: Any, seed: int, requests: int) -> dict[str, Any]:
             k: _figures([x for x, kk in zip(lat, kinds, strict=True) if kk == k])
             for k in ("line", "target_only")
         },
+        # The same requests as the daemon timed them (its Server-Timing header): what the
+        # client's latency holds beyond it is the loopback and the client process waiting
+        # for a CPU (here beside the simulator's camera renderer, on the cart hardware).
+        "server_ms": _figures(res["server_ms"]),
         "loop_lag_p99_ms": round(simrun.pct(lag.samples_ms, 99), 2),
         "failures": res["errors"][:10],
         "faults": simrun.fault_reasons(cfg.journal.path),

@@ -40,6 +40,10 @@ def test_planning_bench_times_rest_submissions(
     assert 0 < row["reachable"] <= 12  # targets in and around the workspace
     lat = row["latency_ms"]
     assert 0 < lat["p50"] <= lat["p99"] <= lat["max"]
+    # The daemon's own share, from its Server-Timing header on every request: never more
+    # than what the client waited.
+    server = row["server_ms"]
+    assert server["n"] == 12 and 0 < server["p50"] <= lat["p50"] and server["max"] <= lat["max"]
     assert out["error_model"]["sim_build"]
 
 

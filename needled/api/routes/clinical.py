@@ -6,10 +6,11 @@ procedure's state (409 naming the state) and role (403), and changes nothing whe
 
 from __future__ import annotations
 
+import time
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from fastapi import APIRouter, Path, Request
+from fastapi import APIRouter, Path, Request, Response
 from pydantic import Field
 
 from needled.api.auth import Clinician, Planner
@@ -98,12 +99,18 @@ async def get_calibration(request: Request, _: Planner) -> CalibrationView:
 
 
 @router.post("/targets", response_model=PlanView, responses=errors(401, 409))
-async def submit_target(request: Request, body: TargetRequest, principal: Planner) -> Any:
+async def submit_target(
+    request: Request, response: Response, body: TargetRequest, principal: Planner
+) -> Any:
     """Plan a needle line to a target. Reachable → PLANNED, awaiting the clinician's
-    approval; unreachable → the reason, and nothing changes."""
+    approval; unreachable → the reason, and nothing changes. The ``Server-Timing`` header
+    says how long the daemon took (``plan;dur=`` ms: planning, the clearance check and the
+    journal's commits), apart from the network and the client's own scheduling."""
+    t0 = time.perf_counter()
     plan = await _service(request).submit_target(
         body.frame, body.target_mm, body.entry_mm, body.rule, principal.role
     )
+    response.headers["Server-Timing"] = f"plan;dur={(time.perf_counter() - t0) * 1000.0:.2f}"
     return plan.as_dict()
 
 
