@@ -66,6 +66,8 @@ class StopBench:
         self.watch_s = watch_s
         self.client = httpx.AsyncClient(base_url=f"http://127.0.0.1:{d.api.port}", timeout=10)
         self._cmd_id = 0
+        # Approvals refused for a stale camera and pressed again (see _approve).
+        self.stale_camera_refusals = 0
 
     @property
     def sim(self) -> SimClient:
@@ -186,7 +188,7 @@ class StopBench:
             now = svc.controller.reported_steps or {}
             longest = max(abs(s - now.get(c, s)) for c, s in plan.step_plan.steps.items())
             if MOVE_STEPS[0] <= longest <= MOVE_STEPS[1]:
-                await svc.approve(plan.plan_id, "bench")
+                await self._approve(plan.plan_id)
                 return
             if longest >= MOVE_STEPS[0] and (fallback is None or longest < fallback[0]):
                 fallback = (longest, target)
@@ -194,7 +196,27 @@ class StopBench:
             raise RuntimeError(f"no reachable target {MOVE_STEPS[0]} steps away in 50 draws")
         # None in range: the shortest move of at least the minimum.
         plan = await svc.submit_target("robot", fallback[1], None, "least_motion", "bench")
-        await svc.approve(plan.plan_id, "bench")
+        await self._approve(plan.plan_id)
+
+    async def _approve(self, plan_id: str) -> None:
+        """Approve as a clinician would: refused while the camera's last frame is too old to
+        start a move on (seen 519-527 ms in full suites, between trials), pressed again
+        for up to 5 s; any other refusal, or a camera still stale, is the trial's failure.
+        The refusal is counted (``stale_camera_refusals``)."""
+        svc = self.d.service
+        try:
+            async with asyncio.timeout(5.0):
+                while True:
+                    try:
+                        await svc.approve(plan_id, "bench")
+                        return
+                    except RequestError as exc:
+                        if "camera" not in str(exc):
+                            raise
+                        self.stale_camera_refusals += 1
+                        await asyncio.sleep(0.1)
+        except TimeoutError:
+            await svc.approve(plan_id, "bench")  # the refusal itself, with its reason
 
     async def ready_for(self, state: State) -> None:
         """Bring the daemon to where ``state`` can start: reset, release the e-stop,
@@ -366,6 +388,7 @@ async def run(trials: int, seed: int, watch_s: float, baseline_every: int = 10) 
             "steps_after_stop": sum(t.steps_after_stop or 0 for t in baselines),
         },
         "moments_missed": missed,
+        "stale_camera_refusals": bench.stale_camera_refusals,
         "watch_s": watch_s,
         "failures": failures,
         "duration_s": round(time.monotonic() - started, 1),
