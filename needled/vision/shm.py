@@ -19,10 +19,12 @@ Layout (little-endian)::
 from __future__ import annotations
 
 import contextlib
+import itertools
 import mmap
 import os
 import struct
 import time
+from collections import deque
 from pathlib import Path
 from typing import Any
 
@@ -41,6 +43,12 @@ _SLOT_HEAD = struct.Struct("<qqd8x")
 _LATEST_OFFSET = struct.calcsize("<6I5d")
 # How often a reader looks for the next frame: well under a frame period, cheap (one read).
 _POLL_S = 0.001
+# The reader sleeps until this long before the next frame is due, then polls: a frame
+# period of 1 ms polls (~600 wake-ups a second at 30 fps, each taking the GIL from the
+# daemon's loop) became ~4. Due = the last frame's exposure + the writer's period + its
+# least exposure-to-ring delay, from the last ``_SCHEDULE_FRAMES`` frames.
+_EARLY_S = 0.003
+_SCHEDULE_FRAMES = 16
 
 
 def slot_bytes(width_px: int, height_px: int) -> int:
@@ -133,6 +141,9 @@ class ShmSource(FrameSource):
         self._w = self._h = 0
         self._unit_mm = 1.0
         self._last_seq = -1
+        # (seq, exposure, seen) of the latest frames taken, on the monotonic clock the
+        # writer stamps.
+        self._seen: deque[tuple[int, float, float]] = deque(maxlen=_SCHEDULE_FRAMES)
 
     def open(self) -> None:
         try:
@@ -156,6 +167,7 @@ class ShmSource(FrameSource):
         self.intrinsics = Intrinsics(w, h, fx, fy, cx, cy, (k1, k2, p1, p2, k3))
         # Start at the newest frame, as a camera that was just opened does.
         self._last_seq = latest - 1 if latest >= 0 else -1
+        self._seen.clear()
 
     def read(self, timeout_s: float) -> Frame | None:
         mm = self._mm
@@ -163,17 +175,43 @@ class ShmSource(FrameSource):
             raise CameraError("camera not open")
         if mm.closed:
             raise CameraError("camera closed")
-        deadline = time.monotonic() + timeout_s
+        now = time.monotonic()
+        deadline = now + timeout_s
+        due = self.next_due_s()
+        first = True
         while True:
             (latest,) = struct.unpack_from("<q", mm, _LATEST_OFFSET)
             if latest > self._last_seq:
                 frame = self._copy(mm, latest)
                 if frame is not None:
                     self._last_seq = latest
+                    self._seen.append((latest, frame.capture_s, time.monotonic()))
                     return frame
-            if time.monotonic() >= deadline:
+            now = time.monotonic()
+            if now >= deadline:
                 return None
-            time.sleep(_POLL_S)
+            if first and due is not None and due - _EARLY_S > now:
+                time.sleep(min(due - _EARLY_S, deadline) - now)
+            else:
+                time.sleep(_POLL_S)
+            first = False
+
+    def next_due_s(self) -> float | None:
+        """When the next frame should be in the ring (monotonic s), from the writer's own
+        schedule: None until it is known, or where its stamps are not on this clock (then
+        the reader polls every ``_POLL_S``)."""
+        if len(self._seen) < 4:
+            return None
+        # Per sequence number, not per frame taken: a reader slower than the writer skips
+        # frames, and the next one is still a period after the last exposure.
+        periods = sorted(
+            (cb - ca) / (sb - sa) for (sa, ca, _), (sb, cb, _) in itertools.pairwise(self._seen)
+        )
+        period = periods[len(periods) // 2]
+        delay = min(seen - c for _, c, seen in self._seen)
+        if not (0.002 < period < 0.25 and 0.0 <= delay < 0.5):
+            return None
+        return self._seen[-1][1] + period + delay
 
     def _copy(self, mm: mmap.mmap, seq: int) -> Frame | None:
         assert self.intrinsics is not None

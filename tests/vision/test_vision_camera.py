@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -244,3 +246,48 @@ def test_realsense_stamps_follow_their_clock_domain() -> None:
     # A host clock step never makes a frame older than 1 s or newer than now.
     assert capture_monotonic_s((wall + 5.0) * 1000.0, "system_time", wall, mono) == mono
     assert capture_monotonic_s((wall - 9.0) * 1000.0, "system_time", wall, mono) == mono - 1.0
+
+
+def test_the_ring_reader_sleeps_until_the_writer_s_next_frame_is_due(tmp_path) -> None:
+    """The reader learns the writer's schedule from its stamps (per sequence number, so a
+    reader that skips frames still expects the next one a period on), and falls back to
+    polling where the stamps are not on its clock."""
+    from needled.vision import shm
+
+    src = ShmSource(tmp_path / "ring")
+    assert src.next_due_s() is None  # nothing seen yet: poll
+    # Frames 10, 11, 13, 14 exposed every 33 ms (12 skipped), each seen 8-12 ms later.
+    for seq, seen_after in ((10, 0.012), (11, 0.009), (13, 0.008), (14, 0.010)):
+        capture = 50.0 + 0.033 * seq
+        src._seen.append((seq, capture, capture + seen_after))
+    due = src.next_due_s()
+    assert due == pytest.approx(50.0 + 0.033 * 15 + 0.008)
+    # Stamps from another clock (seen before they were exposed): no schedule.
+    src._seen.clear()
+    for seq in range(4):
+        src._seen.append((seq, 1e6 + 0.033 * seq, 10.0 + 0.033 * seq))
+    assert src.next_due_s() is None
+    # A live writer: every frame is still read, in order, with the schedule in use.
+    w = FrameRingWriter(tmp_path / "live", INTR, 1.0)
+    live = ShmSource(tmp_path / "live")
+    live.open()
+
+    def write() -> None:
+        for k in range(12):
+            time.sleep(0.02)
+            w.publish(k, time.monotonic(), np.full((6, 8, 3), k, np.uint8), None)
+
+    writer = threading.Thread(target=write)
+    writer.start()
+    got: list[int] = []
+    while not got or got[-1] < 11:
+        f = live.read(1.0)
+        assert f is not None, f"no frame after {got}"
+        got.append(f.seq)
+    writer.join()
+    # In order, none twice; a reader that overslept its schedule would skip frames (one
+    # is allowed for a loaded machine descheduling this thread past two periods).
+    assert got == sorted(set(got)) and len(got) >= 11, got
+    assert live.next_due_s() is not None
+    assert shm._EARLY_S < 0.02  # wakes before a frame of this writer is due
+    w.close()
