@@ -5,13 +5,16 @@ from __future__ import annotations
 
 import logging
 import math
+import re
 from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.encoders import jsonable_encoder
+from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from needled import __version__
 from needled.api.auth import TokenAuth
@@ -46,6 +49,30 @@ def _json_safe(value: Any) -> Any:
     return value
 
 
+# FastAPI's answer to a body it cannot decode as text (its own JSON errors are 422s).
+_UNDECODABLE_BODY = "There was an error parsing the body"
+_NOT_TEXT = "the body is not JSON: not UTF-8 text"
+_HTTP_METHODS = {"get", "put", "post", "delete", "options", "head", "patch", "trace"}
+
+
+def allowed_methods(app: FastAPI, path: str) -> list[str]:
+    """Every method the API documents at ``path``, from its own OpenAPI document (what a
+    client generates its calls from). Starlette's 405 names the methods of whatever
+    answered, here the panel's static mount (GET, HEAD) for every API path, so a client
+    reading ``Allow`` was told /targets takes GET and not POST."""
+    table: list[tuple[re.Pattern[str], list[str]]] | None = getattr(app.state, "allow", None)
+    if table is None:
+        table = [
+            (
+                re.compile("^" + re.sub(r"\\\{[^/]+?\\\}", "[^/]+", re.escape(p)) + "$"),
+                sorted(m.upper() for m in ops if m in _HTTP_METHODS),
+            )
+            for p, ops in app.openapi().get("paths", {}).items()
+        ]
+        app.state.allow = table
+    return next((methods for rx, methods in table if rx.match(path)), [])
+
+
 def create_app(ctx: ApiContext) -> FastAPI:
     app = FastAPI(
         title="needled",
@@ -63,6 +90,22 @@ def create_app(ctx: ApiContext) -> FastAPI:
     if ctx.sim is not None:
         # Ground truth and fault injection exist only in simulation, never with hardware.
         app.include_router(sim.router)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(request: Request, exc: StarletteHTTPException) -> Any:
+        if exc.status_code == 400 and exc.detail == _UNDECODABLE_BODY:
+            # A body that is not UTF-8 text is invalid JSON like any other: the documented
+            # 422 and its shape, not an undocumented 400.
+            return JSONResponse(
+                {"detail": [{"type": "json_invalid", "loc": ["body"], "msg": _NOT_TEXT}]}, 422
+            )
+        if exc.status_code in (404, 405):
+            # An API path asked with a method it does not take: the panel's static mount
+            # answered (404 for GET /api/v1/targets, 405 naming its own GET, HEAD).
+            allowed = allowed_methods(app, request.url.path)
+            if allowed and request.method not in allowed:
+                exc = StarletteHTTPException(405, headers={"Allow": ", ".join(allowed)})
+        return await http_exception_handler(request, exc)
 
     @app.exception_handler(RequestValidationError)
     async def invalid_request(_: Request, exc: RequestValidationError) -> JSONResponse:

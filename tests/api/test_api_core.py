@@ -407,3 +407,35 @@ async def test_the_journal_export_documents_its_ndjson(client: httpx.AsyncClient
     r = await client.get("/api/v1/journal/export", headers=PLANNER)
     first = json.loads(r.text.splitlines()[0])
     assert set(first) == set(spec["components"]["schemas"]["JournalRecord"]["properties"])
+
+
+@pytest.mark.asyncio
+async def test_a_method_not_allowed_names_every_method_the_path_serves(
+    client: httpx.AsyncClient,
+) -> None:
+    """405's Allow lists what the path serves (schemathesis ST205): /calibration takes GET
+    and POST, /targets only POST; the panel's static mount (GET, HEAD) never answers for
+    an API path."""
+    r = await client.request("OPTIONS", "/api/v1/calibration")
+    assert r.status_code == 405 and r.headers["allow"] == "GET, POST", r.headers
+    r = await client.put("/api/v1/targets")
+    assert r.status_code == 405 and r.headers["allow"] == "POST", r.headers
+    # GET too (the static mount would answer it 404), on a templated path as well.
+    r = await client.get("/api/v1/targets")
+    assert r.status_code == 405 and r.headers["allow"] == "POST", r.headers
+    r = await client.get("/api/v1/plans/abc/approve")
+    assert r.status_code == 405 and r.headers["allow"] == "POST", r.headers
+    # Not an API path: the panel's own 404.
+    assert (await client.get("/no-such-page.html")).status_code == 404
+
+
+@pytest.mark.asyncio
+async def test_a_body_that_is_not_text_is_the_documented_422(client: httpx.AsyncClient) -> None:
+    r = await client.post(
+        "/api/v1/targets",
+        content=b"\xff\xfe\x00",
+        headers={**PLANNER, "Content-Type": "application/json"},
+    )
+    assert r.status_code == 422, r.text
+    [err] = r.json()["detail"]
+    assert err["loc"] == ["body"] and err["type"] == "json_invalid" and "UTF-8" in err["msg"]

@@ -7,7 +7,7 @@ from __future__ import annotations
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Path, Request
-from pydantic import Field, model_validator
+from pydantic import ConfigDict, Field, model_validator
 
 from needled.api.auth import Clinician, Planner
 from needled.api.routes.clinical import Point_mm
@@ -20,7 +20,49 @@ SetId = Annotated[str, Path(pattern=r"^[0-9a-f]{8}$")]
 Pattern = Literal["pair", "triangle", "square", "pentagon", "hexagon", "row"]
 
 
+_ABSENT: dict[str, Any] = {"type": "null"}  # left out, or null: the same to the model
+
+
+def _layouts() -> dict[str, Any]:
+    """The three layouts the validator accepts, in the schema too (``oneOf``): a client
+    that generates requests from the OpenAPI (a planning system, schemathesis) then never
+    builds a schema-valid request the daemon refuses."""
+    placed = {"centre_mm": {"type": "array"}, "spacing_mm": {"type": "number"}}
+    return {
+        "oneOf": [
+            {
+                "required": ["pattern", "centre_mm", "spacing_mm"],
+                "properties": {
+                    "pattern": {"enum": list(PATTERN_SIZES)},
+                    "count": _ABSENT,
+                    "targets_mm": _ABSENT,
+                    **placed,
+                },
+            },
+            {
+                "required": ["pattern", "count", "centre_mm", "spacing_mm"],
+                "properties": {
+                    "pattern": {"const": "row"},
+                    "count": {"type": "integer"},
+                    "targets_mm": _ABSENT,
+                    **placed,
+                },
+            },
+            {
+                "required": ["targets_mm"],
+                "properties": {
+                    "targets_mm": {"type": "array"},
+                    "pattern": _ABSENT,
+                    "count": _ABSENT,
+                },
+            },
+        ]
+    }
+
+
 class ElectrodeSetRequest(ApiModel):
+    model_config = ConfigDict(extra="forbid", json_schema_extra=_layouts())
+
     frame: Literal["robot", "scanner_lps", "scanner_ras"]
     pattern: Pattern | None = Field(
         default=None,

@@ -8,25 +8,76 @@ from __future__ import annotations
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, HTTPException, Request
-from pydantic import Field
+from pydantic import BeforeValidator, ConfigDict, Field, StrictBool
 
 from needled.api.auth import Planner, Service
 from needled.api.schemas import ApiModel, SimLateness, TruthView, errors, unprocessable
+from needled.motion.protocol_table import CHANNELS
 
 router = APIRouter(prefix="/api/v1/sim", tags=["simulation"])
 
-Probability = Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)]
+
+def _not_a_bool(value: Any) -> Any:
+    """JSON's true/false is no number (pydantic would read false as 0), as the schema says;
+    1.0 still is an integer, as JSON Schema has it."""
+    if isinstance(value, bool):
+        raise ValueError("a number, not true or false")
+    return value
+
+
+Probability = Annotated[
+    float, Field(ge=0.0, le=1.0, allow_inf_nan=False), BeforeValidator(_not_a_bool)
+]
+
+
+def _kinds() -> dict[str, Any]:
+    """What each kind needs, in the schema (``oneOf``) as the simulator checks it: a client
+    generating requests from the OpenAPI never builds one the simulator refuses."""
+    return {
+        "oneOf": [
+            {"properties": {"kind": {"const": "mcu_reset"}}},
+            {
+                "required": ["pressed"],
+                "properties": {"kind": {"const": "estop_pin"}, "pressed": {"type": "boolean"}},
+            },
+            {
+                "required": ["channel", "stalled"],
+                "properties": {
+                    "kind": {"const": "motor_stall"},
+                    "channel": {"type": "integer"},
+                    "stalled": {"type": "boolean"},
+                },
+            },
+            {
+                "properties": {"kind": {"const": "link_bytes"}},
+                "anyOf": [
+                    {
+                        "required": ["drop_probability"],
+                        "properties": {"drop_probability": {"type": "number"}},
+                    },
+                    {
+                        "required": ["corrupt_probability"],
+                        "properties": {"corrupt_probability": {"type": "number"}},
+                    },
+                ],
+            },
+        ]
+    }
 
 
 class FaultRequest(ApiModel):
+    model_config = ConfigDict(extra="forbid", json_schema_extra=_kinds())
+
     kind: Literal["mcu_reset", "estop_pin", "link_bytes", "motor_stall"] = Field(
         description="mcu_reset: the MCU reboots (position lost); estop_pin: the e-stop "
         "input; link_bytes: byte faults on the serial line in both directions; "
         "motor_stall: a channel's motors stop following their valves (air line off)"
     )
-    pressed: bool | None = Field(default=None, description="estop_pin: pressed or released")
-    channel: int | None = Field(default=None, ge=0, description="motor_stall: the channel")
-    stalled: bool | None = Field(default=None, description="motor_stall: on or off")
+    pressed: StrictBool | None = Field(default=None, description="estop_pin: pressed or released")
+    channel: Annotated[int, Field(ge=0, le=CHANNELS - 1), BeforeValidator(_not_a_bool)] | None = (
+        Field(default=None, description="motor_stall: the channel (the MCU's)")
+    )
+    stalled: StrictBool | None = Field(default=None, description="motor_stall: on or off")
     drop_probability: Probability | None = None
     corrupt_probability: Probability | None = None
 
