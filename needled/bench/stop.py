@@ -251,9 +251,11 @@ class StopBench:
             async with asyncio.timeout(30.0):
                 while not probe.reached.is_set():
                     if d.state != state:
+                        # With the lateness: a freshness fault says who ran late.
                         raise MomentMissed(
                             f"left {state.value} for {d.state.value} before the moment "
                             f"{moment!r}: {d.service.machine.latched_reason or 'no latched cause'}"
+                            f" ({await simrun.lateness(d)})"
                         )
                     await asyncio.sleep(0.001)
             t_req = loop.time()
