@@ -6,11 +6,9 @@ from __future__ import annotations
 import asyncio
 import sys
 import xml.etree.ElementTree as ET
-from collections.abc import AsyncIterator
 from pathlib import Path
 
 import pytest
-import pytest_asyncio
 
 from needled import config
 from needled.daemon import Daemon
@@ -27,16 +25,12 @@ EXCLUDED = "stop|shutdown|events|mjpeg|export"
 ACCEPTED = {("POST /api/v1/registration", "ST202")}
 
 
-@pytest_asyncio.fixture
-async def daemon(full_config: config.Config) -> AsyncIterator[Daemon]:
-    """With its camera: the camera's and identification's routes answer as on the cart
-    (without one they are a documented 503, which schemathesis counts as a server error)."""
-    d = Daemon(full_config)
-    await d.start()
-    try:
-        yield d
-    finally:
-        await d.stop()
+@pytest.fixture
+def test_config(full_config: config.Config) -> config.Config:
+    """The conftest's daemon, with its camera: the camera's and identification's routes
+    answer as on the cart (without one they are a documented 503, which schemathesis
+    counts as a server error)."""
+    return full_config
 
 
 @pytest.mark.asyncio
@@ -53,6 +47,8 @@ async def test_schemathesis_finds_nothing_but_the_semantic_refusal(
         *("--report", "junit", "--report-junit-path", str(report), "--no-color"),
         stdout=asyncio.subprocess.PIPE,
         stderr=asyncio.subprocess.STDOUT,
+        # Its cache of past failures (.schemathesis/, replayed first) stays with this run.
+        cwd=tmp_path,
     )
     out, _ = await proc.communicate()
     assert report.exists(), out.decode(errors="replace")[-3000:]
