@@ -150,8 +150,8 @@ class TargetOnlyPlanner:
         step = float(psi[1] - psi[0])
         p0 = float(psi[order[0]])
 
-        p_best, c_best = self._refine(t, p0, float(cost[order[0]]), step, plo, phi, current, rule)
-        p_best = p_best if c_best <= cost[order[0]] else p0
+        # Never worse than the grid's best: _refine starts from it and keeps it unless beaten.
+        p_best, _ = self._refine(t, p0, float(cost[order[0]]), step, plo, phi, current, rule)
         tb, _ = self._costs(t, np.array([p_best]), current, rule)
         r = self._try(t, p_best, float(tb[0]), current)
         if r.reachable:

@@ -77,9 +77,9 @@ def write_atomic(path: Path, text: str) -> None:
 
 class BackgroundWriter:
     """Replaces one file whole (:func:`write_atomic`) from a thread of its own, newest text
-        first: the simulated MCU's clock runs on the loop that saves its world, and an fsync on
-        a busy disk must not hold a tick (a real MCU never waits on the PC's disk). The thread
-        runs at normal priority, started by ``start`` (after any fork: a thread does not survive
+    first: the simulated MCU's clock runs on the loop that saves its world, and an fsync on
+    a busy disk must not hold a tick (a real MCU never waits on the PC's disk). The thread
+    runs at normal priority, started by ``start`` (after any fork: a thread does not survive
     one). ``close`` writes what is still pending and waits for it."""
 
     def __init__(self, path: Path) -> None:
