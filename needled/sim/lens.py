@@ -69,6 +69,29 @@ class RayField:
         self._x_dv = np.gradient(self._x, axis=0)
         self._y_du = np.gradient(self._y, axis=1)
         self._y_dv = np.gradient(self._y, axis=0)
+        # The same field in float32 for the markers' per-frame sampling (11 MB at 720p).
+        self._f32 = tuple(
+            a.astype(np.float32)
+            for a in (self._x, self._x_du, self._x_dv, self._y, self._y_du, self._y_dv)
+        )
+
+    def pixel_subsamples(
+        self, u0: int, u1: int, v0: int, v1: int, n: int
+    ) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+        """Rays of n x n sub-samples per pixel of [v0, v1) x [u0, u1), float32, grouped
+        by pixel: arrays of shape (v1 - v0, u1 - u0, n * n), so a pixel's coverage is a
+        sum over the last (contiguous) axis."""
+        off = ((np.arange(n) + 0.5) / n - 0.5).astype(np.float32)
+        off_v = np.repeat(off, n)  # sub-sample k = (row k // n, column k % n)
+        off_u = np.tile(off, n)
+        x, x_du, x_dv, y, y_du, y_dv = self._f32
+        out = []
+        for f, d_u, d_v in ((x, x_du, x_dv), (y, y_du, y_dv)):
+            sub = off_v * d_v[v0:v1, u0:u1, None]
+            sub += f[v0:v1, u0:u1, None]
+            sub += off_u * d_u[v0:v1, u0:u1, None]
+            out.append(sub)
+        return out[0], out[1]
 
     def subsamples(
         self, u0: int, u1: int, v0: int, v1: int, n: int

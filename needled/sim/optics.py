@@ -64,6 +64,8 @@ class SensorNoise:
         )
         # Intel: RMS (mm) = z^2 * subpixel / (f * baseline), z in mm.
         self._depth_k = cfg.depth_subpixel / (cfg.depth_fx_px * cfg.depth_baseline_mm)
+        self._bias_src: NDArray[Any] | None = None
+        self._bias_scaled: NDArray[Any] | None = None
 
     def add_pixel_noise(self, colour: NDArray[Any]) -> None:
         if self.cfg.pixel_noise_8bit <= 0:
@@ -79,29 +81,42 @@ class SensorNoise:
     ) -> NDArray[Any]:
         """Counts of the depth unit: Intel's error (z^2-scaled correlated noise), the fixed
         spatial bias ``bias_per_mm2 * z^2`` of this unit if given, its scale error."""
+        cfg = self.cfg
         h, w = depth_mm.shape
         k = int(self._rng.integers(NOISE_BANK))
         oy, ox = (int(v) for v in self._rng.integers(0, NOISE_PAD, 2))
         field = self._depth_fields[k, oy : oy + h, ox : ox + w]
-        noisy = depth_mm * depth_mm
-        if bias_per_mm2 is not None and self._depth_k > 0:
-            # One z^2 for both: z^2 * (k * noise + bias) = k * z^2 * (noise + bias / k).
-            field = field + bias_per_mm2 * np.float32(1.0 / self._depth_k)
+        # counts = (z + z^2 * (k * noise + bias)) * scale, as z * (z * e * k * scale + scale)
+        # with e = noise + bias / k: five passes over the frame where the plain formula
+        # takes eight (a whole-frame pass is ~0.3 ms, and the camera makes 30 a second).
+        scale = np.float32((1.0 + cfg.depth_scale_error_frac) / cfg.depth_unit_mm)
+        if self._depth_k > 0:
+            e = field + self._bias_in_noise(bias_per_mm2) if bias_per_mm2 is not None else field
+            gain = np.float32(self._depth_k) * scale
         elif bias_per_mm2 is not None:
-            noisy *= bias_per_mm2
-            noisy += depth_mm
-            return self._counts(noisy, h, w)
-        noisy *= np.float32(self._depth_k)
-        noisy *= field
-        noisy += depth_mm
+            e, gain = bias_per_mm2, scale
+        else:
+            return self._counts(depth_mm * scale, h, w)
+        noisy = e * depth_mm
+        noisy *= gain
+        noisy += scale
+        noisy *= depth_mm
         return self._counts(noisy, h, w)
 
+    def _bias_in_noise(self, bias_per_mm2: NDArray[Any]) -> NDArray[Any]:
+        """``bias_per_mm2`` in units of the noise field (bias / k), computed once per field."""
+        scaled = self._bias_scaled
+        if self._bias_src is not bias_per_mm2 or scaled is None:
+            scaled = (bias_per_mm2 * np.float32(1.0 / self._depth_k)).astype(np.float32)
+            self._bias_src, self._bias_scaled = bias_per_mm2, scaled
+        return scaled
+
     def _counts(self, noisy: NDArray[Any], h: int, w: int) -> NDArray[Any]:
-        cfg = self.cfg
-        # The unit's systematic scale error, then counts of depth_unit_mm.
-        noisy *= np.float32((1.0 + cfg.depth_scale_error_frac) / cfg.depth_unit_mm)
-        out = np.clip(np.rint(noisy), 0, 65535).astype(np.uint16)
-        n_bad = int(cfg.depth_invalid_frac * h * w)
+        """Depth (in counts of depth_unit_mm, scale error applied) -> the unit's uint16."""
+        np.clip(noisy, 0, 65535, out=noisy)
+        np.rint(noisy, out=noisy)
+        out = noisy.astype(np.uint16)
+        n_bad = int(self.cfg.depth_invalid_frac * h * w)
         if n_bad:
             idx = self._rng.integers(0, h * w, n_bad)
             out.reshape(-1)[idx] = 0

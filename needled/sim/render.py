@@ -41,6 +41,21 @@ class _Occlusion:
     until_s: float
 
 
+_RING_ANGLES = np.linspace(0, 2 * np.pi, 24, endpoint=False)
+_RING_COS, _RING_SIN = np.cos(_RING_ANGLES)[:, None], np.sin(_RING_ANGLES)[:, None]
+
+
+def _disc_ring(normal: NDArray[np.float64]) -> NDArray[np.float64]:
+    """24 points of the unit circle about the origin in the plane of ``normal`` (24 x 3)."""
+    # Written out: np.cross costs ~60 us a call, and a moving frame makes ~70 of these.
+    nx, ny, nz = (float(c) for c in normal)
+    # normal x (1, 0, 0), or normal x (0, 1, 0) for a normal near the x axis
+    e1 = np.array([0.0, nz, -ny]) if abs(nx) < 0.9 else np.array([-nz, 0.0, nx])
+    e1 /= math.sqrt(float(e1 @ e1))
+    e2 = np.array([ny * e1[2] - nz * e1[1], nz * e1[0] - nx * e1[2], nx * e1[1] - ny * e1[0]])
+    return _RING_COS * e1 + _RING_SIN * e2
+
+
 class SimRenderer:
     """Renders frames of the simulated camera. Not thread-safe: one renderer per thread."""
 
@@ -157,15 +172,8 @@ class SimRenderer:
         r_h = samples[0].radius_m * holder_frac
         # An ArUco quiet zone's corners reach 1.4 * sqrt(2) radii from the centre.
         r_box = samples[0].radius_m * 2.0 if samples[0].name in self._aruco else r_h
-        uvs = []
-        for s in samples:
-            e1 = np.cross(s.normal, [1.0, 0.0, 0.0] if abs(s.normal[0]) < 0.9 else [0, 1.0, 0])
-            e1 /= np.linalg.norm(e1)
-            e2 = np.cross(s.normal, e1)
-            a = np.linspace(0, 2 * np.pi, 24, endpoint=False)
-            ring = s.centre_m + r_box * (np.outer(np.cos(a), e1) + np.outer(np.sin(a), e2))
-            uvs.append(self.project(ring)[0])
-        uv = np.concatenate(uvs)
+        rings = [s.centre_m + r_box * _disc_ring(s.normal) for s in samples]
+        uv = self.project(np.concatenate(rings))[0]
         u0 = max(int(np.floor(uv[:, 0].min())) - 2, 0)
         v0 = max(int(np.floor(uv[:, 1].min())) - 2, 0)
         u1 = min(int(np.ceil(uv[:, 0].max())) + 3, cfg.width_px)
@@ -174,29 +182,47 @@ class SimRenderer:
             z = np.zeros((0, 0))
             return u0, v0, z, z, z
         n = SUPERSAMPLE
-        xs, ys = self._rays.subsamples(u0, u1, v0, v1, n)
-        cov_m = np.zeros((v1 - v0, u1 - u0))
-        cov_h = np.zeros_like(cov_m)
-        depth = np.zeros_like(cov_m)
+        # float32, grouped by pixel, and in-place: this loop is most of a moving frame's
+        # cost (5 blur sub-frames x 16 rays per pixel per marker); float32 puts an edge
+        # within 1e-10 m.
+        xs, ys = self._rays.pixel_subsamples(u0, u1, v0, v1, n)
+        # Sub-samples inside marker / inside marker or holder, counted over the sub-frames
+        # (uint8: at most 32 sub-frames) and averaged per pixel once at the end.
+        n_m = np.zeros(xs.shape, np.uint8)
+        n_mh = np.zeros(xs.shape, np.uint8)
+        depth = np.zeros(xs.shape[:2])
         bits = self._aruco.get(samples[0].name)
         for k, s in enumerate(samples):
             c = self.to_camera(s.centre_m)[0]
             nrm = s.normal @ self.R_rc
             # Ray X = t * (x, y, 1) meets the plane nrm . (X - c) = 0.
-            t = (nrm @ c) / (nrm[0] * xs + nrm[1] * ys + nrm[2])
+            t = xs * np.float32(nrm[0])
+            t += ys * np.float32(nrm[1])
+            t += np.float32(nrm[2])
+            np.divide(np.float32(nrm @ c), t, out=t)
+            if k == len(samples) // 2:
+                depth = t.mean(axis=2, dtype=np.float64) * 1000.0
             if bits is not None and s.x_axis is not None:
                 inside, holder = self._aruco_cells(bits, s, c, nrm, t * xs, t * ys, t)
-            else:
-                rho2 = (t * xs - c[0]) ** 2 + (t * ys - c[1]) ** 2 + (t - c[2]) ** 2
-                inside = rho2 <= s.radius_m**2
-                holder = (rho2 <= r_h**2) & ~inside
-            shape = (v1 - v0, n, u1 - u0, n)
-            cov_m += inside.reshape(shape).mean(axis=(1, 3))
-            cov_h += holder.reshape(shape).mean(axis=(1, 3))
-            if k == len(samples) // 2:
-                depth = t.reshape(shape).mean(axis=(1, 3)) * 1000.0
-        cov_m /= len(samples)
-        cov_h /= len(samples)
+                n_m += inside
+                n_mh += inside | holder
+                continue
+            rho2 = t * xs
+            rho2 -= np.float32(c[0])
+            rho2 *= rho2
+            dy = t * ys
+            dy -= np.float32(c[1])
+            dy *= dy
+            rho2 += dy
+            t -= np.float32(c[2])
+            t *= t
+            rho2 += t
+            n_m += rho2 <= np.float32(s.radius_m**2)
+            # The holder ring's radius is >= the marker's (holder_radius_frac >= 1).
+            n_mh += rho2 <= np.float32(r_h**2)
+        per_pixel = float(n * n * len(samples))
+        cov_m = n_m.sum(axis=2, dtype=np.int32) / per_pixel
+        cov_h = n_mh.sum(axis=2, dtype=np.int32) / per_pixel - cov_m
         return u0, v0, cov_m, cov_h, depth
 
     def _aruco_cells(
