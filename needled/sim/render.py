@@ -103,6 +103,8 @@ class SimRenderer:
         self._rng = np.random.default_rng(seed)
         self._occ: _Occlusion | None = None
         self._cache: dict[str, tuple[bytes, tuple[int, int, NDArray, NDArray, NDArray]]] = {}
+        # The last scene drawn (robot, cables, markers; before light and noise) and its key.
+        self._scene: tuple[object, NDArray[Any], NDArray[Any]] | None = None
         self._build_static()
 
     # ----- static scene ---------------------------------------------------------------
@@ -281,8 +283,47 @@ class SimRenderer:
         times = [t_s + exp_s * (k / max(n_sub - 1, 1) - 0.5) for k in range(n_sub)]
         if n_sub == 1:
             times = [t_s]
-        sub_poses = [self.markers.poses(joints_at(t)) for t in times]
+        sub_joints = [joints_at(t) for t in times]
         mid = joints_at(t_s)
+        occ = self._occluder(t_s)
+        # A robot at rest draws the same scene every frame: reuse it (the sensor's light
+        # swing and noise below still change every frame). A held board is drawn afresh.
+        key = None
+        if self.board is None:
+            occ_key = None if occ is None else (occ.marker, occ.angle_rad, occ.frac)
+            key = (tuple(tuple(sorted(j.items())) for j in [*sub_joints, mid]), occ_key)
+        if key is not None and self._scene is not None and self._scene[0] == key:
+            colour, depth_mm = self._scene[1].copy(), self._scene[2]
+        else:
+            colour, depth_mm = self._draw_scene(sub_joints, mid, occ)
+            board = self.board
+            if board is not None:
+                board.render_into(colour, depth_mm, self.lens, self._rays, self._illum)
+            # The depth layer is only read from here on; the colour one is changed below.
+            self._scene = None if key is None else (key, colour.copy(), depth_mm)
+        gain = 1.0 + cfg.light_swing_frac * math.sin(2 * math.pi * t_s / cfg.light_period_s)
+        lut = np.clip(np.arange(256) * gain, 0, 255).astype(np.uint8)
+        cv2.LUT(colour, lut, dst=colour)
+        self._noise.add_pixel_noise(colour)
+        return Frame(
+            seq,
+            t_s,
+            colour,
+            self._noise.depth(depth_mm, self._bias_per_mm2),
+            self.intrinsics,
+            cfg.depth_unit_mm,
+        )
+
+    def _draw_scene(
+        self,
+        sub_joints: list[Mapping[str, float]],
+        mid: Mapping[str, float],
+        occ: _Occlusion | None,
+    ) -> tuple[NDArray[Any], NDArray[Any]]:
+        """(colour BGR, depth mm) of drape, robot faces, cables and markers, before the
+        sensor's light and noise."""
+        cfg = self.cfg
+        sub_poses = [self.markers.poses(j) for j in sub_joints]
         colour = self._drape.copy()
         depth_mm = self._drape_z_mm.copy()
         items: list[tuple[float, int, object]] = []
@@ -297,7 +338,6 @@ class SimRenderer:
         for m in range(len(self.markers.specs)):
             samples = [poses[m] for poses in sub_poses]
             items.append((float(samples[len(samples) // 2].centre_m[2]) + 1e-4, 1, samples))
-        occ = self._occluder(t_s)
         for _z, kind, item in sorted(items, key=lambda it: it[0]):
             if kind == 0:
                 uv, z, rgb = cast(tuple[NDArray[Any], NDArray[Any], tuple[float, ...]], item)
@@ -313,21 +353,7 @@ class SimRenderer:
                 paint_cable(self, colour, depth_mm, cast(Cable, item))
             else:
                 self._composite_marker(colour, depth_mm, item, occ)  # type: ignore[arg-type]
-        board = self.board
-        if board is not None:
-            board.render_into(colour, depth_mm, self.lens, self._rays, self._illum)
-        gain = 1.0 + cfg.light_swing_frac * math.sin(2 * math.pi * t_s / cfg.light_period_s)
-        lut = np.clip(np.arange(256) * gain, 0, 255).astype(np.uint8)
-        cv2.LUT(colour, lut, dst=colour)
-        self._noise.add_pixel_noise(colour)
-        return Frame(
-            seq,
-            t_s,
-            colour,
-            self._noise.depth(depth_mm, self._bias_per_mm2),
-            self.intrinsics,
-            cfg.depth_unit_mm,
-        )
+        return colour, depth_mm
 
     def _specular(
         self, pose: MarkerPose, u0: int, v0: int, ph: int, pw: int

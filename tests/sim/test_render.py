@@ -105,3 +105,22 @@ def test_a_moving_disc_keeps_its_area_and_blurs_along_its_motion(renderer: SimRe
     # Blur spreads the disc: more partly covered pixels, fewer fully covered ones.
     partial = lambda cov: int(((cov > 0.02) & (cov < 0.98)).sum())  # noqa: E731
     assert partial(blurred) > 1.5 * partial(still)
+
+
+def test_a_robot_at_rest_reuses_its_scene_and_a_moved_one_is_drawn_anew() -> None:
+    cfg = SimCameraConfig()
+    model = MarkerModel.from_urdf(URDF)
+    cached, fresh = SimRenderer(cfg, model.copy(), seed=9), SimRenderer(cfg, model.copy(), seed=9)
+    still = {"Joint_1_1": 0.0}
+    moved = {"Joint_1_1": 0.01}  # 10 mm along the joint
+    for k, joints in enumerate([still, still, still, moved, moved, still]):
+        a = cached.render(0.1 * k, lambda t, j=joints: j, k)
+        fresh._scene = None  # draws every scene
+        b = fresh.render(0.1 * k, lambda t, j=joints: j, k)
+        assert np.array_equal(a.colour_bgr, b.colour_bgr), k
+        assert np.array_equal(a.depth, b.depth), k
+    # ...and the cache did hold the scene between the still frames.
+    assert cached._scene is not None
+    near = cached.render(1.0, lambda t: moved, 7).colour_bgr.astype(int)
+    back = cached.render(1.0, lambda t: still, 8).colour_bgr.astype(int)
+    assert (np.abs(near - back).max(axis=2) > 60).sum() > 100  # a marker moved by ~20 px
