@@ -31,7 +31,6 @@ from multiprocessing.sharedctypes import Synchronized
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 
 from needled import realtime
@@ -233,9 +232,6 @@ def _camera_main(
     def say(text: str) -> None:
         error.value = text.encode()[: _ERROR_BYTES - 1]
 
-    # One thread: OpenCV's pool splits millisecond operations over the cores and its workers
-    # spin between them; at 30 fps on one core that cost 4-12 % of a core (measured).
-    cv2.setNumThreads(1)
     try:
         renderer = make_renderer(spec)
         ring = FrameRingWriter(ring_path, renderer.intrinsics, spec.cfg.depth_unit_mm)

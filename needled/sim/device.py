@@ -189,6 +189,13 @@ def main(argv: list[str]) -> int:
     logs.setup(cfg.daemon.log_level)
     # The simulator is another device, not part of the control loop: never its priority.
     realtime.reset_to_normal()
+    # OpenCV on one thread, set before any OpenCV call and so before the camera process is
+    # forked: its pool split millisecond operations over the cores with workers spinning
+    # between them (4-12 % of a core at 30 fps, measured). Set in the forked camera itself,
+    # it hung whenever this process's pool already had workers (fork keeps none of them).
+    import cv2
+
+    cv2.setNumThreads(1)
     device = SimDevice(cfg, base)
     endpoint = device.paths.read_endpoint()
     if endpoint is not None:
