@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 # Debian packages the tests need: the AVR toolchain and simavr for the firmware, chromium for the
 # clinician-panel browser tests.
 DEBIAN_PACKAGES := gcc-avr avr-libc binutils-avr simavr libsimavr-dev libsimavrparts1 libelf-dev \
-                   make gcc chromium systemd git
+                   make gcc chromium systemd git libusb-1.0-0
 # Where `make install` puts the daemon on the cart; DESTDIR stages it (tests, packages).
 PREFIX ?= /opt/needled
 DESTDIR ?=

@@ -152,6 +152,20 @@ def _hardware(cfg: Config) -> list[Problem]:
                 "'realsense' needs pyrealsense2, not installed (pip install needled[realsense])",
             )
         )
+    if cam.type == "replay" and cam.replay_path:
+        from needled.vision.rsfile import is_realsense_file
+
+        replay = Path(cam.replay_path)
+        if not replay.exists():
+            out.append(Problem("vision.camera.replay_path", f"{replay}: no such recording"))
+        elif is_realsense_file(replay) and importlib.util.find_spec("pyrealsense2") is None:
+            out.append(
+                Problem(
+                    "vision.camera.replay_path",
+                    "a librealsense recording needs pyrealsense2, not installed"
+                    " (pip install needled[realsense])",
+                )
+            )
     port = cfg.motion.port
     if "://" not in port and not Path(port).exists():
         out.append(Problem("motion.port", f"{port}: no such device (is the MCU plugged in?)"))

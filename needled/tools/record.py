@@ -1,17 +1,22 @@
-"""``needled record``: write frames of the configured camera to a folder that the ``replay``
-source reads. In simulation that camera is the simulator's: one already serving the
-config's state folder, or one started for the recording (switched off again after it)."""
+"""``needled record``: write frames of the configured camera for the ``replay`` source.
+
+The output is a folder of PNGs (needled/vision/record.py) or, named ``OUT.db3``, a
+librealsense recording (needled/vision/rsfile.py). In simulation that camera is the
+simulator's: one already serving the config's state folder, or one started for the
+recording (switched off again after it)."""
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import importlib.util
 import sys
 import time
 
 from needled import config
 from needled.vision.camera import Camera, source_factory
 from needled.vision.record import Recorder
+from needled.vision.rsfile import WRITES, RealSenseRecorder
 from needled.vision.settings import CameraConfig
 
 
@@ -41,7 +46,9 @@ def _switch_off(cfg: config.Config, base: object, device: object | None) -> None
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="needled record", description=__doc__.split("\n")[0])
-    ap.add_argument("out", help="folder to write (new or empty)")
+    ap.add_argument(
+        "out", help="folder to write (new or empty), or a new .db3 file (librealsense's format)"
+    )
     ap.add_argument("--config", default=None)
     ap.add_argument("--frames", type=int, default=90, help="frames to record")
     ap.add_argument("--timeout-s", type=float, default=30.0, help="give up after this long")
@@ -59,10 +66,22 @@ def main(argv: list[str] | None = None) -> int:
     except config.ConfigError as exc:
         print(f"needled record: {exc}", file=sys.stderr)
         return 2
-    recorder = Recorder(
-        args.out, "sim" if cfg.sim.enabled else cfg.vision.camera.type, args.png_compression
-    )
-    if (recorder.folder / "frames.jsonl").exists():
+    source = "sim" if cfg.sim.enabled else cfg.vision.camera.type
+    recorder: Recorder | RealSenseRecorder
+    if args.out.lower().endswith(WRITES):
+        if importlib.util.find_spec("pyrealsense2") is None:
+            print(
+                "needled record: a .db3 recording needs pyrealsense2"
+                " (pip install needled[realsense])",
+                file=sys.stderr,
+            )
+            return 2
+        recorder = RealSenseRecorder(args.out, source)
+        exists = recorder.path.exists()
+    else:
+        recorder = Recorder(args.out, source, args.png_compression)
+        exists = (recorder.folder / "frames.jsonl").exists()
+    if exists:
         print(f"needled record: {args.out} already holds a recording", file=sys.stderr)
         return 2
     cam_cfg, device = _camera_config(cfg, path.parent)

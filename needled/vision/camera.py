@@ -4,7 +4,8 @@
 ``shm`` (frames a camera process writes to shared memory: the simulator's camera),
 ``realsense``
 (pyrealsense2, colour + depth aligned to colour), ``uvc`` (OpenCV VideoCapture, colour
-only) and ``replay`` (a folder written by ``needled record``).
+only) and ``replay`` (a folder written by ``needled record``, or a librealsense recording:
+needled/vision/rsfile.py).
 
 ``Camera`` wraps a source: it distinguishes the *latest* frame (whatever arrived last, may
 have been seen) from a *fresh* one (never returned before), reports a status, and closes
@@ -116,7 +117,54 @@ def capture_monotonic_s(stamp_ms: float, domain: str, wall_s: float, mono_s: flo
     return mono_s - min(max(age_s, 0.0), 1.0)
 
 
-class RealSenseSource(FrameSource):
+def realsense_sdk() -> Any:
+    """pyrealsense2, or CameraError saying how to install it."""
+    try:
+        import pyrealsense2 as rs
+    except ImportError as exc:
+        raise CameraError("pyrealsense2 missing: pip install needled[realsense]") from exc
+    return rs
+
+
+def realsense_intrinsics(ci: Any) -> Intrinsics:
+    """Our intrinsics from a pyrealsense2 ``intrinsics``. Brown-Conrady coefficients are
+    OpenCV's; other models (the D435 colour stream's "inverse" one maps the other way) are
+    not, and are left to a calibration file."""
+    import pyrealsense2 as rs
+
+    brown = ci.model == rs.distortion.brown_conrady and len(ci.coeffs) == 5
+    k = tuple(float(c) for c in ci.coeffs) if brown else (0.0,) * 5
+    return Intrinsics(
+        ci.width, ci.height, ci.fx, ci.fy, ci.ppx, ci.ppy, (k[0], k[1], k[2], k[3], k[4])
+    )
+
+
+class RealSensePipelineSource(FrameSource):
+    """What a live RealSense and a recording's playback share: a pyrealsense2 pipeline,
+    and frames built from its colour and depth frames."""
+
+    _pipe: Any = None
+    _unit_mm = 1.0
+
+    def _frame(self, number: int, capture_s: float, colour: Any, depth: Any) -> Frame:
+        assert self.intrinsics is not None  # set by open()
+        return Frame(
+            number,
+            capture_s,
+            np.asanyarray(colour.get_data()).copy(),
+            np.asanyarray(depth.get_data()).copy(),
+            self.intrinsics,
+            self._unit_mm,
+        )
+
+    def close(self) -> None:
+        if self._pipe is not None:
+            with contextlib.suppress(RuntimeError):
+                self._pipe.stop()
+        self._pipe = None
+
+
+class RealSenseSource(RealSensePipelineSource):
     """Intel RealSense (pyrealsense2, the ``[realsense]`` extra): colour + depth aligned to
     colour, intrinsics and depth unit from the SDK."""
 
@@ -127,10 +175,7 @@ class RealSenseSource(FrameSource):
         self._unit_mm = 1.0
 
     def open(self) -> None:
-        try:
-            import pyrealsense2 as rs
-        except ImportError as exc:
-            raise CameraError("pyrealsense2 missing: pip install needled[realsense]") from exc
+        rs = realsense_sdk()
         pipe, conf = rs.pipeline(), rs.config()
         if self.cfg.realsense_serial:
             conf.enable_device(self.cfg.realsense_serial)
@@ -143,13 +188,7 @@ class RealSenseSource(FrameSource):
             raise CameraError(f"RealSense start failed: {exc}") from exc
         self._unit_mm = profile.get_device().first_depth_sensor().get_depth_scale() * 1000.0
         ci = profile.get_stream(rs.stream.color).as_video_stream_profile().get_intrinsics()
-        # Brown-Conrady coefficients are OpenCV's; other models (the D435 colour stream's
-        # "inverse" one maps the other way) are not, and are left to a calibration file.
-        brown = ci.model == rs.distortion.brown_conrady and len(ci.coeffs) == 5
-        k = tuple(float(c) for c in ci.coeffs) if brown else (0.0,) * 5
-        self.intrinsics = Intrinsics(
-            ci.width, ci.height, ci.fx, ci.fy, ci.ppx, ci.ppy, (k[0], k[1], k[2], k[3], k[4])
-        )
+        self.intrinsics = realsense_intrinsics(ci)
         self._align = rs.align(rs.stream.color)
         self._pipe = pipe
 
@@ -173,20 +212,7 @@ class RealSenseSource(FrameSource):
             time.time(),
             time.monotonic(),
         )
-        return Frame(
-            int(colour.get_frame_number()),
-            t,
-            np.asanyarray(colour.get_data()).copy(),
-            np.asanyarray(depth.get_data()).copy(),
-            self.intrinsics,
-            self._unit_mm,
-        )
-
-    def close(self) -> None:
-        if self._pipe is not None:
-            with contextlib.suppress(RuntimeError):
-                self._pipe.stop()
-        self._pipe = None
+        return self._frame(int(colour.get_frame_number()), t, colour, depth)
 
 
 class ReplaySource(FrameSource):
@@ -365,6 +391,10 @@ def source_factory(cfg: CameraConfig) -> Callable[[], FrameSource]:
         return lambda: RealSenseSource(cfg)
     if not cfg.replay_path:
         raise ValueError("camera type 'replay' needs [vision.camera] replay_path")
+    from needled.vision.rsfile import RealSenseFileSource, is_realsense_file
+
+    if is_realsense_file(cfg.replay_path):
+        return lambda: RealSenseFileSource(cfg.replay_path, cfg.replay_loop)
     return lambda: ReplaySource(cfg.replay_path, cfg.replay_loop)
 
 

@@ -152,3 +152,22 @@ async def test_a_journal_that_cannot_open_is_the_error_reported(tmp_path: Path) 
     cfg, path = _cfg(tmp_path, journal={"path": "/proc/needled/journal.sqlite3"})
     with pytest.raises(JournalError, match="cannot create its folder"):
         await Daemon(cfg, config_path=path).run_until_stopped()
+
+
+def test_a_replay_camera_needs_its_recording(tmp_path: Path) -> None:
+    def replay(path: Path) -> dict[str, object]:
+        cfg, conf = _cfg(
+            tmp_path, sim={"enabled": False}, motion={"port": str(tmp_path / "ttyACM9")}
+        )
+        cam = cfg.vision.camera.model_copy(update={"type": "replay", "replay_path": str(path)})
+        return _keys(
+            cfg.model_copy(update={"vision": cfg.vision.model_copy(update={"camera": cam})}), conf
+        )
+
+    assert "no such recording" in replay(tmp_path / "gone.db3")["vision.camera.replay_path"]
+    (tmp_path / "here.db3").write_bytes(b"")
+    here = replay(tmp_path / "here.db3")
+    if importlib.util.find_spec("pyrealsense2") is None:
+        assert "pyrealsense2" in here["vision.camera.replay_path"]
+    else:
+        assert "vision.camera.replay_path" not in here
