@@ -79,8 +79,13 @@ class RobotScene:
         return self._server is not None
 
     def _build(self) -> None:
+        import rich
         import viser
 
+        # viser writes "(viser) Server stopped" through rich's console on stdout whatever
+        # `verbose` says; the daemon's stdout carries nothing (logs are on stderr, bench
+        # JSON on stdout), so rich's global console, which only viser uses here, is quiet.
+        rich.reconfigure(quiet=True)
         server = viser.ViserServer(host=self.host, port=self.port, verbose=False)
         actual = int(server.get_port())
         if self.port and actual != self.port:

@@ -22,7 +22,7 @@ def _free_port() -> int:
 
 
 @pytest.mark.asyncio
-async def test_scene_lifecycle_and_updates() -> None:
+async def test_scene_lifecycle_and_updates(capfd: pytest.CaptureFixture[str]) -> None:
     model = RobotModel.load()
     got: list[tuple[str, dict]] = []
     port = _free_port()
@@ -61,6 +61,9 @@ async def test_scene_lifecycle_and_updates() -> None:
     finally:
         await view.stop()
     assert not view.running
+    await asyncio.sleep(0.2)  # viser's thread says its last word as it ends
+    out = capfd.readouterr().out
+    assert "viser" not in out, out  # nothing on stdout: no banner, no "Server stopped"
 
 
 def test_camera_frustum_ignores_marker_noise_but_follows_a_moved_camera() -> None:
