@@ -4,7 +4,8 @@ One simulated daemon (the shipped config: camera at 30 fps, link at 50 Hz), idle
 moves the robot). From a separate process, as clients on the network would be:
 
 - ``rest_clients`` (default 50) HTTP clients polling what a panel polls (status, procedure,
-  journal, insertion) as fast as they are answered;
+  journal, insertion) as fast as they are answered, or ``--client-rate-hz`` each (the
+  issue's 50 clients were served 110-170 requests a second: ~3 Hz each);
 - in the ``flood`` phase, also ``igtl_connections`` (default 1,100) OpenIGTLink connections
   opened and held idle (the server keeps its ``[igtl] max_connections`` and closes the rest);
 - throughout, from a process of its own (so its timing is the daemon's, not a busy client
@@ -52,10 +53,14 @@ def abuse_config(seed: int, folder: Path, max_concurrent: int | None = None) -> 
 
 
 # ------------------------------------------------------------------- the clients' process
-async def _poller(base: str, stop_at: float, served: list[int]) -> None:
+async def _poller(base: str, stop_at: float, served: list[int], rate_hz: float) -> None:
     async with httpx.AsyncClient(base_url=base, timeout=10.0, headers=PLANNER) as c:
         k = 0
+        due = time.monotonic()
         while time.monotonic() < stop_at:
+            if rate_hz > 0:  # a panel's pace, not as fast as answered
+                await asyncio.sleep(max(due - time.monotonic(), 0.0))
+                due = max(due + 1.0 / rate_hz, time.monotonic())
             try:
                 r = await c.get(POLLED[k % len(POLLED)])
                 if r.status_code < 500:
@@ -102,7 +107,10 @@ async def _crowd(spec: dict[str, Any]) -> dict[str, Any]:
     served = [0, 0]
     t0 = time.monotonic()
     await asyncio.gather(
-        *(_poller(spec["base"], stop_at, served) for _ in range(spec["rest_clients"]))
+        *(
+            _poller(spec["base"], stop_at, served, spec["client_rate_hz"])
+            for _ in range(spec["rest_clients"])
+        )
     )
     elapsed_s = max(time.monotonic() - t0, 1e-9)
     for s in held:
@@ -142,6 +150,7 @@ async def _phase(d: Daemon, name: str, args: argparse.Namespace) -> dict[str, An
         "igtl_port": d.igtl.port,
         "igtl_connections": args.igtl_connections if name == "flood" else 0,
         "rest_clients": args.rest_clients,
+        "client_rate_hz": args.client_rate_hz,
         "duration_s": args.duration_s,
     }
     lag = simrun.LagRecorder()
@@ -207,6 +216,7 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
             await d.stop()
     out["setup"] = {
         "rest_clients": args.rest_clients,
+        "client_rate_hz": args.client_rate_hz or "as fast as answered",
         "igtl_connections": args.igtl_connections,
         "duration_s": args.duration_s,
         "stop_every_s": STOP_EVERY_S,
@@ -220,6 +230,12 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="needled bench abuse", description=__doc__)
     ap.add_argument("--rest-clients", type=int, default=50)
+    ap.add_argument(
+        "--client-rate-hz",
+        type=float,
+        default=0.0,
+        help="requests a second from each REST client (default 0: as fast as answered)",
+    )
     ap.add_argument("--igtl-connections", type=int, default=1100)
     ap.add_argument("--duration-s", type=float, default=20.0)
     ap.add_argument("--seed", type=int, default=5000)

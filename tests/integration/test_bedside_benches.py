@@ -62,3 +62,26 @@ def test_cpu_bench_measures_the_daemon_apart_from_the_simulator(
     panel = out["panel"]
     assert panel["mjpeg_frames"] > 10 and panel["polls_ok"] >= 10 and panel["polls_failed"] == 0
     assert out["camera_fps_processed"] > 5
+
+
+@pytest.mark.timeout(240)
+def test_abuse_bench_times_stop_under_a_crowd_and_a_flood(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    from needled.bench import abuse
+
+    argv = ["--duration-s", "5", "--rest-clients", "6", "--igtl-connections", "40"]
+    rc = abuse.main([*argv, "--client-rate-hz", "3", "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 0, out.get("failures", out)
+    assert set(out["phases"]) == {"crowd", "flood"}
+    for name, phase in out["phases"].items():
+        assert phase["faults"] == [] and phase["stop_errors"] == [], (name, phase)
+        stop = phase["stop_ms"]
+        assert stop["n"] >= 3 and 0 < stop["p50"] <= stop["p99"] <= stop["max"], (name, stop)
+        # 6 clients at 3 Hz: ~18 requests a second, paced, not as fast as answered.
+        assert 5 < phase["requests_per_s"] < 30, (name, phase)
+    flood = out["phases"]["flood"]
+    # [igtl] max_connections (8) held, the rest of the 40 closed as they arrived.
+    assert flood["igtl_connections_opened"] == 40 and flood["igtl_refused"] >= 30, flood
+    assert out["setup"]["client_rate_hz"] == 3
