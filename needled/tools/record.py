@@ -9,12 +9,11 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import importlib.util
 import sys
 import time
 
 from needled import config
-from needled.vision.camera import Camera, source_factory
+from needled.vision.camera import Camera, CameraError, realsense_sdk, source_factory
 from needled.vision.record import Recorder
 from needled.vision.rsfile import WRITES, RealSenseRecorder
 from needled.vision.settings import CameraConfig
@@ -69,12 +68,10 @@ def main(argv: list[str] | None = None) -> int:
     source = "sim" if cfg.sim.enabled else cfg.vision.camera.type
     recorder: Recorder | RealSenseRecorder
     if args.out.lower().endswith(WRITES):
-        if importlib.util.find_spec("pyrealsense2") is None:
-            print(
-                "needled record: a .db3 recording needs pyrealsense2"
-                " (pip install needled[realsense])",
-                file=sys.stderr,
-            )
+        try:  # before a simulator is started for it
+            realsense_sdk()
+        except CameraError as exc:
+            print(f"needled record: a .db3 recording: {exc}", file=sys.stderr)
             return 2
         recorder = RealSenseRecorder(args.out, source)
         exists = recorder.path.exists()

@@ -143,8 +143,10 @@ class RealSensePipelineSource(FrameSource):
     """What a live RealSense and a recording's playback share: a pyrealsense2 pipeline,
     and frames built from its colour and depth frames."""
 
-    _pipe: Any = None
-    _unit_mm = 1.0
+    def __init__(self) -> None:
+        self._pipe: Any = None
+        self._align: Any = None  # rs.align to colour, where depth needs it
+        self._unit_mm = 1.0
 
     def _frame(self, number: int, capture_s: float, colour: Any, depth: Any) -> Frame:
         assert self.intrinsics is not None  # set by open()
@@ -169,10 +171,8 @@ class RealSenseSource(RealSensePipelineSource):
     colour, intrinsics and depth unit from the SDK."""
 
     def __init__(self, cfg: CameraConfig) -> None:
+        super().__init__()
         self.cfg = cfg
-        self._pipe: Any = None
-        self._align: Any = None
-        self._unit_mm = 1.0
 
     def open(self) -> None:
         rs = realsense_sdk()

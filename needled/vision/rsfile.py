@@ -45,11 +45,9 @@ class RealSenseFileSource(RealSensePipelineSource):
     """A librealsense recording played back as the camera, at the rate it was recorded."""
 
     def __init__(self, path: str | Path, loop: bool = True) -> None:
+        super().__init__()
         self.path = Path(path)
         self.loop = loop
-        self._pipe: Any = None
-        self._align: Any = None
-        self._unit_mm = 1.0
         self._half_period_ms = 0.0
         self._last_number = -1
 
@@ -70,14 +68,9 @@ class RealSenseFileSource(RealSensePipelineSource):
             raise CameraError(f"replay {self.path}: {exc} (needs colour and depth)") from exc
         # Paced like the camera it stands for, not as fast as it decodes.
         profile.get_device().as_playback().set_real_time(True)
-        self.intrinsics = realsense_intrinsics(colour.get_intrinsics())
-        same = depth.get_intrinsics()
-        aligned = (same.width, same.height, same.fx, same.ppx) == (
-            self.intrinsics.width_px,
-            self.intrinsics.height_px,
-            colour.get_intrinsics().fx,
-            colour.get_intrinsics().ppx,
-        )
+        ci, di = colour.get_intrinsics(), depth.get_intrinsics()
+        self.intrinsics = realsense_intrinsics(ci)
+        aligned = (di.width, di.height, di.fx, di.ppx) == (ci.width, ci.height, ci.fx, ci.ppx)
         self._align = None if aligned else rs.align(rs.stream.color)
         self._half_period_ms = 500.0 / max(colour.fps(), 1)
         self._last_number = -1
