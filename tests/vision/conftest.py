@@ -47,3 +47,18 @@ def renderer_factory(markers: MarkerModel) -> Callable[..., SimRenderer]:
         return cache[key]
 
     return make
+
+
+@pytest.fixture
+def record_config(tmp_path: Path) -> Path:
+    """The shipped config as a file for ``needled record`` in simulation: its journal in
+    ``tmp_path``, its URDF by absolute path (the file lives outside the repository)."""
+    root = URDF.parents[1]
+    conf = tmp_path / "config.toml"
+    conf.write_text(
+        (root / "config.toml")
+        .read_text()
+        .replace('path = "var/journal.sqlite3"', f'path = "{tmp_path}/journal.sqlite3"')
+        .replace('urdf_path = "urdf/', f'urdf_path = "{root}/urdf/')
+    )
+    return conf

@@ -23,6 +23,21 @@ def _frames(renderer_factory, n: int) -> list[Frame]:
     return [r.render(k / 30.0, lambda t: {}, 40 + k) for k in range(n)]
 
 
+def _play(
+    path: Path, n: int, end_s: float | None = None
+) -> tuple[list[Frame | None], RealSenseFileSource, Frame | None]:
+    """``n`` frames of a recording played once, and (with ``end_s``) what one more read
+    in that time gives; the source is closed again."""
+    src = RealSenseFileSource(path, loop=False)
+    src.open()
+    try:
+        got = [src.read(2.0) for _ in range(n)]
+        after = src.read(end_s) if end_s is not None else None
+    finally:
+        src.close()
+    return got, src, after
+
+
 def _record(path: Path, frames: list[Frame]) -> RealSenseRecorder:
     with RealSenseRecorder(path, "sim") as rec:
         for f in frames:
@@ -37,13 +52,8 @@ def test_a_recording_plays_back_every_frame_exactly(tmp_path, renderer_factory) 
     assert rec.count == 8
     # Compressed losslessly: less than the raw 1280 * 720 * 5 bytes a colour + depth pair.
     assert 0 < rec.bytes_written < 8 * 1280 * 720 * 5
-    src = RealSenseFileSource(path, loop=False)
-    src.open()
-    try:
-        got = [src.read(2.0) for _ in range(8)]
-        assert src.read(0.5) is None  # played once: the end is no frame, not an error
-    finally:
-        src.close()
+    got, src, after = _play(path, 8, end_s=0.5)
+    assert after is None  # played once: the end is no frame, not an error
     want, intr = frames[0].intrinsics, src.intrinsics
     assert intr is not None and (intr.width_px, intr.height_px) == (1280, 720)
     # librealsense stores intrinsics as float32.
@@ -103,25 +113,14 @@ def test_bad_recordings_are_camera_errors(tmp_path, renderer_factory) -> None:
             rec.write(other)
 
 
-def test_needled_record_writes_a_librealsense_file(tmp_path) -> None:
+def test_needled_record_writes_a_librealsense_file(tmp_path, record_config) -> None:
     from needled.tools import record
 
-    root = Path(__file__).resolve().parents[2]
-    conf = tmp_path / "config.toml"
-    conf.write_text(
-        (root / "config.toml")
-        .read_text()
-        .replace('path = "var/journal.sqlite3"', f'path = "{tmp_path}/journal.sqlite3"')
-        .replace('urdf_path = "urdf/', f'urdf_path = "{root}/urdf/')
-    )
+    conf = record_config
+
     out = tmp_path / "sim.db3"
     assert record.main([str(out), "--frames", "3", "--config", str(conf)]) == 0
-    src = RealSenseFileSource(out, loop=False)
-    src.open()
-    try:
-        frames = [src.read(2.0) for _ in range(3)]
-    finally:
-        src.close()
+    frames, _src, _ = _play(out, 3)
     assert all(f is not None and f.depth is not None and f.depth.any() for f in frames)
     assert record.main([str(out), "--frames", "1", "--config", str(conf)]) == 2
 
@@ -175,12 +174,7 @@ def _camera_shaped_recording(path: Path, frames: int) -> None:
 def test_a_cameras_own_recording_is_aligned_to_colour(tmp_path) -> None:
     path = tmp_path / "d435.db3"
     _camera_shaped_recording(path, 5)
-    src = RealSenseFileSource(path, loop=False)
-    src.open()
-    try:
-        got = [src.read(2.0) for _ in range(5)]
-    finally:
-        src.close()
+    got, src, _ = _play(path, 5)
     assert src.intrinsics is not None and src.intrinsics.fx_px == pytest.approx(920.0)
     assert [g.seq for g in got if g is not None] == [10, 11, 12, 13, 14]
     for g in got:

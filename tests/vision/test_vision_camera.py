@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -192,18 +191,12 @@ def test_factory_needs_what_each_type_needs() -> None:
         missing.open()
 
 
-def test_needled_record_writes_a_replayable_folder(tmp_path) -> None:
+def test_needled_record_writes_a_replayable_folder(tmp_path, record_config) -> None:
     """In simulation ``needled record`` switches the simulator on, records its camera and
     switches it off again."""
     from needled.tools import record
 
-    shipped = (Path(__file__).resolve().parents[2] / "config.toml").read_text()
-    conf = tmp_path / "config.toml"
-    conf.write_text(
-        shipped.replace(
-            'path = "var/journal.sqlite3"', f'path = "{tmp_path}/journal.sqlite3"'
-        ).replace('urdf_path = "urdf/', f'urdf_path = "{Path(__file__).resolve().parents[2]}/urdf/')
-    )
+    conf = record_config
     out = tmp_path / "rec"
     assert record.main([str(out), "--frames", "3", "--config", str(conf)]) == 0
     assert not (tmp_path / "sim" / "sim.json").exists()  # switched off again
