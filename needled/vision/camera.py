@@ -148,13 +148,13 @@ class RealSensePipelineSource(FrameSource):
         self._align: Any = None  # rs.align to colour, where depth needs it
         self._unit_mm = 1.0
 
-    def _frame(self, number: int, capture_s: float, colour: Any, depth: Any) -> Frame:
+    def _frame(self, number: int, capture_s: float, colour: Any, depth: Any | None) -> Frame:
         assert self.intrinsics is not None  # set by open()
         return Frame(
             number,
             capture_s,
             np.asanyarray(colour.get_data()).copy(),
-            np.asanyarray(depth.get_data()).copy(),
+            np.asanyarray(depth.get_data()).copy() if depth else None,
             self.intrinsics,
             self._unit_mm,
         )

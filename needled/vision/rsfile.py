@@ -3,7 +3,8 @@ extra): what the RealSense Viewer and every librealsense tool open.
 
 - :class:`RealSenseFileSource` plays a recording as a camera (``[vision.camera] type =
   "replay"`` with a ``.db3`` or ``.bag`` ``replay_path``): paced as it was recorded,
-  colour + depth, the intrinsics, distortion and depth unit stored in the file. A
+  colour + depth (colour only where the file has no depth), the intrinsics, distortion
+  and depth unit stored in the file. A
   recording made by a camera itself (depth at its own resolution) is aligned to colour.
 - :class:`RealSenseRecorder` writes one (``needled record OUT.db3``) from any source, the
   simulator's camera included: librealsense's software device carries each frame, its
@@ -48,6 +49,7 @@ class RealSenseFileSource(RealSensePipelineSource):
         super().__init__()
         self.path = Path(path)
         self.loop = loop
+        self._has_depth = True
         self._half_period_ms = 0.0
         self._last_number = -1
 
@@ -60,18 +62,20 @@ class RealSenseFileSource(RealSensePipelineSource):
         try:
             profile = pipe.start(conf)
             colour = profile.get_stream(rs.stream.color).as_video_stream_profile()
-            depth = profile.get_stream(rs.stream.depth).as_video_stream_profile()
-            self._unit_mm = profile.get_device().first_depth_sensor().get_depth_scale() * 1000.0
         except RuntimeError as exc:
             with contextlib.suppress(RuntimeError):
                 pipe.stop()
-            raise CameraError(f"replay {self.path}: {exc} (needs colour and depth)") from exc
+            raise CameraError(f"replay {self.path}: {exc} (needs a colour stream)") from exc
         # Paced like the camera it stands for, not as fast as it decodes.
         profile.get_device().as_playback().set_real_time(True)
-        ci, di = colour.get_intrinsics(), depth.get_intrinsics()
+        ci = colour.get_intrinsics()
         self.intrinsics = realsense_intrinsics(ci)
-        aligned = (di.width, di.height, di.fx, di.ppx) == (ci.width, ci.height, ci.fx, ci.ppx)
-        self._align = None if aligned else rs.align(rs.stream.color)
+        self._has_depth = any(s.stream_type() == rs.stream.depth for s in profile.get_streams())
+        if self._has_depth:  # a colour-only source's recording (a webcam's) has none
+            di = profile.get_stream(rs.stream.depth).as_video_stream_profile().get_intrinsics()
+            self._unit_mm = profile.get_device().first_depth_sensor().get_depth_scale() * 1000.0
+            aligned = (di.width, di.height, di.fx, di.ppx) == (ci.width, ci.height, ci.fx, ci.ppx)
+            self._align = None if aligned else rs.align(rs.stream.color)
         self._half_period_ms = 500.0 / max(colour.fps(), 1)
         self._last_number = -1
         self._pipe = pipe
@@ -98,13 +102,14 @@ class RealSenseFileSource(RealSensePipelineSource):
         with the previous depth, then the same colour frame with its own."""
         if self._align is not None:
             frames = self._align.process(frames)
-        colour, depth = frames.get_color_frame(), frames.get_depth_frame()
-        if not colour or not depth:
+        colour = frames.get_color_frame()
+        depth = frames.get_depth_frame() if self._has_depth else None
+        if not colour or (self._has_depth and not depth):
             return None
         number = int(colour.get_frame_number())
         if number == self._last_number:
             return None
-        if abs(colour.get_timestamp() - depth.get_timestamp()) > self._half_period_ms:
+        if depth and abs(colour.get_timestamp() - depth.get_timestamp()) > self._half_period_ms:
             return None
         self._last_number = number
         # Played in real time: the frame is as old as its transfer, as from the camera.

@@ -182,3 +182,18 @@ def test_a_cameras_own_recording_is_aligned_to_colour(tmp_path) -> None:
         assert g.depth_unit_mm == pytest.approx(1.0)
         # A wall at 400 mm seen by the depth camera lands on most of the colour image.
         assert np.median(g.depth[g.depth > 0]) == 400 and (g.depth > 0).mean() > 0.5
+
+
+def test_a_colour_only_recording_plays_back_without_depth(tmp_path, renderer_factory) -> None:
+    """What a colour-only camera (a UVC webcam) records is played back as it was."""
+    frames = [
+        Frame(f.seq, f.capture_s, f.colour_bgr, None, f.intrinsics)
+        for f in _frames(renderer_factory, 3)
+    ]
+    path = tmp_path / "colour.db3"
+    _record(path, frames)
+    got, _src, after = _play(path, 3, end_s=0.5)
+    assert after is None
+    for f, g in zip(frames, got, strict=True):
+        assert g is not None and g.seq == f.seq and g.depth is None
+        assert np.array_equal(g.colour_bgr, f.colour_bgr)
