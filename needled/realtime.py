@@ -95,6 +95,21 @@ def reset_to_normal() -> None:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
 
 
+def stolen_ms() -> float:
+    """CPU time the hypervisor has stolen from this machine's vCPUs since boot (ms, all of
+    them together; 0 where the kernel does not count it): the part of a stall that no thread
+    clock sees. Resolution one clock tick (10 ms at USER_HZ 100)."""
+    try:
+        with open("/proc/stat") as f:
+            fields = f.readline().split()
+    except OSError:
+        return 0.0
+    # "cpu user nice system idle iowait irq softirq steal ...": steal is the 8th count.
+    if len(fields) < 9 or fields[0] != "cpu":
+        return 0.0
+    return int(fields[8]) * 1000.0 / os.sysconf("SC_CLK_TCK")
+
+
 @dataclass(frozen=True)
 class Sample:
     """One reading of a thread's clocks (ns): wall (monotonic), on a CPU, and runnable but
@@ -109,8 +124,11 @@ class Sample:
 class Stall:
     """Where a thread's wall time went between two samples (ms). What tells the causes of a
     late tick apart: it ran (its own work, a garbage collection), it was runnable and got no
-    CPU (other threads of higher or equal priority, RT throttling, a hypervisor's steal of
-    the vCPU), or it was blocked (sleeping, an fsync, waiting for the GIL)."""
+    CPU (other threads of higher or equal priority, RT throttling), or it was blocked
+    (sleeping, an fsync, waiting for the GIL). Time a hypervisor stole from the vCPU while
+    the thread ran is in neither of the kernel's counts, so it reads as blocked (a busy loop
+    on this VM: 341 of 450 ms ran, 0.1 waited, the rest stolen): ``/proc/stat``'s steal
+    column tells it apart."""
 
     wall_ms: float
     ran_ms: float
@@ -123,7 +141,7 @@ class Stall:
     def describe(self) -> str:
         return (
             f"{self.wall_ms:.0f} ms: ran {self.ran_ms:.0f}, waited for a CPU "
-            f"{self.runnable_ms:.0f}, blocked {self.blocked_ms:.0f}"
+            f"{self.runnable_ms:.0f}, blocked (or stolen by a hypervisor) {self.blocked_ms:.0f}"
         )
 
     def to_dict(self) -> dict[str, float]:

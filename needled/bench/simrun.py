@@ -275,19 +275,22 @@ class CpuMeter:
         self.wall_s = 0.0
         self.daemon_cpu_s = 0.0
         self.sim_cpu_s = 0.0
-        self._t0 = self._daemon0 = self._sim0 = 0.0
+        self.stolen_s = 0.0
+        self._t0 = self._daemon0 = self._sim0 = self._stolen0 = 0.0
         self._pid: int | None = None
 
     def begin(self, d: Daemon) -> None:
 
         self._pid = d.sim.pid if d.sim is not None else None
         self._t0, self._daemon0 = time.monotonic(), time.process_time()
+        self._stolen0 = realtime.stolen_ms() / 1000.0
         self._sim0 = (process_tree_cpu_s(self._pid) or 0.0) if self._pid else 0.0
 
     def end(self) -> None:
 
         self.wall_s += time.monotonic() - self._t0
         self.daemon_cpu_s += time.process_time() - self._daemon0
+        self.stolen_s += realtime.stolen_ms() / 1000.0 - self._stolen0
         if self._pid:
             self.sim_cpu_s += (process_tree_cpu_s(self._pid) or self._sim0) - self._sim0
 
@@ -296,6 +299,9 @@ class CpuMeter:
         return {
             "daemon_cpu_percent_of_one_core": round(100.0 * self.daemon_cpu_s / wall, 1),
             "sim_cpu_percent_of_one_core": round(100.0 * self.sim_cpu_s / wall, 1),
+            # What the hypervisor took from the machine's vCPUs meanwhile (all of them): a
+            # figure from a minute with much steal was measured on less of a machine.
+            "vcpu_stolen_percent_of_one_core": round(100.0 * self.stolen_s / wall, 1),
             "measured_wall_s": round(self.wall_s, 1),
         }
 

@@ -97,13 +97,16 @@ def test_a_thread_clock_tells_running_from_blocked() -> None:
         time.sleep(0.2)
         slept = clock.between(start, clock.sample())
         assert slept.wall_ms >= 200.0 and slept.blocked_ms >= 150.0 and slept.ran_ms < 50.0
-        start = clock.sample()
+        start, stolen0_ms = clock.sample(), realtime.stolen_ms()
         until = time.monotonic() + 0.2
         while time.monotonic() < until:
             pass
         busy = clock.between(start, clock.sample())
-        assert busy.wall_ms >= 200.0 and busy.ran_ms + busy.runnable_ms >= 150.0
-        assert busy.blocked_ms < 50.0
+        # Stolen by the hypervisor reads as blocked (see Stall); one tick of rounding.
+        stolen_ms = realtime.stolen_ms() - stolen0_ms + 10.0
+        assert busy.wall_ms >= 200.0, busy
+        assert busy.ran_ms + busy.runnable_ms >= 150.0 - stolen_ms, (busy, stolen_ms)
+        assert busy.blocked_ms < 50.0 + stolen_ms, (busy, stolen_ms)
         assert set(busy.to_dict()) == {"wall_ms", "ran_ms", "runnable_ms", "blocked_ms"}
     finally:
         clock.close()

@@ -9,6 +9,7 @@ import time
 
 import pytest
 
+from needled import realtime
 from needled.motion import protocol as proto
 from needled.motion import protocol_table as T
 
@@ -77,14 +78,19 @@ async def test_a_stall_says_where_the_clock_s_time_went() -> None:
         assert blocked.wall_ms >= 300.0 and blocked.blocked_ms >= 250.0, blocked
         assert blocked.ran_ms < 50.0, blocked
         # Busy in its own work for longer: the worst stall is now one that ran.
+        stolen0_ms = realtime.stolen_ms()
         until = time.monotonic() + 0.45
         while time.monotonic() < until:  # the loop's own work (a tick that ran late)
             pass
         await asyncio.sleep(0.05)
         busy = mcu.worst_stall
+        # What the hypervisor took meanwhile reads as blocked (CI: ran 341 of 450 ms, waited
+        # 0.1): allowed for, it is not the loop's sleep. A tick (10 ms) of rounding beside.
+        stolen_ms = realtime.stolen_ms() - stolen0_ms + 10.0
         assert busy is not None and mcu.clock_stalls == 2
-        assert busy.wall_ms >= 450.0 and busy.ran_ms + busy.runnable_ms >= 400.0, busy
-        assert busy.blocked_ms < 50.0, busy
+        assert busy.wall_ms >= 450.0, busy
+        assert busy.ran_ms + busy.runnable_ms >= 400.0 - stolen_ms, (busy, stolen_ms)
+        assert busy.blocked_ms < 50.0 + stolen_ms, (busy, stolen_ms)
         assert "ran " in busy.describe() and "blocked" in busy.describe()
     finally:
         await mcu.stop()
