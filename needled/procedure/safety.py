@@ -84,11 +84,15 @@ class ThresholdMonitor:
     unit: str
     active_in: frozenset[State] = MOVING
     position_lost: bool = False
+    # Where the value came from, said beside a trip (which joint, what each side read): a
+    # number alone does not tell a stalled motor from a misread marker.
+    detail: Callable[[], str] | None = None
 
     def check(self, now_s: float) -> str | None:
         v = self.value()
         if v is not None and v > self.limit:
-            return f"{self.what} {v:.3f} {self.unit} exceeds {self.limit:.3f} {self.unit}"
+            why = f"{self.what} {v:.3f} {self.unit} exceeds {self.limit:.3f} {self.unit}"
+            return f"{why} ({self.detail()})" if self.detail is not None else why
         return None
 
 

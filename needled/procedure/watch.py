@@ -9,6 +9,7 @@ MCU latched on its own into the one shutdown path.
 from __future__ import annotations
 
 import logging
+import time
 from collections import deque
 from typing import Any, Protocol
 
@@ -97,6 +98,7 @@ class Watch:
                     active_in=frozenset({State.POSITIONING}),
                     # The motors are not where the MCU counted them: the zero is gone.
                     position_lost=True,
+                    detail=self.following_error_detail,
                 )
             )
         return out
@@ -119,6 +121,26 @@ class Watch:
         """Largest gap (steps) between where the camera saw a joint and where the MCU said
         its motor was when that frame was captured: comparing with the MCU's latest count
         instead would count the camera's latency as error."""
+        worst = self._worst_following_gap()
+        return abs(worst[2] - worst[1]) if worst is not None else None
+
+    def following_error_detail(self) -> str:
+        """The worst gap's channel, joint and both counts, and the frame's age at the check:
+        what a following-error trip is read by."""
+        worst, controller = self._worst_following_gap(), self._motion.controller
+        if worst is None or controller is None or self.latest_seen is None:
+            return "no comparison"
+        channel, mcu, cam = worst
+        joint = controller.steps.channels[channel].joint
+        age_ms = (time.monotonic() - self.latest_seen[0]) * 1000.0
+        return (
+            f"channel {channel} ({joint}): camera {cam:.1f}, MCU {mcu} steps, "
+            f"frame exposed {age_ms:.0f} ms ago"
+        )
+
+    def _worst_following_gap(self) -> tuple[int, int, float] | None:
+        """(channel, MCU count, camera count) of the largest gap, or None where there is
+        nothing to compare."""
         latest, controller = self.latest_seen, self._motion.controller
         if controller is None or latest is None or not controller.calibrated:
             return None
@@ -131,8 +153,8 @@ class Watch:
         if counts is None:
             return None
         cam = camera_counts(controller.steps, seen)
-        gaps = [abs(counts[c] - v) for c, v in cam.items() if c in counts]
-        return max(gaps) if gaps else None
+        gaps = [(c, counts[c], v) for c, v in cam.items() if c in counts]
+        return max(gaps, key=lambda g: abs(g[2] - g[1])) if gaps else None
 
     # ----------------------------------------------------------------- followers
     async def follow_camera(self) -> None:

@@ -324,6 +324,9 @@ async def test_stalled_motor_mid_move_trips_following_error_and_loses_the_zero(
     assert await _wait_state(c, "POSITIONING", 10) == "FAULT"
     status = (await c.get("/api/v1/status")).json()
     assert "following error" in status["fault_reason"]
+    # ... and names the motor that fell behind, with both sides' counts.
+    assert f"channel {channel} (" in status["fault_reason"], status["fault_reason"]
+    assert "camera " in status["fault_reason"] and "MCU " in status["fault_reason"]
     await c.post("/api/v1/sim/faults", headers=SERVICE, json={**fault, "stalled": False})
     r = await c.post("/api/v1/reset", headers=CLINICIAN)
     assert r.json()["state"] == "UNCALIBRATED"  # the counts no longer say where it is

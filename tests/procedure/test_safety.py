@@ -159,3 +159,20 @@ async def test_run_loop_trips_on_threshold_and_lag(tmp_path: Path) -> None:
     await _safety(m3, journal, halt, [lag]).shutdown("lag", "loop_lag")
     assert (await m3.reset("clinician")).state == "READY"
     await journal.stop()
+
+
+def test_a_threshold_trip_says_where_its_value_came_from() -> None:
+    value = [0.1]
+    m = ThresholdMonitor(
+        "following",
+        lambda: value[0],
+        4.0,
+        "following error",
+        "steps",
+        detail=lambda: f"channel 2: camera {value[0] + 100:.1f}, MCU 100",
+    )
+    assert m.check(0.0) is None  # below the limit: no reason, with or without a detail
+    value[0] = 42.5
+    assert m.check(0.0) == (
+        "following error 42.500 steps exceeds 4.000 steps (channel 2: camera 142.5, MCU 100)"
+    )
