@@ -172,6 +172,11 @@ class SimCamera:
             self._proc.kill()
             self._proc.join(timeout=5.0)
 
+    @property
+    def pid(self) -> int | None:
+        """The camera process's id once started (what a test stalls, as a starved PC would)."""
+        return self._proc.pid
+
     def follow_active(self) -> None:
         """Copy whether anyone looks into the process (the simulator calls it periodically)."""
         self._active.value = 1 if self._active_fn() else 0
@@ -298,6 +303,11 @@ def _render_loop(
         if next_s < time.monotonic() - period:  # fell behind: skip, don't burst
             next_s = time.monotonic() + period
         joints = truth.read()
+        # The exposure ends when the truth is read: a renderer woken late (a starved process)
+        # shows the joints of now, and stamped with the slot it missed it said they were
+        # older than they were (a wake 378 ms late: a frame that looked 378 ms stale, joints
+        # off their stamp by the motion meanwhile). The next slot stays on the schedule.
+        t_end = max(t_end, time.monotonic())
         before = prev if prev is not None else (t_end - period, joints)
         prev = (t_end, joints)
         this_seq, seq = seq, seq + 1

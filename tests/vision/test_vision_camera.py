@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import signal
 import threading
 import time
 
@@ -284,3 +286,55 @@ def test_the_ring_reader_sleeps_until_the_writer_s_next_frame_is_due(tmp_path) -
     assert live.next_due_s() is not None
     assert shm._EARLY_S < 0.02  # wakes before a frame of this writer is due
     w.close()
+
+
+def test_a_renderer_woken_late_stamps_the_exposure_it_made(markers, tmp_path) -> None:
+    """A starved camera process (stopped 400 ms, as a loaded PC holds it) renders the joints
+    of when it woke, and stamps its frame then: stamped with the slot it missed, the frame
+    showed joints newer than its stamp (in motion, off by the motion meanwhile) and looked
+    400 ms staler than it was."""
+    ring = tmp_path / "frames"
+    cfg = SimCameraConfig(fps_hz=30.0, drop_probability=0.0)
+    truth = TruthShare(["Joint_0", "Joint_1_1", "Joint_3_1", "Joint_1_2"])
+    rest = {"Joint_0": 0.0, "Joint_1_1": 0.01, "Joint_3_1": 0.0, "Joint_1_2": 0.0}
+    truth.write(rest)
+    cam = SimCamera(CameraSpec(cfg, markers.urdf_text, 4), truth, ring)
+    cam.start()
+    after: list[Frame] = []
+    try:
+        assert cam.wait_ready(30.0) and cam.error is None and cam.pid is not None
+        src = ShmSource(ring)
+        src.open()
+        first, second = src.read(1.0), src.read(1.0)
+        assert first is not None and second is not None
+        os.kill(cam.pid, signal.SIGSTOP)
+        time.sleep(0.1)
+        # The robot moves while the camera cannot look: the next frame shows the new pose.
+        moved_s = time.monotonic()
+        truth.write({**rest, "Joint_1_1": 0.03})
+        time.sleep(0.3)
+        resumed_s = time.monotonic()
+        os.kill(cam.pid, signal.SIGCONT)
+        until = resumed_s + 0.6
+        while time.monotonic() < until:
+            f = src.read(0.2)
+            if f is not None and f.seq > second.seq:
+                after.append(f)
+        src.close()
+    finally:
+        cam.stop()
+
+    def changed(f: Frame) -> float:
+        """The fraction of pixels far from the first frame's (beyond the sensor's noise)."""
+        diff = np.abs(f.colour_bgr.astype(np.int16) - first.colour_bgr).max(axis=2)
+        return float((diff > 40).mean())
+
+    noise = changed(second)  # the same pose, two exposures: the sensor's noise
+    # The new pose moves ~2 % of the pixels; two exposures of one pose: none (seen 0.0).
+    moved = [f for f in after if changed(f) > max(3.0 * noise, 0.002)]
+    assert moved, ([changed(f) for f in after], noise)
+    # Every frame that shows the new pose was exposed after the pose changed (its stamp is
+    # the exposure's middle), and the camera carried on once woken.
+    exposed = [round(f.capture_s + cfg.exposure_ms / 2000.0 - moved_s, 3) for f in moved]
+    assert min(exposed) >= 0.0, exposed
+    assert all(f.capture_s + cfg.exposure_ms / 2000.0 >= resumed_s for f in moved), exposed
