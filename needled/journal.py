@@ -16,6 +16,7 @@ import asyncio
 import json
 import re
 import sqlite3
+import threading
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
@@ -66,6 +67,22 @@ class Record:
         }
 
 
+def encode(kind: str, payload: dict[str, Any]) -> str:
+    """A record's payload as stored, after checking its kind (ValueError for either)."""
+    if not _KIND_RE.match(kind):
+        raise ValueError(f"journal kind {kind!r} must be dotted lower-case words")
+    return json.dumps(payload, separators=(",", ":"), allow_nan=False, default=str)
+
+
+@dataclass
+class _Pending:
+    """An append waiting for the writer: its row and the future its caller awaits."""
+
+    row: tuple[str, str, str]
+    durable: bool
+    done: asyncio.Future[int]
+
+
 class JournalStore:
     """One SQLite connection; not thread-safe by itself (``Journal`` serialises access)."""
 
@@ -73,6 +90,7 @@ class JournalStore:
         self.path = Path(path)
         self._conn: sqlite3.Connection | None = None
         self._sync_full = True
+        self.commits = 0  # transactions committed by append_many (each one fsync if durable)
 
     def open_reader(self) -> None:
         """A read-only connection to a journal the writer has opened (WAL: it reads every
@@ -132,24 +150,39 @@ class JournalStore:
     def append(
         self, kind: str, payload: dict[str, Any], source: str = "daemon", durable: bool = True
     ) -> int:
-        """Append one record and return its id once committed (fsynced when ``durable``)."""
-        if not _KIND_RE.match(kind):
-            raise ValueError(f"journal kind {kind!r} must be dotted lower-case words")
-        body = json.dumps(payload, separators=(",", ":"), allow_nan=False, default=str)
-        if durable != self._sync_full:
-            # NORMAL in WAL mode survives a process crash but not a power cut: good enough
-            # for high-rate telemetry, never for a record that acknowledges a command.
-            self.conn.execute(f"PRAGMA synchronous={'FULL' if durable else 'NORMAL'}")
-            self._sync_full = durable
+        """Append one record and return its id once committed (fsynced when ``durable``).
+        NORMAL in WAL mode survives a process crash but not a power cut: good enough for
+        high-rate telemetry, never for a record that acknowledges a command."""
+        return self.append_many([(kind, source, encode(kind, payload))], durable)[0]
+
+    def append_many(self, rows: list[tuple[str, str, str]], durable: bool) -> list[int]:
+        """Append (kind, source, JSON payload) rows in one transaction: one commit (one WAL
+        fsync when ``durable``) for all of them. All or none."""
+        now = time.time()
+        ids: list[int] = []
         try:
-            cur = self.conn.execute(
-                "INSERT INTO records (time_unix_s, kind, source, payload) VALUES (?, ?, ?, ?)",
-                (time.time(), kind, source, body),
-            )
+            if durable != self._sync_full:
+                self.conn.execute(f"PRAGMA synchronous={'FULL' if durable else 'NORMAL'}")
+                self._sync_full = durable
+            self.conn.execute("BEGIN IMMEDIATE")
+            try:
+                for kind, source, body in rows:
+                    cur = self.conn.execute(
+                        "INSERT INTO records (time_unix_s, kind, source, payload) "
+                        "VALUES (?, ?, ?, ?)",
+                        (now, kind, source, body),
+                    )
+                    assert cur.lastrowid is not None
+                    ids.append(int(cur.lastrowid))
+                self.conn.execute("COMMIT")
+            except BaseException:
+                if self.conn.in_transaction:
+                    self.conn.execute("ROLLBACK")
+                raise
         except sqlite3.Error as exc:
             raise JournalError(f"{self.path}: append failed: {exc}") from exc
-        assert cur.lastrowid is not None
-        return int(cur.lastrowid)
+        self.commits += 1
+        return ids
 
     def query(
         self,
@@ -231,6 +264,11 @@ class Journal:
         # latches FAULT. Edge-triggered, so the fault's own record failing does not loop.
         self.on_failure = on_failure
         self._failing = False
+        # Appends waiting for the writer's next commit (see append); the flag says a drain
+        # is already on the writer's queue to take them.
+        self._queue: list[_Pending] = []
+        self._queue_lock = threading.Lock()
+        self._drain_queued = False
 
     async def start(self) -> None:
         # The writer is on the STOP path (its record is acknowledged once durable): a control
@@ -273,8 +311,27 @@ class Journal:
     async def append(
         self, kind: str, payload: dict[str, Any], source: str = "daemon", durable: bool = True
     ) -> int:
+        """Append one record; return its id once committed (fsynced when ``durable``).
+
+        Group commit: appends that arrive while the writer is committing wait for the next
+        commit together, one fsync for all of them. A STOP's records (the latched
+        transition, the request, the shutdown) were three fsyncs one after another (up to
+        48 ms each on this VM's disk); a crowd's commands each waited for every fsync before
+        theirs. Each caller still hears only once its own record is durable, in submission
+        order. A bad kind or payload is refused here, before it can share a transaction."""
+        body = encode(kind, payload)
+        if self._executor is None:
+            raise JournalError("journal is not started")
+        loop = asyncio.get_running_loop()
+        item = _Pending((kind, source, body), durable, loop.create_future())
+        with self._queue_lock:
+            self._queue.append(item)
+            submit, self._drain_queued = not self._drain_queued, True
+        if submit:
+            # Its errors reach the callers through their futures, never through this one.
+            loop.run_in_executor(self._executor, self._drain, loop)
         try:
-            record_id = await self._run(self._store.append, kind, payload, source, durable)
+            record_id = await asyncio.shield(item.done)
         except (JournalError, OSError, sqlite3.Error) as exc:
             if not self._failing and self.on_failure is not None:
                 self.on_failure(f"journal append of {kind!r} failed: {exc}")
@@ -283,6 +340,30 @@ class Journal:
         self._failing = False
         self.appended += 1
         return int(record_id)
+
+    def _drain(self, loop: asyncio.AbstractEventLoop) -> None:
+        """On the writer's thread: commit every append queued so far in one transaction
+        (durable if any of them asks), then tell each caller."""
+        with self._queue_lock:
+            batch, self._queue = self._queue, []
+            self._drain_queued = False
+        if not batch:
+            return
+        try:
+            ids = self._store.append_many(
+                [p.row for p in batch], durable=any(p.durable for p in batch)
+            )
+        except Exception as exc:  # every record of the transaction is refused with it
+            for p in batch:
+                loop.call_soon_threadsafe(_settle, p.done, None, exc)
+            return
+        for p, record_id in zip(batch, ids, strict=True):
+            loop.call_soon_threadsafe(_settle, p.done, record_id, None)
+
+    @property
+    def commits(self) -> int:
+        """Transactions the writer has committed: fewer than appends where they shared."""
+        return self._store.commits
 
     # Reads see every append that has returned (each commits before it returns).
     async def last(self, *kinds: str) -> Record | None:
@@ -294,6 +375,16 @@ class Journal:
 
     async def count(self) -> int:
         return int(await self._read(self._reader.count))
+
+
+def _settle(fut: asyncio.Future[int], record_id: int | None, exc: BaseException | None) -> None:
+    if fut.done():  # its loop is shutting down; the record's fate is the commit's
+        return
+    if exc is not None:
+        fut.set_exception(exc)
+    else:
+        assert record_id is not None
+        fut.set_result(record_id)
 
 
 async def _on(executor: ThreadPoolExecutor | None, fn: Any, *args: Any) -> Any:

@@ -147,3 +147,31 @@ async def test_an_append_does_not_queue_behind_readers(tmp_path: Path) -> None:
         assert (await j.last("stop.request")) is not None
     finally:
         await j.stop()
+
+
+@pytest.mark.asyncio
+async def test_appends_that_arrive_together_share_a_commit(tmp_path: Path) -> None:
+    """Group commit: a crowd's appends wait for one fsync together, each caller told only
+    once its own record is committed, ids in submission order; a bad record is refused
+    alone, before it can share (and sink) a transaction."""
+    import asyncio
+    import math
+
+    j = Journal(tmp_path / "j.sqlite3")
+    await j.start()
+    try:
+        commits0 = j.commits
+        jobs = [j.append("command.test", {"i": i}) for i in range(50)]
+        bad = j.append("command.test", {"x": math.nan})  # not JSON: refused by itself
+        more = [j.append("command.test", {"i": 50 + i}) for i in range(10)]
+        results = await asyncio.gather(*jobs, bad, *more, return_exceptions=True)
+        ids = [r for r in results if isinstance(r, int)]
+        errors = [r for r in results if isinstance(r, Exception)]
+        assert len(ids) == 60 and ids == sorted(ids) and len(set(ids)) == 60
+        assert len(errors) == 1 and isinstance(errors[0], ValueError), errors
+        shared = j.commits - commits0
+        assert 1 <= shared < 60, shared  # one per append before
+        records = await j.query(kind="command.test", limit=100)
+        assert [r.payload["i"] for r in records] == list(range(60))
+    finally:
+        await j.stop()

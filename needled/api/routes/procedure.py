@@ -112,17 +112,23 @@ async def stop(request: Request) -> ProcedureView:
     # Latched already; now the reason can say what the caller said, and who it was.
     who = f"{principal.role} {principal.token_id}" if principal else "no valid token"
     svc.machine.refine_latched_reason(f"rest: {first}", f"rest: {reason} (from {address}, {who})")
-    await asyncio.shield(shutdown)
-    await svc.journal.append(
-        "stop.request",
-        {
-            "interface": "rest",
-            "address": address,
-            "role": principal.role if principal else None,
-            "token_id": principal.token_id if principal else None,
-            "reason": reason,
-        },
+    # Journaled while the shutdown runs, not after it: with the journal's group commit the
+    # request shares a commit with the shutdown's records (one after the other, a STOP
+    # waited for three fsyncs). Answered once both are durable.
+    request_record = asyncio.ensure_future(
+        svc.journal.append(
+            "stop.request",
+            {
+                "interface": "rest",
+                "address": address,
+                "role": principal.role if principal else None,
+                "token_id": principal.token_id if principal else None,
+                "reason": reason,
+            },
+        )
     )
+    await asyncio.shield(shutdown)
+    await request_record
     return _view(request, principal or Principal("anonymous", ""))
 
 
