@@ -59,3 +59,26 @@ def test_a_rerun_is_summarised_by_the_error_line_that_matched() -> None:
     )
     assert rerun_cause("E   something else\nE   assert 1 == 2\n") == "assert 1 == 2"
     assert rerun_cause("") == "no message"
+
+
+def test_a_bench_s_failures_reach_the_message_whole() -> None:
+    """A bench test's message lists the bench's failures in full: given the JSON itself,
+    pytest cut it to 240 characters, the fault's words went, and the freshness fault
+    (CI: 'camera frame is 551 ms old' in a planning bench's calibration) was not rerun."""
+    from integration.bench_output import what_went_wrong
+
+    cause = (
+        "RuntimeError: calibration ended in FAULT: calibration ended by camera: camera frame "
+        "is 551 ms old (limit 500 ms) (daemon loop lag max 74 ms; " + "x" * 300 + ")"
+    )
+    out = {"rows": {"nominal": {"model": "m" * 200, "failures": [cause], "faults": []}}}
+    text = what_went_wrong(out)
+    assert text == f"rows.nominal.failures: {cause}"
+    assert _rerun(text)
+    both = {"positioning_failures": ["a"], "faults": ["b"], "phases": [{"stop_errors": ["c"]}]}
+    assert what_went_wrong(both).splitlines() == [
+        "positioning_failures: a",
+        "faults: b",
+        "phases[0].stop_errors: c",
+    ]
+    assert what_went_wrong({"rc": 1}) == '{"rc": 1}'  # nothing listed: the JSON

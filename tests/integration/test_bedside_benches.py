@@ -11,6 +11,8 @@ import pytest
 from needled import config
 from needled.bench import cpu, planning, simrun
 
+from .bench_output import what_went_wrong
+
 pytestmark = [pytest.mark.slow]
 
 
@@ -34,7 +36,7 @@ def test_planning_bench_times_rest_submissions(
 ) -> None:
     rc = planning.main(["--rows", "nominal", "--requests", "12", "--json"])
     out = json.loads(capsys.readouterr().out)
-    assert rc == 0, out
+    assert rc == 0, what_went_wrong(out)
     row = out["rows"]["nominal"]
     assert row["requests"] == 12 and row["failures"] == [] and row["faults"] == []
     assert 0 < row["reachable"] <= 12  # targets in and around the workspace
@@ -53,7 +55,7 @@ def test_cpu_bench_measures_the_daemon_apart_from_the_simulator(
 ) -> None:
     rc = cpu.main(["--duration-s", "12", "--json"])
     out = json.loads(capsys.readouterr().out)
-    assert rc == 0, out
+    assert rc == 0, what_went_wrong(out)
     assert out["faults"] == []
     assert 0 < out["daemon_cpu_percent_of_one_core"] < 200
     assert out["sim_cpu_percent_of_one_core"] > 0  # the renderer runs in its own process
@@ -73,7 +75,7 @@ def test_abuse_bench_times_stop_under_a_crowd_and_a_flood(
     argv = ["--duration-s", "5", "--rest-clients", "6", "--igtl-connections", "40"]
     rc = abuse.main([*argv, "--client-rate-hz", "3", "--json"])
     out = json.loads(capsys.readouterr().out)
-    assert rc == 0, out.get("failures", out)
+    assert rc == 0, what_went_wrong(out)
     assert set(out["phases"]) == {"crowd", "flood"}
     for name, phase in out["phases"].items():
         assert phase["faults"] == [] and phase["stop_errors"] == [], (name, phase)

@@ -8,6 +8,8 @@ import pytest
 
 from needled.bench import calibration, targets
 
+from .bench_output import what_went_wrong
+
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(240)]
 
 
@@ -18,7 +20,7 @@ def test_target_bench_prints_the_issue_figures(capsys: pytest.CaptureFixture[str
     out = json.loads(capsys.readouterr().out)
     # The bench's own failures (each with its cause) are the message: what the rerun
     # policy reads (a freshness fault is rerun once), and what a red run shows first.
-    assert rc == 0, out.get("failures", out)
+    assert rc == 0, what_went_wrong(out)
     assert out["targets"] == 1 and out["repetitions"] == 1
     assert len(out["per_target"]) == 1
     failed = out["positioning_failures"] + out["calibration_failures"] + out["faults"]
@@ -46,7 +48,7 @@ def test_target_bench_prints_the_issue_figures(capsys: pytest.CaptureFixture[str
 def test_calibration_bench_prints_the_issue_figures(capsys: pytest.CaptureFixture[str]) -> None:
     rc = calibration.main(["--json", "--runs", "1", "--rows", "nominal"])
     out = json.loads(capsys.readouterr().out)
-    assert rc == 0, out.get("failures", out)
+    assert rc == 0, what_went_wrong(out)
     assert out["runs"] == 1 and out["failures"] == []
     # The as-built robot taken as its URDF: its markers' and links' errors are in the zeros
     # (a millimetre or two); gross failures (a step count off by tens) are not.
