@@ -264,7 +264,13 @@ async def test_duplicated_and_delayed_bytes_still_execute_once() -> None:
     for f in (mcu.rx_faults, mcu.tx_faults):
         f.duplicate_probability = 0.02
         f.delay_s = 0.005
-    link = memory_link(mcu, FAST.model_copy(update={"max_retransmits": 30}))
+    # A line this bad loses most STATE reports (a 44-byte frame survives 2 % duplicated
+    # bytes 41 % of the time), and late ones queue behind the delay: 150 ms without one
+    # dropped the link before the 100th command in two full suites (both tries) and in 1
+    # of 4 runs alone beside two busy loops. Exactly-once execution is what is tested
+    # here; the STATE timeout is tested below.
+    cfg = FAST.model_copy(update={"max_retransmits": 30, "state_timeout_ms": 1000.0})
+    link = memory_link(mcu, cfg)
     await link.start()
     try:
         await link.wait_connected(2)
