@@ -320,18 +320,8 @@ class Journal:
         theirs. Each caller still hears only once its own record is durable, in submission
         order. A bad kind or payload is refused here, before it can share a transaction."""
         body = encode(kind, payload)
-        if self._executor is None:
-            raise JournalError("journal is not started")
-        loop = asyncio.get_running_loop()
-        item = _Pending((kind, source, body), durable, loop.create_future())
-        with self._queue_lock:
-            self._queue.append(item)
-            submit, self._drain_queued = not self._drain_queued, True
-        if submit:
-            # Its errors reach the callers through their futures, never through this one.
-            loop.run_in_executor(self._executor, self._drain, loop)
         try:
-            record_id = await asyncio.shield(item.done)
+            record_id = await asyncio.shield(self._queued((kind, source, body), durable))
         except (JournalError, OSError, sqlite3.Error) as exc:
             if not self._failing and self.on_failure is not None:
                 self.on_failure(f"journal append of {kind!r} failed: {exc}")
@@ -340,6 +330,20 @@ class Journal:
         self._failing = False
         self.appended += 1
         return int(record_id)
+
+    def _queued(self, row: tuple[str, str, str], durable: bool) -> asyncio.Future[int]:
+        """The row queued for the writer's next commit; the future says how it went."""
+        if self._executor is None:
+            raise JournalError("journal is not started")
+        loop = asyncio.get_running_loop()
+        item = _Pending(row, durable, loop.create_future())
+        with self._queue_lock:
+            self._queue.append(item)
+            submit, self._drain_queued = not self._drain_queued, True
+        if submit:
+            # Its errors reach the callers through their futures, never through this one.
+            loop.run_in_executor(self._executor, self._drain, loop)
+        return item.done
 
     def _drain(self, loop: asyncio.AbstractEventLoop) -> None:
         """On the writer's thread: commit every append queued so far in one transaction

@@ -175,3 +175,33 @@ async def test_appends_that_arrive_together_share_a_commit(tmp_path: Path) -> No
         assert [r.payload["i"] for r in records] == list(range(60))
     finally:
         await j.stop()
+
+
+@pytest.mark.asyncio
+async def test_a_failing_journal_is_told_once_per_outage(tmp_path: Path) -> None:
+    """A write that fails reaches the daemon's on_failure (it latches FAULT), once an outage:
+    the fault's own record failing too does not loop; a success ends the outage."""
+    failures: list[str] = []
+    j = Journal(tmp_path / "j.sqlite3", on_failure=failures.append)
+    await j.start()
+    try:
+        await j.append("command.test", {"i": 0})
+        await j._run(j._store.close)  # the writer's connection gone, as a failed disk
+        for i in (1, 2):
+            with pytest.raises(JournalError, match="not open"):
+                await j.append("command.test", {"i": i})
+        assert len(failures) == 1 and "journal append of 'command.test' failed" in failures[0]
+        await j._run(j._store.open)
+        await j.append("command.test", {"i": 3})
+        await j._run(j._store.close)
+        with pytest.raises(JournalError):
+            await j.append("fault.test", {})
+        assert len(failures) == 2 and "'fault.test'" in failures[1]
+        await j._run(j._store.open)
+    finally:
+        await j.stop()
+    stopped: list[str] = []
+    j2 = Journal(tmp_path / "j2.sqlite3", on_failure=stopped.append)
+    with pytest.raises(JournalError, match="not started"):
+        await j2.append("command.test", {})
+    assert stopped and "not started" in stopped[0]
