@@ -46,7 +46,7 @@ class LoopLagMonitor:
     position_lost: bool = False
 
     def check(self, now_s: float) -> str | None:
-        last = self.probe.snapshot()["last_ms"]
+        last = self.probe.last_ms
         if last > self.limit_ms:
             return f"event-loop lag {last:.1f} ms exceeds {self.limit_ms:.1f} ms during motion"
         return None

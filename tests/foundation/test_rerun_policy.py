@@ -17,7 +17,7 @@ def _rerun(message: str) -> bool:
 
 
 def test_every_freshness_watchdogs_message_is_rerun_and_nothing_else() -> None:
-    probe: Any = SimpleNamespace(snapshot=lambda: {"last_ms": 231.5})
+    probe: Any = SimpleNamespace(last_ms=231.5)
     produced = [
         FreshnessMonitor("mcu", lambda: 0.0, 400.0, "MCU state report").check(0.411),
         FreshnessMonitor("camera", lambda: 0.0, 500.0, "camera frame").check(0.514),
