@@ -38,6 +38,8 @@ class DaemonConfig(Section):
     log_level: LogLevel = "INFO"
     # SCHED_RR priority of the control loop's threads (needled/realtime.py); 0 = normal.
     realtime_priority: int = Field(default=10, ge=0, le=99)
+    # How long a thread may hold the GIL while another waits for it (ms; 0 = Python's 5).
+    gil_switch_interval_ms: float = Field(default=1.0, ge=0.0, le=100.0)
 
 
 class ViewConfig(Section):

@@ -15,6 +15,7 @@ import contextlib
 import gc
 import logging
 import signal
+import sys
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
@@ -149,6 +150,7 @@ class Daemon:
         self._start_monotonic_s = time.monotonic()
         self._stop_requested = asyncio.Event()
         self._previous_sched: realtime.Previous | None = None
+        self._previous_switch_s: float | None = None
         self.metrics.register(self._collect)
 
     # ----------------------------------------------------------------- lifecycle
@@ -160,6 +162,11 @@ class Daemon:
         self._start_monotonic_s = time.monotonic()
         # Before any thread or child exists, so the loop's threads inherit it.
         self._previous_sched = realtime.enter(self.cfg.daemon.realtime_priority)
+        # The loop's wake-ups wait at most this long behind the vision thread's Python work
+        # (config.toml: [daemon] gil_switch_interval_ms). Process-wide: restored at stop.
+        self._previous_switch_s = sys.getswitchinterval()
+        if self.cfg.daemon.gil_switch_interval_ms > 0:
+            sys.setswitchinterval(self.cfg.daemon.gil_switch_interval_ms / 1000.0)
         await self.journal.start()
         await self._recover()
         await self.journal.append(
@@ -299,6 +306,9 @@ class Daemon:
             await self.journal.stop()
             realtime.leave(self._previous_sched)
             self._previous_sched = None
+            if self._previous_switch_s is not None:
+                sys.setswitchinterval(self._previous_switch_s)
+                self._previous_switch_s = None
         self.lifecycle = "STOPPED"
 
     def request_stop(self) -> None:

@@ -332,3 +332,18 @@ async def test_a_failed_start_still_stops_every_channel_before_letting_go(
     finally:
         again.started_here = True
         await again.stop()
+
+
+@pytest.mark.asyncio
+async def test_the_daemon_hands_the_gil_over_at_its_interval_and_restores_python_s(
+    test_config: config.Config,
+) -> None:
+    before_s = sys.getswitchinterval()
+    daemon_cfg = test_config.daemon.model_copy(update={"gil_switch_interval_ms": 2.0})
+    d = Daemon(test_config.model_copy(update={"daemon": daemon_cfg}))
+    await d.start()
+    try:
+        assert sys.getswitchinterval() == pytest.approx(0.002)
+    finally:
+        await d.stop()
+    assert sys.getswitchinterval() == before_s
