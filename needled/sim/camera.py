@@ -24,6 +24,7 @@ import os
 import signal
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
@@ -38,6 +39,7 @@ from needled.sim.board import BoardPlacement, HeldBoard
 from needled.sim.lens import Lens
 from needled.sim.render import SimRenderer
 from needled.sim.settings import SimCameraConfig
+from needled.vision.frame import Frame
 from needled.vision.shm import FrameRingWriter
 
 log = logging.getLogger("needled.sim")
@@ -284,21 +286,37 @@ def _render_loop(
     cfg = spec.cfg
     rng = np.random.default_rng(spec.seed)  # which frames drop
     period = 1.0 / cfg.fps_hz
+    latency_s = cfg.latency_ms / 1000.0
     next_s = time.monotonic()
     prev: tuple[float, dict[str, float]] | None = None
     seq = 0
+    # Rendered frames waiting out the transport's latency (publish time, frame): the next
+    # exposure does not wait for them. Waited for in line, a latency longer than the period
+    # (45 ms against 33) held every exposure back behind the last frame's delivery.
+    in_transit: deque[tuple[float, Frame]] = deque()
     published_s: float | None = None  # the last frame's publication while looked at
     parent = os.getppid()
     # Ends with the simulator, even one killed (-9) that could not stop it.
     while not stop.is_set() and os.getppid() == parent:
         _take_board(renderer, conn)
         now = time.monotonic()
-        if next_s > now:
-            time.sleep(next_s - now)
+        if in_transit and in_transit[0][0] <= now:
+            frame = in_transit.popleft()[1]
+            ring.publish(frame.seq, frame.capture_s, frame.colour_bgr, frame.depth)
+            frames.value += 1
+            if published_s is not None:
+                gap_max_ms.value = max(gap_max_ms.value, (now - published_s) * 1000.0)
+            published_s = now
+            continue
+        wake_s = min(next_s, in_transit[0][0]) if in_transit else next_s
+        if wake_s > now:
+            time.sleep(wake_s - now)
+            continue  # a delivery or an exposure is due: which one, the top decides
         t_end = next_s
         next_s += period
         if not active.value:
             prev = published_s = None
+            in_transit.clear()
             continue
         if next_s < time.monotonic() - period:  # fell behind: skip, don't burst
             next_s = time.monotonic() + period
@@ -316,12 +334,4 @@ def _render_loop(
         frame = renderer.render(
             t_end - cfg.exposure_ms / 2000.0, _interp(before, (t_end, joints)), this_seq
         )
-        wait = t_end + cfg.latency_ms / 1000.0 - time.monotonic()
-        if wait > 0:
-            time.sleep(wait)
-        ring.publish(frame.seq, frame.capture_s, frame.colour_bgr, frame.depth)
-        frames.value += 1
-        now = time.monotonic()
-        if published_s is not None:
-            gap_max_ms.value = max(gap_max_ms.value, (now - published_s) * 1000.0)
-        published_s = now
+        in_transit.append((t_end + latency_s, frame))

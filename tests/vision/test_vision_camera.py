@@ -338,3 +338,38 @@ def test_a_renderer_woken_late_stamps_the_exposure_it_made(markers, tmp_path) ->
     exposed = [round(f.capture_s + cfg.exposure_ms / 2000.0 - moved_s, 3) for f in moved]
     assert min(exposed) >= 0.0, exposed
     assert all(f.capture_s + cfg.exposure_ms / 2000.0 >= resumed_s for f in moved), exposed
+
+
+def test_the_sim_camera_keeps_its_rate_through_a_latency_longer_than_its_period(
+    markers, tmp_path
+) -> None:
+    """Frames wait out the transport's latency (45 ms) without holding back the next
+    exposure (every 33 ms at 30 fps): waited for in line, the camera ran at 22 fps."""
+    ring = tmp_path / "frames"
+    cfg = SimCameraConfig(fps_hz=30.0, drop_probability=0.0, latency_ms=45.0)
+    assert cfg.latency_ms > 1000.0 / cfg.fps_hz
+    truth = TruthShare(["Joint_0", "Joint_1_1", "Joint_3_1", "Joint_1_2"])
+    truth.write({"Joint_0": 0.0, "Joint_1_1": 0.01, "Joint_3_1": 0.0, "Joint_1_2": 0.0})
+    cam = SimCamera(CameraSpec(cfg, markers.urdf_text, 4), truth, ring)
+    cam.start()
+    seqs: list[int] = []
+    waited_s: list[float] = []
+    try:
+        assert cam.wait_ready(30.0) and cam.error is None
+        src = ShmSource(ring)
+        src.open()
+        assert src.read(1.0) is not None
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 3.0:
+            f = src.read(0.5)
+            if f is not None:
+                seqs.append(f.seq)
+                # From the exposure's end (its truth read) to this reader.
+                waited_s.append(time.monotonic() - f.capture_s - cfg.exposure_ms / 2000.0)
+        src.close()
+    finally:
+        cam.stop()
+    rate_hz = (seqs[-1] - seqs[0]) / 3.0
+    assert rate_hz >= 0.9 * cfg.fps_hz, rate_hz
+    # ... and no frame arrived before its latency was out (a millisecond of clock reading).
+    assert min(waited_s) >= cfg.latency_ms / 1000.0 - 0.001, min(waited_s)
