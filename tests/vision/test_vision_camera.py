@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import threading
 import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -26,6 +30,30 @@ from needled.vision.settings import CameraConfig
 from needled.vision.shm import FrameRingWriter, ShmSource
 
 INTR = Intrinsics(8, 6, 10.0, 10.0, 4.0, 3.0)
+# The simulated robot at rest, as the simulator's truth share tells its camera.
+REST = {"Joint_0": 0.0, "Joint_1_1": 0.01, "Joint_3_1": 0.0, "Joint_1_2": 0.0}
+
+
+@contextlib.contextmanager
+def _sim_camera(
+    markers: Any, ring: Path, cfg: SimCameraConfig
+) -> Iterator[tuple[SimCamera, TruthShare, ShmSource]]:
+    """The simulator's camera process writing ``ring`` (the robot at rest), and a reader of
+    the ring opened on the daemon's side; the reader closed, then the process stopped."""
+    truth = TruthShare(list(REST))
+    truth.write(REST)
+    cam = SimCamera(CameraSpec(cfg, markers.urdf_text, 4), truth, ring)
+    cam.start()
+    try:
+        assert cam.wait_ready(30.0) and cam.error is None
+        src = ShmSource(ring)
+        src.open()
+        try:
+            yield cam, truth, src
+        finally:
+            src.close()
+    finally:
+        cam.stop()
 
 
 class FakeClock:
@@ -111,14 +139,7 @@ def test_the_sim_camera_reaches_vision_through_shared_memory(markers, tmp_path) 
     with pytest.raises(CameraError, match="no camera"):
         missing.open()  # no camera process yet: a device that is not plugged in
     cfg = SimCameraConfig(fps_hz=60.0, drop_probability=0.3, latency_ms=5.0)
-    truth = TruthShare(["Joint_0", "Joint_1_1", "Joint_3_1", "Joint_1_2"])
-    truth.write({"Joint_0": 0.0, "Joint_1_1": 0.01, "Joint_3_1": 0.0, "Joint_1_2": 0.0})
-    cam = SimCamera(CameraSpec(cfg, markers.urdf_text, 4), truth, ring)
-    cam.start()
-    try:
-        assert cam.wait_ready(30.0) and cam.error is None
-        src = ShmSource(ring)
-        src.open()
+    with _sim_camera(markers, ring, cfg) as (_cam, _truth, src):
         assert src.intrinsics is not None and src.intrinsics.fx_px == cfg.fx_px
         seqs, stamps = [], []
         for _ in range(12):
@@ -127,9 +148,6 @@ def test_the_sim_camera_reaches_vision_through_shared_memory(markers, tmp_path) 
             assert f.depth is not None and f.depth.any()
             seqs.append(f.seq)
             stamps.append(f.capture_s)
-        src.close()
-    finally:
-        cam.stop()
     gaps = np.diff(seqs)
     assert (gaps >= 1).all() and (gaps > 1).any()  # dropped frames leave sequence gaps
     assert (np.diff(stamps) > 0).all()
@@ -293,25 +311,17 @@ def test_a_renderer_woken_late_stamps_the_exposure_it_made(markers, tmp_path) ->
     of when it woke, and stamps its frame then: stamped with the slot it missed, the frame
     showed joints newer than its stamp (in motion, off by the motion meanwhile) and looked
     400 ms staler than it was."""
-    ring = tmp_path / "frames"
     cfg = SimCameraConfig(fps_hz=30.0, drop_probability=0.0)
-    truth = TruthShare(["Joint_0", "Joint_1_1", "Joint_3_1", "Joint_1_2"])
-    rest = {"Joint_0": 0.0, "Joint_1_1": 0.01, "Joint_3_1": 0.0, "Joint_1_2": 0.0}
-    truth.write(rest)
-    cam = SimCamera(CameraSpec(cfg, markers.urdf_text, 4), truth, ring)
-    cam.start()
     after: list[Frame] = []
-    try:
-        assert cam.wait_ready(30.0) and cam.error is None and cam.pid is not None
-        src = ShmSource(ring)
-        src.open()
+    with _sim_camera(markers, tmp_path / "frames", cfg) as (cam, truth, src):
+        assert cam.pid is not None
         first, second = src.read(1.0), src.read(1.0)
         assert first is not None and second is not None
         os.kill(cam.pid, signal.SIGSTOP)
         time.sleep(0.1)
         # The robot moves while the camera cannot look: the next frame shows the new pose.
         moved_s = time.monotonic()
-        truth.write({**rest, "Joint_1_1": 0.03})
+        truth.write({**REST, "Joint_1_1": 0.03})
         time.sleep(0.3)
         resumed_s = time.monotonic()
         os.kill(cam.pid, signal.SIGCONT)
@@ -320,9 +330,6 @@ def test_a_renderer_woken_late_stamps_the_exposure_it_made(markers, tmp_path) ->
             f = src.read(0.2)
             if f is not None and f.seq > second.seq:
                 after.append(f)
-        src.close()
-    finally:
-        cam.stop()
 
     def changed(f: Frame) -> float:
         """The fraction of pixels far from the first frame's (beyond the sensor's noise)."""
@@ -345,19 +352,11 @@ def test_the_sim_camera_keeps_its_rate_through_a_latency_longer_than_its_period(
 ) -> None:
     """Frames wait out the transport's latency (45 ms) without holding back the next
     exposure (every 33 ms at 30 fps): waited for in line, the camera ran at 22 fps."""
-    ring = tmp_path / "frames"
     cfg = SimCameraConfig(fps_hz=30.0, drop_probability=0.0, latency_ms=45.0)
     assert cfg.latency_ms > 1000.0 / cfg.fps_hz
-    truth = TruthShare(["Joint_0", "Joint_1_1", "Joint_3_1", "Joint_1_2"])
-    truth.write({"Joint_0": 0.0, "Joint_1_1": 0.01, "Joint_3_1": 0.0, "Joint_1_2": 0.0})
-    cam = SimCamera(CameraSpec(cfg, markers.urdf_text, 4), truth, ring)
-    cam.start()
     seqs: list[int] = []
     waited_s: list[float] = []
-    try:
-        assert cam.wait_ready(30.0) and cam.error is None
-        src = ShmSource(ring)
-        src.open()
+    with _sim_camera(markers, tmp_path / "frames", cfg) as (_cam, _truth, src):
         assert src.read(1.0) is not None
         t0 = time.monotonic()
         while time.monotonic() - t0 < 3.0:
@@ -366,9 +365,6 @@ def test_the_sim_camera_keeps_its_rate_through_a_latency_longer_than_its_period(
                 seqs.append(f.seq)
                 # From the exposure's end (its truth read) to this reader.
                 waited_s.append(time.monotonic() - f.capture_s - cfg.exposure_ms / 2000.0)
-        src.close()
-    finally:
-        cam.stop()
     rate_hz = (seqs[-1] - seqs[0]) / 3.0
     assert rate_hz >= 0.9 * cfg.fps_hz, rate_hz
     # ... and no frame arrived before its latency was out (a millisecond of clock reading).
