@@ -113,7 +113,7 @@ async def stop(request: Request) -> ProcedureView:
     who = f"{principal.role} {principal.token_id}" if principal else "no valid token"
     svc.machine.refine_latched_reason(f"rest: {first}", f"rest: {reason} (from {address}, {who})")
     # Journaled while the shutdown runs, not after it: with the journal's group commit the
-    # request shares a commit with the shutdown's records (one after the other, a STOP
+    # request can share a commit with the shutdown's records (one after the other, a STOP
     # waited for three fsyncs). Answered once both are durable.
     request_record = asyncio.ensure_future(
         svc.journal.append(
