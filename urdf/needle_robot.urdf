@@ -29,6 +29,7 @@
   <material name="yellow"><color rgba="0.95 0.85 0.10 1.0"/></material>
   <material name="green"><color rgba="0.10 0.75 0.20 1.0"/></material>
   <material name="blue"><color rgba="0.10 0.30 0.90 1.0"/></material>
+  <material name="magenta"><color rgba="0.85 0.10 0.75 1.0"/></material>
 
   <!-- Fixed base plate on the skin: 261 x 208 x 10 mm with a 120 x 100 mm window the needle
        passes through (four bars). The window edge is the needle-vs-frame collision limit. -->
@@ -199,4 +200,13 @@
   <!-- Joint_1_2 marker (yellow) on the bottom carriage's arm post, outside the top frame. -->
   <joint name="marker_Joint_1_2_joint" type="fixed"><parent link="bottom_side_link"/><child link="marker_Joint_1_2"/><origin xyz="0 -0.104 0.046"/></joint>
   <link name="marker_Joint_1_2"><visual><origin xyz="0 0 -0.0005"/><geometry><cylinder radius="0.0070" length="0.001"/></geometry><material name="yellow"/></visual></link>
+  <!-- OPTIONAL needle-hub marker (magenta): a flag on the needle's hub, its face 1 mm above
+       the needle's top end and facing up the needle, so the camera measures the hand's push
+       (Joint_4_1) live. Its distance to the Joint_3_1 marker depends on Joint_4_1 alone: both
+       ride the top middle carriage, after the tilt. The flag stands 15 mm off the needle on
+       the side away from the Joint_3_1 and Joint_1_1 markers: centred on the needle it hid
+       one of them from the camera in ~2 % of poses. The needle is in the guides only while
+       it is inserted, so this marker is not always seen. -->
+  <joint name="marker_Joint_4_1_joint" type="fixed"><parent link="needle_1"/><child link="marker_Joint_4_1"/><origin xyz="0 0.015 0.101"/></joint>
+  <link name="marker_Joint_4_1"><visual><origin xyz="0 0 -0.0005"/><geometry><cylinder radius="0.00575" length="0.001"/></geometry><material name="magenta"/></visual></link>
 </robot>

@@ -131,7 +131,12 @@ class IdentificationFit:
         self._frames = {n: robot.model.getFrameId(m.frame) for n, m in robot.markers.items()}
         self._coupled = frozenset(c for c, s in steps.channels.items() if len(s.motors) > 1)
         self._free_scale = free_scale
-        self.layout = _Layout(sorted(robot.markers), sorted(steps.channels), free_scale)
+        # A sweep of the motors places only the markers no passive joint moves: the needle
+        # hub's rides the hand's insertion (and no needle is in the guides to identify).
+        actuated = {s.joint for s in steps.channels.values()}
+        passive = [j for j in robot.joints if j not in actuated]
+        self.markers = sorted(set(robot.markers) - robot.markers_moved_by(passive))
+        self.layout = _Layout(self.markers, sorted(steps.channels), free_scale)
 
     def use_segments(self, stops: Sequence[Stop]) -> None:
         """Lay the parameters out for the stops' segments (lost steps found in them)."""
@@ -139,7 +144,7 @@ class IdentificationFit:
             c: 1 + max((s.segment.get(c, 0) for s in stops), default=0) for c in self.steps.channels
         }
         self.layout = _Layout(
-            sorted(self.robot.markers),
+            self.markers,
             sorted(self.steps.channels),
             self._free_scale,
             segments,

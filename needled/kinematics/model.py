@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import copy
 import xml.etree.ElementTree as ET
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -221,6 +222,18 @@ class RobotModel:
         frames = tuple(m.frame for m in self.markers.values())
         pos = self.frame_positions_m(qv, frames, data)
         return {name: pos[m.frame] for name, m in self.markers.items()}
+
+    def markers_moved_by(self, joints: Iterable[str]) -> set[str]:
+        """The markers whose centre moves with any of ``joints`` (numerically, at zero): the
+        needle-hub marker moves with the hand's insertion, the Joint_3_1 marker does not
+        move with the tilt whose axis it sits on."""
+        q0 = self.q_from_joints({})
+        p0 = self.marker_positions_m(q0)
+        moved: set[str] = set()
+        for j in joints:
+            p1 = self.marker_positions_m(self.q_from_joints({j: 1e-3}))
+            moved |= {n for n in p0 if float(np.linalg.norm(p1[n] - p0[n])) > 1e-9}
+        return moved
 
     def marker_normals(
         self, q: np.ndarray | dict[str, float], data: pin.Data | None = None

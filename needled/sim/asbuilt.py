@@ -33,8 +33,11 @@ from needled.vision.markers import MARKER_PREFIX
 SKEW_SUFFIX = "__skew"
 # Frames of the needle's guides and the needle's slides (URDF names the kinematics also
 # uses); the tips are not physical parts and are never perturbed.
-TOP_GUIDE, BOTTOM_GUIDE = "top_guide", "bottom_guide"
+TOP_GUIDE, BOTTOM_GUIDE, TIP_TOP = "top_guide", "bottom_guide", "needle_tip_1"
 ACTUATED_SLIDE_TOP, ACTUATED_SLIDE_BOTTOM = "Joint_4_1", "Joint_4_2"
+# The top chain's passive tilt and the hand's insertion along the needle: the needle-hub
+# marker rides both.
+TILT_TOP, INSERTION_TOP = "Joint_2_1", ACTUATED_SLIDE_TOP
 
 
 @dataclass(frozen=True)
@@ -92,24 +95,36 @@ def perturb_urdf(
     cfg: SimBuildConfig,
     rng: np.random.Generator,
     coupled_joints: Sequence[str],
+    needle_rng: np.random.Generator | None = None,
 ) -> tuple[str, dict[str, Any]]:
-    """The as-built URDF and what was drawn for each joint (mm, deg)."""
+    """The as-built URDF and what was drawn for each joint (mm, deg). Parts on the needle
+    (its hub marker) draw from ``needle_rng`` when given: the needle is not the robot's
+    part, and the robot a seed draws stays the one it drew before the needle had any."""
     root = ET.fromstring(urdf_text)
     drawn: dict[str, Any] = {}
+    slides = (ACTUATED_SLIDE_TOP, ACTUATED_SLIDE_BOTTOM)
+    needle_links = {
+        str(j.find("child").get("link"))  # type: ignore[union-attr]
+        for j in root.findall("joint")
+        if j.get("name") in slides and j.find("child") is not None
+    }
     for joint in root.findall("joint"):
         name = joint.get("name", "")
         child = joint.find("child")
         child_link = child.get("link", "") if child is not None else ""
         if child_link.startswith("needle_tip"):
             continue  # the tip is where the hand pushes the needle to, not a printed part
+        parent = joint.find("parent")
+        on_needle = parent is not None and parent.get("link", "") in needle_links
+        draw = needle_rng if on_needle and needle_rng is not None else rng
         origin = joint.find("origin")
         if origin is None:
             origin = ET.SubElement(joint, "origin", {"xyz": "0 0 0"})
         marker = child_link.startswith(MARKER_PREFIX)
         sigma_m = (cfg.marker_offset_mm if marker else cfg.joint_origin_mm) / 1000.0
         sigma_rad = math.radians(cfg.marker_tilt_deg if marker else cfg.joint_origin_deg)
-        d_xyz = rng.standard_normal(3) * sigma_m
-        d_rpy = rng.standard_normal(3) * sigma_rad
+        d_xyz = draw.standard_normal(3) * sigma_m
+        d_rpy = draw.standard_normal(3) * sigma_rad
         origin.set("xyz", _fmt(_vec(origin.get("xyz")) + d_xyz))
         origin.set("rpy", _fmt(_vec(origin.get("rpy")) + d_rpy))
         entry: dict[str, Any] = {
@@ -119,7 +134,7 @@ def perturb_urdf(
         axis = joint.find("axis")
         if joint.get("type") in ("revolute", "prismatic", "continuous") and axis is not None:
             nominal = _vec(axis.get("xyz"), "1 0 0")
-            tilted = _tilt(nominal, math.radians(cfg.joint_axis_tilt_deg), rng)
+            tilted = _tilt(nominal, math.radians(cfg.joint_axis_tilt_deg), draw)
             axis.set("xyz", _fmt(tilted))
             cos = float(np.clip(tilted @ (nominal / np.linalg.norm(nominal)), -1.0, 1.0))
             entry["axis_tilt_deg"] = math.degrees(math.acos(cos))
@@ -155,6 +170,7 @@ def draw_as_built(
     urdf_text: str,
     layout: Sequence[ChannelLayout],
     rng: np.random.Generator,
+    needle_rng: np.random.Generator | None = None,
 ) -> AsBuilt:
     """Draw one robot. With ``cfg.enabled`` false it is the nominal robot exactly (the URDF
     as given, no skew, exact pitch, a camera that reports its own optics)."""
@@ -164,7 +180,7 @@ def draw_as_built(
             urdf_text, tuple((1.0,) * c.motors for c in layout), {}, 1.0, {}, reported, {}
         )
     coupled = [c.joint for c in layout if c.motors == 2]
-    text, joints = perturb_urdf(urdf_text, cfg, rng, coupled)
+    text, joints = perturb_urdf(urdf_text, cfg, rng, coupled, needle_rng)
     pitch = tuple(
         tuple(float(1.0 + cfg.step_pitch_frac * rng.standard_normal()) for _ in range(c.motors))
         for c in layout
@@ -216,7 +232,7 @@ class TrueNeedleLine:
     top carriage's slide, and through the bottom guide, whose passive tilt and slider (and
     the top's tilt) settle where a straight needle fits both guides best."""
 
-    PASSIVE = ("Joint_2_1", "Joint_2_2", "Joint_3_2")
+    PASSIVE = (TILT_TOP, "Joint_2_2", "Joint_3_2")
 
     def __init__(self, urdf_text: str) -> None:
         self.model = pin.buildModelFromXML(urdf_text)
@@ -257,6 +273,13 @@ class TrueNeedleLine:
     ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Top and bottom guide points (m) at the true actuated joints (and skews), the
         passive joints solved from ``start`` (the plan's values are a good start)."""
+        top, bottom, _ = self.settle(actuated, start)
+        return top, bottom
+
+    def settle(
+        self, actuated: Mapping[str, float], start: Mapping[str, float]
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], dict[str, float]]:
+        """The guide points (m) and the passive joints where the needle settles."""
 
         def residual(x: NDArray[np.float64]) -> NDArray[np.float64]:
             joints = {**actuated, **dict(zip(self.PASSIVE, x, strict=True))}
@@ -269,6 +292,22 @@ class TrueNeedleLine:
 
         x0 = np.array([float(start.get(j, 0.0)) for j in self.PASSIVE])
         fit = least_squares(residual, x0, xtol=1e-12, ftol=1e-12, gtol=1e-12)
-        joints = {**actuated, **dict(zip(self.PASSIVE, fit.x, strict=True))}
-        top, bottom, _, _ = self._points(joints)
-        return top, bottom
+        passive = {j: float(v) for j, v in zip(self.PASSIVE, fit.x, strict=True)}
+        top, bottom, _, _ = self._points({**actuated, **passive})
+        return top, bottom, passive
+
+    def insertion_q(self, joints: Mapping[str, float], top_to_tip_m: float) -> float:
+        """The top chain's insertion joint that puts its tip ``top_to_tip_m`` past the top
+        guide at ``joints`` (where the needle-hub marker rides with it)."""
+        m, d = self.model, self._data
+        tip = m.getFrameId(TIP_TOP)
+        reach = []
+        for q_ins in (0.0, 0.01):
+            q = self._q({**joints, ACTUATED_SLIDE_TOP: q_ins})
+            pin.framesForwardKinematics(m, d, q)
+            gap = d.oMf[tip].translation - d.oMf[self._top].translation
+            reach.append(float(np.linalg.norm(gap)))
+        per_m = (reach[1] - reach[0]) / 0.01  # ~ +1: the slide runs along the needle
+        if abs(per_m) < 0.5:
+            raise ValueError(f"{ACTUATED_SLIDE_TOP} does not run along the needle")
+        return float((top_to_tip_m - reach[0]) / per_m)

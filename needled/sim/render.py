@@ -12,7 +12,7 @@ unit, with invalid pixels. Static work (drape, clutter, noise banks) is done onc
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, cast
 
@@ -20,9 +20,11 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from needled.sim.asbuilt import INSERTION_TOP
 from needled.sim.board import HeldBoard
 from needled.sim.clutter import Cable, draw_cables, draw_drape_clutter, draw_gloves, paint_cable
 from needled.sim.lens import Lens, RayField
+from needled.sim.needle import NEEDLE_IN_GUIDES
 from needled.sim.optics import SensorNoise, camera_pose, smooth_field
 from needled.sim.scene import BodyFace, body_faces, face_points_robot
 from needled.sim.settings import SimCameraConfig
@@ -86,6 +88,19 @@ class SimRenderer:
                 self._aruco[name] = cv2.aruco.generateImageMarker(d, i, cells) > 127
         self.markers = markers
         self.faces = body_faces(markers, markers.urdf_text) if faces is None else faces
+        # The needle and what it carries (its hub marker) are drawn only while a needle is
+        # in the guides: the parts the hand's insertion joint moves.
+        on_needle = _moved_by(markers, INSERTION_TOP)
+        self._needle_markers = {
+            i
+            for i, s in enumerate(markers.specs)
+            if markers.model.frames[s.frame_id].parentJoint in on_needle
+        }
+        self._needle_faces = {
+            i
+            for i, f in enumerate(self.faces)
+            if markers.model.frames[f.frame_id].parentJoint in on_needle
+        }
         self.intrinsics = Intrinsics(
             cfg.width_px,
             cfg.height_px,
@@ -162,8 +177,14 @@ class SimRenderer:
         return self.lens.project(pc), pc[:, 2]
 
     def true_pixel_centres(self, joints: Mapping[str, float]) -> dict[str, NDArray]:
-        """Projected marker centres (px) at ``joints`` (for tests and diagnostics)."""
-        return {p.name: self.project(p.centre_m)[0][0] for p in self.markers.poses(joints)}
+        """Projected centres (px) of the markers drawn at ``joints`` (for tests and
+        diagnostics): the needle's only with a needle in the guides."""
+        robot, needle_in = _split_needle(joints)
+        return {
+            p.name: self.project(p.centre_m)[0][0]
+            for i, p in enumerate(self.markers.poses(robot))
+            if needle_in or i not in self._needle_markers
+        }
 
     # ----- per-frame rendering -------------------------------------------------------------
     def _disc_patch(
@@ -283,19 +304,19 @@ class SimRenderer:
         times = [t_s + exp_s * (k / max(n_sub - 1, 1) - 0.5) for k in range(n_sub)]
         if n_sub == 1:
             times = [t_s]
-        sub_joints = [joints_at(t) for t in times]
-        mid = joints_at(t_s)
+        sub_joints = [_split_needle(joints_at(t))[0] for t in times]
+        mid, needle_in = _split_needle(joints_at(t_s))
         occ = self._occluder(t_s)
         # A robot at rest draws the same scene every frame: reuse it (the sensor's light
         # swing and noise below still change every frame). A held board is drawn afresh.
         key = None
         if self.board is None:
             occ_key = None if occ is None else (occ.marker, occ.angle_rad, occ.frac)
-            key = (tuple(tuple(sorted(j.items())) for j in [*sub_joints, mid]), occ_key)
+            key = (tuple(tuple(sorted(j.items())) for j in [*sub_joints, mid]), occ_key, needle_in)
         if key is not None and self._scene is not None and self._scene[0] == key:
             colour, depth_mm = self._scene[1].copy(), self._scene[2]
         else:
-            colour, depth_mm = self._draw_scene(sub_joints, mid, occ)
+            colour, depth_mm = self._draw_scene(sub_joints, mid, occ, needle_in)
             board = self.board
             if board is not None:
                 board.render_into(colour, depth_mm, self.lens, self._rays, self._illum)
@@ -316,9 +337,10 @@ class SimRenderer:
 
     def _draw_scene(
         self,
-        sub_joints: list[Mapping[str, float]],
+        sub_joints: Sequence[Mapping[str, float]],
         mid: Mapping[str, float],
         occ: _Occlusion | None,
+        needle_in: bool,
     ) -> tuple[NDArray[Any], NDArray[Any]]:
         """(colour BGR, depth mm) of drape, robot faces, cables and markers, before the
         sensor's light and noise."""
@@ -331,11 +353,15 @@ class SimRenderer:
         # top face seen from above, so lower faces are hidden by higher ones (sorting by
         # camera depth would let a long tilted rail cover the marker sitting on it).
         for i, pts in enumerate(face_points_robot(self.markers, self.faces, mid)):
+            if not needle_in and i in self._needle_faces:
+                continue
             uv, z = self.project(pts)
             items.append((float(pts[:, 2].mean()), 0, (uv, z, self.faces[i].rgb)))
         for cable in self._cables:
             items.append((float(cable.points_m[0, 2]), 2, cable))
         for m in range(len(self.markers.specs)):
+            if not needle_in and m in self._needle_markers:
+                continue
             samples = [poses[m] for poses in sub_poses]
             items.append((float(samples[len(samples) // 2].centre_m[2]) + 1e-4, 1, samples))
         for _z, kind, item in sorted(items, key=lambda it: it[0]):
@@ -427,3 +453,16 @@ class SimRenderer:
         solid = (cov_m + cov_h) > 0.5
         dpatch[solid] = dpl[solid]
         dpatch[cov_o > 0.5] = dpl[cov_o > 0.5] - 20.0 if dpl.size else 0.0
+
+
+def _split_needle(joints: Mapping[str, float]) -> tuple[dict[str, float], bool]:
+    """The joints without the truth's needle flag, and whether a needle is in the guides."""
+    robot = {k: v for k, v in joints.items() if k != NEEDLE_IN_GUIDES}
+    return robot, joints.get(NEEDLE_IN_GUIDES, 0.0) >= 0.5
+
+
+def _moved_by(markers: MarkerModel, joint: str) -> set[int]:
+    """Ids of ``joint`` and every joint after it (none when the URDF has no such joint)."""
+    model = markers.model
+    jid = model.getJointId(joint)
+    return set(model.subtrees[jid]) if jid < model.njoints else set()

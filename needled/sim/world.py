@@ -31,13 +31,19 @@ import numpy as np
 from needled import realtime
 from needled.config import Config
 from needled.kinematics.service import Kinematics
-from needled.sim.asbuilt import ChannelLayout, TrueNeedleLine, draw_as_built
+from needled.sim.asbuilt import (
+    INSERTION_TOP,
+    TILT_TOP,
+    ChannelLayout,
+    TrueNeedleLine,
+    draw_as_built,
+)
 from needled.sim.bench_ops import BenchOps
 from needled.sim.camera import CameraSpec, SimCamera, TruthShare
 from needled.sim.control import ControlServer, SimError
 from needled.sim.mcu import SimMcu
 from needled.sim.motors import SimMotors
-from needled.sim.needle import SimNeedle
+from needled.sim.needle import NEEDLE_IN_GUIDES, SimNeedle
 from needled.sim.paths import BackgroundWriter, SimPaths, write_atomic
 
 log = logging.getLogger("needled.sim")
@@ -62,7 +68,8 @@ class SimWorld:
         self.kin = Kinematics(nominal, base_dir=base_dir)
         self.kin.build()
         assert self.kin.model is not None and self.kin.steps is not None
-        seeds = np.random.SeedSequence(sim.seed).spawn(5)
+        # A sixth stream for the needle's parts: the first five stay what they were.
+        seeds = np.random.SeedSequence(sim.seed).spawn(6)
         self.hand_rng = np.random.default_rng(seeds[4])
         steps = self.kin.steps
         layout = [
@@ -75,6 +82,7 @@ class SimWorld:
             Path(self.kin.model.urdf_path).read_text(),
             layout,
             np.random.default_rng(seeds[3]),
+            np.random.default_rng(seeds[5]),
         )
         self.line = TrueNeedleLine(self.built.urdf_text)
         self.motors = SimMotors.from_robot(
@@ -97,7 +105,10 @@ class SimWorld:
         # The cart has a camera only where the config reads one ([vision] enabled): a world
         # without one renders nothing (most tests, a motion-only bench).
         self.camera: SimCamera | None = None
-        self._truth_share = TruthShare(list(self._built_joints()))
+        # While a needle is in the guides: its tilt as it settled and the hand's push (the
+        # top chain's insertion joint as a linear map of the push: offset m, m per m).
+        self._needle_joints: tuple[dict[str, float], float, float] | None = None
+        self._truth_share = TruthShare(list(self._rendered_truth()))
         if vis.enabled:
             spec = CameraSpec(
                 sim.camera,
@@ -128,7 +139,9 @@ class SimWorld:
                 "fault": self._fault,
                 "slip": self._slip,
                 "steps_after": self._steps_after,
+                "load_needle": self._load_needle,
                 "insert_needle": self._insert_needle,
+                "withdraw_needle": self._withdraw_needle,
                 "retract_needle": self._retract_needle,
                 "shutdown": self._shutdown_op,
             }
@@ -214,7 +227,7 @@ class SimWorld:
 
     async def _follow_truth(self) -> None:
         while True:
-            self._truth_share.write(self._built_joints())
+            self._truth_share.write(self._rendered_truth())
             if self.camera is not None:
                 self.camera.follow_active()
             await asyncio.sleep(TRUTH_PERIOD_S)
@@ -225,6 +238,18 @@ class SimWorld:
             **self.motors.joint_positions(),
             **self.built.skews(self.motors.motor_positions()),
         }
+
+    def _rendered_truth(self) -> dict[str, float]:
+        """What the camera draws: the robot, and the needle where the hand has it now (its
+        tilt and insertion joint; with no needle in the guides, none is drawn)."""
+        held, joints = self.needle.held, self._needle_joints
+        hand = {TILT_TOP: 0.0, INSERTION_TOP: 0.0, NEEDLE_IN_GUIDES: 0.0}
+        if held is not None and joints is not None:
+            passive, q0, per_m = joints
+            push = held.push_m(time.monotonic())
+            hand = {TILT_TOP: passive[TILT_TOP], INSERTION_TOP: q0 + per_m * push}
+            hand[NEEDLE_IN_GUIDES] = 1.0
+        return {**self._built_joints(), **hand}
 
     async def _keep_saved(self) -> None:
         while True:
@@ -305,6 +330,10 @@ class SimWorld:
             "mcu_boot_id": self.mcu.boot_id,
             "camera_frames": self.camera.frames if self.camera is not None else 0,
             "needle_tip_mm": self.needle_tip_mm,
+            # The hand's push from the top guide along the real needle (mm), None: no needle.
+            "needle_push_mm": None
+            if self.needle.held is None
+            else self.needle.held.push_m(time.monotonic()) * 1e3,
             "mcu_clock_gap_max_ms": self.mcu.clock_gap_max_ms,
             "mcu_clock_stalls": self.mcu.clock_stalls,
             "mcu_clock_worst_stall": (
@@ -373,23 +402,56 @@ class SimWorld:
             "steps_total": self.mcu.steps_total,
         }
 
-    async def _insert_needle(self, req: dict[str, Any]) -> dict[str, Any]:
-        """The simulated hand pushes the needle ``push_from_top_guide_m`` along the line the
-        robot truly holds (its passive joints as the plan set them)."""
+    async def _load_needle(self, req: dict[str, Any]) -> dict[str, Any]:
+        """The simulated hand puts a needle through the guides, its tip on the skin, and
+        pushes it toward ``push_from_top_guide_m`` along the line the robot truly holds (its
+        passive joints settled from the plan's) at the hand's speed."""
         push = req.get("push_from_top_guide_m")
         planned = req.get("planned_joints", {})
         if not isinstance(push, int | float) or not 0.0 < push < 1.0:
-            raise SimError("insert_needle needs push_from_top_guide_m in (0, 1) m")
+            raise SimError(f"{req['op']} needs push_from_top_guide_m in (0, 1) m")
         if not isinstance(planned, dict):
             raise SimError("planned_joints must be an object of joint values")
-        top_m, bottom_m = self.line.guides_m(
-            self._built_joints(), {str(k): float(v) for k, v in planned.items()}
+        robot = self._built_joints()
+        top_m, bottom_m, passive = self.line.settle(
+            robot, {str(k): float(v) for k, v in planned.items()}
         )
-        tip = self.needle.insert(top_m, bottom_m, float(push))
+        try:
+            held = self.needle.load(top_m, bottom_m, float(push), time.monotonic())
+        except ValueError as exc:
+            raise SimError(str(exc)) from None
+        settled = {**robot, **passive}
+        q0 = self.line.insertion_q(settled, 0.0)
+        self._needle_joints = (passive, q0, self.line.insertion_q(settled, 1.0) - q0)
+        return {"skin_push_mm": held.skin_push_m * 1e3}
+
+    async def _insert_needle(self, req: dict[str, Any]) -> dict[str, Any]:
+        """The clinician confirms the push complete: the tip is where the hand's push ends
+        (a needle loaded now if none was)."""
+        if self.needle.held is None:
+            await self._load_needle(req)
+        now = time.monotonic()
+        tip = self.needle.finish(now)
+        held = self.needle.held
+        assert held is not None  # loaded above
         self.needle_tip_mm = [float(v * 1e3) for v in tip]
-        return {"tip_mm": self.needle_tip_mm}
+        push_m = held.push_m(now)
+        return {
+            "tip_mm": self.needle_tip_mm,
+            "push_mm": push_m * 1e3,
+            "depth_mm": (push_m - held.skin_push_m) * 1e3,
+        }
+
+    async def _withdraw_needle(self, req: dict[str, Any]) -> dict[str, Any]:
+        """The hand starts pulling the needle out (its tip back to the skin)."""
+        if self.needle.held is not None:
+            self.needle.withdraw(time.monotonic())
+        return {}
 
     async def _retract_needle(self, req: dict[str, Any]) -> dict[str, Any]:
+        """The needle leaves the guides (pulled out, or let go of in the patient)."""
+        self.needle.unload()
+        self._needle_joints = None
         self.needle_tip_mm = None
         return {}
 

@@ -32,6 +32,7 @@ def _default_colours() -> dict[str, ColourConfig]:
         "yellow": ColourConfig(hue_min_deg=40.0, hue_max_deg=70.0),
         "green": ColourConfig(hue_min_deg=95.0, hue_max_deg=165.0),
         "blue": ColourConfig(hue_min_deg=200.0, hue_max_deg=255.0),
+        "magenta": ColourConfig(hue_min_deg=285.0, hue_max_deg=325.0),
     }
 
 
@@ -42,6 +43,7 @@ def _default_pairs() -> dict[str, str]:
         "Joint_1_1": "Ref_1",
         "Joint_1_2": "Ref_1",
         "Joint_3_1": "Ref_2",
+        "Joint_4_1": "Joint_3_1",  # the needle-hub marker: the hand's push, live
     }
 
 
@@ -91,6 +93,7 @@ class ArucoConfig(Section):
             "Ref_0": 4,
             "Ref_1": 5,
             "Ref_2": 6,
+            "Joint_4_1": 7,  # the needle hub
         }
     )
 

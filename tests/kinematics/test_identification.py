@@ -90,13 +90,17 @@ def _synthetic(seed: int, noise_mm: float, **build: object):  # type: ignore[no-
 def test_the_fit_recovers_an_as_built_robot(seed: int) -> None:
     robot, steps, stops, true_mm, pitch = _synthetic(seed, 0.05)
     fit = IdentificationFit(robot, steps, 0.4, free_scale=False)
+    # The needle-hub marker rides the hand's insertion: a sweep of the motors cannot place
+    # it (its points in these stops are ignored), every other marker it does.
+    assert set(fit.markers) == set(robot.markers) - {"Joint_4_1"}
     r = fit.fit(stops, max_residual_mm=0.5)
     assert r.residual_rms_mm < 0.3  # the injected noise: ~0.21 mm RMS in 3D
+    assert "Joint_4_1" not in r.offsets_mm
     # What the identified model predicts the camera sees, against the truth (no noise).
     err = [
         np.linalg.norm(fit.predict_mm(r.x, s)[n] - true_mm(dict(s.counts))[n])
         for s in stops
-        for n in s.points_mm
+        for n in fit.markers
     ]
     assert float(np.sqrt(np.mean(np.square(err)))) < 0.08
     for c, joint in ((0, "Joint_0"), (1, "Joint_1_1"), (2, "Joint_1_2"), (3, "Joint_3_1")):
@@ -106,7 +110,7 @@ def test_the_fit_recovers_an_as_built_robot(seed: int) -> None:
     err0 = [
         np.linalg.norm(fit.predict_mm(x0, s)[n] - true_mm(dict(s.counts))[n])
         for s in stops
-        for n in s.points_mm
+        for n in fit.markers
     ]
     assert float(np.sqrt(np.mean(np.square(err0)))) > 3 * float(np.sqrt(np.mean(np.square(err))))
     # Joint zeros against the markers they carry, along the joint's axis: named, not guessed.

@@ -44,9 +44,19 @@ def test_thesis_joint_names_and_limits(model: RobotModel) -> None:
 
 def test_markers_colours_and_distinct_radii(model: RobotModel) -> None:
     m = model.markers
-    assert set(m) == {"Joint_0", "Joint_1_1", "Joint_3_1", "Joint_1_2", "Ref_0", "Ref_1", "Ref_2"}
+    assert set(m) == {
+        "Joint_0",
+        "Joint_1_1",
+        "Joint_3_1",
+        "Joint_1_2",
+        "Joint_4_1",
+        "Ref_0",
+        "Ref_1",
+        "Ref_2",
+    }
     assert {m[k].colour for k in ("Joint_0", "Joint_1_1", "Joint_3_1")} == {"red"}
     assert (m["Joint_1_2"].colour, m["Ref_0"].colour) == ("yellow", "green")
+    assert m["Joint_4_1"].colour == "magenta"  # the needle hub: a colour of its own
     assert m["Ref_1"].colour == m["Ref_2"].colour == "blue"
     radii = [s.radius_m for s in m.values()]
     assert len(set(radii)) == len(radii)

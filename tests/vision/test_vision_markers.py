@@ -8,10 +8,11 @@ import pytest
 from needled.vision.markers import MarkerModel
 
 THESIS_MARKERS = {"Joint_0", "Joint_1_1", "Joint_1_2", "Joint_3_1", "Ref_0", "Ref_1", "Ref_2"}
+NEEDLE_HUB = "Joint_4_1"  # ours: the optional needle-hub marker the thesis's robot lacked
 
 
 def test_markers_come_from_the_urdf(markers: MarkerModel) -> None:
-    assert set(markers.names) == THESIS_MARKERS
+    assert set(markers.names) == THESIS_MARKERS | {NEEDLE_HUB}
     radii = {s.name: s.radius_m for s in markers.specs}
     # Same-colour markers must differ in size, or detection cannot tell them apart.
     reds = sorted(radii[n] for n in ("Joint_0", "Joint_1_1", "Joint_3_1"))

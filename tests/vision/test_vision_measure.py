@@ -107,8 +107,11 @@ def test_exact_points_give_exact_joints(markers: MarkerModel) -> None:
         got = solver.solve(_points(markers, q, rng, 0.0))
         for j, r in got.items():
             assert r.valid
-            tol = 1e-5 if r.revolute else 1e-7  # rad, m
-            assert abs(r.q - q[j]) < tol, j
+            # rad, m: the table's spacing and its parabolic refinement, far below any camera
+            # noise. Where a pair's distance barely changes (the hub near the top guide, its
+            # distance to the Joint_3_1 marker at its minimum) the reading's own sigma grows.
+            tol = 1e-5 if r.revolute else 1e-6
+            assert abs(r.q - q[j]) < max(tol, 1e-3 * r.q_sigma), j
 
 
 def test_zero_and_sign_come_from_the_model(markers: MarkerModel) -> None:

@@ -31,10 +31,13 @@ def test_roi_kalman_follows_moving_joints_accurately(
     errors = []
     for f in frames:
         obs = tracker.update(f)
-        assert set(obs) == set(markers.names)
+        assert set(obs) == set(markers.names) - {"Joint_4_1"}  # no needle in the guides
         got = solver.solve(points_from_observations(obs, f.intrinsics, radius))
         errors += [(got[j].q - q(f.capture_s)[j]) * 1000 for j in ("Joint_1_1", "Joint_3_1")]
-    assert tracker.failures == 0 and tracker.redetections == 1  # one whole-frame search
+    # One whole-frame search finds the robot's markers; the needle hub's (no needle in the
+    # guides) is searched for again every search_every_frames.
+    searches = 1 + (len(frames) - 1) // vcfg.track.search_every_frames
+    assert tracker.failures == 0 and tracker.redetections == searches
     assert math.sqrt(np.mean(np.square(errors[4:]))) < 0.15  # mm
 
 
@@ -66,7 +69,8 @@ def test_opencv_trackers_run_with_the_thesis_policy(
     tracker = make_tracker(kind, classes, bands, vcfg.detect, vcfg.measure, cfg)
     assert isinstance(tracker, CvTracker)
     seen = [tracker.update(f) for f in frames]
-    assert all(len(s) == len(classes) for s in seen)
+    # Every marker but the needle hub's (no needle in the guides: none drawn).
+    assert all(set(s) == {c.name for c in classes} - {"Joint_4_1"} for s in seen)
     assert tracker.redetections >= 2  # the first frame and every 3rd
 
 
