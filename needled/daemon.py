@@ -38,8 +38,9 @@ from needled.procedure.identify import IdentificationRunner, IdentifySetup
 from needled.procedure.machine import ProcedureMachine, State
 from needled.procedure.service import ProcedureService
 from needled.sdnotify import SystemdNotifier
-from needled.sim.control import SimError
+from needled.sim.control import SimClient
 from needled.sim.device import SimDevice
+from needled.sim.hand import SimHand
 from needled.supervisor import Supervisor
 from needled.vision.component import VisionComponent
 
@@ -124,7 +125,7 @@ class Daemon:
             self.supervisor,
             self.lag_probe,
             camera=self.vision is not None,
-            true_tip=self._sim_true_tip if self.sim is not None else None,
+            hand=SimHand(self._sim_client) if self.sim is not None else None,
         )
         if self.vision is not None:
             self.service.identification = IdentificationRunner(
@@ -349,23 +350,9 @@ class Daemon:
         before the state has changed. (The shutdown path logs it.)"""
         await self.service.emergency_stop(reason, actor, details)
 
-    async def _sim_true_tip(
-        self, planned: dict[str, float] | None, push_m: float
-    ) -> tuple[float, float, float] | None:
-        """The simulated hand: push the needle (planned joints given) or pull it out (None)."""
-        assert self.sim is not None and self.sim.client is not None
-        try:
-            if planned is None:
-                await self.sim.client.request("retract_needle")
-                return None
-            reply = await self.sim.client.request(
-                "insert_needle", push_from_top_guide_m=push_m, planned_joints=planned
-            )
-        except SimError as exc:  # the truth is a simulator's extra: never fail the clinician
-            log.warning("simulated needle not answered", extra={"reason": str(exc)})
-            return None
-        x, y, z = reply["tip_mm"]
-        return (float(x), float(y), float(z))
+    def _sim_client(self) -> SimClient | None:
+        """The simulator's control channel once connected (the simulated hand's)."""
+        return self.sim.client if self.sim is not None else None
 
     def _view_request(self, name: str, args: dict[str, Any]) -> None:
         """A click in the 3D view (handed over from viser's thread by the view)."""

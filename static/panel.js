@@ -148,6 +148,10 @@ async function showGuidance() {
     if (!g.active) return;
     $("#push").textContent = `${g.push_from_top_guide_mm.toFixed(1)} mm`;
     $("#depth").textContent = `${g.insertion_depth_mm.toFixed(1)} mm`;
+    // Live from the hub marker; without a figure, the reason (no marker, or not seen).
+    $("#measured-depth").textContent = g.measured_depth_mm === null ? g.depth_measure
+      : `${g.measured_depth_mm.toFixed(1)} mm (± ${(2 * g.measured_depth_sigma_mm).toFixed(1)}`
+        + ` mm), ${g.depth_to_go_mm.toFixed(1)} mm to go`;
     $("#tip-error").textContent =
       g.predicted_tip_error_mm === null ? "not measured" : `${g.predicted_tip_error_mm.toFixed(2)} mm`;
     // What the camera cannot see is in the bound, never only in the small print.

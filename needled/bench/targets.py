@@ -3,10 +3,14 @@
 14 targets on a plane at a known depth; 10 repetitions, each on a fresh simulated robot (new
 power-up positions, coupled mismatch and tooth offsets) calibrated through the daemon; each
 target planned (target-only), approved, positioned under camera supervision and "inserted"
-by the simulated hand (needle play in both guides, depth error). Error = true needle tip
-(simulator truth) to target. The camera runs at 30 fps throughout and the event-loop lag is
-recorded for the whole run. Beside it, from the same plans: the tip error the plan would have
-with every joint rounded to its nearest step (no step-aware search), as the baseline.
+by the simulated hand (needle play in both guides, depth error), which pushes at
+``--hand-speed-mm-s`` while the camera measures the depth from the needle-hub marker; the
+clinician confirms once the measured depth has settled. Error = true needle tip (simulator
+truth) to target; depth error = the depth the camera measured at that confirmation to the
+true depth below the skin along the real needle. The camera runs at 30 fps throughout and
+the event-loop lag is recorded for the whole run. Beside it, from the same plans: the tip
+error the plan would have with every joint rounded to its nearest step (no step-aware
+search), as the baseline.
 """
 
 from __future__ import annotations
@@ -70,11 +74,20 @@ async def _one_target(d: Daemon, target: tuple[float, float, float]) -> dict[str
         return {"target_mm": target, "reachable": True, "failed": True, "reason": reason}
     bound_mm = svc.guidance()["tip_error_bound_95_mm"]  # as the clinician is shown it
     await svc.insertion("start", "bench")
+    await _until_depth_settles(d)
     await svc.insertion("complete", "bench")
-    if svc.insert.true_tip_mm is None or svc.last_position is None:
+    final = svc.insert.final
+    if svc.insert.true_tip_mm is None or svc.last_position is None or final is None:
         raise RuntimeError("inserted without a true tip or a positioning result")
     err = float(np.linalg.norm(np.subtract(svc.insert.true_tip_mm, target)))
+    measured = final.get("measured_depth_mm")
     result = {
+        "measured_depth_mm": measured,
+        "depth_measure": final.get("depth_measure"),
+        "true_depth_mm": final.get("sim_true_depth_mm"),
+        "depth_error_mm": None
+        if measured is None or final.get("sim_true_depth_mm") is None
+        else float(measured - final["sim_true_depth_mm"]),
         "target_mm": target,
         "reachable": True,
         "error_mm": err,
@@ -88,6 +101,28 @@ async def _one_target(d: Daemon, target: tuple[float, float, float]) -> dict[str
     await svc.insertion("retract", "bench")
     await svc.insertion("retracted", "bench")
     return result
+
+
+async def _until_depth_settles(d: Daemon) -> None:
+    """Watch the measured depth as the clinician does: until it has not moved 0.2 mm in
+    half a second, or the hand should long have arrived. A robot without a needle-hub
+    marker waits only the hand's time."""
+    loop = asyncio.get_running_loop()
+    g = d.service.guidance()
+    speed_mm_s = d.cfg.sim.needle.hand_speed_mm_s
+    give_up_s = loop.time() + 2.0 * g["insertion_depth_mm"] / speed_mm_s + 3.0
+    history: list[tuple[float, float]] = []
+    while loop.time() < give_up_s:
+        await asyncio.sleep(0.05)
+        depth = d.service.guidance().get("measured_depth_mm")
+        if depth is None:
+            continue
+        now = loop.time()
+        history = [(t, v) for t, v in history if now - t <= 0.5] + [(now, depth)]
+        span_s = now - history[0][0]
+        moved = max(v for _, v in history) - min(v for _, v in history)
+        if span_s >= 0.45 and moved < 0.2:
+            return
 
 
 async def _recover(d: Daemon, seed: int, failures: list[str]) -> bool:
@@ -191,7 +226,20 @@ def _row(
     pos = [o["positioning_s"] for o in done_all]
     failures = [o["reason"] for rep in results for o in rep if o.get("failed")]
     inside = [o["error_mm"] <= o["tip_error_bound_95_mm"] for o in done_all]
+    depth_err = [o["depth_error_mm"] for o in done_all if o.get("depth_error_mm") is not None]
     return {
+        # The needle-hub marker's depth at the clinician's confirmation against the truth.
+        "depth": {
+            "measured": len(depth_err),
+            "of": len(done_all),
+            "not_measured": sorted(
+                {str(o.get("depth_measure")) for o in done_all if o.get("depth_error_mm") is None}
+            ),
+            "mean_error_mm": _mean(depth_err),
+            "rms_error_mm": float(np.sqrt(np.mean(np.square(depth_err)))) if depth_err else None,
+            "p95_abs_error_mm": float(np.percentile(np.abs(depth_err), 95)) if depth_err else None,
+            "max_abs_error_mm": float(np.max(np.abs(depth_err))) if depth_err else None,
+        },
         "insertions": len(all_err),
         # The guidance's 95 % bound held for this fraction of the insertions (target 0.95).
         "within_stated_bound_fraction": float(np.mean(inside)) if inside else None,
@@ -221,6 +269,12 @@ def _row(
     }
 
 
+def _with_hand(cfg: Any, speed_mm_s: float) -> Any:
+    """``cfg`` with the simulated hand pushing at ``speed_mm_s``."""
+    needle = cfg.sim.needle.model_copy(update={"hand_speed_mm_s": speed_mm_s})
+    return cfg.model_copy(update={"sim": cfg.sim.model_copy(update={"needle": needle})})
+
+
 def _mean(values: list[float]) -> float | None:
     return float(np.mean(values)) if values else None
 
@@ -239,7 +293,9 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
     with simrun.temp_dir() as tmp, simrun.BusyLoad(args.busy):
         for r in range(args.repetitions):
             seed = args.seed + r
-            nominal, ours = asbuilt.configs(seed, Path(tmp))
+            nominal, ours = (
+                _with_hand(c, args.hand_speed_mm_s) for c in asbuilt.configs(seed, Path(tmp))
+            )
             for row in rows:
                 cfg = nominal
                 if row == "ours":
@@ -281,6 +337,8 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
         },
         "per_target": main_row["per_target"],
         "positioning_s": main_row["positioning_s"],
+        "depth": main_row["depth"],
+        "hand_speed_mm_s": args.hand_speed_mm_s,
         "rows": {row: {"model": asbuilt.ROWS[row], **f} for row, f in figures.items()},
         "error_model": asbuilt.error_model(simrun.bench_config(args.seed, Path(tmp))),
         "loop_lag_p99_ms": simrun.pct(lag.samples_ms, 99),
@@ -315,6 +373,13 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--json", action="store_true")
     ap.add_argument(
         "--busy", type=int, default=0, help="busy-loop processes competing for the CPU meanwhile"
+    )
+    ap.add_argument(
+        "--hand-speed-mm-s",
+        type=float,
+        default=40.0,
+        help="how fast the simulated hand pushes the needle (a clinician: ~5-10; faster "
+        "keeps the bench short, the camera's depth is read once the push has settled)",
     )
     ap.add_argument(
         "--rows",

@@ -5,23 +5,27 @@ to push: the planned depth below the skin and, what the hand measures, the push 
 top guide to the tip. The clinician confirms each step (start, complete, retract, needle
 out); the transition table decides what each confirmation may do, and only "needle out"
 lets the robot move again. At "complete" the final needle is journaled: the plan's
-predicted tip error and, in simulation, the true tip of the simulated hand insertion.
+predicted tip error, the depth the camera measured and, in simulation, the true tip and
+depth of the simulated hand's insertion.
 
-The depth is not measured live: this robot has no needle-hub marker yet, so
-``measured_depth_mm`` stays None rather than repeating the plan's number.
+Where the URDF has a needle-hub marker (and ``[vision.pairs]`` measures the insertion
+joint from it), the camera measures the push live (needled/procedure/depth.py); without
+one, or while the hub is out of view, ``measured_depth_mm`` is None rather than a repeat
+of the plan's number.
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Awaitable, Callable
-from typing import TYPE_CHECKING, Any
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
 from needled.journal import Journal
 from needled.kinematics.needle_line import NeedleLine
 from needled.kinematics.stepplan import StepPlan
+from needled.procedure.depth import LiveDepth
 from needled.procedure.frames import pose_from_line
 from needled.procedure.machine import NEEDLE_FREED, ProcedureMachine, State
 from needled.procedure.tip_bound import TipErrorSources, tip_error_bound_mm
@@ -32,10 +36,33 @@ if TYPE_CHECKING:
 GUIDED_STATES = (State.POSITIONED, State.INSERTING, State.INSERTED)
 BOUND_INCLUDES = ("camera-predicted error", "guide play", "hand depth", "model error")
 
-#: In simulation: the simulated hand pushes the needle (planned joints, push from the top
-#: guide in m) and the simulator answers where the tip truly is (robot frame, mm); None out
-#: of the patient (retracted). Wired by the daemon; absent on hardware.
-TrueTip = Callable[[dict[str, float] | None, float], Awaitable[tuple[float, float, float] | None]]
+
+@dataclass(frozen=True)
+class TrueNeedle:
+    """Where the simulated hand truly put the needle: tip (robot frame, mm), push from the
+    top guide and depth below the skin along the real needle (mm)."""
+
+    tip_mm: tuple[float, float, float]
+    push_mm: float
+    depth_mm: float
+
+
+class SimulatedHand(Protocol):
+    """In simulation, the clinician's hand (wired by the daemon; absent on hardware). Each
+    call is the simulator's extra: one that fails never fails the clinician (None)."""
+
+    async def load(self, planned: dict[str, float], push_m: float) -> None:
+        """A needle through the guides, tip on the skin; the hand starts pushing it
+        ``push_m`` past the top guide along the line the robot truly holds."""
+
+    async def complete(self, planned: dict[str, float], push_m: float) -> TrueNeedle | None:
+        """The push is done: where the tip truly is."""
+
+    async def withdraw(self) -> None:
+        """The hand starts pulling the needle out."""
+
+    async def remove(self) -> None:
+        """The needle leaves the guides."""
 
 
 class NeedleGeometry(NeedleLine):
@@ -68,13 +95,15 @@ class Insertion:
         journal: Journal,
         geometry: NeedleGeometry,
         sources: TipErrorSources,
-        true_tip: TrueTip | None = None,
+        hand: SimulatedHand | None = None,
+        depth: LiveDepth | None = None,
     ) -> None:
         self._machine = machine
         self._journal = journal
         self._geo = geometry
         self._sources = sources
-        self._true_tip = true_tip
+        self._hand = hand
+        self.depth = depth
         # Where the simulated hand put the tip (robot frame, mm); simulation only.
         self.true_tip_mm: tuple[float, float, float] | None = None
         # The insertion's result as journaled (needle.final), shown at INSERTED until the
@@ -99,7 +128,37 @@ class Insertion:
             else round(positioned_tip_error_mm, 3),
             "tip_error_bound_95_mm": round(self.bound_mm(plan, positioned_tip_error_mm), 2),
             "bound_includes": BOUND_INCLUDES,
-            "measured_depth_mm": None,  # no needle-hub marker: not measured live
+            **self.measured_depth(plan),
+        }
+
+    def measured_depth(self, plan: Plan) -> dict[str, Any]:
+        """The push and the depth below the skin as the camera measures them now (mm), how
+        far is left to the plan's, and why there is no figure when there is none."""
+        sp = plan.step_plan
+        none: dict[str, Any] = {
+            "measured_push_from_top_guide_mm": None,
+            "measured_depth_mm": None,
+            "measured_depth_sigma_mm": None,
+            "depth_to_go_mm": None,
+        }
+        reading = None if self.depth is None else self.depth.latest()
+        if self.depth is None:
+            return {**none, "depth_measure": "no camera: the depth is not measured"}
+        if self.depth.frames == 0:
+            return {**none, "depth_measure": "no camera frame yet"}
+        if not self.depth.configured:
+            return {**none, "depth_measure": "no needle-hub marker on this robot"}
+        if reading is None:
+            return {**none, "depth_measure": "needle-hub marker not seen"}
+        push_mm = self._geo.top_to_tip_m({**sp.joints, self.depth.joint: reading.q_m}) * 1000.0
+        skin_mm = self._geo.top_to_tip_m(sp.joints) * 1000.0 - sp.insertion_depth_mm
+        depth_mm = push_mm - skin_mm
+        return {
+            "measured_push_from_top_guide_mm": round(push_mm, 2),
+            "measured_depth_mm": round(depth_mm, 2),
+            "measured_depth_sigma_mm": round(reading.sigma_m * 1000.0, 2),
+            "depth_to_go_mm": round(sp.insertion_depth_mm - depth_mm, 2),
+            "depth_measure": f"needle-hub marker, median of {reading.frames} frames",
         }
 
     def bound_mm(self, plan: Plan, positioned_tip_error_mm: float | None) -> float:
@@ -137,13 +196,19 @@ class Insertion:
             assert plan is not None  # INSERTING is reached only through a plan
             await self._record_final_needle(plan, actor, positioned_tip_error_mm)
         await self._machine.fire(trigger, f"{action} confirmed by {actor}", actor)
+        hand = self._hand
+        if hand is not None and trigger == "insert" and plan is not None:
+            sp = plan.step_plan
+            await hand.load(dict(sp.joints), self._geo.top_to_tip_m(sp.joints))
+        elif hand is not None and trigger == "retract":
+            await hand.withdraw()
         if trigger in NEEDLE_FREED:
             # Out of the robot's guides (withdrawn, or let go of in the patient): the
             # simulated hand holds no needle in them any more.
             self.true_tip_mm = None
             self.final = None
-            if self._true_tip is not None:
-                await self._true_tip(None, 0.0)
+            if hand is not None:
+                await hand.remove()
         return trigger
 
     async def _record_final_needle(
@@ -158,14 +223,19 @@ class Insertion:
             "tip_error_bound_95_mm": self.bound_mm(plan, positioned_tip_error_mm),
             "actor": actor,
         }
+        # As the clinician saw it when confirming (before the simulated hand finishes).
+        seen = self.measured_depth(plan)
+        for key in ("measured_depth_mm", "measured_depth_sigma_mm", "depth_measure"):
+            record[key] = seen[key]
         truth = None
-        if self._true_tip is not None:
-            truth = await self._true_tip(dict(sp.joints), self._geo.top_to_tip_m(sp.joints))
+        if self._hand is not None:
+            truth = await self._hand.complete(dict(sp.joints), self._geo.top_to_tip_m(sp.joints))
         if truth is not None:
-            self.true_tip_mm = truth
-            record["sim_true_tip_mm"] = list(truth)
+            self.true_tip_mm = truth.tip_mm
+            record["sim_true_tip_mm"] = list(truth.tip_mm)
             record["sim_true_error_mm"] = float(
-                np.linalg.norm(np.subtract(truth, plan.target_robot_mm))
+                np.linalg.norm(np.subtract(truth.tip_mm, plan.target_robot_mm))
             )
+            record["sim_true_depth_mm"] = truth.depth_mm
         await self._journal.append("needle.final", record)
         self.final = {**record, "time_unix_s": time.time()}

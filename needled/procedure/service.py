@@ -22,6 +22,7 @@ import numpy as np
 
 from needled.events import EventBus
 from needled.journal import Journal
+from needled.kinematics.geometry import ROLES
 from needled.kinematics.obstacles import Clash, Electrode
 from needled.kinematics.service import Kinematics
 from needled.kinematics.stepplan import StepPlan
@@ -30,12 +31,13 @@ from needled.lagprobe import LoopLagProbe
 from needled.motion.controller import MotionController, MotionError, MoveStopped
 from needled.procedure.calibrate import CalibrationError, CalibrationResult, Calibrator
 from needled.procedure.clearance import Clearance
+from needled.procedure.depth import LiveDepth
 from needled.procedure.electrode_sets import ElectrodeSets
 from needled.procedure.electrodes import InPatient
 from needled.procedure.errors import RequestError
 from needled.procedure.frames import ScannerRegistration, as_point, tilt_from_vertical_deg
 from needled.procedure.identify import IdentificationRunner
-from needled.procedure.insert import Insertion, NeedleGeometry, TrueTip
+from needled.procedure.insert import Insertion, NeedleGeometry, SimulatedHand
 from needled.procedure.machine import NEEDLE_FREED, NEEDLE_IN, ProcedureMachine, State
 from needled.procedure.observe import JointObserver, MeasurementError
 from needled.procedure.plan import PLAN_TOPIC, Plan, PlanChange
@@ -81,7 +83,7 @@ class ProcedureService:
         supervisor: Supervisor,
         lag_probe: LoopLagProbe,
         camera: bool = False,
-        true_tip: TrueTip | None = None,
+        hand: SimulatedHand | None = None,
     ) -> None:
         """``camera``: a camera is configured; its measurements arrive on the bus
         (``vision.joints``), as everything else the procedure follows does."""
@@ -105,7 +107,10 @@ class ProcedureService:
         sources = TipErrorSources(
             cfg.guide_clearance_mm, cfg.hand_depth_sigma_mm, cfg.model_tip_sigma_mm
         )
-        self.insert = Insertion(machine, journal, self.needle, sources, true_tip)
+        # The hand's push, measured live where a needle-hub marker is (the top chain's
+        # insertion joint, read by the camera like any other).
+        self.depth = LiveDepth(bus, ROLES["ins_top"]) if camera else None
+        self.insert = Insertion(machine, journal, self.needle, sources, hand, self.depth)
         # Multi-electrode sets, and the electrodes left in the patient (obstacles).
         self.in_patient = InPatient(journal)
         self.clearance = Clearance(kinematics, self.needle, cfg.electrode_clearance_mm)
@@ -132,6 +137,8 @@ class ProcedureService:
         self._supervisor.spawn("procedure.safety", self.safety.run())
         if self._camera:
             self._supervisor.spawn("procedure.camera", self.watch.follow_camera())
+        if self.depth is not None:
+            self._supervisor.spawn("procedure.needle_depth", self.depth.follow())
         self._supervisor.spawn("procedure.motion_faults", self.watch.follow_motion_faults())
         self._supervisor.spawn("procedure.mcu_faults", self.watch.follow_mcu_faults())
 

@@ -38,6 +38,12 @@ def test_target_bench_prints_the_issue_figures(capsys: pytest.CaptureFixture[str
     assert 0.0 <= out["within_stated_bound_fraction"] <= 1.0
     assert out["rows"]["nominal"]["stated_bound_95_mm_mean"] > 0.0
     assert out["positioning_s"]["p50"] > 0.0
+    # The needle-hub marker measured the hand's depth live: at the clinician's confirmation,
+    # within a millimetre of the true depth along the real needle (the hub's glued place,
+    # unknown to the daemon, is in it).
+    depth = out["depth"]
+    assert depth["measured"] == depth["of"] == 1, depth
+    assert depth["max_abs_error_mm"] < 1.0, depth
     # The camera's rate as the daemon processed it: up to the configured 30 fps, less where
     # the renderer was starved (19.3 fps in a full suite on a slow day), so only its range.
     assert out["loop_lag_p99_ms"] > 0.0 and 0.0 < out["camera_fps_mean"] <= 31.0
