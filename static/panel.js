@@ -112,7 +112,13 @@ function renderProcedure(proc) {
   const guiding = ["POSITIONED", "INSERTING", "INSERTED"].includes(proc.state);
   $("#guidance").hidden = !guiding;
   if (guiding) showGuidance();
+  pushing = proc.state === "INSERTING";
 }
+
+// While the hand pushes, the measured depth is read four times a second, not only with the
+// panel's once-a-second refresh: at 5 mm/s a second is 5 mm.
+let pushing = false;
+setInterval(() => { if (pushing) showGuidance(); }, 250);
 
 // The daemon says each stage and each move's exact duration (the MCU steps at a constant
 // rate); the panel counts the move down between its messages.

@@ -154,9 +154,21 @@ async def test_a_whole_brp_session_from_slicer(
     assert (refused.code, refused.error_name) == (codec.STATUS_ACCESS_DENIED, "NOT_CALIBRATED")
 
     # The clinician calibrates at the panel; Slicer hears each state change.
-    async with asyncio.timeout(20):
-        while (await c.post("/api/v1/calibration", headers=CLINICIAN)).status_code != 202:  # noqa: ASYNC110
-            await asyncio.sleep(0.3)  # the simulated camera's first frames
+    # Refused until the simulated camera's first frames and the MCU's first report (a few
+    # seconds; 20 were once not enough in a full suite): the last refusal says which.
+    last = None
+    try:
+        async with asyncio.timeout(60):
+            while True:
+                last = await c.post("/api/v1/calibration", headers=CLINICIAN)
+                if last.status_code == 202:
+                    break
+                await asyncio.sleep(0.3)
+    except TimeoutError:
+        refusal = "no answer" if last is None else f"{last.status_code} {last.text}"
+        # The latched cause in the message: a starved host's MCU watchdog is rerun once.
+        why = f"{d.state.value}: {d.service.machine.latched_reason}"
+        raise AssertionError(f"calibration refused for 60 s: {refusal} ({why})") from None
     await _wait_state(d, "READY", 90)
     # The READY push may still be on its way (the daemon is READY when it sends it).
     await slicer.expect("CURRENT_STATUS", where=lambda m: m.error_name == "READY")

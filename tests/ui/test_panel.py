@@ -246,12 +246,21 @@ async def test_clinician_calibrates_plans_approves_and_sees_guidance(
     assert bound > tip_error  # the play in the guides and the hand are in it
     shown = await p.text_content("#tip-bound") or ""
     assert shown.startswith(f"within {await _fixed(p, bound, 1)} mm") and "guide play" in shown
+    # No needle in the guides yet: no depth, and the reason in its place.
+    assert await p.text_content("#measured-depth") == "needle-hub marker not seen"
     # The annotated camera stream is live in the panel.
     await p.wait_for_function("document.querySelector('#camera').naturalWidth > 0")
     # Insertion confirmed: the panel shows its result as journaled, the simulator's truth
     # labelled as such.
     await p.click("[data-action=insert]")
     await p.wait_for_selector("#state[data-state=INSERTING]")
+    # The camera measures the depth live from the needle-hub marker as the hand pushes.
+    await p.wait_for_function(
+        "document.querySelector('#measured-depth').textContent.endsWith('mm to go')",
+        timeout=15_000,
+    )
+    measured_mm = float((await p.text_content("#measured-depth") or "").split(" mm")[0])
+    assert 0.0 < measured_mm <= guidance["insertion_depth_mm"] + 1.0
     await p.click("[data-action=insertion_complete]")
     await p.wait_for_selector("#state[data-state=INSERTED]")
     await p.wait_for_selector("#result:not([hidden])")
