@@ -51,16 +51,22 @@ def random_sets(seed: int, n: int, rows: bool) -> list[dict[str, Any]]:
         shape: dict[str, Any] = (
             {"pattern": "row", "count": count} if rows else {"pattern": PATTERNS[count]}
         )
+        spacing_mm = float(rng.uniform(15, 20) if rows else rng.uniform(10, 20))
+        # A row's centre where the whole row lies within the top slider's travel (+-31.25
+        # mm, 5 kept for the tilt): drawn +-15 mm regardless, 3 of 10 rows ran an end
+        # electrode 3-8 mm past it, which the daemon rightly refused (seed 5100).
+        half_row_mm = (count - 1) * spacing_mm / 2.0
+        reach_mm = min(15.0, max(0.0, 26.25 - half_row_mm)) if rows else 15.0
         out.append(
             {
                 "frame": "robot",
                 **shape,
                 "centre_mm": [
                     float(rng.uniform(-15, 15)),
-                    float(rng.uniform(-15, 15)),
+                    float(rng.uniform(-reach_mm, reach_mm)),
                     float(rng.uniform(-50, -30)),
                 ],
-                "spacing_mm": float(rng.uniform(15, 20) if rows else rng.uniform(10, 20)),
+                "spacing_mm": spacing_mm,
                 "orientation_deg": 0.0 if rows else float(rng.uniform(-180, 180)),
             }
         )
