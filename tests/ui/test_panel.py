@@ -254,13 +254,18 @@ async def test_clinician_calibrates_plans_approves_and_sees_guidance(
     # labelled as such.
     await p.click("[data-action=insert]")
     await p.wait_for_selector("#state[data-state=INSERTING]")
-    # The camera measures the depth live from the needle-hub marker as the hand pushes.
+    # The camera measures the depth live from the needle-hub marker as the hand pushes: it
+    # starts at the skin (a tenth of a millimetre either side: a full suite once read -0.1)
+    # and grows. 5 mm in is the hand's half second, at 10 mm/s.
     await p.wait_for_function(
-        "document.querySelector('#measured-depth').textContent.endsWith('mm to go')",
+        """() => {
+          const t = document.querySelector('#measured-depth').textContent;
+          return t.endsWith('mm to go') && parseFloat(t) > 5.0;
+        }""",
         timeout=15_000,
     )
     measured_mm = float((await p.text_content("#measured-depth") or "").split(" mm")[0])
-    assert 0.0 < measured_mm <= guidance["insertion_depth_mm"] + 1.0
+    assert 5.0 < measured_mm <= guidance["insertion_depth_mm"] + 1.5
     await p.click("[data-action=insertion_complete]")
     await p.wait_for_selector("#state[data-state=INSERTED]")
     await p.wait_for_selector("#result:not([hidden])")
