@@ -32,7 +32,6 @@ class DepthReading:
     q_m: float
     sigma_m: float  # one frame's 1 sigma, as the camera's solver states it
     frames: int
-    age_s: float
 
 
 class LiveDepth:
@@ -76,5 +75,4 @@ class LiveDepth:
             statistics.median(q for q, _ in window),
             statistics.median(s for _, s in window),
             len(window),
-            now - newest,
         )

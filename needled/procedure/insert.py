@@ -39,11 +39,10 @@ BOUND_INCLUDES = ("camera-predicted error", "guide play", "hand depth", "model e
 
 @dataclass(frozen=True)
 class TrueNeedle:
-    """Where the simulated hand truly put the needle: tip (robot frame, mm), push from the
-    top guide and depth below the skin along the real needle (mm)."""
+    """Where the simulated hand truly put the needle: tip (robot frame, mm) and depth below
+    the skin along the real needle (mm)."""
 
     tip_mm: tuple[float, float, float]
-    push_mm: float
     depth_mm: float
 
 
@@ -141,13 +140,13 @@ class Insertion:
             "measured_depth_sigma_mm": None,
             "depth_to_go_mm": None,
         }
-        reading = None if self.depth is None else self.depth.latest()
         if self.depth is None:
             return {**none, "depth_measure": "no camera: the depth is not measured"}
         if self.depth.frames == 0:
             return {**none, "depth_measure": "no camera frame yet"}
         if not self.depth.configured:
             return {**none, "depth_measure": "no needle-hub marker on this robot"}
+        reading = self.depth.latest()
         if reading is None:
             return {**none, "depth_measure": "needle-hub marker not seen"}
         push_mm = self._geo.top_to_tip_m({**sp.joints, self.depth.joint: reading.q_m}) * 1000.0

@@ -296,9 +296,10 @@ class TrueNeedleLine:
         top, bottom, _, _ = self._points({**actuated, **passive})
         return top, bottom, passive
 
-    def insertion_q(self, joints: Mapping[str, float], top_to_tip_m: float) -> float:
-        """The top chain's insertion joint that puts its tip ``top_to_tip_m`` past the top
-        guide at ``joints`` (where the needle-hub marker rides with it)."""
+    def insertion_map(self, joints: Mapping[str, float]) -> tuple[float, float]:
+        """The top chain's insertion joint as a linear map of the push from the top guide
+        to the tip at ``joints`` (the needle-hub marker rides the joint): (q at no push, q
+        per metre of push)."""
         m, d = self.model, self._data
         tip = m.getFrameId(TIP_TOP)
         reach = []
@@ -310,4 +311,4 @@ class TrueNeedleLine:
         per_m = (reach[1] - reach[0]) / 0.01  # ~ +1: the slide runs along the needle
         if abs(per_m) < 0.5:
             raise ValueError(f"{ACTUATED_SLIDE_TOP} does not run along the needle")
-        return float((top_to_tip_m - reach[0]) / per_m)
+        return -reach[0] / per_m, 1.0 / per_m

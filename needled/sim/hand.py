@@ -43,9 +43,7 @@ class SimHand:
         if reply is None:
             return None
         x, y, z = reply["tip_mm"]
-        return TrueNeedle(
-            (float(x), float(y), float(z)), float(reply["push_mm"]), float(reply["depth_mm"])
-        )
+        return TrueNeedle((float(x), float(y), float(z)), float(reply["depth_mm"]))
 
     async def withdraw(self) -> None:
         await self._ask("withdraw_needle")

@@ -105,9 +105,9 @@ class SimWorld:
         # The cart has a camera only where the config reads one ([vision] enabled): a world
         # without one renders nothing (most tests, a motion-only bench).
         self.camera: SimCamera | None = None
-        # While a needle is in the guides: its tilt as it settled and the hand's push (the
-        # top chain's insertion joint as a linear map of the push: offset m, m per m).
-        self._needle_joints: tuple[dict[str, float], float, float] | None = None
+        # While a needle is in the guides: the top tilt it settled at (rad) and the top
+        # chain's insertion joint as a linear map of the hand's push (m at no push, m per m).
+        self._needle_joints: tuple[float, float, float] | None = None
         self._truth_share = TruthShare(list(self._rendered_truth()))
         if vis.enabled:
             spec = CameraSpec(
@@ -245,9 +245,9 @@ class SimWorld:
         held, joints = self.needle.held, self._needle_joints
         hand = {TILT_TOP: 0.0, INSERTION_TOP: 0.0, NEEDLE_IN_GUIDES: 0.0}
         if held is not None and joints is not None:
-            passive, q0, per_m = joints
+            tilt_rad, q0, per_m = joints
             push = held.push_m(time.monotonic())
-            hand = {TILT_TOP: passive[TILT_TOP], INSERTION_TOP: q0 + per_m * push}
+            hand = {TILT_TOP: tilt_rad, INSERTION_TOP: q0 + per_m * push}
             hand[NEEDLE_IN_GUIDES] = 1.0
         return {**self._built_joints(), **hand}
 
@@ -420,9 +420,8 @@ class SimWorld:
             held = self.needle.load(top_m, bottom_m, float(push), time.monotonic())
         except ValueError as exc:
             raise SimError(str(exc)) from None
-        settled = {**robot, **passive}
-        q0 = self.line.insertion_q(settled, 0.0)
-        self._needle_joints = (passive, q0, self.line.insertion_q(settled, 1.0) - q0)
+        q0, per_m = self.line.insertion_map({**robot, **passive})
+        self._needle_joints = (passive[TILT_TOP], q0, per_m)
         return {"skin_push_mm": held.skin_push_m * 1e3}
 
     async def _insert_needle(self, req: dict[str, Any]) -> dict[str, Any]:
