@@ -39,6 +39,9 @@ from needled.procedure.errors import RequestError
 from needled.procedure.machine import State, WrongState
 
 PATTERNS = {n: p for p, n in PATTERN_SIZES.items()}
+# The longest row the generator draws (mm): the top slider's travel, +-31.25 mm, less 5 mm
+# each side for the needle's tilt and 1.25 for the as-built robot's spread.
+ROW_LENGTH_MM = 50.0
 
 
 def random_sets(seed: int, n: int, rows: bool) -> list[dict[str, Any]]:
@@ -51,12 +54,17 @@ def random_sets(seed: int, n: int, rows: bool) -> list[dict[str, Any]]:
         shape: dict[str, Any] = (
             {"pattern": "row", "count": count} if rows else {"pattern": PATTERNS[count]}
         )
-        spacing_mm = float(rng.uniform(15, 20) if rows else rng.uniform(10, 20))
-        # A row's centre where the whole row lies within the top slider's travel (+-31.25
-        # mm, 5 kept for the tilt): drawn +-15 mm regardless, 3 of 10 rows ran an end
-        # electrode 3-8 mm past it, which the daemon rightly refused (seed 5100).
+        # A row lies within the top slider's travel (+-31.25 mm, 5 kept for the tilt, 1.25
+        # for the as-built): its length at most ROW_LENGTH_MM, so 4 are at most 16.7 mm
+        # apart; drawn 15-20 regardless, a 59 mm row of 4 needed the slider at 34.6 mm,
+        # which the daemon rightly refused (seed 5100). Its centre where the whole row fits.
+        spacing_mm = (
+            float(rng.uniform(15, min(20.0, ROW_LENGTH_MM / (count - 1))))
+            if rows
+            else float(rng.uniform(10, 20))
+        )
         half_row_mm = (count - 1) * spacing_mm / 2.0
-        reach_mm = min(15.0, max(0.0, 26.25 - half_row_mm)) if rows else 15.0
+        reach_mm = min(15.0, max(0.0, ROW_LENGTH_MM / 2.0 - half_row_mm)) if rows else 15.0
         out.append(
             {
                 "frame": "robot",
@@ -173,7 +181,7 @@ async def _one_set(d: Daemon, request: dict[str, Any]) -> dict[str, Any]:
     row: dict[str, Any] = {"request": request, "feasible": checked["feasible"]}
     if not checked["feasible"]:
         return {**row, "completed": False, "reasons": checked["reasons"]}
-    done = []
+    done: list[dict[str, Any]] = []
     for _ in checked["electrodes"]:
         try:
             e = await _electrode(d, checked["set_id"])
@@ -185,7 +193,13 @@ async def _one_set(d: Daemon, request: dict[str, Any]) -> dict[str, Any]:
             }
         if e.get("failed"):
             why = await _recover(d)
-            return {**row, "completed": False, "reasons": [e["reason"]] + ([why] if why else [])}
+            return {
+                **row,
+                "completed": False,
+                "inserted_before_failure": len(done),
+                "failed_electrode": e.get("name"),
+                "reasons": [e["reason"]] + ([why] if why else []),
+            }
         done.append(e)
     await svc.electrodes_removed("bench")  # the treatment over: all taken out
     return {
