@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import asyncio
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -17,6 +18,15 @@ from needled.procedure.insert import NeedleGeometry
 
 # The parts that hold the needle: the two guide carriages and the needle itself.
 HOLDERS = frozenset({"top_middle_link_0", "bottom_middle_link_0", "needle_1_0"})
+
+
+@dataclass(frozen=True)
+class Route:
+    """A move's way to its plan: ``legs`` first (each the channels moved, alone, to their
+    plan's counts), then every channel at once; or refused at its first ``clash``."""
+
+    legs: tuple[dict[int, int], ...] = ()
+    clash: Clash | None = None
 
 
 class Clearance:
@@ -49,22 +59,49 @@ class Clearance:
         departing: str | None = None,
     ) -> Clash | None:
         """The first clash of the move from ``start_steps`` to ``plan`` and of the plan's
-        configuration (needle inserted), or None."""
+        configuration (needle inserted), or None: ``route_move``'s clash."""
+        return (await self.route_move(electrodes, start_steps, plan, departing)).clash
+
+    async def route_move(
+        self,
+        electrodes: Sequence[Electrode],
+        start_steps: dict[int, int] | None,
+        plan: StepPlan,
+        departing: str | None = None,
+    ) -> Route:
+        """How the move from ``start_steps`` reaches ``plan`` clear of the electrodes: all
+        channels at once, or, leaving the electrode just let go of, one channel first. A
+        move clear of ``departing`` except that a channel with a step or two to go steps a
+        holder sideways into it before the others have drawn it off (bench ire, seed 5100:
+        2 of 10 rows of 4 refused so, the bottom guide 0.15 mm deeper in it at the first
+        step) goes first along the channel that slides the holders off, then the rest."""
         if not electrodes:
-            return None
+            return Route()
         async with self._busy:
             field = self._field_for(tuple(electrodes))
-            qs = self._path(start_steps, plan) if start_steps else []
-            qs.append(field.model.q_from_joints(plan.joints))
-            return await asyncio.to_thread(field.check_path, qs, departing)
+            end_q = field.model.q_from_joints(plan.joints)
+            end = dict(plan.steps)
+            direct = self._path(start_steps, end) if start_steps else []
+            clash = await asyncio.to_thread(field.check_path, [*direct, end_q], departing)
+            if clash is None or not start_steps or clash.electrode != departing:
+                return Route(clash=clash)
+            start = start_steps
+            # Longest travel first: the channel that carries the guides off the electrode.
+            for c in sorted(end, key=lambda c: -abs(end[c] - start.get(c, end[c]))):
+                if end[c] == start.get(c, end[c]):
+                    break
+                leg = {**{ch: start.get(ch, n) for ch, n in end.items()}, c: end[c]}
+                qs = self._path(start, leg) + self._path(leg, end) + [end_q]
+                if await asyncio.to_thread(field.check_path, qs, departing) is None:
+                    return Route(legs=({c: end[c]},))
+            return Route(clash=clash)
 
-    def _path(self, start: dict[int, int], plan: StepPlan) -> list[np.ndarray]:
+    def _path(self, start: dict[int, int], end: dict[int, int]) -> list[np.ndarray]:
         """The configurations a move passes through, a step of the longest channel apart
         (the needle's tip at the skin: it is inserted only once the robot is there)."""
         steps = self._kin.steps
         if steps is None:
             raise RuntimeError("kinematics not started")
-        end = plan.steps
         travel = max((abs(end[c] - start.get(c, end[c])) for c in end), default=0)
         out = []
         for k in range(travel + 1):

@@ -10,7 +10,7 @@ POSITIONED is reached only when every channel is within tolerance.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 from needled.kinematics.stepplan import StepPlan
@@ -86,10 +86,16 @@ class Positioner:
         )
         return max(base, 2.5 * model_sigma / spec.step)
 
-    async def run(self, plan: StepPlan) -> PositionResult:
+    async def run(self, plan: StepPlan, legs: Sequence[dict[int, int]] = ()) -> PositionResult:
+        """Move to ``plan``: through ``legs`` first (channels moved alone, to draw the guides
+        off the electrode they let go of: needled/procedure/clearance.py), then every
+        channel at once, then the camera's check and any correction."""
         cfg = self._cfg
         targets = dict(plan.steps)
         corrected = 0
+        for leg in legs:
+            self._stage("drawing the guides off the electrode they let go of")
+            await self._ctl.move_steps(leg, rate_hz=cfg.move_rate_hz)
         for attempt in range(cfg.max_corrections + 1):
             self._stage(
                 "moving to the plan"

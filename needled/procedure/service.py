@@ -30,7 +30,7 @@ from needled.kinematics.steps import StepModel
 from needled.lagprobe import LoopLagProbe
 from needled.motion.controller import MotionController, MotionError, MoveStopped
 from needled.procedure.calibrate import CalibrationError, CalibrationResult, Calibrator
-from needled.procedure.clearance import Clearance
+from needled.procedure.clearance import Clearance, Route
 from needled.procedure.depth import LiveDepth
 from needled.procedure.electrode_sets import ElectrodeSets
 from needled.procedure.electrodes import InPatient
@@ -439,17 +439,19 @@ class ProcedureService:
         if not self.controller.calibrated:
             raise RequestError("the robot is not calibrated")
         # Checked again from where the robot is now, whatever happened since the plan.
-        clash = await self._clash(plan.step_plan)
-        if clash is not None:
-            raise RequestError(f"plan {plan_id} refused: {clash.describe()}")
+        route = await self._route(plan.step_plan)
+        if route.clash is not None:
+            raise RequestError(f"plan {plan_id} refused: {route.clash.describe()}")
         await self.machine.fire("approve", f"plan {plan_id} approved by {actor}", actor)
         self.last_position = None
-        await self.tasks.spawn("procedure.positioning", self._position(plan, self.tasks.ticket()))
+        await self.tasks.spawn(
+            "procedure.positioning", self._position(plan, route.legs, self.tasks.ticket())
+        )
 
-    async def _position(self, plan: Plan, ticket: Ticket) -> None:
+    async def _position(self, plan: Plan, legs: tuple[dict[int, int], ...], ticket: Ticket) -> None:
         try:
             positioner = Positioner(self.controller, self._observer, self.cfg, self.progress.stage)
-            result = await positioner.run(plan.step_plan)
+            result = await positioner.run(plan.step_plan, legs)
         except MoveStopped:
             await self.tasks.fire_if_current(ticket, "positioning_stopped", "move ended early")
             return
@@ -486,8 +488,13 @@ class ProcedureService:
         tip = self.needle.tip_mm(sp.joints, sp)
         travel_s = None
         if self._motion.controller is not None and self.controller.reported_steps:
-            now = self.controller.reported_steps
-            travel = max(abs(n - now.get(ch, n)) for ch, n in sp.steps.items())
+            now = dict(self.controller.reported_steps)
+            travel = 0
+            # Leaving an electrode, a channel may go first alone (clearance.route_move).
+            for leg in (await self._route(sp)).legs:
+                travel += max(abs(n - now.get(ch, n)) for ch, n in leg.items())
+                now.update(leg)
+            travel += max(abs(n - now.get(ch, n)) for ch, n in sp.steps.items())
             travel_s = travel / self.cfg.move_rate_hz
         return {
             "plan_id": plan.plan_id,
@@ -529,7 +536,16 @@ class ProcedureService:
         if plan is None or self.machine.state != State.INSERTED:
             raise self.machine.refuse("release_needle")
         pos = self.last_position
-        joints = pos.measured_joints if pos is not None else plan.step_plan.joints
+        seen = pos.measured_joints if pos is not None else None
+        # The obstacle goes where every clearance check puts the robot: on the MCU's counts,
+        # so the guides letting go of it start exactly around it. Placed where the camera
+        # saw the needle, it sat up to the positioning tolerance (a step or two) off those
+        # counts, and the next move's first steps ran the needle through it (bench ire,
+        # seed 5100: 6 of 10 sets refused so once a correction had left such an offset).
+        counted = None
+        if self._motion.controller is not None and self.controller.calibrated:
+            counted = self.controller.reported_joints()
+        joints = counted or seen or plan.step_plan.joints
         line = self.needle.held_line_mm(joints, plan.step_plan.joints)
         tip = self.needle.tip_mm(joints, plan.step_plan)
         name = plan.electrode or f"plan-{plan.plan_id}"
@@ -541,6 +557,11 @@ class ProcedureService:
                 "plan_id": plan.plan_id,
                 "target_robot_mm": list(plan.target_robot_mm),
                 "actor": actor,
+                **(
+                    {"camera_tip_mm": self.needle.tip_mm(seen, plan.step_plan).tolist()}
+                    if seen is not None
+                    else {}
+                ),
                 **({"sim_true_tip_mm": list(truth)} if truth is not None else {}),
             },
         )
@@ -556,9 +577,14 @@ class ProcedureService:
     async def _clash(self, step_plan: StepPlan) -> Clash | None:
         """The move from where the robot is to ``step_plan`` against the electrodes in the
         patient (None: clear, or none in)."""
+        return (await self._route(step_plan)).clash
+
+    async def _route(self, step_plan: StepPlan) -> Route:
+        """How the robot reaches ``step_plan`` from where it is, clear of the electrodes in
+        the patient, or the first clash."""
         start = None
         if self._motion.controller is not None and self.controller.calibrated:
             start = self.controller.reported_steps
-        return await self.clearance.check_move(
+        return await self.clearance.route_move(
             self.in_patient.electrodes, start, step_plan, self.in_patient.departing
         )

@@ -100,7 +100,11 @@ async def test_a_pair_inserted_in_turn_each_an_obstacle_after(
         assert plan["electrode"] == f"{eset['set_id']}/{k + 1}"
         await _insert_and_leave(d, c, plan)
         left = (await c.get("/api/v1/journal?kind=electrode.left_in", headers=PLANNER)).json()
-        truths.append(np.array(left["records"][-1]["payload"]["sim_true_tip_mm"]))
+        record = left["records"][-1]["payload"]
+        truths.append(np.array(record["sim_true_tip_mm"]))
+        # The obstacle is on the MCU's counts; where the camera saw the needle is kept
+        # beside it, within the positioning's tolerance of it.
+        assert np.linalg.norm(np.subtract(record["camera_tip_mm"], record["tip_mm"])) < 2.0
         # With an electrode in, nothing sweeps the frame through its travel.
         r = await c.post("/api/v1/calibration", headers=CLINICIAN)
         assert r.status_code == 409 and "electrode" in r.json()["detail"], r.text

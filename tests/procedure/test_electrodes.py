@@ -14,7 +14,7 @@ from needled import config
 from needled.journal import Journal
 from needled.kinematics.obstacles import Electrode
 from needled.kinematics.service import Kinematics
-from needled.procedure.clearance import Clearance
+from needled.procedure.clearance import Clearance, Route
 from needled.procedure.electrodes import InPatient, layout, spacings_mm
 from needled.procedure.insert import NeedleGeometry
 
@@ -85,6 +85,41 @@ async def test_the_frame_keeps_clear_of_an_inserted_electrode(kin: Kinematics) -
     assert held is not None and held.at_fraction == 0.0 and held.distance_mm <= 0.0
     # Nothing in the patient: nothing to check.
     assert await clearance.check_move([], first.steps, sp) is None
+
+
+@pytest.mark.asyncio
+async def test_leaving_an_electrode_the_guides_slide_off_it_first(kin: Kinematics) -> None:
+    """The guides let go of an electrode a step beside where the MCU's counts put them (the
+    electrode is recorded where the camera saw the needle): moving every channel at once,
+    that side rail's first step takes the bottom guide deeper into it. The route slides the
+    top carriage along its travel first, then the rest, and each leg is checked."""
+    assert kin.steps is not None
+    needle = NeedleGeometry(kin)
+    clearance = Clearance(kin, needle, 3.0)
+    first = await kin.plan_line((0.0, 10.0, -40.0), (0.0, 10.0, 10.0), None)
+    line = needle.line_mm(first.joints)
+    assert first.reachable and line is not None
+    electrode = Electrode("A", tuple(needle.tip_mm(first.joints, first)), tuple(line[0]))  # type: ignore[arg-type]
+    nxt = await kin.plan_line((0.0, -5.0, -40.0), (0.0, -5.0, 10.0), None)
+    assert nxt.reachable, nxt.reason
+    channel = {spec.joint: c for c, spec in kin.steps.channels.items()}
+    slider, side = channel["Joint_3_1"], channel["Joint_1_1"]
+    # Where the MCU's counts put the robot at the electrode: no clash, all at once.
+    assert await clearance.route_move([electrode], first.steps, nxt, "A") == Route()
+    beside = {**first.steps, side: first.steps[side] + 1}
+    route = await clearance.route_move([electrode], beside, nxt, "A")
+    assert route.clash is None and route.legs == ({slider: nxt.steps[slider]},)
+    # The same start is refused where no route helps: the electrode is not the one let go
+    # of (the guides start inside an obstacle), ...
+    held = await clearance.route_move([electrode], beside, nxt, None)
+    assert held.legs == () and held.clash is not None and held.clash.at_fraction == 0.0
+    # ... or the slider starts past the electrode and would carry the needle through it.
+    past = {**first.steps, slider: first.steps[slider] + 1}
+    through = await clearance.route_move([electrode], past, nxt, "A")
+    assert through.legs == () and through.clash is not None
+    assert through.clash.part == "needle_1_0" and through.clash.electrode == "A"
+    # check_move is the route's clash.
+    assert await clearance.check_move([electrode], beside, nxt, "A") is None
 
 
 @pytest.mark.asyncio

@@ -52,3 +52,16 @@ async def test_a_channel_that_cannot_be_corrected_fails(steps: StepModel) -> Non
     with pytest.raises(PositioningError, match="channel 0 still"):
         await Positioner(robot, robot, ProcedureConfig()).run(plan)  # type: ignore[arg-type]
     assert len(robot.declared) == ProcedureConfig().max_corrections
+
+
+@pytest.mark.asyncio
+async def test_the_legs_move_alone_and_first_then_every_channel(steps: StepModel) -> None:
+    robot = FakeRobot(steps, {})
+    plan = SimpleNamespace(steps={0: 10, 1: -12, 2: 6, 3: 20})
+    stages: list[str] = []
+    positioner = Positioner(robot, robot, ProcedureConfig(), stages.append)  # type: ignore[arg-type]
+    result = await positioner.run(plan, [{3: 20}])  # type: ignore[arg-type]
+    assert robot.moves == [{3: 20}, plan.steps]
+    assert stages[0] == "drawing the guides off the electrode they let go of"
+    assert stages[1] == "moving to the plan"
+    assert result.corrections == 0  # type: ignore[attr-defined]
