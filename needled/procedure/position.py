@@ -19,6 +19,10 @@ from needled.motion.controller import MotionController
 from needled.procedure.observe import JointObserver
 from needled.procedure.settings import ProcedureConfig
 
+# How far (in its own sigmas) a camera reading may be from the MCU's count and still be the
+# model's error, not a step lost: the positioning's tolerance and the following error's.
+MODEL_SIGMAS = 2.5
+
 
 class PositioningError(Exception):
     """The robot could not be brought to the plan within tolerance."""
@@ -84,7 +88,7 @@ class Positioner:
         base = (
             cfg.coupled_tolerance_steps if len(spec.motors) > 1 else cfg.lost_step_tolerance_steps
         )
-        return max(base, 2.5 * model_sigma / spec.step)
+        return max(base, MODEL_SIGMAS * model_sigma / spec.step)
 
     async def run(self, plan: StepPlan, legs: Sequence[dict[int, int]] = ()) -> PositionResult:
         """Move to ``plan``: through ``legs`` first (channels moved alone, to draw the guides

@@ -73,7 +73,7 @@ class ProcedureConfig(Section):
     # 250 ms, which also marks the position lost): longer, so that one acts first.
     mcu_report_max_age_ms: float = Field(default=400.0, ge=50.0, le=10_000.0)
     # Following error while positioning: camera vs the MCU's count at the frame's exposure,
-    # in steps; None = off. 4 steps is twice the worst seen at 8 steps/s (see config.toml).
+    # in steps beyond 2.5 sigma of the camera's reading; None = off (see config.toml).
     following_error_max_steps: float | None = Field(default=4.0, gt=0.0, le=50.0)
     # Event-loop lag during motion beyond this -> safety shutdown (ms).
     loop_lag_limit_ms: float = Field(default=150.0, ge=5.0, le=5000.0)

@@ -19,7 +19,7 @@ from needled.lagprobe import LoopLagProbe
 from needled.motion import events as motion_events
 from needled.motion.controller import MotionController, MotionError
 from needled.procedure.machine import MOVING, ProcedureMachine, State
-from needled.procedure.position import camera_counts
+from needled.procedure.position import MODEL_SIGMAS, camera_counts
 from needled.procedure.safety import FreshnessMonitor, LoopLagMonitor, ThresholdMonitor
 from needled.procedure.settings import ProcedureConfig
 from needled.procedure.shutdown import ShutdownPath
@@ -65,6 +65,8 @@ class Watch:
         # The latest frame's capture time (loop clock) and the joints it measured (m, rad):
         # valid and seen, not predicted by a coasting tracker.
         self.latest_seen: tuple[float, dict[str, float]] | None = None
+        # ... and each of those joints' sigma from the camera's model (m, rad).
+        self.latest_sigma: dict[str, float] = {}
 
     def monitors(self, lag_probe: LoopLagProbe) -> list[Any]:
         cfg = self.cfg
@@ -89,7 +91,7 @@ class Watch:
                     "following_error",
                     self.following_error_steps,
                     cfg.following_error_max_steps,
-                    "camera vs MCU following error",
+                    "camera vs MCU following error beyond the camera's allowance",
                     "steps",
                     # Only once calibrated: before that the camera's zero is unknown.
                     # Not while identifying: the robot is not yet known to its model there,
@@ -119,28 +121,33 @@ class Watch:
 
     def following_error_steps(self) -> float | None:
         """Largest gap (steps) between where the camera saw a joint and where the MCU said
-        its motor was when that frame was captured: comparing with the MCU's latest count
-        instead would count the camera's latency as error."""
+        its motor was when that frame was captured, beyond what the camera's own model error
+        explains (MODEL_SIGMAS of that joint's reading, as positioning allows): comparing
+        with the MCU's latest count instead would count the camera's latency as error.
+        Without it, an unidentified robot (Joint_0 read to 0.87 steps, 1 sigma) tripped the
+        4-step limit at 4.1-4.4 steps, which made the robot lose its zero with electrodes in
+        (bench ire, seed 5101: 1 of 10 sets; traced against the simulator's truth, moves
+        that ended well had the camera up to 2.5 steps and the MCU up to 2.7 from it)."""
         worst = self._worst_following_gap()
-        return abs(worst[2] - worst[1]) if worst is not None else None
+        return worst[3] if worst is not None else None
 
     def following_error_detail(self) -> str:
-        """The worst gap's channel, joint and both counts, and the frame's age at the check:
-        what a following-error trip is read by."""
+        """The worst gap's channel, joint, both counts and the camera's allowance, and the
+        frame's age at the check: what a following-error trip is read by."""
         worst, controller = self._worst_following_gap(), self._motion.controller
         if worst is None or controller is None or self.latest_seen is None:
             return "no comparison"
-        channel, mcu, cam = worst
+        channel, mcu, cam, _excess, allowance = worst
         joint = controller.steps.channels[channel].joint
         age_ms = (time.monotonic() - self.latest_seen[0]) * 1000.0
         return (
-            f"channel {channel} ({joint}): camera {cam:.1f}, MCU {mcu} steps, "
-            f"frame exposed {age_ms:.0f} ms ago"
+            f"channel {channel} ({joint}): camera {cam:.1f}, MCU {mcu} steps, camera's "
+            f"allowance {allowance:.1f} steps, frame exposed {age_ms:.0f} ms ago"
         )
 
-    def _worst_following_gap(self) -> tuple[int, int, float] | None:
-        """(channel, MCU count, camera count) of the largest gap, or None where there is
-        nothing to compare."""
+    def _worst_following_gap(self) -> tuple[int, int, float, float, float] | None:
+        """(channel, MCU count, camera count, gap beyond the allowance, allowance) of the
+        largest such gap, or None where there is nothing to compare."""
         latest, controller = self.latest_seen, self._motion.controller
         if controller is None or latest is None or not controller.calibrated:
             return None
@@ -152,16 +159,25 @@ class Watch:
         counts = self.mcu_counts_at(capture_s)
         if counts is None:
             return None
+        channels = controller.steps.channels
         cam = camera_counts(controller.steps, seen)
-        gaps = [(c, counts[c], v) for c, v in cam.items() if c in counts]
-        return max(gaps, key=lambda g: abs(g[2] - g[1])) if gaps else None
+        gaps = []
+        for c, v in cam.items():
+            if c not in counts:
+                continue
+            sigma = self.latest_sigma.get(channels[c].joint, 0.0)
+            allowance = MODEL_SIGMAS * sigma / channels[c].step
+            gaps.append((c, counts[c], v, max(0.0, abs(v - counts[c]) - allowance), allowance))
+        return max(gaps, key=lambda g: g[3]) if gaps else None
 
     # ----------------------------------------------------------------- followers
     async def follow_camera(self) -> None:
         sub = self._bus.subscribe(VISION_JOINTS.name, maxsize=8)
         async for event in sub:
             m = event.payload
-            self.latest_seen = (m.capture_s, {r.joint: r.q for r in m.joints if r.measured})
+            seen = [r for r in m.joints if r.measured]
+            self.latest_seen = (m.capture_s, {r.joint: r.q for r in seen})
+            self.latest_sigma = {r.joint: r.q_sigma for r in seen}
 
     async def follow_motion_faults(self) -> None:
         sub = self._bus.subscribe(motion_events.FAULT.name)

@@ -3,13 +3,16 @@ from __future__ import annotations
 import asyncio
 from collections.abc import Awaitable, Callable
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
 from needled.events import EventBus
 from needled.journal import Journal
+from needled.kinematics.steps import StepModel
 from needled.lagprobe import LoopLagProbe
 from needled.procedure.machine import ProcedureMachine, State
+from needled.procedure.position import camera_counts
 from needled.procedure.safety import (
     FreshnessMonitor,
     LoopLagMonitor,
@@ -17,7 +20,9 @@ from needled.procedure.safety import (
     SafetyMonitors,
     ThresholdMonitor,
 )
+from needled.procedure.settings import ProcedureConfig
 from needled.procedure.shutdown import ShutdownPath
+from needled.procedure.watch import Watch
 
 Halt = Callable[[str], Awaitable[None]]
 
@@ -176,3 +181,32 @@ def test_a_threshold_trip_says_where_its_value_came_from() -> None:
     assert m.check(0.0) == (
         "following error 42.500 steps exceeds 4.000 steps (channel 2: camera 142.5, MCU 100)"
     )
+
+
+def test_the_following_error_allows_for_the_camera_own_error(steps: StepModel) -> None:
+    """A gap the camera's model error can explain (2.5 of its sigmas) is not a lost step: it
+    counts only beyond that, so a robot read to a step a sigma does not trip at 4 steps,
+    and a robot read exactly trips as before."""
+    controller = SimpleNamespace(steps=steps, calibrated=True, declared_at_s=0.0)
+    watch = Watch(
+        ProcedureConfig(),
+        None,  # type: ignore[arg-type]
+        SimpleNamespace(controller=controller, connected=True),  # type: ignore[arg-type]
+        EventBus(),
+        None,  # type: ignore[arg-type]
+        None,  # type: ignore[arg-type]
+        camera=True,
+    )
+    channel, spec = next((c, s) for c, s in steps.channels.items() if s.joint == "Joint_0")
+    q = 0.2
+    seen = camera_counts(steps, {"Joint_0": q})[channel]
+    mcu = round(seen) - 5  # the camera sees the joint ~5 steps past the MCU's count
+    watch.mcu_history.append((10.0, {channel: mcu}))
+    watch.latest_seen = (10.01, {"Joint_0": q})
+    gap = abs(seen - mcu)
+    assert watch.following_error_steps() == pytest.approx(gap)  # no sigma: all of it
+    watch.latest_sigma = {"Joint_0": 0.87 * spec.step}  # read to 0.87 steps, 1 sigma
+    assert watch.following_error_steps() == pytest.approx(gap - 2.5 * 0.87)
+    assert "allowance 2.2 steps" in watch.following_error_detail()
+    watch.latest_sigma = {"Joint_0": 3.0 * spec.step}  # the whole gap explained: none left
+    assert watch.following_error_steps() == 0.0
