@@ -217,7 +217,7 @@ def _mean(xs: list[float]) -> float | None:
 async def _main(args: argparse.Namespace) -> dict[str, Any]:
     simrun.quiet()
     results = []
-    with simrun.temp_dir() as tmp:
+    with simrun.temp_dir() as tmp, simrun.BusyLoad(args.busy):
         cfg = simrun.bench_config(args.seed, Path(tmp))
         d = Daemon(cfg)
         await d.start()
@@ -248,6 +248,7 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
         "clearance_samples": watch.samples,
         "per_plan": results,
         "seed": args.seed,
+        "busy_loops": args.busy,
         "patterns": "rows" if args.rows else "polygons",
     }
 
@@ -259,6 +260,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--rows", action="store_true", help="rows of 2-4 instead of the polygons (pair ... hexagon)"
     )
+    ap.add_argument("--busy", type=int, default=0, help="busy-loop processes meanwhile")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     out = asyncio.run(_main(args))
