@@ -130,6 +130,7 @@ async def _electrode(d: Daemon, set_id: str) -> dict[str, Any]:
     if state != State.POSITIONED:
         why = svc.machine.latched_reason or "no latched cause"
         return {"name": plan.electrode, "failed": True, "reason": f"{state.value}: {why}"}
+    legs = len(svc.last_position.legs) if svc.last_position is not None else 0
     await svc.insertion("start", "bench")
     await svc.insertion("complete", "bench")
     truth = svc.insert.true_tip_mm
@@ -142,6 +143,7 @@ async def _electrode(d: Daemon, set_id: str) -> dict[str, Any]:
         "target_mm": target.tolist(),
         "true_tip_mm": list(truth),
         "tip_error_mm": float(np.linalg.norm(np.asarray(truth) - target)),
+        "legs": legs,  # channels moved alone first, leaving the electrode before
     }
 
 
@@ -243,6 +245,7 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
         "tip_error_mean_mm": _mean(tips),
         "tip_error_max_mm": max(tips) if tips else None,
         "electrodes_inserted": len(tips),
+        "moves_with_a_first_leg": sum(e["legs"] > 0 for r in done for e in r["electrodes"]),
         "closest_to_an_inserted_electrode_mm": watch.min_mm,
         "clearance_mm": cfg.procedure.electrode_clearance_mm,
         "clearance_samples": watch.samples,

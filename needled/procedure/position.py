@@ -39,6 +39,9 @@ class PositionResult:
     # Target to the tip the needle would reach along the line the camera measured, at the
     # planned depth (mm); set by the caller, which knows the target.
     predicted_tip_error_mm: float | None = None
+    # The channels moved alone first, to draw the guides off an electrode (each leg's
+    # targets): what the clearance check's route needed (needled/procedure/clearance.py).
+    legs: tuple[dict[int, int], ...] = ()
 
     def as_dict(self) -> dict[str, object]:
         return {
@@ -52,6 +55,7 @@ class PositionResult:
             "measured_joints": {j: round(v, 7) for j, v in self.measured_joints.items()},
             "corrected_steps": self.corrections,
             "rounds": self.rounds,
+            "legs": [{str(c): n for c, n in leg.items()} for leg in self.legs],
         }
 
 
@@ -121,7 +125,9 @@ class Positioner:
                 c: d for c, d in deviation.items() if abs(d) > self._tolerance(steps, c, sigma[c])
             }
             if not lost:
-                return PositionResult(targets, deviation, measured, corrected, attempt + 1)
+                return PositionResult(
+                    targets, deviation, measured, corrected, attempt + 1, legs=tuple(legs)
+                )
             if attempt == cfg.max_corrections:
                 break
             # The motor is where the camera sees it: tell the MCU, then move again.

@@ -65,3 +65,5 @@ async def test_the_legs_move_alone_and_first_then_every_channel(steps: StepModel
     assert stages[0] == "drawing the guides off the electrode they let go of"
     assert stages[1] == "moving to the plan"
     assert result.corrections == 0  # type: ignore[attr-defined]
+    assert result.legs == ({3: 20},)  # type: ignore[attr-defined]
+    assert result.as_dict()["legs"] == [{"3": 20}]  # type: ignore[attr-defined]
