@@ -491,10 +491,9 @@ class ProcedureService:
             now = dict(self.controller.reported_steps)
             travel = 0
             # Leaving an electrode, a channel may go first alone (clearance.route_move).
-            for leg in (await self._route(sp)).legs:
-                travel += max(abs(n - now.get(ch, n)) for ch, n in leg.items())
-                now.update(leg)
-            travel += max(abs(n - now.get(ch, n)) for ch, n in sp.steps.items())
+            for targets in [*(await self._route(sp)).legs, sp.steps]:
+                travel += max(abs(n - now.get(ch, n)) for ch, n in targets.items())
+                now.update(targets)
             travel_s = travel / self.cfg.move_rate_hz
         return {
             "plan_id": plan.plan_id,
