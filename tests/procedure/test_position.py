@@ -7,6 +7,7 @@ from types import SimpleNamespace
 import pytest
 
 from needled.kinematics.steps import StepModel
+from needled.motion.controller import MoveStopped
 from needled.procedure.position import Positioner, PositioningError
 from needled.procedure.settings import ProcedureConfig
 
@@ -67,3 +68,18 @@ async def test_the_legs_move_alone_and_first_then_every_channel(steps: StepModel
     assert result.corrections == 0  # type: ignore[attr-defined]
     assert result.legs == ({3: 20},)  # type: ignore[attr-defined]
     assert result.as_dict()["legs"] == [{"3": 20}]  # type: ignore[attr-defined]
+
+
+@pytest.mark.asyncio
+async def test_a_stop_during_a_leg_ends_the_move_there(steps: StepModel) -> None:
+    robot = FakeRobot(steps, {})
+
+    async def stopped(targets: dict[int, int], rate_hz: float | None = None) -> None:
+        robot.moves.append(dict(targets))
+        raise MoveStopped("STOP pressed")
+
+    robot.move_steps = stopped  # type: ignore[method-assign]
+    plan = SimpleNamespace(steps={0: 10, 3: 20})
+    with pytest.raises(MoveStopped):
+        await Positioner(robot, robot, ProcedureConfig()).run(plan, [{3: 20}])  # type: ignore[arg-type]
+    assert robot.moves == [{3: 20}]  # the leg only: nothing commanded after the STOP
