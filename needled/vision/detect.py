@@ -26,6 +26,7 @@ from needled.vision.settings import ArucoConfig, ColourConfig, DetectConfig, Mea
 Roi = tuple[int, int, int, int]  # u0, v0, u1, v1 (exclusive), full-image pixels
 
 _K3 = np.ones((3, 3), np.uint8)
+_W_SCALE = 65535.0  # a pixel's coverage weight 1.0 in _subpixel's 16-bit weight image
 
 
 @functools.cache
@@ -97,18 +98,18 @@ def _subpixel(
     ring = cv2.subtract(cv2.dilate(grown, _K3, iterations=2), grown)
     if cv2.countNonZero(inner) < 3 or cv2.countNonZero(ring) < 3:
         return None
-    fg = np.array(cv2.mean(bgr, inner)[:3], np.float32)
-    bg = np.array(cv2.mean(bgr, ring)[:3], np.float32)
-    d = fg - bg
-    nd = float(d @ d)
+    # In floats, not numpy: each of these is a few values, and a marker a frame each.
+    fg, bg = cv2.mean(bgr, inner)[:3], cv2.mean(bgr, ring)[:3]
+    d = [f - b for f, b in zip(fg, bg, strict=True)]
+    nd = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
     if nd < 100.0:  # marker and background within 10 levels: no contrast to weight by
         return None
-    # (pixel - bg) . d / |d|^2 in one pass: OpenCV's per-pixel affine map, in float32.
-    g = d / np.float32(nd)
-    affine = np.array([[g[0], g[1], g[2], -float(bg @ g)]], np.float32)
-    w = cv2.transform(bgr.astype(np.float32), affine)
-    np.clip(w, 0.0, 1.0, out=w)
-    w[grown == 0] = 0.0
+    # (pixel - bg) . d / |d|^2 in one pass: OpenCV's per-pixel affine map. Scaled to 16
+    # bits, so its saturation is the clip to [0, 1] (weights to 1/65535).
+    g = [x * _W_SCALE / nd for x in d]
+    offset = -(bg[0] * g[0] + bg[1] * g[1] + bg[2] * g[2])
+    w = cv2.transform(bgr.astype(np.uint16), np.array([[*g, offset]], np.float32))
+    w = cv2.bitwise_and(w, w, mask=grown)  # zero beyond the grown blob
     m = cv2.moments(w)
     if m["m00"] <= 0:
         return None
@@ -119,7 +120,7 @@ def _subpixel(
     # A uniform ellipse with semi-axes a, b has second moments a^2/4, b^2/4.
     major = 2.0 * math.sqrt(max(tr / 2 + disc, 0.0))
     minor = 2.0 * math.sqrt(max(tr / 2 - disc, 0.0))
-    return cu, cv, float(m["m00"]), major, minor
+    return cu, cv, float(m["m00"]) / _W_SCALE, major, minor
 
 
 def detect_colour(

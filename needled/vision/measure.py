@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -30,6 +30,8 @@ from needled.vision.markers import MarkerModel
 from needled.vision.settings import MeasureConfig
 
 TABLE_SAMPLES = 1001
+# Pixel indices along a row or column, sliced per marker instead of built (np.arange).
+_AXIS_PX = np.arange(16384, dtype=np.float64)
 
 
 def marker_depth_mm(
@@ -51,35 +53,40 @@ def marker_depth_mm(
     if u1 <= u0 or v1 <= v0:
         return None
     patch = depth[v0:v1, u0:u1]
-    du = np.arange(u0, u1) - u_px
-    dv = np.arange(v0, v1)[:, None] - v_px
+    du, dv = _AXIS_PX[u0:u1] - u_px, _AXIS_PX[v0:v1] - v_px
     # The valid pixels inside the disc, as indices: each array below is then one gather.
-    iv, iu = np.nonzero((du * du + dv * dv <= r * r) & (patch > 0))
+    iv, iu = np.nonzero((np.add.outer(dv * dv, du * du) <= r * r) & (patch > 0))
     n = len(iv)
     if n < cfg.depth_min_pixels:
         return None
-    z = patch[iv, iu] * float(frame.depth_unit_mm)
     if cfg.depth_mode == "median":
+        z = patch[iv, iu] * float(frame.depth_unit_mm)
         med = float(np.median(z))
         s = 1.2533 * _std(z) / math.sqrt(max(n / _corr_area(cfg), 1.0))
         return _unbiased(frame, med, u_px, v_px), s
-    uu, vv = du[iu], dv[iv, 0]
+    # The plane's design matrix with z as its last column: one product gives every sum.
+    x = np.empty((n, 4))
+    x[:, 0] = 1.0
+    x[:, 1] = du[iu]
+    x[:, 2] = dv[iv]
+    np.multiply(patch[iv, iu], float(frame.depth_unit_mm), out=x[:, 3])
     try:
-        coef, res = _plane(uu, vv, z)
+        coef, rss = _plane(x)
     except np.linalg.LinAlgError:  # degenerate support (pixels on a line): no plane
         return None
-    s_res = _std(res)
-    keep = np.abs(res) <= 4.0 * s_res + 1e-9
-    kept = int(np.count_nonzero(keep))
-    if kept < n and kept >= cfg.depth_min_pixels:
-        # One 4-sigma pass drops occluder edges and stereo outliers.
-        uu, vv, z = uu[keep], vv[keep], z[keep]
-        try:
-            coef, res = _plane(uu, vv, z)
-        except np.linalg.LinAlgError:
-            return None
-        s_res = _std(res)
-    n = len(z)
+    s_res = math.sqrt(max(rss, 0.0) / n)
+    res = np.abs(x[:, 3] - x[:, :3] @ coef)
+    if float(res.max()) > 4.0 * s_res + 1e-9:
+        keep = res <= 4.0 * s_res + 1e-9
+        kept = int(np.count_nonzero(keep))
+        if kept >= cfg.depth_min_pixels:
+            # One 4-sigma pass drops occluder edges and stereo outliers.
+            x, n = x[keep], kept
+            try:
+                coef, rss = _plane(x)
+            except np.linalg.LinAlgError:
+                return None
+            s_res = math.sqrt(max(rss, 0.0) / n)
     # Standard error of the plane's value at the centroid (~ the marker centre): one
     # independent sample per correlation area.
     sigma = s_res * math.sqrt(_corr_area(cfg) / n)
@@ -101,30 +108,23 @@ def _std(x: NDArray[np.floating[Any]]) -> float:
     return math.sqrt(float(d @ d) / len(x))
 
 
-def _plane(
-    u: NDArray[np.floating[Any]], v: NDArray[np.floating[Any]], z: NDArray[np.floating[Any]]
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Least-squares z = c0 + c1 u + c2 v by the 3 x 3 normal equations (fast on ~500 px):
-    one product gives every sum, and the symmetric 3 x 3 system is solved by its adjugate
-    (np.linalg.solve costs more than the fit itself at this size). LinAlgError where the
-    system is singular, as np.linalg.solve raises it."""
-    x = np.empty((len(z), 4))
-    x[:, 0], x[:, 1], x[:, 2], x[:, 3] = 1.0, u, v, z
-    m = x.T @ x  # [n, su, sv, sz; su, suu, suv, suz; sv, suv, svv, svz; ...]
-    (a, b, c, p), (_, d, e, q), (_, _, f, r) = m[0], m[1], m[2]
+def _plane(x: NDArray[np.float64]) -> tuple[NDArray[np.float64], float]:
+    """Least-squares z = c0 + c1 u + c2 v for the rows [1, u, v, z] of ``x``: the
+    coefficients and the residual sum of squares. By the 3 x 3 normal equations (fast on
+    ~500 px): one product gives every sum, the symmetric system is solved by its adjugate
+    (np.linalg.solve costs more than the fit itself at this size), and the residual sum is
+    z'z - c'X'z, in doubles (about 1e-9 of it lost to cancellation at 0.5 m). LinAlgError
+    where the system is singular, as np.linalg.solve raises it."""
+    (a, b, c, p), (_, d, e, q), (_, _, f, r), (_, _, _, zz) = (x.T @ x).tolist()
     c00, c01, c02 = d * f - e * e, c * e - b * f, b * e - c * d
     det = a * c00 + b * c01 + c * c02
     if det == 0.0:
         raise np.linalg.LinAlgError("singular plane fit")
     c11, c12, c22 = a * f - c * c, b * c - a * e, a * d - b * b
-    coef = np.array(
-        [
-            (c00 * p + c01 * q + c02 * r) / det,
-            (c01 * p + c11 * q + c12 * r) / det,
-            (c02 * p + c12 * q + c22 * r) / det,
-        ]
-    )
-    return coef, z - x[:, :3] @ coef
+    k0 = (c00 * p + c01 * q + c02 * r) / det
+    k1 = (c01 * p + c11 * q + c12 * r) / det
+    k2 = (c02 * p + c12 * q + c22 * r) / det
+    return np.array([k0, k1, k2]), zz - (k0 * p + k1 * q + k2 * r)
 
 
 def _corr_area(cfg: MeasureConfig) -> float:
@@ -145,15 +145,19 @@ def deproject_mm(intr: Intrinsics, u_px: float, v_px: float, z_mm: float) -> NDA
 def point_covariance_mm2(
     intr: Intrinsics, u_px: float, v_px: float, z_mm: float, sigma_px: float, sigma_z_mm: float
 ) -> NDArray[np.float64]:
-    """First-order covariance of ``deproject_mm`` for isotropic pixel and depth noise."""
-    j = np.array(
+    """First-order covariance of ``deproject_mm`` for isotropic pixel and depth noise:
+    J diag(s^2, s^2, sz^2) J' with J = [[z/fx, 0, x/fx], [0, z/fy, y/fy], [0, 0, 1]] (x, y
+    the pixel's offset from the principal point), written out (a marker a frame each)."""
+    a, b = z_mm / intr.fx_px, z_mm / intr.fy_px
+    c, e = (u_px - intr.cx_px) / intr.fx_px, (v_px - intr.cy_px) / intr.fy_px
+    s2, t2 = sigma_px * sigma_px, sigma_z_mm * sigma_z_mm
+    return np.array(
         [
-            [z_mm / intr.fx_px, 0.0, (u_px - intr.cx_px) / intr.fx_px],
-            [0.0, z_mm / intr.fy_px, (v_px - intr.cy_px) / intr.fy_px],
-            [0.0, 0.0, 1.0],
+            [a * a * s2 + c * c * t2, c * e * t2, c * t2],
+            [c * e * t2, b * b * s2 + e * e * t2, e * t2],
+            [c * t2, e * t2, t2],
         ]
     )
-    return j @ np.diag([sigma_px**2, sigma_px**2, sigma_z_mm**2]) @ j.T
 
 
 @dataclass(frozen=True)
@@ -288,17 +292,14 @@ class JointSolver:
     def rigid_pairs(self) -> list[tuple[str, str]]:
         return list(self._rigid)
 
-    def _update_scale(self, points: Mapping[str, MarkerPoint]) -> None:
+    def _update_scale(self, points: Mapping[str, MarkerPoint], geometry: _Geometry) -> None:
         num = den = 0.0
         for (a, b), d_model in self._rigid.items():
             pa, pb = points.get(a), points.get(b)
             if pa is None or pb is None:
                 continue
-            diff = pa.p_mm - pb.p_mm
-            d = float(np.linalg.norm(diff))
-            unit = diff / max(d, 1e-9)
-            var = float(unit @ (pa.cov_mm2 + pb.cov_mm2) @ unit) + self._pair_model_var(a, b)
-            var = var / d_model**2 + 1e-12
+            d, var = geometry(a, b)
+            var = (var + self._pair_model_var(a, b)) / d_model**2 + 1e-12
             num += (d / d_model) / var
             den += 1.0 / var
         if den == 0.0:
@@ -315,8 +316,9 @@ class JointSolver:
     ) -> dict[str, JointReading]:
         """Joint readings from marker points; ``coasting`` names the markers whose point is
         a prediction this frame."""
+        geometry = _pair_geometry(points)
         if self.cfg.scale_from_rigid_pairs and self._rigid:
-            self._update_scale(points)
+            self._update_scale(points, geometry)
         k_scale = self.scale if self.cfg.scale_from_rigid_pairs else 1.0
         out: dict[str, JointReading] = {}
         for joint, curves in self._curves.items():
@@ -328,10 +330,8 @@ class JointSolver:
                 pa, pb = points.get(c.a), points.get(c.b)
                 if pa is None or pb is None:
                     continue
-                diff = pa.p_mm - pb.p_mm
-                d = float(np.linalg.norm(diff))
-                unit = diff / max(d, 1e-9)
-                var = float(unit @ (pa.cov_mm2 + pb.cov_mm2) @ unit) / k_scale**2 + 1e-12
+                d, var = geometry(c.a, c.b)
+                var = var / k_scale**2 + 1e-12
                 var += self._pair_model_var(c.a, c.b)
                 d /= k_scale
                 if self.cfg.scale_from_rigid_pairs and math.isfinite(self.scale_sigma):
@@ -383,6 +383,32 @@ class JointSolver:
         """Every pair's measured distance agrees with the model's at ``q``."""
         floor = self.cfg.max_pair_residual_mm
         return all(_fits(d - float(np.interp(q, grid, c.d_mm)), var, floor) for c, var, d in used)
+
+
+_Geometry = Callable[[str, str], tuple[float, float]]
+
+
+def _pair_geometry(points: Mapping[str, MarkerPoint]) -> _Geometry:
+    """(distance mm, its variance mm^2 along the pair's line) for two of ``points``, in
+    floats: about twenty pairs a frame, and numpy's call cost on 3-vectors was most of the
+    solver's time."""
+    flat = {n: (p.p_mm.tolist(), p.cov_mm2.ravel().tolist()) for n, p in points.items()}
+
+    def geometry(a: str, b: str) -> tuple[float, float]:
+        (pa, ca), (pb, cb) = flat[a], flat[b]
+        dx, dy, dz = pa[0] - pb[0], pa[1] - pb[1], pa[2] - pb[2]
+        d = math.sqrt(dx * dx + dy * dy + dz * dz)
+        k = 1.0 / max(d, 1e-9)
+        ux, uy, uz = dx * k, dy * k, dz * k
+        c = [x + y for x, y in zip(ca, cb, strict=True)]
+        var = (
+            ux * (c[0] * ux + c[1] * uy + c[2] * uz)
+            + uy * (c[3] * ux + c[4] * uy + c[5] * uz)
+            + uz * (c[6] * ux + c[7] * uy + c[8] * uz)
+        )
+        return d, var
+
+    return geometry
 
 
 def _fits(residual_mm: float, var_mm2: float, floor_mm: float) -> bool:

@@ -19,8 +19,6 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-import numpy as np
-
 from needled.vision.detect import (
     ColourBands,
     Detection,
@@ -48,28 +46,43 @@ class Observation:
 
 
 class _Kalman1D2:
-    """Constant-velocity Kalman filter on one coordinate (state: value, rate)."""
+    """Constant-velocity Kalman filter on one coordinate (state: value, rate).
+
+    In plain floats: two states a filter, two filters a marker, seven markers a frame at 30
+    fps, and numpy's per-call cost on 2 x 2 arrays was most of the tracker's own time.
+    """
 
     def __init__(self, x0: float, r: float, accel: float, v_sigma: float) -> None:
-        self.x = np.array([x0, 0.0])
-        self.P = np.diag([r * r, v_sigma * v_sigma])
+        self.value, self.rate = float(x0), 0.0
+        # Covariance [[p00, p01], [p01, p11]] (symmetric).
+        self.p00, self.p01, self.p11 = r * r, 0.0, v_sigma * v_sigma
         self.accel = accel
 
     def predict(self, dt: float) -> None:
-        f = np.array([[1.0, dt], [0.0, 1.0]])
-        q = self.accel**2 * np.array([[dt**4 / 4, dt**3 / 2], [dt**3 / 2, dt**2]])
-        self.x = f @ self.x
-        self.P = f @ self.P @ f.T + q
+        # x <- F x, P <- F P F' + Q with F = [[1, dt], [0, 1]] and the white-acceleration
+        # Q = a^2 [[dt^4/4, dt^3/2], [dt^3/2, dt^2]].
+        a2 = self.accel * self.accel
+        p00, p01, p11 = self.p00, self.p01, self.p11
+        self.value += dt * self.rate
+        self.p00 = p00 + 2.0 * dt * p01 + dt * dt * p11 + a2 * dt**4 / 4.0
+        self.p01 = p01 + dt * p11 + a2 * dt**3 / 2.0
+        self.p11 = p11 + a2 * dt * dt
 
     def update(self, z: float, r: float) -> None:
-        s = self.P[0, 0] + r * r
-        k = self.P[:, 0] / s
-        self.x = self.x + k * (z - self.x[0])
-        self.P = self.P - np.outer(k, self.P[0, :])
+        p00, p01 = self.p00, self.p01
+        s = p00 + r * r
+        k0, k1 = p00 / s, p01 / s
+        innovation = z - self.value
+        self.value += k0 * innovation
+        self.rate += k1 * innovation
+        # P <- (I - K H) P with H = [1, 0].
+        self.p00 = p00 - k0 * p00
+        self.p01 = p01 - k0 * p01
+        self.p11 = self.p11 - k1 * p01
 
     def gate(self, z: float, r: float) -> float:
         """Normalised innovation (sigmas)."""
-        return abs(z - self.x[0]) / math.sqrt(self.P[0, 0] + r * r)
+        return abs(z - self.value) / math.sqrt(self.p00 + r * r)
 
 
 class _DepthPlane:
@@ -83,35 +96,44 @@ class _DepthPlane:
 
     def __init__(self, u: float, v: float, z: float, sz: float, drift_mm_s: float) -> None:
         self.u0, self.v0 = u, v
-        self.theta = np.array([1.0 / z, 0.0, 0.0])
-        self.P = np.diag([(sz / z**2) ** 2, self.SLOPE_PRIOR**2, self.SLOPE_PRIOR**2])
+        # In plain floats, as _Kalman1D2: 3 x 3 numpy products cost more than the filter.
+        self.theta = [1.0 / z, 0.0, 0.0]
+        s0, s1 = (sz / z**2) ** 2, self.SLOPE_PRIOR**2
+        self.P = [[s0, 0.0, 0.0], [0.0, s1, 0.0], [0.0, 0.0, s1]]
         self.drift = drift_mm_s
 
-    def _phi(self, u: float, v: float) -> np.ndarray:
-        return np.array([1.0, u - self.u0, v - self.v0])
+    def _predicted(self, u: float, v: float) -> tuple[float, list[float], float]:
+        """At pixel (u, v), with phi = [1, du, dv]: phi' theta, P phi and phi' P phi."""
+        du, dv = u - self.u0, v - self.v0
+        t = self.theta
+        pph = [row[0] + row[1] * du + row[2] * dv for row in self.P]
+        return t[0] + t[1] * du + t[2] * dv, pph, pph[0] + pph[1] * du + pph[2] * dv
 
     def predict(self, dt: float) -> None:
         z = 1.0 / self.theta[0]
-        self.P[0, 0] += (self.drift * dt / z**2) ** 2
+        self.P[0][0] += (self.drift * dt / z**2) ** 2
 
     def at(self, u: float, v: float) -> tuple[float, float]:
         """(depth mm, 1-sigma mm) at pixel (u, v)."""
-        ph = self._phi(u, v)
-        y = float(ph @ self.theta)
+        y, _, var = self._predicted(u, v)
         z = 1.0 / y
-        return z, z * z * math.sqrt(max(float(ph @ self.P @ ph), 0.0))
+        return z, z * z * math.sqrt(max(var, 0.0))
 
     def gate(self, u: float, v: float, z: float, sz: float) -> float:
         zp, sp = self.at(u, v)
         return abs(z - zp) / math.hypot(sz, sp)
 
     def update(self, u: float, v: float, z: float, sz: float) -> None:
-        ph = self._phi(u, v)
-        r = (sz / z**2) ** 2
-        pph = self.P @ ph
-        k = pph / (ph @ pph + r)
-        self.theta = self.theta + k * (1.0 / z - ph @ self.theta)
-        self.P = self.P - np.outer(k, pph)
+        y, pph, var = self._predicted(u, v)
+        s = var + (sz / z**2) ** 2
+        k = [a / s for a in pph]
+        innovation = 1.0 / z - y
+        self.theta = [t + ki * innovation for t, ki in zip(self.theta, k, strict=True)]
+        # P <- P - k (P phi)'
+        self.P = [
+            [p - ki * a for p, a in zip(row, pph, strict=True)]
+            for row, ki in zip(self.P, k, strict=True)
+        ]
 
 
 @dataclass
@@ -140,11 +162,11 @@ def _axis_ratio(det: Detection) -> float:
 
 def _at_rest(tr: _Track) -> bool:
     """Moving less than 0.3 px a frame by the filter's velocity: too little to blur."""
-    return math.hypot(tr.ku.x[1], tr.kv.x[1]) * tr.dt_s <= 0.3
+    return math.hypot(tr.ku.rate, tr.kv.rate) * tr.dt_s <= 0.3
 
 
 def _sigma_px(tr: _Track) -> float:
-    return math.sqrt(max(tr.ku.P[0, 0], tr.kv.P[0, 0]))
+    return math.sqrt(max(tr.ku.p00, tr.kv.p00))
 
 
 class RoiKalmanTracker:
@@ -193,7 +215,7 @@ class RoiKalmanTracker:
 
     def _whole_frame(self, frame: Frame, names: set[str]) -> None:
         self.redetections += 1
-        tracked = [(t.ku.x[0], t.kv.x[0], 2.0 * t.radius_px) for t in self.tracks.values()]
+        tracked = [(t.ku.value, t.kv.value, 2.0 * t.radius_px) for t in self.tracks.values()]
         wanted = [m for m in self.markers if m.name in names]
         found = detect_all(frame, wanted, self.bands, self.dcfg, self.mcfg, exclude_px=tracked)
         for name, det in found.items():
@@ -209,7 +231,7 @@ class RoiKalmanTracker:
             found = [t for n, t in self.tracks.items() if n in missing]
             out = {t.cls.name: self._observation(t, "ok") for t in found}
             stepped = [t for n, t in self.tracks.items() if n not in missing]
-            claimed = [(t.ku.x[0], t.kv.x[0], t.radius_px) for t in found]
+            claimed = [(t.ku.value, t.kv.value, t.radius_px) for t in found]
             return {**out, **self._step_all(frame, stepped, claimed)}
         return self._step_all(frame, list(self.tracks.values()), [])
 
@@ -227,7 +249,7 @@ class RoiKalmanTracker:
         for tr in tracks:
             self._predict(tr, frame.capture_s)
         tracks = sorted(tracks, key=_sigma_px)
-        sure = [(t, t.ku.x[0], t.kv.x[0], t.radius_px) for t in tracks if _sigma_px(t) < 2.0]
+        sure = [(t, t.ku.value, t.kv.value, t.radius_px) for t in tracks if _sigma_px(t) < 2.0]
         out: dict[str, Observation] = {}
         for tr in tracks:
             others = claimed + [(u, v, r) for t, u, v, r in sure if t is not tr]
@@ -251,7 +273,7 @@ class RoiKalmanTracker:
         """Measure one predicted track; ``others`` are (u, v, radius) of blobs it must not
         take. Returns the observation and the detection it used, if any."""
         tc = self.tcfg
-        u, v = tr.ku.x[0], tr.kv.x[0]
+        u, v = tr.ku.value, tr.kv.value
         sig = _sigma_px(tr)
         half = tr.radius_px * 1.3 + tc.roi_margin_px + tc.roi_sigma_gain * sig
         roi = (int(u - half), int(v - half), int(u + half) + 2, int(v + half) + 2)
@@ -326,8 +348,6 @@ class RoiKalmanTracker:
 
     @staticmethod
     def _observation(tr: _Track, status: str) -> Observation:
-        z, zs = tr.kz.at(tr.ku.x[0], tr.kv.x[0]) if tr.kz is not None else (None, None)
+        z, zs = tr.kz.at(tr.ku.value, tr.kv.value) if tr.kz is not None else (None, None)
         sig = _sigma_px(tr)
-        return Observation(
-            tr.cls.name, float(tr.ku.x[0]), float(tr.kv.x[0]), sig, tr.radius_px, z, zs, status
-        )
+        return Observation(tr.cls.name, tr.ku.value, tr.kv.value, sig, tr.radius_px, z, zs, status)

@@ -208,17 +208,41 @@ def test_one_point_undistortion_inverts_the_lens_as_the_array_form_does() -> Non
         )
 
 
+def _design(u: np.ndarray, v: np.ndarray, z: np.ndarray) -> np.ndarray:
+    return np.column_stack([np.ones(len(z)), u, v, z])
+
+
 def test_the_plane_fit_recovers_a_tilted_plane_and_refuses_a_line_of_pixels() -> None:
     rng = np.random.default_rng(3)
     u, v = rng.uniform(-8.0, 8.0, 300), rng.uniform(-8.0, 8.0, 300)
     z = 452.5 + 0.8 * u - 0.3 * v
-    coef, res = _plane(u, v, z)
+    coef, rss = _plane(_design(u, v, z))
     assert np.allclose(coef, [452.5, 0.8, -0.3], atol=1e-9)
-    assert np.abs(res).max() < 1e-9
-    # The same as numpy's least squares on noisy depth.
-    zn = z + rng.normal(0.0, 0.5, 300)
-    ref = np.linalg.lstsq(np.column_stack([np.ones(300), u, v]), zn, rcond=None)[0]
-    assert np.allclose(_plane(u, v, zn)[0], ref, atol=1e-9)
+    assert abs(rss) < 1e-6
+    # The same as numpy's least squares on noisy depth, residual sum included: taken as
+    # z'z - c'X'z, it must survive the cancellation at half a metre.
+    zn = z + rng.normal(0.0, 0.2, 300)
+    a = np.column_stack([np.ones(300), u, v])
+    ref, ref_rss = np.linalg.lstsq(a, zn, rcond=None)[:2]
+    coef, rss = _plane(_design(u, v, zn))
+    assert np.allclose(coef, ref, atol=1e-9)
+    assert rss == pytest.approx(float(ref_rss[0]), rel=1e-6)
     # Pixels on one row (v = 0 for all) support no plane.
     with pytest.raises(np.linalg.LinAlgError):
-        _plane(u, np.zeros(300), z)
+        _plane(_design(u, np.zeros(300), z))
+
+
+def test_the_written_out_covariance_is_j_d_jt() -> None:
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        u, v = rng.uniform(0, 400), rng.uniform(0, 200)
+        z, s, sz = rng.uniform(200, 600), rng.uniform(0.05, 2.0), rng.uniform(0.1, 3.0)
+        j = np.array(
+            [
+                [z / INTR.fx_px, 0.0, (u - INTR.cx_px) / INTR.fx_px],
+                [0.0, z / INTR.fy_px, (v - INTR.cy_px) / INTR.fy_px],
+                [0.0, 0.0, 1.0],
+            ]
+        )
+        ref = j @ np.diag([s * s, s * s, sz * sz]) @ j.T
+        assert np.allclose(point_covariance_mm2(INTR, u, v, z, s, sz), ref, rtol=1e-12, atol=0)

@@ -9,7 +9,7 @@ import pytest
 
 from needled.vision.cvtrack import CvTracker
 from needled.vision.measure import JointSolver, points_from_observations
-from needled.vision.track import RoiKalmanTracker
+from needled.vision.track import RoiKalmanTracker, _DepthPlane, _Kalman1D2
 from needled.vision.trackers import make_tracker
 
 
@@ -114,9 +114,9 @@ def test_a_coasting_track_does_not_take_a_neighbour_of_its_colour(
     first = tracker.update(r.render(0.0, lambda t: {}, 0))
     j31, j11 = tracker.tracks["Joint_3_1"], first["Joint_1_1"]
     # As if coasted for a while: predicted between the two discs, 40 px uncertain.
-    j31.ku.x[:] = [0.5 * (first["Joint_3_1"].u_px + j11.u_px), 0.0]
-    j31.kv.x[:] = [0.5 * (first["Joint_3_1"].v_px + j11.v_px), 0.0]
-    j31.ku.P[0, 0] = j31.kv.P[0, 0] = 40.0**2
+    j31.ku.value, j31.ku.rate = 0.5 * (first["Joint_3_1"].u_px + j11.u_px), 0.0
+    j31.kv.value, j31.kv.rate = 0.5 * (first["Joint_3_1"].v_px + j11.v_px), 0.0
+    j31.ku.p00 = j31.kv.p00 = 40.0**2
     r.occlude("Joint_3_1", angle_rad=0.0, frac=1.0, until_s=1.0)
     seen = tracker.update(r.render(1 / 30, lambda t: {}, 1))
     assert math.hypot(seen["Joint_1_1"].u_px - j11.u_px, seen["Joint_1_1"].v_px - j11.v_px) < 0.5
@@ -142,3 +142,41 @@ def test_a_disc_that_looks_different_after_a_move_is_measured_not_coasted(
     seen = [tracker.update(r.render(k / 30.0, q, k)) for k in range(80)]
     at_rest = [s["Joint_1_1"].status for s in seen[-15:]]
     assert at_rest == ["ok"] * 15
+
+
+def test_the_float_filters_are_the_matrix_kalman_filters() -> None:
+    """The trackers' filters are written out in floats for speed: step for step they must
+    be the textbook matrix filters they replace."""
+    rng = np.random.default_rng(5)
+    f = _Kalman1D2(100.0, 0.3, 400.0, 200.0)
+    x, p = np.array([100.0, 0.0]), np.diag([0.3**2, 200.0**2])
+    for _ in range(200):
+        dt = float(rng.uniform(0.02, 0.05))
+        a = np.array([[1.0, dt], [0.0, 1.0]])
+        q = 400.0**2 * np.array([[dt**4 / 4, dt**3 / 2], [dt**3 / 2, dt**2]])
+        x, p = a @ x, a @ p @ a.T + q
+        f.predict(dt)
+        z = float(x[0] + rng.normal(0.0, 0.5))
+        k = p[:, 0] / (p[0, 0] + 0.3**2)
+        x, p = x + k * (z - x[0]), p - np.outer(k, p[0, :])
+        f.update(z, 0.3)
+        assert (f.value, f.rate) == pytest.approx(tuple(x), rel=1e-9, abs=1e-9)
+        assert (f.p00, f.p01, f.p11) == pytest.approx((p[0, 0], p[0, 1], p[1, 1]), rel=1e-9)
+
+    plane = _DepthPlane(640.0, 360.0, 420.0, 0.3, 0.3)
+    th = np.array([1.0 / 420.0, 0.0, 0.0])
+    pp = np.diag([(0.3 / 420.0**2) ** 2, _DepthPlane.SLOPE_PRIOR**2, _DepthPlane.SLOPE_PRIOR**2])
+    for _ in range(200):
+        dt = float(rng.uniform(0.02, 0.05))
+        pp[0, 0] += (0.3 * dt * th[0] ** 2) ** 2
+        plane.predict(dt)
+        u, v = 640.0 + rng.uniform(-30, 30), 360.0 + rng.uniform(-30, 30)
+        z, sz = 420.0 + 0.01 * (u - 640.0) + rng.normal(0.0, 0.3), 0.3
+        ph = np.array([1.0, u - 640.0, v - 360.0])
+        zp = 1.0 / float(ph @ th)
+        assert plane.at(u, v) == pytest.approx((zp, zp * zp * math.sqrt(ph @ pp @ ph)), rel=1e-9)
+        pph = pp @ ph
+        k = pph / (ph @ pph + (sz / z**2) ** 2)
+        th, pp = th + k * (1.0 / z - ph @ th), pp - np.outer(k, pph)
+        plane.update(u, v, z, sz)
+        assert plane.theta == pytest.approx(list(th), rel=1e-9, abs=1e-18)
