@@ -104,7 +104,10 @@ class BoardViews:
             img.append(i.astype(np.float32))
         rep = self.reported
         k0 = rep.matrix()
-        d0 = np.array(rep.distortion, dtype=np.float64)
+        # The fit is OpenCV's Brown-Conrady: a camera's coefficients in another model seed
+        # it only where they mean nearly the same (inverse Brown: the tangential terms).
+        seed = rep.distortion if rep.distortion_model != "kannala_brandt4" else (0.0,) * 5
+        d0 = np.array(seed, dtype=np.float64)
         rms, k, dist, rvecs, tvecs, std_in, _std_ex, _per_view = cv2.calibrateCameraExtended(
             obj,
             img,
@@ -191,7 +194,10 @@ def _normalised(
     intr: Intrinsics, u: NDArray[np.float64], v: NDArray[np.float64]
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     return undistort_normalised(
-        (u - intr.cx_px) / intr.fx_px, (v - intr.cy_px) / intr.fy_px, intr.distortion
+        (u - intr.cx_px) / intr.fx_px,
+        (v - intr.cy_px) / intr.fy_px,
+        intr.distortion,
+        model=intr.distortion_model,
     )
 
 

@@ -127,15 +127,36 @@ def realsense_sdk() -> Any:
 
 
 def realsense_intrinsics(ci: Any) -> Intrinsics:
-    """Our intrinsics from a pyrealsense2 ``intrinsics``. Brown-Conrady coefficients are
-    OpenCV's; other models (the D435 colour stream's "inverse" one maps the other way) are
-    not, and are left to a calibration file."""
+    """Our intrinsics from a pyrealsense2 ``intrinsics``, in the lens model it names (see
+    frame.DISTORTION_MODELS). CameraError for a model we cannot undo (F-theta, a T265's
+    fisheye): read as none, every marker off the centre would be measured where it is not."""
     import pyrealsense2 as rs
 
-    brown = ci.model == rs.distortion.brown_conrady and len(ci.coeffs) == 5
-    k = tuple(float(c) for c in ci.coeffs) if brown else (0.0,) * 5
+    models = {
+        rs.distortion.brown_conrady: "brown_conrady",
+        rs.distortion.inverse_brown_conrady: "inverse_brown_conrady",
+        # The SDK projects both with one map (librealsense 2.59, tests/vision/test_rsfile.py).
+        rs.distortion.modified_brown_conrady: "inverse_brown_conrady",
+        rs.distortion.kannala_brandt4: "kannala_brandt4",
+    }
+    k = tuple(float(c) for c in ci.coeffs)
+    if len(k) != 5:
+        raise CameraError(f"the camera reports {len(k)} distortion coefficients, not 5")
+    model = models.get(ci.model)
+    if model is None and any(k) and ci.model != rs.distortion.none:
+        raise CameraError(
+            f"the camera reports its lens in the {ci.model} model, which needled cannot undo"
+            " (a D400's colour stream reports inverse_brown_conrady)"
+        )
     return Intrinsics(
-        ci.width, ci.height, ci.fx, ci.fy, ci.ppx, ci.ppy, (k[0], k[1], k[2], k[3], k[4])
+        ci.width,
+        ci.height,
+        ci.fx,
+        ci.fy,
+        ci.ppx,
+        ci.ppy,
+        (k[0], k[1], k[2], k[3], k[4]) if model is not None else (0.0,) * 5,
+        model or "brown_conrady",
     )
 
 

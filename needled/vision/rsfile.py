@@ -149,7 +149,7 @@ class RealSenseRecorder:
         ri = rs.intrinsics()
         ri.width, ri.height = intr.width_px, intr.height_px
         ri.fx, ri.fy, ri.ppx, ri.ppy = intr.fx_px, intr.fy_px, intr.cx_px, intr.cy_px
-        ri.model = rs.distortion.brown_conrady  # OpenCV's k1, k2, p1, p2, k3
+        ri.model = getattr(rs.distortion, intr.distortion_model)  # the names are the SDK's
         ri.coeffs = list(intr.distortion)
         streams = [("colour", rs.stream.color, rs.format.bgr8, 3)]
         if frame.depth is not None:

@@ -78,6 +78,12 @@ class FrameRingWriter:
     """The camera process's side: creates the file and publishes frames into it."""
 
     def __init__(self, path: Path, intrinsics: Intrinsics, depth_unit_mm: float) -> None:
+        if intrinsics.distortion_model != "brown_conrady":
+            # The header carries five coefficients and no model: a reader takes OpenCV's.
+            raise ValueError(
+                "the frame ring carries Brown-Conrady lenses only, not "
+                f"{intrinsics.distortion_model}"
+            )
         self.path = path
         self._w, self._h = intrinsics.width_px, intrinsics.height_px
         size = file_bytes(self._w, self._h)
