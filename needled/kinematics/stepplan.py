@@ -21,7 +21,6 @@ Inputs in mm (robot frame); joint values in URDF units.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -56,6 +55,20 @@ class StepPlan:
 VERIFY_CANDIDATES = 20
 
 
+def _first_by(key: Any, count: int) -> Any:
+    """Positions of the ``count`` smallest of ``key``, smallest first, equal keys in their
+    order in ``key`` (what a stable sort's first ``count`` are), without sorting the rest:
+    everything up to the ``count``-th smallest value is kept, then only that is sorted."""
+    if count <= 0 or key.size == 0:
+        return np.zeros(0, dtype=np.intp)
+    if key.size > count:
+        kth = np.partition(key, count - 1)[count - 1]
+        keep = np.flatnonzero(key <= kth)
+    else:
+        keep = np.arange(key.size)
+    return keep[np.argsort(key[keep], kind="stable")][:count]
+
+
 class StepPlanner:
     """Whole-step plans for line and target-only requests."""
 
@@ -83,7 +96,11 @@ class StepPlanner:
         return s.lower_steps, s.upper_steps
 
     def _evaluate(self, n: Any, t: Any, e: Any) -> Any:
-        """Vectorised: tip error, entry deviation, feasibility and full joints (m, rad)."""
+        """Vectorised: tip error, entry deviation, feasibility and full joints (m, rad).
+
+        The four step counts ``n`` need only broadcast together: each quantity is computed
+        at the shape of the counts it depends on (the platform's angle on Joint_0's alone),
+        so a grid costs its size only in the few terms that need every count."""
         g, lo, hi = self.ik.geo, self.ik.geo.lower, self.ik.geo.upper
         n0, n1, n2, n3 = n
         phi, x1 = self._val("Joint_0", n0), self._val("Joint_1_1", n1)
@@ -108,20 +125,26 @@ class StepPlanner:
         dev = dist(e)[0] if e is not None else np.zeros_like(err)
         alpha = np.arctan2(-du, hgt)
         depth = along - g.top_height_m * ln / hgt
+        # Each joint at the shape of the counts it depends on (equal-length counts: all
+        # one length); ``ok`` broadcasts them together.
         q = {
-            "Joint_0": phi + 0 * err,
-            "Joint_1_1": x1 + 0 * err,
+            "Joint_0": phi,
+            "Joint_1_1": x1,
             "Joint_2_1": g.s_tilt_top * alpha,
-            "Joint_3_1": y3 + 0 * err,
+            "Joint_3_1": y3,
             "Joint_4_1": g.s_ins_top * (along - g.tip_dist_top_m),
-            "Joint_1_2": x2 + 0 * err,
+            "Joint_1_2": x2,
             "Joint_2_2": g.s_tilt_bot * alpha,
-            "Joint_3_2": g.s_y_bot * (v - g.bot_v0_m) + 0 * err,
+            "Joint_3_2": g.s_y_bot * (v - g.bot_v0_m),
             "Joint_4_2": g.s_ins_bot * (along - ln - g.tip_dist_bot_m),
         }
-        ok = (depth <= self.ik.max_depth_m + 1e-12) & (along <= g.needle_length_m)
-        for name, val in q.items():
-            ok &= (val >= lo[name] - 1e-12) & (val <= hi[name] + 1e-12)
+        masks = [(depth <= self.ik.max_depth_m + 1e-12) & (along <= g.needle_length_m)]
+        masks += [(val >= lo[name] - 1e-12) & (val <= hi[name] + 1e-12) for name, val in q.items()]
+        # Smallest first: on a grid only the last few take its full size.
+        masks.sort(key=np.size)
+        ok = masks[0]
+        for m in masks[1:]:
+            ok = ok & m
         return err, dev, ok, q, depth, alpha
 
     def _finish(
@@ -251,28 +274,42 @@ class StepPlanner:
             [0.0, 1.0]
         )
         shape = np.broadcast_shapes(N0.shape, N3.shape, N1.shape, N2.shape)
-        n = [np.broadcast_to(x, shape).ravel() for x in (N0, N1, N2, N3)]
-        inside = np.ones(n[0].size, dtype=bool)
-        for j, nj in zip(_ACT, n, strict=True):
+        # Evaluated on the grid's axes, not on the grid spelled out (~25 000 candidates:
+        # the spelled-out grid and the per-candidate trigonometry were most of a plan).
+        grid = (N0, N1, N2, N3)
+        err, _, ok, q, depth, alpha = self._evaluate(grid, t, None)
+        for j, nj in zip(_ACT, grid, strict=True):
             lo, hi = self._lim(j)
-            inside &= (nj >= lo) & (nj <= hi)
-        n = [x[inside] for x in n]
-        err, dev, ok, q, depth, alpha = self._evaluate(n, t, None)
+            ok = ok & (nj >= lo) & (nj <= hi)
+        cand = np.flatnonzero(np.broadcast_to(ok, shape))  # in the grid's order
+        if not cand.size:
+            return StepPlan(False, "no whole-step combination within limits", continuous=cont)
+        at = np.unravel_index(cand, shape)
+
+        def flat(a: Any, at: tuple[Any, ...]) -> Any:
+            """``a``'s values at the grid's multi-indices ``at`` (no grid-sized copy)."""
+            return np.broadcast_to(a, shape)[at]
+
+        err_ok = flat(err, at)
         if rule == "least_tilt":
-            pref = np.abs(alpha)
+            pref = np.abs(flat(alpha, at))
         else:
             cur = current or {}
-            pref = sum(abs(q[j] - cur.get(j, 0.0)) / self.ik.joint_range[j] for j in _ACT)
-        err_ok = np.where(ok, err, np.inf)
-        best = float(err_ok.min()) if err_ok.size else math.inf
-        if not math.isfinite(best):
-            return StepPlan(False, "no whole-step combination within limits", continuous=cont)
+            pref = sum(abs(flat(q[j], at) - cur.get(j, 0.0)) / self.ik.joint_range[j] for j in _ACT)
+        best = float(err_ok.min())
         tied = err_ok <= max(best, self.tie_m) + 1e-12
-        # Tied candidates by rule preference first, then the rest by tip error.
-        # Only the first VERIFY_CANDIDATES are ever verified: rank in numpy and keep those
-        # (walking every candidate in Python took 33 of a target-only plan's 52 ms).
-        first = np.lexsort((pref, ~tied))[: int(tied.sum())]
-        rest = np.argsort(err_ok)
-        rest = rest[~tied[rest] & np.isfinite(err_ok[rest])]
-        order = np.concatenate([first, rest])[:VERIFY_CANDIDATES].tolist()
-        return self._finish(order, err, dev, q, depth, n, t, e, cont, self._naive(cont, t, e))
+        # Tied candidates by rule preference first, then the rest by tip error. Only the
+        # first VERIFY_CANDIDATES are ever verified: only those are ranked (walking every
+        # candidate in Python took 33 of a target-only plan's 52 ms; sorting them all, 3 of
+        # the 11 left).
+        k_tied = np.flatnonzero(tied)
+        first = k_tied[_first_by(pref[k_tied], VERIFY_CANDIDATES)]
+        k_rest = np.flatnonzero(~tied)
+        rest = k_rest[_first_by(err_ok[k_rest], VERIFY_CANDIDATES - len(first))]
+        # The candidates to verify, best first, as short arrays of their own.
+        at = np.unravel_index(cand[np.concatenate([first, rest])], shape)
+        picked = {name: flat(v, at) for name, v in q.items()}
+        n = [flat(x, at) for x in grid]
+        err, depth = flat(err, at), flat(depth, at)
+        order = list(range(len(err)))
+        return self._finish(order, err, None, picked, depth, n, t, e, cont, self._naive(cont, t, e))

@@ -9,7 +9,7 @@ from pydantic import ValidationError
 from needled.kinematics.ik import ClosedFormIK
 from needled.kinematics.model import RobotModel
 from needled.kinematics.settings import KinematicsConfig, MotorConfig
-from needled.kinematics.stepplan import StepPlanner
+from needled.kinematics.stepplan import StepPlanner, _first_by
 from needled.kinematics.steps import StepModel
 from needled.kinematics.targetonly import TargetOnlyPlanner
 
@@ -223,3 +223,36 @@ def test_the_refined_platform_angle_is_as_good_as_a_bounded_scalar_search(
         assert c == pytest.approx(f(p), abs=1e-12)  # the cost it says is the cost there
         compared += 1
     assert compared >= 20
+
+
+def test_the_first_of_a_stable_sort_without_sorting_the_rest() -> None:
+    rng = np.random.default_rng(8)
+    for _ in range(200):
+        # Many exact ties, as tip errors of mirrored step combinations have.
+        key = rng.integers(0, int(rng.integers(1, 30)), size=int(rng.integers(0, 300))) * 0.5
+        count = int(rng.integers(0, 40))
+        want = np.argsort(key, kind="stable")[:count]
+        assert np.array_equal(_first_by(key, count), want)
+
+
+def test_a_grid_is_evaluated_as_its_candidates_spelled_out(planner: StepPlanner) -> None:
+    """Evaluated on broadcast axes, each candidate's error, limits and joints are those of
+    the same candidate evaluated alone in a flat list."""
+    rng = np.random.default_rng(9)
+    t = (0.004, -0.003, -0.05)
+    axes = [
+        np.arange(-20, 21, 5, dtype=float)[:, None, None, None],
+        rng.integers(-80, 81, size=(9, 1, 15, 2)).astype(float),  # beyond its limits too
+        np.arange(-56, 57, 8, dtype=float)[None, None, :, None],
+        np.array([-3.0, 4.0])[None, :, None, None],
+    ]
+    shape = np.broadcast_shapes(*(a.shape for a in axes))
+    err, _, ok, q, depth, _ = planner._evaluate(axes, t, None)
+    flat = [np.broadcast_to(a, shape).ravel() for a in axes]
+    err1, _, ok1, q1, depth1, _ = planner._evaluate(flat, t, None)
+    assert np.array_equal(np.broadcast_to(err, shape).ravel(), err1)
+    assert np.array_equal(np.broadcast_to(ok, shape).ravel(), ok1)
+    assert ok1.any() and not ok1.all()  # the grid straddles the limits
+    assert np.array_equal(np.broadcast_to(depth, shape).ravel(), depth1)
+    for name, v in q.items():
+        assert np.array_equal(np.broadcast_to(v, shape).ravel(), q1[name]), name
