@@ -16,7 +16,9 @@ of the plan's number.
 
 from __future__ import annotations
 
+import dataclasses
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol
 
@@ -35,6 +37,9 @@ if TYPE_CHECKING:
 
 GUIDED_STATES = (State.POSITIONED, State.INSERTING, State.INSERTED)
 BOUND_INCLUDES = ("camera-predicted error", "guide play", "hand depth", "model error")
+# Said in place of "model error" while the robot is not identified: its model is the URDF as
+# given, whose error at the tip is several times an identified robot's.
+UNIDENTIFIED_MODEL = "model error (not identified: the URDF as given)"
 
 
 @dataclass(frozen=True)
@@ -96,11 +101,21 @@ class Insertion:
         sources: TipErrorSources,
         hand: SimulatedHand | None = None,
         depth: LiveDepth | None = None,
+        unidentified_model_tip_sigma_mm: float | None = None,
+        identified: Callable[[], bool] = lambda: True,
     ) -> None:
+        """``sources`` are those of an identified robot; while ``identified()`` says it is
+        not, the model's error at the tip is ``unidentified_model_tip_sigma_mm`` instead."""
         self._machine = machine
         self._journal = journal
         self._geo = geometry
         self._sources = sources
+        self._unidentified = (
+            None
+            if unidentified_model_tip_sigma_mm is None
+            else dataclasses.replace(sources, model_tip_sigma_mm=unidentified_model_tip_sigma_mm)
+        )
+        self._identified = identified
         self._hand = hand
         self.depth = depth
         # Where the simulated hand put the tip (robot frame, mm); simulation only.
@@ -126,7 +141,7 @@ class Insertion:
             if positioned_tip_error_mm is None
             else round(positioned_tip_error_mm, 3),
             "tip_error_bound_95_mm": round(self.bound_mm(plan, positioned_tip_error_mm), 2),
-            "bound_includes": BOUND_INCLUDES,
+            "bound_includes": self.bound_includes(),
             **self.measured_depth(plan),
         }
 
@@ -160,6 +175,17 @@ class Insertion:
             "depth_measure": f"needle-hub marker, median of {reading.frames} frames",
         }
 
+    def sources(self) -> TipErrorSources:
+        """What the camera cannot see, for the robot as it is known now."""
+        if self._unidentified is not None and not self._identified():
+            return self._unidentified
+        return self._sources
+
+    def bound_includes(self) -> tuple[str, ...]:
+        if self.sources() is self._unidentified:
+            return (*BOUND_INCLUDES[:-1], UNIDENTIFIED_MODEL)
+        return BOUND_INCLUDES
+
     def bound_mm(self, plan: Plan, positioned_tip_error_mm: float | None) -> float:
         """95 % bound on the true tip error: the camera's prediction after the move (the
         plan's own before it) and what the camera cannot see (needled/procedure/tip_bound.py)."""
@@ -170,7 +196,7 @@ class Insertion:
         spacing_mm = float(np.linalg.norm(line[1] - line[0]))
         below_mm = self._geo.top_to_tip_m(sp.joints) * 1000.0 - spacing_mm
         seen = sp.tip_error_mm if positioned_tip_error_mm is None else positioned_tip_error_mm
-        return tip_error_bound_mm(seen, spacing_mm, below_mm, self._sources)
+        return tip_error_bound_mm(seen, spacing_mm, below_mm, self.sources())
 
     async def act(
         self, action: str, actor: str, plan: Plan | None, positioned_tip_error_mm: float | None

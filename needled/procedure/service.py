@@ -110,7 +110,16 @@ class ProcedureService:
         # The hand's push, measured live where a needle-hub marker is (the top chain's
         # insertion joint, read by the camera like any other).
         self.depth = LiveDepth(bus, ROLES["ins_top"]) if camera else None
-        self.insert = Insertion(machine, journal, self.needle, sources, hand, self.depth)
+        self.insert = Insertion(
+            machine,
+            journal,
+            self.needle,
+            sources,
+            hand,
+            self.depth,
+            cfg.unidentified_model_tip_sigma_mm,
+            lambda: kinematics.identification is not None,
+        )
         # Multi-electrode sets, and the electrodes left in the patient (obstacles).
         self.in_patient = InPatient(journal)
         self.clearance = Clearance(kinematics, self.needle, cfg.electrode_clearance_mm)

@@ -39,6 +39,8 @@ class ProcedureConfig(Section):
     guide_clearance_mm: float = Field(default=0.25, ge=0.0, le=5.0)
     hand_depth_sigma_mm: float = Field(default=0.2, ge=0.0, le=10.0)
     model_tip_sigma_mm: float = Field(default=0.8, ge=0.0, le=10.0)
+    # The same while the robot is not identified (the URDF as given), per axis (mm).
+    unidentified_model_tip_sigma_mm: float = Field(default=1.6, ge=0.0, le=20.0)
     # No part of the robot may come closer than this to an electrode in the patient (mm).
     electrode_clearance_mm: float = Field(default=3.0, ge=0.5, le=50.0)
     # Step rate of calibration and positioning moves (steps/s); at most motion.max_step_rate_hz.

@@ -35,3 +35,22 @@ def test_the_lever_and_the_prediction_widen_it() -> None:
     )
     with pytest.raises(ValueError, match="apart"):
         tip_error_bound_mm(0.0, 0.0, 10.0, sources)
+
+
+def test_an_unidentified_robot_states_its_larger_model_error() -> None:
+    """Until identification, the model is the URDF as given: the bound counts that model's
+    error, and says so, instead of an identified robot's."""
+    from typing import Any, cast
+
+    from needled.procedure.insert import BOUND_INCLUDES, UNIDENTIFIED_MODEL, Insertion
+
+    identified = False
+    sources = TipErrorSources(0.25, 0.2, 0.8)
+    none = cast(Any, None)  # the machine, journal and needle are not needed here
+    ins = Insertion(none, none, none, sources, None, None, 1.5, lambda: identified)
+    assert ins.sources() == TipErrorSources(0.25, 0.2, 1.5)
+    assert ins.bound_includes()[-1] == UNIDENTIFIED_MODEL
+    unidentified_bound = tip_error_bound_mm(0.0, 40.0, 60.0, ins.sources())
+    identified = True
+    assert ins.sources() == sources and ins.bound_includes() == BOUND_INCLUDES
+    assert tip_error_bound_mm(0.0, 40.0, 60.0, ins.sources()) < unidentified_bound - 1.0

@@ -246,6 +246,9 @@ async def test_clinician_calibrates_plans_approves_and_sees_guidance(
     assert bound > tip_error  # the play in the guides and the hand are in it
     shown = await p.text_content("#tip-bound") or ""
     assert shown.startswith(f"within {await _fixed(p, bound, 1)} mm") and "guide play" in shown
+    # This simulated robot was never identified: the bound says so, and counts its URDF's
+    # larger error.
+    assert "not identified" in shown
     # No needle in the guides yet: no depth, and the reason in its place.
     assert await p.text_content("#measured-depth") == "needle-hub marker not seen"
     # The annotated camera stream is live in the panel.
