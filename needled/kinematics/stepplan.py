@@ -95,8 +95,9 @@ class StepPlanner:
         s = self._spec[joint]
         return s.lower_steps, s.upper_steps
 
-    def _evaluate(self, n: Any, t: Any, e: Any) -> Any:
-        """Vectorised: tip error, entry deviation, feasibility and full joints (m, rad).
+    def _evaluate(self, n: Any, t: Any) -> Any:
+        """Vectorised: tip error, feasibility and full joints (m, rad). (The entry's
+        deviation is measured by FK, of the candidate kept: _finish.)
 
         The four step counts ``n`` need only broadcast together: each quantity is computed
         at the shape of the counts it depends on (the platform's angle on Joint_0's alone),
@@ -122,7 +123,6 @@ class StepPlanner:
             return np.hypot(pv - v, cross), along
 
         err, along = dist(t)
-        dev = dist(e)[0] if e is not None else np.zeros_like(err)
         alpha = np.arctan2(-du, hgt)
         depth = along - g.top_height_m * ln / hgt
         # Each joint at the shape of the counts it depends on (equal-length counts: all
@@ -145,13 +145,12 @@ class StepPlanner:
         ok = masks[0]
         for m in masks[1:]:
             ok = ok & m
-        return err, dev, ok, q, depth, alpha
+        return err, ok, q, depth, alpha
 
     def _finish(
         self,
         order: Any,
         err: Any,
-        dev: Any,
         q: Any,
         depth: Any,
         n: Any,
@@ -202,9 +201,9 @@ class StepPlanner:
             naive_tip_error_mm=naive,
         )
 
-    def _naive(self, cont: IkResult, t: Any, e: Any) -> float:
+    def _naive(self, cont: IkResult, t: Any) -> float:
         n = [np.array([float(round(self._frac(j, cont.joints[j])))]) for j in _ACT]
-        return float(self._evaluate(n, t, e)[0][0]) * 1e3
+        return float(self._evaluate(n, t)[0][0]) * 1e3
 
     # ------------------------------------------------------------------ requests
     def plan_line(
@@ -225,11 +224,11 @@ class StepPlanner:
             lo, hi = self._lim(j)
             axes.append(np.arange(max(lo, r - 1), min(hi, r + 1) + 1, dtype=float))
         n = [a.ravel() for a in np.meshgrid(*axes, indexing="ij")]
-        err, dev, ok, q, depth, _ = self._evaluate(n, t, e)
+        err, ok, q, depth, _ = self._evaluate(n, t)
         score = np.where(ok, err, np.inf)
         ranked = np.argsort(score)
         order = ranked[np.isfinite(score[ranked])][:VERIFY_CANDIDATES].tolist()
-        return self._finish(order, err, dev, q, depth, n, t, e, cont, self._naive(cont, t, e))
+        return self._finish(order, err, q, depth, n, t, e, cont, self._naive(cont, t))
 
     def plan_target(
         self,
@@ -277,7 +276,7 @@ class StepPlanner:
         # Evaluated on the grid's axes, not on the grid spelled out (~25 000 candidates:
         # the spelled-out grid and the per-candidate trigonometry were most of a plan).
         grid = (N0, N1, N2, N3)
-        err, _, ok, q, depth, alpha = self._evaluate(grid, t, None)
+        err, ok, q, depth, alpha = self._evaluate(grid, t)
         for j, nj in zip(_ACT, grid, strict=True):
             lo, hi = self._lim(j)
             ok = ok & (nj >= lo) & (nj <= hi)
@@ -312,4 +311,4 @@ class StepPlanner:
         n = [flat(x, at) for x in grid]
         err, depth = flat(err, at), flat(depth, at)
         order = list(range(len(err)))
-        return self._finish(order, err, None, picked, depth, n, t, e, cont, self._naive(cont, t, e))
+        return self._finish(order, err, picked, depth, n, t, e, cont, self._naive(cont, t))

@@ -135,7 +135,7 @@ def realsense_intrinsics(ci: Any) -> Intrinsics:
     models = {
         rs.distortion.brown_conrady: "brown_conrady",
         rs.distortion.inverse_brown_conrady: "inverse_brown_conrady",
-        # The SDK projects both with one map (librealsense 2.59, tests/vision/test_rsfile.py).
+        # The SDK projects both with one map (librealsense 2.59, tests/vision/test_lens_models.py).
         rs.distortion.modified_brown_conrady: "inverse_brown_conrady",
         rs.distortion.kannala_brandt4: "kannala_brandt4",
     }

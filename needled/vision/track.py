@@ -80,10 +80,6 @@ class _Kalman1D2:
         self.p01 = p01 - k0 * p01
         self.p11 = self.p11 - k1 * p01
 
-    def gate(self, z: float, r: float) -> float:
-        """Normalised innovation (sigmas)."""
-        return abs(z - self.value) / math.sqrt(self.p00 + r * r)
-
 
 class _DepthPlane:
     """Depth of a marker that moves within one plane (every joint here moves its markers

@@ -247,9 +247,9 @@ def test_a_grid_is_evaluated_as_its_candidates_spelled_out(planner: StepPlanner)
         np.array([-3.0, 4.0])[None, :, None, None],
     ]
     shape = np.broadcast_shapes(*(a.shape for a in axes))
-    err, _, ok, q, depth, _ = planner._evaluate(axes, t, None)
+    err, ok, q, depth, _ = planner._evaluate(axes, t)
     flat = [np.broadcast_to(a, shape).ravel() for a in axes]
-    err1, _, ok1, q1, depth1, _ = planner._evaluate(flat, t, None)
+    err1, ok1, q1, depth1, _ = planner._evaluate(flat, t)
     assert np.array_equal(np.broadcast_to(err, shape).ravel(), err1)
     assert np.array_equal(np.broadcast_to(ok, shape).ravel(), ok1)
     assert ok1.any() and not ok1.all()  # the grid straddles the limits
