@@ -95,6 +95,7 @@ async def _one_target(d: Daemon, target: tuple[float, float, float]) -> dict[str
         "naive_rounding_tip_error_mm": plan.step_plan.naive_tip_error_mm,
         "planned_tip_error_mm": plan.step_plan.tip_error_mm,
         "corrected_steps": svc.last_position.corrections,
+        "check_frames": list(svc.last_position.check_frames),
         "positioning_s": positioning_s,
         "positioning_bound_s": bound_s,
     }

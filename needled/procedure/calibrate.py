@@ -12,7 +12,8 @@ the thesis's was rotation; top side with middle; bottom side), calibration:
    1.5 steps (a reading after a step is a fine one: where it lands close enough, it is
    step 2's);
 2. estimates the zero count ``z`` (fractional: the rack's teeth need not sit on the joint's
-   zero) from the mean of ``fine_frames`` frames: ``z = s - sign * q / step``;
+   zero) from the mean of up to ``fine_frames`` frames (fewer once its standard error is
+   within ``zero_precision_steps``): ``z = s - sign * q / step``;
 3. verifies it by a known move ``+k`` steps and back, re-estimating ``z`` each time; the
    estimates must agree within ``verify_tolerance_steps`` (a lost step, a wrong step size or
    a wrong marker shows up here), and their mean is the result;
@@ -33,7 +34,7 @@ from dataclasses import dataclass
 
 from needled.kinematics.steps import StepModel
 from needled.motion.controller import MotionController
-from needled.procedure.observe import JointObserver
+from needled.procedure.observe import Averaged, JointObserver
 from needled.procedure.settings import ProcedureConfig
 
 
@@ -135,8 +136,25 @@ class Calibrator:
     async def _zero_estimates(
         self, joints: list[str], frames: int
     ) -> dict[str, tuple[float, float]]:
-        """Per joint: (zero count estimate, its standard error) at the current position."""
-        readings = await self._obs.measure(joints, frames, self._cfg.measurement_timeout_s)
+        """Per joint: (zero count estimate, its standard error) at the current position. A
+        fine reading ends once every estimate is within ``zero_precision_steps`` (after
+        ``fine_min_frames``); a coarse one only steers, and takes its frames."""
+        cfg = self._cfg
+
+        def precise(seen: dict[str, Averaged]) -> bool:
+            return all(
+                seen[j].std_error / self._steps.channels[self._channel[j]].step
+                <= cfg.zero_precision_steps
+                for j in joints
+            )
+
+        readings = await self._obs.measure(
+            joints,
+            frames,
+            cfg.measurement_timeout_s,
+            answered=precise if frames == cfg.fine_frames else None,
+            min_frames=cfg.fine_min_frames,
+        )
         counts = self._counts()
         out = {}
         for j in joints:

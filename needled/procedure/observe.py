@@ -12,7 +12,7 @@ import asyncio
 import dataclasses
 import math
 import statistics
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 from needled.events import EventBus
@@ -50,9 +50,19 @@ class JointObserver:
         frames: int,
         timeout_s: float,
         settle_s: float = 0.1,
+        *,
+        answered: Callable[[dict[str, Averaged]], bool] | None = None,
+        min_frames: int | None = None,
     ) -> dict[str, Averaged]:
-        """Mean of each joint over ``frames`` valid frames captured ``settle_s`` from now."""
+        """Mean of each joint over ``frames`` valid frames captured ``settle_s`` from now.
+
+        With ``answered``, a sequential reading: from ``min_frames`` frames on, the running
+        means are handed to ``answered`` after each frame, and the reading ends as soon as
+        it says they answer the caller's question (a verdict, a precision): frames beyond
+        that only cost the clinician time. ``frames`` stays the most it takes, and each
+        result's ``frames + rejected`` says how many it took."""
         loop = asyncio.get_running_loop()
+        first_look = frames if answered is None else max(1, min(min_frames or frames, frames))
         start_s = loop.time() + settle_s
         sub = self._bus.subscribe(VISION_JOINTS.name, maxsize=frames * 4 + 16)
         samples: dict[str, list[float]] = {j: [] for j in joints}
@@ -78,6 +88,14 @@ class JointObserver:
                                 sigmas[j].append(r.q_sigma)
                         else:
                             missing[j] += 1
+                    taken = min(len(v) for v in samples.values())
+                    if answered is not None and first_look <= taken < frames:
+                        means = _averages(samples, sigmas)
+                        # Frames dropped as outliers leave a reading less sure than its
+                        # spread says: it goes on until the minimum is kept, not taken.
+                        kept = min(a.frames for a in means.values())
+                        if kept >= first_look and answered(means):
+                            break
         except TimeoutError:
             short = sorted(j for j, v in samples.items() if len(v) < frames)
             seen_none = f"; markers not seen: {', '.join(hidden)}" if hidden else ""
@@ -88,12 +106,7 @@ class JointObserver:
         finally:
             self.measuring -= 1
             sub.close()
-        return {
-            j: dataclasses.replace(
-                _robust_mean(j, values), model_sigma=statistics.median(sigmas[j])
-            )
-            for j, values in samples.items()
-        }
+        return _averages(samples, sigmas)
 
     async def measure_points(
         self, frames: int, timeout_s: float, settle_s: float = 0.3
@@ -137,6 +150,16 @@ class JointObserver:
                 out[name] = (statistics.median(xs), statistics.median(ys), statistics.median(zs))
         joints = {j: statistics.median(v) for j, v in readings.items() if len(v) * 2 >= frames}
         return out, joints
+
+
+def _averages(
+    samples: dict[str, list[float]], sigmas: dict[str, list[float]]
+) -> dict[str, Averaged]:
+    """Each joint's robust mean over its frames so far."""
+    return {
+        j: dataclasses.replace(_robust_mean(j, values), model_sigma=statistics.median(sigmas[j]))
+        for j, values in samples.items()
+    }
 
 
 def _robust_mean(joint: str, values: list[float]) -> Averaged:

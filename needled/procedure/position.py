@@ -6,17 +6,24 @@ is; converted to motor counts with the calibrated zeros, any channel more than
 motors may end up one step apart) away from the MCU's count has lost steps. The MCU is told the
 true count of those channels and the move is repeated, up to ``max_corrections`` times;
 POSITIONED is reached only when every channel is within tolerance.
+
+The check is a sequential reading: it ends before ``fine_frames`` once, after
+``fine_min_frames``, every channel's verdict (lost or not) lies more than
+``clear_margin_sigmas`` of its reading's standard error from the tolerance, so that more
+frames could turn it only through a reading that far off. A borderline channel still gets
+every frame.
 """
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 from needled.kinematics.stepplan import StepPlan
 from needled.kinematics.steps import StepModel
 from needled.motion.controller import MotionController
-from needled.procedure.observe import JointObserver
+from needled.procedure.observe import Averaged, JointObserver
 from needled.procedure.settings import ProcedureConfig
 
 # How far (in its own sigmas) a camera reading may be from the MCU's count and still be the
@@ -42,6 +49,8 @@ class PositionResult:
     # The channels moved alone first, to draw the guides off an electrode (each leg's
     # targets): what the clearance check's route needed (needled/procedure/clearance.py).
     legs: tuple[dict[int, int], ...] = ()
+    # Frames each camera check took (a clear one ends at fine_min_frames), in order.
+    check_frames: tuple[int, ...] = ()
 
     def as_dict(self) -> dict[str, object]:
         return {
@@ -56,6 +65,7 @@ class PositionResult:
             "corrected_steps": self.corrections,
             "rounds": self.rounds,
             "legs": [{str(c): n for c, n in leg.items()} for leg in self.legs],
+            "check_frames": list(self.check_frames),
         }
 
 
@@ -94,6 +104,33 @@ class Positioner:
         )
         return max(base, MODEL_SIGMAS * model_sigma / spec.step)
 
+    def _verdicts(
+        self, steps: StepModel, targets: dict[int, int], seen: dict[str, Averaged]
+    ) -> dict[int, tuple[float, float, float]]:
+        """Per channel, in steps: the MCU's count minus the camera's, the tolerance beyond
+        which that is lost steps, and the camera reading's standard error."""
+        cam = camera_counts(steps, {j: a.value for j, a in seen.items()})
+        counts = self._ctl.reported_steps or {}
+        out = {}
+        for c in targets:
+            spec = steps.channels[c]
+            reading = seen[spec.joint]
+            out[c] = (
+                counts[c] - cam[c],
+                self._tolerance(steps, c, reading.model_sigma),
+                reading.std_error / spec.step,
+            )
+        return out
+
+    def _clear(self, steps: StepModel, targets: dict[int, int], seen: dict[str, Averaged]) -> bool:
+        """Every channel's verdict lies beyond ``clear_margin_sigmas`` standard errors of its
+        reading from its tolerance: the check has its answer."""
+        margin = self._cfg.clear_margin_sigmas
+        return all(
+            abs(abs(d) - tol) > margin * sem
+            for d, tol, sem in self._verdicts(steps, targets, seen).values()
+        )
+
     async def run(self, plan: StepPlan, legs: Sequence[dict[int, int]] = ()) -> PositionResult:
         """Move to ``plan``: through ``legs`` first (channels moved alone, to draw the guides
         off the electrode they let go of: needled/procedure/clearance.py), then every
@@ -101,6 +138,7 @@ class Positioner:
         cfg = self._cfg
         targets = dict(plan.steps)
         corrected = 0
+        check_frames: list[int] = []
         for leg in legs:
             self._stage("drawing the guides off the electrode they let go of")
             await self._ctl.move_steps(leg, rate_hz=cfg.move_rate_hz)
@@ -115,22 +153,33 @@ class Positioner:
             self._stage("checking the position with the camera")
             steps = self._ctl.steps
             joints = list(steps.joint_channels)
-            seen = await self._obs.measure(joints, cfg.fine_frames, cfg.measurement_timeout_s)
+            seen = await self._obs.measure(
+                joints,
+                cfg.fine_frames,
+                cfg.measurement_timeout_s,
+                answered=functools.partial(self._clear, steps, targets),
+                min_frames=cfg.fine_min_frames,
+            )
+            check_frames.append(max(a.frames + a.rejected for a in seen.values()))
             measured = {j: a.value for j, a in seen.items()}
-            cam = camera_counts(steps, measured)
-            counts = self._ctl.reported_steps or {}
-            deviation = {c: counts[c] - cam[c] for c in targets}
-            sigma = {c: seen[steps.channels[c].joint].model_sigma for c in targets}
-            lost = {
-                c: d for c, d in deviation.items() if abs(d) > self._tolerance(steps, c, sigma[c])
-            }
+            verdicts = self._verdicts(steps, targets, seen)
+            deviation = {c: d for c, (d, _, _) in verdicts.items()}
+            lost = {c: d for c, (d, tol, _) in verdicts.items() if abs(d) > tol}
             if not lost:
                 return PositionResult(
-                    targets, deviation, measured, corrected, attempt + 1, legs=tuple(legs)
+                    targets,
+                    deviation,
+                    measured,
+                    corrected,
+                    attempt + 1,
+                    legs=tuple(legs),
+                    check_frames=tuple(check_frames),
                 )
             if attempt == cfg.max_corrections:
                 break
             # The motor is where the camera sees it: tell the MCU, then move again.
+            cam = camera_counts(steps, measured)
+            counts = self._ctl.reported_steps or {}
             truth = {c: round(cam[c]) for c in lost}
             corrected += sum(abs(counts[c] - truth[c]) for c in lost)
             await self._ctl.declare_position(truth)

@@ -48,6 +48,13 @@ class ProcedureConfig(Section):
     # Frames averaged for a coarse reading, and for a fine one (zero estimate, final check).
     coarse_frames: int = Field(default=6, ge=1, le=300)
     fine_frames: int = Field(default=15, ge=1, le=300)
+    # A fine reading whose answer is clear ends after this many frames (at least; see
+    # clear_margin_sigmas): the positioning check, calibration's zero estimates.
+    fine_min_frames: int = Field(default=5, ge=3, le=300)
+    # Clear: a lost-step verdict this many standard errors of its reading from the
+    # tolerance; a zero estimate whose standard error is below zero_precision_steps.
+    clear_margin_sigmas: float = Field(default=4.0, ge=1.0, le=20.0)
+    zero_precision_steps: float = Field(default=0.05, gt=0.0, le=1.0)
     max_coarse_iterations: int = Field(default=4, ge=1, le=20)
     # Verification: move this many steps away and back; the camera must see the same zero
     # within this many steps each time, or calibration fails.

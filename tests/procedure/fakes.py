@@ -24,6 +24,10 @@ class FakeRobot:
         self.released = 0  # calls of release_limits (before squaring a coupled pair)
         # What was done, in order: ("move", targets) and ("measure", joints, frames).
         self.log: list[tuple[object, ...]] = []
+        # Each camera frame's error on a joint (steps, 1 sigma), and the frames each reading
+        # took (fewer than asked where a sequential reading was answered early).
+        self.frame_sigma_steps = 0.001
+        self.taken: list[int] = []
 
     # the controller's interface
     @property
@@ -51,12 +55,27 @@ class FakeRobot:
 
     # the observer's interface
     async def measure(
-        self, joints: Sequence[str], frames: int, timeout_s: float
+        self,
+        joints: Sequence[str],
+        frames: int,
+        timeout_s: float,
+        *,
+        answered: Callable[[dict[str, Averaged]], bool] | None = None,
+        min_frames: int | None = None,
     ) -> dict[str, Averaged]:
+        """The camera's mean over ``frames`` frames, or a sequential reading's: from
+        ``min_frames`` on, one frame at a time until ``answered`` (the standard error
+        falling as ``frame_sigma_steps`` / sqrt(frames); the mean is the truth)."""
         self.log.append(("measure", tuple(joints), frames))
-        out = {}
-        for spec in self.steps.channels.values():
-            if spec.joint in joints:
-                q = spec.sign * self.camera(spec.joint, self.true[spec.channel]) * spec.step
-                out[spec.joint] = Averaged(spec.joint, q, 1e-7, 1e-6, frames)
-        return out
+        n = frames if answered is None else min(min_frames or frames, frames)
+        while True:
+            out = {}
+            for spec in self.steps.channels.values():
+                if spec.joint in joints:
+                    q = spec.sign * self.camera(spec.joint, self.true[spec.channel]) * spec.step
+                    spread = self.frame_sigma_steps * spec.step
+                    out[spec.joint] = Averaged(spec.joint, q, spread / n**0.5, spread, n)
+            if answered is None or n >= frames or answered(out):
+                self.taken.append(n)
+                return out
+            n += 1

@@ -138,3 +138,22 @@ async def test_a_landed_approach_is_read_once_and_that_reading_is_the_first_roun
         cfg.coarse_frames,
         cfg.fine_frames,
     ]
+
+
+@pytest.mark.asyncio
+@pytest.mark.parametrize(("frame_sigma_steps", "fine_taken"), [(0.16, 11), (0.05, 5), (0.3, 15)])
+async def test_a_fine_zero_reading_ends_once_it_is_precise_enough(
+    steps: StepModel, frame_sigma_steps: float, fine_taken: int
+) -> None:
+    # The standard error after n frames is sigma / sqrt(n): within zero_precision_steps
+    # (0.05) from n = 11 at 0.16 steps a frame; at once (the minimum, 5) at 0.05; never
+    # within 15 frames at 0.3, which then takes all 15. Coarse readings take theirs.
+    robot = FakeRobot(steps, {0: 9.0})
+    robot.frame_sigma_steps = frame_sigma_steps
+    cfg = ProcedureConfig().model_copy(update={"square_overdrive_steps": 0})
+    assert (cfg.zero_precision_steps, cfg.fine_min_frames) == (0.05, 5)
+    await Calibrator(robot, robot, robot.steps, cfg, frozenset({"Joint_0"})).run(0.0)  # type: ignore[arg-type]
+    asked = [e[2] for e in robot.log if e[0] == "measure"]
+    assert asked[0] == cfg.coarse_frames and robot.taken[0] == cfg.coarse_frames
+    fine = [n for a, n in zip(asked, robot.taken, strict=True) if a == cfg.fine_frames]
+    assert fine and set(fine) == {fine_taken}

@@ -7,7 +7,7 @@ import asyncio
 import pytest
 
 from needled.events import EventBus
-from needled.procedure.observe import JointObserver, MeasurementError
+from needled.procedure.observe import Averaged, JointObserver, MeasurementError
 from needled.vision.measure import JointReading
 from needled.vision.pipeline import VISION_JOINTS, JointMeasurement
 
@@ -61,3 +61,60 @@ async def test_a_hidden_marker_is_a_clear_failure() -> None:
     await _publish(bus, [None] * 5, asyncio.get_running_loop().time())
     with pytest.raises(MeasurementError, match=r"Joint_3_1 .*markers not seen: Ref_2"):
         await task
+
+
+@pytest.mark.asyncio
+async def test_a_sequential_reading_ends_when_answered_and_not_before_its_minimum() -> None:
+    bus = EventBus()
+    obs = JointObserver(bus)
+    now = asyncio.get_running_loop().time()
+    shown: list[int] = []
+
+    def answered(seen: dict[str, Averaged]) -> bool:
+        shown.append(seen["Joint_3_1"].frames)
+        return seen["Joint_3_1"].frames >= 8
+
+    values: list[float | None] = [5.0e-3 + 1e-6 * k for k in range(15)]
+    task = asyncio.create_task(
+        obs.measure(["Joint_3_1"], 15, 2.0, settle_s=0.0, answered=answered, min_frames=5)
+    )
+    await _publish(bus, values, now)
+    got = (await task)["Joint_3_1"]
+    assert shown == [5, 6, 7, 8]  # looked at after each frame from the fifth on
+    assert got.frames == 8
+    assert got.value == pytest.approx(5.0e-3 + 3.5e-6)  # the mean of the first eight
+
+
+@pytest.mark.asyncio
+async def test_a_sequential_reading_never_answered_takes_every_frame() -> None:
+    bus = EventBus()
+    obs = JointObserver(bus)
+    now = asyncio.get_running_loop().time()
+    task = asyncio.create_task(
+        obs.measure(["Joint_3_1"], 6, 2.0, settle_s=0.0, answered=lambda _: False, min_frames=3)
+    )
+    await _publish(bus, [2e-3] * 9, now)
+    assert (await task)["Joint_3_1"].frames == 6
+
+
+@pytest.mark.asyncio
+async def test_a_sequential_reading_is_not_answered_until_its_minimum_is_kept() -> None:
+    bus = EventBus()
+    obs = JointObserver(bus)
+    now = asyncio.get_running_loop().time()
+    # The third frame is an outlier (left out): five frames taken keep only four, so the
+    # first look comes at the sixth.
+    values: list[float | None] = [3e-3, 3e-3 + 1e-7, 3.9e-3, 3e-3 - 1e-7, 3e-3, 3e-3, 3e-3]
+    shown: list[tuple[int, int]] = []
+
+    def answered(seen: dict[str, Averaged]) -> bool:
+        shown.append((seen["Joint_3_1"].frames, seen["Joint_3_1"].rejected))
+        return True
+
+    task = asyncio.create_task(
+        obs.measure(["Joint_3_1"], 15, 2.0, settle_s=0.0, answered=answered, min_frames=5)
+    )
+    await _publish(bus, values, now)
+    got = (await task)["Joint_3_1"]
+    assert shown == [(5, 1)]
+    assert (got.frames, got.rejected) == (5, 1)

@@ -83,3 +83,26 @@ async def test_a_stop_during_a_leg_ends_the_move_there(steps: StepModel) -> None
     with pytest.raises(MoveStopped):
         await Positioner(robot, robot, ProcedureConfig()).run(plan, [{3: 20}])  # type: ignore[arg-type]
     assert robot.moves == [{3: 20}]  # the leg only: nothing commanded after the STOP
+
+
+@pytest.mark.asyncio
+@pytest.mark.parametrize(
+    ("offset_steps", "taken", "declared"),
+    [
+        (0.1, [5], 0),  # clearly in: 0.4 steps from the tolerance, 4 SE = 0.29 at 5 frames
+        (0.35, [15], 0),  # borderline: 0.15 from it needs more than 15 frames to be clear
+        (0.9, [5, 5], 1),  # clearly a lost step: corrected, then clearly in
+    ],
+)
+async def test_the_check_ends_early_only_where_its_verdict_is_clear(
+    steps: StepModel, offset_steps: float, taken: list[int], declared: int
+) -> None:
+    robot = FakeRobot(steps, {0: offset_steps})
+    robot.frame_sigma_steps = 0.16  # ~0.1 mm a frame (config.toml's figure)
+    cfg = ProcedureConfig()
+    assert (cfg.fine_min_frames, cfg.fine_frames, cfg.clear_margin_sigmas) == (5, 15, 4.0)
+    plan = SimpleNamespace(steps={0: 10})
+    result = await Positioner(robot, robot, cfg).run(plan)  # type: ignore[arg-type]
+    assert robot.taken == taken
+    assert len(robot.declared) == declared
+    assert list(result.check_frames) == taken  # type: ignore[attr-defined]
