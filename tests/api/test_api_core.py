@@ -439,3 +439,55 @@ async def test_a_body_that_is_not_text_is_the_documented_422(client: httpx.Async
     assert r.status_code == 422, r.text
     [err] = r.json()["detail"]
     assert err["loc"] == ["body"] and err["type"] == "json_invalid" and "UTF-8" in err["msg"]
+
+
+@pytest.mark.parametrize(
+    ("path", "body"),
+    [
+        ("/api/v1/targets", {"frame": "robot", "target_mm": [0.0, 0.0, -30.0]}),
+        (
+            "/api/v1/targets",
+            {"frame": "robot", "target_mm": [0.0, 0.0, -30.0], "entry_mm": [0.0, 0.0, 0.0]},
+        ),
+        (
+            "/api/v1/registration",
+            {
+                "frame": "scanner_lps",
+                "fiducials": [
+                    {"robot_mm": [0.0, 0.0, 0.0], "scanner_mm": [1.0, 2.0, 3.0]},
+                    {"robot_mm": [50.0, 0.0, 0.0], "scanner_mm": [51.0, 2.0, 3.0]},
+                    {"robot_mm": [0.0, 50.0, 0.0], "scanner_mm": [1.0, 52.0, 3.0]},
+                ],
+                "fle_mm": 0,
+            },
+        ),
+        (
+            "/api/v1/electrode-sets",
+            {"frame": "robot", "pattern": "row", "count": 0, "centre_mm": [0.0, 0.0, -40.0]},
+        ),
+    ],
+)
+@pytest.mark.asyncio
+async def test_true_or_false_for_a_number_is_a_422_and_changes_nothing(
+    client: httpx.AsyncClient, path: str, body: dict[str, object]
+) -> None:
+    # Schemathesis's find: "entry_mm": [0, 0, false] was read as 0 and planned a line. Each
+    # body below is valid but for one number replaced by false (a zero there is no refusal).
+    def with_false(value: object) -> object:
+        if isinstance(value, dict):
+            return {k: with_false(v) for k, v in value.items()}
+        if isinstance(value, list):
+            return [*value[:-1], with_false(value[-1])]
+        return False if isinstance(value, int | float) else value
+
+    numbers = {k for k, v in body.items() if isinstance(v, list | int | float)}
+    before = (await client.get("/api/v1/plans/current", headers=PLANNER)).json()
+    journal = (await client.get("/api/v1/journal?limit=1000", headers=PLANNER)).json()["records"]
+    for key in sorted(numbers):
+        bad = {**body, key: with_false(body[key])}
+        r = await client.post(path, headers=CLINICIAN, json=bad)
+        assert r.status_code == 422, (key, r.text)
+        assert "not true or false" in r.text, r.text
+    assert (await client.get("/api/v1/plans/current", headers=PLANNER)).json() == before
+    after = (await client.get("/api/v1/journal?limit=1000", headers=PLANNER)).json()["records"]
+    assert [r["kind"] for r in after] == [r["kind"] for r in journal]

@@ -21,6 +21,7 @@ from needled.api.schemas import (
     PlanView,
     RegistrationResult,
     RegistrationView,
+    RequestModel,
     errors,
     unprocessable,
 )
@@ -34,7 +35,7 @@ Point_mm = tuple[Coordinate_mm, Coordinate_mm, Coordinate_mm]
 PlanId = Annotated[str, Path(pattern=r"^[0-9a-f]{12}$")]
 
 
-class TargetRequest(ApiModel):
+class TargetRequest(RequestModel):
     frame: Literal["robot", "scanner_lps", "scanner_ras"] = Field(
         description="frame of the coordinates; scanner frames need a registration"
     )
@@ -47,12 +48,12 @@ class TargetRequest(ApiModel):
     )
 
 
-class FiducialPair(ApiModel):
+class FiducialPair(RequestModel):
     robot_mm: Point_mm
     scanner_mm: Point_mm
 
 
-class RegistrationRequest(ApiModel):
+class RegistrationRequest(RequestModel):
     frame: Literal["scanner_lps", "scanner_ras"]
     fiducials: list[FiducialPair] = Field(min_length=3, max_length=100)
     # Expected fiducial localisation error (mm RMS), for the predicted TRE.

@@ -11,7 +11,7 @@ from pydantic import ConfigDict, Field, model_validator
 
 from needled.api.auth import Clinician, Planner
 from needled.api.routes.clinical import Point_mm
-from needled.api.schemas import ApiModel, PlanView, errors
+from needled.api.schemas import ApiModel, PlanView, RequestModel, errors
 from needled.procedure.electrodes import MAX_SPACING_MM, MIN_SPACING_MM, PATTERN_SIZES
 
 router = APIRouter(prefix="/api/v1", tags=["electrodes"])
@@ -60,7 +60,7 @@ def _layouts() -> dict[str, Any]:
     }
 
 
-class ElectrodeSetRequest(ApiModel):
+class ElectrodeSetRequest(RequestModel):
     model_config = ConfigDict(extra="forbid", json_schema_extra=_layouts())
 
     frame: Literal["robot", "scanner_lps", "scanner_ras"]

@@ -11,7 +11,7 @@ from fastapi import APIRouter, Request
 from pydantic import Field
 
 from needled.api.auth import Clinician, Planner, Principal, authenticate_request
-from needled.api.schemas import ApiModel, errors
+from needled.api.schemas import ApiModel, RequestModel, errors
 from needled.procedure.machine import NEEDLE_IN, allowed_triggers, table_json, transition
 
 router = APIRouter(prefix="/api/v1", tags=["procedure"])
@@ -43,7 +43,7 @@ class ProcedureView(ApiModel):
     progress: ProgressView | None = None
 
 
-class StopRequest(ApiModel):
+class StopRequest(RequestModel):
     reason: str = "STOP pressed"
 
 

@@ -8,26 +8,23 @@ from __future__ import annotations
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, HTTPException, Request
-from pydantic import BeforeValidator, ConfigDict, Field, StrictBool
+from pydantic import ConfigDict, Field, StrictBool
 
 from needled.api.auth import Planner, Service
-from needled.api.schemas import ApiModel, SimLateness, TruthView, errors, unprocessable
+from needled.api.schemas import (
+    RequestModel,
+    SimLateness,
+    TruthView,
+    errors,
+    unprocessable,
+)
 from needled.motion.protocol_table import CHANNELS
 
 router = APIRouter(prefix="/api/v1/sim", tags=["simulation"])
 
 
-def _not_a_bool(value: Any) -> Any:
-    """JSON's true/false is no number (pydantic would read false as 0), as the schema says;
-    1.0 still is an integer, as JSON Schema has it."""
-    if isinstance(value, bool):
-        raise ValueError("a number, not true or false")
-    return value
-
-
-Probability = Annotated[
-    float, Field(ge=0.0, le=1.0, allow_inf_nan=False), BeforeValidator(_not_a_bool)
-]
+# A bool is refused by RequestModel; 1.0 still is an integer, as JSON Schema has it.
+Probability = Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)]
 
 
 def _kinds() -> dict[str, Any]:
@@ -65,7 +62,7 @@ def _kinds() -> dict[str, Any]:
     }
 
 
-class FaultRequest(ApiModel):
+class FaultRequest(RequestModel):
     model_config = ConfigDict(extra="forbid", json_schema_extra=_kinds())
 
     kind: Literal["mcu_reset", "estop_pin", "link_bytes", "motor_stall"] = Field(
@@ -74,8 +71,8 @@ class FaultRequest(ApiModel):
         "motor_stall: a channel's motors stop following their valves (air line off)"
     )
     pressed: StrictBool | None = Field(default=None, description="estop_pin: pressed or released")
-    channel: Annotated[int, Field(ge=0, le=CHANNELS - 1), BeforeValidator(_not_a_bool)] | None = (
-        Field(default=None, description="motor_stall: the channel (the MCU's)")
+    channel: Annotated[int, Field(ge=0, le=CHANNELS - 1)] | None = Field(
+        default=None, description="motor_stall: the channel (the MCU's)"
     )
     stalled: StrictBool | None = Field(default=None, description="motor_stall: on or off")
     drop_probability: Probability | None = None
