@@ -2,12 +2,46 @@
 
 Config fails closed: unknown keys are errors (``extra="forbid"``), NaN and infinities are
 refused in every number (a bound like ``ge=0`` lets +inf through, and no setting means it),
-and models are frozen so a component cannot mutate the configuration it was given.
+so is true or false for a number (pydantic reads them as 1 and 0: ``move_rate_hz = true``
+was a rate of 1 step a second), and models are frozen so a component cannot mutate the
+configuration it was given.
 """
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict
+from typing import Any, get_args
+
+from pydantic import BaseModel, ConfigDict, ValidationInfo, field_validator
+
+
+def no_bool_for_a_number(model: type[BaseModel], value: Any, info: ValidationInfo) -> Any:
+    """A field validator's body: a bool anywhere in a value whose type has no bool in it is
+    refused (JSON's and TOML's true and false are no numbers)."""
+    name = info.field_name
+    field = model.model_fields.get(name) if name is not None else None
+    if field is not None and _holds_bool(value) and not _admits_bool(field.annotation):
+        raise ValueError("a number, not true or false")
+    return value
+
+
+def _holds_bool(value: Any) -> bool:
+    if isinstance(value, bool):
+        return True
+    if isinstance(value, list | tuple):
+        return any(_holds_bool(v) for v in value)
+    if isinstance(value, dict):
+        return any(_holds_bool(v) for v in value.values())
+    return False
+
+
+def _admits_bool(annotation: Any) -> bool:
+    """Whether a type (unions, containers and Annotated included) has a bool in it; a model
+    within it answers for its own fields."""
+    if annotation is bool or annotation is Any:
+        return True
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return True
+    return any(_admits_bool(a) for a in get_args(annotation))
 
 
 class Section(BaseModel):
@@ -16,3 +50,8 @@ class Section(BaseModel):
     model_config = ConfigDict(
         extra="forbid", frozen=True, validate_default=True, allow_inf_nan=False
     )
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _no_bool_for_a_number(cls, value: Any, info: ValidationInfo) -> Any:
+        return no_bool_for_a_number(cls, value, info)

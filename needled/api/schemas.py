@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
-from typing import Any, Literal, get_args
+from typing import Any, Literal
 
 from fastapi import HTTPException
 from pydantic import BaseModel, ConfigDict, ValidationInfo, field_validator
+
+from needled.settings_base import no_bool_for_a_number
 
 
 class ApiModel(BaseModel):
@@ -20,28 +22,7 @@ class RequestModel(ApiModel):
     @field_validator("*", mode="before")
     @classmethod
     def _no_bool_for_a_number(cls, value: Any, info: ValidationInfo) -> Any:
-        name = info.field_name
-        field = cls.model_fields.get(name) if name is not None else None
-        if field is not None and _holds_bool(value) and not _admits_bool(field.annotation):
-            raise ValueError("a number, not true or false")
-        return value
-
-
-def _holds_bool(value: Any) -> bool:
-    if isinstance(value, bool):
-        return True
-    if isinstance(value, list | tuple):
-        return any(_holds_bool(v) for v in value)
-    if isinstance(value, dict):
-        return any(_holds_bool(v) for v in value.values())
-    return False
-
-
-def _admits_bool(annotation: Any) -> bool:
-    """Whether a type (unions, containers and Annotated included) has a bool in it."""
-    if annotation is bool or annotation is Any:
-        return True
-    return any(_admits_bool(a) for a in get_args(annotation))
+        return no_bool_for_a_number(cls, value, info)
 
 
 class Health(ApiModel):

@@ -42,6 +42,22 @@ def test_out_of_range_value_names_key_and_value() -> None:
     assert "api.port = 70000" in str(info.value)
 
 
+def test_true_or_false_for_a_number_is_refused_at_any_depth() -> None:
+    # TOML's true read as 1: a move rate of one step a second, a camera at (1, 0, 450).
+    with pytest.raises(config.ConfigError) as info:
+        config.parse(
+            {
+                "procedure": {"move_rate_hz": True},
+                "sim": {"camera": {"position_mm": [True, False, 450.0]}},
+            }
+        )
+    text = str(info.value)
+    assert "procedure.move_rate_hz = True: Value error, a number, not true or false" in text
+    assert "sim.camera.position_mm" in text and "2 invalid" in text
+    # A switch is still a switch.
+    assert config.parse({"view": {"enabled": False}}).view.enabled is False
+
+
 def test_bad_token_hash_refused() -> None:
     with pytest.raises(config.ConfigError, match=r"auth\.tokens\.0\.sha256"):
         config.parse({"auth": {"tokens": [{"role": "clinician", "sha256": "abc"}]}})
