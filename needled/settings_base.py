@@ -14,16 +14,6 @@ from typing import Any, get_args
 from pydantic import BaseModel, ConfigDict, ValidationInfo, field_validator
 
 
-def no_bool_for_a_number(model: type[BaseModel], value: Any, info: ValidationInfo) -> Any:
-    """A field validator's body: a bool anywhere in a value whose type has no bool in it is
-    refused (JSON's and TOML's true and false are no numbers)."""
-    name = info.field_name
-    field = model.model_fields.get(name) if name is not None else None
-    if field is not None and _holds_bool(value) and not _admits_bool(field.annotation):
-        raise ValueError("a number, not true or false")
-    return value
-
-
 def _holds_bool(value: Any) -> bool:
     if isinstance(value, bool):
         return True
@@ -44,14 +34,24 @@ def _admits_bool(annotation: Any) -> bool:
     return any(_admits_bool(a) for a in get_args(annotation))
 
 
-class Section(BaseModel):
+class NumbersNotBools(BaseModel):
+    """A model whose fields refuse a bool anywhere in a value whose type has no bool in it
+    (JSON's and TOML's true and false are no numbers): the config sections and the REST
+    request bodies."""
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _no_bool_for_a_number(cls, value: Any, info: ValidationInfo) -> Any:
+        name = info.field_name
+        field = cls.model_fields.get(name) if name is not None else None
+        if field is not None and _holds_bool(value) and not _admits_bool(field.annotation):
+            raise ValueError("a number, not true or false")
+        return value
+
+
+class Section(NumbersNotBools):
     """A strict, immutable configuration section."""
 
     model_config = ConfigDict(
         extra="forbid", frozen=True, validate_default=True, allow_inf_nan=False
     )
-
-    @field_validator("*", mode="before")
-    @classmethod
-    def _no_bool_for_a_number(cls, value: Any, info: ValidationInfo) -> Any:
-        return no_bool_for_a_number(cls, value, info)

@@ -5,24 +5,19 @@ from __future__ import annotations
 from typing import Any, Literal
 
 from fastapi import HTTPException
-from pydantic import BaseModel, ConfigDict, ValidationInfo, field_validator
+from pydantic import BaseModel, ConfigDict
 
-from needled.settings_base import no_bool_for_a_number
+from needled.settings_base import NumbersNotBools
 
 
 class ApiModel(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
-class RequestModel(ApiModel):
+class RequestModel(ApiModel, NumbersNotBools):
     """A request body. JSON's true and false are no numbers, as the schema says, but pydantic
     reads them as 1 and 0: ``"entry_mm": [0, 0, false]`` planned a line. A field whose type
     has no bool in it refuses one anywhere in its value."""
-
-    @field_validator("*", mode="before")
-    @classmethod
-    def _no_bool_for_a_number(cls, value: Any, info: ValidationInfo) -> Any:
-        return no_bool_for_a_number(cls, value, info)
 
 
 class Health(ApiModel):
