@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from needled.config import Config
-from needled.kinematics.service import resolve_urdf
+from needled.kinematics.model import resolve_urdf
 from needled.vision.calibration import CalibrationFileError, CameraCalibration
 
 # The tokens config.toml ships with (its comment names them): known to anyone who has read

@@ -24,6 +24,7 @@ from numpy.typing import NDArray
 from scipy.optimize import least_squares
 
 from needled.kinematics.ik import PointMm
+from needled.kinematics.lsq import gauss_newton
 from needled.kinematics.model import BOTTOM_GUIDE, TIP_1, TIP_2, TOP_GUIDE, RobotModel
 from needled.kinematics.stepplan import StepPlan, StepPlanner
 
@@ -103,7 +104,7 @@ class CompensatedPlanner:
             twist = (a2 * b3 - a3 * b2, a3 * b1 - a1 * b3, a1 * b2 - a2 * b1)
             return np.concatenate([gap - (gap @ d1) * d1, np.multiply(twist, 10.0)])
 
-        x = _gauss_newton(residual, x0, np.asarray(lo), np.asarray(hi))
+        x = gauss_newton(residual, x0, np.asarray(lo), np.asarray(hi))
         if x is None:  # a limit binds, or no convergence: the bounded solver decides
             x = least_squares(residual, x0, bounds=(lo, hi), xtol=1e-12, ftol=1e-12).x
         return {**joints, **{n: float(v) for n, v in zip(names, x, strict=True)}}
@@ -230,39 +231,6 @@ class CompensatedPlanner:
         if not held.reachable or held.tip_error_mm >= searched.tip_error_mm:
             return searched
         return held
-
-
-# The settling fit's own solver: Gauss-Newton on a forward-difference Jacobian (scipy's
-# step), in a few hundred microseconds where least_squares' trust region took ~3 ms for the
-# same fit (a plan settles its needle 5-15 times). Converged when a step is below this (rad
-# or m: a tenth of a nanometre; its steps fall 6e-3, 3e-7, 2e-11, then round-off at 1e-12).
-_GN_STEP_TOL = 1e-10
-_GN_ITERATIONS = 12
-_FD_STEP = float(np.sqrt(np.finfo(float).eps))
-
-
-def _gauss_newton(residual: Callable[[Vec], Vec], x0: Vec, lo: Vec, hi: Vec) -> Vec | None:
-    """The least-squares minimum of ``residual`` from ``x0`` if it lies strictly inside
-    ``lo``-``hi`` and Gauss-Newton reaches it; None otherwise (the caller's bounded solver
-    then decides: an active limit is its case, not this one's)."""
-    x = np.array(x0, dtype=np.float64)
-    jac = np.empty((0, 0))
-    for _ in range(_GN_ITERATIONS):
-        r = residual(x)
-        if jac.shape != (r.size, x.size):
-            jac = np.empty((r.size, x.size))
-        for k in range(x.size):
-            h = _FD_STEP * max(1.0, abs(float(x[k])))
-            xh = x.copy()
-            xh[k] += h
-            jac[:, k] = (residual(xh) - r) / h
-        step = np.linalg.lstsq(jac, -r, rcond=None)[0]
-        x = x + step
-        if np.any(x <= lo) or np.any(x >= hi) or not np.all(np.isfinite(x)):
-            return None
-        if float(np.linalg.norm(step)) <= _GN_STEP_TOL:
-            return x
-    return None
 
 
 def _point(p: Vec) -> PointMm:

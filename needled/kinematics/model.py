@@ -23,6 +23,8 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 
+from needled.kinematics.settings import KinematicsConfig
+
 #: Names of the frames every needled robot must provide.
 TOP_GUIDE = "top_guide"
 BOTTOM_GUIDE = "bottom_guide"
@@ -296,3 +298,15 @@ def _read_markers(path: Path, model: pin.Model, visual: pin.GeometryModel) -> di
             rgba=rgba,
         )
     return markers
+
+
+def resolve_urdf(cfg: KinematicsConfig, base_dir: Path | None) -> Path:
+    """``urdf_path`` relative to the config file's folder; the shipped URDF as fallback
+    only for the default value (a custom path that does not exist is an error)."""
+    p = Path(cfg.urdf_path)
+    if p.is_absolute():
+        return p
+    candidate = (base_dir or Path.cwd()) / p
+    if candidate.exists() or cfg.urdf_path != KinematicsConfig().urdf_path:
+        return candidate
+    return DEFAULT_URDF

@@ -21,7 +21,7 @@ from needled.kinematics.compensate import CompensatedPlanner
 from needled.kinematics.geometry import UnsupportedGeometry
 from needled.kinematics.identified import Identification, with_identified_steps
 from needled.kinematics.ik import ClosedFormIK, IkResult, PointMm
-from needled.kinematics.model import DEFAULT_URDF, RobotModel
+from needled.kinematics.model import RobotModel, resolve_urdf
 from needled.kinematics.numik import NumericalIK
 from needled.kinematics.settings import KinematicsConfig
 from needled.kinematics.stepplan import StepPlan, StepPlanner
@@ -35,18 +35,6 @@ OUTLINE_SAMPLES = 3000  # ~50 ms a depth; the hull's edge to within a millimetre
 T = TypeVar("T")
 # The design's planner, or it corrected for an identified robot (same interface).
 Planner = StepPlanner | CompensatedPlanner
-
-
-def resolve_urdf(cfg: KinematicsConfig, base_dir: Path | None) -> Path:
-    """``urdf_path`` relative to the config file's folder; the shipped URDF as fallback
-    only for the default value (a custom path that does not exist is an error)."""
-    p = Path(cfg.urdf_path)
-    if p.is_absolute():
-        return p
-    candidate = (base_dir or Path.cwd()) / p
-    if candidate.exists() or cfg.urdf_path != KinematicsConfig().urdf_path:
-        return candidate
-    return DEFAULT_URDF
 
 
 class Kinematics:

@@ -15,6 +15,7 @@ truth, for benches, as ``truth`` exposes the motors).
 
 from __future__ import annotations
 
+import logging
 import math
 import xml.etree.ElementTree as ET
 from collections.abc import Mapping, Sequence
@@ -24,11 +25,13 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 from numpy.typing import NDArray
-from scipy.optimize import least_squares
 
+from needled.kinematics.lsq import gauss_newton
 from needled.sim.lens import Lens
 from needled.sim.settings import SimBuildConfig, SimCameraConfig
 from needled.vision.markers import MARKER_PREFIX
+
+log = logging.getLogger("needled.sim")
 
 SKEW_SUFFIX = "__skew"
 # Frames of the needle's guides and the needle's slides (URDF names the kinematics also
@@ -291,8 +294,16 @@ class TrueNeedleLine:
             return np.concatenate([perp * 1e3, np.cross(d_top, d_bottom) * 10.0])
 
         x0 = np.array([float(start.get(j, 0.0)) for j in self.PASSIVE])
-        fit = least_squares(residual, x0, xtol=1e-12, ftol=1e-12, gtol=1e-12)
-        passive = {j: float(v) for j, v in zip(self.PASSIVE, fit.x, strict=True)}
+        x = gauss_newton(residual, x0)
+        if x is None:
+            # Not converged from this start (not seen: the plan's joints are a close one).
+            # scipy's trust region then, imported here, not at the simulator's start
+            # (0.6 s of it); the first such import holds this loop as long.
+            from scipy.optimize import least_squares
+
+            log.warning("needle settling fell back to least_squares", extra={"start": start})
+            x = least_squares(residual, x0, xtol=1e-12, ftol=1e-12, gtol=1e-12).x
+        passive = {j: float(v) for j, v in zip(self.PASSIVE, x, strict=True)}
         top, bottom, _, _ = self._points({**actuated, **passive})
         return top, bottom, passive
 

@@ -75,6 +75,11 @@ class RayField:
             for a in (self._x, self._x_du, self._x_dv, self._y, self._y_du, self._y_dv)
         )
 
+    @property
+    def centres(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The rays (x, y) at every pixel centre (H x W each): ``lens.rays`` of the grid."""
+        return self._x, self._y
+
     def pixel_subsamples(
         self, u0: int, u1: int, v0: int, v1: int, n: int
     ) -> tuple[NDArray[np.float32], NDArray[np.float32]]:

@@ -32,7 +32,7 @@ def camera_pose(cfg: SimCameraConfig) -> tuple[NDArray[np.float64], NDArray[np.f
 
 def smooth_field(rng: np.random.Generator, shape: tuple[int, int], sigma_px: float) -> NDArray:
     """Unit-variance Gaussian noise with a Gaussian correlation of ``sigma_px``."""
-    f: NDArray[Any] = rng.standard_normal(shape).astype(np.float32)
+    f: NDArray[Any] = rng.standard_normal(shape, np.float32)
     if sigma_px > 0:
         f = cv2.GaussianBlur(f, (0, 0), sigma_px)
         f = f / max(float(f.std()), 1e-9)
@@ -50,12 +50,14 @@ class SensorNoise:
     def __init__(self, cfg: SimCameraConfig, rng: np.random.Generator, h: int, w: int) -> None:
         self.cfg = cfg
         self._rng = rng
-        bank = (
-            rng.standard_normal((NOISE_BANK, h + NOISE_PAD, w + NOISE_PAD, 3))
-            * cfg.pixel_noise_8bit
-        ).round()
+        # Drawn and rounded in float32 (the banks are 12.6 M values at 720p: in float64 this
+        # was ~1 s of every camera's start, the simulator's whole start being ~3 s).
+        bank = rng.standard_normal((NOISE_BANK, h + NOISE_PAD, w + NOISE_PAD, 3), np.float32)
+        bank *= np.float32(cfg.pixel_noise_8bit)
+        np.rint(bank, out=bank)
         self._noise_pos = np.clip(bank, 0, 255).astype(np.uint8)
-        self._noise_neg = np.clip(-bank, 0, 255).astype(np.uint8)
+        np.negative(bank, out=bank)
+        self._noise_neg = np.clip(bank, 0, 255).astype(np.uint8)
         self._depth_fields = np.stack(
             [
                 smooth_field(rng, (h + NOISE_PAD, w + NOISE_PAD), cfg.depth_correlation_px)

@@ -128,7 +128,7 @@ class SimRenderer:
         h, w = cfg.height_px, cfg.width_px
         u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
         self._rays = RayField(self.lens, w, h)
-        xr, yr = self.lens.rays(u, v)
+        xr, yr = self._rays.centres  # undistorted once (0.35 s at 720p)
         # Ray (x, y, 1) in camera frame -> robot z component; drape is the plane z = 0.
         dz = self.R_rc[2, 0] * xr + self.R_rc[2, 1] * yr + self.R_rc[2, 2]
         self._drape_z_mm = (-self.t_rc[2] / dz * 1000.0).astype(np.float32)

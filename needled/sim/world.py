@@ -30,7 +30,8 @@ import numpy as np
 
 from needled import realtime
 from needled.config import Config
-from needled.kinematics.service import Kinematics
+from needled.kinematics.model import RobotModel, resolve_urdf
+from needled.kinematics.steps import StepModel
 from needled.sim.asbuilt import (
     INSERTION_TOP,
     TILT_TOP,
@@ -63,15 +64,13 @@ class SimWorld:
         sim = cfg.sim
         # The robot as designed (its own copy of the URDF and the motor layout), then the
         # robot as built from it: that one is rendered, stepped and scored.
-        # (Never the daemon's identification: the simulator is the robot, not a model of it.)
-        nominal = cfg.kinematics.model_copy(update={"identification_path": ""})
-        self.kin = Kinematics(nominal, base_dir=base_dir)
-        self.kin.build()
-        assert self.kin.model is not None and self.kin.steps is not None
+        # (Never the daemon's identification: the simulator is the robot, not a model of it;
+        # and no planner: nothing here plans a move.)
+        design = RobotModel.load(resolve_urdf(cfg.kinematics, base_dir))
+        steps = StepModel.from_config(cfg.kinematics, design)
         # A sixth stream for the needle's parts: the first five stay what they were.
         seeds = np.random.SeedSequence(sim.seed).spawn(6)
         self.hand_rng = np.random.default_rng(seeds[4])
-        steps = self.kin.steps
         layout = [
             ChannelLayout(steps.channels[c].joint, len(steps.channels[c].motors))
             for c in sorted(steps.channels)
@@ -79,7 +78,7 @@ class SimWorld:
         self.built = draw_as_built(
             sim.build,
             sim.camera,
-            Path(self.kin.model.urdf_path).read_text(),
+            Path(design.urdf_path).read_text(),
             layout,
             np.random.default_rng(seeds[3]),
             np.random.default_rng(seeds[5]),
@@ -89,7 +88,7 @@ class SimWorld:
             sim.motors,
             np.random.default_rng(seeds[0]),
             steps,
-            self.kin.model,
+            design,
             pitch_scale=self.built.pitch_scale,
             upper_stop_frac=self.built.upper_stop_frac,
         )

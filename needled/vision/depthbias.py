@@ -21,7 +21,6 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.sparse import coo_matrix, vstack
 
 # Grid spacing (px): a third of the shortest bias correlation worth correcting (~120 px).
 CELL_PX = 40
@@ -113,6 +112,10 @@ def fit_depth_model(
     board did not cover and a weak pull of every node to zero). Needs views at more than
     one distance: at one, ``p`` and the mean of ``e`` are the same thing. Returns (depth
     scale, map with the scale applied, residual RMS in mm at the samples' depths)."""
+    # Imported here: the bias map's evaluation (every process with a camera) needs no scipy,
+    # whose import is a large part of a process's start; only this fit does.
+    from scipy.sparse import coo_matrix, vstack
+
     rows, cols = _grid_shape(width_px, height_px, cell_px)
     n_nodes = rows * cols
     blocks, rhs, depths = [], [], []

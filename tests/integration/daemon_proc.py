@@ -181,10 +181,15 @@ async def calibrate(c: httpx.AsyncClient) -> None:
     assert await wait_state(c, "CALIBRATING") == "READY", await why(c)
 
 
-async def plan(c: httpx.AsyncClient, target_mm: tuple[float, float, float]) -> dict[str, Any]:
-    r = await c.post(
-        "/api/v1/targets", headers=PLANNER, json={"frame": "robot", "target_mm": target_mm}
-    )
+async def plan(
+    c: httpx.AsyncClient,
+    target_mm: tuple[float, float, float],
+    entry_mm: tuple[float, float, float] | None = None,
+) -> dict[str, Any]:
+    body: dict[str, Any] = {"frame": "robot", "target_mm": target_mm}
+    if entry_mm is not None:
+        body["entry_mm"] = entry_mm
+    r = await c.post("/api/v1/targets", headers=PLANNER, json=body)
     assert r.status_code == 200 and r.json()["reachable"], r.text
     return dict(r.json())
 

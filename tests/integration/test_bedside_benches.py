@@ -4,30 +4,14 @@ measured from a client in a process of its own against a whole simulated daemon.
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import pytest
 
-from needled import config
-from needled.bench import cpu, planning, simrun
+from needled.bench import cpu, planning
 
 from .bench_output import what_went_wrong
 
 pytestmark = [pytest.mark.slow]
-
-
-@pytest.fixture
-def no_squaring(monkeypatch: pytest.MonkeyPatch) -> None:
-    """The shipped config without squaring the coupled pairs (10-20 s a calibration, tested
-    in test_squaring.py): these benches measure planning and CPU, not calibration."""
-    shipped = simrun.bench_config
-
-    def bench_config(seed: int, journal_dir: Path) -> config.Config:
-        cfg = shipped(seed, journal_dir)
-        proc = cfg.procedure.model_copy(update={"square_overdrive_steps": 0})
-        return cfg.model_copy(update={"procedure": proc})
-
-    monkeypatch.setattr(simrun, "bench_config", bench_config)
 
 
 @pytest.mark.timeout(240)

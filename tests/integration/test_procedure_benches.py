@@ -13,9 +13,12 @@ from .bench_output import what_went_wrong
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(240)]
 
 
-def test_target_bench_prints_the_issue_figures(capsys: pytest.CaptureFixture[str]) -> None:
+def test_target_bench_prints_the_issue_figures(
+    no_squaring: None, capsys: pytest.CaptureFixture[str]
+) -> None:
     # The nominal row only: the learned one (camera calibration + identification, ~3 min a
-    # robot) is the bench's to run.
+    # robot) is the bench's to run. Its calibration without squaring (the calibration
+    # bench's test below runs the shipped one).
     rc = targets.main(["--json", "--repetitions", "1", "--targets", "1", "--rows", "nominal"])
     out = json.loads(capsys.readouterr().out)
     # The bench's own failures (each with its cause) are the message: what the rerun

@@ -34,6 +34,11 @@ from .daemon_proc import (
 pytestmark = [pytest.mark.slow]
 
 TARGET_MM = (5.0, 5.0, -35.0)
+# The vertical line to it: 8-9 steps a channel from where calibration leaves the robot (a
+# second of motion: POSITIONING is still moving 0.5 s in). For the target alone the planner
+# picked lines 4 and 51 steps of Joint_0 away in two runs (the whole-step candidates' tip
+# errors decide), and 51 steps are 6 s of a walk that positions three times.
+ENTRY_MM = (5.0, 5.0, 0.0)
 
 
 async def _drive(c: httpx.AsyncClient, to: str) -> None:
@@ -49,7 +54,7 @@ async def _drive(c: httpx.AsyncClient, to: str) -> None:
     await calibrate(c)
     if to == "READY":
         return
-    p = await plan(c, TARGET_MM)
+    p = await plan(c, TARGET_MM, ENTRY_MM)
     if to == "PLANNED":
         return
     await approve(c, p["plan_id"])

@@ -17,6 +17,7 @@ from needled.kinematics.identified import (
     OriginFix,
     urdf_sha256,
 )
+from needled.kinematics.lsq import gauss_newton
 from needled.kinematics.model import DEFAULT_URDF, TIP_1
 from needled.kinematics.service import Kinematics
 from needled.kinematics.settings import KinematicsConfig
@@ -157,13 +158,13 @@ def test_the_needle_settles_where_the_bounded_solver_would(
     ]
     ours = [planner._settle(j) for j in samples]
     with monkeypatch.context() as m:
-        m.setattr(compensate, "_gauss_newton", lambda *a: None)  # the bounded solver only
+        m.setattr(compensate, "gauss_newton", lambda *a: None)  # the bounded solver only
         theirs = [planner._settle(j) for j in samples]
     for a, b in zip(ours, theirs, strict=True):
         for name in planner._free:
             assert a[name] == pytest.approx(b[name], abs=1e-9), name
     # A minimum outside the limits: Gauss-Newton declines, the bounded solver decides.
     lo, hi = np.array([-1.0, -1.0]), np.array([1.0, 1.0])
-    assert compensate._gauss_newton(lambda x: x - 2.0, np.zeros(2), lo, hi) is None
-    inside = compensate._gauss_newton(lambda x: x - 0.5, np.zeros(2), lo, hi)
+    assert gauss_newton(lambda x: x - 2.0, np.zeros(2), lo, hi) is None
+    inside = gauss_newton(lambda x: x - 0.5, np.zeros(2), lo, hi)
     assert inside is not None and np.allclose(inside, 0.5)

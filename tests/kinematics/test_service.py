@@ -6,7 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from needled.kinematics.service import Kinematics, resolve_urdf
+from needled.kinematics.model import resolve_urdf
+from needled.kinematics.service import Kinematics
 from needled.kinematics.settings import KinematicsConfig
 
 
