@@ -12,15 +12,22 @@ DEBIAN_PACKAGES := gcc-avr avr-libc binutils-avr simavr libsimavr-dev libsimavrp
 PREFIX ?= /opt/needled
 DESTDIR ?=
 
-.PHONY: run test lint debian-deps venv firmware clean install
+.PHONY: run test lint debian-deps venv firmware bytecode clean install
 
-run: $(STAMP)
+run: $(STAMP) bytecode
 	$(BIN)/needled run
 
 # The firmware is built first so a broken AVR, host or simavr build fails the run loudly
 # instead of leaving its tests to skip.
-test: debian-deps $(STAMP) firmware
+test: debian-deps $(STAMP) firmware bytecode
 	$(BIN)/pytest
+
+# needled's modules compiled once, not in every process that imports them: where
+# PYTHONDONTWRITEBYTECODE is set (it is on the machines this project is built on), no process
+# caches them, and each simulator, daemon and tool the suite spawns (~130) compiled them
+# again: 0.3-0.4 s a process.
+bytecode: $(STAMP)
+	$(BIN)/python -m compileall -q needled
 
 firmware:
 	$(MAKE) -C firmware all host simavr
