@@ -38,7 +38,9 @@ async def bench(tmp_path: Path, request: pytest.FixtureRequest) -> AsyncIterator
     # This walk tests STOP, on a robot that is not identified: its URDF-as-given model
     # reads the as-built middle joint up to ~3 steps off, and the correction moment's
     # 1-step slip on top tripped the 4-step following-error FAULT before the moment
-    # (4.011 steps, 3 tries in a row, once in a full suite). The monitor itself is tested
+    # (4.011 steps, 3 tries in a row, once in a full suite: the slips of missed tries added
+    # up, each within the widened tolerance; a slip is now past it, stop_moments.slip_steps,
+    # and the positioning walk checks no correction is missed). The monitor itself is tested
     # at the shipped limit in test_procedure_flow.py (a stalled motor mid-move) and its
     # threshold logic in tests/procedure/test_safety.py.
     # For the same reason they zero every joint at once (tests/conftest.py); the
@@ -83,12 +85,19 @@ def _judge(trials: list[Trial]) -> list[str]:
     return bad
 
 
-async def _walk(bench: StopBench, state: State) -> list[Trial]:
+async def _walk(
+    bench: StopBench, state: State, misses: dict[str, int] | None = None
+) -> list[Trial]:
+    """Every moment of ``state`` from every interface; ``misses`` counts, per moment, the
+    tries whose moment never came (run again)."""
     trials = []
     for moment in MOMENTS[state]:
         for interface in INTERFACES:
             try:
-                trials.append((await bench.trial_retrying(state, moment, interface))[0])
+                trial, missed = await bench.trial_retrying(state, moment, interface)
+                trials.append(trial)
+                if misses is not None:
+                    misses[moment] = misses.get(moment, 0) + missed
             except Exception as exc:  # reported with the others, not the first only
                 trials.append(Trial(state.value, moment, interface, failure=repr(exc)))
                 await bench.recover()
@@ -140,9 +149,13 @@ async def test_stop_during_positioning_stops_every_motor_from_every_interface(
     bench: StopBench,
 ) -> None:
     await simrun.calibrate(bench.d)
-    trials = await _walk(bench, State.POSITIONING)
+    misses: dict[str, int] = {}
+    trials = await _walk(bench, State.POSITIONING, misses)
     bad = _judge(trials)
     assert not bad, "\n".join(bad)
+    # Every slip was seen as lost steps and corrected, the first time: a miss there is a
+    # loss the check let through (a 1-step slip on this robot: 9 tries missed for 5 trials).
+    assert misses.get("correction", 0) == 0, misses
     # No positioning task outlived its stop to act on the next plan: a plan reached (a trial
     # whose move ended before its moment, run again) is always the plan last approved.
     records = await bench.d.journal.query(kind="procedure.transition", limit=5000)
