@@ -193,6 +193,41 @@ class JournalStore:
         limit: int = 1000,
     ) -> list[Record]:
         """Records in id order. ``kind`` matches exactly or as a dotted prefix (``procedure``)."""
+        rows = self._rows(
+            since_unix_s=since_unix_s,
+            until_unix_s=until_unix_s,
+            kind=kind,
+            after_id=after_id,
+            limit=limit,
+        )
+        return [Record(r[0], r[1], r[2], r[3], json.loads(r[4])) for r in rows]
+
+    def query_page_json(self, limit: int = 1000, **filters: Any) -> bytes:
+        """The records :meth:`query` returns for the same filters (``since_unix_s``,
+        ``until_unix_s``, ``kind``, ``after_id``), as the REST API's page, in JSON:
+        ``{"records": [{id, time_unix_s, kind, source, payload}, ...], "next_after_id"}``
+        (the last id when the page is full, else null). Each payload goes out as the JSON
+        text it was stored as (written by ``_encode``: valid JSON, no NaN), not decoded here
+        and encoded again on the event loop, where 50 clients polling a page cost the loop
+        its rounds (``needled bench abuse``)."""
+        rows = self._rows(limit=limit, **filters)
+        records = ",".join(
+            f'{{"id":{r[0]},"time_unix_s":{json.dumps(float(r[1]))},"kind":{json.dumps(r[2])},'
+            f'"source":{json.dumps(r[3])},"payload":{r[4]}}}'
+            for r in rows
+        )
+        after = str(rows[-1][0]) if len(rows) == limit else "null"
+        return f'{{"records":[{records}],"next_after_id":{after}}}'.encode()
+
+    def _rows(
+        self,
+        *,
+        since_unix_s: float | None = None,
+        until_unix_s: float | None = None,
+        kind: str | None = None,
+        after_id: int = 0,
+        limit: int = 1000,
+    ) -> list[tuple[Any, ...]]:
         clauses = ["id > ?"]
         args: list[Any] = [after_id]
         if since_unix_s is not None:
@@ -206,12 +241,12 @@ class JournalStore:
             escaped = kind.replace("\\", "\\\\").replace("%", "\\%").replace("_", "\\_")
             args += [kind, escaped + ".%"]
         args.append(limit)
-        rows = self.conn.execute(
+        rows: list[tuple[Any, ...]] = self.conn.execute(
             f"SELECT id, time_unix_s, kind, source, payload FROM records "
             f"WHERE {' AND '.join(clauses)} ORDER BY id LIMIT ?",
             args,
         ).fetchall()
-        return [Record(r[0], r[1], r[2], r[3], json.loads(r[4])) for r in rows]
+        return rows
 
     def last(self, kinds: tuple[str, ...]) -> Record | None:
         """The newest record of one of ``kinds`` (exact kinds), or None."""
@@ -376,6 +411,10 @@ class Journal:
 
     async def query(self, **kwargs: Any) -> list[Record]:
         return list(await self._read(lambda: self._reader.query(**kwargs)))
+
+    async def query_page_json(self, **kwargs: Any) -> bytes:
+        """:meth:`JournalStore.query_page_json`, on the reader's thread."""
+        return bytes(await self._read(lambda: self._reader.query_page_json(**kwargs)))
 
     async def count(self) -> int:
         return int(await self._read(self._reader.count))

@@ -24,6 +24,37 @@ while True:  # append forever; each printed id is an acknowledgement to the pare
 """
 
 
+def test_the_json_page_is_the_page_of_records(tmp_path: Path) -> None:
+    """The REST page built from the stored payload text says what the decoded records say:
+    nested payloads, text beyond ASCII and needing escapes, floats, a full page's cursor."""
+    import json
+
+    from needled.api.routes.journal import JournalPage, JournalRecord
+
+    store = JournalStore(tmp_path / "j.sqlite3")
+    store.open()
+    payloads = [
+        {"to": "READY", "nested": {"a": [1, 2.5, None, True], "b": {"c": "d"}}},
+        {"reason": 'quote " backslash \\ tab \t newline \n', "µ": "Ω 日本"},
+        {"x": 1e-300, "y": -0.0, "z": 12345678901234567890},
+        {},
+    ]
+    for k, p in enumerate(payloads):
+        store.append(f"kind.k{k}", p, source='sö"urce')
+    for kwargs in ({}, {"limit": 2}, {"after_id": 2, "limit": 2}, {"kind": "kind.k1"}):
+        rows = store.query(**kwargs)
+        limit = kwargs.get("limit", 1000)
+        expected = JournalPage(
+            records=[JournalRecord(**r.as_dict()) for r in rows],
+            next_after_id=rows[-1].id if len(rows) == limit else None,
+        )
+        got = json.loads(store.query_page_json(**kwargs))
+        assert got == expected.model_dump(mode="json"), kwargs
+        JournalPage.model_validate(got)
+    assert json.loads(store.query_page_json(limit=2))["next_after_id"] == 2
+    assert json.loads(store.query_page_json(after_id=4))["records"] == []
+
+
 def test_append_query_by_kind_prefix_and_time(tmp_path: Path) -> None:
     store = JournalStore(tmp_path / "j.sqlite3")
     store.open()

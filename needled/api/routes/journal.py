@@ -7,7 +7,7 @@ from collections.abc import AsyncIterator
 from typing import Any
 
 from fastapi import APIRouter, Query, Request
-from fastapi.responses import StreamingResponse
+from fastapi.responses import Response, StreamingResponse
 
 from needled.api.auth import Planner
 from needled.api.schemas import ApiModel, errors
@@ -39,19 +39,18 @@ async def query(
     # SQLite's rowid is a signed 64-bit integer: beyond it is no record, and no query.
     after_id: int = Query(0, ge=0, le=2**63 - 1),
     limit: int = Query(200, ge=1, le=1000),
-) -> JournalPage:
-    journal = request.app.state.ctx.journal
-    rows = await journal.query(
+) -> Response:
+    # A JournalPage, built as JSON on the journal's reader thread from the stored payloads
+    # (a page of records decoded, validated and encoded again was the loop's biggest cost
+    # under 50 polling clients); the model above is its schema.
+    body = await request.app.state.ctx.journal.query_page_json(
         since_unix_s=since_unix_s,
         until_unix_s=until_unix_s,
         kind=kind,
         after_id=after_id,
         limit=limit,
     )
-    return JournalPage(
-        records=[JournalRecord(**r.as_dict()) for r in rows],
-        next_after_id=rows[-1].id if len(rows) == limit else None,
-    )
+    return Response(content=body, media_type="application/json")
 
 
 @router.get(
