@@ -108,8 +108,9 @@ class Moment:
 def slip_steps(d: Daemon) -> int:
     """A slip the positioning check must see as lost steps: past its tolerance for
     ``SLIP_CHANNEL`` by half a step or more. One step on an identified robot (0.5); on one
-    that is not, whose tolerance the URDF's own error widens to 2-3 steps, one step was
-    within it: left uncorrected, the trial ran again (and again, its slips adding up)."""
+    that is not, whose tolerance the URDF's own error widens (1.7-1.8 steps on the walk's
+    robot), one step was within it: left uncorrected, the trial ran again (and again, its
+    slips adding up)."""
     steps = d.service.controller.steps
     pipeline = d.vision.pipeline if d.vision is not None else None
     latest = pipeline.latest if pipeline is not None else None

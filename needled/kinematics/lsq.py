@@ -1,8 +1,8 @@
 """Gauss-Newton for the small settling fits (a needle through two guides: three passive
 joints, six residuals), on a forward-difference Jacobian as scipy's ``least_squares`` takes
-it. Here, not there: scipy.optimize is 0.6 s of a process's start, and the simulator, whose
-start every test with a daemon waits for, needs only this fit of it. A few hundred
-microseconds a fit where least_squares' trust region took ~3 ms for the same one."""
+it: a few hundred microseconds a fit where least_squares' trust region took ~3 ms for the
+same one. Written here rather than imported: scipy.optimize is 0.6 s of a process's start,
+and the simulator, whose start every test with a daemon waits for, needs only this of it."""
 
 from __future__ import annotations
 

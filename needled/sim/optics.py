@@ -51,7 +51,7 @@ class SensorNoise:
         self.cfg = cfg
         self._rng = rng
         # Drawn and rounded in float32 (the banks are 12.6 M values at 720p: in float64 this
-        # was ~1 s of every camera's start, the simulator's whole start being ~3 s).
+        # was ~1 s of every camera's start, the simulator's whole start being ~4 s).
         bank = rng.standard_normal((NOISE_BANK, h + NOISE_PAD, w + NOISE_PAD, 3), np.float32)
         bank *= np.float32(cfg.pixel_noise_8bit)
         np.rint(bank, out=bank)
