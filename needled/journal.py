@@ -22,9 +22,23 @@ from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypedDict, Unpack
 
 SCHEMA_VERSION = 1
+
+
+class QueryFilters(TypedDict, total=False):
+    """Which records a query returns, in id order (every one by default, up to ``limit``).
+    ``kind`` matches exactly or as a dotted prefix (``procedure``)."""
+
+    since_unix_s: float | None
+    until_unix_s: float | None
+    kind: str | None
+    after_id: int
+    limit: int
+
+
+DEFAULT_QUERY_LIMIT = 1000
 _KIND_RE = re.compile(r"^[a-z][a-z0-9_]*(\.[a-z0-9_]+)*$")
 
 _SCHEMA = """
@@ -184,39 +198,25 @@ class JournalStore:
         self.commits += 1
         return ids
 
-    def query(
-        self,
-        since_unix_s: float | None = None,
-        until_unix_s: float | None = None,
-        kind: str | None = None,
-        after_id: int = 0,
-        limit: int = 1000,
-    ) -> list[Record]:
-        """Records in id order. ``kind`` matches exactly or as a dotted prefix (``procedure``)."""
-        rows = self._rows(
-            since_unix_s=since_unix_s,
-            until_unix_s=until_unix_s,
-            kind=kind,
-            after_id=after_id,
-            limit=limit,
-        )
-        return [Record(r[0], r[1], r[2], r[3], json.loads(r[4])) for r in rows]
+    def query(self, **filters: Unpack[QueryFilters]) -> list[Record]:
+        """Records in id order (:class:`QueryFilters`)."""
+        return [Record(r[0], r[1], r[2], r[3], json.loads(r[4])) for r in self._rows(**filters)]
 
-    def query_page_json(self, limit: int = 1000, **filters: Any) -> bytes:
-        """The records :meth:`query` returns for the same filters (``since_unix_s``,
-        ``until_unix_s``, ``kind``, ``after_id``), as the REST API's page, in JSON:
-        ``{"records": [{id, time_unix_s, kind, source, payload}, ...], "next_after_id"}``
-        (the last id when the page is full, else null). Each payload goes out as the JSON
-        text it was stored as (written by ``_encode``: valid JSON, no NaN), not decoded here
-        and encoded again on the event loop, where 50 clients polling a page cost the loop
-        its rounds (``needled bench abuse``)."""
-        rows = self._rows(limit=limit, **filters)
+    def query_page_json(self, **filters: Unpack[QueryFilters]) -> bytes:
+        """The records :meth:`query` returns for the same filters, as the REST API's page,
+        in JSON: ``{"records": [{id, time_unix_s, kind, source, payload}, ...],
+        "next_after_id"}`` (the last id when the page is full, else null). Each payload goes
+        out as the JSON text it was stored as (written by ``_encode``: valid JSON, no NaN),
+        not decoded here and encoded again on the event loop, where 50 clients polling a
+        page cost the loop its rounds (``needled bench abuse``)."""
+        rows = self._rows(**filters)
         records = ",".join(
             f'{{"id":{r[0]},"time_unix_s":{json.dumps(float(r[1]))},"kind":{json.dumps(r[2])},'
             f'"source":{json.dumps(r[3])},"payload":{r[4]}}}'
             for r in rows
         )
-        after = str(rows[-1][0]) if len(rows) == limit else "null"
+        full = len(rows) == filters.get("limit", DEFAULT_QUERY_LIMIT)
+        after = str(rows[-1][0]) if full else "null"
         return f'{{"records":[{records}],"next_after_id":{after}}}'.encode()
 
     def _rows(
@@ -226,7 +226,7 @@ class JournalStore:
         until_unix_s: float | None = None,
         kind: str | None = None,
         after_id: int = 0,
-        limit: int = 1000,
+        limit: int = DEFAULT_QUERY_LIMIT,
     ) -> list[tuple[Any, ...]]:
         clauses = ["id > ?"]
         args: list[Any] = [after_id]
@@ -409,12 +409,12 @@ class Journal:
         record: Record | None = await self._read(self._reader.last, kinds)
         return record
 
-    async def query(self, **kwargs: Any) -> list[Record]:
-        return list(await self._read(lambda: self._reader.query(**kwargs)))
+    async def query(self, **filters: Unpack[QueryFilters]) -> list[Record]:
+        return list(await self._read(lambda: self._reader.query(**filters)))
 
-    async def query_page_json(self, **kwargs: Any) -> bytes:
+    async def query_page_json(self, **filters: Unpack[QueryFilters]) -> bytes:
         """:meth:`JournalStore.query_page_json`, on the reader's thread."""
-        return bytes(await self._read(lambda: self._reader.query_page_json(**kwargs)))
+        return bytes(await self._read(lambda: self._reader.query_page_json(**filters)))
 
     async def count(self) -> int:
         return int(await self._read(self._reader.count))
