@@ -192,30 +192,18 @@ def test_undistorting_a_pixel_inverts_the_lens() -> None:
     assert math.isclose(vv, lens.fy_px * -0.175 + lens.cy_px, abs_tol=1e-6)
 
 
-def _settling_residual(line: TrueNeedleLine, joints: dict[str, float]):  # type: ignore[no-untyped-def]
-    """The settling fit's residual, written out again for scipy's solver."""
-
-    def residual(x: np.ndarray) -> np.ndarray:
-        t, b, d_top, d_bottom = line._points({**joints, **dict(zip(line.PASSIVE, x, strict=True))})
-        gap = b - t
-        perp = gap - (gap @ d_top) * d_top
-        return np.concatenate([perp * 1e3, np.cross(d_top, d_bottom) * 10.0])
-
-    return residual
-
-
 def test_the_needle_settles_where_scipys_trust_region_puts_it(
-    caplog: pytest.LogCaptureFixture,
+    caplog: pytest.LogCaptureFixture, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """The simulator's settling fit is Gauss-Newton (scipy.optimize is 0.6 s of its start):
     on as-built robots at random in-travel joints, from no start at all (zeros, as the
-    nominal test above) as from the plan's, it lands where least_squares does, without its
-    fallback."""
-    from scipy.optimize import least_squares
+    nominal test above) as from the plan's, it lands where its least_squares fallback does,
+    without falling back."""
+    from needled.sim import asbuilt
 
     rng = np.random.default_rng(5)
     caplog.set_level("WARNING", logger="needled.sim")
-    settled = 0
+    cases = []
     for seed in range(4):
         line = TrueNeedleLine(_build(seed).urdf_text)
         for _ in range(6):
@@ -226,16 +214,16 @@ def test_the_needle_settles_where_scipys_trust_region_puts_it(
                 "Joint_3_1": rng.uniform(-0.01, 0.01),
             }
             for start in ({}, {p: rng.uniform(-0.02, 0.02) for p in line.PASSIVE}):
-                top, bottom, passive = line.settle(joints, start)
-                x0 = np.array([float(start.get(j, 0.0)) for j in line.PASSIVE])
-                residual = _settling_residual(line, joints)
-                ref = least_squares(residual, x0, xtol=1e-12, ftol=1e-12, gtol=1e-12).x
-                assert [passive[j] for j in line.PASSIVE] == pytest.approx(ref, abs=1e-9)
-                ref_top, ref_bottom, _, _ = line._points(
-                    {**joints, **dict(zip(line.PASSIVE, ref, strict=True))}
-                )
-                assert np.allclose(top, ref_top, atol=1e-9)
-                assert np.allclose(bottom, ref_bottom, atol=1e-9)
-                settled += 1
-    assert settled == 48
+                cases.append((line, joints, start, line.settle(joints, start)))
+    assert len(cases) == 48
     assert "fell back" not in caplog.text
+    # The same fits by scipy's trust region alone: the settling's own fallback.
+    monkeypatch.setattr(asbuilt, "gauss_newton", lambda *a: None)
+    for line, joints, start, (top, bottom, passive) in cases:
+        ref_top, ref_bottom, ref = line.settle(joints, start)
+        assert [passive[j] for j in line.PASSIVE] == pytest.approx(
+            [ref[j] for j in line.PASSIVE], abs=1e-9
+        )
+        assert np.allclose(top, ref_top, atol=1e-9)
+        assert np.allclose(bottom, ref_bottom, atol=1e-9)
+    assert "fell back" in caplog.text
