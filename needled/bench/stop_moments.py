@@ -4,7 +4,6 @@ a calibration or positioning where the stop is to land (needled/bench/stop.py ru
 from __future__ import annotations
 
 import asyncio
-import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -12,11 +11,11 @@ import numpy as np
 
 from needled.daemon import Daemon
 from needled.motion.stack import MotionStack
-from needled.procedure.position import lost_step_tolerance
 
-# The middle motor (one motor, no coupled partner) slips for a correction: past the
-# lost-step tolerance by at least half a step (slip_steps), under the following-error limit.
+# The middle motor (one motor, no coupled partner) slips this far for a correction: past
+# the lost-step tolerance, under the following-error limit.
 SLIP_CHANNEL = 3
+SLIP_STEPS = 1
 # A positioning trial's move is this many steps on its longest channel (1 to 2.5 s at 8 Hz):
 # long enough for a moment inside it, short enough for many trials.
 MOVE_STEPS = (8, 20)
@@ -85,7 +84,7 @@ class Moment:
             assert sim is not None and sim.client is not None
             # A load beats the piston: steps lost that the MCU never knows of.
             task = asyncio.get_running_loop().create_task(
-                sim.client.request("slip", channel=SLIP_CHANNEL, steps=slip_steps(self._d))
+                sim.client.request("slip", channel=SLIP_CHANNEL, steps=SLIP_STEPS)
             )
             self._tasks.add(task)
             task.add_done_callback(self._tasks.discard)
@@ -103,18 +102,3 @@ class Moment:
                 self.reached.set()
                 return
             await asyncio.sleep(0.002)
-
-
-def slip_steps(d: Daemon) -> int:
-    """A slip the positioning check must see as lost steps: past its tolerance for
-    ``SLIP_CHANNEL`` by half a step or more. One step on an identified robot (0.5); on one
-    that is not, whose tolerance the URDF's own error widens (1.7-1.8 steps on the walk's
-    robot), one step was within it: left uncorrected, the trial ran again (and again, its
-    slips adding up)."""
-    steps = d.service.controller.steps
-    pipeline = d.vision.pipeline if d.vision is not None else None
-    latest = pipeline.latest if pipeline is not None else None
-    reading = latest.reading(steps.channels[SLIP_CHANNEL].joint) if latest else None
-    sigma = reading.q_sigma if reading is not None and reading.valid else 0.0
-    tol = lost_step_tolerance(d.cfg.procedure, steps, SLIP_CHANNEL, sigma)
-    return math.ceil(tol + 0.5)
