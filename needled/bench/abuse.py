@@ -10,7 +10,8 @@ moves the robot). From a separate process, as clients on the network would be:
   opened and held idle (the server keeps its ``[igtl] max_connections`` and closes the rest);
 - throughout, from a process of its own (so its timing is the daemon's, not a busy client
   loop's), a STOP (POST /api/v1/stop, no token) every 0.5 s, timed to its answer, then a
-  reset by the clinician's token.
+  reset by the clinician's token; that process's HTTP client is warmed by one untimed
+  request first.
 
 Figures per phase: REST STOP latency (p50, p99, max), the event loop's lag (every sample,
 p50/p99/max), requests served per second, and any FAULT (an idle robot must have none).
@@ -71,6 +72,15 @@ async def _poller(base: str, stop_at: float, served: list[int], rate_hz: float) 
 
 
 async def _stopper(base: str, stop_at: float, stops_ms: list[float], errors: list[str]) -> None:
+    # A first request warms this process's own code (httpx, httpcore, anyio: 107-120 ms on
+    # the first request of a process, measured): timed, it was every phase's slowest STOP,
+    # and with ~23 STOPs a phase, its p99. On a connection of its own, so the first timed
+    # STOP still opens one (accepted under the load), as a planning client's would.
+    async with httpx.AsyncClient(base_url=base, timeout=10.0) as warm:
+        try:
+            await warm.get("/api/v1/health")
+        except httpx.HTTPError as exc:
+            errors.append(f"warm-up failed: {exc!r}")
     async with httpx.AsyncClient(base_url=base, timeout=10.0) as c:
         while time.monotonic() < stop_at:
             t0 = time.perf_counter()

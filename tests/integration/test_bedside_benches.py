@@ -3,7 +3,10 @@ measured from a client in a process of its own against a whole simulated daemon.
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import json
+import time
 
 import pytest
 
@@ -71,3 +74,48 @@ def test_abuse_bench_times_stop_under_a_crowd_and_a_flood(
     # [igtl] max_connections (8) held, the rest of the 40 closed as they arrived.
     assert flood["igtl_connections_opened"] == 40 and flood["igtl_refused"] >= 30, flood
     assert out["setup"]["client_rate_hz"] == 3
+
+
+@pytest.mark.asyncio
+async def test_abuse_bench_times_no_stop_on_its_clients_first_request() -> None:
+    # A process's first HTTP request costs its client 107-120 ms of its own code (httpx,
+    # httpcore, anyio): timed, it was each phase's slowest STOP, and so its p99.
+    from needled.bench import abuse
+
+    seen: list[tuple[int, bytes]] = []  # (connection, request line)
+
+    async def serve(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        conn = id(writer)
+        with contextlib.suppress(asyncio.IncompleteReadError, ConnectionError):
+            await answer(conn, reader, writer)
+        writer.close()
+
+    async def answer(conn: int, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        while head := await reader.readuntil(b"\r\n\r\n"):
+            line = head.split(b"\r\n", 1)[0]
+            seen.append((conn, line))
+            length = next(
+                (
+                    int(h.split(b":")[1])
+                    for h in head.lower().split(b"\r\n")
+                    if h.startswith(b"content-length:")
+                ),
+                0,
+            )
+            await reader.readexactly(length)
+            body = b'{"state": "ESTOP"}'
+            writer.write(b"HTTP/1.1 200 OK\r\ncontent-length: %d\r\n\r\n%s" % (len(body), body))
+            await writer.drain()
+
+    server = await asyncio.start_server(serve, "127.0.0.1", 0)
+    port = server.sockets[0].getsockname()[1]
+    stops_ms: list[float] = []
+    errors: list[str] = []
+    async with server:
+        await abuse._stopper(f"http://127.0.0.1:{port}", time.monotonic() + 0.2, stops_ms, errors)
+    assert errors == [] and len(stops_ms) == 1
+    (warm_conn, warm), *rest = seen
+    assert warm.startswith(b"GET /api/v1/health ")
+    assert [line.split(b" ")[1] for _, line in rest] == [b"/api/v1/stop", b"/api/v1/reset"]
+    # The warm-up's connection is not the one the timed STOP used.
+    assert all(conn != warm_conn for conn, _ in rest)
