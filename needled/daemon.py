@@ -86,7 +86,7 @@ class Daemon:
         self.journal = Journal(
             cfg.journal.path,
             on_failure=self._journal_failed,
-            writer_thread_init=realtime.control_thread,
+            thread_init=realtime.control_thread,
         )
         self.lag_probe = LoopLagProbe(cfg.daemon.loop_lag_probe_interval_ms)
         self.notifier = SystemdNotifier()

@@ -284,12 +284,12 @@ class Journal:
         self,
         path: Path,
         on_failure: Callable[[str], None] | None = None,
-        writer_thread_init: Callable[[], None] | None = None,
+        thread_init: Callable[[], None] | None = None,
     ) -> None:
-        """``writer_thread_init``: run first on the writer's thread (the daemon's joins its
-        control loop's real-time priority: see needled.realtime)."""
+        """``thread_init``: run first on the writer's thread and on the reader's (the
+        daemon's join its control loop's real-time priority: see needled.realtime)."""
         self.path = Path(path)
-        self._writer_thread_init = writer_thread_init
+        self._thread_init = thread_init
         self._store = JournalStore(self.path)
         self._reader = JournalStore(self.path)
         self._executor: ThreadPoolExecutor | None = None
@@ -307,11 +307,18 @@ class Journal:
 
     async def start(self) -> None:
         # The writer is on the STOP path (its record is acknowledged once durable): a control
-        # thread. The reader serves queries, at normal priority.
+        # thread. So is the reader, though it only serves queries: it builds their pages in
+        # Python, holding the GIL, and at normal priority the kernel could preempt it there
+        # for any other process, while the real-time loop thread waited for the GIL it held
+        # (priority inversion). Measured under `needled bench abuse`'s crowd (diag, loop
+        # iterations with over 4 ms of callbacks): 4.2-5.6 s of such callbacks in 15 s, the
+        # loop thread on the CPU for 2.5-2.8 s of them.
         self._executor = ThreadPoolExecutor(
-            max_workers=1, thread_name_prefix="journal", initializer=self._writer_thread_init
+            max_workers=1, thread_name_prefix="journal", initializer=self._thread_init
         )
-        self._read_executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="journal-read")
+        self._read_executor = ThreadPoolExecutor(
+            max_workers=1, thread_name_prefix="journal-read", initializer=self._thread_init
+        )
         try:
             await self._run(self._store.open)
             await self._read(self._reader.open_reader)

@@ -5,6 +5,7 @@ import signal
 import sqlite3
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -117,6 +118,23 @@ async def test_async_journal_round_trip(tmp_path: Path) -> None:
     await journal.stop()
     with pytest.raises(JournalError):
         await journal.append("command.move", {})
+
+
+@pytest.mark.asyncio
+async def test_thread_init_runs_on_the_writer_and_on_the_reader(tmp_path: Path) -> None:
+    # The daemon joins both to its real-time priority: a reader left at normal priority
+    # held the GIL while preempted, and the real-time loop thread waited for it.
+    started: list[str] = []
+    journal = Journal(
+        tmp_path / "j.sqlite3", thread_init=lambda: started.append(threading.current_thread().name)
+    )
+    await journal.start()
+    try:
+        await journal.append("command.move", {"i": 1})
+        assert [r.payload["i"] for r in await journal.query(kind="command")] == [1]
+    finally:
+        await journal.stop()
+    assert sorted(n.rsplit("_", 1)[0] for n in started) == ["journal", "journal-read"]
 
 
 def test_acknowledged_records_survive_sigkill(tmp_path: Path) -> None:

@@ -95,8 +95,10 @@ async def test_the_control_threads_run_real_time_and_nothing_else_inherits_it(
         vision = d.vision.pipeline._thread
         assert vision is not None and vision.native_id is not None
         writers = list(d.journal._executor._threads) if d.journal._executor else []
+        # The reader too: at normal priority it held the GIL while preempted (see journal.py).
+        writers += list(d.journal._read_executor._threads) if d.journal._read_executor else []
         kinematics = list(d.kinematics._pool._threads) if d.kinematics._pool else []
-        assert writers and kinematics
+        assert len(writers) == 2 and kinematics
         control = {"loop": threading.get_native_id(), "vision": vision.native_id}
         control |= {f"journal {t.name}": t.native_id for t in writers}
         control |= {f"kinematics {t.name}": t.native_id for t in kinematics}
