@@ -68,6 +68,8 @@ class StopBench:
         self._cmd_id = 0
         # Approvals refused for a stale camera and pressed again (see _approve).
         self.stale_camera_refusals = 0
+        # Every missed moment, (moment, why): what the state left for, and who ran late.
+        self.misses: list[tuple[str, str]] = []
 
     @property
     def sim(self) -> SimClient:
@@ -294,6 +296,7 @@ class StopBench:
                 return await self.trial(state, moment, interface), missed
             except MomentMissed as exc:
                 last = exc
+                self.misses.append((moment, str(exc)))
                 await _recover(self.d)
         return Trial(state.value, moment, interface, failure=f"{attempts} misses: {last}"), attempts
 

@@ -4,6 +4,8 @@ a calibration or positioning where the stop is to land (needled/bench/stop.py ru
 from __future__ import annotations
 
 import asyncio
+import itertools
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -11,11 +13,11 @@ import numpy as np
 
 from needled.daemon import Daemon
 from needled.motion.stack import MotionStack
+from needled.procedure.position import lost_step_tolerance
 
-# The middle motor (one motor, no coupled partner) slips this far for a correction: past
-# the lost-step tolerance, under the following-error limit.
+# The middle motor (one motor, no coupled partner) slips for a correction: past the
+# lost-step tolerance by at least half a step (slip_steps), under the following-error limit.
 SLIP_CHANNEL = 3
-SLIP_STEPS = 1
 # A positioning trial's move is this many steps on its longest channel (1 to 2.5 s at 8 Hz):
 # long enough for a moment inside it, short enough for many trials.
 MOVE_STEPS = (8, 20)
@@ -84,7 +86,7 @@ class Moment:
             assert sim is not None and sim.client is not None
             # A load beats the piston: steps lost that the MCU never knows of.
             task = asyncio.get_running_loop().create_task(
-                sim.client.request("slip", channel=SLIP_CHANNEL, steps=SLIP_STEPS)
+                sim.client.request("slip", channel=SLIP_CHANNEL, steps=slip_steps(self._d))
             )
             self._tasks.add(task)
             task.add_done_callback(self._tasks.discard)
@@ -102,3 +104,26 @@ class Moment:
                 self.reached.set()
                 return
             await asyncio.sleep(0.002)
+
+
+def slip_steps(d: Daemon) -> int:
+    """A slip the positioning check must see as lost steps: past its tolerance for
+    ``SLIP_CHANNEL`` by half a step or more, each slip the other way from the last.
+
+    Past it: on a robot that is not identified the tolerance is widened by the URDF's own
+    error (1.7-1.8 steps on the walk's robot), and a 1-step slip went uncorrected; the trial
+    ran again, its slips adding up (9 tries for 5 trials). Alternating: the STOP lands while
+    the slip is being corrected, so the robot stays slipped; always the same way, the walk's
+    slips carried the channel to its travel's end (a later calibration's move was refused
+    OUT_OF_RANGE, -49 -> -51). Alternating bounds that at one slip whatever the sign
+    convention between the simulator's rack and the counts."""
+    steps = d.service.controller.steps
+    pipeline = d.vision.pipeline if d.vision is not None else None
+    latest = pipeline.latest if pipeline is not None else None
+    reading = latest.reading(steps.channels[SLIP_CHANNEL].joint) if latest else None
+    sigma = reading.q_sigma if reading is not None and reading.valid else 0.0
+    size = math.ceil(lost_step_tolerance(d.cfg.procedure, steps, SLIP_CHANNEL, sigma) + 0.5)
+    return size if next(_SLIPS) % 2 == 0 else -size
+
+
+_SLIPS = itertools.count()  # slips made by this process's walks (their direction alternates)

@@ -31,6 +31,19 @@ from needled.procedure.settings import ProcedureConfig
 MODEL_SIGMAS = 2.5
 
 
+def lost_step_tolerance(
+    cfg: ProcedureConfig, steps: StepModel, channel: int, model_sigma: float
+) -> float:
+    """The deviation (steps) beyond which a channel has lost steps. Lost steps are told from
+    the camera's reading only beyond what the model's own error could explain: a robot whose
+    markers are known to 0.4 mm (not identified) reads a joint up to a step or two off, and
+    "correcting" that would move it off its target (``MODEL_SIGMAS`` of that error, else the
+    configured tolerance). ``model_sigma`` is the reading's, in the joint's units."""
+    spec = steps.channels[channel]
+    base = cfg.coupled_tolerance_steps if len(spec.motors) > 1 else cfg.lost_step_tolerance_steps
+    return max(base, MODEL_SIGMAS * model_sigma / spec.step)
+
+
 class PositioningError(Exception):
     """The robot could not be brought to the plan within tolerance."""
 
@@ -92,18 +105,6 @@ class Positioner:
         self._obs = observer
         self._cfg = cfg
 
-    def _tolerance(self, steps: StepModel, channel: int, model_sigma: float) -> float:
-        """Lost steps are told from the camera's reading only beyond what the model's own
-        error could explain: a robot whose markers are known to 0.4 mm (not identified)
-        reads a joint up to a step or two off, and "correcting" that would move it off
-        its target (2.5 sigma of that error, else the configured tolerance)."""
-        spec = steps.channels[channel]
-        cfg = self._cfg
-        base = (
-            cfg.coupled_tolerance_steps if len(spec.motors) > 1 else cfg.lost_step_tolerance_steps
-        )
-        return max(base, MODEL_SIGMAS * model_sigma / spec.step)
-
     def _verdicts(
         self, steps: StepModel, targets: dict[int, int], seen: dict[str, Averaged]
     ) -> dict[int, tuple[float, float, float]]:
@@ -117,7 +118,7 @@ class Positioner:
             reading = seen[spec.joint]
             out[c] = (
                 counts[c] - cam[c],
-                self._tolerance(steps, c, reading.model_sigma),
+                lost_step_tolerance(self._cfg, steps, c, reading.model_sigma),
                 reading.std_error / spec.step,
             )
         return out

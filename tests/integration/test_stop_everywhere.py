@@ -38,7 +38,9 @@ async def bench(tmp_path: Path, request: pytest.FixtureRequest) -> AsyncIterator
     # This walk tests STOP, on a robot that is not identified: its URDF-as-given model
     # reads the as-built middle joint up to ~3 steps off, and the correction moment's
     # 1-step slip on top tripped the 4-step following-error FAULT before the moment
-    # (4.011 steps, 3 tries in a row, once in a full suite). The monitor itself is tested
+    # (4.011 steps, 3 tries in a row, once in a full suite: the slips of missed tries added
+    # up, each within the widened tolerance; a slip is now past it, stop_moments.slip_steps,
+    # and the positioning walk checks no correction is missed). The monitor itself is tested
     # at the shipped limit in test_procedure_flow.py (a stalled motor mid-move) and its
     # threshold logic in tests/procedure/test_safety.py.
     # For the same reason they zero every joint at once (tests/conftest.py); the
@@ -143,6 +145,14 @@ async def test_stop_during_positioning_stops_every_motor_from_every_interface(
     trials = await _walk(bench, State.POSITIONING)
     bad = _judge(trials)
     assert not bad, "\n".join(bad)
+    # Every slip was seen as lost steps and corrected: a correction moment missed because
+    # the robot was declared POSITIONED is a loss the check let through (a 1-step slip on
+    # this robot: 9 tries for 5 trials). A miss for another cause (the state left for FAULT:
+    # a freshness watchdog on a loaded machine) is the trial's to run again.
+    let_through = [
+        why for moment, why in bench.misses if moment == "correction" and " for POSITIONED " in why
+    ]
+    assert let_through == [], let_through
     # No positioning task outlived its stop to act on the next plan: a plan reached (a trial
     # whose move ended before its moment, run again) is always the plan last approved.
     records = await bench.d.journal.query(kind="procedure.transition", limit=5000)
