@@ -311,8 +311,9 @@ class Journal:
         # Python, holding the GIL, and at normal priority the kernel could preempt it there
         # for any other process, while the real-time loop thread waited for the GIL it held
         # (priority inversion). Measured under `needled bench abuse`'s crowd (diag, loop
-        # iterations with over 4 ms of callbacks): 4.2-5.6 s of such callbacks in 15 s, the
-        # loop thread on the CPU for 2.5-2.8 s of them.
+        # iterations with over 4 ms of callbacks, 15 s): 3.4-5.6 s of such callbacks, the
+        # loop thread on the CPU for 2.4-2.8 s of them; with the reader here, 3.3-3.8 s and
+        # 2.9-3.2 s.
         self._executor = ThreadPoolExecutor(
             max_workers=1, thread_name_prefix="journal", initializer=self._thread_init
         )

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from needled.journal import Journal, JournalError, JournalStore
+from needled.journal import DEFAULT_QUERY_LIMIT, Journal, JournalError, JournalStore
 
 CHILD = r"""
 import sys
@@ -44,7 +44,7 @@ def test_the_json_page_is_the_page_of_records(tmp_path: Path) -> None:
         store.append(f"kind.k{k}", p, source='sö"urce')
     for kwargs in ({}, {"limit": 2}, {"after_id": 2, "limit": 2}, {"kind": "kind.k1"}):
         rows = store.query(**kwargs)
-        limit = kwargs.get("limit", 1000)
+        limit = kwargs.get("limit", DEFAULT_QUERY_LIMIT)
         expected = JournalPage(
             records=[JournalRecord(**r.as_dict()) for r in rows],
             next_after_id=rows[-1].id if len(rows) == limit else None,

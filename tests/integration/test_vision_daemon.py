@@ -94,13 +94,13 @@ async def test_the_control_threads_run_real_time_and_nothing_else_inherits_it(
         assert d.vision is not None and d.vision.pipeline is not None and d.sim is not None
         vision = d.vision.pipeline._thread
         assert vision is not None and vision.native_id is not None
-        writers = list(d.journal._executor._threads) if d.journal._executor else []
+        journal = list(d.journal._executor._threads) if d.journal._executor else []
         # The reader too: at normal priority it held the GIL while preempted (see journal.py).
-        writers += list(d.journal._read_executor._threads) if d.journal._read_executor else []
+        journal += list(d.journal._read_executor._threads) if d.journal._read_executor else []
         kinematics = list(d.kinematics._pool._threads) if d.kinematics._pool else []
-        assert len(writers) == 2 and kinematics
+        assert len(journal) == 2 and kinematics
         control = {"loop": threading.get_native_id(), "vision": vision.native_id}
-        control |= {f"journal {t.name}": t.native_id for t in writers}
+        control |= {f"journal {t.name}": t.native_id for t in journal}
         control |= {f"kinematics {t.name}": t.native_id for t in kinematics}
         rt = full_config.daemon.realtime_priority
         for name, tid in control.items():
