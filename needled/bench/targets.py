@@ -10,7 +10,9 @@ truth) to target; depth error = the depth the camera measured at that confirmati
 true depth below the skin along the real needle. The camera runs at 30 fps throughout and
 the event-loop lag is recorded for the whole run. Beside it, from the same plans: the tip
 error the plan would have with every joint rounded to its nearest step (no step-aware
-search), as the baseline.
+search), as the baseline; and the model's share of the error: the tip a needle without play,
+pushed the plan's push, would reach on the line the robot truly holds (the guide holes
+where the simulator has them against where the planning model puts them).
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ import numpy as np
 
 from needled.bench import asbuilt, simrun
 from needled.daemon import Daemon
+from needled.kinematics.model import BOTTOM_GUIDE, TOP_GUIDE
 from needled.motion.controller import MotionError
 from needled.procedure.errors import RequestError
 from needled.procedure.machine import State, WrongState
@@ -73,6 +76,7 @@ async def _one_target(d: Daemon, target: tuple[float, float, float]) -> dict[str
         reason = f"{state.value}: {d.service.machine.latched_reason or 'no latched cause'}"
         return {"target_mm": target, "reachable": True, "failed": True, "reason": reason}
     bound_mm = svc.guidance()["tip_error_bound_95_mm"]  # as the clinician is shown it
+    line = await _model_line(d, plan.step_plan.joints, target)
     await svc.insertion("start", "bench")
     await _until_depth_settles(d)
     await svc.insertion("complete", "bench")
@@ -98,10 +102,40 @@ async def _one_target(d: Daemon, target: tuple[float, float, float]) -> dict[str
         "check_frames": list(svc.last_position.check_frames),
         "positioning_s": positioning_s,
         "positioning_bound_s": bound_s,
+        **line,
     }
     await svc.insertion("retract", "bench")
     await svc.insertion("retracted", "bench")
     return result
+
+
+async def _model_line(
+    d: Daemon, joints: dict[str, float], target: tuple[float, float, float]
+) -> dict[str, Any]:
+    """The model's share of the tip error: the guide holes where the planning model puts
+    them against where the simulator truly has them (both robot frame, mm), and the tip a
+    needle with no play in either hole, pushed the plan's push, would reach. What is left of
+    the tip error is the needle's play and the hand's."""
+    if d.sim is None or d.sim.client is None:
+        return {}
+    model = d.service._kin.model
+    assert model is not None  # a plan was made
+    pts = model.needle_points_m(model.q_from_joints(joints))
+    top, bottom = (np.asarray(pts[f]) * 1e3 for f in (TOP_GUIDE, BOTTOM_GUIDE))
+    try:
+        truth = await d.sim.client.request("guides", planned_joints=joints)
+    except SimError as exc:
+        return {"model_line": f"simulator truth unreadable: {exc}"}
+    true_top, true_bottom = (np.asarray(truth[k]) for k in ("top_mm", "bottom_mm"))
+    axis = (bottom - top) / np.linalg.norm(bottom - top)
+    push_mm = float((np.asarray(target) - top) @ axis)
+    true_axis = (true_bottom - true_top) / np.linalg.norm(true_bottom - true_top)
+    tip = true_top + push_mm * true_axis
+    return {
+        "model_tip_error_mm": float(np.linalg.norm(tip - np.asarray(target))),
+        "top_guide_error_mm": [float(v) for v in true_top - top],
+        "bottom_guide_error_mm": [float(v) for v in true_bottom - bottom],
+    }
 
 
 async def _until_depth_settles(d: Daemon) -> None:
@@ -266,6 +300,11 @@ def _row(
         "naive_mean_tip_error_mm": _mean(naive),
         "planned_step_aware_mean_tip_error_mm": _mean(
             [o["planned_tip_error_mm"] for o in done_all]
+        ),
+        # The tip error a needle without play would have (the planning model's line against
+        # the true one, the plan's push): the model's share of mean_error_mm.
+        "model_line_mean_tip_error_mm": _mean(
+            [o["model_tip_error_mm"] for o in done_all if "model_tip_error_mm" in o]
         ),
     }
 

@@ -100,6 +100,23 @@ class BenchOps:
             "joints_si": joints,
         }
 
+    async def guides(self, req: dict[str, Any]) -> dict[str, Any]:
+        """Truth for benches: where the needle's guide holes truly are now (robot frame,
+        mm), the passive joints settled from ``planned_joints`` as a needle would settle
+        them: what the model's prediction of the line is scored against."""
+        planned = req.get("planned_joints", {})
+        if not isinstance(planned, dict):
+            raise SimError("guides: planned_joints must be an object of joint values")
+        try:
+            start = {str(k): float(v) for k, v in planned.items()}
+        except (TypeError, ValueError) as exc:
+            raise SimError(f"guides: planned_joints must be numbers: {exc}") from None
+        top_m, bottom_m, _ = self._w.line.settle(self._w.built_joints(), start)
+        return {
+            "top_mm": [float(v * 1e3) for v in top_m],
+            "bottom_mm": [float(v * 1e3) for v in bottom_m],
+        }
+
     async def depth_bias_at(self, req: dict[str, Any]) -> dict[str, Any]:
         """Truth for tests and benches: the depth unit's true fixed bias at ``pixels``
         ([[u, v], ...]) as ``bias_mm = bias_per_mm2 * z^2`` (zeros with no bias drawn)."""

@@ -135,6 +135,7 @@ class SimWorld:
                 "board": self._ops.board,
                 "markers_at_counts": self._ops.markers_at_counts,
                 "depth_bias_at": self._ops.depth_bias_at,
+                "guides": self._ops.guides,
                 "fault": self._fault,
                 "slip": self._slip,
                 "steps_after": self._steps_after,
@@ -231,7 +232,7 @@ class SimWorld:
                 self.camera.follow_active()
             await asyncio.sleep(TRUTH_PERIOD_S)
 
-    def _built_joints(self) -> dict[str, float]:
+    def built_joints(self) -> dict[str, float]:
         """The as-built robot's joints: each carriage's centre and each coupled one's skew."""
         return {
             **self.motors.joint_positions(),
@@ -248,7 +249,7 @@ class SimWorld:
             push = held.push_m(time.monotonic())
             hand = {TILT_TOP: tilt_rad, INSERTION_TOP: q0 + per_m * push}
             hand[NEEDLE_IN_GUIDES] = 1.0
-        return {**self._built_joints(), **hand}
+        return {**self.built_joints(), **hand}
 
     async def _keep_saved(self) -> None:
         while True:
@@ -411,7 +412,7 @@ class SimWorld:
             raise SimError(f"{req['op']} needs push_from_top_guide_m in (0, 1) m")
         if not isinstance(planned, dict):
             raise SimError("planned_joints must be an object of joint values")
-        robot = self._built_joints()
+        robot = self.built_joints()
         top_m, bottom_m, passive = self.line.settle(
             robot, {str(k): float(v) for k, v in planned.items()}
         )

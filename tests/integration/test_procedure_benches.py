@@ -37,6 +37,11 @@ def test_target_bench_prints_the_issue_figures(
     # this bounds gross failures (a wrong frame, a mirrored target: tens of mm).
     assert out["row"] == "nominal" and set(out["rows"]) == {"nominal"}
     assert 0.0 < out["mean_error_mm"] <= out["max_error_mm"] < 5.0
+    # The model's share: the tip a needle without play would reach on the line the robot
+    # truly holds. The rest is the needle's play in the holes and the hand's depth error
+    # (under a millimetre at these levers), so the two differ by less than that.
+    model_mm = out["rows"]["nominal"]["model_line_mean_tip_error_mm"]
+    assert 0.0 < model_mm < 5.0 and abs(out["mean_error_mm"] - model_mm) < 1.2
     # The guidance's stated bound is reported beside the truth (its coverage is a figure).
     assert 0.0 <= out["within_stated_bound_fraction"] <= 1.0
     assert out["rows"]["nominal"]["stated_bound_95_mm_mean"] > 0.0

@@ -70,6 +70,17 @@ async def test_the_simulator_reports_the_hands_push_and_answers_its_truth(
         assert abs(done["push_mm"] - PUSH_M * 1e3) < 0.6
         assert done["depth_mm"] == pytest.approx(done["push_mm"] - skin_mm, abs=1e-6)
         assert (await client.truth())["needle_tip_mm"] == done["tip_mm"]
+        # The guide holes' truth (benches score the model's line against it): the needle
+        # lies in them within their clearance (0.25 mm each), so its tip, ~140 mm from the
+        # top hole and ~60 mm past the bottom one, passes within a millimetre of their line.
+        guides = await client.request("guides", planned_joints={})
+        top, bottom = np.array(guides["top_mm"]), np.array(guides["bottom_mm"])
+        axis = (bottom - top) / np.linalg.norm(bottom - top)
+        along = np.array(done["tip_mm"]) - top
+        assert np.linalg.norm(along - (along @ axis) * axis) < 1.0
+        assert along @ axis == pytest.approx(done["push_mm"], abs=0.3)
+        with pytest.raises(SimError, match="planned_joints"):
+            await client.request("guides", planned_joints=[0.1])
         await client.request("withdraw_needle")
         await asyncio.sleep(0.3)
         assert (await client.truth())["needle_push_mm"] < done["push_mm"] - 2.0
