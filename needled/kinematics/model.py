@@ -14,6 +14,7 @@ answers without code changes.
 from __future__ import annotations
 
 import copy
+import math
 import xml.etree.ElementTree as ET
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -88,6 +89,9 @@ class RobotModel:
         # and how well each marker's place is known (mm, 1 sigma).
         self.marker_offsets_m: dict[str, np.ndarray] = {}
         self.marker_sigma_mm: dict[str, float] = {}
+        # How far the identified model put each marker from where the camera saw it in the
+        # identification's sweep (mm per axis): what a count-to-camera check must allow.
+        self.marker_residual_mm: dict[str, float] = {}
         # The actuated joints' identified origin rotations (rotation vectors, rad) and the
         # model as the URDF gives it (the closed form's design: it needs parallel axes).
         self.origin_rotations_rad: dict[str, np.ndarray] = {}
@@ -158,6 +162,13 @@ class RobotModel:
             n: float(np.sqrt(np.mean(np.square(m.std_mm))))
             for n, m in ident.markers.items()
             if n in self.markers
+        }
+        # The fit's RMS is of 3D distances: per axis, over sqrt(3).
+        residual = getattr(ident, "fit", {}).get("per_marker_rms_mm", {})
+        out.marker_residual_mm = {
+            n: float(v) / math.sqrt(3.0)
+            for n, v in residual.items()
+            if n in ident.markers and isinstance(v, int | float) and math.isfinite(v) and v >= 0
         }
         return out
 

@@ -33,8 +33,9 @@ class Averaged:
     spread: float  # standard deviation of the single frames kept
     frames: int  # frames averaged
     rejected: int = 0  # outlying frames left out
-    # How far the model itself may be off here (1 sigma, m or rad): a bias that averaging
-    # frames does not remove (the markers' places as the model knows them).
+    # How far the reading may be off the counts here (1 sigma, m or rad): a bias that
+    # averaging frames does not remove (the markers' places as the model knows them, after
+    # identification the fit's residual: ``JointReading.drift_sigma``).
     model_sigma: float = 0.0
 
 
@@ -85,7 +86,8 @@ class JointObserver:
                         if r is not None and r.measured:
                             if len(samples[j]) < frames:
                                 samples[j].append(r.q)
-                                sigmas[j].append(r.q_sigma)
+                                drift = r.drift_sigma
+                                sigmas[j].append(drift if math.isfinite(drift) else r.q_sigma)
                         else:
                             missing[j] += 1
                     taken = min(len(v) for v in samples.values())

@@ -111,11 +111,15 @@ class MarkerModel:
         urdf_text: str,
         specs: tuple[MarkerSpec, ...] | None = None,
         position_sigma_mm: Mapping[str, float] | None = None,
+        residual_sigma_mm: Mapping[str, float] | None = None,
     ) -> None:
         """``position_sigma_mm``: how well each marker's place is known (identification);
-        markers not named use the measurement config's default."""
+        markers not named use the measurement config's default. ``residual_sigma_mm``: how
+        far the identified model put each marker from where the camera saw it in the
+        identification's sweep (mm per axis; ``JointReading.drift_sigma``)."""
         self.model = model
         self.position_sigma_mm = dict(position_sigma_mm or {})
+        self.residual_sigma_mm = dict(residual_sigma_mm or {})
         self.urdf_text = urdf_text
         self._data = model.createData()
         if specs is None:
@@ -150,11 +154,14 @@ class MarkerModel:
             for name, m in sorted(robot.markers.items())
         )
         sigma = getattr(robot, "marker_sigma_mm", {})
-        return cls(robot.model, Path(robot.urdf_path).read_text(), specs, sigma)
+        residual = getattr(robot, "marker_residual_mm", {})
+        return cls(robot.model, Path(robot.urdf_path).read_text(), specs, sigma, residual)
 
     def copy(self) -> MarkerModel:
         """Same geometry, own scratch data (for another thread)."""
-        return MarkerModel(self.model, self.urdf_text, self.specs, self.position_sigma_mm)
+        return MarkerModel(
+            self.model, self.urdf_text, self.specs, self.position_sigma_mm, self.residual_sigma_mm
+        )
 
     @property
     def names(self) -> tuple[str, ...]:

@@ -209,6 +209,13 @@ class JointReading:
     # A marker it rests on was predicted this frame, not seen (hidden, or its disc cut):
     # good enough to show, not to judge a move by.
     coasted: bool = False
+    # 1 sigma (units of q) of the reading against the MCU's counts since calibration: the
+    # same as q_sigma but with each identified marker known to the fit's residual. The
+    # rest of its placement error (the prior's, along what the data cannot tell from a
+    # joint's zero) moves the reading as a zero would, and calibration's camera-measured
+    # zero took that up: it shifts where the robot is believed to be, not whether a count
+    # and the camera still agree. NaN where nothing is identified (q_sigma then).
+    drift_sigma: float = math.nan
 
     @property
     def measured(self) -> bool:
@@ -274,10 +281,19 @@ class JointSolver:
         self._model_var = {
             n: (sigma.get(n, cfg.marker_position_sigma_mm)) ** 2 for n in markers.names
         }
+        # The same, what a count-to-camera check must allow (``JointReading.drift_sigma``).
+        residual = markers.residual_sigma_mm
+        self._drift_var = {n: residual[n] ** 2 for n in markers.names if n in residual}
         self.reset()
 
     def _pair_model_var(self, a: str, b: str) -> float:
         return self._model_var[a] + self._model_var[b]
+
+    def _pair_drift_var(self, a: str, b: str) -> float:
+        """A marker the fit did not place (the base's, say) keeps its placement error."""
+        return self._drift_var.get(a, self._model_var[a]) + self._drift_var.get(
+            b, self._model_var[b]
+        )
 
     def reset(self) -> None:
         """Forget the learned scale (a new camera, a new placement)."""
@@ -325,6 +341,7 @@ class JointSolver:
             grid = self._grid[joint]
             cost = np.zeros_like(grid)
             used = []
+            drift_vars = []
             primary: tuple[float, float] | None = None
             for c in curves:
                 pa, pb = points.get(c.a), points.get(c.b)
@@ -332,6 +349,7 @@ class JointSolver:
                     continue
                 d, var = geometry(c.a, c.b)
                 var = var / k_scale**2 + 1e-12
+                drift_vars.append(var + self._pair_drift_var(c.a, c.b))
                 var += self._pair_model_var(c.a, c.b)
                 d /= k_scale
                 if self.cfg.scale_from_rigid_pairs and math.isfinite(self.scale_sigma):
@@ -352,8 +370,13 @@ class JointSolver:
                 den = c0 - 2 * c1 + c2
                 if den > 0:
                     q += 0.5 * (c0 - c2) / den * float(grid[1] - grid[0])
-            info = sum(float(np.interp(q, grid, c.slope)) ** 2 / var for c, var, _ in used)
+            slopes = [float(np.interp(q, grid, c.slope)) ** 2 for c, _, _ in used]
+            info = sum(s2 / var for s2, (_, var, _) in zip(slopes, used, strict=True))
             sigma = 1.0 / math.sqrt(info) if info > 0 else math.inf
+            drift = math.nan
+            if self._drift_var:
+                info_drift = sum(s2 / v for s2, v in zip(slopes, drift_vars, strict=True))
+                drift = 1.0 / math.sqrt(info_drift) if info_drift > 0 else math.inf
             lo, hi = self._range[joint]
             margin = self.cfg.range_margin_frac * (hi - lo)
             # Without a monotonic curve (the configured pair hidden, say) two values fit.
@@ -374,6 +397,7 @@ class JointSolver:
                 len(used),
                 valid,
                 any(c.a in coasting or c.b in coasting for c, _, _ in used),
+                drift,
             )
         return out
 

@@ -4,6 +4,7 @@ observe, refuses data that do not fit; the file is tied to its URDF and changes 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -177,6 +178,16 @@ def test_the_file_is_tied_to_its_urdf_and_changes_the_model(tmp_path: Path) -> N
     assert MarkerModel.from_robot_model(kin.model).position_sigma_mm["Joint_1_1"] == pytest.approx(
         np.sqrt((0.03**2 * 2 + 0.08**2) / 3)
     )
+    # No residuals in the file (one written before they were kept): none assumed.
+    assert MarkerModel.from_robot_model(kin.model).residual_sigma_mm == {}
+    # With the fit's residual RMS (3D), each marker's per axis: what a count-to-camera check
+    # allows on this robot (vision.measure's drift_sigma).
+    fitted = dataclasses.replace(
+        _ident(urdf_sha256(DEFAULT_URDF)), fit={"per_marker_rms_mm": {"Joint_1_1": 0.09}}
+    )
+    assert MarkerModel.from_robot_model(
+        RobotModel.load().identified(fitted)
+    ).residual_sigma_mm == pytest.approx({"Joint_1_1": 0.09 / np.sqrt(3.0)})
     # A missing file: not identified yet, the URDF as given.
     none = Kinematics(
         KinematicsConfig(

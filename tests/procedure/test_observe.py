@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import math
 
 import pytest
 
@@ -12,9 +13,11 @@ from needled.vision.measure import JointReading
 from needled.vision.pipeline import VISION_JOINTS, JointMeasurement
 
 
-def _frame(seq: int, capture_s: float, q_m: float | None) -> JointMeasurement:
+def _frame(
+    seq: int, capture_s: float, q_m: float | None, drift_m: float = math.nan
+) -> JointMeasurement:
     valid = q_m is not None
-    r = JointReading("Joint_3_1", q_m or 0.0, 1e-5, False, None, None, 2, valid)
+    r = JointReading("Joint_3_1", q_m or 0.0, 1e-5, False, None, None, 2, valid, False, drift_m)
     hidden = () if valid else ("Ref_2",)
     return JointMeasurement(seq, capture_s, 30.0, 2.0, (r,), ("Joint_3_1",), (), hidden)
 
@@ -118,3 +121,17 @@ async def test_a_sequential_reading_is_not_answered_until_its_minimum_is_kept() 
     got = (await task)["Joint_3_1"]
     assert shown == [(5, 1)]
     assert (got.frames, got.rejected) == (5, 1)
+
+
+@pytest.mark.asyncio
+async def test_the_model_sigma_is_the_drift_one_on_an_identified_robot() -> None:
+    # What a lost-step check allows (position.lost_step_tolerance): a reading's error
+    # against the counts, the fit's residual once identified, its own sigma before.
+    for drift_m, expected_m in ((2e-6, 2e-6), (math.nan, 1e-5)):
+        bus = EventBus()
+        now = asyncio.get_running_loop().time()
+        task = asyncio.create_task(JointObserver(bus).measure(["Joint_3_1"], 3, 2.0, 0.0))
+        for k in range(3):
+            await asyncio.sleep(0.005)
+            bus.publish(VISION_JOINTS, _frame(k, now + 1.0 + 0.001 * k, 4e-3, drift_m))
+        assert (await task)["Joint_3_1"].model_sigma == pytest.approx(expected_m)

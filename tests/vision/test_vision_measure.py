@@ -137,6 +137,28 @@ def test_uncertainty_tracks_the_actual_error(markers: MarkerModel) -> None:
     assert 0.7 < ratio < 1.3
 
 
+def test_an_identified_marker_drifts_by_the_fits_residual_not_its_placement_prior(
+    markers: MarkerModel,
+) -> None:
+    # Placement known to 0.4 mm (the prior, along what a joint's zero absorbs), the model's
+    # image to 0.05 mm (the fit's residual): a count-to-camera check allows the latter.
+    names = markers.names
+    ident = MarkerModel(
+        markers.model,
+        markers.urdf_text,
+        markers.specs,
+        dict.fromkeys(names, 0.4),
+        dict.fromkeys(names, 0.05),
+    )
+    pts = _points(markers, {"Joint_3_1": 0.01}, np.random.default_rng(9), 0.05)
+    r = JointSolver(ident, VisionConfig().pairs, MeasureConfig()).solve(pts)["Joint_3_1"]
+    assert math.isfinite(r.drift_sigma) and r.drift_sigma < 0.3 * r.q_sigma
+    # Not identified: no residual known, the reading's own sigma stands (NaN says so).
+    plain = JointSolver(markers, VisionConfig().pairs, MeasureConfig()).solve(pts)["Joint_3_1"]
+    assert math.isnan(plain.drift_sigma) and plain.q_sigma == pytest.approx(r.q_sigma)
+    assert ident.copy().residual_sigma_mm == ident.residual_sigma_mm
+
+
 def test_missing_reference_marker_makes_the_joint_invalid(markers: MarkerModel) -> None:
     solver = JointSolver(markers, VisionConfig().pairs, MeasureConfig(use_all_pairs=False))
     pts = _points(markers, {}, np.random.default_rng(8), 0.0)
