@@ -349,11 +349,12 @@ class JointSolver:
                     continue
                 d, var = geometry(c.a, c.b)
                 var = var / k_scale**2 + 1e-12
-                drift_vars.append(var + self._pair_drift_var(c.a, c.b))
-                var += self._pair_model_var(c.a, c.b)
                 d /= k_scale
                 if self.cfg.scale_from_rigid_pairs and math.isfinite(self.scale_sigma):
+                    # A scale error grows with the distance: it drifts with the joint too.
                     var += (d * self.scale_sigma) ** 2
+                drift_vars.append(var + self._pair_drift_var(c.a, c.b))
+                var += self._pair_model_var(c.a, c.b)
                 if (c.a, c.b) == (joint, self.pairs[joint]):
                     primary = (d, math.sqrt(var))
                 cost += (c.d_mm - d) ** 2 / var

@@ -152,7 +152,7 @@ def test_an_identified_marker_drifts_by_the_fits_residual_not_its_placement_prio
     )
     pts = _points(markers, {"Joint_3_1": 0.01}, np.random.default_rng(9), 0.05)
     r = JointSolver(ident, VisionConfig().pairs, MeasureConfig()).solve(pts)["Joint_3_1"]
-    assert math.isfinite(r.drift_sigma) and r.drift_sigma < 0.3 * r.q_sigma
+    assert math.isfinite(r.drift_sigma) and r.drift_sigma < 0.5 * r.q_sigma
     # Not identified: no residual known, the reading's own sigma stands (NaN says so).
     plain = JointSolver(markers, VisionConfig().pairs, MeasureConfig()).solve(pts)["Joint_3_1"]
     assert math.isnan(plain.drift_sigma) and plain.q_sigma == pytest.approx(r.q_sigma)
