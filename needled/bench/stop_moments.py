@@ -121,7 +121,8 @@ def slip_steps(d: Daemon) -> int:
     pipeline = d.vision.pipeline if d.vision is not None else None
     latest = pipeline.latest if pipeline is not None else None
     reading = latest.reading(steps.channels[SLIP_CHANNEL].joint) if latest else None
-    sigma = reading.q_sigma if reading is not None and reading.valid else 0.0
+    # What positioning's check takes as the reading's sigma (observe: check_sigma).
+    sigma = reading.check_sigma if reading is not None and reading.valid else 0.0
     size = math.ceil(lost_step_tolerance(d.cfg.procedure, steps, SLIP_CHANNEL, sigma) + 0.5)
     return size if next(_SLIPS) % 2 == 0 else -size
 

@@ -118,7 +118,7 @@ async def _model_line(
     the tip error is the needle's play and the hand's."""
     if d.sim is None or d.sim.client is None:
         return {}
-    model = d.service._kin.model
+    model = d.kinematics.model
     assert model is not None  # a plan was made
     pts = model.needle_points_m(model.q_from_joints(joints))
     top, bottom = (np.asarray(pts[f]) * 1e3 for f in (TOP_GUIDE, BOTTOM_GUIDE))

@@ -86,8 +86,7 @@ class JointObserver:
                         if r is not None and r.measured:
                             if len(samples[j]) < frames:
                                 samples[j].append(r.q)
-                                drift = r.drift_sigma
-                                sigmas[j].append(drift if math.isfinite(drift) else r.q_sigma)
+                                sigmas[j].append(r.check_sigma)
                         else:
                             missing[j] += 1
                     taken = min(len(v) for v in samples.values())

@@ -16,6 +16,18 @@ if TYPE_CHECKING:
     from needled.sim.world import SimWorld
 
 
+def planned_joints(req: dict[str, Any]) -> dict[str, float]:
+    """A request's ``planned_joints`` (joint name -> value, SI): where the hand's needle
+    settles from. Refused with the reason when it is not an object of numbers."""
+    planned = req.get("planned_joints", {})
+    if not isinstance(planned, dict):
+        raise SimError("planned_joints must be an object of joint values")
+    try:
+        return {str(k): float(v) for k, v in planned.items()}
+    except (TypeError, ValueError) as exc:
+        raise SimError(f"planned_joints must be numbers: {exc}") from None
+
+
 class BenchOps:
     def __init__(self, world: SimWorld) -> None:
         self._w = world
@@ -104,14 +116,7 @@ class BenchOps:
         """Truth for benches: where the needle's guide holes truly are now (robot frame,
         mm), the passive joints settled from ``planned_joints`` as a needle would settle
         them: what the model's prediction of the line is scored against."""
-        planned = req.get("planned_joints", {})
-        if not isinstance(planned, dict):
-            raise SimError("guides: planned_joints must be an object of joint values")
-        try:
-            start = {str(k): float(v) for k, v in planned.items()}
-        except (TypeError, ValueError) as exc:
-            raise SimError(f"guides: planned_joints must be numbers: {exc}") from None
-        top_m, bottom_m, _ = self._w.line.settle(self._w.built_joints(), start)
+        top_m, bottom_m, _ = self._w.line.settle(self._w.built_joints(), planned_joints(req))
         return {
             "top_mm": [float(v * 1e3) for v in top_m],
             "bottom_mm": [float(v * 1e3) for v in bottom_m],

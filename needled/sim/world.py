@@ -39,7 +39,7 @@ from needled.sim.asbuilt import (
     TrueNeedleLine,
     draw_as_built,
 )
-from needled.sim.bench_ops import BenchOps
+from needled.sim.bench_ops import BenchOps, planned_joints
 from needled.sim.camera import CameraSpec, SimCamera, TruthShare
 from needled.sim.control import ControlServer, SimError
 from needled.sim.mcu import SimMcu
@@ -407,15 +407,10 @@ class SimWorld:
         pushes it toward ``push_from_top_guide_m`` along the line the robot truly holds (its
         passive joints settled from the plan's) at the hand's speed."""
         push = req.get("push_from_top_guide_m")
-        planned = req.get("planned_joints", {})
         if not isinstance(push, int | float) or not 0.0 < push < 1.0:
             raise SimError(f"{req['op']} needs push_from_top_guide_m in (0, 1) m")
-        if not isinstance(planned, dict):
-            raise SimError("planned_joints must be an object of joint values")
         robot = self.built_joints()
-        top_m, bottom_m, passive = self.line.settle(
-            robot, {str(k): float(v) for k, v in planned.items()}
-        )
+        top_m, bottom_m, passive = self.line.settle(robot, planned_joints(req))
         try:
             held = self.needle.load(top_m, bottom_m, float(push), time.monotonic())
         except ValueError as exc:

@@ -222,6 +222,11 @@ class JointReading:
         """Valid and seen this frame: fit to judge where the robot is."""
         return self.valid and not self.coasted and math.isfinite(self.q)
 
+    @property
+    def check_sigma(self) -> float:
+        """The sigma a count-to-camera check allows: ``drift_sigma`` where identified."""
+        return self.drift_sigma if math.isfinite(self.drift_sigma) else self.q_sigma
+
 
 @dataclass(frozen=True)
 class _PairCurve:
@@ -353,7 +358,8 @@ class JointSolver:
                 if self.cfg.scale_from_rigid_pairs and math.isfinite(self.scale_sigma):
                     # A scale error grows with the distance: it drifts with the joint too.
                     var += (d * self.scale_sigma) ** 2
-                drift_vars.append(var + self._pair_drift_var(c.a, c.b))
+                if self._drift_var:  # identified: else no drift_sigma, nothing to keep
+                    drift_vars.append(var + self._pair_drift_var(c.a, c.b))
                 var += self._pair_model_var(c.a, c.b)
                 if (c.a, c.b) == (joint, self.pairs[joint]):
                     primary = (d, math.sqrt(var))
