@@ -34,7 +34,7 @@ from dataclasses import dataclass
 
 from needled.kinematics.steps import StepModel
 from needled.motion.controller import MotionController
-from needled.procedure.observe import Averaged, JointObserver
+from needled.procedure.observe import Averaged, JointObserver, MeasurementError
 from needled.procedure.settings import ProcedureConfig
 
 
@@ -274,6 +274,62 @@ class Calibrator:
                     "calibration stopped with the robot holding"
                 )
 
+    async def _unread(self, joints: list[str]) -> list[str]:
+        """The joints of ``joints`` the camera does not read here: all of them in one frame
+        first (at rest, so no settling: the usual answer costs a frame), then one by one."""
+        timeout_s = self._cfg.find_marker_timeout_s
+        try:
+            await self._obs.measure(joints, 1, timeout_s, settle_s=0.0)
+            return []
+        except MeasurementError:
+            if len(joints) == 1:
+                return list(joints)
+        out = []
+        for j in joints:
+            try:
+                await self._obs.measure([j], 1, timeout_s, settle_s=0.0)
+            except MeasurementError:
+                out.append(j)
+        return out
+
+    async def _bring_into_view(self) -> None:
+        """Start where the camera reads every joint. A STOP or a fault may leave the robot
+        where something hides a marker; every reading would time out there. Each unread
+        joint is stepped towards count 0 (where it powered up, or its zero), then as far the
+        other way, one step further out each try; a joint read stays where it was found. A camera
+        that reads no joint at all is covered or looks elsewhere: nothing is moved then."""
+        cfg = self._cfg
+        unread = await self._unread(list(self._channel))
+        if not unread:
+            return
+        if len(unread) == len(self._channel) or cfg.find_marker_tries == 0:
+            raise CalibrationError(
+                f"the camera does not read {', '.join(unread)} here (a marker hidden, or the "
+                "camera covered or looking elsewhere); nothing moved"
+            )
+        self._stage(f"looking for {', '.join(unread)}: the camera does not read it here")
+        start = self._counts()
+        moved: set[int] = set()
+        reach = 0
+        for k in range(1, cfg.find_marker_tries + 1):
+            reach = (k + 1) // 2 * cfg.find_marker_step_steps
+            targets = {}
+            for j in unread:
+                c = self._channel[j]
+                # Count 0: where it powered up, or the joint's zero once calibrated.
+                towards = -1 if start[c] > 0 else 1
+                targets[c] = start[c] + (towards if k % 2 else -towards) * reach
+            await self._move(targets)
+            moved |= set(targets)
+            unread = await self._unread(unread)
+            if not unread:
+                return
+        await self._move({c: start[c] for c in moved if self._counts()[c] != start[c]})
+        raise CalibrationError(
+            f"the camera did not read {', '.join(unread)} here nor up to {reach} steps either "
+            "way (a marker hidden); calibration stopped with the robot back where it began"
+        )
+
     async def _square(self) -> None:
         """Drive every coupled pair into its nearer end stop and back (see the module's
         docstring). Where the stop is comes from the camera's reading of the joint against
@@ -305,6 +361,7 @@ class Calibrator:
 
     async def run(self, clock_s: float) -> CalibrationResult:
         """Zero every group in order; ``clock_s`` is the loop time at the start."""
+        await self._bring_into_view()
         start = self._counts()
         self._square_travel = {}
         await self._square()

@@ -67,6 +67,14 @@ class ProcedureConfig(Section):
     # stops there on its own, so the pair starts square (motors that powered up apart skew
     # their carriage, which the camera reads as up to ~1 mm on the joint). 0 = never.
     square_overdrive_steps: int = Field(default=6, ge=0, le=30)
+    # Calibration begins where the camera reads every joint: a joint it cannot read there
+    # (something over its marker, say after a STOP) is stepped this many steps towards
+    # count 0 (where it powered up, or its zero) and then the other way, one more such step out
+    # each try, up to find_marker_tries tries, each read for at most find_marker_timeout_s.
+    # 0 tries = calibration fails there, as before.
+    find_marker_step_steps: int = Field(default=16, ge=1, le=100)
+    find_marker_tries: int = Field(default=4, ge=0, le=20)
+    find_marker_timeout_s: float = Field(default=1.5, gt=0.0, le=30.0)
     # Positioning: a channel this far (steps) from where the camera says it is has lost
     # steps; it is corrected up to max_corrections times, then the move FAULTs.
     lost_step_tolerance_steps: float = Field(default=0.5, gt=0.0, le=5.0)

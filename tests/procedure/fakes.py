@@ -6,7 +6,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 
 from needled.kinematics.steps import StepModel
-from needled.procedure.observe import Averaged
+from needled.procedure.observe import Averaged, MeasurementError
 
 
 class FakeRobot:
@@ -19,6 +19,9 @@ class FakeRobot:
         self.counts = dict.fromkeys(steps.channels, 0)
         self.true = {c: float(true_steps.get(c, 0.0)) for c in steps.channels}
         self.camera: Callable[[str, float], float] = lambda joint, seen: seen
+        # Whether the camera cannot read a joint at its true position (a hidden marker):
+        # a reading that asks for it times out.
+        self.hidden: Callable[[str, float], bool] = lambda joint, true_steps: False
         self.moves: list[dict[int, int]] = []
         self.declared: list[dict[int, int]] = []
         self.released = 0  # calls of release_limits (before squaring a coupled pair)
@@ -62,11 +65,19 @@ class FakeRobot:
         *,
         answered: Callable[[dict[str, Averaged]], bool] | None = None,
         min_frames: int | None = None,
+        settle_s: float = 0.1,
     ) -> dict[str, Averaged]:
         """The camera's mean over ``frames`` frames, or a sequential reading's: from
         ``min_frames`` on, one frame at a time until ``answered`` (the standard error
         falling as ``frame_sigma_steps`` / sqrt(frames); the mean is the truth)."""
         self.log.append(("measure", tuple(joints), frames))
+        unread = [
+            s.joint
+            for s in self.steps.channels.values()
+            if s.joint in joints and self.hidden(s.joint, self.true[s.channel])
+        ]
+        if unread:
+            raise MeasurementError(f"camera did not measure {', '.join(unread)}")
         n = frames if answered is None else min(min_frames or frames, frames)
         while True:
             out = {}

@@ -154,6 +154,58 @@ async def test_a_fine_zero_reading_ends_once_it_is_precise_enough(
     assert (cfg.zero_precision_steps, cfg.fine_min_frames) == (0.05, 5)
     await Calibrator(robot, robot, robot.steps, cfg, frozenset({"Joint_0"})).run(0.0)  # type: ignore[arg-type]
     asked = [e[2] for e in robot.log if e[0] == "measure"]
-    assert asked[0] == cfg.coarse_frames and robot.taken[0] == cfg.coarse_frames
-    fine = [n for a, n in zip(asked, robot.taken, strict=True) if a == cfg.fine_frames]
+    # The first: one frame that every joint is in view.
+    assert asked[0] == robot.taken[0] == 1
+    asked, taken = asked[1:], robot.taken[1:]
+    assert asked[0] == cfg.coarse_frames and taken[0] == cfg.coarse_frames
+    fine = [n for a, n in zip(asked, taken, strict=True) if a == cfg.fine_frames]
     assert fine and set(fine) == {fine_taken}
+
+
+@pytest.mark.asyncio
+async def test_a_joint_hidden_where_calibration_begins_is_stepped_into_view(
+    steps: StepModel,
+) -> None:
+    # A cable across Joint_1_1's disc from 8 to 30 steps above its zero; the robot holds
+    # at 12 (a STOP there), count -2 since power-up. Towards count 0 (+16: 28 above zero)
+    # is still under it; 16 the other way (-4) is clear: calibration goes on from there.
+    robot = FakeRobot(steps, {1: 12.0, 3: -4.0})
+    robot.counts[1] = -2
+    robot.hidden = lambda j, s: j == "Joint_1_1" and 8.0 <= s <= 30.0
+    stages: list[str] = []
+    cfg = ProcedureConfig()
+    calib = Calibrator(robot, robot, robot.steps, cfg, frozenset({"Joint_0"}), stages.append)  # type: ignore[arg-type]
+    result = await calib.run(0.0)
+    step = cfg.find_marker_step_steps
+    assert robot.moves[:2] == [{1: -2 + step}, {1: -2 - step}]  # only the hidden joint
+    assert stages[0] == "looking for Joint_1_1: the camera does not read it here"
+    assert math.isclose(result.zeros["Joint_1_1"].zero_steps, -14.0, abs_tol=1e-6)
+    assert math.isclose(result.zeros["Joint_3_1"].zero_steps, 4.0, abs_tol=1e-6)
+    assert len(robot.declared) == 1
+
+
+@pytest.mark.asyncio
+async def test_a_marker_hidden_everywhere_it_looks_stops_calibration_where_it_began(
+    steps: StepModel,
+) -> None:
+    robot = FakeRobot(steps, {1: 1.0})
+    robot.hidden = lambda j, s: j == "Joint_3_1"
+    cfg = ProcedureConfig()
+    with pytest.raises(CalibrationError, match="did not read Joint_3_1 here nor up to 32 steps"):
+        await _calibrator(robot).run(0.0)
+    # Out 16 and 32 each way (towards count 0 first: +, as the count is 0), then back.
+    reach = [m[3] for m in robot.moves]
+    step = cfg.find_marker_step_steps
+    assert reach == [step, -step, 2 * step, -2 * step, 0]
+    assert all(set(m) == {3} for m in robot.moves)  # nothing else moved
+    assert robot.declared == []
+
+
+@pytest.mark.asyncio
+async def test_a_camera_that_reads_no_joint_moves_nothing(steps: StepModel) -> None:
+    # Covered, or looking elsewhere: stepping the robot about would find nothing.
+    robot = FakeRobot(steps, {1: 1.0})
+    robot.hidden = lambda j, s: True
+    with pytest.raises(CalibrationError, match="nothing moved"):
+        await _calibrator(robot).run(0.0)
+    assert robot.moves == [] and robot.declared == []
