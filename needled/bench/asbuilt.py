@@ -7,6 +7,7 @@ identification) and as "nominal" (the URDF and the camera's own report)."""
 from __future__ import annotations
 
 import asyncio
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -96,6 +97,20 @@ async def identify(d: Daemon, timeout_s: float = 600.0) -> dict[str, Any]:
         why = runner.error or d.service.machine.latched_reason or "no cause recorded"
         raise RuntimeError(f"identification ended in {state.value}: {why}")
     return dict(runner.last)
+
+
+async def learn_as_a_user(seed: int, folder: Path, failures: list[str]) -> bool:
+    """Learn robot ``seed`` before a bench's "ours" row, as a service engineer would: an
+    attempt that fails (a fault of the VM's, say: a loop stalled past its limit) is recorded
+    with its cause and made once more. Whether the robot was learned."""
+    for attempt in (1, 2):
+        try:
+            await learn(seed, folder)
+            return True
+        except Exception as exc:  # a robot that could not be learned: a result
+            failures.append(f"seed {seed}, attempt {attempt}: {exc!r}")
+            print(f"seed {seed}: learning failed, attempt {attempt}: {exc}", file=sys.stderr)
+    return False
 
 
 async def learn(seed: int, folder: Path) -> LearnedRobot:

@@ -110,6 +110,7 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
     runs: dict[str, list[dict[str, Any]]] = {r: [] for r in rows}
     failures: dict[str, list[str]] = {r: [] for r in rows}
     faults: list[str] = []
+    learn_failures: list[str] = []
     lag = simrun.LagRecorder()
     cpu = simrun.CpuMeter()
     with simrun.temp_dir() as tmp, simrun.BusyLoad(args.busy):
@@ -117,9 +118,13 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
             seed = args.seed + i
             nominal, ours = asbuilt.configs(seed, Path(tmp))
             for row in rows:
+                learned = row != "ours" or await asbuilt.learn_as_a_user(
+                    seed, Path(tmp), learn_failures
+                )
+                if not learned:
+                    failures[row].append(f"seed {seed}: not learned (learn_failures)")
+                    continue
                 try:
-                    if row == "ours":
-                        await asbuilt.learn(seed, Path(tmp))
                     cfg = ours if row == "ours" else nominal
                     runs[row].append(await _run(cfg, seed, lag, cpu, faults))
                 except Exception as exc:  # a failed calibration is a result, not a crash
@@ -130,13 +135,19 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
     figures = {row: {"model": asbuilt.ROWS[row], **_row(runs[row], failures[row])} for row in rows}
     main_row = figures[rows[-1]]
     if not main_row.get("runs"):
-        return {"runs": 0, "failures": main_row["failures"], "rows": figures}
+        return {
+            "runs": 0,
+            "failures": main_row["failures"],
+            "rows": figures,
+            "learn_failures": learn_failures,
+        }
     return {
         **main_row,
         "row": rows[-1],
         "rows": figures,
         "error_model": error_model,
         "faults": faults,
+        "learn_failures": learn_failures,
         "busy_loops": args.busy,
         "loop_lag_p99_ms": round(simrun.pct(lag.samples_ms, 99), 2),
         "loop_lag_max_ms": round(max(lag.samples_ms, default=float("nan")), 2),

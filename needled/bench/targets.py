@@ -340,10 +340,7 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
                 cfg = nominal
                 if row == "ours":
                     cfg = ours
-                    try:
-                        await asbuilt.learn(seed, Path(tmp))
-                    except Exception as exc:  # a robot that could not be learned: a result
-                        learn_failures.append(f"seed {seed}: {exc!r}")
+                    if not await asbuilt.learn_as_a_user(seed, Path(tmp), learn_failures):
                         continue
                 rep = await _repetition(
                     cfg, seed, targets, lag, calibration_failures, cpu, faults, clock_gaps_ms
