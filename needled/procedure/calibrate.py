@@ -324,7 +324,8 @@ class Calibrator:
             unread = await self._unread(unread)
             if not unread:
                 return
-        await self._move({c: start[c] for c in moved if self._counts()[c] != start[c]})
+        # Every channel moved is off where it began: the last try left it out by ``reach``.
+        await self._move({c: start[c] for c in moved})
         raise CalibrationError(
             f"the camera did not read {', '.join(unread)} here nor up to {reach} steps either "
             "way (a marker hidden); calibration stopped with the robot back where it began"
