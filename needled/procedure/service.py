@@ -162,6 +162,14 @@ class ProcedureService:
         # must still say where the procedure was (a needle in stays in on restart).
         self._on_trip(reason)
         controller = self._motion.controller
+        if controller is not None and controller.link.session == 0:
+            # Stopped before the MCU first answered (a stop right after the start): this
+            # run sent it no motion, so there is no STOP to deliver and no move of ours to
+            # wait out; its own watchdog keeps it still while no host feeds it. Whether it
+            # is still is not known: say so, not that a STOP failed.
+            await self.tasks.end()
+            log.warning("MCU never connected in this run: no STOP sent", extra={"reason": reason})
+            return False
         await self._halt(reason)
         await self.tasks.end()
         still = controller is None or await controller.wait_still(still_timeout_s)

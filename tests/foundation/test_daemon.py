@@ -347,3 +347,31 @@ async def test_the_daemon_hands_the_gil_over_at_its_interval_and_restores_python
     finally:
         await d.stop()
     assert sys.getswitchinterval() == before_s
+
+
+@pytest.mark.asyncio
+async def test_a_stop_before_the_mcu_ever_answers_sends_no_stop_and_says_so(
+    test_config: config.Config, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Stopped before its MCU first answered (seen in CI: a stop right after the start, on a
+    slow machine): no STOP is tried and none is reported lost; the journal says the MCU was
+    not seen still, and the warning says why."""
+    import logging
+
+    motion = test_config.motion.model_copy(update={"port": str(tmp_path / "no-such-tty")})
+    cfg = test_config.model_copy(
+        update={"sim": test_config.sim.model_copy(update={"enabled": False}), "motion": motion}
+    )
+    d = Daemon(cfg)
+    await d.start()
+    assert d.motion.stack is not None and d.motion.stack.link.session == 0
+    with caplog.at_level(logging.WARNING):
+        await d.stop()
+    errors = [(r.name, r.getMessage()) for r in caplog.records if r.levelno >= logging.ERROR]
+    assert not errors, errors
+    assert any("never connected" in r.getMessage() for r in caplog.records)
+    store = JournalStore(cfg.journal.path)
+    store.open()
+    halted = [r.payload for r in store.iter_all() if r.kind == "daemon.halted"]
+    store.close()
+    assert halted == [{"mcu_still": False}]
