@@ -339,7 +339,8 @@ async def test_stopping_with_an_event_stream_open_is_clean(
     finally:
         await d.stop()
     errors = [r for r in caplog.records if r.levelno >= logging.ERROR or r.exc_info]
-    assert not errors, [(r.name, r.getMessage()) for r in errors]
+    # With the reason each carries in its extra: a log line alone did not say why (CI, stop 31).
+    assert not errors, [(r.name, r.getMessage(), getattr(r, "reason", None)) for r in errors]
     assert stopped_s < 2.5, stopped_s
 
 
