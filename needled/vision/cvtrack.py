@@ -12,7 +12,7 @@ from needled.vision.detect import ColourBands, MarkerClass, detect_all
 from needled.vision.frame import Frame
 from needled.vision.measure import marker_depth_mm
 from needled.vision.settings import DetectConfig, MeasureConfig, TrackConfig
-from needled.vision.track import Observation
+from needled.vision.track import FalseBlobs, Observation
 
 _CV_FACTORIES: dict[str, str] = {
     "kcf": "TrackerKCF_create",
@@ -60,8 +60,22 @@ class CvTracker:
         self._since_detect = 0
         self.failures = 0  # tracker-reported failures (each forces a re-detection)
         self.redetections = 0
+        self.rejected = 0  # dropped as held on the wrong disc (vision/wrongblob.py)
+        self._false = FalseBlobs(tcfg.false_blob_hold_s)
+        self._last: dict[str, tuple[float, float]] = {}
 
     def reset(self) -> None:
+        self._trackers.clear()
+        self._false.clear()
+
+    def reject(self, name: str, now_s: float) -> None:
+        """The geometry refuses what ``name``'s tracker holds: re-detect every marker at the
+        next frame (the thesis's policy on a failure), not taking that blob again."""
+        if name not in self._trackers:
+            return
+        self.rejected += 1
+        u, v = self._last[name]
+        self._false.add(u, v, 2.0 * self._radius[name], now_s)
         self._trackers.clear()
 
     def _detect(self, frame: Frame) -> dict[str, Observation]:
@@ -69,7 +83,9 @@ class CvTracker:
         self._trackers.clear()
         self._since_detect = 0
         out = {}
-        for name, det in detect_all(frame, self.markers, self.bands, self.dcfg, self.mcfg).items():
+        held = self._false.active(frame.capture_s)
+        found = detect_all(frame, self.markers, self.bands, self.dcfg, self.mcfg, exclude_px=held)
+        for name, det in found.items():
             # A square box around the detected disc, box_scale x its diameter.
             s = self.box_scale * 2.0 * det.major_px
             box = (det.u_px + 0.5 - s / 2, det.v_px + 0.5 - s / 2, s, s)
@@ -77,6 +93,7 @@ class CvTracker:
             t.init(frame.colour_bgr, box)  # type: ignore[attr-defined]
             self._trackers[name] = t
             self._radius[name] = det.major_px
+            self._last[name] = (det.u_px, det.v_px)
             out[name] = Observation(
                 name,
                 det.u_px,
@@ -104,6 +121,7 @@ class CvTracker:
             x, y, w, h = box
             # Box centre in pixel-centre coordinates (pixel i spans i-0.5 .. i+0.5).
             u, v = x + w / 2.0 - 0.5, y + h / 2.0 - 0.5
+            self._last[name] = (u, v)
             dz = marker_depth_mm(frame, u, v, self._radius[name], self.mcfg)
             z, zs = dz if dz is not None else (None, None)
             out[name] = Observation(name, u, v, 1.0, self._radius[name], z, zs, "ok")

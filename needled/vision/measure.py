@@ -377,6 +377,8 @@ class JointSolver:
                 den = c0 - 2 * c1 + c2
                 if den > 0:
                     q += 0.5 * (c0 - c2) / den * float(grid[1] - grid[0])
+            else:
+                q = _beyond_the_edge(q, k, used)
             slopes = [float(np.interp(q, grid, c.slope)) ** 2 for c, _, _ in used]
             info = sum(s2 / var for s2, (_, var, _) in zip(slopes, used, strict=True))
             sigma = 1.0 / math.sqrt(info) if info > 0 else math.inf
@@ -440,6 +442,25 @@ def _pair_geometry(points: Mapping[str, MarkerPoint]) -> _Geometry:
         return d, var
 
     return geometry
+
+
+def _beyond_the_edge(q_edge: float, k: int, used: list[tuple[_PairCurve, float, float]]) -> float:
+    """Where distances that fit best at an end of the table put the joint: one Gauss-Newton
+    step out from that end. The table spans the joint's travel, so its best fit there is
+    also what distances of a joint far past its end give (a disc of the marker's colour
+    taken for it, 215 mm from its pair where 126 mm is the most, was read at the limit,
+    seen in bench targets); the range check must see how far past the end they put it."""
+    num = den = 0.0
+    for c, var, d in used:
+        slope = float(c.slope[k])
+        num += slope * (d - float(c.d_mm[k])) / var
+        den += slope * slope / var
+    if den <= 0.0:
+        return q_edge
+    step = num / den
+    # Only outwards: inwards the table's own samples fit worse, or the minimum were there.
+    outwards = step < 0.0 if k == 0 else step > 0.0
+    return q_edge + step if outwards else q_edge
 
 
 def _fits(residual_mm: float, var_mm2: float, floor_mm: float) -> bool:

@@ -31,6 +31,7 @@ from needled.vision.measure import JointReading, JointSolver, points_from_observ
 from needled.vision.settings import VisionConfig
 from needled.vision.track import Observation
 from needled.vision.trackers import make_tracker
+from needled.vision.wrongblob import WrongBlobWatch
 
 log = logging.getLogger("needled.vision")
 
@@ -161,6 +162,9 @@ class VisionPipeline:
         )
         aruco = ArucoDetector(cfg.aruco) if cfg.marker_type == "aruco" else None
         solver = JointSolver(markers, cfg.pairs, cfg.measure)
+        wrong = WrongBlobWatch(
+            {j: solver.pairs_for(j) for j in solver.pairs}, cfg.track.wrong_blob_frames
+        )
         last_seq: int | None = None
         dropped = errors = frames = 0
         lat: deque[float] = deque(maxlen=64)
@@ -210,6 +214,9 @@ class VisionPipeline:
                 points = points_from_observations(obs, frame.intrinsics, radius)
                 coasting = frozenset(n for n, o in obs.items() if o.status != "ok")
                 readings = solver.solve(points, coasting)
+                if aruco is None:  # an ArUco marker carries its id: it cannot be misnamed
+                    for name in wrong.update(readings.values(), obs):
+                        tracker.reject(name, frame.capture_s)
             except Exception:  # one bad frame must not stop the camera: count it
                 errors += 1
                 log.exception("vision frame failed", extra={"seq": frame.seq})

@@ -155,6 +155,11 @@ class TrackConfig(Section):
     # A blob judged cut this many frames in a row is taken as it is and its shape learned
     # again: a disc seen at a new angle must not coast for ever.
     occlusion_max_frames: int = Field(default=20, ge=1, le=10_000)
+    # A marker whose every joint reading the geometry refuses this many frames in a row,
+    # the others seen and agreeing, is held on the wrong disc: its track is dropped, and
+    # the blob it held is not taken again for false_blob_hold_s (vision/wrongblob.py).
+    wrong_blob_frames: int = Field(default=15, ge=1, le=10_000)
+    false_blob_hold_s: float = Field(default=5.0, ge=0.0, le=3600.0)
 
 
 class MeasureConfig(Section):

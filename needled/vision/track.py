@@ -45,6 +45,26 @@ class Observation:
     status: str
 
 
+class FalseBlobs:
+    """Where tracks were dropped as held on the wrong disc (vision/wrongblob.py): a search
+    takes no blob there for ``hold_s``, or a static disc would be found again at once."""
+
+    def __init__(self, hold_s: float) -> None:
+        self.hold_s = hold_s
+        self._blobs: list[tuple[float, float, float, float]] = []  # u, v, radius px, until s
+
+    def add(self, u_px: float, v_px: float, radius_px: float, now_s: float) -> None:
+        self._blobs.append((u_px, v_px, radius_px, now_s + self.hold_s))
+
+    def active(self, now_s: float) -> list[tuple[float, float, float]]:
+        """(u, v, radius px) of the blobs still held at ``now_s``."""
+        self._blobs = [b for b in self._blobs if b[3] > now_s]
+        return [(u, v, r) for u, v, r, _ in self._blobs]
+
+    def clear(self) -> None:
+        self._blobs.clear()
+
+
 class _Kalman1D2:
     """Constant-velocity Kalman filter on one coordinate (state: value, rate).
 
@@ -183,11 +203,23 @@ class RoiKalmanTracker:
         self.tracks: dict[str, _Track] = {}
         self.failures = 0  # markers lost (needed a whole-frame search)
         self.redetections = 0
+        self.rejected = 0  # tracks dropped as held on the wrong disc (vision/wrongblob.py)
         self._since_search = 0
+        self._false = FalseBlobs(tcfg.false_blob_hold_s)
 
     def reset(self) -> None:
         self.tracks.clear()
+        self._false.clear()
         self._since_search = 0
+
+    def reject(self, name: str, now_s: float) -> None:
+        """The geometry refuses what ``name``'s track holds: drop it, and take no blob
+        there for ``false_blob_hold_s`` (a static disc would be found again at once)."""
+        tr = self.tracks.pop(name, None)
+        if tr is None:
+            return
+        self.rejected += 1
+        self._false.add(tr.ku.value, tr.kv.value, 2.0 * tr.radius_px, now_s)
 
     def _start(self, det: Detection, cls: MarkerClass, t_s: float) -> _Track:
         r = self.tcfg.kalman_measurement_px
@@ -212,6 +244,7 @@ class RoiKalmanTracker:
     def _whole_frame(self, frame: Frame, names: set[str]) -> None:
         self.redetections += 1
         tracked = [(t.ku.value, t.kv.value, 2.0 * t.radius_px) for t in self.tracks.values()]
+        tracked += self._false.active(frame.capture_s)
         wanted = [m for m in self.markers if m.name in names]
         found = detect_all(frame, wanted, self.bands, self.dcfg, self.mcfg, exclude_px=tracked)
         for name, det in found.items():
@@ -228,8 +261,12 @@ class RoiKalmanTracker:
             out = {t.cls.name: self._observation(t, "ok") for t in found}
             stepped = [t for n, t in self.tracks.items() if n not in missing]
             claimed = [(t.ku.value, t.kv.value, t.radius_px) for t in found]
+            claimed += self._false.active(frame.capture_s)
             return {**out, **self._step_all(frame, stepped, claimed)}
-        return self._step_all(frame, list(self.tracks.values()), [])
+        # Nor may a coasting track's growing ROI take a blob a track was dropped from.
+        return self._step_all(
+            frame, list(self.tracks.values()), self._false.active(frame.capture_s)
+        )
 
     def _step_all(
         self, frame: Frame, tracks: list[_Track], claimed: list[tuple[float, float, float]]

@@ -187,6 +187,30 @@ def test_a_marker_read_at_its_neighbours_place_makes_the_joint_invalid(
     assert solver.solve(swapped)["Joint_1_2"].valid  # joints without that marker unaffected
 
 
+def test_distances_past_the_end_of_a_joint_s_travel_are_read_past_it(
+    markers: MarkerModel,
+) -> None:
+    # Seen in bench targets (robot 2001): the hub's tracker took a disc of its colour 215 mm
+    # from the Joint_3_1 marker (126.5 mm at most), that marker coasted (its point's
+    # covariance grown, so every residual fitted), and the reading was Joint_4_1 at its
+    # lower limit, valid: a push 40 mm deep read as -27 mm.
+    solver = JointSolver(markers, VisionConfig().pairs, MeasureConfig())
+    lo, _ = markers.joint_range("Joint_4_1")
+    rng = np.random.default_rng(11)
+    near = solver.solve(_points(markers, {"Joint_4_1": lo - 0.002}, rng, 0.0))["Joint_4_1"]
+    assert near.valid and near.q == pytest.approx(lo - 0.002, abs=2e-4)
+    pts = _points(markers, {"Joint_4_1": lo}, rng, 0.0)
+    hub, ref = pts["Joint_4_1"].p_mm, pts["Joint_3_1"].p_mm
+    far = ref + (hub - ref) * 215.0 / float(np.linalg.norm(hub - ref))
+    wrong = {
+        **pts,
+        "Joint_4_1": MarkerPoint("Joint_4_1", far, pts["Joint_4_1"].cov_mm2),
+        "Joint_3_1": MarkerPoint("Joint_3_1", ref, np.eye(3) * 40.0**2),  # coasting long
+    }
+    r = solver.solve(wrong)["Joint_4_1"]
+    assert not r.valid and r.q < lo - 0.05
+
+
 def test_pair_without_a_marker_is_refused(markers: MarkerModel) -> None:
     with pytest.raises(ValueError, match="marker"):
         JointSolver(markers, {"Joint_0": "Ref_9"}, MeasureConfig())
