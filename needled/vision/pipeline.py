@@ -216,6 +216,12 @@ class VisionPipeline:
                 readings = solver.solve(points, coasting)
                 if aruco is None:  # an ArUco marker carries its id: it cannot be misnamed
                     for name in wrong.update(readings.values(), obs):
+                        o = obs[name]
+                        # Once per wrong_blob_frames at most: a disc there worth a look.
+                        log.warning(
+                            "marker track dropped: the geometry refuses what it holds",
+                            extra={"marker": name, "u_px": round(o.u_px), "v_px": round(o.v_px)},
+                        )
                         tracker.reject(name, frame.capture_s)
             except Exception:  # one bad frame must not stop the camera: count it
                 errors += 1
