@@ -23,13 +23,6 @@ from needled.vision.pipeline import VISION_JOINTS, JointMeasurement
 MAX_AGE_S = 0.5
 #: The median spans this many seconds of frames (about 9 at 30 fps).
 WINDOW_S = 0.3
-#: A frame's reading less sure than this (1 sigma, m) is not a depth. The hub's own reads
-#: to about 1 mm (0.8-1.4 mm over its travel, both discs seen); while its reference disc
-#: coasts, the reading's sigma grows with that prediction's, and so does what the solver's
-#: consistency check lets through: a disc of the hub's colour 90 mm off was read as the hub
-#: behind a coasting reference (bench targets, robot 2001). Three times the seen sigma
-#: still lets a short coast through, as the hand's push tilting the holder causes.
-MAX_SIGMA_M = 0.003
 
 
 @dataclass(frozen=True)
@@ -52,8 +45,6 @@ class LiveDepth:
         self.frames = 0
         self.configured = False
         self._recent: deque[tuple[float, float, float]] = deque(maxlen=64)
-        # When (capture, monotonic s) a reading was last left out for its sigma.
-        self.uncertain_s = -math.inf
 
     async def follow(self) -> None:
         sub = self._bus.subscribe(VISION_JOINTS.name, maxsize=8)
@@ -70,15 +61,7 @@ class LiveDepth:
         # Joint_3_1 marker, may be a prediction: the robot is at rest while the hand pushes,
         # and that disc coasts a moment whenever the needle going in tilts its holder.
         if r.valid and math.isfinite(r.q) and self.joint not in m.markers_hidden:
-            if r.q_sigma > MAX_SIGMA_M:
-                self.uncertain_s = m.capture_s
-                return
             self._recent.append((m.capture_s, r.q, r.q_sigma))
-
-    def uncertain(self, now_s: float | None = None) -> bool:
-        """Whether the hub was seen in the last ``MAX_AGE_S`` but too unsure to be a depth."""
-        now = time.monotonic() if now_s is None else now_s
-        return now - self.uncertain_s <= MAX_AGE_S
 
     def latest(self, now_s: float | None = None) -> DepthReading | None:
         """The median of the readings over the last ``WINDOW_S`` before the newest; None

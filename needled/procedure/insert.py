@@ -163,8 +163,6 @@ class Insertion:
             return {**none, "depth_measure": "no needle-hub marker on this robot"}
         reading = self.depth.latest()
         if reading is None:
-            if self.depth.uncertain():
-                return {**none, "depth_measure": "needle-hub reading too uncertain"}
             return {**none, "depth_measure": "needle-hub marker not seen"}
         push_mm = self._geo.top_to_tip_m({**sp.joints, self.depth.joint: reading.q_m}) * 1000.0
         skin_mm = self._geo.top_to_tip_m(sp.joints) * 1000.0 - sp.insertion_depth_mm

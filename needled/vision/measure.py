@@ -216,6 +216,10 @@ class JointReading:
     # zero took that up: it shifts where the robot is believed to be, not whether a count
     # and the camera still agree. NaN where nothing is identified (q_sigma then).
     drift_sigma: float = math.nan
+    # The largest of its pairs' |measured - model distance| at q, or at the end of the
+    # joint's travel where q is past it (mm): a few tenths where the model fits, tens of
+    # mm where a disc was taken for another. NaN: no pair seen.
+    residual_mm: float = math.nan
 
     @property
     def measured(self) -> bool:
@@ -390,11 +394,20 @@ class JointSolver:
             margin = self.cfg.range_margin_frac * (hi - lo)
             # Without a monotonic curve (the configured pair hidden, say) two values fit.
             unique = any(c.monotonic for c, _, _ in used)
+            # Against the model within the travel (its margin included): a distance past
+            # it shows as the residual it leaves there, not as none (one pair alone fits
+            # exactly wherever it puts q).
+            q_in = min(max(q, lo - margin), hi + margin)
+            residuals = [d - _model_distance_mm(c, grid, q_in) for c, _, d in used]
+            floor = self.cfg.max_pair_residual_mm
             valid = (
                 (lo - margin <= q <= hi + margin)
                 and math.isfinite(sigma)
                 and unique
-                and self._consistent(q, grid, used)
+                # Every pair's measured distance agrees with the model's at q.
+                and all(
+                    _fits(r, var, floor) for r, (_, var, _) in zip(residuals, used, strict=True)
+                )
             )
             out[joint] = JointReading(
                 joint,
@@ -407,15 +420,9 @@ class JointSolver:
                 valid,
                 any(c.a in coasting or c.b in coasting for c, _, _ in used),
                 drift,
+                max(abs(r) for r in residuals),
             )
         return out
-
-    def _consistent(
-        self, q: float, grid: NDArray[np.float64], used: list[tuple[_PairCurve, float, float]]
-    ) -> bool:
-        """Every pair's measured distance agrees with the model's at ``q``."""
-        floor = self.cfg.max_pair_residual_mm
-        return all(_fits(d - float(np.interp(q, grid, c.d_mm)), var, floor) for c, var, d in used)
 
 
 _Geometry = Callable[[str, str], tuple[float, float]]
@@ -442,6 +449,16 @@ def _pair_geometry(points: Mapping[str, MarkerPoint]) -> _Geometry:
         return d, var
 
     return geometry
+
+
+def _model_distance_mm(c: _PairCurve, grid: NDArray[np.float64], q: float) -> float:
+    """The pair's model distance at ``q``; past the table's ends, along its end slope (as
+    :func:`_beyond_the_edge` put q there)."""
+    if q < grid[0]:
+        return float(c.d_mm[0] + c.slope[0] * (q - grid[0]))
+    if q > grid[-1]:
+        return float(c.d_mm[-1] + c.slope[-1] * (q - grid[-1]))
+    return float(np.interp(q, grid, c.d_mm))
 
 
 def _beyond_the_edge(q_edge: float, k: int, used: list[tuple[_PairCurve, float, float]]) -> float:

@@ -163,7 +163,9 @@ class VisionPipeline:
         aruco = ArucoDetector(cfg.aruco) if cfg.marker_type == "aruco" else None
         solver = JointSolver(markers, cfg.pairs, cfg.measure)
         wrong = WrongBlobWatch(
-            {j: solver.pairs_for(j) for j in solver.pairs}, cfg.track.wrong_blob_frames
+            {j: solver.pairs_for(j) for j in solver.pairs},
+            cfg.track.wrong_blob_frames,
+            cfg.track.wrong_blob_residual_mm,
         )
         last_seq: int | None = None
         dropped = errors = frames = 0

@@ -155,10 +155,12 @@ class TrackConfig(Section):
     # A blob judged cut this many frames in a row is taken as it is and its shape learned
     # again: a disc seen at a new angle must not coast for ever.
     occlusion_max_frames: int = Field(default=20, ge=1, le=10_000)
-    # A marker whose every joint reading the geometry refuses this many frames in a row,
-    # the others seen and agreeing, is held on the wrong disc: its track is dropped, and
-    # the blob it held is not taken again for false_blob_hold_s (vision/wrongblob.py).
+    # A marker whose joint reading the geometry refuses this many frames in a row, a pair
+    # off by wrong_blob_residual_mm or more, the others seen and agreeing, is held on the
+    # wrong disc: its track is dropped, and the blob it held is not taken again for
+    # false_blob_hold_s (vision/wrongblob.py).
     wrong_blob_frames: int = Field(default=15, ge=1, le=10_000)
+    wrong_blob_residual_mm: float = Field(default=10.0, gt=0.0, le=1000.0)
     false_blob_hold_s: float = Field(default=5.0, ge=0.0, le=3600.0)
 
 

@@ -7,7 +7,7 @@ import math
 import pytest
 
 from needled.events import EventBus
-from needled.procedure.depth import MAX_AGE_S, MAX_SIGMA_M, LiveDepth
+from needled.procedure.depth import MAX_AGE_S, LiveDepth
 from needled.vision.measure import JointReading
 from needled.vision.pipeline import JointMeasurement
 
@@ -15,18 +15,14 @@ HUB = "Joint_4_1"
 
 
 def _frame(
-    t_s: float,
-    q_m: float | None,
-    with_hub: bool = True,
-    hidden: tuple[str, ...] = (),
-    sigma_m: float = 6e-4,
+    t_s: float, q_m: float | None, with_hub: bool = True, hidden: tuple[str, ...] = ()
 ) -> JointMeasurement:
     readings = [JointReading("Joint_0", 0.1, 1e-4, True, 100.0, 0.1, 1, True)]
     if with_hub:
         valid = q_m is not None
         q = q_m if q_m is not None else math.nan
         coasted = "Joint_3_1" in hidden or HUB in hidden
-        readings.append(JointReading(HUB, q, sigma_m, False, 60.0, 0.6, 1, valid, coasted))
+        readings.append(JointReading(HUB, q, 6e-4, False, 60.0, 0.6, 1, valid, coasted))
     return JointMeasurement(0, t_s, 30.0, 5.0, tuple(readings), (), (), hidden)
 
 
@@ -56,16 +52,3 @@ def test_a_predicted_reference_with_the_hub_seen_is_a_reading() -> None:
     depth.take(_frame(10.0, 0.02, hidden=("Joint_3_1",)))
     got = depth.latest(10.0)
     assert got is not None and got.q_m == pytest.approx(0.02)
-
-
-def test_a_reading_too_unsure_to_guide_a_push_is_no_depth_and_says_so() -> None:
-    # A coasting reference disc grows the reading's sigma, and with it what the solver's
-    # consistency check lets through (a wrong disc 90 mm off, bench targets robot 2001).
-    depth = LiveDepth(EventBus(), HUB)
-    depth.take(_frame(10.0, 0.02))
-    depth.take(_frame(10.6, -0.02, hidden=("Joint_3_1",), sigma_m=2 * MAX_SIGMA_M))
-    assert depth.latest(10.6) is None  # the good one is stale, the unsure one not taken
-    assert depth.uncertain(10.6) and not depth.uncertain(10.6 + MAX_AGE_S + 0.01)
-    depth.take(_frame(10.7, 0.021, hidden=("Joint_3_1",), sigma_m=0.5 * MAX_SIGMA_M))
-    got = depth.latest(10.7)
-    assert got is not None and got.q_m == pytest.approx(0.021)

@@ -209,6 +209,9 @@ def test_distances_past_the_end_of_a_joint_s_travel_are_read_past_it(
     }
     r = solver.solve(wrong)["Joint_4_1"]
     assert not r.valid and r.q < lo - 0.05
+    # What vision/wrongblob.py tells a wrong disc by: tens of mm (88.5 past the end, less
+    # the 6 mm margin), not a model's tenths.
+    assert r.residual_mm > 80.0 and near.residual_mm < 0.01
 
 
 def test_pair_without_a_marker_is_refused(markers: MarkerModel) -> None:

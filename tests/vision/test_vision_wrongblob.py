@@ -11,8 +11,8 @@ from needled.vision.wrongblob import WrongBlobWatch
 PAIRS = {"Joint_3_1": [("Joint_3_1", "Ref_2")], "Joint_4_1": [("Joint_4_1", "Joint_3_1")]}
 
 
-def _reading(joint: str, valid: bool) -> JointReading:
-    return JointReading(joint, 0.0, 1e-4, False, 50.0, 0.1, 1, valid)
+def _reading(joint: str, valid: bool, residual_mm: float = 89.0) -> JointReading:
+    return JointReading(joint, 0.0, 1e-4, False, 50.0, 0.1, 1, valid, residual_mm=residual_mm)
 
 
 def _obs(*coasting: str) -> dict[str, Observation]:
@@ -24,24 +24,31 @@ def _obs(*coasting: str) -> dict[str, Observation]:
 
 
 def test_the_marker_no_accepted_reading_vouches_for_is_dropped_after_its_frames() -> None:
-    watch = WrongBlobWatch(PAIRS, frames=3)
+    watch = WrongBlobWatch(PAIRS, frames=3, residual_mm=10.0)
     frame = [_reading("Joint_3_1", True), _reading("Joint_4_1", False)]
     assert watch.update(frame, _obs()) == []
     assert watch.update(frame, _obs()) == []
     assert watch.update(frame, _obs()) == ["Joint_4_1"]  # the hub: Joint_3_1 is vouched for
-    assert watch.update(frame, _obs()) == []  # counted afresh
+    assert watch.update(frame, _obs()) == []  # counted afresh: 1
+    # Its reference coasting (at rest it often does) while its own reading stays valid.
+    assert watch.update(frame, _obs("Joint_3_1")) == []
+    assert watch.update(frame, _obs("Joint_3_1")) == ["Joint_4_1"]
 
 
-def test_no_verdict_where_a_marker_is_predicted_or_two_are_unvouched_or_it_recovers() -> None:
-    watch = WrongBlobWatch(PAIRS, frames=2)
+def test_no_verdict_where_it_is_predicted_unvouched_near_the_model_or_recovers() -> None:
+    watch = WrongBlobWatch(PAIRS, frames=2, residual_mm=10.0)
     refused = [_reading("Joint_3_1", True), _reading("Joint_4_1", False)]
     both_refused = [_reading("Joint_3_1", False), _reading("Joint_4_1", False)]
-    # The reference predicted this frame: the refusal may be the prediction's.
-    assert watch.update(refused, _obs("Joint_3_1")) == []
-    assert watch.update(refused, _obs("Joint_3_1")) == []
+    # The suspect itself predicted this frame: its track holds no disc to leave alone.
+    assert watch.update(refused, _obs("Joint_4_1")) == []
+    assert watch.update(refused, _obs("Joint_4_1")) == []
     # Nobody vouches for Joint_3_1 either: which disc is wrong is not known.
     assert watch.update(both_refused, _obs()) == []
     assert watch.update(both_refused, _obs()) == []
+    # Refused by a model error's few millimetres (identification must see those markers).
+    small = [_reading("Joint_3_1", True), _reading("Joint_4_1", False, residual_mm=2.0)]
+    assert watch.update(small, _obs()) == []
+    assert watch.update(small, _obs()) == []
     # One refused frame, then accepted: the count starts again.
     assert watch.update(refused, _obs()) == []
     assert watch.update([_reading("Joint_3_1", True), _reading("Joint_4_1", True)], _obs()) == []
