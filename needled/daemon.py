@@ -30,6 +30,7 @@ from needled.igtl.brp import Brp
 from needled.igtl.procedure_robot import ProcedureRobot
 from needled.igtl.server import IgtlServer
 from needled.journal import Journal
+from needled.kinematics.geometry import ROLES
 from needled.kinematics.service import Kinematics
 from needled.lagprobe import LoopLagProbe
 from needled.metrics import MetricsRegistry, Sample
@@ -126,6 +127,7 @@ class Daemon:
             self.lag_probe,
             camera=self.vision is not None,
             hand=SimHand(self._sim_client) if self.sim is not None else None,
+            hub_partner=cfg.vision.pairs.get(ROLES["ins_top"]) if cfg.vision.enabled else None,
         )
         if self.vision is not None:
             self.service.identification = IdentificationRunner(

@@ -103,6 +103,7 @@ class IdentificationRunner:
         if not svc.controller.calibrated:
             raise RequestError("the robot is not calibrated: calibrate before identifying")
         await svc.machine.fire("identify", f"requested by {actor}", actor)
+        svc.stands_at(None)  # the sweep moves every joint
         self.error = None
         await svc.tasks.spawn(TASK, self._run(svc.tasks.ticket()))
 

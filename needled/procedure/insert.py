@@ -162,6 +162,8 @@ class Insertion:
         if not self.depth.configured:
             return {**none, "depth_measure": "no needle-hub marker on this robot"}
         reading = self.depth.latest()
+        if reading is None and self.depth.refuted():
+            return {**none, "depth_measure": "needle-hub disc not where the robot puts it"}
         if reading is None:
             return {**none, "depth_measure": "needle-hub marker not seen"}
         push_mm = self._geo.top_to_tip_m({**sp.joints, self.depth.joint: reading.q_m}) * 1000.0

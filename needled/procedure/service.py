@@ -36,6 +36,7 @@ from needled.procedure.electrode_sets import ElectrodeSets
 from needled.procedure.electrodes import InPatient
 from needled.procedure.errors import RequestError
 from needled.procedure.frames import ScannerRegistration, as_point, tilt_from_vertical_deg
+from needled.procedure.hubcheck import HubWitness
 from needled.procedure.identify import IdentificationRunner
 from needled.procedure.insert import Insertion, NeedleGeometry, SimulatedHand
 from needled.procedure.machine import NEEDLE_FREED, NEEDLE_IN, ProcedureMachine, State
@@ -84,9 +85,11 @@ class ProcedureService:
         lag_probe: LoopLagProbe,
         camera: bool = False,
         hand: SimulatedHand | None = None,
+        hub_partner: str | None = None,
     ) -> None:
         """``camera``: a camera is configured; its measurements arrive on the bus
-        (``vision.joints``), as everything else the procedure follows does."""
+        (``vision.joints``), as everything else the procedure follows does. ``hub_partner``:
+        the marker the camera reads the needle-hub's push against (``[vision.pairs]``)."""
         self.cfg = cfg
         self.machine = machine
         self._kin = kinematics
@@ -109,7 +112,11 @@ class ProcedureService:
         )
         # The hand's push, measured live where a needle-hub marker is (the top chain's
         # insertion joint, read by the camera like any other).
-        self.depth = LiveDepth(bus, ROLES["ins_top"]) if camera else None
+        hub = ROLES["ins_top"]
+        witness = HubWitness(
+            lambda: kinematics.model, hub, hub_partner, cfg.hub_witness_tolerance_mm
+        )
+        self.depth = LiveDepth(bus, hub, witness) if camera else None
         self.insert = Insertion(
             machine,
             journal,
@@ -237,6 +244,7 @@ class ProcedureService:
         """The shutdown path's step 2, synchronous: latch the controller; every running
         task's result is stale from here, even one that outlives its cancellation."""
         self.tasks.invalidate()
+        self.stands_at(None)  # a STOP or fault may have come mid-move
         controller = self._motion.controller
         if controller is not None:
             controller.latch_halt(cause)
@@ -312,6 +320,7 @@ class ProcedureService:
         self._require_motion_ready()
         await self.machine.fire("calibrate", f"requested by {actor}", actor)
         self.plan = None
+        self.stands_at(None)
         self.calibration_error = None
         await self.tasks.spawn("procedure.calibration", self._calibrate(self.tasks.ticket()))
 
@@ -461,6 +470,7 @@ class ProcedureService:
             raise RequestError(f"plan {plan_id} refused: {route.clash.describe()}")
         await self.machine.fire("approve", f"plan {plan_id} approved by {actor}", actor)
         self.last_position = None
+        self.stands_at(None)
         await self.tasks.spawn(
             "procedure.positioning", self._position(plan, route.legs, self.tasks.ticket())
         )
@@ -489,7 +499,14 @@ class ProcedureService:
             "positioning.result", {"plan_id": plan.plan_id, **result.as_dict()}
         )
         self.in_patient.departing = None  # the guides have drawn away from it
+        self.stands_at(plan.step_plan.joints)
         await self.tasks.fire_if_current(ticket, "positioning_done", f"plan {plan.plan_id} reached")
+
+    def stands_at(self, joints: dict[str, float] | None) -> None:
+        """Where the robot stands still for the hand's push (the plan just reached), for
+        the needle-hub's witnesses; None from any move or trip on."""
+        if self.depth is not None:
+            self.depth.pose = dict(joints) if joints is not None else None
 
     async def plan_picture(self, plan_id: str) -> dict[str, Any]:
         """What the clinician checks before approving, drawn: the needle line (top guide to

@@ -37,6 +37,9 @@ class ProcedureConfig(Section):
     # radial play in each guide hole, the hand's depth error and the model's error at the
     # tip per axis (mm), for the 95 % bound shown with the guidance.
     guide_clearance_mm: float = Field(default=0.25, ge=0.0, le=5.0)
+    # A needle-hub reading is refuted where more of the other markers seen put the hub
+    # farther than this from where its disc is than put it within (mm; hubcheck.py).
+    hub_witness_tolerance_mm: float = Field(default=10.0, gt=0.0, le=1000.0)
     hand_depth_sigma_mm: float = Field(default=0.2, ge=0.0, le=10.0)
     model_tip_sigma_mm: float = Field(default=0.8, ge=0.0, le=10.0)
     # The same while the robot is not identified (the URDF as given), per axis (mm).

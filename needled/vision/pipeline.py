@@ -13,6 +13,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import queue
 import statistics
 import threading
 import time
@@ -22,7 +23,7 @@ from dataclasses import dataclass
 import cv2
 
 from needled import realtime
-from needled.events import EventBus, Topic
+from needled.events import EventBus, Subscription, Topic
 from needled.vision.camera import Camera
 from needled.vision.detect import ArucoDetector, ColourBands, MarkerClass
 from needled.vision.frame import Frame, Intrinsics
@@ -74,6 +75,9 @@ class VisionStatus:
 
 VISION_JOINTS: Topic[JointMeasurement] = Topic("vision.joints", JointMeasurement)
 VISION_STATUS: Topic[VisionStatus] = Topic("vision.status", VisionStatus)
+#: A marker's name: what its track holds is not that marker (the procedure's judgement,
+#: needled/procedure/hubcheck.py); the tracker lets it go as vision/wrongblob.py's would.
+VISION_REJECT: Topic[str] = Topic("vision.reject", str)
 
 
 class VisionPipeline:
@@ -100,16 +104,34 @@ class VisionPipeline:
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._loop: asyncio.AbstractEventLoop | None = None
+        # Markers the procedure says are held on the wrong disc (VISION_REJECT), for the
+        # vision thread's tracker.
+        self._rejects: queue.SimpleQueue[str] = queue.SimpleQueue()
+        self._follow: asyncio.Task[None] | None = None
 
     async def start(self) -> None:
         if self._thread is not None:
             return
         self._loop = asyncio.get_running_loop()
         self._stop.clear()
+        sub = self.bus.subscribe(VISION_REJECT.name, maxsize=16)
+        self._follow = asyncio.create_task(self._follow_rejects(sub), name="vision.rejects")
         self._thread = threading.Thread(target=self._run, name="needled-vision", daemon=True)
         self._thread.start()
 
+    async def _follow_rejects(self, sub: Subscription) -> None:
+        try:
+            async for event in sub:
+                self._rejects.put(event.payload)
+        finally:
+            sub.close()
+
     async def stop(self) -> None:
+        follow, self._follow = self._follow, None
+        if follow is not None:
+            follow.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await follow
         thread, self._thread = self._thread, None
         if thread is None:
             return
@@ -217,8 +239,13 @@ class VisionPipeline:
                 coasting = frozenset(n for n, o in obs.items() if o.status != "ok")
                 readings = solver.solve(points, coasting)
                 if aruco is None:  # an ArUco marker carries its id: it cannot be misnamed
-                    for name in wrong.update(readings.values(), obs):
-                        o = obs[name]
+                    told = []
+                    while not self._rejects.empty():
+                        told.append(self._rejects.get())
+                    for name in [*wrong.update(readings.values(), obs), *told]:
+                        o = obs.get(name)
+                        if o is None:
+                            continue
                         # Once per wrong_blob_frames at most: a disc there worth a look.
                         log.warning(
                             "marker track dropped: the geometry refuses what it holds",

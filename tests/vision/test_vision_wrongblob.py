@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
+
+import pytest
 
 from needled.vision.measure import JointReading
 from needled.vision.track import Observation, RoiKalmanTracker
@@ -68,3 +71,113 @@ def test_a_dropped_blob_is_not_taken_again_until_its_hold_ends(
     assert all("Ref_2" not in seen for seen in held)  # searched for, that blob left out
     back = tracker.update(r.render(0.6, lambda t: {}, 18))["Ref_2"]
     assert math.hypot(back.u_px - first.u_px, back.v_px - first.v_px) < 0.5
+
+
+def _hub_box(frame, bands, vcfg, markers) -> tuple[int, int, int, int]:
+    from needled.vision.detect import detect_colour
+
+    spec = next(s for s in markers.specs if s.name == "Joint_4_1")
+    (det,) = detect_colour(frame, bands.classify_rgba(spec.rgba), bands, vcfg.detect, vcfg.measure)
+    x, y, w, h = det.bbox
+    return x - 3, y - 3, w + 6, h + 6
+
+
+def _frames_with_a_false_hub(r, bands, vcfg, markers, push_m: float, shift_px: int):
+    """90 frames at rest, the needle pushed ``push_m``: from frame 10 a copy of the hub's
+    disc (its pixels and depth: a cap on a box) ``shift_px`` to the left of it, and the hub
+    itself hidden (a finger over it) in frames 10-29."""
+    from needled.sim.needle import NEEDLE_IN_GUIDES
+
+    q = {"Joint_1_1": 0.005, "Joint_4_1": push_m, NEEDLE_IN_GUIDES: 1.0}
+    frames = []
+    for k in range(90):
+        f = r.render(k / 30.0, lambda t: q, k)
+        if k == 0:
+            x, y, w, h = _hub_box(f, bands, vcfg, markers)
+            hub_bgr = f.colour_bgr[y : y + h, x : x + w].copy()
+            hub_depth = f.depth[y : y + h, x : x + w].copy()
+            cx = x - shift_px
+            assert cx >= 0
+        colour, depth = f.colour_bgr.copy(), f.depth.copy()
+        if k >= 10:
+            colour[y : y + h, cx : cx + w] = hub_bgr
+            depth[y : y + h, cx : cx + w] = hub_depth
+        if 10 <= k < 30:
+            colour[y : y + h, x : x + w] = (90, 90, 90)
+        frames.append(dataclasses.replace(f, colour_bgr=colour, depth=depth))
+    return frames
+
+
+async def _run_pipeline(frames, markers, vcfg, on_reading=None):
+    import asyncio
+
+    from needled.events import EventBus
+    from needled.vision.camera import Camera
+    from needled.vision.pipeline import VISION_JOINTS, VisionPipeline
+    from needled.vision.settings import CameraConfig
+    from tests.vision.test_vision_pipeline import ListSource
+
+    bus = EventBus()
+    sub = bus.subscribe(VISION_JOINTS.name, maxsize=200)
+    pipe = VisionPipeline(vcfg, Camera(lambda: ListSource(frames), CameraConfig()), markers, bus)
+    await pipe.start()
+    got = []
+    try:
+        async with asyncio.timeout(60):
+            for _ in frames:
+                m = (await sub.get()).payload
+                got.append(m)
+                if on_reading is not None:
+                    on_reading(bus, m.reading("Joint_4_1"))
+    finally:
+        await pipe.stop()
+    return [m.reading("Joint_4_1") for m in got]
+
+
+@pytest.mark.asyncio
+async def test_the_camera_drops_a_disc_its_geometry_refutes_and_finds_the_hub_again(
+    renderer_factory, markers, bands, vcfg, caplog: pytest.LogCaptureFixture
+) -> None:
+    """As in bench targets (robot 2001): the hub hidden a moment, a disc of its colour and
+    size taken for it, farther from the Joint_3_1 disc than any push puts the hub. No
+    reading of the push is valid there, the track is dropped, the hub read again."""
+    import logging
+
+    push_m = 0.03
+    frames = _frames_with_a_false_hub(
+        renderer_factory(seed=34, occlusion_probability=0.0), bands, vcfg, markers, push_m, 420
+    )
+    with caplog.at_level(logging.WARNING, logger="needled.vision"):
+        readings = await _run_pipeline(frames, markers, vcfg)
+    wrong = [x for x in readings if x is not None and x.valid and abs(x.q - push_m) > 0.002]
+    assert not wrong, [(x.q, x.residual_mm) for x in wrong]
+    dropped = [rec for rec in caplog.records if "track dropped" in rec.getMessage()]
+    assert dropped and all(getattr(rec, "marker", None) == "Joint_4_1" for rec in dropped)
+    last = readings[-1]
+    assert last is not None and last.measured and abs(last.q - push_m) < 0.001
+
+
+@pytest.mark.asyncio
+async def test_a_disc_the_procedure_refutes_is_dropped_when_it_says_so(
+    renderer_factory, markers, bands, vcfg
+) -> None:
+    """The same disc where a push would put the hub (a valid reading of a 5 mm push, the
+    camera's geometry cannot tell): the procedure's witnesses can (hubcheck.py) and say so
+    on the bus; the tracker lets the disc go and finds the hub."""
+    from needled.vision.pipeline import VISION_REJECT
+
+    push_m = 0.03
+    frames = _frames_with_a_false_hub(
+        renderer_factory(seed=34, occlusion_probability=0.0), bands, vcfg, markers, push_m, 240
+    )
+    told = []
+
+    def judge(bus, reading) -> None:
+        if reading is not None and reading.valid and abs(reading.q - push_m) > 0.002 and not told:
+            told.append(reading.q)
+            bus.publish(VISION_REJECT, "Joint_4_1")
+
+    readings = await _run_pipeline(frames, markers, vcfg, judge)
+    assert told  # the disc was taken for the hub, and read as a push within its range
+    last = readings[-1]
+    assert last is not None and last.measured and abs(last.q - push_m) < 0.001
