@@ -90,8 +90,10 @@ def test_playback_is_paced_like_the_camera_and_loops(tmp_path, renderer_factory)
     assert len(seqs) == 12, seqs
     assert seqs[:6] == [f.seq for f in frames]
     assert set(seqs[6:]) <= set(seqs[:6])  # looped: the same frames again
-    # Recorded 1/30 s apart: five intervals take ~167 ms, not the decoder's few ms.
-    assert arrived[5] - arrived[0] > 0.1
+    # Recorded 1/30 s apart: eleven intervals take ~370 ms, not the decoder's few ms. Over
+    # the whole run, not five intervals: the first frame's hand-over jitters by tens of ms
+    # on a busy machine (five took 99.2 ms once, under a full suite).
+    assert arrived[-1] - arrived[0] > 0.2
 
 
 def test_bad_recordings_are_camera_errors(tmp_path, renderer_factory) -> None:
