@@ -115,7 +115,8 @@ async def _run_pipeline(frames, markers, vcfg, on_reading=None):
     from needled.vision.camera import Camera
     from needled.vision.pipeline import VISION_JOINTS, VisionPipeline
     from needled.vision.settings import CameraConfig
-    from tests.vision.test_vision_pipeline import ListSource
+
+    from .test_vision_pipeline import ListSource
 
     bus = EventBus()
     sub = bus.subscribe(VISION_JOINTS.name, maxsize=200)
