@@ -93,13 +93,15 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
         lag = simrun.LagRecorder()
         try:
             await simrun.wait_ready(d)
-            frames0 = _frames(d)
             lag_task = asyncio.get_running_loop().create_task(lag.run())
             spec = {"base": f"http://127.0.0.1:{d.api.port}", "duration_s": args.duration_s}
             panel = asyncio.ensure_future(
                 clientproc.run_client(_panel, spec, timeout_s=args.duration_s + 60.0)
             )
             await asyncio.sleep(2.0)  # the panel's streams open before the clock starts
+            # Frames counted over the same window as the CPU: counted from readiness (2 s
+            # earlier) they made 30 fps read as 31.7.
+            frames0 = _frames(d)
             cpu.begin(d)
             await asyncio.sleep(args.duration_s - 4.0)
             cpu.end()
