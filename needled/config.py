@@ -40,8 +40,6 @@ class DaemonConfig(Section):
     realtime_priority: int = Field(default=10, ge=0, le=99)
     # How long a thread may hold the GIL while another waits for it (ms; 0 = Python's 5).
     gil_switch_interval_ms: float = Field(default=1.0, ge=0.0, le=100.0)
-    # Free C heap kept for reuse per arena (MiB; 0 = glibc's sliding thresholds): needled/heap.py.
-    heap_keep_mib: int = Field(default=64, ge=0, le=1024)
 
 
 class ViewConfig(Section):

@@ -22,7 +22,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Literal, Protocol
 
-from needled import __version__, heap, realtime
+from needled import __version__, realtime
 from needled.api.context import ApiContext
 from needled.config import Config
 from needled.events import EventBus, Topic
@@ -170,8 +170,6 @@ class Daemon:
         self._previous_switch_s = sys.getswitchinterval()
         if self.cfg.daemon.gil_switch_interval_ms > 0:
             sys.setswitchinterval(self.cfg.daemon.gil_switch_interval_ms / 1000.0)
-        # Process-wide and not restored at stop (glibc cannot go back): needled/heap.py.
-        heap.keep_freed_blocks(self.cfg.daemon.heap_keep_mib)
         await self.journal.start()
         await self._recover()
         await self.journal.append(

@@ -101,9 +101,6 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
     out: dict[str, Any] = {}
     with simrun.temp_dir() as tmp, simrun.BusyLoad(args.busy):
         cfg = simrun.bench_config(args.seed, Path(tmp))
-        if args.heap_keep_mib is not None:
-            daemon = cfg.daemon.model_copy(update={"heap_keep_mib": args.heap_keep_mib})
-            cfg = cfg.model_copy(update={"daemon": daemon})
         d = Daemon(cfg)
         await d.start()
         cpu = simrun.CpuMeter()
@@ -133,9 +130,8 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
                 "mcu_report_hz": round(1000.0 / REPORT_PERIOD_MS, 1),
                 "panel": seen,
                 "loop_lag_p99_ms": round(simrun.pct(lag.samples_ms, 99), 2),
-                # The bench's own (the daemon runs in this process): what a kept heap costs.
+                # The bench's own: the daemon runs in this process.
                 **_memory_mib(),
-                "heap_keep_mib": cfg.daemon.heap_keep_mib,
             }
         finally:
             await d.stop()
@@ -155,19 +151,10 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--duration-s", type=float, default=30.0)
     ap.add_argument("--seed", type=int, default=4400)
     ap.add_argument("--busy", type=int, default=0, help="busy-loop processes meanwhile")
-    ap.add_argument(
-        "--heap-keep-mib",
-        type=int,
-        default=None,
-        help="[daemon] heap_keep_mib for this run (0: glibc's own thresholds). Process-wide and "
-        "not undone, so each value is its own run, not a row beside the other",
-    )
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     if args.duration_s < 10.0:
         ap.error("--duration-s must be at least 10")
-    if args.heap_keep_mib is not None and not 0 <= args.heap_keep_mib <= 1024:
-        ap.error("--heap-keep-mib must be 0-1024 (as [daemon] heap_keep_mib)")
     out = asyncio.run(_main(args))
     print(json.dumps(out) if args.json else json.dumps(out, indent=2))
     return 0 if "daemon_cpu_percent_of_one_core" in out else 1

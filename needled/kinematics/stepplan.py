@@ -290,25 +290,19 @@ class StepPlanner:
             return np.broadcast_to(a, shape)[at]
 
         err_ok = flat(err, at)
+        if rule == "least_tilt":
+            pref = np.abs(flat(alpha, at))
+        else:
+            cur = current or {}
+            pref = sum(abs(flat(q[j], at) - cur.get(j, 0.0)) / self.ik.joint_range[j] for j in _ACT)
         best = float(err_ok.min())
         tied = err_ok <= max(best, self.tie_m) + 1e-12
         # Tied candidates by rule preference first, then the rest by tip error. Only the
         # first VERIFY_CANDIDATES are ever verified: only those are ranked (walking every
         # candidate in Python took 33 of a target-only plan's 52 ms; sorting them all, 3 of
-        # the 11 left). The preference is computed for the tied ones only (1-7 of ~20 000):
-        # it ranks nothing else. (0.4 ms of a 3 ms plan, only with the daemon's kept heap:
-        # under glibc's sliding thresholds the grid's arrays then came back as fresh pages
-        # and the plan took 4.2-4.7 ms: needled/heap.py.)
+        # the 11 left).
         k_tied = np.flatnonzero(tied)
-        at_tied = tuple(a[k_tied] for a in at)
-        if rule == "least_tilt":
-            pref = np.abs(flat(alpha, at_tied))
-        else:
-            cur = current or {}
-            pref = sum(
-                abs(flat(q[j], at_tied) - cur.get(j, 0.0)) / self.ik.joint_range[j] for j in _ACT
-            )
-        first = k_tied[_first_by(pref, VERIFY_CANDIDATES)]
+        first = k_tied[_first_by(pref[k_tied], VERIFY_CANDIDATES)]
         k_rest = np.flatnonzero(~tied)
         rest = k_rest[_first_by(err_ok[k_rest], VERIFY_CANDIDATES - len(first))]
         # The candidates to verify, best first, as short arrays of their own.

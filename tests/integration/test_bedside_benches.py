@@ -51,9 +51,8 @@ def test_cpu_bench_measures_the_daemon_apart_from_the_simulator(
     panel = out["panel"]
     assert panel["mjpeg_frames"] > 10 and panel["polls_ok"] >= 10 and panel["polls_failed"] == 0
     assert out["camera_fps_processed"] > 5
-    # What the kept heap costs is in the figures: this process's memory, now and at its peak.
+    # The daemon's memory is in the figures: this process's, now and at its peak.
     assert 50 < out["daemon_rss_mib"] <= out["daemon_peak_rss_mib"]
-    assert out["heap_keep_mib"] == 64
 
 
 @pytest.mark.timeout(240)
