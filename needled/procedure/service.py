@@ -499,7 +499,10 @@ class ProcedureService:
             "positioning.result", {"plan_id": plan.plan_id, **result.as_dict()}
         )
         self.in_patient.departing = None  # the guides have drawn away from it
-        self.stands_at(plan.step_plan.joints)
+        # Only while current: a STOP landing during the journal write above has cleared the
+        # pose (_on_trip), and the robot may have stopped short of the plan.
+        if self.tasks.still_current(ticket):
+            self.stands_at(plan.step_plan.joints)
         await self.tasks.fire_if_current(ticket, "positioning_done", f"plan {plan.plan_id} reached")
 
     def stands_at(self, joints: dict[str, float] | None) -> None:

@@ -238,10 +238,11 @@ class VisionPipeline:
                 points = points_from_observations(obs, frame.intrinsics, radius)
                 coasting = frozenset(n for n, o in obs.items() if o.status != "ok")
                 readings = solver.solve(points, coasting)
+                # Drained every frame, ArUco or not: nothing else empties the queue.
+                told = []
+                while not self._rejects.empty():
+                    told.append(self._rejects.get())
                 if aruco is None:  # an ArUco marker carries its id: it cannot be misnamed
-                    told = []
-                    while not self._rejects.empty():
-                        told.append(self._rejects.get())
                     for name in [*wrong.update(readings.values(), obs), *told]:
                         o = obs.get(name)
                         if o is None:
