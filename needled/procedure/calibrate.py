@@ -7,7 +7,7 @@ the thesis's was rotation; top side with middle; bottom side), calibration:
 0. first squares each coupled pair: two motors on one valve pair power up a few steps
    apart and skew their carriage (a fixed ~1 mm on the camera's reading of the joint), so
    the pair is driven past its travel into the nearer end stop, where each motor stops on
-   its own, and back (``square_overdrive_steps``);
+   its own, and back by the travel's end to near its zero (``square_overdrive_steps``);
 1. reads the joint from the camera and steps towards its zero, coarsely, until within
    1.5 steps (a reading after a step is a fine one: where it lands close enough, it is
    step 2's);
@@ -76,8 +76,9 @@ class CalibrationResult:
     zero_offsets_steps: dict[int, float]
     duration_s: float
     # The least time the travel this calibration needed could take: per channel, squaring's
-    # round trip to the end stop, the approach from power-up to the zero and the verify
-    # move's round trip, at the move rate, every channel at once (the longest one's).
+    # legs to the end stop and back, the approach from there (or from power-up) to the zero
+    # and the verify move's round trip, at the move rate, every channel at once (the
+    # longest one's).
     travel_bound_s: float = float("nan")
 
     def as_dict(self) -> dict[str, object]:
@@ -108,7 +109,7 @@ class Calibrator:
         self._steps = steps
         self._cfg = cfg
         self._channel: dict[str, int] = {}
-        self._square_travel: dict[int, int] = {}  # steps, there and back, per channel
+        self._square_travel: dict[int, int] = {}  # steps, both legs, per channel
         for joint, chans in steps.joint_channels.items():
             if len(chans) != 1:
                 # A decoupled pair needs one marker per motor to be zeroed separately.
@@ -332,9 +333,10 @@ class Calibrator:
         )
 
     async def _square(self) -> None:
-        """Drive every coupled pair into its nearer end stop and back (see the module's
-        docstring). Where the stop is comes from the camera's reading of the joint against
-        the configured travel, so the overdrive also covers the reading's error."""
+        """Drive every coupled pair into its nearer end stop and back to near its zero (see
+        the module's docstring). Where the stop is comes from the camera's reading of the
+        joint against the configured travel, so the overdrive also covers the reading's
+        error."""
         over = self._cfg.square_overdrive_steps
         pairs = [j for j, c in self._channel.items() if len(self._steps.channels[c].motors) > 1]
         if over <= 0 or not pairs:
@@ -349,6 +351,7 @@ class Calibrator:
         if implausible:
             raise CalibrationError("cannot square the coupled pairs: " + "; ".join(implausible))
         out: dict[int, int] = {}
+        back: dict[int, int] = {}
         for j, (z, _) in est.items():
             c = self._channel[j]
             zero = self._steps.channels[c].zero_offset_steps
@@ -356,16 +359,21 @@ class Calibrator:
             seen = counts[c] - z  # steps from the joint's zero, in count direction
             up, down = hi - seen, seen - lo
             out[c] = counts[c] + round(up + over if up <= down else -(down + over))
-            self._square_travel[c] = 2 * abs(out[c] - counts[c])
+            # Back from the stop by the travel's end: near the zero (the stop lies a little
+            # beyond that end), so the pair's own approach is a step or two, not a second
+            # trip from where it powered up; both pairs approach at once this way, where
+            # their groups would approach one after the other.
+            back[c] = out[c] - round(hi if up <= down else lo)
+            self._square_travel[c] = abs(out[c] - counts[c]) + abs(back[c] - out[c])
         await self._move(out)
-        await self._move({c: counts[c] for c in out})
+        await self._move(back)
 
     async def run(self, clock_s: float) -> CalibrationResult:
         """Zero every group in order; ``clock_s`` is the loop time at the start."""
         await self._bring_into_view()
-        start = self._counts()
         self._square_travel = {}
         await self._square()
+        squared = self._counts()  # the approach starts here (a stop's lost steps are in it)
         zeros: dict[str, JointZero] = {}
         order = self._cfg.calibration_order
         for k, group in enumerate(order, start=1):
@@ -385,7 +393,7 @@ class Calibrator:
         await self._ctl.declare_position(declared, self._steps.calibrated(offsets))
         travel = {
             c: self._square_travel.get(c, 0)
-            + abs(round(zeros[j].zero_steps) - start[c])
+            + abs(round(zeros[j].zero_steps) - squared[c])
             + 2 * self._cfg.verify_offset_steps
             for j, c in self._channel.items()
         }

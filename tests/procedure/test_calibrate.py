@@ -69,10 +69,16 @@ async def test_coupled_pairs_are_driven_into_the_nearer_end_stop_and_back(
     hi1 = steps.channel_limits_steps[1][1]
     lo2 = steps.channel_limits_steps[2][0]
     # First move: both pairs at once, each past its nearer end by the overdrive (from the
-    # camera's reading: the MCU counts from 0 at power-up); then back where they were.
+    # camera's reading: the MCU counts from 0 at power-up); then back by that end's travel,
+    # to the overdrive from the zero here (no stop holds the fake's motors): the pairs'
+    # approaches are that leg, not a trip of their own from where they powered up.
     assert robot.moves[0] == {1: hi1 - 20 + over, 2: lo2 + 30 - over}
-    assert robot.moves[1] == {1: 0, 2: 0}
+    assert robot.moves[1] == {1: -20 + over, 2: 30 - over}
     assert all(0 not in m and 3 not in m for m in robot.moves[:2])
+    # The rotation's group (at its zero already: its verify move out and back), then each
+    # pair's approach is the overdrive only.
+    assert robot.moves[2:5] == [{0: 4}, {0: 0}, {1: -20}]
+    assert robot.moves[7] == {2: 30}
     assert robot.released == 1  # the travel limits released first: the stops lie beyond
     # Off, every joint in one group: the first move is the coarse approach of every joint
     # off its zero, all at once.
