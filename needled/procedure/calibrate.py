@@ -1,13 +1,15 @@
 """Vision-guided zeroing: where is each joint's zero in motor steps?
 
 The motors have no encoder; the MCU counts steps from wherever the robot powered up. For
-each group of joints, in the configured order (by default one group: every joint at once;
-the thesis's was rotation; top side with middle; bottom side), calibration:
+each group of joints, in the configured order (by default the thesis's: rotation; top side
+with middle; bottom side), calibration:
 
 0. first squares each coupled pair: two motors on one valve pair power up a few steps
    apart and skew their carriage (a fixed ~1 mm on the camera's reading of the joint), so
    the pair is driven past its travel into the nearer end stop, where each motor stops on
    its own, and back by the travel's end to near its zero (``square_overdrive_steps``);
+   on that leg back every other joint makes its first approach too, so each group
+   begins near its zero;
 1. reads the joint from the camera and steps towards its zero, coarsely, until within
    1.5 steps (a reading after a step is a fine one: where it lands close enough, it is
    step 2's);
@@ -110,6 +112,10 @@ class Calibrator:
         self._cfg = cfg
         self._channel: dict[str, int] = {}
         self._square_travel: dict[int, int] = {}  # steps, both legs, per channel
+        # Joints squaring's leg back has moved towards their zeros: the reading it moved on,
+        # and every joint it left near its zero (those, the pairs too).
+        self._approached: dict[str, tuple[int, float]] = {}
+        self._landed: set[str] = set()
         for joint, chans in steps.joint_channels.items():
             if len(chans) != 1:
                 # A decoupled pair needs one marker per motor to be zeroed separately.
@@ -185,8 +191,12 @@ class Calibrator:
     async def _group_once(self, joints: list[str], direction: int) -> dict[str, JointZero]:
         cfg = self._cfg
         implausible: list[str] = []
-        before: dict[str, tuple[int, float]] | None = None  # (count, seen steps) per joint
-        frames = cfg.coarse_frames
+        # (count, seen steps) per joint, from the reading before the last approach
+        before = {j: self._approached.pop(j) for j in joints if j in self._approached}
+        # Where squaring's leg back brought every joint of the group near its zero, the
+        # first reading is a landing's (see below).
+        frames = cfg.fine_frames if self._landed.issuperset(joints) else cfg.coarse_frames
+        self._landed.difference_update(joints)
         for _ in range(cfg.max_coarse_iterations):
             est = await self._zero_estimates(joints, frames)
             counts = self._counts()
@@ -197,8 +207,7 @@ class Calibrator:
                 j: (counts[self._channel[j]], counts[self._channel[j]] - z)
                 for j, (z, _) in est.items()
             }
-            if before is not None:
-                self._check_seen_move(before, now)
+            self._check_seen_move(before, now)
             before = now
             far = {
                 self._channel[j]: round(z)
@@ -266,6 +275,8 @@ class Calibrator:
         are normal; a joint that does not follow (its marker taken for another, a stalled
         motor) must not be driven on towards its end stop."""
         for j, (count, seen) in now.items():
+            if j not in before:
+                continue  # its first reading, or its last move ended in a stop
             commanded = count - before[j][0]
             observed = seen - before[j][1]
             if abs(observed - commanded) > max(3.0, 0.25 * abs(commanded)):
@@ -345,15 +356,16 @@ class Calibrator:
         # A calibrated robot (calibrated again) has the travel as its limits: the stops lie
         # beyond them, and once there the counts no longer say where the motors are.
         await self._ctl.release_limits()
-        est = await self._zero_estimates(pairs, self._cfg.coarse_frames)
+        singles = [j for j in self._channel if j not in pairs]
+        est = await self._zero_estimates(pairs + singles, self._cfg.coarse_frames)
         counts = self._counts()
-        implausible = self._implausible(est, counts)
+        implausible = self._implausible({j: est[j] for j in pairs}, counts)
         if implausible:
             raise CalibrationError("cannot square the coupled pairs: " + "; ".join(implausible))
         out: dict[int, int] = {}
         back: dict[int, int] = {}
-        for j, (z, _) in est.items():
-            c = self._channel[j]
+        for j in pairs:
+            z, c = est[j][0], self._channel[j]
             zero = self._steps.channels[c].zero_offset_steps
             lo, hi = (n - zero for n in self._steps.channel_limits_steps[c])
             seen = counts[c] - z  # steps from the joint's zero, in count direction
@@ -365,13 +377,26 @@ class Calibrator:
             # their groups would approach one after the other.
             back[c] = out[c] - round(hi if up <= down else lo)
             self._square_travel[c] = abs(out[c] - counts[c]) + abs(back[c] - out[c])
+        # The other joints make their first approach on that leg (no stop: the camera's
+        # check that each followed its steps is its group's first reading); a reading no
+        # robot gives moves nothing here, its group reads it again.
+        self._landed = set(pairs)
+        for j in singles:
+            z, c = est[j][0], self._channel[j]
+            if self._implausible({j: est[j]}, counts):
+                continue
+            self._landed.add(j)
+            if abs(counts[c] - z) > 1.5:
+                back[c] = round(z)
+                self._square_travel[c] = abs(back[c] - counts[c])
+                self._approached[j] = (counts[c], counts[c] - z)
         await self._move(out)
         await self._move(back)
 
     async def run(self, clock_s: float) -> CalibrationResult:
         """Zero every group in order; ``clock_s`` is the loop time at the start."""
         await self._bring_into_view()
-        self._square_travel = {}
+        self._square_travel, self._approached, self._landed = {}, {}, set()
         await self._square()
         squared = self._counts()  # the approach starts here (a stop's lost steps are in it)
         zeros: dict[str, JointZero] = {}

@@ -43,7 +43,8 @@ async def test_a_joint_the_camera_does_not_see_move_stops_calibration(steps: Ste
     with pytest.raises(CalibrationError, match="Joint_3_1: stepped \\+26 steps but the camera"):
         await _calibrator(robot).run(0.0)
     assert robot.declared == []
-    assert max(m.get(3, 0) for m in robot.moves) == 26  # one approach, then it stopped
+    # One approach (on squaring's leg back), then it stopped.
+    assert [m[3] for m in robot.moves if 3 in m] == [26]
 
 
 @pytest.mark.asyncio
@@ -96,6 +97,20 @@ async def test_coupled_pairs_are_driven_into_the_nearer_end_stop_and_back(
     assert thesis.calibration_order == [["Joint_0"], ["Joint_1_1", "Joint_3_1"], ["Joint_1_2"]]
     await Calibrator(robot, robot, robot.steps, thesis, frozenset({"Joint_0"})).run(0.0)  # type: ignore[arg-type]
     assert set(robot.moves[0]) == {0}
+
+
+@pytest.mark.asyncio
+async def test_the_single_motors_approach_on_the_pairs_leg_back(steps: StepModel) -> None:
+    # Rotation 12 steps off its zero, the middle slider 4: both move on the one leg back
+    # from the end stops, so their groups begin with the verification, not an approach.
+    robot = FakeRobot(steps, {0: 12.3, 1: 20.0, 2: -30.0, 3: -4.4})
+    result = await _calibrator(robot).run(0.0)
+    assert robot.moves[1][0] == -12 and robot.moves[1][3] == 4
+    assert set(robot.moves[0]) == {1, 2}  # the stops' leg: the pairs only
+    k = ProcedureConfig().verify_offset_steps
+    assert robot.moves[2:4] == [{0: -12 + k}, {0: -12}]  # Joint_0's group: verify only
+    assert math.isclose(result.zeros["Joint_0"].zero_steps, -12.3, abs_tol=1e-6)
+    assert math.isclose(result.zeros["Joint_3_1"].zero_steps, 4.4, abs_tol=1e-6)
 
 
 @pytest.mark.asyncio
