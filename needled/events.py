@@ -10,7 +10,9 @@ subscribers. Only the event loop publishes; threads hand results over with
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import secrets
+import threading
 from collections import deque
 from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
@@ -54,6 +56,10 @@ class Subscription:
     _waiter: asyncio.Event = field(default_factory=asyncio.Event)
     dropped: int = 0
     closed: bool = False
+    # The loop that reads it, when that is not the publisher's (the API's own loop, see
+    # needled/api/loops.py): its waiter is then woken by a callback on that loop, never set
+    # from the publisher's thread.
+    loop: asyncio.AbstractEventLoop | None = None
 
     def matches(self, topic: str) -> bool:
         return _under(self.prefix, topic)
@@ -66,7 +72,15 @@ class Subscription:
             self.dropped += 1
             self._bus.dropped_total += 1
         self._queue.append(event)
-        self._waiter.set()
+        self._wake()
+
+    def _wake(self) -> None:
+        loop = self.loop
+        if loop is None or _running_loop() is loop:
+            self._waiter.set()
+            return
+        with contextlib.suppress(RuntimeError):  # that loop is closed: nobody is left to wake
+            loop.call_soon_threadsafe(self._waiter.set)
 
     def get_nowait(self) -> Event[Any] | None:
         return self._queue.popleft() if self._queue else None
@@ -92,7 +106,7 @@ class Subscription:
 
     def close(self) -> None:
         self.closed = True
-        self._waiter.set()
+        self._wake()
         self._bus._remove(self)
 
     def __aiter__(self) -> AsyncIterator[Event[Any]]:
@@ -115,7 +129,10 @@ class EventBus:
         if default_maxsize < 1:
             raise ValueError("default_maxsize must be >= 1")
         self.default_maxsize = default_maxsize
+        # Replaced, never changed in place, under the lock: a subscriber on another thread
+        # may come or go while publish() walks the list it read.
         self._subs: list[Subscription] = []
+        self._subs_lock = threading.Lock()
         self.published_total = 0
         self.dropped_total = 0
         # Names this bus's numbering: a client's "last seen" from another bus (a daemon
@@ -128,13 +145,20 @@ class EventBus:
         self._recent: dict[str, deque[Event[Any]]] = {}
         self._evicted_seq: dict[str, int] = {}
 
-    def subscribe(self, prefix: str = "", maxsize: int | None = None) -> Subscription:
-        """Subscribe to ``prefix`` and its sub-topics (``"motion"`` gets ``"motion.status"``)."""
+    def subscribe(
+        self,
+        prefix: str = "",
+        maxsize: int | None = None,
+        loop: asyncio.AbstractEventLoop | None = None,
+    ) -> Subscription:
+        """Subscribe to ``prefix`` and its sub-topics (``"motion"`` gets ``"motion.status"``);
+        ``loop``: the loop that will read it, when not the publisher's."""
         size = self.default_maxsize if maxsize is None else maxsize
         if size < 1:
             raise ValueError("maxsize must be >= 1")
-        sub = Subscription(prefix=prefix, maxsize=size, _bus=self)
-        self._subs.append(sub)
+        sub = Subscription(prefix=prefix, maxsize=size, _bus=self, loop=loop)
+        with self._subs_lock:
+            self._subs = [*self._subs, sub]
         return sub
 
     def publish(self, topic: Topic[T], payload: T) -> int:
@@ -173,9 +197,16 @@ class EventBus:
         return sorted(out, key=lambda e: e.seq)
 
     def _remove(self, sub: Subscription) -> None:
-        if sub in self._subs:
-            self._subs.remove(sub)
+        with self._subs_lock:
+            self._subs = [s for s in self._subs if s is not sub]
 
     @property
     def subscriber_count(self) -> int:
         return len(self._subs)
+
+
+def _running_loop() -> asyncio.AbstractEventLoop | None:
+    try:
+        return asyncio.get_running_loop()
+    except RuntimeError:
+        return None

@@ -1,6 +1,8 @@
 from __future__ import annotations
 
 import asyncio
+import sys
+import threading
 from dataclasses import dataclass
 
 import pytest
@@ -87,3 +89,69 @@ def test_bad_sizes_refused() -> None:
         EventBus(default_maxsize=0)
     with pytest.raises(ValueError):
         EventBus().subscribe("x", maxsize=0)
+
+
+@pytest.mark.asyncio
+async def test_a_subscriber_on_another_loop_is_woken_on_its_own_loop() -> None:
+    """The API's loop reads event streams published on the control loop (needled/api/loops.py):
+    each event wakes the reader by a callback on the reader's loop, never by setting its
+    waiter from the publisher's thread."""
+    reader = asyncio.get_running_loop()
+    bus = EventBus()
+    sub = bus.subscribe("motion", loop=reader)
+    ready = threading.Event()
+
+    def publisher() -> None:
+        async def publish() -> None:
+            ready.wait(5.0)
+            for n in range(3):
+                bus.publish(TICK, Tick(n))
+                await asyncio.sleep(0.01)
+            sub.close()
+
+        asyncio.run(publish())
+
+    thread = threading.Thread(target=publisher)
+    thread.start()
+    got: list[int] = []
+
+    async def consume() -> None:
+        ready.set()
+        while (event := await sub.next_or_none()) is not None:
+            got.append(event.payload.n)
+
+    await asyncio.wait_for(consume(), 5.0)
+    thread.join(5.0)
+    assert got == [0, 1, 2]
+
+
+def test_subscribers_going_on_another_thread_never_cost_a_steady_one_an_event() -> None:
+    """A stream closed on the API's thread while the control loop publishes: the list
+    publish() walks is never changed under it (changed in place, a removal ahead of the
+    walk made it skip the next subscriber)."""
+    bus = EventBus()
+    ahead = [bus.subscribe("motion") for _ in range(3000)]
+    steady = bus.subscribe("motion")
+    started = threading.Event()
+
+    def leave() -> None:
+        started.wait(5.0)
+        for sub in ahead:
+            sub.close()
+
+    switch = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)  # interleave the two threads as often as they can be
+    thread = threading.Thread(target=leave)
+    thread.start()
+    try:
+
+        async def publish() -> None:
+            started.set()
+            for n in range(200):
+                bus.publish(TICK, Tick(n))
+
+        asyncio.run(publish())
+    finally:
+        thread.join(10.0)
+        sys.setswitchinterval(switch)
+    assert [steady.get_nowait().payload.n for _ in range(steady.pending())] == list(range(200))
