@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import itertools
 import json
 import time
 
@@ -72,6 +73,9 @@ def test_abuse_bench_times_stop_under_a_crowd_and_a_flood(
         assert stop["n"] >= 3 and 0 < stop["p50"] <= stop["p99"] <= stop["max"], (name, stop)
         # 6 clients at 3 Hz: ~18 requests a second, paced, not as fast as answered.
         assert 5 < phase["requests_per_s"] < 30, (name, phase)
+        # Both loops' lag sampled: the control loop's, and the API's own where it is served.
+        for lag in (phase["loop_lag_ms"], phase["api_loop_lag_ms"]):
+            assert 0 <= lag["p50"] <= lag["p99"] <= lag["max"], (name, phase)
     flood = out["phases"]["flood"]
     # [igtl] max_connections (8) held, the rest of the 40 closed as they arrived.
     assert flood["igtl_connections_opened"] == 40 and flood["igtl_refused"] >= 30, flood
@@ -85,9 +89,12 @@ async def test_abuse_bench_times_no_stop_on_its_clients_first_request() -> None:
     from needled.bench import abuse
 
     seen: list[tuple[int, bytes]] = []  # (connection, request line)
+    # Numbered, not id(writer): a closed connection's writer, collected, may lend its id to
+    # the next one.
+    connections = itertools.count()
 
     async def serve(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        conn = id(writer)
+        conn = next(connections)
         with contextlib.suppress(asyncio.IncompleteReadError, ConnectionError):
             await answer(conn, reader, writer)
         writer.close()
