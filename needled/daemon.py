@@ -183,7 +183,11 @@ class Daemon:
         # said IDENTIFY they kept its heartbeat from running past the MCU's 500 ms watchdog
         # (a FAULT at start, seen in a full suite's restart test).
         self.api = ApiServer(
-            create_app(self.api_context()), self.cfg.api.host, self.cfg.api.port, self.supervisor
+            create_app(self.api_context()),
+            self.cfg.api.host,
+            self.cfg.api.port,
+            self.supervisor,
+            own_loop=self.cfg.api.own_loop,
         )
         self.api.prepare()
         # What is loaded by now lives as long as the process: collected once, before the

@@ -10,7 +10,8 @@ the rest of the machine alive if the daemon ever spins.
 The policy is set with SCHED_RESET_ON_FORK: nothing the loop thread creates inherits it,
 neither a child process (a browser, a firmware simulator, a helper) nor a thread. The
 daemon's own control threads join explicitly with :func:`control_thread` (a thread's first
-call, or a pool's initializer); everything else runs at normal priority without having to
+call, or a pool's initializer), the API's thread one step below them
+(:func:`below_control_thread`); everything else runs at normal priority without having to
 remember to drop it. Inherited, a browser a test started beside an in-process daemon ran
 at real-time priority, which is why the tests once ran the daemon without it.
 """
@@ -70,6 +71,17 @@ def control_thread() -> None:
     if priority is not None:
         with contextlib.suppress(PermissionError):  # granted to the loop, so not expected
             _round_robin(priority)
+
+
+def below_control_thread() -> None:
+    """SCHED_RR one step below the control loop's priority, for the API's own thread: it
+    serves STOP, so other work on the PC must not delay it (at normal priority, under 50
+    clients, STOP p50 was 18-28 ms against 13-17 on the loop itself), but the control
+    threads preempt it. Normal scheduling when the loop has it."""
+    priority = _granted
+    if priority is not None:
+        with contextlib.suppress(PermissionError):
+            _round_robin(max(priority - 1, 1))
 
 
 def _round_robin(priority: int) -> None:

@@ -18,6 +18,9 @@ class ApiConfig(Section):
     # Ordinary requests handled at once; more wait at the door (needled/api/gate.py).
     # STOP and the event/camera streams never wait.
     max_concurrent_requests: int = Field(default=8, ge=1, le=256)
+    # HTTP on a loop and thread of its own; each route's endpoint still runs on the control
+    # loop (needled/api/loops.py). False serves it all on the control loop.
+    own_loop: bool = True
 
 
 class TokenConfig(Section):

@@ -13,8 +13,9 @@ moves the robot). From a separate process, as clients on the network would be:
   reset by the clinician's token; that process's HTTP client is warmed by one untimed
   request first.
 
-Figures per phase: REST STOP latency (p50, p99, max), the event loop's lag (every sample,
-p50/p99/max), requests served per second, and any FAULT (an idle robot must have none).
+Figures per phase: REST STOP latency (p50, p99, max), the control loop's lag (every sample,
+p50/p99/max) and the API's own loop's beside it (``[api] own_loop``: where the crowd is
+served), requests served per second, and any FAULT (an idle robot must have none).
 The ``crowd`` phase (REST clients only) is the baseline beside ``flood``, same process.
 """
 
@@ -165,6 +166,11 @@ async def _phase(d: Daemon, name: str, args: argparse.Namespace) -> dict[str, An
     }
     lag = simrun.LagRecorder()
     lag_task = asyncio.create_task(lag.run())
+    # The API's own loop (needled/api/loops.py), where the crowd's requests are served.
+    api_lag = simrun.LagRecorder()
+    api_lag_run = (
+        asyncio.run_coroutine_threadsafe(api_lag.run(), d.api.loop) if d.api.loop else None
+    )
     refused0, faults0 = d.igtl.refused, len(d.faults)
     ctx = mp.get_context("spawn")
     queue = ctx.Queue()
@@ -181,6 +187,8 @@ async def _phase(d: Daemon, name: str, args: argparse.Namespace) -> dict[str, An
             res.update(part)
     finally:
         lag_task.cancel()
+        if api_lag_run is not None:
+            api_lag_run.cancel()
         for p in procs:
             await asyncio.to_thread(p.join, 10.0)
     stops = res.pop("stops_ms")
@@ -192,11 +200,8 @@ async def _phase(d: Daemon, name: str, args: argparse.Namespace) -> dict[str, An
             "p99": round(simrun.pct(stops, 99), 2),
             "max": round(max(stops), 2) if stops else None,
         },
-        "loop_lag_ms": {
-            "p50": round(simrun.pct(lag.samples_ms, 50), 2),
-            "p99": round(simrun.pct(lag.samples_ms, 99), 2),
-            "max": round(max(lag.samples_ms), 2) if lag.samples_ms else None,
-        },
+        "loop_lag_ms": _lag(lag),
+        "api_loop_lag_ms": _lag(api_lag) if api_lag_run is not None else "no loop of its own",
         "igtl_refused": d.igtl.refused - refused0,
         "igtl_held_by_server": len(d.igtl._clients),
         "faults": faults,
@@ -206,11 +211,21 @@ async def _phase(d: Daemon, name: str, args: argparse.Namespace) -> dict[str, An
     }
 
 
-async def _main(args: argparse.Namespace) -> dict[str, Any]:
-    simrun.quiet()
+def _lag(lag: simrun.LagRecorder) -> dict[str, float | None]:
+    return {
+        "p50": round(simrun.pct(lag.samples_ms, 50), 2),
+        "p99": round(simrun.pct(lag.samples_ms, 99), 2),
+        "max": round(max(lag.samples_ms), 2) if lag.samples_ms else None,
+    }
+
+
+async def _daemon_phases(args: argparse.Namespace, own_loop: bool) -> dict[str, Any]:
     out: dict[str, Any] = {"phases": {}, "failures": []}
     with simrun.temp_dir() as tmp:
-        d = Daemon(abuse_config(args.seed, Path(tmp), args.max_concurrent_requests))
+        cfg = abuse_config(args.seed, Path(tmp), args.max_concurrent_requests)
+        d = Daemon(
+            cfg.model_copy(update={"api": cfg.api.model_copy(update={"own_loop": own_loop})})
+        )
         await d.start()
         try:
             await simrun.wait_ready(d)
@@ -224,13 +239,24 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
                     break
         finally:
             await d.stop()
+    out["max_concurrent_requests"] = d.cfg.api.max_concurrent_requests
+    return out
+
+
+async def _main(args: argparse.Namespace) -> dict[str, Any]:
+    simrun.quiet()
+    out = await _daemon_phases(args, own_loop=True)
+    if args.baseline:
+        # The same crowd against HTTP served on the control loop itself, same process.
+        base = await _daemon_phases(args, own_loop=False)
+        out["baseline_one_loop"] = {"phases": base["phases"], "failures": base["failures"]}
     out["setup"] = {
         "rest_clients": args.rest_clients,
         "client_rate_hz": args.client_rate_hz or "as fast as answered",
         "igtl_connections": args.igtl_connections,
         "duration_s": args.duration_s,
         "stop_every_s": STOP_EVERY_S,
-        "max_concurrent_requests": d.cfg.api.max_concurrent_requests,
+        "max_concurrent_requests": out.pop("max_concurrent_requests"),
         "cpus": os.cpu_count(),
         "clients": "the crowd in one spawned process, STOP in another (asyncio + httpx)",
     }
@@ -254,6 +280,11 @@ def main(argv: list[str]) -> int:
         type=int,
         default=None,
         help="[api] max_concurrent_requests for this run (default: the config's)",
+    )
+    ap.add_argument(
+        "--baseline",
+        action="store_true",
+        help="then the same with HTTP on the control loop ([api] own_loop = false)",
     )
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)

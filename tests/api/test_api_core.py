@@ -2,11 +2,14 @@ from __future__ import annotations
 
 import asyncio
 import json
+import threading
+import time
 from collections.abc import Callable
 
 import httpx
 import pytest
 
+from needled import config
 from needled.daemon import Daemon
 
 PLANNER = {"Authorization": "Bearer planner-dev"}
@@ -492,3 +495,82 @@ async def test_true_or_false_for_a_number_is_a_422_and_changes_nothing(
     assert (await client.get("/api/v1/plans/current", headers=PLANNER)).json() == before
     after = (await client.get("/api/v1/journal?limit=1000", headers=PLANNER)).json()["records"]
     assert [r["kind"] for r in after] == [r["kind"] for r in journal]
+
+
+@pytest.mark.asyncio
+async def test_http_has_its_own_loop_and_the_routes_run_on_the_control_loop(
+    daemon: Daemon, client: httpx.AsyncClient, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A crowd's parsing, validation and encoding happen on the API's own loop; what a route
+    reads of the procedure is read on the control loop (needled/api/loops.py)."""
+    control_thread = threading.get_ident()
+    seen: list[int] = []
+    health = daemon.component_health
+
+    def recorded() -> dict[str, dict[str, object]]:
+        seen.append(threading.get_ident())
+        return health()
+
+    monkeypatch.setattr(daemon, "component_health", recorded)
+    assert (await client.get("/api/v1/status")).status_code == 200
+    assert seen == [control_thread]
+    api_loop = daemon.api.loop
+    assert api_loop is not None and api_loop is not asyncio.get_running_loop()
+    # The API's loop held for a second, as a crowd's work would hold it: the control loop
+    # (the MCU link, the watchdogs) goes on meanwhile, and the API answers after.
+    api_loop.call_soon_threadsafe(time.sleep, 1.0)
+    await asyncio.sleep(0.05)
+    answer = asyncio.create_task(client.get("/api/v1/health"))
+    loop = asyncio.get_running_loop()
+    t0 = loop.time()
+    for _ in range(10):
+        await asyncio.sleep(0.01)
+    assert loop.time() - t0 < 0.6
+    assert not answer.done()
+    assert (await answer).status_code == 200
+    assert daemon.state == "UNCALIBRATED" and not daemon.faults
+
+
+@pytest.mark.asyncio
+async def test_with_http_on_the_control_loop_the_api_works_the_same(
+    test_config: config.Config,
+) -> None:
+    """``[api] own_loop = false``: one loop for all, nothing hops, the same answers."""
+    api = test_config.api.model_copy(update={"own_loop": False})
+    d = Daemon(test_config.model_copy(update={"api": api}))
+    await d.start()
+    try:
+        assert d.api.loop is None
+        async with httpx.AsyncClient(base_url=f"http://127.0.0.1:{d.api.port}") as c:
+            r = await c.post("/api/v1/stop", json={"reason": "patient moved"})
+            assert r.status_code == 200 and "patient moved" in r.json()["latched_reason"]
+            assert (await c.get("/api/v1/status")).json()["state"] == "ESTOP"
+            page = (await c.get("/api/v1/journal?kind=stop.request", headers=PLANNER)).json()
+            assert page["records"][-1]["payload"]["reason"] == "patient moved"
+    finally:
+        await d.stop()
+
+
+@pytest.mark.asyncio
+async def test_stop_latches_before_its_body_has_come(daemon: Daemon) -> None:
+    """A STOP whose body never finishes arriving latches at once; the body is waited for
+    (at most a second) only for the journal's reason."""
+    reader, writer = await asyncio.open_connection("127.0.0.1", daemon.api.port)
+    try:
+        writer.write(
+            b"POST /api/v1/stop HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+            b'Content-Length: 100\r\n\r\n{"reason": "cut'
+        )
+        await writer.drain()
+        loop = asyncio.get_running_loop()
+        t0 = loop.time()
+        while daemon.state != "ESTOP" and loop.time() - t0 < 0.8:  # noqa: ASYNC110 - its state
+            await asyncio.sleep(0.01)
+        assert daemon.state == "ESTOP"  # latched while the body still lacks 85 bytes
+        head = await asyncio.wait_for(reader.readuntil(b"\r\n\r\n"), 5.0)
+        assert head.startswith(b"HTTP/1.1 200")
+        assert loop.time() - t0 >= 0.8  # answered only once the wait for the body ended
+    finally:
+        writer.close()
+    record = (await daemon.journal.query(kind="stop.request"))[-1].payload
+    assert record["reason"] == "STOP (request body unreadable)"

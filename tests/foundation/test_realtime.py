@@ -63,6 +63,16 @@ def test_a_thread_runs_normal_unless_it_joins_the_control_loop(granted: None) ->
     assert _in_thread(realtime.control_thread) == (os.SCHED_RR, PRIORITY)
 
 
+def test_the_api_thread_runs_one_step_below_the_control_loop(granted: None) -> None:
+    # It serves STOP, so other processes must not delay it; the control threads preempt it.
+    assert _in_thread(realtime.below_control_thread) == (os.SCHED_RR, PRIORITY - 1)
+
+
+def test_the_api_thread_is_normal_when_the_loop_is() -> None:
+    assert realtime._granted is None  # nothing granted in this test
+    assert _in_thread(realtime.below_control_thread) == (os.SCHED_OTHER, 0)
+
+
 def test_a_pool_joins_by_its_initializer(granted: None) -> None:
     with ThreadPoolExecutor(1, initializer=realtime.control_thread) as pool:
         policy = pool.submit(_policy).result()

@@ -9,9 +9,10 @@ from fastapi import APIRouter, HTTPException, Query, Request
 from fastapi.responses import Response, StreamingResponse
 
 from needled.api.auth import Planner, authenticate_request
+from needled.api.loops import ControlRoute, any_loop
 from needled.api.schemas import errors
 
-router = APIRouter(prefix="/api/v1/camera", tags=["camera"])
+router = APIRouter(prefix="/api/v1/camera", tags=["camera"], route_class=ControlRoute)
 
 BOUNDARY = "needled-frame"
 
@@ -24,6 +25,7 @@ def _pipeline(request: Request) -> object:
 
 
 @router.get("/frame.jpg", response_class=Response, responses=errors(401, 409, 503))
+@any_loop
 async def frame(request: Request, _: Planner) -> Response:
     """The latest annotated frame (JPEG)."""
     jpeg = getattr(_pipeline(request), "latest_jpeg", None)
@@ -33,6 +35,7 @@ async def frame(request: Request, _: Planner) -> Response:
 
 
 @router.get("/stream.mjpeg", responses=errors(401, 409))
+@any_loop
 async def stream(
     request: Request,
     token: str | None = Query(None, max_length=256),

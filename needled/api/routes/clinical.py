@@ -14,6 +14,7 @@ from fastapi import APIRouter, Path, Request, Response
 from pydantic import Field
 
 from needled.api.auth import Clinician, Planner
+from needled.api.loops import ControlRoute
 from needled.api.schemas import (
     ApiModel,
     CurrentPlan,
@@ -27,7 +28,7 @@ from needled.api.schemas import (
 )
 from needled.kinematics.registration import expected_fre, register_rigid
 
-router = APIRouter(prefix="/api/v1", tags=["procedure"])
+router = APIRouter(prefix="/api/v1", tags=["procedure"], route_class=ControlRoute)
 
 # Finite, and within a metre of the robot: anything else is a unit or frame mistake.
 Coordinate_mm = Annotated[float, Field(ge=-1000.0, le=1000.0, allow_inf_nan=False)]

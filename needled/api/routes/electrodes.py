@@ -10,11 +10,12 @@ from fastapi import APIRouter, Path, Request
 from pydantic import ConfigDict, Field, model_validator
 
 from needled.api.auth import Clinician, Planner
+from needled.api.loops import ControlRoute
 from needled.api.routes.clinical import Point_mm
 from needled.api.schemas import ApiModel, PlanView, RequestModel, errors
 from needled.procedure.electrodes import MAX_SPACING_MM, MIN_SPACING_MM, PATTERN_SIZES
 
-router = APIRouter(prefix="/api/v1", tags=["electrodes"])
+router = APIRouter(prefix="/api/v1", tags=["electrodes"], route_class=ControlRoute)
 
 SetId = Annotated[str, Path(pattern=r"^[0-9a-f]{8}$")]
 Pattern = Literal["pair", "triangle", "square", "pentagon", "hexagon", "row"]

@@ -22,10 +22,11 @@ from fastapi import APIRouter, Header, Query, Request
 from fastapi.responses import StreamingResponse
 
 from needled.api.auth import authenticate_request
+from needled.api.loops import ControlRoute, any_loop, in_control
 from needled.api.schemas import errors
 from needled.events import Event, EventBus, Subscription
 
-router = APIRouter(prefix="/api/v1", tags=["events"])
+router = APIRouter(prefix="/api/v1", tags=["events"], route_class=ControlRoute)
 
 KEEPALIVE_S = 15.0
 
@@ -58,6 +59,7 @@ def _resume_from(last_event_id: str | None, bus: EventBus) -> int | None:
 
 
 @router.get("/events", responses=errors(401))
+@any_loop
 async def events(
     request: Request,
     topic: str = Query("", pattern=r"^[a-z0-9_.]*$", max_length=64),
@@ -68,11 +70,17 @@ async def events(
     ``Last-Event-ID`` when given. Needs any valid token."""
     authenticate_request(request, token)
     bus = request.app.state.ctx.bus
-    # Subscribed before the history is read: nothing published in between is lost, and
-    # what both hold is sent once (by seq).
-    sub = bus.subscribe(topic, maxsize=512)
-    after = _resume_from(last_event_id, bus)
-    missed = None if after is None else bus.since(topic, after)
+    reader = asyncio.get_running_loop()
+
+    def open_stream() -> tuple[Subscription, int | None, list[Event[Any]] | None]:
+        # On the control loop, where the bus publishes; the stream is read on this one.
+        # Subscribed before the history is read: nothing published in between is lost, and
+        # what both hold is sent once (by seq).
+        sub = bus.subscribe(topic, maxsize=512, loop=reader)
+        after = _resume_from(last_event_id, bus)
+        return sub, after, None if after is None else bus.since(topic, after)
+
+    sub, after, missed = await in_control(open_stream)
     # The server closes these when it stops (ApiServer.stop): each stream then ends itself,
     # instead of being cancelled mid-response after the server's grace period.
     streams: set[Subscription] = request.app.state.streams
@@ -87,9 +95,9 @@ async def events(
                 reason = "daemon restarted" if after is None else "events no longer held"
                 body = json.dumps({"topic": "resync", "payload": {"reason": reason}})
                 yield f"event: resync\ndata: {body}\n\n".encode()
-            for event in missed or ():
-                sent = event.seq
-                yield encode_sse(event, bus.boot)
+            for old in missed or ():
+                sent = old.seq
+                yield encode_sse(old, bus.boot)
             while True:
                 try:
                     event = await asyncio.wait_for(sub.next_or_none(), KEEPALIVE_S)

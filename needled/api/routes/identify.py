@@ -7,9 +7,10 @@ from typing import Any
 from fastapi import APIRouter, HTTPException, Request
 
 from needled.api.auth import Planner, Service
+from needled.api.loops import ControlRoute
 from needled.api.schemas import errors
 
-router = APIRouter(prefix="/api/v1", tags=["identification"])
+router = APIRouter(prefix="/api/v1", tags=["identification"], route_class=ControlRoute)
 
 
 def _runner(request: Request) -> Any:

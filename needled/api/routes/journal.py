@@ -10,9 +10,10 @@ from fastapi import APIRouter, Query, Request
 from fastapi.responses import Response, StreamingResponse
 
 from needled.api.auth import Planner
+from needled.api.loops import ControlRoute, any_loop
 from needled.api.schemas import ApiModel, errors
 
-router = APIRouter(prefix="/api/v1/journal", tags=["journal"])
+router = APIRouter(prefix="/api/v1/journal", tags=["journal"], route_class=ControlRoute)
 
 
 class JournalRecord(ApiModel):
@@ -30,6 +31,7 @@ class JournalPage(ApiModel):
 
 
 @router.get("", response_model=JournalPage, responses=errors(401))
+@any_loop
 async def query(
     request: Request,
     _: Planner,
@@ -70,6 +72,7 @@ async def query(
         },
     },
 )
+@any_loop
 async def export(
     request: Request,
     _: Planner,

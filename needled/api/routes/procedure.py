@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import json
 from dataclasses import asdict
 from typing import Any
@@ -11,10 +12,11 @@ from fastapi import APIRouter, Request
 from pydantic import Field
 
 from needled.api.auth import Clinician, Planner, Principal, authenticate_request
+from needled.api.loops import ControlRoute, any_loop, control_loop, start_in_control
 from needled.api.schemas import ApiModel, RequestModel, errors
 from needled.procedure.machine import NEEDLE_IN, allowed_triggers, table_json, transition
 
-router = APIRouter(prefix="/api/v1", tags=["procedure"])
+router = APIRouter(prefix="/api/v1", tags=["procedure"], route_class=ControlRoute)
 
 
 class ProgressView(ApiModel):
@@ -97,21 +99,40 @@ _STOP_BODY_TIMEOUT_S = 1.0
         }
     },
 )
+@any_loop
 async def stop(request: Request) -> ProcedureView:
     """STOP: halts all motion (the motors hold) and latches ESTOP. Needs no token.
 
     It latches before it reads anything it could choke on: no token, a wrong one, any body
     (any size, any content type, malformed) are all a STOP. The body's ``reason`` and the
     token's role, where there are any, only go to the journal with the caller's address."""
-    svc = request.app.state.ctx.service
     address = f"{request.client.host}:{request.client.port}" if request.client else "unknown"
+    # Latched first, on the control loop, before anything of the request is read; its body
+    # is read meanwhile here, on the loop whose stream it is (needled/api/loops.py), and
+    # handed over: one trip there and back under a crowd, not two.
+    reason: concurrent.futures.Future[str] = concurrent.futures.Future()
+    answer = start_in_control(_stop, request, address, reason)
+    try:
+        if control_loop() is None:
+            await asyncio.sleep(0)  # one loop: the latch runs now, before the body is read
+        reason.set_result(await _stop_reason(request))
+    finally:
+        if not reason.done():  # this request ended early: the STOP still completes
+            reason.set_result("STOP (request body unreadable)")
+    return await answer
+
+
+async def _stop(
+    request: Request, address: str, reason: concurrent.futures.Future[str]
+) -> ProcedureView:
+    svc = request.app.state.ctx.service
     first = f"STOP via REST from {address}"
     shutdown = svc.trip("estop", first, "rest", details={"address": address})
     principal = _principal_or_none(request)
-    reason = await _stop_reason(request)
+    why = await asyncio.wrap_future(reason)
     # Latched already; now the reason can say what the caller said, and who it was.
     who = f"{principal.role} {principal.token_id}" if principal else "no valid token"
-    svc.machine.refine_latched_reason(f"rest: {first}", f"rest: {reason} (from {address}, {who})")
+    svc.machine.refine_latched_reason(f"rest: {first}", f"rest: {why} (from {address}, {who})")
     # Journaled while the shutdown runs, not after it: with the journal's group commit the
     # request can share a commit with the shutdown's records (one after the other, a STOP
     # waited for three fsyncs). Answered once both are durable.
@@ -123,7 +144,7 @@ async def stop(request: Request) -> ProcedureView:
                 "address": address,
                 "role": principal.role if principal else None,
                 "token_id": principal.token_id if principal else None,
-                "reason": reason,
+                "reason": why,
             },
         )
     )

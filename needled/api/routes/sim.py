@@ -11,6 +11,7 @@ from fastapi import APIRouter, HTTPException, Request
 from pydantic import ConfigDict, Field, StrictBool
 
 from needled.api.auth import Planner, Service
+from needled.api.loops import ControlRoute
 from needled.api.schemas import (
     RequestModel,
     SimLateness,
@@ -20,7 +21,7 @@ from needled.api.schemas import (
 )
 from needled.motion.protocol_table import CHANNELS
 
-router = APIRouter(prefix="/api/v1/sim", tags=["simulation"])
+router = APIRouter(prefix="/api/v1/sim", tags=["simulation"], route_class=ControlRoute)
 
 
 # A bool is refused by RequestModel; 1.0 still is an integer, as JSON Schema has it.

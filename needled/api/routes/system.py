@@ -10,9 +10,10 @@ from fastapi.responses import JSONResponse, PlainTextResponse
 
 from needled import __version__
 from needled.api.auth import Service
+from needled.api.loops import ControlRoute
 from needled.api.schemas import FaultInfo, Health, Readiness, Status, errors
 
-router = APIRouter()
+router = APIRouter(route_class=ControlRoute)
 
 
 @router.get("/api/v1/health", response_model=Health, tags=["system"])
