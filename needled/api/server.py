@@ -105,7 +105,8 @@ class ApiServer:
 
         def run() -> None:
             # Not inherited (needled/realtime.py): just below the control loop's priority,
-            # so the crowd's work never outranks the MCU's, nor another process's STOP's.
+            # so the crowd's work never outranks the MCU's, and no other process on the PC
+            # delays a STOP.
             realtime.below_control_thread()
             asyncio.set_event_loop(loop)
             error: BaseException | None = None
