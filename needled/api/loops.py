@@ -52,6 +52,8 @@ async def in_control(fn: Callable[..., T], *args: Any) -> T:
     done: concurrent.futures.Future[T] = concurrent.futures.Future()
 
     def call() -> None:
+        if not done.set_running_or_notify_cancel():  # the caller is gone: nothing to do
+            return
         try:
             done.set_result(fn(*args))
         except BaseException as exc:  # the caller's to handle, as if called here
