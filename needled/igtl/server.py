@@ -69,6 +69,14 @@ def peer_role(address: str, cfg: IgtlConfig) -> str | None:
     return None
 
 
+# The listen queue, and so (asyncio) how many connections one callback of the control loop
+# accepts: a flood of 1,100 connections at asyncio's 100 made callbacks of 10-35 ms, each
+# connection accepted, given a stream and refused in turn. Slicer and a planner need a few.
+# needled bench abuse, 15 s phases, flood, two runs each: loop lag max 6.4 and 6.8 ms at 16
+# against 35.1 and 21.4 ms at 100 (p99 3.5-4.3 ms in all four).
+LISTEN_BACKLOG = 16
+
+
 class IgtlServer:
     name = "igtl"
 
@@ -96,7 +104,9 @@ class IgtlServer:
 
     async def start(self) -> None:
         try:
-            self._server = await asyncio.start_server(self._serve, self.host, self.port)
+            self._server = await asyncio.start_server(
+                self._serve, self.host, self.port, backlog=LISTEN_BACKLOG
+            )
         except OSError as exc:
             msg = f"OpenIGTLink cannot listen on {self.host}:{self.port}: {exc}"
             raise RuntimeError(msg) from exc

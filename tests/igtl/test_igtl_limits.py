@@ -4,6 +4,8 @@ must arrive whole, a body bound, and peers beyond loopback only by address, with
 from __future__ import annotations
 
 import asyncio
+import socket
+import time
 from collections.abc import AsyncIterator
 
 import numpy as np
@@ -145,3 +147,40 @@ async def test_an_observer_may_query_and_stop_but_not_register_or_target() -> No
         writer.close()
     finally:
         await srv.stop()
+
+
+@pytest.mark.asyncio
+async def test_a_flood_of_connections_is_accepted_a_few_at_a_time(
+    limited: tuple[IgtlServer, FakeRobot],
+) -> None:
+    """Each connection costs the control loop an accept, a stream and a refusal: a flood
+    taken in one round of the loop held it for tens of ms (the listen queue bounds how
+    many one callback takes)."""
+    srv, _ = limited
+    flood = []
+    for _ in range(200):
+        s = socket.socket()
+        s.setblocking(False)
+        s.connect_ex(("127.0.0.1", srv.port))
+        flood.append(s)
+    # The kernel completes the handshakes meanwhile: as many as the listen queue holds wait
+    # to be accepted when the loop next looks.
+    time.sleep(0.3)  # noqa: ASYNC251 - the loop held on purpose
+    loop = asyncio.get_running_loop()
+    per_round: list[int] = []
+    seen = [srv.refused]
+
+    def probe() -> None:  # once every round of the loop
+        per_round.append(srv.refused - seen[0])
+        seen[0] = srv.refused
+        if loop.time() < until:
+            loop.call_soon(probe)
+
+    until = loop.time() + 3.0
+    loop.call_soon(probe)
+    await asyncio.sleep(3.2)
+    for s in flood:
+        s.close()
+    assert srv.refused >= 16  # the flood was taken, and refused
+    # A few dozen at most in any one round (asyncio's own backlog, 100, took 96-99 at once).
+    assert max(per_round) <= 32, sorted(per_round)[-5:]
