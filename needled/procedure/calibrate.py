@@ -39,6 +39,10 @@ from needled.motion.controller import MotionController
 from needled.procedure.observe import Averaged, JointObserver, MeasurementError
 from needled.procedure.settings import ProcedureConfig
 
+# A joint read within this of its zero needs no further approach step (steps 1 and 2 of the
+# module's note; squaring's leg back moves a joint that is further off).
+APPROACH_WITHIN_STEPS = 1.5
+
 
 class CalibrationError(Exception):
     """Calibration could not finish; ``str()`` says which joint and why."""
@@ -212,7 +216,7 @@ class Calibrator:
             far = {
                 self._channel[j]: round(z)
                 for j, (z, _) in est.items()
-                if abs(counts[self._channel[j]] - z) > 1.5
+                if abs(counts[self._channel[j]] - z) > APPROACH_WITHIN_STEPS
             }
             if not far:
                 break
@@ -224,8 +228,8 @@ class Calibrator:
         else:
             why = "; ".join(implausible) or "steps lost or marker misread"
             raise CalibrationError(
-                f"{', '.join(joints)}: still more than 1.5 steps from zero after "
-                f"{cfg.max_coarse_iterations} approaches ({why})"
+                f"{', '.join(joints)}: still more than {APPROACH_WITHIN_STEPS} steps from zero "
+                f"after {cfg.max_coarse_iterations} approaches ({why})"
             )
         k = direction * cfg.verify_offset_steps
         home = {self._channel[j]: self._counts()[self._channel[j]] for j in joints}
@@ -386,7 +390,7 @@ class Calibrator:
             if self._implausible({j: est[j]}, counts):
                 continue
             self._landed.add(j)
-            if abs(counts[c] - z) > 1.5:
+            if abs(counts[c] - z) > APPROACH_WITHIN_STEPS:
                 back[c] = round(z)
                 self._square_travel[c] = abs(back[c] - counts[c])
                 self._approached[j] = (counts[c], counts[c] - z)
