@@ -194,14 +194,13 @@ async def _phase(d: Daemon, name: str, args: argparse.Namespace) -> dict[str, An
     stops = res.pop("stops_ms")
     faults = [f"{f.source}: {f.reason}" for f in d.faults[faults0:]]
     return {
-        "stop_ms": {
-            "n": len(stops),
-            "p50": round(simrun.pct(stops, 50), 2),
-            "p99": round(simrun.pct(stops, 99), 2),
-            "max": round(max(stops), 2) if stops else None,
-        },
-        "loop_lag_ms": _lag(lag),
-        "api_loop_lag_ms": _lag(api_lag) if api_lag_run is not None else "no loop of its own",
+        "stop_ms": simrun.percentiles(stops),
+        "loop_lag_ms": simrun.percentiles(lag.samples_ms),
+        "api_loop_lag_ms": (
+            simrun.percentiles(api_lag.samples_ms)
+            if api_lag_run is not None
+            else "no loop of its own"
+        ),
         "igtl_refused": d.igtl.refused - refused0,
         "igtl_held_by_server": len(d.igtl._clients),
         "faults": faults,
@@ -211,15 +210,8 @@ async def _phase(d: Daemon, name: str, args: argparse.Namespace) -> dict[str, An
     }
 
 
-def _lag(lag: simrun.LagRecorder) -> dict[str, float | None]:
-    return {
-        "p50": round(simrun.pct(lag.samples_ms, 50), 2),
-        "p99": round(simrun.pct(lag.samples_ms, 99), 2),
-        "max": round(max(lag.samples_ms), 2) if lag.samples_ms else None,
-    }
-
-
-async def _daemon_phases(args: argparse.Namespace, own_loop: bool) -> dict[str, Any]:
+async def _daemon_phases(args: argparse.Namespace, own_loop: bool) -> tuple[dict[str, Any], int]:
+    """The phases against one daemon, and the request limit it ran with."""
     out: dict[str, Any] = {"phases": {}, "failures": []}
     with simrun.temp_dir() as tmp:
         cfg = abuse_config(args.seed, Path(tmp), args.max_concurrent_requests)
@@ -239,16 +231,15 @@ async def _daemon_phases(args: argparse.Namespace, own_loop: bool) -> dict[str, 
                     break
         finally:
             await d.stop()
-    out["max_concurrent_requests"] = d.cfg.api.max_concurrent_requests
-    return out
+    return out, d.cfg.api.max_concurrent_requests
 
 
 async def _main(args: argparse.Namespace) -> dict[str, Any]:
     simrun.quiet()
-    out = await _daemon_phases(args, own_loop=True)
+    out, max_concurrent = await _daemon_phases(args, own_loop=True)
     if args.baseline:
         # The same crowd against HTTP served on the control loop itself, same process.
-        base = await _daemon_phases(args, own_loop=False)
+        base, _ = await _daemon_phases(args, own_loop=False)
         out["baseline_one_loop"] = {"phases": base["phases"], "failures": base["failures"]}
     out["setup"] = {
         "rest_clients": args.rest_clients,
@@ -256,7 +247,7 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
         "igtl_connections": args.igtl_connections,
         "duration_s": args.duration_s,
         "stop_every_s": STOP_EVERY_S,
-        "max_concurrent_requests": out.pop("max_concurrent_requests"),
+        "max_concurrent_requests": max_concurrent,
         "cpus": os.cpu_count(),
         "clients": "the crowd in one spawned process, STOP in another (asyncio + httpx)",
     }

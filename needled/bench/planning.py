@@ -79,15 +79,6 @@ def _server_ms(header: str) -> float | None:
     return None
 
 
-def _figures(lat: list[float]) -> dict[str, Any]:
-    return {
-        "n": len(lat),
-        "p50": round(simrun.pct(lat, 50), 2),
-        "p99": round(simrun.pct(lat, 99), 2),
-        "max": round(max(lat), 2) if lat else None,
-    }
-
-
 async def _row(cfg: Any, seed: int, requests: int) -> dict[str, Any]:
     d = Daemon(cfg)
     await d.start()
@@ -106,17 +97,17 @@ async def _row(cfg: Any, seed: int, requests: int) -> dict[str, Any]:
     return {
         "requests": len(lat),
         "reachable": res["reachable"],
-        "latency_ms": _figures(lat),
+        "latency_ms": simrun.percentiles(lat),
         # With an entry point the line is fixed; target-only, the planner searches the
         # family of lines through the target.
         "by_request": {
-            k: _figures([x for x, kk in zip(lat, kinds, strict=True) if kk == k])
+            k: simrun.percentiles([x for x, kk in zip(lat, kinds, strict=True) if kk == k])
             for k in ("line", "target_only")
         },
         # The same requests as the daemon timed them (its Server-Timing header): what the
         # client's latency holds beyond it is the loopback and the client process waiting
         # for a CPU (here beside the simulator's camera renderer, on the cart hardware).
-        "server_ms": _figures(res["server_ms"]),
+        "server_ms": simrun.percentiles(res["server_ms"]),
         "loop_lag_p99_ms": round(simrun.pct(lag.samples_ms, 99), 2),
         "failures": res["errors"][:10],
         "faults": simrun.fault_reasons(cfg.journal.path),

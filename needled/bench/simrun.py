@@ -201,6 +201,16 @@ def pct(values: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(values), q)) if values else float("nan")
 
 
+def percentiles(values: list[float]) -> dict[str, Any]:
+    """How many, the median, p99 and the largest (ms figures, to 0.01)."""
+    return {
+        "n": len(values),
+        "p50": round(pct(values, 50), 2),
+        "p99": round(pct(values, 99), 2),
+        "max": round(max(values), 2) if values else None,
+    }
+
+
 def summary(values: list[float]) -> dict[str, Any]:
     import numpy as np
 
