@@ -32,6 +32,9 @@ from needled.kinematics.stepplan import StepPlan, StepPlanner
 # effect at the tip (~0.3 mm).
 TOLERANCE_MM = 0.001
 MAX_ROUNDS = 6
+# A target-only plan's later rounds search this many steps either side of the first round's
+# Joint_0 and bottom side counts.
+NEAR_WINDOW_STEPS = 10
 # Settled by the needle (the needle slides follow from the push).
 FREE = ("Joint_2_1", "Joint_2_2", "Joint_3_2")
 
@@ -209,8 +212,9 @@ class CompensatedPlanner:
                 first.append(self.planner.plan_target(a, current, rule))
                 return first[0]
             # The rule chose where along the robot's redundancy to stand; later rounds
-            # prefer staying there (least motion from that choice).
-            return self.planner.plan_target(a, first[0].joints, "least_motion")
+            # prefer staying there (least motion from that choice), and a request moved by
+            # the model's error (a millimetre or two) is searched near it only.
+            return self.planner.plan_target_near(a, first[0], NEAR_WINDOW_STEPS)
 
         searched = self._iterate(design, [t], None, level=True, rounds=3)
         if not first or not first[0].reachable:

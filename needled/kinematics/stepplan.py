@@ -11,7 +11,10 @@ the tip can be anywhere along the held line):
   its whole range and the top side motor's two steps nearest the line through the target
   (a top step moves the line at the target least, as it pivots about the nearer bottom
   guide). Tip errors below ``step_tie_tolerance_mm`` count as equal; among those the
-  configured rule (least tilt / least motion) decides.
+  configured rule (least tilt / least motion) decides;
+- a target-only request a little off an earlier plan's (a compensated planner's later
+  rounds, ``plan_target_near``): the same search, Joint_0 and the bottom side motor within
+  a window of that plan's counts, least motion from it.
 
 The chosen combination is checked against every limit and by Pinocchio FK of both chains
 and the collision model; the result reports the residual tip error, the deviation of the
@@ -218,11 +221,7 @@ class StepPlanner:
             return StepPlan(False, cont.reason, continuous=cont)
         t = tuple(x * 1e-3 for x in target_mm)
         e = tuple(x * 1e-3 for x in entry_mm)
-        axes = []
-        for j in _ACT:
-            r = round(self._frac(j, cont.joints[j]))
-            lo, hi = self._lim(j)
-            axes.append(np.arange(max(lo, r - 1), min(hi, r + 1) + 1, dtype=float))
+        axes = [self._axis(j, round(self._frac(j, cont.joints[j])), 1) for j in _ACT]
         n = [a.ravel() for a in np.meshgrid(*axes, indexing="ij")]
         err, ok, q, depth, _ = self._evaluate(n, t)
         score = np.where(ok, err, np.inf)
@@ -241,16 +240,70 @@ class StepPlanner:
         cont = self.to.solve(target_mm, current, rule)
         if not cont.reachable:
             return StepPlan(False, cont.reason, continuous=cont)
-        g = self.ik.geo
         t = tuple(x * 1e-3 for x in target_mm)
-        # Entry reference: where the continuous line crosses the skin.
-        a = self.ik.model.needle_points_m(self.ik.model.q_from_joints(cont.joints))
-        top, tip = a["top_guide"], np.asarray(t)
-        e = tuple(top + (tip - top) * (top[2] / (top[2] - tip[2]))) if tip[2] < 0 else t
-        w0 = self.window
-        lo0, hi0 = self._lim("Joint_0")
         c0 = round(self._frac("Joint_0", cont.joints["Joint_0"]))
-        n0 = np.arange(max(lo0, c0 - w0), min(hi0, c0 + w0) + 1, dtype=float)
+        lo2, hi2 = self._lim("Joint_1_2")
+        return self._search(
+            t,
+            self._skin_entry(cont.joints, t),
+            self._axis("Joint_0", c0, self.window),
+            np.arange(lo2, hi2 + 1, dtype=float),
+            current,
+            rule,
+            cont,
+            self._naive(cont, t),
+        )
+
+    def plan_target_near(self, target_mm: PointMm, near: StepPlan, window_steps: int) -> StepPlan:
+        """A target-only plan for a request a little off ``near``'s (a compensated
+        planner's later rounds): whole steps within ``window_steps`` of ``near``'s on Joint_0
+        and the bottom side motor (the searched axes; the other two are set by the line, as
+        in :meth:`plan_target`), least motion from ``near``. No continuous solution is
+        solved again: the plan keeps ``near``'s and its naive rounding. Where no whole-step
+        combination there passes, the whole family is searched, least motion from ``near``."""
+        if not near.reachable or near.continuous is None:
+            raise ValueError("plan_target_near needs a reachable plan to start from")
+        t = tuple(x * 1e-3 for x in target_mm)
+        ch = self.sm.joint_channels
+        got = self._search(
+            t,
+            self._skin_entry(near.joints, t),
+            self._axis("Joint_0", near.steps[ch["Joint_0"][0]], window_steps),
+            self._axis("Joint_1_2", near.steps[ch["Joint_1_2"][0]], window_steps),
+            near.joints,
+            "least_motion",
+            near.continuous,
+            near.naive_tip_error_mm,
+        )
+        return got if got.reachable else self.plan_target(target_mm, near.joints, "least_motion")
+
+    def _axis(self, joint: str, centre: int, half: int) -> Any:
+        """The step counts within ``half`` of ``centre`` inside ``joint``'s limits."""
+        lo, hi = self._lim(joint)
+        return np.arange(max(lo, centre - half), min(hi, centre + half) + 1, dtype=float)
+
+    def _skin_entry(self, joints: dict[str, float], t: Any) -> Any:
+        """Entry reference of a target-only line: where the line through the top guide at
+        ``joints`` and the target crosses the skin (the target itself at or above it)."""
+        a = self.ik.model.needle_points_m(self.ik.model.q_from_joints(joints))
+        top, tip = a["top_guide"], np.asarray(t)
+        return tuple(top + (tip - top) * (top[2] / (top[2] - tip[2]))) if tip[2] < 0 else t
+
+    def _search(
+        self,
+        t: Any,
+        e: Any,
+        n0: Any,
+        k2: Any,
+        current: dict[str, float] | None,
+        rule: str,
+        cont: IkResult,
+        naive: float,
+    ) -> StepPlan:
+        """The target-only grid: Joint_0's counts ``n0`` and the bottom side motor's ``k2``,
+        each with the two middle and the two top side counts nearest the line through the
+        target; ranked by tip error and the rule, best verified (see the module's note)."""
+        g = self.ik.geo
         psi = g.s_rot * self._val("Joint_0", n0)
         gam = g.u_angle0_rad + psi
         c, s = np.cos(gam), np.sin(gam)
@@ -258,11 +311,9 @@ class StepPlanner:
         pu, pv = rx * c + ry * s, ry * c - rx * s
         n3f = self._spec["Joint_3_1"].to_steps_float(g.s_y_top * (pv - g.top_v0_m))
         a_top, a_bot = g.top_height_m - t[2], g.bot_height_m - t[2]
-        # Broadcast: (n0, n3 choice, n2 over its whole range, n1 choice). The bottom side
-        # motor is enumerated and the top one rounded, because a top-side step moves the
-        # line at the target less (it pivots about the nearer bottom guide).
-        lo2, hi2 = self._lim("Joint_1_2")
-        k2 = np.arange(lo2, hi2 + 1, dtype=float)
+        # Broadcast: (n0, n3 choice, n2 over its range, n1 choice). The bottom side motor is
+        # enumerated and the top one rounded, because a top-side step moves the line at the
+        # target less (it pivots about the nearer bottom guide).
         N0 = n0[:, None, None, None]
         N3 = np.floor(n3f)[:, None, None, None] + np.array([0.0, 1.0])[None, :, None, None]
         N2 = k2[None, None, :, None]

@@ -111,6 +111,26 @@ def test_a_target_only_plan_is_right_on_the_identified_robot(
     assert np.linalg.norm(pts[TIP_1] - (pts["top_guide"] + push_mm * axis)) < 0.05
 
 
+def test_later_rounds_stay_where_the_rule_chose(identified: Kinematics) -> None:
+    """A target-only plan's later rounds correct the request by the model's error at the
+    first round's choice, so they must not hop along the redundancy to another near-tie
+    (seen searching the whole family: Joint_0 86 steps away), where that error is another.
+    Random targets as the planning bench asks: every plan within the window of the design's
+    own plan, and on the identified robot within 0.3 mm (whole-step play)."""
+    planner = identified.planner
+    assert isinstance(planner, CompensatedPlanner)
+    ch0 = planner.planner.sm.joint_channels["Joint_0"][0]
+    rng = np.random.default_rng(4300)
+    errors = []
+    for _ in range(20):
+        target = (rng.uniform(-25, 25), rng.uniform(-25, 25), rng.uniform(-70, -20))
+        plan, design = planner.plan_target(target), planner.planner.plan_target(target)
+        assert plan.reachable and design.reachable
+        assert abs(plan.steps[ch0] - design.steps[ch0]) <= compensate.NEAR_WINDOW_STEPS + 2
+        errors.append(plan.tip_error_mm)
+    assert max(errors) < 0.3
+
+
 def test_a_line_plan_keeps_both_points_on_the_identified_line(identified: Kinematics) -> None:
     model, planner = identified.model, identified.planner
     assert model is not None and isinstance(planner, CompensatedPlanner)

@@ -256,3 +256,34 @@ def test_a_grid_is_evaluated_as_its_candidates_spelled_out(planner: StepPlanner)
     assert np.array_equal(np.broadcast_to(depth, shape).ravel(), depth1)
     for name, v in q.items():
         assert np.array_equal(np.broadcast_to(v, shape).ravel(), q1[name]), name
+
+
+def test_a_request_near_a_plan_is_planned_near_it(planner: StepPlanner) -> None:
+    """A compensated planner's later rounds: a request moved by a millimetre or two is
+    searched within the window of the plan it moved from, and planned as exactly there."""
+    rng = np.random.default_rng(12)
+    ch0, ch2 = planner.sm.joint_channels["Joint_0"][0], planner.sm.joint_channels["Joint_1_2"][0]
+    for _ in range(15):
+        _, _, target = random_line(planner.ik, rng, depth_frac=0.5)
+        first = planner.plan_target(target)
+        assert first.reachable, first.reason
+        moved = tuple(np.asarray(target) + rng.uniform(-1.5, 1.5, 3))
+        near = planner.plan_target_near(moved, first, 10)
+        assert near.reachable, near.reason
+        assert abs(near.steps[ch0] - first.steps[ch0]) <= 10
+        assert abs(near.steps[ch2] - first.steps[ch2]) <= 10
+        q = planner.ik.model.q_from_joints(near.joints)
+        tip = planner.ik.model.needle_points_m(q)["needle_tip_1"] * 1e3
+        assert np.linalg.norm(tip - np.asarray(moved)) == pytest.approx(near.tip_error_mm, abs=1e-6)
+        assert near.tip_error_mm <= 0.1
+        assert near.continuous is first.continuous  # not solved again
+
+
+def test_a_request_with_nothing_near_is_searched_whole(planner: StepPlanner) -> None:
+    first = planner.plan_target((20.0, 10.0, -50.0))
+    far = (-25.0, -25.0, -45.0)  # no whole step at first's Joint_0 and bottom counts reaches it
+    whole = planner.plan_target(far, first.joints, "least_motion")
+    got = planner.plan_target_near(far, first, 0)
+    assert whole.reachable and got.steps == whole.steps
+    with pytest.raises(ValueError):
+        planner.plan_target_near(far, planner.plan_target((0.0, 0.0, 5.0)), 10)
