@@ -17,7 +17,9 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import os
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -90,6 +92,36 @@ def _memory_mib() -> dict[str, float]:
     }
 
 
+def _thread_cpu_s() -> dict[str, float]:
+    """User + system CPU seconds so far of each live thread of this process, by its Python
+    name (threads of one name summed: an executor's workers share a prefix). The OS names
+    them all after the process, so /proc alone cannot tell the vision thread from the loop."""
+    tick = os.sysconf("SC_CLK_TCK")
+    out: dict[str, float] = {}
+    for t in threading.enumerate():
+        try:
+            with open(f"/proc/self/task/{t.native_id}/stat", encoding="ascii") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except OSError:
+            continue  # ended meanwhile
+        name = t.name.rstrip("0123456789_")  # "kinematics_0" and "kinematics_1" as one
+        out[name] = out.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / tick
+    return out
+
+
+def _thread_shares(
+    before: dict[str, float], after: dict[str, float], wall_s: float, total_pct: float
+) -> dict[str, float]:
+    """Each thread's share of one core over the window, largest first; "other" is what the
+    total holds beyond them (threads that ended meanwhile, and /proc's tick rounding)."""
+    shares = {
+        n: round(100.0 * (after[n] - before.get(n, 0.0)) / max(wall_s, 1e-9), 1) for n in after
+    }
+    shares = dict(sorted(((n, v) for n, v in shares.items() if v > 0), key=lambda x: -x[1]))
+    shares["other"] = round(total_pct - sum(shares.values()), 1)
+    return shares
+
+
 def _frames(d: Daemon) -> int:
     """Frames the vision pipeline has processed so far (0 without a camera)."""
     p = d.vision.pipeline if d.vision is not None else None
@@ -117,13 +149,21 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
             # earlier) they made 30 fps read as 31.7.
             frames0 = _frames(d)
             cpu.begin(d)
+            threads0 = _thread_cpu_s()
             await asyncio.sleep(args.duration_s - 4.0)
+            threads1 = _thread_cpu_s()
             cpu.end()
             frames = _frames(d) - frames0
             seen = await panel
             lag_task.cancel()
+            figures = cpu.figures()
             out = {
-                **cpu.figures(),
+                **figures,
+                # Where the daemon's share goes: the vision thread, the control loop (the
+                # main thread), the API's thread, the journal's writer, the planners.
+                "daemon_threads_percent_of_one_core": _thread_shares(
+                    threads0, threads1, cpu.wall_s, figures["daemon_cpu_percent_of_one_core"]
+                ),
                 "state": d.state.value,
                 "camera_fps_processed": round(frames / max(cpu.wall_s, 1e-9), 1),
                 "camera_fps_configured": cfg.sim.camera.fps_hz,

@@ -54,6 +54,12 @@ def test_cpu_bench_measures_the_daemon_apart_from_the_simulator(
     assert out["camera_fps_processed"] > 5
     # The daemon's memory is in the figures: this process's, now and at its peak.
     assert 50 < out["daemon_rss_mib"] <= out["daemon_peak_rss_mib"]
+    # And where its CPU goes, by thread: the vision thread works every frame, and the
+    # threads' shares add up to the daemon's (other: ended threads and tick rounding).
+    threads = out["daemon_threads_percent_of_one_core"]
+    assert threads["needled-vision"] > 0 and "MainThread" in threads
+    assert sum(threads.values()) == pytest.approx(out["daemon_cpu_percent_of_one_core"], abs=0.2)
+    assert abs(threads["other"]) < 0.5 * out["daemon_cpu_percent_of_one_core"]
 
 
 @pytest.mark.timeout(240)
