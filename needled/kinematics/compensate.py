@@ -33,7 +33,9 @@ from needled.kinematics.stepplan import StepPlan, StepPlanner
 TOLERANCE_MM = 0.001
 MAX_ROUNDS = 6
 # A target-only plan's later rounds search this many steps either side of the first round's
-# Joint_0 and bottom side counts.
+# Joint_0 and bottom side counts. The identified test robot of test_compensate, 100 targets:
+# tip error mean 0.078 mm at 4 (the window too tight for the shifted line), 0.042 at 10,
+# 0.051 at 20 (and slower); searching the whole family, 0.096.
 NEAR_WINDOW_STEPS = 10
 # Settled by the needle (the needle slides follow from the push).
 FREE = ("Joint_2_1", "Joint_2_2", "Joint_3_2")
@@ -220,7 +222,8 @@ class CompensatedPlanner:
         if not first or not first[0].reachable:
             return searched
         # Each choice along the redundancy has its own model error, and the search can hop
-        # between near-ties without settling (seen: Joint_0 over 50 steps). So also hold the
+        # between near-ties without settling (within the window; searching the whole family,
+        # Joint_0 over 50 steps was seen). So also hold the
         # line the rule chose and correct it as a line request (neighbouring steps only:
         # that converges); the better of the two on the identified robot is the plan.
         d = self.actual.design
