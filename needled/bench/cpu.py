@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
-import os
 import sys
 import threading
 import time
@@ -96,16 +95,13 @@ def _thread_cpu_s() -> dict[str, float]:
     """User + system CPU seconds so far of each live thread of this process, by its Python
     name (threads of one name summed: an executor's workers share a prefix). The OS names
     them all after the process, so /proc alone cannot tell the vision thread from the loop."""
-    tick = os.sysconf("SC_CLK_TCK")
     out: dict[str, float] = {}
     for t in threading.enumerate():
-        try:
-            with open(f"/proc/self/task/{t.native_id}/stat", encoding="ascii") as f:
-                fields = f.read().rsplit(")", 1)[1].split()
-        except OSError:
+        cpu_s = simrun.stat_cpu_s(f"/proc/self/task/{t.native_id}/stat")
+        if cpu_s is None:
             continue  # ended meanwhile
         name = t.name.rstrip("0123456789_")  # "kinematics_0" and "kinematics_1" as one
-        out[name] = out.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / tick
+        out[name] = out.get(name, 0.0) + cpu_s
     return out
 
 

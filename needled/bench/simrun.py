@@ -241,9 +241,14 @@ class BusyLoad:
 
 def process_cpu_s(pid: int) -> float | None:
     """User + system CPU seconds of process ``pid`` so far (None once it is gone)."""
+    return stat_cpu_s(f"/proc/{pid}/stat")
 
+
+def stat_cpu_s(path: str) -> float | None:
+    """User + system CPU seconds from a /proc ``stat`` file, a process's or a thread's
+    (``/proc/<pid>/task/<tid>/stat``); None once it is gone."""
     try:
-        with open(f"/proc/{pid}/stat") as f:
+        with open(path) as f:
             fields = f.read().rsplit(")", 1)[1].split()
     except OSError:
         return None
