@@ -306,7 +306,31 @@ def _row(
         "model_line_mean_tip_error_mm": _mean(
             [o["model_tip_error_mm"] for o in done_all if "model_tip_error_mm" in o]
         ),
+        "guide_error_mm": [_guide_errors(rep) for rep in results],
     }
+
+
+def _guide_errors(insertions: list[dict[str, Any]]) -> dict[str, Any]:
+    """One robot's guide holes, true minus model (robot frame, mm), over its insertions: the
+    mean (what one offset of the whole guide would explain: a translation the markers cannot
+    see, or a zero) and the RMS spread about it (what moves with the pose: a rotation)."""
+    out: dict[str, Any] = {}
+    for guide in ("top", "bottom"):
+        v = np.array(
+            [
+                o[f"{guide}_guide_error_mm"]
+                for o in insertions
+                if "error_mm" in o and f"{guide}_guide_error_mm" in o
+            ]
+        )
+        if not len(v):
+            return {"insertions": 0}
+        mean = v.mean(axis=0)
+        out[guide] = {
+            "mean_mm": [round(float(x), 3) for x in mean],
+            "spread_rms_mm": round(float(np.sqrt(np.mean(np.sum((v - mean) ** 2, axis=1)))), 3),
+        }
+    return {"insertions": len(v), **out}
 
 
 def _with_hand(cfg: Any, speed_mm_s: float) -> Any:

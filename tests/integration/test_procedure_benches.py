@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from needled.bench import calibration, targets
@@ -42,6 +43,14 @@ def test_target_bench_prints_the_issue_figures(
     # (under a millimetre at these levers), so the two differ by less than that.
     model_mm = out["rows"]["nominal"]["model_line_mean_tip_error_mm"]
     assert 0.0 < model_mm < 5.0 and abs(out["mean_error_mm"] - model_mm) < 1.2
+    # Where the model puts the guide holes, true minus model, per robot: one insertion, so
+    # its mean is its offset (the URDF's error there: millimetres at most) and no spread.
+    (guides,) = out["rows"]["nominal"]["guide_error_mm"]
+    assert guides["insertions"] == 1
+    for g in ("top", "bottom"):
+        assert (
+            0.0 < np.linalg.norm(guides[g]["mean_mm"]) < 5.0 and guides[g]["spread_rms_mm"] == 0.0
+        )
     # The guidance's stated bound is reported beside the truth (its coverage is a figure).
     assert 0.0 <= out["within_stated_bound_fraction"] <= 1.0
     assert out["rows"]["nominal"]["stated_bound_95_mm_mean"] > 0.0
