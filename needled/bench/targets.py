@@ -314,23 +314,19 @@ def _guide_errors(insertions: list[dict[str, Any]]) -> dict[str, Any]:
     """One robot's guide holes, true minus model (robot frame, mm), over its insertions: the
     mean (what one offset of the whole guide would explain: a translation the markers cannot
     see, or a zero) and the RMS spread about it (what moves with the pose: a rotation)."""
-    out: dict[str, Any] = {}
+    # The model line's truth gives both guides or neither (_model_line).
+    done = [o for o in insertions if "error_mm" in o and "top_guide_error_mm" in o]
+    out: dict[str, Any] = {"insertions": len(done)}
+    if not done:
+        return out
     for guide in ("top", "bottom"):
-        v = np.array(
-            [
-                o[f"{guide}_guide_error_mm"]
-                for o in insertions
-                if "error_mm" in o and f"{guide}_guide_error_mm" in o
-            ]
-        )
-        if not len(v):
-            return {"insertions": 0}
+        v = np.array([o[f"{guide}_guide_error_mm"] for o in done])
         mean = v.mean(axis=0)
         out[guide] = {
             "mean_mm": [round(float(x), 3) for x in mean],
             "spread_rms_mm": round(float(np.sqrt(np.mean(np.sum((v - mean) ** 2, axis=1)))), 3),
         }
-    return {"insertions": len(v), **out}
+    return out
 
 
 def _with_hand(cfg: Any, speed_mm_s: float) -> Any:
