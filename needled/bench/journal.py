@@ -29,7 +29,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, Protocol
 
-from needled.bench.simrun import BusyLoad, pct
+from needled.bench.simrun import BusyLoad, percentiles
 from needled.journal import Journal, JournalStore
 
 TRANSITION = {"from": "POSITIONING", "to": "ESTOP", "trigger": "estop", "cause": "bench"}
@@ -105,18 +105,9 @@ async def _crowd(w: Writer, writers: int, duration_s: float) -> dict[str, Any]:
     await asyncio.gather(*(one(k) for k in range(writers)))
     wall_s = time.monotonic() - t0
     return {
-        "append_ms": _summary(latencies),
+        "append_ms": percentiles(latencies),
         "records_per_s": round(len(latencies) / wall_s, 1),
         "commits_per_record": round((w.commits - commits0) / max(len(latencies), 1), 3),
-    }
-
-
-def _summary(xs: list[float]) -> dict[str, float]:
-    return {
-        "p50": round(pct(xs, 50), 2),
-        "p99": round(pct(xs, 99), 2),
-        "max": round(max(xs), 2) if xs else 0.0,
-        "n": len(xs),
     }
 
 
@@ -147,7 +138,7 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
             await before.stop()
             await now.stop()
     return {
-        "stop_latch_to_answer_ms": {k: _summary(v) for k, v in stops.items()},
+        "stop_latch_to_answer_ms": {k: percentiles(v) for k, v in stops.items()},
         "crowd": crowd,
         "setup": {
             "stops": args.stops,
