@@ -91,6 +91,11 @@ class SimMcu:
         start = int(rng.integers(0, 0x10000)) if last_boot_id is None else last_boot_id
         self.boot_id = (start + 1) & 0xFFFF
         self.logic = McuLogic(T.RESET_CAUSES["POWER_ON"], self._on_phase, boot_id=self.boot_id)
+        # Powered up, the valves show phase 0 and each motor follows at once, wherever the
+        # last power-down left it (a restored world): one phase off it steps to it, two off it
+        # stays, and then its first step may go either way. Without this a restored motor
+        # kept its old phase under phase-0 valves, and its first step went wrong 3 times in 4.
+        self._valves_to_phase_zero()
         self.port_path: str | None = None
         self.resets = 0
         #: Called with (uptime ms, valve byte) on every valve change (tests, the sim API).
@@ -160,8 +165,7 @@ class SimMcu:
         self.resets += 1
         self.boot_id = (self.boot_id + 1) & 0xFFFF
         self.logic = McuLogic(T.RESET_CAUSES["EXTERNAL"], self._on_phase, boot_id=self.boot_id)
-        for ch in range(T.CHANNELS):
-            self.motors.apply_phase(ch, 0, 0.0)
+        self._valves_to_phase_zero()
         self._t0 = asyncio.get_running_loop().time()
         self._done_ms = 0
         self._tx_pending.clear()
@@ -175,6 +179,10 @@ class SimMcu:
         return self._done_ms
 
     # --- internals ------------------------------------------------------------------
+    def _valves_to_phase_zero(self) -> None:
+        for ch in range(min(T.CHANNELS, self.motors.channels)):
+            self.motors.apply_phase(ch, 0, 0.0)
+
     def _on_phase(self, channel: int, phase: int, rate_hz: float) -> None:
         self.motors.apply_phase(channel, phase, rate_hz)
         self.steps_total += 1

@@ -141,9 +141,14 @@ async def test_kill_9_in_every_state_comes_back_where_it_is_safe(tmp_path: Path)
         await proc.start()
         async with proc.client() as c:
             after = (await c.get("/api/v1/sim/truth", headers=PLANNER)).json()
-            assert [m["rack_steps"] for m in after["motors"]] == [
-                m["rack_steps"] for m in before["motors"]
+            # Powered up again, the valves start in phase 0 and each motor follows it: a rack
+            # one phase off moves that one step (real pneumatic motors do; only a firmware
+            # that restored the valves' last phase would spare it). None moves further.
+            moved = [
+                a["rack_steps"] - b["rack_steps"]
+                for a, b in zip(after["motors"], before["motors"], strict=True)
             ]
+            assert all(abs(m) <= 1 for m in moved), moved
             assert after["needle_tip_mm"] == before["needle_tip_mm"]
             assert await state(c) == "RETRACTED"
             assert "after a clean stop" in (await c.get("/api/v1/status")).json()["recovery"]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from needled.sim.mcu import SimMcu
 from needled.sim.motors import SimMotors
 from needled.sim.settings import SimMotorsConfig
 
@@ -88,3 +89,31 @@ def test_rare_losses_happen_at_any_rate() -> None:
     drive(m, 3, -40, rate_hz=2.0)
     lost = sum(t.lost_steps for t in m.truth())
     assert 0 < lost < 10
+
+
+def test_a_motor_powered_up_again_follows_the_valves_phase_zero() -> None:
+    """A restored world is a robot powered up again: its MCU's valves start in phase 0 and
+    each motor follows at once (one phase off: a step to it; two off: it stays), so its
+    first step goes the way the count does. Before, a motor kept its old phase under
+    phase-0 valves and its first step went wrong (2 steps off a verification)."""
+    cfg = SimMotorsConfig(grid_offset_max_steps=0.0, lost_step_probability_any_rate=0.0)
+    rng = np.random.default_rng(7)
+    left = SimMotors.from_step_model(cfg, rng, step_model(), {"Joint_0"})
+    # Where the last session left each motor: channel c at mechanical phase c (0..3).
+    saved = left.state()
+    saved["mech_phase"] = [[c] * len(row) for c, row in enumerate(saved["mech_phase"])]
+    before = [list(row) for row in saved["steps"]]
+    again = SimMotors.from_step_model(cfg, np.random.default_rng(8), step_model(), {"Joint_0"})
+    assert again.restore(saved)
+    SimMcu(cfg, np.random.default_rng(9), again)  # power-up: the valves at phase 0
+    moved = [
+        [a - b for a, b in zip(now, was, strict=True)]
+        for now, was in zip(again.state()["steps"], before, strict=True)
+    ]
+    # phase 0: in place; 1: back to 0; 2: undefined, stays; 3: on to 0.
+    assert moved == [[0], [-1, -1], [0, 0], [1]]
+    synced = [c for c in range(4) if c != 2]
+    for c in synced:
+        start = again.true_steps(c)
+        again.apply_phase(c, 1, 4.0)  # the MCU's first step up from phase 0
+        assert [x - y for x, y in zip(again.true_steps(c), start, strict=True)] == [1] * len(start)
