@@ -394,6 +394,16 @@ class Calibrator:
                 back[c] = round(z)
                 self._square_travel[c] = abs(back[c] - counts[c])
                 self._approached[j] = (counts[c], counts[c] - z)
+        # A joint read here that the legs would leave where it is goes a step out and back
+        # with them. A motor powered up two phases off its valves (a T-26 then stays where
+        # it is) takes its first step the wrong way: 2 steps off its count. Here that costs
+        # nothing; in the group's verification it spoiled the rounds, and the group started
+        # over (~2 s). One read implausibly is not moved at all.
+        for j in singles:
+            c = self._channel[j]
+            if c not in back and j in self._landed:
+                out[c], back[c] = counts[c] + 1, counts[c]
+                self._square_travel[c] = 2
         await self._move(out)
         await self._move(back)
 

@@ -31,6 +31,9 @@ class FakeRobot:
         # took (fewer than asked where a sequential reading was answered early).
         self.frame_sigma_steps = 0.001
         self.taken: list[int] = []
+        # Channels whose motor powered up two phases off its valves: its first step goes
+        # the other way (the motor ends 2 steps off its count), later ones follow.
+        self.wrong_first_step: set[int] = set()
 
     # the controller's interface
     @property
@@ -41,7 +44,11 @@ class FakeRobot:
         self.moves.append(dict(targets))
         self.log.append(("move", dict(targets)))
         for c, t in targets.items():
-            self.true[c] += t - self.counts[c]
+            d = t - self.counts[c]
+            if d and c in self.wrong_first_step:
+                self.wrong_first_step.discard(c)
+                d -= 2 if d > 0 else -2
+            self.true[c] += d
             self.counts[c] = t
 
     async def release_limits(self) -> None:

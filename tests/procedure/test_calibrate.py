@@ -73,9 +73,9 @@ async def test_coupled_pairs_are_driven_into_the_nearer_end_stop_and_back(
     # camera's reading: the MCU counts from 0 at power-up); then back by that end's travel,
     # to the overdrive from the zero here (no stop holds the fake's motors): the pairs'
     # approaches are that leg, not a trip of their own from where they powered up.
-    assert robot.moves[0] == {1: hi1 - 20 + over, 2: lo2 + 30 - over}
-    assert robot.moves[1] == {1: -20 + over, 2: 30 - over}
-    assert all(0 not in m and 3 not in m for m in robot.moves[:2])
+    # The single motors, at their zeros already, go a step out and back with them.
+    assert robot.moves[0] == {1: hi1 - 20 + over, 2: lo2 + 30 - over, 0: 1, 3: 1}
+    assert robot.moves[1] == {1: -20 + over, 2: 30 - over, 0: 0, 3: 0}
     # The rotation's group (at its zero already: its verify move out and back), then each
     # pair's approach is the overdrive only.
     assert robot.moves[2:5] == [{0: 4}, {0: 0}, {1: -20}]
@@ -111,6 +111,26 @@ async def test_the_single_motors_approach_on_the_pairs_leg_back(steps: StepModel
     assert robot.moves[2:4] == [{0: -12 + k}, {0: -12}]  # Joint_0's group: verify only
     assert math.isclose(result.zeros["Joint_0"].zero_steps, -12.3, abs_tol=1e-6)
     assert math.isclose(result.zeros["Joint_3_1"].zero_steps, 4.4, abs_tol=1e-6)
+
+
+@pytest.mark.asyncio
+async def test_a_motor_two_phases_off_takes_its_wrong_step_before_it_is_read(
+    steps: StepModel,
+) -> None:
+    # Both single motors sit at their zeros, powered up two phases off their valves: the
+    # first step of each goes the other way. Their step out and back on the squaring legs
+    # takes it, so each group's verification agrees at once (before, the landing reading
+    # was taken before that step: 2 steps off the next two, and the group started over).
+    robot = FakeRobot(steps, {1: 20.0, 2: -30.0})
+    robot.wrong_first_step = {0, 3}
+    result = await _calibrator(robot).run(0.0)
+    k = ProcedureConfig().verify_offset_steps
+    # The motors ended 2 steps below their counts: each approaches 2 steps and is verified
+    # once, out and back (no second attempt, the other way).
+    assert [m for m in robot.moves[2:] if 0 in m] == [{0: 2}, {0: 2 + k}, {0: 2}]
+    assert [m[3] for m in robot.moves[2:] if 3 in m] == [2, 2 + k, 2]
+    for joint in ("Joint_0", "Joint_3_1"):
+        assert math.isclose(result.zeros[joint].zero_steps, 2.0, abs_tol=1e-6)
 
 
 @pytest.mark.asyncio
