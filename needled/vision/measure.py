@@ -261,7 +261,18 @@ class JointSolver:
             grid = np.linspace(lo, hi, TABLE_SAMPLES)
             chosen = [(joint, ref)]
             if cfg.use_all_pairs:
-                chosen += [p for p, js in dep.items() if js == {joint} and set(p) != {joint, ref}]
+                # The pairs that move with this joint and with nothing the configured pair
+                # does not move with: no assumption beyond that pair's own. (Identified, a
+                # marker sits a fraction of a mm off a passive tilt's axis, and the configured
+                # pair too depends on the tilt, held at zero in the tables; requiring the
+                # joint alone then left the middle slider no second pair, and a hidden Ref_2
+                # left it unmeasured.)
+                allowed = dep.get((joint, ref), dep.get((ref, joint), set())) | {joint}
+                chosen += [
+                    p
+                    for p, js in dep.items()
+                    if joint in js and js <= allowed and set(p) != {joint, ref}
+                ]
             centres = [markers.centres_m({joint: float(q)}) for q in grid]
             curves = []
             for a, b in chosen:

@@ -6,6 +6,7 @@ import dataclasses
 import math
 
 import numpy as np
+import pinocchio as pin
 import pytest
 
 from needled.vision.depthbias import DepthBias
@@ -165,6 +166,28 @@ def test_missing_reference_marker_makes_the_joint_invalid(markers: MarkerModel) 
     del pts["Ref_2"]
     r = solver.solve(pts)["Joint_3_1"]
     assert not r.valid and r.pairs_used == 0
+
+
+def test_a_marker_just_off_the_tilt_axis_keeps_its_second_pair(markers: MarkerModel) -> None:
+    # Identified, the middle slider's marker sits 0.6 mm off the passive tilt's axis: every
+    # pair of it, the configured one to Ref_2 too, now moves with the tilt. The pair to the
+    # Joint_1_1 marker makes no assumption the configured one does not (the tilt at zero in
+    # the tables): it still measures the slider beside it, as on the design.
+    off = pin.SE3(np.eye(3), np.array([0.6e-3, 0.0, 0.1e-3]))
+    specs = tuple(
+        dataclasses.replace(s, T_frame_face=s.T_frame_face * off) if s.name == "Joint_3_1" else s
+        for s in markers.specs
+    )
+    moved = MarkerModel(markers.model, markers.urdf_text, specs)
+    solver = JointSolver(moved, VisionConfig().pairs, MeasureConfig())
+    design = JointSolver(markers, VisionConfig().pairs, MeasureConfig())
+    assert solver.pairs_for("Joint_3_1") == design.pairs_for("Joint_3_1")
+    assert ("Joint_1_1", "Joint_3_1") in solver.pairs_for("Joint_3_1")
+    # Nothing that moves with another actuated joint joins: Joint_1_2's pairs stay its own.
+    assert solver.pairs_for("Joint_1_2") == design.pairs_for("Joint_1_2")
+    pts = _points(moved, {"Joint_3_1": 0.012}, np.random.default_rng(3), 0.0)
+    r = solver.solve(pts)["Joint_3_1"]
+    assert r.valid and r.pairs_used == 2 and abs(r.q - 0.012) < 1e-6
 
 
 def test_a_marker_read_at_its_neighbours_place_makes_the_joint_invalid(
