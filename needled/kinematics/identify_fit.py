@@ -250,11 +250,7 @@ class IdentificationFit:
                 errs[name].append(float(np.linalg.norm(p - stop.points_mm[name])))
         flat = [e for v in errs.values() for e in v]
         rms = math.sqrt(float(np.mean(np.square(flat))))
-        if not math.isfinite(rms) or rms > max_residual_mm:
-            raise IdentificationRefused(
-                f"the model misses the camera by {rms:.3f} mm RMS (limit {max_residual_mm} mm):"
-                " a marker misread, the robot moved during a stop, or steps lost"
-            )
+        refuse_a_misfit(rms, max_residual_mm)
         jac = sol.jac
         n_data = len(flat) * 3
         unobservable = self._null_directions(jac[:n_data], self.layout.names(self.joint_of()))
@@ -296,6 +292,28 @@ class IdentificationFit:
 
     def joint_of(self) -> dict[int, str]:
         return {c: s.joint for c, s in self.steps.channels.items()}
+
+    def implied_zero(self, x: NDArray[np.float64], stop: Stop, channel: int) -> float | None:
+        """The zero count of ``channel`` that would best explain what the camera saw at
+        ``stop``, every other parameter as fitted (one Gauss-Newton step from the fit's own,
+        weighted as the fit weighs): a step lost that no segment holds shows as a jump of
+        it. None where the channel moves no marker seen at that stop."""
+        lay = self.layout
+        i = lay.i_zero + lay.channels.index(channel)
+        base = self.predict_mm(x, stop)
+        shifted = x.copy()
+        shifted[i] += 1.0
+        moved = self.predict_mm(shifted, stop)
+        w = np.array([1 / SIGMA_XY_MM, 1 / SIGMA_XY_MM, 1 / SIGMA_Z_MM])
+        jac = np.concatenate([(moved[n] - base[n]) * w for n in base]) if base else np.zeros(0)
+        if float(jac @ jac) < 1e-6:
+            return None
+        res = np.concatenate([(stop.points_mm[n] - base[n]) * w for n in base])
+        zero = float(x[i])
+        seg = stop.segment.get(channel, 0)
+        if seg:
+            zero += float(x[lay.extra[(channel, seg, "zero")]])
+        return zero + float(jac @ res) / float(jac @ jac)
 
     @staticmethod
     def _null_directions(jac: NDArray[np.float64], names: list[str]) -> list[str]:
@@ -341,12 +359,7 @@ def find_lost_steps(
         n = np.array([stops[k].counts[c] for k in ks], dtype=float)
         z = n - spec.sign * np.array([readings[k][spec.joint] for k in ks]) / spec.step
         seg = np.zeros(len(ks), dtype=int)
-        for _ in range(8):
-            found = _largest_step(n, z, seg, threshold_steps, min_significance)
-            if found is None:
-                break
-            i, jump = found
-            seg[i:] += 1
+        for i, jump in _split_at_jumps(n, z, seg, threshold_steps, min_significance):
             losses.append(
                 {"joint": spec.joint, "channel": c, "at_stop": ks[i], "jump_steps": round(jump, 3)}
             )
@@ -358,6 +371,79 @@ def find_lost_steps(
             last = segments[k].setdefault(c, last)
     out = [Stop(s.counts, s.points_mm, seg) for s, seg in zip(stops, segments, strict=True)]
     return out, losses
+
+
+def find_lost_steps_in_fit(
+    fit: IdentificationFit,
+    stops: Sequence[Stop],
+    x: NDArray[np.float64],
+    threshold_steps: float = 0.3,
+    min_significance: float = 3.0,
+) -> tuple[list[Stop], list[dict[str, object]]]:
+    """The steps lost that the readings hid, found again with the fitted model: each
+    channel's zero implied at every stop (:meth:`IdentificationFit.implied_zero`) searched
+    for jumps as :func:`find_lost_steps` searches the readings'. The readings come from the
+    nominal model, whose error over a joint's travel is not quite quadratic: Joint_0's
+    scattered half a step about it on seed 2000, which hid a step lost on the sweep's first
+    move (significance 2.98 of 3); the fitted model's scatter is a tenth of that. Returns
+    the stops segmented anew and each loss found."""
+    segments = [dict(s.segment) for s in stops]
+    losses: list[dict[str, object]] = []
+    for c in fit.layout.channels:
+        zs = [fit.implied_zero(x, s, c) for s in stops]
+        ks = [k for k, z in enumerate(zs) if z is not None]
+        if len(ks) < 5:
+            continue
+        n = np.array([stops[k].counts[c] for k in ks], dtype=float)
+        z = np.array([zs[k] for k in ks], dtype=float)
+        seg = np.array([segments[k].get(c, 0) for k in ks], dtype=int)
+        before = seg.copy()
+        for i, jump in _split_at_jumps(n, z, seg, threshold_steps, min_significance):
+            losses.append(
+                {
+                    "joint": fit.steps.channels[c].joint,
+                    "channel": c,
+                    "at_stop": ks[i],
+                    "jump_steps": round(jump, 3),
+                    "found_by": "the fit",
+                }
+            )
+        if np.array_equal(seg, before):
+            continue
+        for i, k in enumerate(ks):
+            segments[k][c] = int(seg[i])
+        # A stop the channel moved no marker at keeps the segment of the one before it.
+        last = 0
+        for k in range(len(stops)):
+            if k in ks:
+                last = segments[k][c]
+            else:
+                segments[k][c] = last
+    out = [Stop(s.counts, s.points_mm, seg) for s, seg in zip(stops, segments, strict=True)]
+    return out, losses
+
+
+def _split_at_jumps(
+    n: np.ndarray, z: np.ndarray, seg: np.ndarray, threshold_steps: float, min_significance: float
+) -> list[tuple[int, float]]:
+    """Split ``seg`` (in place) at each jump of the implied zeros ``z`` found, most
+    significant first, up to eight: (index, the zero's step there) of each."""
+    found = []
+    for _ in range(8):
+        step = _largest_step(n, z, seg, threshold_steps, min_significance)
+        if step is None:
+            break
+        seg[step[0] :] += 1
+        found.append(step)
+    return found
+
+
+def refuse_a_misfit(rms_mm: float, max_residual_mm: float) -> None:
+    if not math.isfinite(rms_mm) or rms_mm > max_residual_mm:
+        raise IdentificationRefused(
+            f"the model misses the camera by {rms_mm:.3f} mm RMS (limit {max_residual_mm} mm):"
+            " a marker misread, the robot moved during a stop, or steps lost"
+        )
 
 
 def _zero_fit(n: np.ndarray, z: np.ndarray, seg: np.ndarray) -> tuple[np.ndarray, float]:
@@ -410,9 +496,20 @@ def fit_in_process(
     free_scale: bool,
     stops: Sequence[Stop],
     max_residual_mm: float,
-) -> tuple[FitResult, list[str]]:
+) -> tuple[FitResult, list[str], list[Stop], list[dict[str, object]]]:
     """The fit with its own model, for a worker process: a second or two of Python-heavy
     CPU that, in a thread, would hold the GIL the daemon's camera and control loop need.
-    Returns the result and the parameters' names."""
+    A step lost that the readings hid and the fitted model shows is segmented and the fit
+    made again (up to twice); the limit on the residual is the last fit's. Returns the
+    result, the parameters' names, the stops as segmented and the losses the fit found."""
     fit = IdentificationFit(RobotModel.load(urdf_path), steps, placement_sigma_mm, free_scale)
-    return fit.fit(stops, max_residual_mm), fit.layout.names(fit.joint_of())
+    result = fit.fit(stops, math.inf)
+    found: list[dict[str, object]] = []
+    for _ in range(2):
+        resegmented, more = find_lost_steps_in_fit(fit, stops, result.x)
+        if not more:
+            break
+        stops, found = resegmented, found + more
+        result = fit.fit(stops, math.inf)
+    refuse_a_misfit(result.residual_rms_mm, max_residual_mm)
+    return result, fit.layout.names(fit.joint_of()), list(stops), found

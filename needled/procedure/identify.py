@@ -115,8 +115,7 @@ class IdentificationRunner:
             stops, readings = await self._sweep()
             stops, losses = find_lost_steps(stops, readings, svc.controller.steps)
             svc.progress.stage(f"fitting the model to {len(stops)} poses (the robot is still)")
-            result = await self._fit(stops)
-            result.fit["lost_steps_found"] = losses
+            result = await self._fit(stops, losses)
         except MoveStopped:
             return  # STOP or a fault ended it; that path has set the state
         except (IdentificationRefused, MeasurementError, MotionError) as exc:
@@ -162,9 +161,10 @@ class IdentificationRunner:
             readings.append(joints)
         return stops, readings
 
-    async def _fit(self, stops: list[Stop]) -> Identification:
+    async def _fit(self, stops: list[Stop], losses: list[dict[str, object]]) -> Identification:
         """The fit, in a worker process (its CPU must not starve the camera thread or the
-        control loop of the GIL), and its file."""
+        control loop of the GIL), and its file. ``losses``: the steps lost the readings
+        showed; the fit adds those it shows."""
         svc, setup = self._svc, self.setup
         model, base = svc._kin.model, svc.controller.steps
         assert model is not None
@@ -175,7 +175,7 @@ class IdentificationRunner:
         ctx = multiprocessing.get_context("spawn")
         pool = ProcessPoolExecutor(1, mp_context=ctx, initializer=realtime.reset_to_normal)
         try:
-            r, names = await loop.run_in_executor(
+            r, names, stops, by_fit = await loop.run_in_executor(
                 pool,
                 fit_in_process,
                 str(model.urdf_path),
@@ -225,6 +225,7 @@ class IdentificationRunner:
                     " (joint zeros stay calibration's; the guides carry no marker and are"
                     " not identified)"
                 ),
+                "lost_steps_found": [*losses, *by_fit],
                 "stop_counts": [{str(c): n for c, n in s.counts.items()} for s in stops],
                 "stop_segments": [{str(c): n for c, n in s.segment.items()} for s in stops],
                 "stop_points_mm": [

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +26,7 @@ from needled.kinematics.identify_fit import (
     IdentificationRefused,
     Stop,
     find_lost_steps,
+    fit_in_process,
 )
 from needled.kinematics.model import DEFAULT_URDF, RobotModel
 from needled.kinematics.service import Kinematics
@@ -226,6 +228,40 @@ def test_a_lost_step_is_found_and_fitted_around() -> None:
     # The lost step is the fitted zero's jump after it.
     names = fit.layout.names(fit.joint_of())
     assert r.x[names.index("Joint_3_1 zero after loss 1")] == pytest.approx(1.0, abs=0.15)
+
+
+def test_a_step_lost_on_the_first_move_is_found_by_the_fit() -> None:
+    # The rotation loses a step on the sweep's first move (to stop 1); its readings hid it
+    # (no segment given). Alone at its zero, stop 0 would misfit every marker the platform
+    # carries by ~0.8 mm; the fitted model's implied zero jumps there by a step.
+    robot, steps, stops, _true, pitch = _synthetic(5, 0.05)
+    lost = [
+        Stop({**s.counts, 0: s.counts[0] + (1 if k >= 1 else 0)}, s.points_mm)
+        for k, s in enumerate(stops)
+    ]
+    fit = IdentificationFit(robot, steps, 0.4, free_scale=False)
+    plain = fit.fit(lost, math.inf)
+
+    def stop_0_miss_mm(x: np.ndarray, stops: list[Stop]) -> float:
+        """RMS over stop 0's markers of the fitted model's miss (3D)."""
+        fit.use_segments(stops)
+        pred = fit.predict_mm(x, stops[0])
+        miss = [float(np.linalg.norm(p - stops[0].points_mm[n])) for n, p in pred.items()]
+        return float(np.sqrt(np.mean(np.square(miss))))
+
+    assert stop_0_miss_mm(plain.x, lost) > 0.5
+    r, names, segmented, found = fit_in_process(str(DEFAULT_URDF), steps, 0.4, False, lost, 0.5)
+    assert [(x["channel"], x["at_stop"], x["found_by"]) for x in found] == [(0, 1, "the fit")]
+    assert abs(found[0]["jump_steps"]) == pytest.approx(1.0, abs=0.15)  # type: ignore[arg-type]
+    assert segmented[0].segment[0] == 0 and all(s.segment[0] == 1 for s in segmented[1:])
+    assert stop_0_miss_mm(r.x, segmented) < 0.3  # the noise: 0.05 mm a side, 0.2 in depth
+    assert r.residual_rms_mm < plain.residual_rms_mm
+    assert abs(r.pitch_scale["Joint_0"] / pitch[0] - 1.0) < 0.003
+    assert len(names) == len(r.x)
+    # Where nothing was lost, the fit finds nothing.
+    for seed in (1, 7):
+        _robot, steps, clean, _t, _p = _synthetic(seed, 0.05)
+        assert fit_in_process(str(DEFAULT_URDF), steps, 0.4, False, clean, 0.5)[3] == []
 
 
 def _readings(stops, steps, pitch, noise_steps, seed, drift=0.0):  # type: ignore[no-untyped-def]
