@@ -250,7 +250,7 @@ class IdentificationFit:
                 errs[name].append(float(np.linalg.norm(p - stop.points_mm[name])))
         flat = [e for v in errs.values() for e in v]
         rms = math.sqrt(float(np.mean(np.square(flat))))
-        refuse_a_misfit(rms, max_residual_mm)
+        _refuse_a_misfit(rms, max_residual_mm)
         jac = sol.jac
         n_data = len(flat) * 3
         unobservable = self._null_directions(jac[:n_data], self.layout.names(self.joint_of()))
@@ -438,7 +438,7 @@ def _split_at_jumps(
     return found
 
 
-def refuse_a_misfit(rms_mm: float, max_residual_mm: float) -> None:
+def _refuse_a_misfit(rms_mm: float, max_residual_mm: float) -> None:
     if not math.isfinite(rms_mm) or rms_mm > max_residual_mm:
         raise IdentificationRefused(
             f"the model misses the camera by {rms_mm:.3f} mm RMS (limit {max_residual_mm} mm):"
@@ -511,5 +511,5 @@ def fit_in_process(
             break
         stops, found = resegmented, found + more
         result = fit.fit(stops, math.inf)
-    refuse_a_misfit(result.residual_rms_mm, max_residual_mm)
+    _refuse_a_misfit(result.residual_rms_mm, max_residual_mm)
     return result, fit.layout.names(fit.joint_of()), list(stops), found

@@ -265,8 +265,7 @@ class JointSolver:
                 # does not move with: no assumption beyond that pair's own. (Identified, a
                 # marker sits a fraction of a mm off a passive tilt's axis, and the configured
                 # pair too depends on the tilt, held at zero in the tables; requiring the
-                # joint alone then left the middle slider no second pair, and a hidden Ref_2
-                # left it unmeasured.)
+                # joint alone then left the middle slider one pair where the design has two.)
                 allowed = dep.get((joint, ref), dep.get((ref, joint), set())) | {joint}
                 chosen += [
                     p
