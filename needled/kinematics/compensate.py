@@ -223,9 +223,9 @@ class CompensatedPlanner:
             return searched
         # Each choice along the redundancy has its own model error, and the search can hop
         # between near-ties without settling (within the window; searching the whole family,
-        # Joint_0 over 50 steps was seen). So also hold the
-        # line the rule chose and correct it as a line request (neighbouring steps only:
-        # that converges); the better of the two on the identified robot is the plan.
+        # Joint_0 over 50 steps was seen). So also hold the line the rule chose and correct
+        # it as a line request (neighbouring steps only: that converges); the better of the
+        # two on the identified robot is the plan.
         d = self.actual.design
         pts = d.needle_points_m(d.q_from_joints(first[0].joints))
         top, bottom = pts[TOP_GUIDE] * 1e3, pts[BOTTOM_GUIDE] * 1e3
