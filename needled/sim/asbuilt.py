@@ -41,6 +41,11 @@ ACTUATED_SLIDE_TOP, ACTUATED_SLIDE_BOTTOM = "Joint_4_1", "Joint_4_2"
 # The top chain's passive tilt and the hand's insertion along the needle: the needle-hub
 # marker rides both.
 TILT_TOP, INSERTION_TOP = "Joint_2_1", ACTUATED_SLIDE_TOP
+# The needle's play where it rides the top carriage (across it: x, y; turned about x, y),
+# between the carriage and its insertion slide: the needle is one straight part through both
+# guide holes, with their clearance, and what it carries (the hub marker) rides that line,
+# not the slide's axis, which an as-built guide hole sits a few tenths of a mm off.
+NEEDLE_PLAY = tuple(f"{INSERTION_TOP}__play_{a}" for a in ("x", "y", "rx", "ry"))
 
 
 @dataclass(frozen=True)
@@ -144,7 +149,32 @@ def perturb_urdf(
         drawn[name] = entry
     for name in coupled_joints:
         _insert_skew_joint(root, name)
+    _insert_needle_play(root)
     return ET.tostring(root, encoding="unicode"), drawn
+
+
+def _insert_needle_play(root: ET.Element) -> None:
+    """Put the needle's play joints (:data:`NEEDLE_PLAY`, all at zero: the design's needle)
+    between the top carriage and the needle's insertion slide."""
+    slide = next((j for j in root.findall("joint") if j.get("name") == INSERTION_TOP), None)
+    parent = slide.find("parent") if slide is not None else None
+    if slide is None or parent is None:
+        return  # a URDF without the top chain's slide: no needle to hold
+    link = parent.get("link", "")
+    axes = ("1 0 0", "0 1 0", "1 0 0", "0 1 0")
+    kinds = ("prismatic", "prismatic", "revolute", "revolute")
+    for name, axis, kind in zip(NEEDLE_PLAY, axes, kinds, strict=True):
+        ET.SubElement(root, "link", {"name": name + "_link"})
+        joint = ET.SubElement(root, "joint", {"name": name, "type": kind})
+        ET.SubElement(joint, "parent", {"link": link})
+        ET.SubElement(joint, "child", {"link": name + "_link"})
+        ET.SubElement(joint, "origin", {"xyz": "0 0 0"})
+        ET.SubElement(joint, "axis", {"xyz": axis})
+        ET.SubElement(
+            joint, "limit", {"lower": "-0.1", "upper": "0.1", "effort": "0", "velocity": "1"}
+        )
+        link = name + "_link"
+    parent.set("link", link)
 
 
 def _insert_skew_joint(root: ET.Element, joint_name: str) -> None:
@@ -179,8 +209,16 @@ def draw_as_built(
     as given, no skew, exact pitch, a camera that reports its own optics)."""
     reported = Lens(camera.fx_px, camera.fy_px, camera.cx_px, camera.cy_px, camera.distortion)
     if not cfg.enabled:
+        root = ET.fromstring(urdf_text)
+        _insert_needle_play(root)  # the design's parts, and its needle's clearance
         return AsBuilt(
-            urdf_text, tuple((1.0,) * c.motors for c in layout), {}, 1.0, {}, reported, {}
+            ET.tostring(root, encoding="unicode"),
+            tuple((1.0,) * c.motors for c in layout),
+            {},
+            1.0,
+            {},
+            reported,
+            {},
         )
     coupled = [c.joint for c in layout if c.motors == 2]
     text, joints = perturb_urdf(urdf_text, cfg, rng, coupled, needle_rng)
@@ -307,18 +345,64 @@ class TrueNeedleLine:
         top, bottom, _, _ = self._points({**actuated, **passive})
         return top, bottom, passive
 
-    def insertion_map(self, joints: Mapping[str, float]) -> tuple[float, float]:
+    def needle_joints(
+        self, joints: Mapping[str, float], top_m: NDArray[np.float64], axis: NDArray[np.float64]
+    ) -> tuple[dict[str, float], float, float]:
+        """The top chain's needle placed on the needle's real line (through ``top_m`` along
+        unit ``axis``, tip-wards, m) at ``joints`` (passive ones settled): its play joints,
+        and its insertion joint as a linear map of the push from ``top_m`` (q at no push, q
+        per metre of push), so the drawn needle and its hub marker ride that line."""
+        m, d = self.model, self._data
+        if not all(m.getJointId(j) < m.njoints for j in NEEDLE_PLAY):
+            return {}, *self.insertion_map(joints)
+        helper = np.array([1.0, 0.0, 0.0]) if abs(axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        e1 = np.cross(axis, helper)
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(axis, e1)
+        slide = m.getJointId(INSERTION_TOP)
+        tip = m.getFrameId(TIP_TOP)
+
+        def residual(x: NDArray[np.float64]) -> NDArray[np.float64]:
+            q = self._q({**joints, **dict(zip(NEEDLE_PLAY, x, strict=True))})
+            pin.framesForwardKinematics(m, d, q)
+            at = d.oMf[tip].translation.copy()
+            q[m.idx_qs[slide]] += 0.01
+            pin.framesForwardKinematics(m, d, q)
+            direction = (d.oMf[tip].translation - at) / 0.01
+            off = at - top_m
+            # The tip's path (the slide's, through the tip) is the line: a point of it on
+            # the line across it (mm), its direction along it (mrad).
+            return np.array(
+                [off @ e1 * 1e3, off @ e2 * 1e3, direction @ e1 * 1e3, direction @ e2 * 1e3]
+            )
+
+        x = gauss_newton(residual, np.zeros(4))
+        if x is None:
+            raise ValueError("the needle's play does not reach its line")
+        play = {j: float(v) for j, v in zip(NEEDLE_PLAY, x, strict=True)}
+        q0, per_m = self.insertion_map({**joints, **play}, top_m, axis)
+        return play, q0, per_m
+
+    def insertion_map(
+        self,
+        joints: Mapping[str, float],
+        top_m: NDArray[np.float64] | None = None,
+        axis: NDArray[np.float64] | None = None,
+    ) -> tuple[float, float]:
         """The top chain's insertion joint as a linear map of the push from the top guide
-        to the tip at ``joints`` (the needle-hub marker rides the joint): (q at no push, q
-        per metre of push)."""
+        (or from ``top_m`` along ``axis``) to the tip at ``joints`` (the needle-hub marker
+        rides the joint): (q at no push, q per metre of push)."""
         m, d = self.model, self._data
         tip = m.getFrameId(TIP_TOP)
         reach = []
         for q_ins in (0.0, 0.01):
             q = self._q({**joints, ACTUATED_SLIDE_TOP: q_ins})
             pin.framesForwardKinematics(m, d, q)
-            gap = d.oMf[tip].translation - d.oMf[self._top].translation
-            reach.append(float(np.linalg.norm(gap)))
+            if top_m is None or axis is None:
+                gap = d.oMf[tip].translation - d.oMf[self._top].translation
+                reach.append(float(np.linalg.norm(gap)))
+            else:
+                reach.append(float((d.oMf[tip].translation - top_m) @ axis))
         per_m = (reach[1] - reach[0]) / 0.01  # ~ +1: the slide runs along the needle
         if abs(per_m) < 0.5:
             raise ValueError(f"{ACTUATED_SLIDE_TOP} does not run along the needle")

@@ -34,6 +34,7 @@ from needled.kinematics.model import RobotModel, resolve_urdf
 from needled.kinematics.steps import StepModel
 from needled.sim.asbuilt import (
     INSERTION_TOP,
+    NEEDLE_PLAY,
     TILT_TOP,
     ChannelLayout,
     TrueNeedleLine,
@@ -104,9 +105,10 @@ class SimWorld:
         # The cart has a camera only where the config reads one ([vision] enabled): a world
         # without one renders nothing (most tests, a motion-only bench).
         self.camera: SimCamera | None = None
-        # While a needle is in the guides: the top tilt it settled at (rad) and the top
-        # chain's insertion joint as a linear map of the hand's push (m at no push, m per m).
-        self._needle_joints: tuple[float, float, float] | None = None
+        # While a needle is in the guides: the top tilt it settled at (rad) and its play
+        # (needle_joints), and the top chain's insertion joint as a linear map of the hand's
+        # push (m at no push, m per m).
+        self._needle_joints: tuple[dict[str, float], float, float] | None = None
         self._truth_share = TruthShare(list(self._rendered_truth()))
         if vis.enabled:
             spec = CameraSpec(
@@ -243,12 +245,12 @@ class SimWorld:
         """What the camera draws: the robot, and the needle where the hand has it now (its
         tilt and insertion joint; with no needle in the guides, none is drawn)."""
         held, joints = self.needle.held, self._needle_joints
-        hand = {TILT_TOP: 0.0, INSERTION_TOP: 0.0, NEEDLE_IN_GUIDES: 0.0}
+        hand = {TILT_TOP: 0.0, **dict.fromkeys(NEEDLE_PLAY, 0.0), INSERTION_TOP: 0.0}
+        hand[NEEDLE_IN_GUIDES] = 0.0
         if held is not None and joints is not None:
-            tilt_rad, q0, per_m = joints
+            fixed, q0, per_m = joints
             push = held.push_m(time.monotonic())
-            hand = {TILT_TOP: tilt_rad, INSERTION_TOP: q0 + per_m * push}
-            hand[NEEDLE_IN_GUIDES] = 1.0
+            hand = {**hand, **fixed, INSERTION_TOP: q0 + per_m * push, NEEDLE_IN_GUIDES: 1.0}
         return {**self.built_joints(), **hand}
 
     async def _keep_saved(self) -> None:
@@ -415,8 +417,9 @@ class SimWorld:
             held = self.needle.load(top_m, bottom_m, float(push), time.monotonic())
         except ValueError as exc:
             raise SimError(str(exc)) from None
-        q0, per_m = self.line.insertion_map({**robot, **passive})
-        self._needle_joints = (passive[TILT_TOP], q0, per_m)
+        # The drawn needle (and its hub marker) on the line the hand's needle really lies on.
+        play, q0, per_m = self.line.needle_joints({**robot, **passive}, held.top_m, held.axis)
+        self._needle_joints = ({TILT_TOP: passive[TILT_TOP], **play}, q0, per_m)
         return {"skin_push_mm": held.skin_push_m * 1e3}
 
     async def _insert_needle(self, req: dict[str, Any]) -> dict[str, Any]:

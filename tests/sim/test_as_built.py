@@ -15,9 +15,16 @@ from needled.kinematics.model import DEFAULT_URDF
 from needled.kinematics.needle_line import NeedleLine
 from needled.kinematics.service import Kinematics
 from needled.kinematics.settings import KinematicsConfig
-from needled.sim.asbuilt import SKEW_SUFFIX, ChannelLayout, TrueNeedleLine, draw_as_built
+from needled.sim.asbuilt import (
+    NEEDLE_PLAY,
+    SKEW_SUFFIX,
+    ChannelLayout,
+    TrueNeedleLine,
+    draw_as_built,
+)
 from needled.sim.lens import Lens
 from needled.sim.motors import SimMotors
+from needled.sim.needle import SimNeedle, SimNeedleConfig
 from needled.sim.render import SimRenderer
 from needled.sim.settings import SimBuildConfig, SimCameraConfig, SimMotorsConfig
 from needled.vision.frame import Intrinsics
@@ -44,8 +51,18 @@ def _marker_centres(urdf_text: str) -> dict[str, np.ndarray]:
 
 
 def test_disabled_is_the_nominal_robot_exactly() -> None:
+    """The URDF as given, with only the needle's play joints added (at zero: no part moves)."""
     b = _build(1, enabled=False)
-    assert b.urdf_text == NOMINAL and b.skew_joints == {} and b.upper_stop_frac == {}
+    built, nominal = pin.buildModelFromXML(b.urdf_text), pin.buildModelFromXML(NOMINAL)
+    assert built.njoints == nominal.njoints + len(NEEDLE_PLAY)
+    assert all(built.getJointId(j) < built.njoints for j in NEEDLE_PLAY)
+    bd, nd = built.createData(), nominal.createData()
+    pin.framesForwardKinematics(built, bd, pin.neutral(built))
+    pin.framesForwardKinematics(nominal, nd, pin.neutral(nominal))
+    for f in nominal.frames:
+        got = bd.oMf[built.getFrameId(f.name)]
+        assert np.allclose(got.homogeneous, nd.oMf[nominal.getFrameId(f.name)].homogeneous)
+    assert b.skew_joints == {} and b.upper_stop_frac == {}
     assert all(s == 1.0 for row in b.pitch_scale for s in row)
     assert b.lens == Lens.of(
         Intrinsics(
@@ -227,3 +244,44 @@ def test_the_needle_settles_where_scipys_trust_region_puts_it(
         assert np.allclose(top, ref_top, atol=1e-9)
         assert np.allclose(bottom, ref_bottom, atol=1e-9)
     assert "fell back" in caplog.text
+
+
+def test_the_drawn_needle_rides_the_line_the_hands_needle_lies_on() -> None:
+    """The needle is one straight part through both guide holes, their clearance included:
+    the needle the renderer draws (its tip frame, and so its hub marker) lies on the held
+    needle's real line at every push, though an as-built hole sits a few tenths of a mm off
+    the insertion slide's axis. Without its play the drawn tip missed that line by
+    0.16-0.90 mm (seeds 0-3, 3 poses each, 2 pushes)."""
+    rng = np.random.default_rng(11)
+    needle = SimNeedle(SimNeedleConfig(), np.random.default_rng(3))
+    missed_without_play = []
+    for seed in range(4):
+        line = TrueNeedleLine(_build(seed).urdf_text)
+        m = line.model
+        d = m.createData()
+        tip = m.getFrameId("needle_tip_1")
+        for _ in range(3):
+            joints = {
+                "Joint_0": rng.uniform(-0.5, 0.5),
+                "Joint_1_1": rng.uniform(-0.02, 0.02),
+                "Joint_1_2": rng.uniform(-0.02, 0.02),
+                "Joint_3_1": rng.uniform(-0.01, 0.01),
+            }
+            top, bottom, passive = line.settle(joints, {})
+            held = needle.load(top, bottom, 0.12, 0.0)
+            settled = {**joints, **passive}
+            play, q0, per_m = line.needle_joints(settled, held.top_m, held.axis)
+            assert set(play) == set(NEEDLE_PLAY)
+            q00, per_m0 = line.insertion_map(settled)
+            for push in (0.08, 0.13):
+                for fixed, a, b in ((play, q0, per_m), ({}, q00, per_m0)):
+                    q = pin.neutral(m)
+                    for name, v in {**settled, **fixed, "Joint_4_1": a + b * push}.items():
+                        q[m.idx_qs[m.getJointId(name)]] = v
+                    pin.framesForwardKinematics(m, d, q)
+                    miss = np.linalg.norm(d.oMf[tip].translation - (held.top_m + push * held.axis))
+                    if fixed:  # at both pushes: the tip's path is the line
+                        assert miss < 1e-7
+                    else:
+                        missed_without_play.append(miss)
+    assert max(missed_without_play) > 1e-4  # the play is what puts it there
