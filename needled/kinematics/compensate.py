@@ -55,6 +55,41 @@ def _miss_mm(p: Vec, top: Vec, bottom: Vec, level: bool = False) -> Vec:
     return np.asarray(w - (w @ axis) * axis, dtype=np.float64)
 
 
+def settle_needle(
+    pm: pin.Model,
+    d: pin.Data,
+    q0: Vec,
+    free_q: list[int],
+    lo: Vec,
+    hi: Vec,
+    fids: list[int],
+) -> Vec:
+    """The free (passive) joints, at ``q0``'s indices ``free_q`` within ``lo``..``hi``, where a
+    straight needle settles: through both guide holes, each chain's needle slide along it as
+    far as the parts' play allows (a turned joint can leave the chains' planes apart by a
+    few mrad; 1 mrad weighs as 0.01 mm). ``fids``: the top guide, bottom guide and both
+    tips' frames."""
+    x0 = np.clip(q0[free_q], lo, hi)
+
+    # Called some 300 times a plan by the numerical derivatives: q is patched in place
+    # and the cross product written out (np.cross and a dict per call were 2/3 of it).
+    def residual(x: Vec) -> Vec:
+        q = q0.copy()
+        q[free_q] = x
+        pin.forwardKinematics(pm, d, q)
+        top, bottom, tip1, tip2 = (pin.updateFramePlacement(pm, d, f) for f in fids)
+        d1, d2 = tip1.rotation[:, 2], tip2.rotation[:, 2]  # the needle's axis, each chain
+        gap = (bottom.translation - top.translation) * 1e3
+        (a1, a2, a3), (b1, b2, b3) = d1.tolist(), d2.tolist()
+        twist = (a2 * b3 - a3 * b2, a3 * b1 - a1 * b3, a1 * b2 - a2 * b1)
+        return np.concatenate([gap - (gap @ d1) * d1, np.multiply(twist, 10.0)])
+
+    x = gauss_newton(residual, x0, lo, hi)
+    if x is None:  # a limit binds, or no convergence: the bounded solver decides
+        x = least_squares(residual, x0, bounds=(lo, hi), xtol=1e-12, ftol=1e-12).x
+    return np.asarray(x, dtype=np.float64)
+
+
 class CompensatedPlanner:
     """``StepPlanner``'s interface, planning for ``actual`` (the identified model)."""
 
@@ -89,29 +124,11 @@ class CompensatedPlanner:
 
     def _settle(self, joints: dict[str, float]) -> dict[str, float]:
         names = self._free
-        lo = [self.actual.joints[n].lower for n in names]
-        hi = [self.actual.joints[n].upper for n in names]
-        x0 = np.clip([joints[n] for n in names], lo, hi)
-        pm, d = self.actual.model, self._data
-        q0 = self.actual.q_from_joints(joints)
+        lo = np.array([self.actual.joints[n].lower for n in names])
+        hi = np.array([self.actual.joints[n].upper for n in names])
         free_q = [self.actual.joints[n].index_q for n in names]
-
-        # Called some 300 times a plan by the numerical derivatives: q is patched in place
-        # and the cross product written out (np.cross and a dict per call were 2/3 of it).
-        def residual(x: Vec) -> Vec:
-            q = q0.copy()
-            q[free_q] = x
-            pin.forwardKinematics(pm, d, q)
-            top, bottom, tip1, tip2 = (pin.updateFramePlacement(pm, d, f) for f in self._fids)
-            d1, d2 = tip1.rotation[:, 2], tip2.rotation[:, 2]  # the needle's axis, each chain
-            gap = (bottom.translation - top.translation) * 1e3
-            (a1, a2, a3), (b1, b2, b3) = d1.tolist(), d2.tolist()
-            twist = (a2 * b3 - a3 * b2, a3 * b1 - a1 * b3, a1 * b2 - a2 * b1)
-            return np.concatenate([gap - (gap @ d1) * d1, np.multiply(twist, 10.0)])
-
-        x = gauss_newton(residual, x0, np.asarray(lo), np.asarray(hi))
-        if x is None:  # a limit binds, or no convergence: the bounded solver decides
-            x = least_squares(residual, x0, bounds=(lo, hi), xtol=1e-12, ftol=1e-12).x
+        q = self.actual.q_from_joints(joints)
+        x = settle_needle(self.actual.model, self._data, q, free_q, lo, hi, self._fids)
         return {**joints, **{n: float(v) for n, v in zip(names, x, strict=True)}}
 
     def guides_mm(self, joints: dict[str, float]) -> tuple[Vec, Vec]:

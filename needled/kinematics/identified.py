@@ -5,7 +5,10 @@ robot that its URDF and motor config get wrong, as a versioned file tied to the 
 - each channel's step pitch as a fraction of the configured step, with its standard error;
 - each actuated joint's origin rotation (its placement on the part before it, which tilts
   its axis and turns what it carries; for a coupled carriage also its yaw when its two
-  racks sit apart), with its standard error.
+  racks sit apart), with its standard error;
+- where a needle was held in the guides under the camera (the needle-hub marker): where
+  each guide hole sits on its carriage and the needle's turn across the tilt plane
+  (``kinematics/needle_line_fit.py``), with their standard errors.
 
 Loaded at start (``[kinematics] identification_path``), it changes the model everyone uses:
 vision measures with the identified marker places and origins (and their errors), step
@@ -55,9 +58,45 @@ class OriginFix:
     std_rad: tuple[float, float, float]
 
 
+@dataclass(frozen=True)
+class NeedleLineFix:
+    # Each guide hole and its slide moved on its middle carriage (its frame, mm), and both
+    # slides turned about the carriages' x axis (rad): placement = SE3(turn, shift) * it.
+    top_mm: tuple[float, float, float]
+    top_std_mm: tuple[float, float, float]
+    bottom_mm: tuple[float, float, float]
+    bottom_std_mm: tuple[float, float, float]
+    turn_rad: float
+    turn_std_rad: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "top_mm": list(self.top_mm),
+            "top_std_mm": list(self.top_std_mm),
+            "bottom_mm": list(self.bottom_mm),
+            "bottom_std_mm": list(self.bottom_std_mm),
+            "turn_rad": self.turn_rad,
+            "turn_std_rad": self.turn_std_rad,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> NeedleLineFix:
+        return cls(
+            _three(d["top_mm"]),
+            _three(d["top_std_mm"]),
+            _three(d["bottom_mm"]),
+            _three(d["bottom_std_mm"]),
+            float(d["turn_rad"]),
+            float(d["turn_std_rad"]),
+        )
+
+
 # An origin rotation beyond this is not a printing or assembly error (~2.9 degrees): a file
 # that claims one describes another robot, or a failed fit.
 MAX_ORIGIN_ROTATION_RAD = 0.05
+# Nor is a guide hole this far from its place (mm), or a needle turned this far (rad).
+MAX_HOLE_SHIFT_MM = 5.0
+MAX_NEEDLE_TURN_RAD = 0.05
 
 
 @dataclass(frozen=True)
@@ -70,6 +109,7 @@ class Identification:
     fit: dict[str, Any] = field(default_factory=dict)
     created: str = ""
     origins: dict[str, OriginFix] = field(default_factory=dict)  # by joint
+    needle_line: NeedleLineFix | None = None  # None: no needle was held (the URDF's holes)
 
     def summary(self) -> dict[str, Any]:
         """What /status shows."""
@@ -87,6 +127,15 @@ class Identification:
                 j: round(math.degrees(math.hypot(*o.rotation_rad)), 4)
                 for j, o in self.origins.items()
             },
+            "needle_line": (
+                None
+                if self.needle_line is None
+                else {
+                    "top_hole_mm": [round(v, 3) for v in self.needle_line.top_mm],
+                    "bottom_hole_mm": [round(v, 3) for v in self.needle_line.bottom_mm],
+                    "turn_deg": round(math.degrees(self.needle_line.turn_rad), 4),
+                }
+            ),
         }
 
     def to_dict(self) -> dict[str, Any]:
@@ -107,6 +156,7 @@ class Identification:
                 j: {"rotation_rad": list(o.rotation_rad), "std_rad": list(o.std_rad)}
                 for j, o in sorted(self.origins.items())
             },
+            "needle_line": None if self.needle_line is None else self.needle_line.to_dict(),
             "fit": self.fit,
         }
 
@@ -146,6 +196,9 @@ class Identification:
                 str(j): OriginFix(_three(o["rotation_rad"]), _three(o["std_rad"]))
                 for j, o in data.get("origin_rotations", {}).items()
             }
+            # Files from before the needle line was identified, or without a needle held.
+            line = data.get("needle_line")
+            needle_line = None if line is None else NeedleLineFix.from_dict(line)
             version = int(data["version"])
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise IdentificationFileError(f"{path}: malformed: {exc!r}") from None
@@ -166,6 +219,8 @@ class Identification:
                 raise IdentificationFileError(
                     f"{path}: origin rotation of {j} = {o.rotation_rad} rad is implausible"
                 )
+        if needle_line is not None:
+            _check_needle_line(path, needle_line)
         return cls(
             version,
             digest,
@@ -175,6 +230,19 @@ class Identification:
             dict(data.get("fit", {})),
             str(data.get("created", "")),
             origins,
+            needle_line,
+        )
+
+
+def _check_needle_line(path: Path, line: NeedleLineFix) -> None:
+    for name, shift in (("top", line.top_mm), ("bottom", line.bottom_mm)):
+        if not all(math.isfinite(v) for v in shift) or math.hypot(*shift) > MAX_HOLE_SHIFT_MM:
+            raise IdentificationFileError(
+                f"{path}: the {name} guide hole moved {list(shift)} mm is implausible"
+            )
+    if not (math.isfinite(line.turn_rad) and abs(line.turn_rad) <= MAX_NEEDLE_TURN_RAD):
+        raise IdentificationFileError(
+            f"{path}: the needle turned {line.turn_rad} rad across its tilt is implausible"
         )
 
 

@@ -163,8 +163,10 @@ class IdentificationFit:
             out[spec.joint] = spec.sign * spec.step * s * (stop.counts[c] - z)
         return out
 
-    def predict_mm(self, x: NDArray[np.float64], stop: Stop) -> dict[str, NDArray[np.float64]]:
-        lay, model, d = self.layout, self._model, self._data
+    def pose(self, model: pin.Model, x: NDArray[np.float64], stop: Stop) -> NDArray[np.float64]:
+        """``model`` (this fit's copy, or a copy of it) with the actuated joints' placements
+        as ``x`` turns them at ``stop``; returns the configuration of ``stop``'s counts."""
+        lay = self.layout
         for k, jid in enumerate(self._joint_ids):
             r = pin.exp3(x[lay.i_tilt + 3 * k : lay.i_tilt + 3 * k + 3])
             c = lay.channels[k]
@@ -172,18 +174,30 @@ class IdentificationFit:
             if seg and (c, seg, "skew") in lay.extra:
                 r = r @ pin.exp3(np.array([0.0, 0.0, x[lay.extra[(c, seg, "skew")]]]))
             model.jointPlacements[jid] = self._placements[k] * pin.SE3(r, np.zeros(3))
-        pin.forwardKinematics(model, d, self.robot.q_from_joints(self._joints(x, stop)))
+        return np.asarray(self.robot.q_from_joints(self._joints(x, stop)), dtype=np.float64)
+
+    def to_camera_mm(self, x: NDArray[np.float64], p_m: NDArray[np.float64]) -> NDArray:
+        """A point of the robot frame (m) where the fitted camera sees it (mm)."""
+        lay = self.layout
         rot = pin.exp3(x[lay.i_pose : lay.i_pose + 3])
-        t = x[lay.i_pose + 3 : lay.i_pose + 6]
         kappa = x[lay.i_scale] if lay.free_scale else 1.0
+        return np.asarray(kappa * (rot @ (p_m * 1000.0) + x[lay.i_pose + 3 : lay.i_pose + 6]))
+
+    def predict_mm(self, x: NDArray[np.float64], stop: Stop) -> dict[str, NDArray[np.float64]]:
+        model, d = self._model, self._data
+        pin.forwardKinematics(model, d, self.pose(model, x, stop))
         out = {}
-        for i, name in enumerate(lay.markers):
+        for i, name in enumerate(self.layout.markers):
             if name not in stop.points_mm:
                 continue
             placement = pin.updateFramePlacement(model, d, self._frames[name])
             p_m = placement.rotation @ (x[3 * i : 3 * i + 3] / 1000.0) + placement.translation
-            out[name] = kappa * (rot @ (p_m * 1000.0) + t)
+            out[name] = self.to_camera_mm(x, p_m)
         return out
+
+    def model_copy(self) -> pin.Model:
+        """A copy of this fit's model, for :meth:`pose` (its other placements its own)."""
+        return pin.Model(self._model)
 
     def _residuals(self, x: NDArray[np.float64], stops: Sequence[Stop], x0: NDArray) -> NDArray:
         lay = self.layout

@@ -16,7 +16,7 @@ from __future__ import annotations
 import copy
 import math
 import xml.etree.ElementTree as ET
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -143,12 +143,22 @@ class RobotModel:
             for j, o in getattr(ident, "origins", {}).items()
             if j in self.joints
         }
-        if origins:
+        line = getattr(ident, "needle_line", None)
+        if origins or line is not None:
             model = pin.Model(self.model)
             for j, r in origins.items():
                 jid = model.getJointId(j)
                 model.jointPlacements[jid] = model.jointPlacements[jid] * pin.SE3(
                     pin.exp3(r), np.zeros(3)
+                )
+            if line is not None:
+                move_guide_holes(
+                    model,
+                    self.model,
+                    self.insertion_joints(),
+                    line.top_mm,
+                    line.bottom_mm,
+                    line.turn_rad,
                 )
             out.model = model
             out._data = model.createData()
@@ -260,6 +270,27 @@ class RobotModel:
             fid = self.model.getFrameId(m.frame)
             out[name] = pin.updateFramePlacement(self.model, d, fid).rotation[:, 2].copy()
         return out
+
+
+def move_guide_holes(
+    model: pin.Model,
+    base: pin.Model,
+    slides: tuple[str, str],
+    top_mm: Sequence[float],
+    bottom_mm: Sequence[float],
+    turn_rad: float,
+) -> None:
+    """``model``'s guide holes, with the needle's slides through them (top chain's, bottom
+    chain's), moved on their middle carriages as identified (``needle_line_fit.py``): each
+    placement becomes ``SE3(turn about x, shift) * base's``."""
+    turn = pin.exp3(np.array([turn_rad, 0.0, 0.0]))
+    holes = zip(slides, (TOP_GUIDE, BOTTOM_GUIDE), (top_mm, bottom_mm), strict=True)
+    for slide, guide, shift in holes:
+        moved = pin.SE3(turn, np.asarray(shift, dtype=float) / 1000.0)
+        jid = model.getJointId(slide)
+        model.jointPlacements[jid] = moved * base.jointPlacements[jid]
+        fid = model.getFrameId(guide)
+        model.frames[fid].placement = moved * base.frames[fid].placement
 
 
 def _read_markers(path: Path, model: pin.Model, visual: pin.GeometryModel) -> dict[str, MarkerSpec]:

@@ -7,16 +7,20 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
 import pytest
 
+from needled.kinematics.compensate import FREE, settle_needle
 from needled.kinematics.identified import (
     Identification,
     IdentificationFileError,
     MarkerFix,
+    NeedleLineFix,
+    OriginFix,
     PitchFix,
     urdf_sha256,
     with_identified_steps,
@@ -29,10 +33,12 @@ from needled.kinematics.identify_fit import (
     fit_in_process,
 )
 from needled.kinematics.model import DEFAULT_URDF, RobotModel
+from needled.kinematics.needle_line_fit import NeedleLineFit, NeedlePose
 from needled.kinematics.service import Kinematics
 from needled.kinematics.settings import KinematicsConfig
 from needled.kinematics.steps import StepModel
-from needled.sim.asbuilt import ChannelLayout, draw_as_built
+from needled.sim.asbuilt import AsBuilt, ChannelLayout, TrueNeedleLine, draw_as_built
+from needled.sim.needle import SimNeedle, SimNeedleConfig
 from needled.sim.optics import camera_pose
 from needled.sim.settings import SimBuildConfig, SimCameraConfig
 from needled.vision.markers import MarkerModel
@@ -56,14 +62,18 @@ def _plan(rng: np.random.Generator) -> list[dict[int, int]]:
     return out
 
 
-def _synthetic(seed: int, noise_mm: float, **build: object):  # type: ignore[no-untyped-def]
-    built = draw_as_built(
+def _built(seed: int, **build: object) -> AsBuilt:
+    return draw_as_built(
         SimBuildConfig(**build),
         SimCameraConfig(),
         DEFAULT_URDF.read_text(),
         LAYOUT,
         np.random.default_rng(seed),
     )
+
+
+def _synthetic(seed: int, noise_mm: float, **build: object):  # type: ignore[no-untyped-def]
+    built = _built(seed, **build)
     truth = MarkerModel(pin.buildModelFromXML(built.urdf_text), built.urdf_text)
     robot = RobotModel.load()
     steps = StepModel.from_config(KinematicsConfig(), robot)
@@ -135,6 +145,135 @@ def test_data_that_do_not_fit_are_refused() -> None:
         IdentificationFit(robot, steps, 0.4, free_scale=False).fit(bad, max_residual_mm=0.5)
     with pytest.raises(IdentificationRefused, match="at least 8"):
         IdentificationFit(robot, steps, 0.4, free_scale=False).fit(stops[:5], max_residual_mm=0.5)
+
+
+def _needle_poses(seed: int, fit: IdentificationFit, n: int, rng: np.random.Generator):  # type: ignore[no-untyped-def]
+    """A needle held in the guides at ``n`` poses of the as-built robot ``seed``, pushed to
+    two depths at each: the sweep's stop there and the hub marker as the camera sees it
+    (noise as a stop's median: 0.08 mm across, 0.3 mm in depth), each load with the holes'
+    clearance drawn anew; and the true needle line at any counts (camera frame, mm)."""
+    built = _built(seed)
+    line = TrueNeedleLine(built.urdf_text)
+    truth = MarkerModel(line.model, built.urdf_text)
+    needle = SimNeedle(SimNeedleConfig(), np.random.default_rng(seed + 7))
+    r_rc, t_rc = camera_pose(SimCameraConfig())
+    zero = {0: 0.3, 1: -0.2, 2: 0.4, 3: 0.1}  # as _synthetic's
+    pitch = {c: float(np.mean(built.pitch_scale[c])) for c in range(4)}
+
+    def joints(counts: dict[int, int]) -> dict[str, float]:
+        return {
+            s.joint: s.sign * s.step * pitch[c] * (counts[c] - zero[c])
+            for c, s in fit.steps.channels.items()
+        }
+
+    def camera_mm(p_m: np.ndarray) -> np.ndarray:
+        return np.asarray(((p_m - t_rc) @ r_rc) * 1000.0)
+
+    def true_line_mm(counts: dict[int, int]) -> tuple[np.ndarray, np.ndarray]:
+        top, bottom, _passive = line.settle(joints(counts), {})
+        return camera_mm(top), camera_mm(bottom)
+
+    poses = []
+    for _ in range(n):
+        counts = {c: int(rng.uniform(-0.45, 0.45) * HALF[c]) for c in range(4)}
+        top, bottom, passive = line.settle(joints(counts), {})
+        held = needle.load(top, bottom, 0.12, 0.0)
+        settled = {**joints(counts), **passive}
+        play, q0, per_m = line.needle_joints(settled, held.top_m, held.axis)
+        hub = []
+        for push in (0.07, 0.12):
+            at = {**settled, **play, "Joint_4_1": q0 + per_m * push}
+            seen = camera_mm(truth.centres_m(at)["Joint_4_1"])
+            hub.append(seen + rng.normal(0.0, [0.08, 0.08, 0.3]))
+        poses.append(NeedlePose(Stop(counts, {}), hub))
+    return poses, true_line_mm
+
+
+def _host_line_mm(robot: RobotModel, joints: dict[str, float]) -> tuple[np.ndarray, np.ndarray]:
+    """The guide holes (robot frame, m) a model holds at ``joints``: passive joints settled."""
+    free = [robot.joints[j].index_q for j in FREE]
+    lo = np.array([robot.joints[j].lower for j in FREE])
+    hi = np.array([robot.joints[j].upper for j in FREE])
+    names = ("top_guide", "bottom_guide", "needle_tip_1", "needle_tip_2")
+    fids = [robot.model.getFrameId(f) for f in names]
+    d = robot.new_data()
+    q = robot.q_from_joints(joints)
+    q[free] = settle_needle(robot.model, d, q, free, lo, hi, fids)
+    pts = robot.needle_points_m(q, d)
+    return pts["top_guide"], pts["bottom_guide"]
+
+
+def _miss_mm(line: tuple[np.ndarray, np.ndarray], truth: tuple[np.ndarray, np.ndarray]) -> float:
+    """How far ``line`` passes from the true line 180 mm down the needle from the top hole
+    (~80 mm below the skin), across it (mm)."""
+    (top, bottom), (t_top, t_bottom) = line, truth
+    u, t_u = (
+        (bottom - top) / np.linalg.norm(bottom - top),
+        (t_bottom - t_top) / np.linalg.norm(t_bottom - t_top),
+    )
+    w = (top + 180.0 * u) - (t_top + 180.0 * t_u)
+    return float(np.linalg.norm(w - (w @ t_u) * t_u))
+
+
+def test_the_needle_hub_identifies_where_the_needle_lies() -> None:
+    """The sweep cannot see where the guide holes sit on their carriages (no marker rides
+    one): the needle line it gives misses the as-built robot's by a millimetre or more deep
+    in the patient. Eight poses with a needle held and pushed to two depths (the hub marker
+    seen, each load with the holes' clearance drawn anew) make the line good to a fraction
+    of that, and the identified model holds it. Compared where the camera sees them: the
+    robot frame itself is the sweep's (its base carries one marker), which no needle fixes."""
+    seed = 2
+    robot, steps, stops, _true, _pitch = _synthetic(seed, 0.05)
+    fit = IdentificationFit(robot, steps, 0.4, free_scale=False)
+    r = fit.fit(stops, max_residual_mm=0.5)
+    rng = np.random.default_rng(40)
+    poses, true_line_mm = _needle_poses(seed, fit, 8, rng)
+    line = NeedleLineFit(fit, r.x, guide_sigma_mm=0.5, hub_sigma_mm=0.4).fit(poses, 1.0)
+    assert line.poses == 8 and line.readings == 16
+    # The holes' clearance (0.25 mm each, drawn anew each load) swings the hub's path by
+    # a few tenths of a mm; the noise adds its own.
+    assert line.residual_rms_mm < 1.0
+    swept = Identification(
+        version=1,
+        urdf_sha256="",
+        markers={
+            n: MarkerFix(_xyz(r.offsets_mm[n]), _xyz(r.offsets_std_mm[n])) for n in r.offsets_mm
+        },
+        pitch={j: PitchFix(r.pitch_scale[j], r.pitch_std[j]) for j in r.pitch_scale},
+        length_reference="test",
+        origins={j: OriginFix(_xyz(v), (0.0, 0.0, 0.0)) for j, v in r.origin_rotations_rad.items()},
+    )
+    fix = NeedleLineFix(
+        _xyz(line.top_mm),
+        _xyz(line.top_std_mm),
+        _xyz(line.bottom_mm),
+        _xyz(line.bottom_std_mm),
+        line.turn_rad,
+        line.turn_std_rad,
+    )
+    models = {
+        "sweep": robot.identified(swept),
+        "sweep + needle": robot.identified(dataclasses.replace(swept, needle_line=fix)),
+    }
+    errors: dict[str, list[float]] = {k: [] for k in models}
+    for _ in range(20):
+        counts = {c: int(rng.uniform(-0.45, 0.45) * HALF[c]) for c in range(4)}
+        host = {
+            s.joint: s.sign * s.step * r.pitch_scale[s.joint] * (counts[c] - r.zero_counts[c])
+            for c, s in steps.channels.items()
+        }
+        for name, model in models.items():
+            top, bottom = _host_line_mm(model, host)
+            seen = (fit.to_camera_mm(r.x, top), fit.to_camera_mm(r.x, bottom))
+            errors[name].append(_miss_mm(seen, true_line_mm(counts)))
+    before, after = np.mean(errors["sweep"]), np.mean(errors["sweep + needle"])
+    print(f"needle line 180 mm down the needle: sweep {before:.2f} mm, with the hub {after:.2f} mm")
+    assert before > 0.8
+    assert after < 0.5 * before
+
+
+def _xyz(v: Sequence[float]) -> tuple[float, float, float]:
+    return (float(v[0]), float(v[1]), float(v[2]))
 
 
 def _ident(sha: str) -> Identification:
@@ -301,3 +440,41 @@ def test_half_a_step_lost_by_one_motor_of_a_pair_is_found_in_noise() -> None:
     _segmented, losses = find_lost_steps(stops, readings, steps)
     assert [(x["channel"], x["at_stop"]) for x in losses] == [(1, 10)]
     assert losses[0]["jump_steps"] == pytest.approx(0.5, abs=0.15)
+
+
+def test_a_needle_line_is_saved_loaded_checked_and_moves_the_holes(tmp_path: Path) -> None:
+    path = tmp_path / "ident.json"
+    fix = NeedleLineFix((0.3, -0.2, 0.0), (0.1,) * 3, (-0.4, 0.0, 0.1), (0.2,) * 3, 0.004, 0.001)
+    ident = dataclasses.replace(_ident(urdf_sha256(DEFAULT_URDF)), needle_line=fix)
+    ident.save(path)
+    loaded = Identification.load(path, DEFAULT_URDF)
+    assert loaded.needle_line == fix
+    assert loaded.summary()["needle_line"] == {
+        "top_hole_mm": [0.3, -0.2, 0.0],
+        "bottom_hole_mm": [-0.4, 0.0, 0.1],
+        "turn_deg": round(math.degrees(0.004), 4),
+    }
+    # The holes and the needle's slides through them move on their carriages; the markers
+    # stay where they were.
+    design = RobotModel.load()
+    moved = design.identified(loaded)
+    joints = {"Joint_1_1": 0.01, "Joint_1_2": -0.005, "Joint_3_1": 0.004}
+    before = design.needle_points_m(design.q_from_joints(joints))
+    after = moved.needle_points_m(moved.q_from_joints(joints))
+    assert np.allclose((after["top_guide"] - before["top_guide"]) * 1e3, [0.3, -0.2, 0.0])
+    assert np.allclose((after["bottom_guide"] - before["bottom_guide"]) * 1e3, [-0.4, 0.0, 0.1])
+    tip_offset = after["needle_tip_1"] - after["top_guide"]
+    assert tip_offset[1] / np.linalg.norm(tip_offset) == pytest.approx(math.sin(0.004), abs=1e-6)
+    assert moved.marker_positions_m(joints)["Joint_3_1"] == pytest.approx(
+        design.marker_positions_m(joints)["Joint_3_1"]
+    )
+    # A file without one (older, or no needle held) holds the URDF's holes.
+    _ident(urdf_sha256(DEFAULT_URDF)).save(path)
+    assert Identification.load(path, DEFAULT_URDF).needle_line is None
+    # Implausible values are refused with the reason.
+    for key, value in (("top_mm", [9.0, 0.0, 0.0]), ("turn_rad", 0.2), ("top_mm", [math.nan] * 3)):
+        data = ident.to_dict()
+        data["needle_line"][key] = value
+        path.write_text(json.dumps(data))
+        with pytest.raises(IdentificationFileError, match=r"implausible|malformed"):
+            Identification.load(path, DEFAULT_URDF)
