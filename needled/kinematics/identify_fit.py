@@ -503,20 +503,12 @@ def _largest_step(
     return None if best is None else (best[0], best[1])
 
 
-def fit_in_process(
-    urdf_path: str,
-    steps: StepModel,
-    placement_sigma_mm: float,
-    free_scale: bool,
-    stops: Sequence[Stop],
-    max_residual_mm: float,
-) -> tuple[FitResult, list[str], list[Stop], list[dict[str, object]]]:
-    """The fit with its own model, for a worker process: a second or two of Python-heavy
-    CPU that, in a thread, would hold the GIL the daemon's camera and control loop need.
-    A step lost that the readings hid and the fitted model shows is segmented and the fit
-    made again (up to twice); the limit on the residual is the last fit's. Returns the
-    result, the parameters' names, the stops as segmented and the losses the fit found."""
-    fit = IdentificationFit(RobotModel.load(urdf_path), steps, placement_sigma_mm, free_scale)
+def fit_segmented(
+    fit: IdentificationFit, stops: Sequence[Stop], max_residual_mm: float
+) -> tuple[FitResult, list[Stop], list[dict[str, object]]]:
+    """The fit, and again where a step lost that the readings hid shows in the fitted model
+    (segmented; up to twice); the limit on the residual is the last fit's. Returns the
+    result, the stops as segmented and the losses the fit found."""
     result = fit.fit(stops, math.inf)
     found: list[dict[str, object]] = []
     for _ in range(2):
@@ -526,4 +518,4 @@ def fit_in_process(
         stops, found = resegmented, found + more
         result = fit.fit(stops, math.inf)
     _refuse_a_misfit(result.residual_rms_mm, max_residual_mm)
-    return result, fit.layout.names(fit.joint_of()), list(stops), found
+    return result, list(stops), found

@@ -1,6 +1,9 @@
 """Robot identification (service role, once per assembled robot and after any repair):
 sweep each channel over its travel under the camera, take the median of every marker at
-each stop, and fit what the data identify (needled/kinematics/identify_fit.py).
+each stop, and fit what the data identify (needled/kinematics/identify_fit.py); then, where
+a hand can hold a needle in the guides, hold one at a few poses, pushed to two depths or
+more, and fit where the needle really lies from the needle-hub marker
+(needled/kinematics/needle_line_fit.py). The robot moves only with no needle in the guides.
 
 Runs from READY (calibrated: the sweep's stops are placed in the joint's travel) as the
 IDENTIFYING state, a moving state like calibration: STOP and every safety monitor end it.
@@ -26,17 +29,19 @@ from needled import realtime
 from needled.kinematics.identified import (
     Identification,
     MarkerFix,
+    NeedleLineFix,
     OriginFix,
     PitchFix,
     next_version,
     urdf_sha256,
 )
-from needled.kinematics.identify_fit import (
-    IdentificationRefused,
-    Stop,
-    find_lost_steps,
-    fit_in_process,
+from needled.kinematics.identify_fit import IdentificationRefused, Stop, find_lost_steps
+from needled.kinematics.identify_worker import (
+    IdentifyOutcome,
+    NeedleRequest,
+    identify_in_process,
 )
+from needled.kinematics.needle_line_fit import HUB
 from needled.motion.controller import MotionError, MoveStopped
 from needled.procedure.errors import RequestError
 from needled.procedure.observe import MeasurementError
@@ -57,6 +62,26 @@ class IdentifySetup:
     output_path: Path
     camera_calibration: str
     placement_sigma_mm: float
+
+
+# The needle line's poses: every channel within this fraction of its half travel about its
+# middle (the needle then points well into the workspace the targets use).
+NEEDLE_TRAVEL_FRAC = 0.45
+
+
+def needle_plan(svc: ProcedureService) -> list[dict[int, int]]:
+    """Stop counts of the needle line's poses (a fixed pattern: reruns are comparable)."""
+    steps = svc.controller.steps
+    rng = np.random.default_rng(1000 + svc.cfg.identify.needle_poses)
+    plan = []
+    for _ in range(svc.cfg.identify.needle_poses):
+        stop = {}
+        for c in steps.channels:
+            lo, hi = steps.channel_limits_steps[c]
+            mid, half = (lo + hi) / 2.0, (hi - lo) / 2.0
+            stop[c] = round(mid + rng.uniform(-1.0, 1.0) * NEEDLE_TRAVEL_FRAC * half)
+        plan.append(stop)
+    return plan
 
 
 def sweep_plan(svc: ProcedureService) -> list[dict[int, int]]:
@@ -112,10 +137,10 @@ class IdentificationRunner:
         loop = asyncio.get_running_loop()
         t0 = loop.time()
         try:
-            stops, readings = await self._sweep()
+            stops, readings, hub = await self._sweep()
             stops, losses = find_lost_steps(stops, readings, svc.controller.steps)
             svc.progress.stage(f"fitting the model to {len(stops)} poses (the robot is still)")
-            result = await self._fit(stops, losses)
+            result = await self._fit(stops, losses, hub)
         except MoveStopped:
             return  # STOP or a fault ended it; that path has set the state
         except (IdentificationRefused, MeasurementError, MotionError) as exc:
@@ -141,30 +166,96 @@ class IdentificationRunner:
             ticket, "identification_done", f"version {result.version} saved to {path}"
         )
 
-    async def _sweep(self) -> tuple[list[Stop], list[dict[str, float]]]:
-        svc, cfg = self._svc, self._svc.cfg.identify
-        plan = [*sweep_plan(svc), {c: 0 for c in svc.controller.steps.channels}]
-        stops, readings = [], []
-        for k, counts in enumerate(plan):
+    def needle_skipped(self) -> str:
+        """Why no needle line is measured ("" where one is)."""
+        svc = self._svc
+        model = svc._kin.model
+        if svc.cfg.identify.needle_poses == 0:
+            return "[procedure.identify] needle_poses = 0"
+        if model is None or HUB not in model.markers:
+            return "the URDF has no needle-hub marker"
+        if svc.hand is None:
+            return "no hand to hold the needle (on hardware the engineer's prompts are not built)"
+        return ""
+
+    async def _sweep(
+        self,
+    ) -> tuple[list[Stop], list[dict[str, float]], dict[int, list[np.ndarray]]]:
+        """The sweep's first stop (zero), the needle line's (a needle held at each), the
+        rest of the sweep, then zero again: the stops, each one's joint readings, and the hub
+        seen at each push by stop. The needle comes early: an engineer holding it is there
+        at the start, not after minutes of sweep."""
+        svc = self._svc
+        zero = {c: 0 for c in svc.controller.steps.channels}
+        needle = needle_plan(svc) if not self.needle_skipped() else []
+        sweep = sweep_plan(svc)
+        plan = [(sweep[0], False), *((c, True) for c in needle), *((c, False) for c in sweep[1:])]
+        plan.append((zero, False))
+        stops: list[Stop] = []
+        readings: list[dict[str, float]] = []
+        hub: dict[int, list[np.ndarray]] = {}
+        for k, (counts, held) in enumerate(plan):
             self.progress = (k, len(plan))
             svc.progress.stage(
-                f"pose {k + 1} of {len(plan)}" + (" (back to zero)" if k == len(plan) - 1 else "")
+                f"pose {k + 1} of {len(plan)}"
+                + (" (back to zero)" if k == len(plan) - 1 else "")
+                + (" with a needle held in the guides" if held else "")
             )
             await svc.controller.move_steps(counts, rate_hz=svc.cfg.move_rate_hz)
-            points, joints = await svc._observer.measure_points(
-                cfg.frames, svc.cfg.measurement_timeout_s + cfg.frames / 10.0
-            )
-            reported = svc.controller.reported_steps
-            if reported is None:
-                raise MeasurementError("no state report from the MCU")
-            stops.append(Stop(dict(reported), {n: np.array(p) for n, p in points.items()}))
+            if held:
+                stop, joints, hub[len(stops)] = await self._with_needle()
+            else:
+                stop, joints = await self._measure()
+            stops.append(stop)
             readings.append(joints)
-        return stops, readings
+        return stops, readings, hub
 
-    async def _fit(self, stops: list[Stop], losses: list[dict[str, object]]) -> Identification:
-        """The fit, in a worker process (its CPU must not starve the camera thread or the
-        control loop of the GIL), and its file. ``losses``: the steps lost the readings
-        showed; the fit adds those it shows."""
+    async def _measure(self) -> tuple[Stop, dict[str, float]]:
+        svc, cfg = self._svc, self._svc.cfg.identify
+        points, joints = await svc._observer.measure_points(
+            cfg.frames, svc.cfg.measurement_timeout_s + cfg.frames / 10.0
+        )
+        reported = svc.controller.reported_steps
+        if reported is None:
+            raise MeasurementError("no state report from the MCU")
+        return Stop(dict(reported), {n: np.array(p) for n, p in points.items()}), joints
+
+    async def _with_needle(self) -> tuple[Stop, dict[str, float], list[np.ndarray]]:
+        """A needle held in the guides where the robot stands, moved to each push and read
+        (the robot's markers at the first push, the hub at each it was seen), then taken
+        out: the robot never moves with it in. On STOP too the hand lets go of it."""
+        svc = self._svc
+        hand = svc.hand
+        assert hand is not None  # needle_skipped says so
+        pushes_m = [p / 1000.0 for p in svc.cfg.identify.needle_pushes_mm]
+        seen: list[np.ndarray] = []
+        first: tuple[Stop, dict[str, float]] | None = None
+        try:
+            await hand.load({}, pushes_m[0])
+            for push_m in pushes_m:
+                await hand.push(push_m)
+                stop, joints = await self._measure()
+                if HUB in stop.points_mm:
+                    seen.append(stop.points_mm[HUB])
+                if first is None:
+                    first = stop, joints
+        finally:
+            await asyncio.shield(hand.remove())
+        assert first is not None
+        stop, joints = first
+        points = {n: p for n, p in stop.points_mm.items() if n != HUB}
+        return Stop(stop.counts, points), joints, seen
+
+    async def _fit(
+        self,
+        stops: list[Stop],
+        losses: list[dict[str, object]],
+        hub: dict[int, list[np.ndarray]],
+    ) -> Identification:
+        """The fits, in a worker process (their CPU must not starve the camera thread or
+        the control loop of the GIL), and the file. ``losses``: the steps lost the readings
+        showed; the fit adds those it shows. ``hub``: the needle-hub seen at each push, by
+        the stop a needle was held at."""
         svc, setup = self._svc, self.setup
         model, base = svc._kin.model, svc.controller.steps
         assert model is not None
@@ -174,21 +265,25 @@ class IdentificationRunner:
         # cart): a real-time fit would starve everything else on the PC.
         ctx = multiprocessing.get_context("spawn")
         pool = ProcessPoolExecutor(1, mp_context=ctx, initializer=realtime.reset_to_normal)
+        cfg = svc.cfg.identify
+        needle = NeedleRequest(hub, cfg.guide_sigma_mm, cfg.needle_max_residual_mm) if hub else None
         try:
-            r, names, stops, by_fit = await loop.run_in_executor(
+            out: IdentifyOutcome = await loop.run_in_executor(
                 pool,
-                fit_in_process,
+                identify_in_process,
                 str(model.urdf_path),
                 base,
                 setup.placement_sigma_mm,
                 not calibrated_camera,
                 stops,
-                svc.cfg.identify.max_residual_mm,
+                cfg.max_residual_mm,
+                needle,
             )
         finally:
             # Never join the worker here: waiting for its exit stalled the event loop 280 ms
             # (the loop-lag monitor tripped), and a STOP must not wait for a fit to finish.
             pool.shutdown(wait=False, cancel_futures=True)
+        r, names, stops, by_fit = out.result, out.names, out.stops, out.losses_by_fit
         reference = (
             f"the camera's calibration ({setup.camera_calibration}: the ChArUco board's squares)"
             if calibrated_camera
@@ -209,6 +304,7 @@ class IdentificationRunner:
                 j: OriginFix(_three(r.origin_rotations_rad[j]), _three(r.origin_std_rad[j]))
                 for j in r.origin_rotations_rad
             },
+            needle_line=_needle_fix(out),
             length_reference=reference,
             fit={
                 "stops": len(stops),
@@ -222,10 +318,11 @@ class IdentificationRunner:
                 "unobservable_note": (
                     "each named combination moves the images identically; it is held by the"
                     " markers' placement prior, so its parts stay as uncertain as that prior"
-                    " (joint zeros stay calibration's; the guides carry no marker and are"
-                    " not identified)"
+                    " (joint zeros stay calibration's; no marker rides a guide hole: the"
+                    " holes are the needle line's, where a needle was held)"
                 ),
                 "lost_steps_found": [*losses, *by_fit],
+                "needle_line": self._needle_summary(out, hub),
                 "stop_counts": [{str(c): n for c, n in s.counts.items()} for s in stops],
                 "stop_segments": [{str(c): n for c, n in s.segment.items()} for s in stops],
                 "stop_points_mm": [
@@ -240,6 +337,27 @@ class IdentificationRunner:
             created=datetime.now(UTC).isoformat(timespec="seconds"),
         )
 
+    def _needle_summary(
+        self, out: IdentifyOutcome, hub: dict[int, list[np.ndarray]]
+    ) -> dict[str, Any]:
+        """What the file says of the needle line: measured and how well, or why not."""
+        skipped = self.needle_skipped()
+        if skipped:
+            return {"measured": False, "reason": skipped}
+        line = out.needle
+        if line is None:
+            return {"measured": False, "reason": out.needle_refused or "no needle held"}
+        return {
+            "measured": True,
+            "poses": line.poses,
+            "readings": line.readings,
+            "poses_held": len(hub),
+            "residual_rms_mm": round(line.residual_rms_mm, 4),
+            "residual_max_mm": round(line.residual_max_mm, 4),
+            "hub_offset_mm": [round(float(v), 4) for v in line.hub_offset_mm],
+            "unobservable": line.unobservable,
+        }
+
     def status(self) -> dict[str, Any]:
         kin = self._svc._kin
         loaded = kin.identification.summary() if kin.identification is not None else None
@@ -252,6 +370,20 @@ class IdentificationRunner:
             "last": self.last,
             "error": self.error,
         }
+
+
+def _needle_fix(out: IdentifyOutcome) -> NeedleLineFix | None:
+    line = out.needle
+    if line is None:
+        return None
+    return NeedleLineFix(
+        _three(line.top_mm),
+        _three(line.top_std_mm),
+        _three(line.bottom_mm),
+        _three(line.bottom_std_mm),
+        float(line.turn_rad),
+        float(line.turn_std_rad),
+    )
 
 
 def _three(v: Any) -> tuple[float, float, float]:

@@ -62,6 +62,10 @@ class SimulatedHand(Protocol):
     async def complete(self, planned: dict[str, float], push_m: float) -> TrueNeedle | None:
         """The push is done: where the tip truly is."""
 
+    async def push(self, push_m: float) -> None:
+        """The hand moves the needle it holds to ``push_m`` past the top guide, at once, and
+        holds it there (identification's needle line)."""
+
     async def withdraw(self) -> None:
         """The hand starts pulling the needle out."""
 

@@ -107,6 +107,9 @@ class ProcedureService:
         # Set by a fiducial registration or by OpenIGTLink CLB.
         self.frames = ScannerRegistration()
         self.needle = NeedleGeometry(kinematics)
+        # The simulator's hand (None on hardware): the clinician's pushes, and the needle
+        # identification holds in the guides.
+        self.hand = hand
         sources = TipErrorSources(
             cfg.guide_clearance_mm, cfg.hand_depth_sigma_mm, cfg.model_tip_sigma_mm
         )

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Annotated
+
 from pydantic import Field, field_validator
 
 from needled.settings_base import Section
@@ -26,6 +28,21 @@ class IdentifyConfig(Section):
     frames: int = Field(default=15, ge=3, le=300)
     # A fit that misses the camera by more than this (RMS, mm) is refused.
     max_residual_mm: float = Field(default=0.5, gt=0.0, le=10.0)
+    # The needle line (kinematics/needle_line_fit.py): after the sweep, a needle is held in
+    # the guides at this many poses (0: none), pushed to each of needle_pushes_mm past the
+    # top guide, where the URDF has a needle-hub marker and a hand holds the needle (the
+    # simulator's; on hardware the engineer's prompts are not built yet, so it is skipped).
+    needle_poses: int = Field(default=8, ge=0, le=50)
+    needle_pushes_mm: list[Annotated[float, Field(gt=0.0, lt=1000.0)]] = Field(
+        default_factory=lambda: [70.0, 120.0], min_length=2, max_length=10
+    )
+    # How far a guide hole may sit from its design place on its carriage, as the camera
+    # sees it (mm, 1 sigma; an estimate: a few joints' origins of 0.2 mm and the zeros'
+    # errors). It splits what the hub shows with the hub's own offset on the test needle.
+    guide_sigma_mm: float = Field(default=0.5, gt=0.0, le=10.0)
+    # A needle line that misses the hub by more than this (RMS, mm) is refused (the sweep's
+    # result stands); the holes' clearance alone swings the hub a few tenths of a mm.
+    needle_max_residual_mm: float = Field(default=1.0, gt=0.0, le=10.0)
     # Where a new identification is written; relative to the config's folder; "" = the
     # [kinematics] identification_path (so the next start loads it), else beside the journal.
     output_path: str = ""

@@ -45,6 +45,9 @@ class SimHand:
         x, y, z = reply["tip_mm"]
         return TrueNeedle((float(x), float(y), float(z)), float(reply["depth_mm"]))
 
+    async def push(self, push_m: float) -> None:
+        await self._ask("push_needle", push_from_top_guide_m=push_m)
+
     async def withdraw(self) -> None:
         await self._ask("withdraw_needle")
 

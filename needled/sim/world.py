@@ -144,6 +144,7 @@ class SimWorld:
                 "load_needle": self._load_needle,
                 "insert_needle": self._insert_needle,
                 "withdraw_needle": self._withdraw_needle,
+                "push_needle": self._push_needle,
                 "retract_needle": self._retract_needle,
                 "shutdown": self._shutdown_op,
             }
@@ -438,6 +439,19 @@ class SimWorld:
             "push_mm": push_m * 1e3,
             "depth_mm": (push_m - held.skin_push_m) * 1e3,
         }
+
+    async def _push_needle(self, req: dict[str, Any]) -> dict[str, Any]:
+        """The hand moves the needle it holds to ``push_from_top_guide_m`` and holds it there
+        (the same needle, as it lies in the holes: no new load)."""
+        push = req.get("push_from_top_guide_m")
+        if not isinstance(push, int | float) or not 0.0 < push < 1.0:
+            raise SimError(f"{req['op']} needs push_from_top_guide_m in (0, 1) m")
+        held = self.needle.held
+        if held is None:
+            raise SimError("no needle in the guides to push")
+        held.goal_push_m = float(push)
+        self.needle.finish(time.monotonic())
+        return {"push_mm": float(push) * 1e3}
 
     async def _withdraw_needle(self, req: dict[str, Any]) -> dict[str, Any]:
         """The hand starts pulling the needle out (its tip back to the skin)."""

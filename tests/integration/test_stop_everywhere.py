@@ -8,6 +8,7 @@ stop`` runs: start the motion, wait for the moment, stop, then watch the true mo
 
 from __future__ import annotations
 
+import asyncio
 from collections.abc import AsyncIterator
 from pathlib import Path
 
@@ -135,6 +136,38 @@ async def test_stop_during_identification_stops_every_motor_from_every_interface
     assert runner is not None and runner.last is None
     records = await bench.d.journal.query(kind="identification", limit=100)
     assert [r.kind for r in records if r.kind == "identification.result"] == []
+
+
+@pytest.mark.asyncio
+async def test_stop_with_a_needle_held_for_identification_lets_it_go(bench: StopBench) -> None:
+    """The needle line's poses hold a needle in the guides (the simulator's hand): a STOP
+    while one is held stops every motor, and the hand takes the needle out; the robot never
+    moves with one in (each pose's needle leaves before the next move)."""
+    d = bench.d
+    await simrun.calibrate(d)
+    runner = d.service.identification
+    assert runner is not None and runner.needle_skipped() == ""
+    truth_at_load = None
+    await runner.start("bench")
+    async with asyncio.timeout(60.0):
+        while truth_at_load is None:
+            truth = await bench.sim.truth()
+            if truth["needle_push_mm"] is not None:
+                truth_at_load = truth
+            await asyncio.sleep(0.02)
+    r = await bench.client.post("/api/v1/stop", json={"reason": "needle held"})
+    assert r.status_code == 200 and r.json()["state"] == "ESTOP"
+    racks = [m["rack_steps"] for m in (await bench.sim.truth())["motors"]]
+    async with asyncio.timeout(5.0):  # the simulator's truth, polled: another process
+        while True:
+            if (await bench.sim.truth())["needle_push_mm"] is None:
+                break
+            await asyncio.sleep(0.05)
+    await asyncio.sleep(0.5)
+    assert [m["rack_steps"] for m in (await bench.sim.truth())["motors"]] == racks
+    # Held where the robot stood still: the motors had not moved since it was loaded.
+    assert [m["rack_steps"] for m in truth_at_load["motors"]] == racks
+    assert runner.last is None
 
 
 @pytest.mark.asyncio

@@ -30,8 +30,8 @@ from needled.kinematics.identify_fit import (
     IdentificationRefused,
     Stop,
     find_lost_steps,
-    fit_in_process,
 )
+from needled.kinematics.identify_worker import identify_in_process
 from needled.kinematics.model import DEFAULT_URDF, RobotModel
 from needled.kinematics.needle_line_fit import NeedleLineFit, NeedlePose
 from needled.kinematics.service import Kinematics
@@ -389,7 +389,8 @@ def test_a_step_lost_on_the_first_move_is_found_by_the_fit() -> None:
         return float(np.sqrt(np.mean(np.square(miss))))
 
     assert stop_0_miss_mm(plain.x, lost) > 0.5
-    r, names, segmented, found = fit_in_process(str(DEFAULT_URDF), steps, 0.4, False, lost, 0.5)
+    out = identify_in_process(str(DEFAULT_URDF), steps, 0.4, False, lost, 0.5)
+    r, names, segmented, found = out.result, out.names, out.stops, out.losses_by_fit
     assert [(x["channel"], x["at_stop"], x["found_by"]) for x in found] == [(0, 1, "the fit")]
     assert abs(found[0]["jump_steps"]) == pytest.approx(1.0, abs=0.15)  # type: ignore[arg-type]
     assert segmented[0].segment[0] == 0 and all(s.segment[0] == 1 for s in segmented[1:])
@@ -400,7 +401,8 @@ def test_a_step_lost_on_the_first_move_is_found_by_the_fit() -> None:
     # Where nothing was lost, the fit finds nothing.
     for seed in (1, 7):
         _robot, steps, clean, _t, _p = _synthetic(seed, 0.05)
-        assert fit_in_process(str(DEFAULT_URDF), steps, 0.4, False, clean, 0.5)[3] == []
+        out = identify_in_process(str(DEFAULT_URDF), steps, 0.4, False, clean, 0.5)
+        assert out.losses_by_fit == []
 
 
 def _readings(stops, steps, pitch, noise_steps, seed, drift=0.0):  # type: ignore[no-untyped-def]

@@ -81,12 +81,21 @@ async def test_the_simulator_reports_the_hands_push_and_answers_its_truth(
         assert along @ axis == pytest.approx(done["push_mm"], abs=0.3)
         with pytest.raises(SimError, match="planned_joints"):
             await client.request("guides", planned_joints=[0.1])
+        # The same needle moved to another push and held there (identification's needle
+        # line): no new load, so it lies in the holes as it did.
+        await client.request("push_needle", push_from_top_guide_m=PUSH_M - 0.02)
+        truth = await client.truth()
+        assert truth["needle_push_mm"] == pytest.approx((PUSH_M - 0.02) * 1e3)
+        with pytest.raises(SimError, match="push_from_top_guide_m"):
+            await client.request("push_needle", push_from_top_guide_m=float("nan"))
         await client.request("withdraw_needle")
         await asyncio.sleep(0.3)
         assert (await client.truth())["needle_push_mm"] < done["push_mm"] - 2.0
         await client.request("retract_needle")
         truth = await client.truth()
         assert truth["needle_push_mm"] is None and truth["needle_tip_mm"] is None
+        with pytest.raises(SimError, match="no needle"):
+            await client.request("push_needle", push_from_top_guide_m=PUSH_M)
     finally:
         device.started_here = True
         await device.stop()

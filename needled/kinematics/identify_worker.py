@@ -1,0 +1,68 @@
+"""Identification's fits in a worker process: the sweep (``identify_fit.py``), then, where a
+needle was held in the guides, the needle line on the robot the sweep identified
+(``needle_line_fit.py``). Seconds of Python-heavy CPU that, in a thread, would hold the
+GIL the daemon's camera and control loop need."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from needled.kinematics.identify_fit import (
+    FitResult,
+    IdentificationFit,
+    IdentificationRefused,
+    Stop,
+    fit_segmented,
+)
+from needled.kinematics.model import RobotModel
+from needled.kinematics.needle_line_fit import NeedleLineFit, NeedleLineResult, NeedlePose
+from needled.kinematics.steps import StepModel
+
+
+@dataclass(frozen=True)
+class NeedleRequest:
+    """The hub marker seen at each push, by the index of the sweep stop it was held at."""
+
+    hub_mm: Mapping[int, Sequence[NDArray[np.float64]]]
+    guide_sigma_mm: float
+    max_residual_mm: float
+
+
+@dataclass(frozen=True)
+class IdentifyOutcome:
+    result: FitResult
+    names: list[str]  # the sweep's parameters
+    stops: list[Stop]  # as segmented
+    losses_by_fit: list[dict[str, object]]
+    needle: NeedleLineResult | None = None
+    needle_refused: str = ""  # why a needle held gave no line
+
+
+def identify_in_process(
+    urdf_path: str,
+    steps: StepModel,
+    placement_sigma_mm: float,
+    free_scale: bool,
+    stops: Sequence[Stop],
+    max_residual_mm: float,
+    needle: NeedleRequest | None = None,
+) -> IdentifyOutcome:
+    """The sweep's fit (refused as a whole where it does not fit) and the needle line's (a
+    needle line that does not fit is refused alone: the sweep's result stands)."""
+    fit = IdentificationFit(RobotModel.load(urdf_path), steps, placement_sigma_mm, free_scale)
+    result, segmented, found = fit_segmented(fit, stops, max_residual_mm)
+    names = fit.layout.names(fit.joint_of())
+    if needle is None:
+        return IdentifyOutcome(result, names, segmented, found)
+    poses = [NeedlePose(segmented[k], list(hub)) for k, hub in sorted(needle.hub_mm.items())]
+    try:
+        line = NeedleLineFit(fit, result.x, needle.guide_sigma_mm, placement_sigma_mm).fit(
+            poses, needle.max_residual_mm
+        )
+    except IdentificationRefused as exc:
+        return IdentifyOutcome(result, names, segmented, found, None, str(exc))
+    return IdentifyOutcome(result, names, segmented, found, line)
