@@ -25,9 +25,11 @@ from needled.kinematics.steps import StepModel
 
 @dataclass(frozen=True)
 class NeedleRequest:
-    """The hub marker seen at each push, by the index of the sweep stop it was held at."""
+    """The hub marker seen at each push, and the needle's roll about its axis, by the index
+    of the sweep stop it was held at."""
 
     hub_mm: Mapping[int, Sequence[NDArray[np.float64]]]
+    roll_rad: Mapping[int, float]
     guide_sigma_mm: float
     max_residual_mm: float
 
@@ -58,7 +60,10 @@ def identify_in_process(
     names = fit.layout.names(fit.joint_of())
     if needle is None:
         return IdentifyOutcome(result, names, segmented, found)
-    poses = [NeedlePose(segmented[k], list(hub)) for k, hub in sorted(needle.hub_mm.items())]
+    poses = [
+        NeedlePose(segmented[k], list(hub), needle.roll_rad.get(k, 0.0))
+        for k, hub in sorted(needle.hub_mm.items())
+    ]
     try:
         line = NeedleLineFit(fit, result.x, needle.guide_sigma_mm, placement_sigma_mm).fit(
             poses, needle.max_residual_mm

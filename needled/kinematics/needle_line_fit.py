@@ -62,6 +62,10 @@ class NeedlePose:
 
     stop: Stop
     hub_mm: Sequence[NDArray[np.float64]]
+    # The needle turned about its own axis from the URDF's hub place (rad): held the other
+    # way round (pi), the hub's offset across the needle is reversed while the holes' are
+    # not, which tells the two apart.
+    roll_rad: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -98,6 +102,10 @@ class NeedleLineFit:
         m = self._model
         self._fids = [m.getFrameId(f) for f in (TOP_GUIDE, BOTTOM_GUIDE, TIP_1, TIP_2)]
         self._hub = m.getFrameId(robot.markers[HUB].frame)
+        # The hub on its needle: its place in the needle's slide frame (the slide's axis, z,
+        # is the needle's), which a roll turns about that axis.
+        self._needle_jid = m.frames[self._hub].parentJoint
+        self._hub_local = pin.SE3(m.frames[self._hub].placement)
         self._free_q = [robot.joints[j].index_q for j in FREE]
         self._lo = np.array([robot.joints[j].lower for j in FREE])
         self._hi = np.array([robot.joints[j].upper for j in FREE])
@@ -115,12 +123,17 @@ class NeedleLineFit:
         )
         return q
 
-    def _hub_mm(self, q: NDArray[np.float64], push: float, offset_mm: NDArray) -> NDArray:
+    def _hub_mm(
+        self, q: NDArray[np.float64], push: float, offset_mm: NDArray, roll_rad: float = 0.0
+    ) -> NDArray:
         q = q.copy()
         q[self._slide_q] = push
         pin.forwardKinematics(self._model, self._data, q)
-        at = pin.updateFramePlacement(self._model, self._data, self._hub)
-        return self._fit.to_camera_mm(self._x, at.translation + at.rotation @ (offset_mm / 1e3))
+        local = self._hub_local.translation + self._hub_local.rotation @ (offset_mm / 1e3)
+        if roll_rad:
+            local = pin.exp3(np.array([0.0, 0.0, roll_rad])) @ local
+        at = self._data.oMi[self._needle_jid].act(local)
+        return self._fit.to_camera_mm(self._x, np.asarray(at))
 
     def predict_mm(self, p: NDArray[np.float64], poses: Sequence[NeedlePose]) -> list[NDArray]:
         """The hub at every reading, camera frame (mm), for parameters ``p``."""
@@ -129,7 +142,7 @@ class NeedleLineFit:
         for pose in poses:
             q = self._settled(pose)
             for _ in pose.hub_mm:
-                out.append(self._hub_mm(q, float(p[i]), p[7:10]))
+                out.append(self._hub_mm(q, float(p[i]), p[7:10], pose.roll_rad))
                 i += 1
         return out
 
@@ -148,7 +161,8 @@ class NeedleLineFit:
         i = N_FIXED
         for pose in poses:
             q = self._settled(pose)
-            a, b = self._hub_mm(q, 0.0, p[7:10]), self._hub_mm(q, 0.01, p[7:10])
+            a = self._hub_mm(q, 0.0, p[7:10], pose.roll_rad)
+            b = self._hub_mm(q, 0.01, p[7:10], pose.roll_rad)
             per_m = (b - a) / 0.01
             for seen in pose.hub_mm:
                 p[i] = float((seen - a) @ per_m / (per_m @ per_m))

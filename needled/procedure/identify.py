@@ -118,6 +118,8 @@ class IdentificationRunner:
         self.last: dict[str, Any] | None = None
         self.error: str | None = None
         self.progress: tuple[int, int] | None = None
+        # The needle's roll (rad) at each stop a needle was held at, by stop.
+        self.needle_rolls: dict[int, float] = {}
 
     async def start(self, actor: str) -> None:
         svc = self._svc
@@ -130,6 +132,7 @@ class IdentificationRunner:
         await svc.machine.fire("identify", f"requested by {actor}", actor)
         svc.stands_at(None)  # the sweep moves every joint
         self.error = None
+        self.needle_rolls = {}
         await svc.tasks.spawn(TASK, self._run(svc.tasks.ticket()))
 
     async def _run(self, ticket: Ticket) -> None:
@@ -189,21 +192,26 @@ class IdentificationRunner:
         zero = {c: 0 for c in svc.controller.steps.channels}
         needle = needle_plan(svc) if not self.needle_skipped() else []
         sweep = sweep_plan(svc)
-        plan = [(sweep[0], False), *((c, True) for c in needle), *((c, False) for c in sweep[1:])]
-        plan.append((zero, False))
+        # Every other needle pose holds it the other way round (half a turn about its axis):
+        # the hub's offset across the needle then reverses and the holes' does not.
+        rolls = [math.pi * (i % 2) for i in range(len(needle))]
+        plan: list[tuple[dict[int, int], float | None]] = [(sweep[0], None)]
+        plan += [*zip(needle, rolls, strict=True), *((c, None) for c in sweep[1:])]
+        plan.append((zero, None))
         stops: list[Stop] = []
         readings: list[dict[str, float]] = []
         hub: dict[int, list[np.ndarray]] = {}
-        for k, (counts, held) in enumerate(plan):
+        for k, (counts, roll) in enumerate(plan):
             self.progress = (k, len(plan))
             svc.progress.stage(
                 f"pose {k + 1} of {len(plan)}"
                 + (" (back to zero)" if k == len(plan) - 1 else "")
-                + (" with a needle held in the guides" if held else "")
+                + (" with a needle held in the guides" if roll is not None else "")
             )
             await svc.controller.move_steps(counts, rate_hz=svc.cfg.move_rate_hz)
-            if held:
-                stop, joints, hub[len(stops)] = await self._with_needle()
+            if roll is not None:
+                self.needle_rolls[len(stops)] = roll
+                stop, joints, hub[len(stops)] = await self._with_needle(roll)
             else:
                 stop, joints = await self._measure()
             stops.append(stop)
@@ -220,10 +228,13 @@ class IdentificationRunner:
             raise MeasurementError("no state report from the MCU")
         return Stop(dict(reported), {n: np.array(p) for n, p in points.items()}), joints
 
-    async def _with_needle(self) -> tuple[Stop, dict[str, float], list[np.ndarray]]:
-        """A needle held in the guides where the robot stands, moved to each push and read
-        (the robot's markers at the first push, the hub at each it was seen), then taken
-        out: the robot never moves with it in. On STOP too the hand lets go of it."""
+    async def _with_needle(
+        self, roll_rad: float = 0.0
+    ) -> tuple[Stop, dict[str, float], list[np.ndarray]]:
+        """A needle held in the guides where the robot stands (turned ``roll_rad`` about its
+        axis), moved to each push and read (the robot's markers at the first push, the hub
+        at each it was seen), then taken out: the robot never moves with it in. On STOP too
+        the hand lets go of it."""
         svc = self._svc
         hand = svc.hand
         assert hand is not None  # needle_skipped says so
@@ -231,7 +242,7 @@ class IdentificationRunner:
         seen: list[np.ndarray] = []
         first: tuple[Stop, dict[str, float]] | None = None
         try:
-            await hand.load({}, pushes_m[0])
+            await hand.load({}, pushes_m[0], roll_rad)
             for push_m in pushes_m:
                 await hand.push(push_m)
                 stop, joints = await self._measure()
@@ -266,7 +277,11 @@ class IdentificationRunner:
         ctx = multiprocessing.get_context("spawn")
         pool = ProcessPoolExecutor(1, mp_context=ctx, initializer=realtime.reset_to_normal)
         cfg = svc.cfg.identify
-        needle = NeedleRequest(hub, cfg.guide_sigma_mm, cfg.needle_max_residual_mm) if hub else None
+        needle = (
+            NeedleRequest(hub, self.needle_rolls, cfg.guide_sigma_mm, cfg.needle_max_residual_mm)
+            if hub
+            else None
+        )
         try:
             out: IdentifyOutcome = await loop.run_in_executor(
                 pool,
@@ -340,13 +355,17 @@ class IdentificationRunner:
     def _needle_summary(
         self, out: IdentifyOutcome, hub: dict[int, list[np.ndarray]]
     ) -> dict[str, Any]:
-        """What the file says of the needle line: measured and how well, or why not."""
+        """What the file says of the needle line: measured and how well, or why not, and
+        what the fit saw (the hub at each push, camera frame mm, by the stop held at)."""
         skipped = self.needle_skipped()
         if skipped:
             return {"measured": False, "reason": skipped}
+        seen = {str(k): [[round(float(v), 4) for v in p] for p in pts] for k, pts in hub.items()}
         line = out.needle
         if line is None:
-            return {"measured": False, "reason": out.needle_refused or "no needle held"}
+            reason = out.needle_refused or "no needle held"
+            rolls = {str(k): r for k, r in self.needle_rolls.items()}
+            return {"measured": False, "reason": reason, "hub_mm": seen, "roll_rad": rolls}
         return {
             "measured": True,
             "poses": line.poses,
@@ -356,6 +375,8 @@ class IdentificationRunner:
             "residual_max_mm": round(line.residual_max_mm, 4),
             "hub_offset_mm": [round(float(v), 4) for v in line.hub_offset_mm],
             "unobservable": line.unobservable,
+            "hub_mm": seen,
+            "roll_rad": {str(k): r for k, r in self.needle_rolls.items()},
         }
 
     def status(self) -> dict[str, Any]:

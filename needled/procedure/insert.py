@@ -55,9 +55,10 @@ class SimulatedHand(Protocol):
     """In simulation, the clinician's hand (wired by the daemon; absent on hardware). Each
     call is the simulator's extra: one that fails never fails the clinician (None)."""
 
-    async def load(self, planned: dict[str, float], push_m: float) -> None:
+    async def load(self, planned: dict[str, float], push_m: float, roll_rad: float = 0.0) -> None:
         """A needle through the guides, tip on the skin; the hand starts pushing it
-        ``push_m`` past the top guide along the line the robot truly holds."""
+        ``push_m`` past the top guide along the line the robot truly holds (turned
+        ``roll_rad`` about its axis from the URDF's hub place)."""
 
     async def complete(self, planned: dict[str, float], push_m: float) -> TrueNeedle | None:
         """The push is done: where the tip truly is."""

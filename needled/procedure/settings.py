@@ -28,11 +28,12 @@ class IdentifyConfig(Section):
     frames: int = Field(default=15, ge=3, le=300)
     # A fit that misses the camera by more than this (RMS, mm) is refused.
     max_residual_mm: float = Field(default=0.5, gt=0.0, le=10.0)
-    # The needle line (kinematics/needle_line_fit.py): after the sweep, a needle is held in
-    # the guides at this many poses (0: none), pushed to each of needle_pushes_mm past the
-    # top guide, where the URDF has a needle-hub marker and a hand holds the needle (the
-    # simulator's; on hardware the engineer's prompts are not built yet, so it is skipped).
-    needle_poses: int = Field(default=8, ge=0, le=50)
+    # The needle line (kinematics/needle_line_fit.py): after the sweep's first stop, a needle
+    # is held in the guides at this many poses (0: none), every other one the other way
+    # round, pushed to each of needle_pushes_mm past the top guide, where the URDF has a
+    # needle-hub marker and a hand holds the needle (the simulator's; on hardware the
+    # engineer's prompts are not built yet, so it is skipped).
+    needle_poses: int = Field(default=16, ge=0, le=50)
     needle_pushes_mm: list[Annotated[float, Field(gt=0.0, lt=1000.0)]] = Field(
         default_factory=lambda: [70.0, 120.0], min_length=2, max_length=10
     )

@@ -46,6 +46,9 @@ TILT_TOP, INSERTION_TOP = "Joint_2_1", ACTUATED_SLIDE_TOP
 # guide holes, with their clearance, and what it carries (the hub marker) rides that line,
 # not the slide's axis, which an as-built guide hole sits a few tenths of a mm off.
 NEEDLE_PLAY = tuple(f"{INSERTION_TOP}__play_{a}" for a in ("x", "y", "rx", "ry"))
+# The needle turned about its own axis (the slide's) as the hand holds it: its hub marker
+# goes round the needle with it.
+NEEDLE_ROLL = f"{INSERTION_TOP}__roll"
 
 
 @dataclass(frozen=True)
@@ -155,7 +158,8 @@ def perturb_urdf(
 
 def _insert_needle_play(root: ET.Element) -> None:
     """Put the needle's play joints (:data:`NEEDLE_PLAY`, all at zero: the design's needle)
-    between the top carriage and the needle's insertion slide."""
+    between the top carriage and the needle's insertion slide, then its roll about the
+    slide's own axis (:data:`NEEDLE_ROLL`: the slide's origin moves onto it)."""
     slide = next((j for j in root.findall("joint") if j.get("name") == INSERTION_TOP), None)
     parent = slide.find("parent") if slide is not None else None
     if slide is None or parent is None:
@@ -174,7 +178,27 @@ def _insert_needle_play(root: ET.Element) -> None:
             joint, "limit", {"lower": "-0.1", "upper": "0.1", "effort": "0", "velocity": "1"}
         )
         link = name + "_link"
-    parent.set("link", link)
+    origin = slide.find("origin")
+    slide_axis = slide.find("axis")
+    roll = ET.SubElement(root, "joint", {"name": NEEDLE_ROLL, "type": "revolute"})
+    ET.SubElement(roll, "parent", {"link": link})
+    ET.SubElement(roll, "child", {"link": NEEDLE_ROLL + "_link"})
+    ET.SubElement(
+        roll,
+        "origin",
+        {
+            "xyz": origin.get("xyz", "0 0 0") if origin is not None else "0 0 0",
+            "rpy": origin.get("rpy", "0 0 0") if origin is not None else "0 0 0",
+        },
+    )
+    along = slide_axis.get("xyz", "1 0 0") if slide_axis is not None else "1 0 0"
+    ET.SubElement(roll, "axis", {"xyz": along})
+    ET.SubElement(roll, "limit", {"lower": "-4", "upper": "4", "effort": "0", "velocity": "1"})
+    ET.SubElement(root, "link", {"name": NEEDLE_ROLL + "_link"})
+    parent.set("link", NEEDLE_ROLL + "_link")
+    if origin is not None:
+        origin.set("xyz", "0 0 0")
+        origin.set("rpy", "0 0 0")
 
 
 def _insert_skew_joint(root: ET.Element, joint_name: str) -> None:
@@ -346,15 +370,21 @@ class TrueNeedleLine:
         return top, bottom, passive
 
     def needle_joints(
-        self, joints: Mapping[str, float], top_m: NDArray[np.float64], axis: NDArray[np.float64]
+        self,
+        joints: Mapping[str, float],
+        top_m: NDArray[np.float64],
+        axis: NDArray[np.float64],
+        roll_rad: float = 0.0,
     ) -> tuple[dict[str, float], float, float]:
         """The top chain's needle placed on the needle's real line (through ``top_m`` along
-        unit ``axis``, tip-wards, m) at ``joints`` (passive ones settled): its play joints,
-        and its insertion joint as a linear map of the push from ``top_m`` (q at no push, q
-        per metre of push), so the drawn needle and its hub marker ride that line."""
+        unit ``axis``, tip-wards, m) at ``joints`` (passive ones settled), turned ``roll_rad``
+        about its axis: its play joints (and roll), and its insertion joint as a linear map
+        of the push from ``top_m`` (q at no push, q per metre of push), so the drawn needle
+        and its hub marker ride that line."""
         m, d = self.model, self._data
-        if not all(m.getJointId(j) < m.njoints for j in NEEDLE_PLAY):
+        if not all(m.getJointId(j) < m.njoints for j in (*NEEDLE_PLAY, NEEDLE_ROLL)):
             return {}, *self.insertion_map(joints)
+        joints = {**joints, NEEDLE_ROLL: roll_rad}
         helper = np.array([1.0, 0.0, 0.0]) if abs(axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
         e1 = np.cross(axis, helper)
         e1 /= np.linalg.norm(e1)
@@ -380,6 +410,7 @@ class TrueNeedleLine:
         if x is None:
             raise ValueError("the needle's play does not reach its line")
         play = {j: float(v) for j, v in zip(NEEDLE_PLAY, x, strict=True)}
+        play[NEEDLE_ROLL] = roll_rad
         q0, per_m = self.insertion_map({**joints, **play}, top_m, axis)
         return play, q0, per_m
 

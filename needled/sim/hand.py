@@ -33,8 +33,10 @@ class SimHand:
             log.warning("simulated hand not answered", extra={"op": op, "reason": str(exc)})
             return None
 
-    async def load(self, planned: dict[str, float], push_m: float) -> None:
-        await self._ask("load_needle", push_from_top_guide_m=push_m, planned_joints=planned)
+    async def load(self, planned: dict[str, float], push_m: float, roll_rad: float = 0.0) -> None:
+        await self._ask(
+            "load_needle", push_from_top_guide_m=push_m, planned_joints=planned, roll_rad=roll_rad
+        )
 
     async def complete(self, planned: dict[str, float], push_m: float) -> TrueNeedle | None:
         reply = await self._ask(

@@ -35,6 +35,7 @@ from needled.kinematics.steps import StepModel
 from needled.sim.asbuilt import (
     INSERTION_TOP,
     NEEDLE_PLAY,
+    NEEDLE_ROLL,
     TILT_TOP,
     ChannelLayout,
     TrueNeedleLine,
@@ -246,7 +247,8 @@ class SimWorld:
         """What the camera draws: the robot, and the needle where the hand has it now (its
         tilt and insertion joint; with no needle in the guides, none is drawn)."""
         held, joints = self.needle.held, self._needle_joints
-        hand = {TILT_TOP: 0.0, **dict.fromkeys(NEEDLE_PLAY, 0.0), INSERTION_TOP: 0.0}
+        hand = {TILT_TOP: 0.0, **dict.fromkeys((*NEEDLE_PLAY, NEEDLE_ROLL), 0.0)}
+        hand[INSERTION_TOP] = 0.0
         hand[NEEDLE_IN_GUIDES] = 0.0
         if held is not None and joints is not None:
             fixed, q0, per_m = joints
@@ -412,6 +414,9 @@ class SimWorld:
         push = req.get("push_from_top_guide_m")
         if not isinstance(push, int | float) or not 0.0 < push < 1.0:
             raise SimError(f"{req['op']} needs push_from_top_guide_m in (0, 1) m")
+        roll = req.get("roll_rad", 0.0)
+        if not isinstance(roll, int | float) or not -4.0 <= roll <= 4.0:
+            raise SimError(f"{req['op']}: roll_rad must be in [-4, 4] rad")
         robot = self.built_joints()
         top_m, bottom_m, passive = self.line.settle(robot, planned_joints(req))
         try:
@@ -419,7 +424,9 @@ class SimWorld:
         except ValueError as exc:
             raise SimError(str(exc)) from None
         # The drawn needle (and its hub marker) on the line the hand's needle really lies on.
-        play, q0, per_m = self.line.needle_joints({**robot, **passive}, held.top_m, held.axis)
+        play, q0, per_m = self.line.needle_joints(
+            {**robot, **passive}, held.top_m, held.axis, float(roll)
+        )
         self._needle_joints = ({TILT_TOP: passive[TILT_TOP], **play}, q0, per_m)
         return {"skin_push_mm": held.skin_push_m * 1e3}
 

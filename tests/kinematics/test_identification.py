@@ -147,11 +147,14 @@ def test_data_that_do_not_fit_are_refused() -> None:
         IdentificationFit(robot, steps, 0.4, free_scale=False).fit(stops[:5], max_residual_mm=0.5)
 
 
-def _needle_poses(seed: int, fit: IdentificationFit, n: int, rng: np.random.Generator):  # type: ignore[no-untyped-def]
-    """A needle held in the guides at ``n`` poses of the as-built robot ``seed``, pushed to
-    two depths at each: the sweep's stop there and the hub marker as the camera sees it
-    (noise as a stop's median: 0.08 mm across, 0.3 mm in depth), each load with the holes'
-    clearance drawn anew; and the true needle line at any counts (camera frame, mm)."""
+def _needle_poses(  # type: ignore[no-untyped-def]
+    seed: int, fit: IdentificationFit, n: int, rng: np.random.Generator, reversed_half: bool
+):
+    """A needle held in the guides at ``n`` poses of the as-built robot ``seed`` (every other
+    one the other way round, with ``reversed_half``), pushed to two depths at each: the
+    sweep's stop there and the hub marker as the camera sees it (noise as a stop's median:
+    0.08 mm across, 0.3 mm in depth), each load with the holes' clearance drawn anew; and
+    the true needle line at any counts (camera frame, mm)."""
     built = _built(seed)
     line = TrueNeedleLine(built.urdf_text)
     truth = MarkerModel(line.model, built.urdf_text)
@@ -174,18 +177,19 @@ def _needle_poses(seed: int, fit: IdentificationFit, n: int, rng: np.random.Gene
         return camera_mm(top), camera_mm(bottom)
 
     poses = []
-    for _ in range(n):
+    for i in range(n):
         counts = {c: int(rng.uniform(-0.45, 0.45) * HALF[c]) for c in range(4)}
         top, bottom, passive = line.settle(joints(counts), {})
         held = needle.load(top, bottom, 0.12, 0.0)
         settled = {**joints(counts), **passive}
-        play, q0, per_m = line.needle_joints(settled, held.top_m, held.axis)
+        roll = math.pi * (i % 2) if reversed_half else 0.0
+        play, q0, per_m = line.needle_joints(settled, held.top_m, held.axis, roll)
         hub = []
         for push in (0.07, 0.12):
             at = {**settled, **play, "Joint_4_1": q0 + per_m * push}
             seen = camera_mm(truth.centres_m(at)["Joint_4_1"])
             hub.append(seen + rng.normal(0.0, [0.08, 0.08, 0.3]))
-        poses.append(NeedlePose(Stop(counts, {}), hub))
+        poses.append(NeedlePose(Stop(counts, {}), hub, roll))
     return poses, true_line_mm
 
 
@@ -215,23 +219,19 @@ def _miss_mm(line: tuple[np.ndarray, np.ndarray], truth: tuple[np.ndarray, np.nd
     return float(np.linalg.norm(w - (w @ t_u) * t_u))
 
 
-def test_the_needle_hub_identifies_where_the_needle_lies() -> None:
-    """The sweep cannot see where the guide holes sit on their carriages (no marker rides
-    one): the needle line it gives misses the as-built robot's by a millimetre or more deep
-    in the patient. Eight poses with a needle held and pushed to two depths (the hub marker
-    seen, each load with the holes' clearance drawn anew) make the line good to a fraction
-    of that, and the identified model holds it. Compared where the camera sees them: the
-    robot frame itself is the sweep's (its base carries one marker), which no needle fixes."""
-    seed = 2
+def _line_misses_mm(seed: int, poses_n: int, reversed_half: bool) -> tuple[float, float]:
+    """The needle line's mean miss 180 mm down the needle (camera frame, mm) on 20 fresh
+    poses of robot ``seed``: as the sweep leaves it, and with the needle line fitted from
+    ``poses_n`` poses with a needle held."""
     robot, steps, stops, _true, _pitch = _synthetic(seed, 0.05)
     fit = IdentificationFit(robot, steps, 0.4, free_scale=False)
     r = fit.fit(stops, max_residual_mm=0.5)
     rng = np.random.default_rng(40)
-    poses, true_line_mm = _needle_poses(seed, fit, 8, rng)
+    poses, true_line_mm = _needle_poses(seed, fit, poses_n, rng, reversed_half)
     line = NeedleLineFit(fit, r.x, guide_sigma_mm=0.5, hub_sigma_mm=0.4).fit(poses, 1.0)
-    assert line.poses == 8 and line.readings == 16
-    # The holes' clearance (0.25 mm each, drawn anew each load) swings the hub's path by
-    # a few tenths of a mm; the noise adds its own.
+    assert line.poses == poses_n and line.readings == 2 * poses_n
+    # The holes' clearance (0.25 mm each, drawn anew each load) swings the hub's path by a
+    # few tenths of a mm; the noise adds its own.
     assert line.residual_rms_mm < 1.0
     swept = Identification(
         version=1,
@@ -251,25 +251,43 @@ def test_the_needle_hub_identifies_where_the_needle_lies() -> None:
         line.turn_rad,
         line.turn_std_rad,
     )
-    models = {
-        "sweep": robot.identified(swept),
-        "sweep + needle": robot.identified(dataclasses.replace(swept, needle_line=fix)),
-    }
-    errors: dict[str, list[float]] = {k: [] for k in models}
+    models = (
+        robot.identified(swept),
+        robot.identified(dataclasses.replace(swept, needle_line=fix)),
+    )
+    errors: list[list[float]] = [[], []]
     for _ in range(20):
         counts = {c: int(rng.uniform(-0.45, 0.45) * HALF[c]) for c in range(4)}
         host = {
             s.joint: s.sign * s.step * r.pitch_scale[s.joint] * (counts[c] - r.zero_counts[c])
             for c, s in steps.channels.items()
         }
-        for name, model in models.items():
+        for k, model in enumerate(models):
             top, bottom = _host_line_mm(model, host)
             seen = (fit.to_camera_mm(r.x, top), fit.to_camera_mm(r.x, bottom))
-            errors[name].append(_miss_mm(seen, true_line_mm(counts)))
-    before, after = np.mean(errors["sweep"]), np.mean(errors["sweep + needle"])
-    print(f"needle line 180 mm down the needle: sweep {before:.2f} mm, with the hub {after:.2f} mm")
-    assert before > 0.8
-    assert after < 0.5 * before
+            errors[k].append(_miss_mm(seen, true_line_mm(counts)))
+    return float(np.mean(errors[0])), float(np.mean(errors[1]))
+
+
+def test_the_needle_hub_identifies_where_the_needle_lies() -> None:
+    """The sweep cannot see where the guide holes sit on their carriages (no marker rides
+    one): the needle line it gives misses the as-built robot's by a millimetre or more deep
+    in the patient. Sixteen poses with a needle held and pushed to two depths (the hub
+    marker seen, each load with the holes' clearance drawn anew) make the line good to a
+    fraction of that, and the identified model holds it, where every other pose holds the
+    needle the other way round. Held the same way each time, the hub's offset on the needle
+    passes for the top hole's where their priors split it badly (seed 3: no better).
+    Compared where the camera sees them: the robot frame itself is the sweep's (its base
+    carries one marker), which no needle fixes."""
+    same = [_line_misses_mm(seed, 16, False) for seed in (2, 3)]
+    reversed_half = [_line_misses_mm(seed, 16, True) for seed in (2, 3)]
+    print(
+        "same way", np.round(same, 2).tolist(), "half reversed", np.round(reversed_half, 2).tolist()
+    )
+    for before, after in reversed_half:
+        assert before > 0.8
+        assert after < 0.6 * before
+    assert max(a for _b, a in reversed_half) < 0.6 < max(a for _b, a in same)
 
 
 def _xyz(v: Sequence[float]) -> tuple[float, float, float]:

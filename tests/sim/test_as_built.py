@@ -17,6 +17,7 @@ from needled.kinematics.service import Kinematics
 from needled.kinematics.settings import KinematicsConfig
 from needled.sim.asbuilt import (
     NEEDLE_PLAY,
+    NEEDLE_ROLL,
     SKEW_SUFFIX,
     ChannelLayout,
     TrueNeedleLine,
@@ -51,11 +52,12 @@ def _marker_centres(urdf_text: str) -> dict[str, np.ndarray]:
 
 
 def test_disabled_is_the_nominal_robot_exactly() -> None:
-    """The URDF as given, with only the needle's play joints added (at zero: no part moves)."""
+    """The URDF as given, with only the needle's play and roll joints added (at zero: no part
+    moves)."""
     b = _build(1, enabled=False)
     built, nominal = pin.buildModelFromXML(b.urdf_text), pin.buildModelFromXML(NOMINAL)
-    assert built.njoints == nominal.njoints + len(NEEDLE_PLAY)
-    assert all(built.getJointId(j) < built.njoints for j in NEEDLE_PLAY)
+    assert built.njoints == nominal.njoints + len(NEEDLE_PLAY) + 1
+    assert all(built.getJointId(j) < built.njoints for j in (*NEEDLE_PLAY, NEEDLE_ROLL))
     bd, nd = built.createData(), nominal.createData()
     pin.framesForwardKinematics(built, bd, pin.neutral(built))
     pin.framesForwardKinematics(nominal, nd, pin.neutral(nominal))
@@ -250,7 +252,8 @@ def test_the_drawn_needle_rides_the_line_the_hands_needle_lies_on() -> None:
     """The needle is one straight part through both guide holes, their clearance included:
     the needle the renderer draws (its tip frame, and so its hub marker) lies on the held
     needle's real line at every push, though an as-built hole sits a few tenths of a mm off
-    the insertion slide's axis. Without its play the drawn tip missed that line by
+    the insertion slide's axis; held the other way round (rolled half a turn), its hub is
+    on the other side of that line. Without its play the drawn tip missed that line by
     0.16-0.90 mm (seeds 0-3, 3 poses each, 2 pushes)."""
     rng = np.random.default_rng(11)
     needle = SimNeedle(SimNeedleConfig(), np.random.default_rng(3))
@@ -259,7 +262,7 @@ def test_the_drawn_needle_rides_the_line_the_hands_needle_lies_on() -> None:
         line = TrueNeedleLine(_build(seed).urdf_text)
         m = line.model
         d = m.createData()
-        tip = m.getFrameId("needle_tip_1")
+        tip, hub = m.getFrameId("needle_tip_1"), m.getFrameId("marker_Joint_4_1")
         for _ in range(3):
             joints = {
                 "Joint_0": rng.uniform(-0.5, 0.5),
@@ -270,18 +273,27 @@ def test_the_drawn_needle_rides_the_line_the_hands_needle_lies_on() -> None:
             top, bottom, passive = line.settle(joints, {})
             held = needle.load(top, bottom, 0.12, 0.0)
             settled = {**joints, **passive}
-            play, q0, per_m = line.needle_joints(settled, held.top_m, held.axis)
-            assert set(play) == set(NEEDLE_PLAY)
             q00, per_m0 = line.insertion_map(settled)
-            for push in (0.08, 0.13):
-                for fixed, a, b in ((play, q0, per_m), ({}, q00, per_m0)):
-                    q = pin.neutral(m)
-                    for name, v in {**settled, **fixed, "Joint_4_1": a + b * push}.items():
-                        q[m.idx_qs[m.getJointId(name)]] = v
-                    pin.framesForwardKinematics(m, d, q)
-                    miss = np.linalg.norm(d.oMf[tip].translation - (held.top_m + push * held.axis))
-                    if fixed:  # at both pushes: the tip's path is the line
-                        assert miss < 1e-7
-                    else:
-                        missed_without_play.append(miss)
+            across = []
+            for roll in (0.0, math.pi):
+                play, q0, per_m = line.needle_joints(settled, held.top_m, held.axis, roll)
+                assert set(play) == {*NEEDLE_PLAY, NEEDLE_ROLL} and play[NEEDLE_ROLL] == roll
+                cases = [(play, q0, per_m)] + ([({}, q00, per_m0)] if roll == 0.0 else [])
+                for push in (0.08, 0.13):
+                    for fixed, a, b in cases:
+                        q = pin.neutral(m)
+                        for name, v in {**settled, **fixed, "Joint_4_1": a + b * push}.items():
+                            q[m.idx_qs[m.getJointId(name)]] = v
+                        pin.framesForwardKinematics(m, d, q)
+                        on_line = held.top_m + push * held.axis
+                        miss = np.linalg.norm(d.oMf[tip].translation - on_line)
+                        if not fixed:
+                            missed_without_play.append(miss)
+                            continue
+                        assert miss < 1e-7  # at both pushes: the tip's path is the line
+                        w = d.oMf[hub].translation - on_line
+                        across.append(w - (w @ held.axis) * held.axis)
+            # The flag stands 15 mm off the needle: rolled half a turn, on the other side.
+            assert 0.014 < np.linalg.norm(across[0]) < 0.016
+            assert np.allclose(across[2], -across[0], atol=1e-6)
     assert max(missed_without_play) > 1e-4  # the play is what puts it there
