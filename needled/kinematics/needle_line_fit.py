@@ -192,6 +192,10 @@ class NeedleLineFit:
             method="trf",
             jac_sparsity=sparsity,
             x_scale="jac",
+            # A disc taken for the hub in one reading must not drag the line: readings off by
+            # more than ~0.8 mm (the holes' clearance swings the hub ~0.5 mm) weigh less.
+            loss="soft_l1",
+            f_scale=10.0,
         )
         p = sol.x
         seen = [h for pose in poses for h in pose.hub_mm]

@@ -231,29 +231,27 @@ class IdentificationRunner:
     async def _with_needle(
         self, roll_rad: float = 0.0
     ) -> tuple[Stop, dict[str, float], list[np.ndarray]]:
-        """A needle held in the guides where the robot stands (turned ``roll_rad`` about its
-        axis), moved to each push and read (the robot's markers at the first push, the hub
-        at each it was seen), then taken out: the robot never moves with it in. On STOP too
-        the hand lets go of it."""
+        """The robot's markers read where it stands, then a needle held in the guides
+        (turned ``roll_rad`` about its axis), moved to each push and the hub read at each it
+        was seen, then taken out: the robot never moves with it in, and on STOP too the hand
+        lets go of it. The markers are read with no needle in view: held the other way round
+        its flag hangs over the top carriage's markers (the sweep's fit of seed 2002 missed
+        the camera by 35 mm RMS when they were read with it there)."""
         svc = self._svc
         hand = svc.hand
         assert hand is not None  # needle_skipped says so
+        stop, joints = await self._measure()
         pushes_m = [p / 1000.0 for p in svc.cfg.identify.needle_pushes_mm]
         seen: list[np.ndarray] = []
-        first: tuple[Stop, dict[str, float]] | None = None
         try:
             await hand.load({}, pushes_m[0], roll_rad)
             for push_m in pushes_m:
                 await hand.push(push_m)
-                stop, joints = await self._measure()
-                if HUB in stop.points_mm:
-                    seen.append(stop.points_mm[HUB])
-                if first is None:
-                    first = stop, joints
+                with_needle, _joints = await self._measure()
+                if HUB in with_needle.points_mm:
+                    seen.append(with_needle.points_mm[HUB])
         finally:
             await asyncio.shield(hand.remove())
-        assert first is not None
-        stop, joints = first
         points = {n: p for n, p in stop.points_mm.items() if n != HUB}
         return Stop(stop.counts, points), joints, seen
 

@@ -68,10 +68,12 @@ def _runner(
 @pytest.mark.asyncio
 async def test_a_needle_is_held_read_at_each_push_and_taken_out() -> None:
     log: list[tuple[Any, ...]] = []
-    runner = _runner(Hand(log), Observer(log, [True, False, True]), needle_pushes_mm=[70, 95, 120])
+    seen = [False, True, False, True]
+    runner = _runner(Hand(log), Observer(log, seen), needle_pushes_mm=[70, 95, 120])
     assert runner.needle_skipped() == ""
     stop, joints, hub = await runner._with_needle(math.pi)
     assert log == [
+        ("measure",),
         ("load", 0.07, math.pi),
         ("push", 0.07),
         ("measure",),
@@ -81,17 +83,17 @@ async def test_a_needle_is_held_read_at_each_push_and_taken_out() -> None:
         ("measure",),
         ("remove",),
     ]
-    # The robot's markers from the first reading (the hub is the needle's, not a stop's);
-    # the hub where it was seen.
+    # The robot's markers from the reading before the needle was loaded; the hub where it
+    # was seen.
     assert set(stop.points_mm) == {"Joint_0"} and dict(stop.counts) == {0: 5, 1: -3, 2: 0, 3: 7}
     assert joints == {"Joint_0": 0.01}
-    assert [h.tolist() for h in hub] == [[10.0, 0.0, 400.0], [12.0, 0.0, 400.0]]
+    assert [h.tolist() for h in hub] == [[11.0, 0.0, 400.0], [13.0, 0.0, 400.0]]
 
 
 @pytest.mark.asyncio
 async def test_a_stop_during_a_reading_takes_the_needle_out() -> None:
     log: list[tuple[Any, ...]] = []
-    runner = _runner(Hand(log), Observer(log, [True, True], fail_at=1))
+    runner = _runner(Hand(log), Observer(log, [False, True, True], fail_at=2))
     with pytest.raises(asyncio.CancelledError):
         await runner._with_needle(0.0)
     assert log[-1] == ("remove",) and log.count(("remove",)) == 1
