@@ -70,17 +70,26 @@ NEEDLE_TRAVEL_FRAC = 0.45
 
 
 def needle_plan(svc: ProcedureService) -> list[dict[int, int]]:
-    """Stop counts of the needle line's poses (a fixed pattern: reruns are comparable)."""
+    """Stop counts of the needle line's poses (a fixed pattern: reruns are comparable), in
+    the order that visits each next the nearest (a move lasts as long as its longest
+    channel's travel), from zero."""
     steps = svc.controller.steps
     rng = np.random.default_rng(1000 + svc.cfg.identify.needle_poses)
-    plan = []
+    left = []
     for _ in range(svc.cfg.identify.needle_poses):
         stop = {}
         for c in steps.channels:
             lo, hi = steps.channel_limits_steps[c]
             mid, half = (lo + hi) / 2.0, (hi - lo) / 2.0
             stop[c] = round(mid + rng.uniform(-1.0, 1.0) * NEEDLE_TRAVEL_FRAC * half)
-        plan.append(stop)
+        left.append(stop)
+    plan: list[dict[int, int]] = []
+    at = dict.fromkeys(steps.channels, 0)
+    while left:
+        nearest = min(left, key=lambda s: max(abs(s[c] - at[c]) for c in at))
+        left.remove(nearest)
+        plan.append(nearest)
+        at = nearest
     return plan
 
 
