@@ -415,18 +415,19 @@ class SimWorld:
         if not isinstance(push, int | float) or not 0.0 < push < 1.0:
             raise SimError(f"{req['op']} needs push_from_top_guide_m in (0, 1) m")
         roll = req.get("roll_rad", 0.0)
-        if not isinstance(roll, int | float) or not -4.0 <= roll <= 4.0:
+        if isinstance(roll, bool) or not isinstance(roll, int | float) or not -4.0 <= roll <= 4.0:
             raise SimError(f"{req['op']}: roll_rad must be in [-4, 4] rad")
         robot = self.built_joints()
         top_m, bottom_m, passive = self.line.settle(robot, planned_joints(req))
         try:
             held = self.needle.load(top_m, bottom_m, float(push), time.monotonic())
+            # The drawn needle (and its hub marker) on the line the hand's needle lies on.
+            play, q0, per_m = self.line.needle_joints(
+                {**robot, **passive}, held.top_m, held.axis, float(roll)
+            )
         except ValueError as exc:
+            self.needle.unload()  # none held where none can be drawn
             raise SimError(str(exc)) from None
-        # The drawn needle (and its hub marker) on the line the hand's needle really lies on.
-        play, q0, per_m = self.line.needle_joints(
-            {**robot, **passive}, held.top_m, held.axis, float(roll)
-        )
         self._needle_joints = ({TILT_TOP: passive[TILT_TOP], **play}, q0, per_m)
         return {"skin_push_mm": held.skin_push_m * 1e3}
 
