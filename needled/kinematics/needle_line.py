@@ -39,8 +39,16 @@ class NeedleLine:
         self, joints: dict[str, float], planned: dict[str, float]
     ) -> tuple[np.ndarray, np.ndarray]:
         """The guide points where the actuated ``joints`` really are (measured, or true in
-        simulation): passive joints from the plan, the bottom slider solved from them."""
-        passive = {j: v for j, v in planned.items() if j != "Joint_3_2"}
+        simulation): passive joints from the plan, the bottom slider moved from the plan's
+        as the middle slider moved (the design's ratio: the plan's own already holds what
+        the closed form does not, an identified needle's lean included)."""
+        passive = dict(planned)
+        ik = self._kin.ik
+        if ik is not None and "Joint_3_2" in planned and "Joint_3_1" in joints:
+            moved_m = joints["Joint_3_1"] - planned.get("Joint_3_1", joints["Joint_3_1"])
+            passive["Joint_3_2"] = planned["Joint_3_2"] + ik.geo.s_y_bot * ik.geo.s_y_top * moved_m
+        else:
+            passive.pop("Joint_3_2", None)  # solved by the closed form from the rest
         line = self.line_mm({**passive, **joints})
         assert line is not None
         return line

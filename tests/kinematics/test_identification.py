@@ -33,6 +33,7 @@ from needled.kinematics.identify_fit import (
 )
 from needled.kinematics.identify_worker import identify_in_process
 from needled.kinematics.model import DEFAULT_URDF, RobotModel
+from needled.kinematics.needle_line import NeedleLine
 from needled.kinematics.needle_line_fit import NeedleLineFit, NeedlePose
 from needled.kinematics.service import Kinematics
 from needled.kinematics.settings import KinematicsConfig
@@ -193,17 +194,20 @@ def _needle_poses(  # type: ignore[no-untyped-def]
     return poses, true_line_mm
 
 
-def _host_line_mm(robot: RobotModel, joints: dict[str, float]) -> tuple[np.ndarray, np.ndarray]:
-    """The guide holes (robot frame, m) a model holds at ``joints``: passive joints settled."""
+def _settled(robot: RobotModel, joints: dict[str, float]) -> dict[str, float]:
     free = [robot.joints[j].index_q for j in FREE]
     lo = np.array([robot.joints[j].lower for j in FREE])
     hi = np.array([robot.joints[j].upper for j in FREE])
     names = ("top_guide", "bottom_guide", "needle_tip_1", "needle_tip_2")
     fids = [robot.model.getFrameId(f) for f in names]
-    d = robot.new_data()
     q = robot.q_from_joints(joints)
-    q[free] = settle_needle(robot.model, d, q, free, lo, hi, fids)
-    pts = robot.needle_points_m(q, d)
+    q[free] = settle_needle(robot.model, robot.new_data(), q, free, lo, hi, fids)
+    return robot.joints_from_q(q)
+
+
+def _host_line_mm(robot: RobotModel, joints: dict[str, float]) -> tuple[np.ndarray, np.ndarray]:
+    """The guide holes (robot frame, m) a model holds at ``joints``: passive joints settled."""
+    pts = robot.needle_points_m(robot.q_from_joints(_settled(robot, joints)))
     return pts["top_guide"], pts["bottom_guide"]
 
 
@@ -498,3 +502,33 @@ def test_a_needle_line_is_saved_loaded_checked_and_moves_the_holes(tmp_path: Pat
         path.write_text(json.dumps(data))
         with pytest.raises(IdentificationFileError, match=r"implausible|malformed"):
             Identification.load(path, DEFAULT_URDF)
+
+
+def test_the_held_line_keeps_an_identified_needles_lean(tmp_path: Path) -> None:
+    """Guidance's line at the measured joints takes the plan's bottom slider and moves it as
+    the middle one moved: solved anew by the closed form it would drop the lean of an
+    identified needle (4 mrad here: the bottom hole 0.3 mm off the needle's line)."""
+    path = tmp_path / "ident.json"
+    fix = NeedleLineFix((0.2, -0.1, 0.0), (0.1,) * 3, (-0.3, 0.0, 0.0), (0.1,) * 3, 0.004, 0.001)
+    dataclasses.replace(_ident(urdf_sha256(DEFAULT_URDF)), needle_line=fix).save(path)
+    kin = Kinematics(KinematicsConfig(urdf_path=str(DEFAULT_URDF), identification_path=str(path)))
+    kin.build()
+    assert kin.model is not None
+    line = NeedleLine(kin)
+    actuated = {"Joint_0": 0.2, "Joint_1_1": 0.008, "Joint_1_2": -0.004, "Joint_3_1": 0.006}
+    planned = _settled(kin.model, actuated)
+    pts = kin.model.needle_points_m(kin.model.q_from_joints(planned))
+    top, bottom = line.held_line_mm(actuated, planned)
+    assert np.allclose(top, pts["top_guide"] * 1e3, atol=1e-9)
+    assert np.allclose(bottom, pts["bottom_guide"] * 1e3, atol=1e-9)
+    # The closed form's bottom slider misses the identified needle's line.
+    rest = {j: v for j, v in planned.items() if j != "Joint_3_2"}
+    closed = line.line_mm({**rest, **actuated})
+    assert closed is not None and np.linalg.norm(closed[1] - bottom) > 0.2
+    # Measured a step of the middle slider off the plan: the line it holds then, settled.
+    moved = {**actuated, "Joint_3_1": actuated["Joint_3_1"] + 0.000625}
+    held = line.held_line_mm(moved, planned)
+    again = _settled(kin.model, {**planned, **moved})
+    pts = kin.model.needle_points_m(kin.model.q_from_joints(again))
+    assert np.allclose(held[0], pts["top_guide"] * 1e3, atol=1e-6)
+    assert np.allclose(held[1], pts["bottom_guide"] * 1e3, atol=0.01)
