@@ -69,6 +69,15 @@ class IdentifySetup:
 NEEDLE_TRAVEL_FRAC = 0.45
 
 
+@dataclass(frozen=True)
+class HeldNeedle:
+    """A needle held at a stop: its roll about its axis (rad) and the hub seen at each push
+    (camera frame, mm)."""
+
+    roll_rad: float
+    hub_mm: list[np.ndarray]
+
+
 def needle_plan(svc: ProcedureService) -> list[dict[int, int]]:
     """Stop counts of the needle line's poses (a fixed pattern: reruns are comparable), in
     the order that visits each next the nearest (a move lasts as long as its longest
@@ -127,8 +136,6 @@ class IdentificationRunner:
         self.last: dict[str, Any] | None = None
         self.error: str | None = None
         self.progress: tuple[int, int] | None = None
-        # The needle's roll (rad) at each stop a needle was held at, by stop.
-        self.needle_rolls: dict[int, float] = {}
 
     async def start(self, actor: str) -> None:
         svc = self._svc
@@ -141,7 +148,6 @@ class IdentificationRunner:
         await svc.machine.fire("identify", f"requested by {actor}", actor)
         svc.stands_at(None)  # the sweep moves every joint
         self.error = None
-        self.needle_rolls = {}
         await svc.tasks.spawn(TASK, self._run(svc.tasks.ticket()))
 
     async def _run(self, ticket: Ticket) -> None:
@@ -149,10 +155,10 @@ class IdentificationRunner:
         loop = asyncio.get_running_loop()
         t0 = loop.time()
         try:
-            stops, readings, hub = await self._sweep()
+            stops, readings, held = await self._sweep()
             stops, losses = find_lost_steps(stops, readings, svc.controller.steps)
             svc.progress.stage(f"fitting the model to {len(stops)} poses (the robot is still)")
-            result = await self._fit(stops, losses, hub)
+            result = await self._fit(stops, losses, held)
         except MoveStopped:
             return  # STOP or a fault ended it; that path has set the state
         except (IdentificationRefused, MeasurementError, MotionError) as exc:
@@ -192,10 +198,10 @@ class IdentificationRunner:
 
     async def _sweep(
         self,
-    ) -> tuple[list[Stop], list[dict[str, float]], dict[int, list[np.ndarray]]]:
+    ) -> tuple[list[Stop], list[dict[str, float]], dict[int, HeldNeedle]]:
         """The sweep's first stop (zero), the needle line's (a needle held at each), the
-        rest of the sweep, then zero again: the stops, each one's joint readings, and the hub
-        seen at each push by stop. The needle comes early: an engineer holding it is there
+        rest of the sweep, then zero again: the stops, each one's joint readings, and the
+        needle held, by stop. The needle comes early: an engineer holding it is there
         at the start, not after minutes of sweep."""
         svc = self._svc
         zero = {c: 0 for c in svc.controller.steps.channels}
@@ -209,7 +215,7 @@ class IdentificationRunner:
         plan.append((zero, None))
         stops: list[Stop] = []
         readings: list[dict[str, float]] = []
-        hub: dict[int, list[np.ndarray]] = {}
+        held: dict[int, HeldNeedle] = {}
         for k, (counts, roll) in enumerate(plan):
             self.progress = (k, len(plan))
             svc.progress.stage(
@@ -219,13 +225,13 @@ class IdentificationRunner:
             )
             await svc.controller.move_steps(counts, rate_hz=svc.cfg.move_rate_hz)
             if roll is not None:
-                self.needle_rolls[len(stops)] = roll
-                stop, joints, hub[len(stops)] = await self._with_needle(roll)
+                stop, joints, seen = await self._with_needle(roll)
+                held[len(stops)] = HeldNeedle(roll, seen)
             else:
                 stop, joints = await self._measure()
             stops.append(stop)
             readings.append(joints)
-        return stops, readings, hub
+        return stops, readings, held
 
     async def _measure(self) -> tuple[Stop, dict[str, float]]:
         svc, cfg = self._svc, self._svc.cfg.identify
@@ -261,19 +267,18 @@ class IdentificationRunner:
                     seen.append(with_needle.points_mm[HUB])
         finally:
             await asyncio.shield(hand.remove())
-        points = {n: p for n, p in stop.points_mm.items() if n != HUB}
-        return Stop(stop.counts, points), joints, seen
+        return stop, joints, seen
 
     async def _fit(
         self,
         stops: list[Stop],
         losses: list[dict[str, object]],
-        hub: dict[int, list[np.ndarray]],
+        held: dict[int, HeldNeedle],
     ) -> Identification:
         """The fits, in a worker process (their CPU must not starve the camera thread or
         the control loop of the GIL), and the file. ``losses``: the steps lost the readings
-        showed; the fit adds those it shows. ``hub``: the needle-hub seen at each push, by
-        the stop a needle was held at."""
+        showed; the fit adds those it shows. ``held``: the needle held, by the stop it was
+        held at."""
         svc, setup = self._svc, self.setup
         model, base = svc._kin.model, svc.controller.steps
         assert model is not None
@@ -285,8 +290,13 @@ class IdentificationRunner:
         pool = ProcessPoolExecutor(1, mp_context=ctx, initializer=realtime.reset_to_normal)
         cfg = svc.cfg.identify
         needle = (
-            NeedleRequest(hub, self.needle_rolls, cfg.guide_sigma_mm, cfg.needle_max_residual_mm)
-            if hub
+            NeedleRequest(
+                {k: h.hub_mm for k, h in held.items()},
+                {k: h.roll_rad for k, h in held.items()},
+                cfg.guide_sigma_mm,
+                cfg.needle_max_residual_mm,
+            )
+            if held
             else None
         )
         try:
@@ -344,7 +354,7 @@ class IdentificationRunner:
                     " holes are the needle line's, where a needle was held)"
                 ),
                 "lost_steps_found": [*losses, *by_fit],
-                "needle_line": self._needle_summary(out, hub),
+                "needle_line": self._needle_summary(out, held),
                 "stop_counts": [{str(c): n for c, n in s.counts.items()} for s in stops],
                 "stop_segments": [{str(c): n for c, n in s.segment.items()} for s in stops],
                 "stop_points_mm": [
@@ -359,31 +369,32 @@ class IdentificationRunner:
             created=datetime.now(UTC).isoformat(timespec="seconds"),
         )
 
-    def _needle_summary(
-        self, out: IdentifyOutcome, hub: dict[int, list[np.ndarray]]
-    ) -> dict[str, Any]:
+    def _needle_summary(self, out: IdentifyOutcome, held: dict[int, HeldNeedle]) -> dict[str, Any]:
         """What the file says of the needle line: measured and how well, or why not, and
-        what the fit saw (the hub at each push, camera frame mm, by the stop held at)."""
+        what the fit saw (the hub at each push, camera frame mm, and the needle's roll, by
+        the stop held at)."""
         skipped = self.needle_skipped()
         if skipped:
             return {"measured": False, "reason": skipped}
-        seen = {str(k): [[round(float(v), 4) for v in p] for p in pts] for k, pts in hub.items()}
+        saw = {
+            "hub_mm": {
+                str(k): [[round(float(v), 4) for v in p] for p in h.hub_mm] for k, h in held.items()
+            },
+            "roll_rad": {str(k): h.roll_rad for k, h in held.items()},
+        }
         line = out.needle
         if line is None:
-            reason = out.needle_refused or "no needle held"
-            rolls = {str(k): r for k, r in self.needle_rolls.items()}
-            return {"measured": False, "reason": reason, "hub_mm": seen, "roll_rad": rolls}
+            return {"measured": False, "reason": out.needle_refused or "no needle held", **saw}
         return {
             "measured": True,
             "poses": line.poses,
             "readings": line.readings,
-            "poses_held": len(hub),
+            "poses_held": len(held),
             "residual_rms_mm": round(line.residual_rms_mm, 4),
             "residual_max_mm": round(line.residual_max_mm, 4),
             "hub_offset_mm": [round(float(v), 4) for v in line.hub_offset_mm],
             "unobservable": line.unobservable,
-            "hub_mm": seen,
-            "roll_rad": {str(k): r for k, r in self.needle_rolls.items()},
+            **saw,
         }
 
     def status(self) -> dict[str, Any]:
