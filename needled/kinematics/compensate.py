@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 import pinocchio as pin
@@ -53,6 +54,27 @@ def _miss_mm(p: Vec, top: Vec, bottom: Vec, level: bool = False) -> Vec:
     if level and abs(axis[2]) > 1e-9:
         return np.asarray(w - (w[2] / axis[2]) * axis, dtype=np.float64)
     return np.asarray(w - (w @ axis) * axis, dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class FreeJoints:
+    """A model's passive joints that the needle settles (:data:`FREE` that it has): their
+    names, their indices in ``q`` and their limits."""
+
+    names: list[str]
+    index_q: list[int]
+    lo: Vec
+    hi: Vec
+
+
+def free_joints(robot: RobotModel) -> FreeJoints:
+    names = [j for j in FREE if j in robot.joints]
+    return FreeJoints(
+        names,
+        [robot.joints[j].index_q for j in names],
+        np.array([robot.joints[j].lower for j in names]),
+        np.array([robot.joints[j].upper for j in names]),
+    )
 
 
 def settle_needle(
@@ -99,7 +121,7 @@ class CompensatedPlanner:
         self._data = actual.new_data()
         pm = actual.model
         self._fids = [pm.getFrameId(f) for f in (TOP_GUIDE, BOTTOM_GUIDE, TIP_1, TIP_2)]
-        self._free = [p for p in FREE if p in actual.joints]
+        self._free = free_joints(actual)
         # The last settling (its joints, its result): each round of a plan settles the same
         # joints twice (the plan re-evaluated, then the line it holds).
         self._last_closed: tuple[tuple[tuple[str, float], ...], dict[str, float]] | None = None
@@ -123,13 +145,10 @@ class CompensatedPlanner:
         return dict(closed)
 
     def _settle(self, joints: dict[str, float]) -> dict[str, float]:
-        names = self._free
-        lo = np.array([self.actual.joints[n].lower for n in names])
-        hi = np.array([self.actual.joints[n].upper for n in names])
-        free_q = [self.actual.joints[n].index_q for n in names]
+        f = self._free
         q = self.actual.q_from_joints(joints)
-        x = settle_needle(self.actual.model, self._data, q, free_q, lo, hi, self._fids)
-        return {**joints, **{n: float(v) for n, v in zip(names, x, strict=True)}}
+        x = settle_needle(self.actual.model, self._data, q, f.index_q, f.lo, f.hi, self._fids)
+        return {**joints, **{n: float(v) for n, v in zip(f.names, x, strict=True)}}
 
     def guides_mm(self, joints: dict[str, float]) -> tuple[Vec, Vec]:
         """Top and bottom guide (robot frame, mm) of the identified robot at ``joints``

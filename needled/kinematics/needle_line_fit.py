@@ -35,7 +35,7 @@ from numpy.typing import NDArray
 from scipy.optimize import least_squares
 from scipy.sparse import lil_matrix
 
-from needled.kinematics.compensate import FREE, settle_needle
+from needled.kinematics.compensate import free_joints, settle_needle
 from needled.kinematics.geometry import ROLES
 from needled.kinematics.identify_fit import (
     SIGMA_XY_MM,
@@ -106,9 +106,7 @@ class NeedleLineFit:
         # is the needle's), which a roll turns about that axis.
         self._needle_jid = m.frames[self._hub].parentJoint
         self._hub_local = pin.SE3(m.frames[self._hub].placement)
-        self._free_q = [robot.joints[j].index_q for j in FREE]
-        self._lo = np.array([robot.joints[j].lower for j in FREE])
-        self._hi = np.array([robot.joints[j].upper for j in FREE])
+        self._free = free_joints(robot)
         self._slide_q = robot.joints[SLIDES[0]].index_q
 
     # ------------------------------------------------------------------ model
@@ -118,9 +116,8 @@ class NeedleLineFit:
 
     def _settled(self, pose: NeedlePose) -> NDArray[np.float64]:
         q = self._fit.pose(self._model, self._x, pose.stop)
-        q[self._free_q] = settle_needle(
-            self._model, self._data, q, self._free_q, self._lo, self._hi, self._fids
-        )
+        f = self._free
+        q[f.index_q] = settle_needle(self._model, self._data, q, f.index_q, f.lo, f.hi, self._fids)
         return q
 
     def _hub_mm(

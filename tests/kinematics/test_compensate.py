@@ -181,7 +181,7 @@ def test_the_needle_settles_where_the_bounded_solver_would(
         m.setattr(compensate, "gauss_newton", lambda *a: None)  # the bounded solver only
         theirs = [planner._settle(j) for j in samples]
     for a, b in zip(ours, theirs, strict=True):
-        for name in planner._free:
+        for name in planner._free.names:
             assert a[name] == pytest.approx(b[name], abs=1e-9), name
     # A minimum outside the limits: Gauss-Newton declines, the bounded solver decides.
     lo, hi = np.array([-1.0, -1.0]), np.array([1.0, 1.0])

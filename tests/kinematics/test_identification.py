@@ -14,7 +14,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from needled.kinematics.compensate import FREE, settle_needle
+from needled.kinematics.compensate import free_joints, settle_needle
 from needled.kinematics.identified import (
     Identification,
     IdentificationFileError,
@@ -195,13 +195,11 @@ def _needle_poses(  # type: ignore[no-untyped-def]
 
 
 def _settled(robot: RobotModel, joints: dict[str, float]) -> dict[str, float]:
-    free = [robot.joints[j].index_q for j in FREE]
-    lo = np.array([robot.joints[j].lower for j in FREE])
-    hi = np.array([robot.joints[j].upper for j in FREE])
+    f = free_joints(robot)
     names = ("top_guide", "bottom_guide", "needle_tip_1", "needle_tip_2")
-    fids = [robot.model.getFrameId(f) for f in names]
+    fids = [robot.model.getFrameId(n) for n in names]
     q = robot.q_from_joints(joints)
-    q[free] = settle_needle(robot.model, robot.new_data(), q, free, lo, hi, fids)
+    q[f.index_q] = settle_needle(robot.model, robot.new_data(), q, f.index_q, f.lo, f.hi, fids)
     return robot.joints_from_q(q)
 
 
