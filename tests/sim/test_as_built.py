@@ -47,6 +47,16 @@ def _build(seed: int, **cfg: object):  # type: ignore[no-untyped-def]
     )
 
 
+def _random_joints(rng: np.random.Generator) -> dict[str, float]:
+    """Actuated joints drawn within the travel the targets use."""
+    return {
+        "Joint_0": rng.uniform(-0.5, 0.5),
+        "Joint_1_1": rng.uniform(-0.02, 0.02),
+        "Joint_1_2": rng.uniform(-0.02, 0.02),
+        "Joint_3_1": rng.uniform(-0.01, 0.01),
+    }
+
+
 def _marker_centres(urdf_text: str) -> dict[str, np.ndarray]:
     return MarkerModel(pin.buildModelFromXML(urdf_text), urdf_text).centres_m({})
 
@@ -226,12 +236,7 @@ def test_the_needle_settles_where_scipys_trust_region_puts_it(
     for seed in range(4):
         line = TrueNeedleLine(_build(seed).urdf_text)
         for _ in range(6):
-            joints = {
-                "Joint_0": rng.uniform(-0.5, 0.5),
-                "Joint_1_1": rng.uniform(-0.02, 0.02),
-                "Joint_1_2": rng.uniform(-0.02, 0.02),
-                "Joint_3_1": rng.uniform(-0.01, 0.01),
-            }
+            joints = _random_joints(rng)
             for start in ({}, {p: rng.uniform(-0.02, 0.02) for p in line.PASSIVE}):
                 cases.append((line, joints, start, line.settle(joints, start)))
     assert len(cases) == 48
@@ -264,12 +269,7 @@ def test_the_drawn_needle_rides_the_line_the_hands_needle_lies_on() -> None:
         d = m.createData()
         tip, hub = m.getFrameId("needle_tip_1"), m.getFrameId("marker_Joint_4_1")
         for _ in range(3):
-            joints = {
-                "Joint_0": rng.uniform(-0.5, 0.5),
-                "Joint_1_1": rng.uniform(-0.02, 0.02),
-                "Joint_1_2": rng.uniform(-0.02, 0.02),
-                "Joint_3_1": rng.uniform(-0.01, 0.01),
-            }
+            joints = _random_joints(rng)
             top, bottom, passive = line.settle(joints, {})
             held = needle.load(top, bottom, 0.12, 0.0)
             settled = {**joints, **passive}
