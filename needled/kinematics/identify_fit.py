@@ -377,12 +377,7 @@ def find_lost_steps(
             losses.append(
                 {"joint": spec.joint, "channel": c, "at_stop": ks[i], "jump_steps": round(jump, 3)}
             )
-        for i, k in enumerate(ks):
-            segments[k][c] = int(seg[i])
-        # A stop without a reading of this joint keeps the segment of the one before it.
-        last = 0
-        for k in range(len(stops)):
-            last = segments[k].setdefault(c, last)
+        _carry_segments(segments, c, ks, seg)
     out = [Stop(s.counts, s.points_mm, seg) for s, seg in zip(stops, segments, strict=True)]
     return out, losses
 
@@ -422,19 +417,21 @@ def find_lost_steps_in_fit(
                     "found_by": "the fit",
                 }
             )
-        if np.array_equal(seg, before):
-            continue
-        for i, k in enumerate(ks):
-            segments[k][c] = int(seg[i])
-        # A stop the channel moved no marker at keeps the segment of the one before it.
-        last = 0
-        for k in range(len(stops)):
-            if k in ks:
-                last = segments[k][c]
-            else:
-                segments[k][c] = last
+        if not np.array_equal(seg, before):
+            _carry_segments(segments, c, ks, seg)
     out = [Stop(s.counts, s.points_mm, seg) for s, seg in zip(stops, segments, strict=True)]
     return out, losses
+
+
+def _carry_segments(segments: list[dict[int, int]], c: int, ks: list[int], seg: np.ndarray) -> None:
+    """Channel ``c``'s segment at each stop: ``seg`` at the stops ``ks`` that read it, and at
+    every other stop the one before it's (a stop that did not read the joint cannot show a
+    loss)."""
+    read = dict(zip(ks, seg.tolist(), strict=True))
+    last = 0
+    for k, segment in enumerate(segments):
+        last = int(read.get(k, last))
+        segment[c] = last
 
 
 def _split_at_jumps(
