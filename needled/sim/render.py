@@ -101,6 +101,11 @@ class SimRenderer:
             for i, f in enumerate(self.faces)
             if markers.model.frames[f.frame_id].parentJoint in on_needle
         }
+        # Faces no joint moves (the base's): their depth is drawn once (_face_depth).
+        self._base_faces = {
+            i for i, f in enumerate(self.faces) if markers.model.frames[f.frame_id].parentJoint == 0
+        }
+        self._static_faces: dict[int, tuple[int, int, NDArray[Any], NDArray[Any]]] = {}
         self.intrinsics = Intrinsics(
             cfg.width_px,
             cfg.height_px,
@@ -355,8 +360,8 @@ class SimRenderer:
         for i, pts in enumerate(face_points_robot(self.markers, self.faces, mid)):
             if not needle_in and i in self._needle_faces:
                 continue
-            uv, z = self.project(pts)
-            items.append((float(pts[:, 2].mean()), 0, (uv, z, self.faces[i].rgb)))
+            pc = self.to_camera(pts)
+            items.append((float(pts[:, 2].mean()), 0, (self.lens.project(pc), pc, i)))
         for cable in self._cables:
             items.append((float(cable.points_m[0, 2]), 2, cable))
         for m in range(len(self.markers.specs)):
@@ -366,7 +371,8 @@ class SimRenderer:
             items.append((float(samples[len(samples) // 2].centre_m[2]) + 1e-4, 1, samples))
         for _z, kind, item in sorted(items, key=lambda it: it[0]):
             if kind == 0:
-                uv, z, rgb = cast(tuple[NDArray[Any], NDArray[Any], tuple[float, ...]], item)
+                uv, pts_cam, face_index = cast(tuple[NDArray[Any], NDArray[Any], int], item)
+                rgb = self.faces[face_index].rgb
                 cu, cv = np.clip(
                     uv.mean(axis=0).astype(int), 0, [cfg.width_px - 1, cfg.height_px - 1]
                 )
@@ -374,12 +380,42 @@ class SimRenderer:
                 bgr = (rgb[2] * ill, rgb[1] * ill, rgb[0] * ill)
                 pts16 = np.round(uv * 16).astype(np.int32)
                 cv2.fillConvexPoly(colour, pts16, bgr, cv2.LINE_AA, shift=4)
-                cv2.fillConvexPoly(depth_mm, pts16, float(z.mean() * 1000.0), cv2.LINE_8, 4)
+                self._face_depth(depth_mm, face_index, pts16, pts_cam)
             elif kind == 2:
                 paint_cable(self, colour, depth_mm, cast(Cable, item))
             else:
                 self._composite_marker(colour, depth_mm, item, occ)  # type: ignore[arg-type]
         return colour, depth_mm
+
+    def _face_depth(
+        self, depth_mm: NDArray[Any], index: int, pts16: NDArray[np.int32], pts_cam: NDArray
+    ) -> None:
+        """Draw face ``index`` into ``depth_mm``: its plane's depth along each pixel's ray, so
+        a face tilted to the camera reads tilted (one depth per face made every plate
+        face the camera). A face fixed to the base is the same every frame: kept."""
+        kept = self._static_faces.get(index)
+        if kept is None:
+            h, w = depth_mm.shape
+            u0, v0 = np.maximum(np.floor(pts16.min(axis=0) / 16).astype(int) - 1, 0)
+            u1, v1 = np.minimum(np.ceil(pts16.max(axis=0) / 16).astype(int) + 2, (w, h))
+            if u1 <= u0 or v1 <= v0:
+                return
+            mask = np.zeros((v1 - v0, u1 - u0), np.uint8)
+            cv2.fillConvexPoly(mask, pts16 - np.array([u0 * 16, v0 * 16]), 1, cv2.LINE_8, 4)
+            inside = mask.astype(bool)
+            # The plane n . p = n . p0 through the face's corners; a ray (x, y, 1) meets it at
+            # z = n . p0 / (n . (x, y, 1)).
+            normal = np.cross(pts_cam[1] - pts_cam[0], pts_cam[2] - pts_cam[0])
+            xr, yr = self._rays.centres
+            along = normal[0] * xr[v0:v1, u0:u1] + normal[1] * yr[v0:v1, u0:u1] + normal[2]
+            with np.errstate(divide="ignore"):
+                z_mm = float(normal @ pts_cam[0]) / along * 1000.0
+            inside &= np.isfinite(z_mm) & (z_mm > 0)
+            kept = (v0, u0, inside, z_mm[inside].astype(np.float32))
+            if index in self._base_faces:
+                self._static_faces[index] = kept
+        v0, u0, inside, z = kept
+        depth_mm[v0 : v0 + inside.shape[0], u0 : u0 + inside.shape[1]][inside] = z
 
     def _specular(
         self, pose: MarkerPose, u0: int, v0: int, ph: int, pw: int

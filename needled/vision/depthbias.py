@@ -60,6 +60,18 @@ class DepthBias:
         bottom = g[r0 + 1, c0] * (1 - fx) + g[r0 + 1, c0 + 1] * fx
         return float(top * (1 - fy) + bottom * fy)
 
+    def at_px(self, u_px: NDArray[Any], v_px: NDArray[Any]) -> NDArray[np.float64]:
+        """:meth:`at` of many pixels at once (arrays of one shape)."""
+        g = self.offset_per_mm
+        x = np.clip(np.asarray(u_px, dtype=np.float64) / self.cell_px, 0.0, g.shape[1] - 1.0)
+        y = np.clip(np.asarray(v_px, dtype=np.float64) / self.cell_px, 0.0, g.shape[0] - 1.0)
+        c0 = np.minimum(x.astype(int), g.shape[1] - 2)
+        r0 = np.minimum(y.astype(int), g.shape[0] - 2)
+        fx, fy = x - c0, y - r0
+        top = g[r0, c0] * (1 - fx) + g[r0, c0 + 1] * fx
+        bottom = g[r0 + 1, c0] * (1 - fx) + g[r0 + 1, c0 + 1] * fx
+        return np.asarray(top * (1 - fy) + bottom * fy)
+
     def correct_mm(self, depth_mm: float, u_px: float, v_px: float) -> float:
         """The true depth (mm) of a reported (scaled) depth at a pixel."""
         return depth_mm / (1.0 - self.at(u_px, v_px) * depth_mm)
