@@ -66,6 +66,19 @@ class FitResult:
     x: NDArray[np.float64]  # every parameter (IdentificationFit.predict_mm takes it)
 
 
+@dataclass(frozen=True)
+class BaseNormal:
+    """The base's top face as the depth camera saw it: its normal in the camera frame and in
+    the base's own (the URDF's), unit vectors, and the measurement's 1-sigma (rad) about
+    each axis across it. The base carries one marker, which fixes its place but leaves its
+    tilt to the placement prior (Ref_0's 0.3 mm over its ~0.2 m from the axis, and about
+    the line to it not even that): the face's plane gives the tilt itself."""
+
+    camera: NDArray[np.float64]
+    robot: NDArray[np.float64]
+    sigma_rad: float
+
+
 class IdentificationRefused(ValueError):
     """The data do not make an identification, with the reason."""
 
@@ -137,6 +150,7 @@ class IdentificationFit:
         passive = [j for j in robot.joints if j not in actuated]
         self.markers = sorted(set(robot.markers) - robot.markers_moved_by(passive))
         self.layout = _Layout(self.markers, sorted(steps.channels), free_scale)
+        self.base_normal: BaseNormal | None = None
 
     def use_segments(self, stops: Sequence[Stop]) -> None:
         """Lay the parameters out for the stops' segments (lost steps found in them)."""
@@ -207,6 +221,7 @@ class IdentificationFit:
             pred = self.predict_mm(x, stop)
             for name, p in pred.items():
                 res.append((p - stop.points_mm[name]) * w)
+        res.append(self._base_normal_residual(x))
         prior = [x[: 3 * len(lay.markers)] / self.sigma_place]
         prior.append((x[lay.i_pitch : lay.i_zero] - 1.0) / 0.05)
         prior.append((x[lay.i_zero : lay.i_pose] - x0[lay.i_zero : lay.i_pose]) / 5.0)
@@ -219,6 +234,30 @@ class IdentificationFit:
             mean_pitch = float(np.mean(x[lay.i_pitch : lay.i_zero]))
             prior.append(np.array([(mean_pitch - 1.0) / 1e-5]))
         return np.concatenate([np.concatenate(res), *prior])
+
+    def _base_normal_residual(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The base face's normal as the fitted camera pose turns it, against the one the
+        camera saw: its components across the seen one, in sigmas (none without one)."""
+        seen = self.base_normal
+        if seen is None:
+            return np.zeros(0)
+        lay = self.layout
+        predicted = pin.exp3(x[lay.i_pose : lay.i_pose + 3]) @ seen.robot
+        return np.asarray(_across(seen.camera) @ predicted / seen.sigma_rad)
+
+    def base_normal_miss_rad(self, x: NDArray[np.float64]) -> float | None:
+        """How far (rad) the camera pose of ``x`` turns the base's normal from the one seen."""
+        seen = self.base_normal
+        if seen is None:
+            return None
+        return float(np.linalg.norm(self._base_normal_residual(x))) * seen.sigma_rad
+
+    def camera_guess(self, stops: Sequence[Stop]) -> tuple[NDArray[np.float64], NDArray]:
+        """The first guess of the camera's pose (rotation, translation mm: robot -> camera)
+        the fit starts from (:meth:`initial`)."""
+        x = self.initial(stops)
+        i = self.layout.i_pose
+        return pin.exp3(x[i : i + 3]), x[i + 3 : i + 6].copy()
 
     # ------------------------------------------------------------------ fit
     def initial(self, stops: Sequence[Stop]) -> NDArray[np.float64]:
@@ -266,7 +305,7 @@ class IdentificationFit:
         rms = math.sqrt(float(np.mean(np.square(flat))))
         _refuse_a_misfit(rms, max_residual_mm)
         jac = sol.jac
-        n_data = len(flat) * 3
+        n_data = len(flat) * 3 + len(self._base_normal_residual(x))
         unobservable = self._null_directions(jac[:n_data], self.layout.names(self.joint_of()))
         dof = max(n_data - lay.n, 1)
         chi2 = float(np.sum(sol.fun[:n_data] ** 2)) / dof
@@ -343,6 +382,13 @@ class IdentificationFit:
             top = np.argsort(-np.abs(v))[:4]
             out.append(" ~ ".join(names[i] for i in top if abs(v[i]) > 0.2))
         return out
+
+
+def _across(n: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Two unit vectors across the unit vector ``n`` (2 x 3)."""
+    e1 = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    return np.stack([e1, np.cross(n, e1)])
 
 
 def find_lost_steps(

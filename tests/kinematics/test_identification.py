@@ -26,6 +26,7 @@ from needled.kinematics.identified import (
     with_identified_steps,
 )
 from needled.kinematics.identify_fit import (
+    BaseNormal,
     IdentificationFit,
     IdentificationRefused,
     Stop,
@@ -129,6 +130,38 @@ def test_the_fit_recovers_an_as_built_robot(seed: int) -> None:
     assert float(np.sqrt(np.mean(np.square(err0)))) > 3 * float(np.sqrt(np.mean(np.square(err))))
     # Joint zeros against the markers they carry, along the joint's axis: named, not guessed.
     assert any("Joint_1_2 zero" in u and "Joint_1_2 offset x" in u for u in r.unobservable)
+
+
+@pytest.mark.parametrize("seed", [1, 11, 13])
+def test_the_base_plates_normal_gives_the_base_its_tilt(seed: int) -> None:
+    """The base carries one marker: without the plate's normal the base's tilt against the
+    camera is the placement prior's (3.6, 5.2, 7.2 mrad off on these robots); with it (seen
+    to 1 mrad) it is the plate's, and the markers sit nearer their true places in the
+    robot's own frame, where targets are given."""
+    robot, steps, stops, true_mm, _pitch = _synthetic(seed, 0.05)
+    r_rc, t_rc = camera_pose(SimCameraConfig())
+    up_mm = r_rc.T @ np.array([0.0, 0.0, 1.0])  # the base's up, in the camera frame
+    out = {}
+    for seen in (False, True):
+        fit = IdentificationFit(robot, steps, 0.4, free_scale=False)
+        if seen:
+            fit.base_normal = BaseNormal(up_mm, np.array([0.0, 0.0, 1.0]), 1e-3)
+        r = fit.fit(stops, max_residual_mm=0.5)
+        tilt = math.acos(min(1.0, float((r.camera_R @ [0.0, 0.0, 1.0]) @ up_mm)))
+        err = [
+            np.linalg.norm(
+                r.camera_R.T @ (fit.predict_mm(r.x, s)[n] - r.camera_t_mm)
+                - (r_rc @ true_mm(dict(s.counts))[n] + t_rc * 1000.0)
+            )
+            for s in stops
+            for n in fit.markers
+        ]
+        out[seen] = (tilt, float(np.sqrt(np.mean(np.square(err)))))
+        if seen:
+            assert fit.base_normal_miss_rad(r.x) == pytest.approx(tilt, abs=1e-9)
+    assert out[False][0] > 1.5e-3, out  # the robots this test is for
+    assert out[True][0] < 1.0e-3, out
+    assert out[True][1] < out[False][1], out
 
 
 def test_data_that_do_not_fit_are_refused() -> None:
