@@ -131,7 +131,7 @@ class Daemon:
         )
         if self.vision is not None:
             self.service.identification = IdentificationRunner(
-                self.service, identify_setup(cfg, base_dir)
+                self.service, identify_setup(cfg, base_dir), self.vision.depth_views
             )
         self.components.append(self.service)
         self.igtl: IgtlServer | None = None

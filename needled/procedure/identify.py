@@ -17,6 +17,7 @@ import asyncio
 import logging
 import math
 import multiprocessing
+from collections.abc import Awaitable, Callable
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from datetime import UTC, datetime
@@ -36,16 +37,14 @@ from needled.kinematics.identified import (
     urdf_sha256,
 )
 from needled.kinematics.identify_fit import IdentificationRefused, Stop, find_lost_steps
-from needled.kinematics.identify_worker import (
-    IdentifyOutcome,
-    NeedleRequest,
-    identify_in_process,
-)
+from needled.kinematics.identify_worker import IdentifyOutcome, NeedleRequest
 from needled.kinematics.needle_line_fit import HUB
 from needled.motion.controller import MotionError, MoveStopped
 from needled.procedure.errors import RequestError
+from needled.procedure.identify_plate import PlateRequest, identify_with_plate
 from needled.procedure.observe import MeasurementError
 from needled.procedure.tasks import Ticket
+from needled.vision.baseplane import DepthView
 
 if TYPE_CHECKING:
     from needled.procedure.service import ProcedureService
@@ -129,10 +128,17 @@ def sweep_plan(svc: ProcedureService) -> list[dict[int, int]]:
     return plan
 
 
+DepthSource = Callable[[int, float], Awaitable[list[DepthView]]]
+
+
 class IdentificationRunner:
-    def __init__(self, svc: ProcedureService, setup: IdentifySetup) -> None:
+    def __init__(
+        self, svc: ProcedureService, setup: IdentifySetup, depth: DepthSource | None = None
+    ) -> None:
+        """``depth``: the camera's next depth images (n, timeout s), for the base's tilt."""
         self._svc = svc
         self.setup = setup
+        self._depth = depth
         self.last: dict[str, Any] | None = None
         self.error: str | None = None
         self.progress: tuple[int, int] | None = None
@@ -155,10 +161,10 @@ class IdentificationRunner:
         loop = asyncio.get_running_loop()
         t0 = loop.time()
         try:
-            stops, readings, held = await self._sweep()
+            stops, readings, held, views = await self._sweep()
             stops, losses = find_lost_steps(stops, readings, svc.controller.steps)
             svc.progress.stage(f"fitting the model to {len(stops)} poses (the robot is still)")
-            result = await self._fit(stops, losses, held)
+            result = await self._fit(stops, losses, held, views)
         except MoveStopped:
             return  # STOP or a fault ended it; that path has set the state
         except (IdentificationRefused, MeasurementError, MotionError) as exc:
@@ -198,11 +204,12 @@ class IdentificationRunner:
 
     async def _sweep(
         self,
-    ) -> tuple[list[Stop], list[dict[str, float]], dict[int, HeldNeedle]]:
+    ) -> tuple[list[Stop], list[dict[str, float]], dict[int, HeldNeedle], list[DepthView]]:
         """The sweep's first stop (zero), the needle line's (a needle held at each), the
-        rest of the sweep, then zero again: the stops, each one's joint readings, and the
-        needle held, by stop. The needle comes early: an engineer holding it is there
-        at the start, not after minutes of sweep."""
+        rest of the sweep, then zero again: the stops, each one's joint readings, the
+        needle held, by stop, and the depth images taken at the first stop. The needle
+        comes early: an engineer holding it is there at the start, not after minutes of
+        sweep."""
         svc = self._svc
         zero = {c: 0 for c in svc.controller.steps.channels}
         needle = needle_plan(svc) if not self.needle_skipped() else []
@@ -216,6 +223,7 @@ class IdentificationRunner:
         stops: list[Stop] = []
         readings: list[dict[str, float]] = []
         held: dict[int, HeldNeedle] = {}
+        views: list[DepthView] = []
         for k, (counts, roll) in enumerate(plan):
             self.progress = (k, len(plan))
             svc.progress.stage(
@@ -229,9 +237,23 @@ class IdentificationRunner:
                 held[len(stops)] = HeldNeedle(roll, seen)
             else:
                 stop, joints = await self._measure()
+            if k == 0:
+                views = await self._depth_views()
             stops.append(stop)
             readings.append(joints)
-        return stops, readings, held
+        return stops, readings, held, views
+
+    async def _depth_views(self) -> list[DepthView]:
+        """The depth images the base's tilt is read from ([] where there are none: a
+        colour-only camera, or none asked for; the file then says so)."""
+        n = self._svc.cfg.identify.plate_frames
+        if self._depth is None or n == 0:
+            return []
+        try:
+            return await self._depth(n, self._svc.cfg.measurement_timeout_s + n / 10.0)
+        except TimeoutError:
+            log.warning("no depth images for the base's tilt: identified without it")
+            return []
 
     async def _measure(self) -> tuple[Stop, dict[str, float]]:
         svc, cfg = self._svc, self._svc.cfg.identify
@@ -274,11 +296,12 @@ class IdentificationRunner:
         stops: list[Stop],
         losses: list[dict[str, object]],
         held: dict[int, HeldNeedle],
+        views: list[DepthView],
     ) -> Identification:
         """The fits, in a worker process (their CPU must not starve the camera thread or
         the control loop of the GIL), and the file. ``losses``: the steps lost the readings
         showed; the fit adds those it shows. ``held``: the needle held, by the stop it was
-        held at."""
+        held at. ``views``: the depth images the base plate's plane is read from."""
         svc, setup = self._svc, self.setup
         model, base = svc._kin.model, svc.controller.steps
         assert model is not None
@@ -299,10 +322,17 @@ class IdentificationRunner:
             if held
             else None
         )
+        plate = (
+            PlateRequest(
+                views, cfg.plate_margin_mm, cfg.plate_gate_mm, cfg.plate_sigma_mrad / 1000.0
+            )
+            if views
+            else None
+        )
         try:
-            out: IdentifyOutcome = await loop.run_in_executor(
+            out, plate_seen = await loop.run_in_executor(
                 pool,
-                identify_in_process,
+                identify_with_plate,
                 str(model.urdf_path),
                 base,
                 setup.placement_sigma_mm,
@@ -310,6 +340,7 @@ class IdentificationRunner:
                 stops,
                 cfg.max_residual_mm,
                 needle,
+                plate,
             )
         finally:
             # Never join the worker here: waiting for its exit stalled the event loop 280 ms
@@ -355,6 +386,7 @@ class IdentificationRunner:
                 ),
                 "lost_steps_found": [*losses, *by_fit],
                 "needle_line": self._needle_summary(out, held),
+                "base_plate": plate_seen,
                 "stop_counts": [{str(c): n for c, n in s.counts.items()} for s in stops],
                 "stop_segments": [{str(c): n for c, n in s.segment.items()} for s in stops],
                 "stop_points_mm": [

@@ -8,6 +8,7 @@ from typing import Any
 from needled.events import EventBus
 from needled.kinematics.service import Kinematics
 from needled.supervisor import Supervisor
+from needled.vision.baseplane import DepthView
 from needled.vision.camera import build_camera
 from needled.vision.markers import MarkerModel
 from needled.vision.pipeline import VisionPipeline
@@ -46,6 +47,12 @@ class VisionComponent:
             if self.pipeline is not None and self.pipeline.error is not None:
                 raise RuntimeError(f"vision thread died: {self.pipeline.error}")
             await asyncio.sleep(0.1)
+
+    async def depth_views(self, n: int, timeout_s: float) -> list[DepthView]:
+        """The next ``n`` depth images (:meth:`VisionPipeline.depth_views`)."""
+        if self.pipeline is None:
+            raise RuntimeError("vision is not started")
+        return await self.pipeline.depth_views(n, timeout_s)
 
     async def stop(self) -> None:
         if self.pipeline is not None:

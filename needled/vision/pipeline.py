@@ -24,6 +24,7 @@ import cv2
 
 from needled import realtime
 from needled.events import EventBus, Subscription, Topic
+from needled.vision.baseplane import DepthView
 from needled.vision.camera import Camera
 from needled.vision.detect import ArucoDetector, ColourBands, MarkerClass
 from needled.vision.frame import Frame, Intrinsics
@@ -108,6 +109,10 @@ class VisionPipeline:
         # vision thread's tracker.
         self._rejects: queue.SimpleQueue[str] = queue.SimpleQueue()
         self._follow: asyncio.Task[None] | None = None
+        # Depth images the loop asked for (depth_views): how many, and the future to fill.
+        self._depth_asks: queue.SimpleQueue[tuple[int, asyncio.Future[list[DepthView]]]] = (
+            queue.SimpleQueue()
+        )
 
     async def start(self) -> None:
         if self._thread is not None:
@@ -137,6 +142,13 @@ class VisionPipeline:
             return
         self._stop.set()
         await asyncio.to_thread(thread.join, 5.0)
+
+    async def depth_views(self, n: int, timeout_s: float) -> list[DepthView]:
+        """The depth images of the next ``n`` frames that carry depth (copies, with what
+        reads them). TimeoutError where they do not come in ``timeout_s``."""
+        fut: asyncio.Future[list[DepthView]] = asyncio.get_running_loop().create_future()
+        self._depth_asks.put((n, fut))
+        return await asyncio.wait_for(fut, timeout_s)
 
     # ----- loop side -----------------------------------------------------------------
     def _deliver(self, m: JointMeasurement) -> None:
@@ -195,8 +207,22 @@ class VisionPipeline:
         proc: deque[float] = deque(maxlen=64)
         stamps: deque[float] = deque(maxlen=64)
         next_status = next_jpeg = time.monotonic()
+        asked: tuple[int, asyncio.Future[list[DepthView]]] | None = None
+        kept: list[DepthView] = []
         while not self._stop.is_set():
             frame = self.camera.read_fresh(0.2)
+            if asked is None and not self._depth_asks.empty():
+                asked, kept = self._depth_asks.get(), []
+            if asked is not None and frame is not None and frame.depth is not None:
+                # A copy: a camera may hand the next frame in the same buffer.
+                kept.append(
+                    DepthView(
+                        frame.depth.copy(), frame.intrinsics, frame.depth_unit_mm, frame.depth_bias
+                    )
+                )
+                if len(kept) >= asked[0]:
+                    self._hand(_fulfil, (asked[1], kept))
+                    asked = None
             now = time.monotonic()
             if now >= next_status:
                 next_status = now + 1.0
@@ -316,6 +342,12 @@ class VisionPipeline:
             tracker_failures=failures,
             errors=errors,
         )
+
+
+def _fulfil(item: tuple[asyncio.Future[list[DepthView]], list[DepthView]]) -> None:
+    fut, views = item
+    if not fut.done():  # its asker may have timed out
+        fut.set_result(views)
 
 
 def annotate_jpeg(

@@ -146,3 +146,36 @@ async def test_simulated_camera_end_to_end_in_real_time(markers, tmp_path) -> No
         r = last.reading(joint)
         assert r is not None and r.valid
         assert abs(r.q - value) < (0.003 if r.revolute else 0.0003), joint
+
+
+@pytest.mark.asyncio
+async def test_depth_images_are_handed_over_as_asked(renderer_factory, markers) -> None:
+    """Identification asks the vision thread for depth images (the base plate's plane): it
+    gets copies of the next ones, and a camera with no depth leaves it to its timeout."""
+    r = renderer_factory(seed=33, occlusion_probability=0.0)
+    frames = [r.render(k / 30.0, lambda t: {}, k) for k in range(40)]
+    pipe = VisionPipeline(
+        VisionConfig(), Camera(lambda: ListSource(frames), CameraConfig()), markers, EventBus()
+    )
+    await pipe.start()
+    try:
+        views = await pipe.depth_views(3, timeout_s=10.0)
+    finally:
+        await pipe.stop()
+    assert len(views) == 3
+    for v in views:
+        match = [f for f in frames if f.depth is not None and np.array_equal(f.depth, v.depth)]
+        assert match and all(v.depth is not f.depth for f in match)
+        assert v.intrinsics == frames[0].intrinsics
+    colour_only = [
+        Frame(k, k / 30.0, f.colour_bgr, None, f.intrinsics) for k, f in enumerate(frames)
+    ]
+    pipe = VisionPipeline(
+        VisionConfig(), Camera(lambda: ListSource(colour_only), CameraConfig()), markers, EventBus()
+    )
+    await pipe.start()
+    try:
+        with pytest.raises(TimeoutError):
+            await pipe.depth_views(1, timeout_s=1.0)
+    finally:
+        await pipe.stop()

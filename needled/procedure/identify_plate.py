@@ -1,0 +1,87 @@
+"""Identification's worker-process job: the base plate's plane read from the depth images
+taken at the sweep's first stop (needled/vision/baseplane.py), then the fits
+(needled/kinematics/identify_worker.py) with the base's tilt it gives. Here, not in the
+kinematics layer, because reading the plate is vision's."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from needled.kinematics.base_plate import base_plate
+from needled.kinematics.identify_fit import BaseNormal, IdentificationFit, Stop
+from needled.kinematics.identify_worker import IdentifyOutcome, NeedleRequest, identify_in_process
+from needled.kinematics.model import RobotModel
+from needled.kinematics.steps import StepModel
+from needled.vision.baseplane import DepthView, PlaneNotSeen, plate_plane
+
+
+@dataclass(frozen=True)
+class PlateRequest:
+    views: Sequence[DepthView]
+    margin_mm: float
+    gate_mm: float
+    sigma_floor_rad: float
+
+
+def identify_with_plate(
+    urdf_path: str,
+    steps: StepModel,
+    placement_sigma_mm: float,
+    free_scale: bool,
+    stops: Sequence[Stop],
+    max_residual_mm: float,
+    needle: NeedleRequest | None,
+    plate: PlateRequest | None,
+) -> tuple[IdentifyOutcome, dict[str, Any]]:
+    """The fits, with the plate's normal where it was seen; and what the plate gave (or why
+    nothing), for the identification's file."""
+    normal, summary = (None, {"read": False, "why": "no depth images taken"})
+    if plate is not None:
+        normal, summary = _seen_normal(
+            RobotModel.load(urdf_path), steps, placement_sigma_mm, free_scale, stops, plate
+        )
+    out = identify_in_process(
+        urdf_path,
+        steps,
+        placement_sigma_mm,
+        free_scale,
+        stops,
+        max_residual_mm,
+        needle,
+        normal,
+    )
+    if out.base_normal_miss_rad is not None:
+        summary["fitted_pose_miss_mrad"] = round(out.base_normal_miss_rad * 1e3, 3)
+    return out, summary
+
+
+def _seen_normal(
+    robot: RobotModel,
+    steps: StepModel,
+    placement_sigma_mm: float,
+    free_scale: bool,
+    stops: Sequence[Stop],
+    plate: PlateRequest,
+) -> tuple[BaseNormal | None, dict[str, Any]]:
+    faces = base_plate(robot, plate.margin_mm / 1000.0)
+    if faces is None:
+        return None, {"read": False, "why": "the URDF fixes no box to the base"}
+    rot, t_mm = IdentificationFit(robot, steps, placement_sigma_mm, free_scale).camera_guess(stops)
+    faces_mm = [(rot @ (c * 1000.0).T).T + t_mm for c in faces.faces_m]
+    try:
+        seen = plate_plane(plate.views, faces_mm, plate.gate_mm)
+    except PlaneNotSeen as exc:
+        return None, {"read": False, "why": str(exc)}
+    sigma = max(seen.sigma_rad, plate.sigma_floor_rad)
+    guess = rot @ faces.normal
+    return BaseNormal(seen.normal, faces.normal, sigma), {
+        "read": True,
+        "frames": len(plate.views),
+        "pixels": seen.pixels,
+        "rms_mm": round(seen.rms_mm, 3),
+        "sigma_mrad": round(sigma * 1e3, 3),
+        "first_guess_miss_mrad": round(math.acos(min(1.0, float(guess @ seen.normal))) * 1e3, 3),
+    }
