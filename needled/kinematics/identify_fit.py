@@ -67,16 +67,21 @@ class FitResult:
 
 
 @dataclass(frozen=True)
-class BaseNormal:
-    """The base's top face as the depth camera saw it: its normal in the camera frame and in
-    the base's own (the URDF's), unit vectors, and the measurement's 1-sigma (rad) about
-    each axis across it. The base carries one marker, which fixes its place but leaves its
-    tilt to the placement prior (Ref_0's 0.3 mm over its ~0.2 m from the axis, and about
-    the line to it not even that): the face's plane gives the tilt itself."""
+class BasePlane:
+    """The base plate's top as the depth camera saw it: the plane ``normal . p = offset_mm``
+    in the camera frame; the same plate in the base's own frame (the URDF's): its upward
+    normal and a point on it (mm); each one's 1-sigma (the tilt about each axis across the
+    normal, rad; the offset, mm). The base carries one marker, which fixes its place but
+    leaves its tilt to the placement prior (Ref_0's 0.3 mm over its ~0.2 m from the axis,
+    and about the line to it not even that) and its height to Ref_0's 0.3 mm: the plate's
+    plane gives both."""
 
-    camera: NDArray[np.float64]
-    robot: NDArray[np.float64]
+    normal: NDArray[np.float64]
+    offset_mm: float
+    normal_robot: NDArray[np.float64]
+    point_robot_mm: NDArray[np.float64]
     sigma_rad: float
+    sigma_mm: float
 
 
 class IdentificationRefused(ValueError):
@@ -150,7 +155,7 @@ class IdentificationFit:
         passive = [j for j in robot.joints if j not in actuated]
         self.markers = sorted(set(robot.markers) - robot.markers_moved_by(passive))
         self.layout = _Layout(self.markers, sorted(steps.channels), free_scale)
-        self.base_normal: BaseNormal | None = None
+        self.base_plane: BasePlane | None = None
 
     def use_segments(self, stops: Sequence[Stop]) -> None:
         """Lay the parameters out for the stops' segments (lost steps found in them)."""
@@ -221,7 +226,7 @@ class IdentificationFit:
             pred = self.predict_mm(x, stop)
             for name, p in pred.items():
                 res.append((p - stop.points_mm[name]) * w)
-        res.append(self._base_normal_residual(x))
+        res.append(self._base_plane_residual(x))
         prior = [x[: 3 * len(lay.markers)] / self.sigma_place]
         prior.append((x[lay.i_pitch : lay.i_zero] - 1.0) / 0.05)
         prior.append((x[lay.i_zero : lay.i_pose] - x0[lay.i_zero : lay.i_pose]) / 5.0)
@@ -235,22 +240,25 @@ class IdentificationFit:
             prior.append(np.array([(mean_pitch - 1.0) / 1e-5]))
         return np.concatenate([np.concatenate(res), *prior])
 
-    def _base_normal_residual(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
-        """The base face's normal as the fitted camera pose turns it, against the one the
-        camera saw: its components across the seen one, in sigmas (none without one)."""
-        seen = self.base_normal
+    def _base_plane_residual(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The base plate as the fitted camera pose places it, against the plane the camera
+        saw, in sigmas: its normal across the seen one (two), its point off the plane (one);
+        none where none was seen."""
+        seen = self.base_plane
         if seen is None:
             return np.zeros(0)
-        lay = self.layout
-        predicted = pin.exp3(x[lay.i_pose : lay.i_pose + 3]) @ seen.robot
-        return np.asarray(_across(seen.camera) @ predicted / seen.sigma_rad)
+        tilt, height = self.base_plane_miss(x)
+        return np.array([*(tilt / seen.sigma_rad), height / seen.sigma_mm])
 
-    def base_normal_miss_rad(self, x: NDArray[np.float64]) -> float | None:
-        """How far (rad) the camera pose of ``x`` turns the base's normal from the one seen."""
-        seen = self.base_normal
-        if seen is None:
-            return None
-        return float(np.linalg.norm(self._base_normal_residual(x))) * seen.sigma_rad
+    def base_plane_miss(self, x: NDArray[np.float64]) -> tuple[NDArray[np.float64], float]:
+        """How the camera pose of ``x`` places the base plate against the plane seen: its
+        normal's components across the seen one (rad), its point's distance off it (mm)."""
+        seen = self.base_plane
+        assert seen is not None
+        i = self.layout.i_pose
+        predicted = pin.exp3(x[i : i + 3]) @ seen.normal_robot
+        point_mm = self.to_camera_mm(x, seen.point_robot_mm / 1000.0)
+        return _across(seen.normal) @ predicted, float(seen.normal @ point_mm - seen.offset_mm)
 
     def camera_guess(self, stops: Sequence[Stop]) -> tuple[NDArray[np.float64], NDArray]:
         """The first guess of the camera's pose (rotation, translation mm: robot -> camera)
@@ -305,7 +313,7 @@ class IdentificationFit:
         rms = math.sqrt(float(np.mean(np.square(flat))))
         _refuse_a_misfit(rms, max_residual_mm)
         jac = sol.jac
-        n_data = len(flat) * 3 + len(self._base_normal_residual(x))
+        n_data = len(flat) * 3 + len(self._base_plane_residual(x))
         unobservable = self._null_directions(jac[:n_data], self.layout.names(self.joint_of()))
         dof = max(n_data - lay.n, 1)
         chi2 = float(np.sum(sol.fun[:n_data] ** 2)) / dof

@@ -12,7 +12,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from needled.kinematics.identify_fit import (
-    BaseNormal,
+    BasePlane,
     FitResult,
     IdentificationFit,
     IdentificationRefused,
@@ -43,9 +43,9 @@ class IdentifyOutcome:
     losses_by_fit: list[dict[str, object]]
     needle: NeedleLineResult | None = None
     needle_refused: str = ""  # why a needle held gave no line
-    # How far (rad) the fitted camera pose turns the base's normal from the one the depth
-    # camera saw (None: none was seen).
-    base_normal_miss_rad: float | None = None
+    # How the fitted camera pose places the base plate against the plane the depth camera
+    # saw: its tilt off it (rad), its height off it (mm); None where none was seen.
+    base_plane_miss: tuple[float, float] | None = None
 
 
 def identify_in_process(
@@ -56,18 +56,21 @@ def identify_in_process(
     stops: Sequence[Stop],
     max_residual_mm: float,
     needle: NeedleRequest | None = None,
-    base_normal: BaseNormal | None = None,
+    base_plane: BasePlane | None = None,
 ) -> IdentifyOutcome:
     """The sweep's fit (refused as a whole where it does not fit) and the needle line's (a
     needle line that does not fit is refused alone: the sweep's result stands).
-    ``base_normal``: the base plate's normal as the depth camera saw it, if it did."""
+    ``base_plane``: the base plate's plane as the depth camera saw it, if it did."""
     fit = IdentificationFit(RobotModel.load(urdf_path), steps, placement_sigma_mm, free_scale)
-    fit.base_normal = base_normal
+    fit.base_plane = base_plane
     result, segmented, found = fit_segmented(fit, stops, max_residual_mm)
     names = fit.layout.names(fit.joint_of())
-    miss = fit.base_normal_miss_rad(result.x)
+    miss = None
+    if base_plane is not None:
+        tilt, height = fit.base_plane_miss(result.x)
+        miss = (float(np.linalg.norm(tilt)), height)
     if needle is None:
-        return IdentifyOutcome(result, names, segmented, found, base_normal_miss_rad=miss)
+        return IdentifyOutcome(result, names, segmented, found, base_plane_miss=miss)
     poses = [
         NeedlePose(segmented[k], list(hub), needle.roll_rad.get(k, 0.0))
         for k, hub in sorted(needle.hub_mm.items())

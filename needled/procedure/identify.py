@@ -324,7 +324,11 @@ class IdentificationRunner:
         )
         plate = (
             PlateRequest(
-                views, cfg.plate_margin_mm, cfg.plate_gate_mm, cfg.plate_sigma_mrad / 1000.0
+                views,
+                cfg.plate_margin_mm,
+                cfg.plate_gate_mm,
+                cfg.plate_sigma_mrad / 1000.0,
+                cfg.plate_height_sigma_mm,
             )
             if views
             else None

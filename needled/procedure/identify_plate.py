@@ -10,8 +10,10 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 from needled.kinematics.base_plate import base_plate
-from needled.kinematics.identify_fit import BaseNormal, IdentificationFit, Stop
+from needled.kinematics.identify_fit import BasePlane, IdentificationFit, Stop
 from needled.kinematics.identify_worker import IdentifyOutcome, NeedleRequest, identify_in_process
 from needled.kinematics.model import RobotModel
 from needled.kinematics.steps import StepModel
@@ -24,6 +26,7 @@ class PlateRequest:
     margin_mm: float
     gate_mm: float
     sigma_floor_rad: float
+    sigma_floor_mm: float
 
 
 def identify_with_plate(
@@ -36,11 +39,11 @@ def identify_with_plate(
     needle: NeedleRequest | None,
     plate: PlateRequest | None,
 ) -> tuple[IdentifyOutcome, dict[str, Any]]:
-    """The fits, with the plate's normal where it was seen; and what the plate gave (or why
+    """The fits, with the plate's plane where it was seen; and what the plate gave (or why
     nothing), for the identification's file."""
-    normal, summary = (None, {"read": False, "why": "no depth images taken"})
+    seen, summary = (None, {"read": False, "why": "no depth images taken"})
     if plate is not None:
-        normal, summary = _seen_normal(
+        seen, summary = _seen_plane(
             RobotModel.load(urdf_path), steps, placement_sigma_mm, free_scale, stops, plate
         )
     out = identify_in_process(
@@ -51,21 +54,22 @@ def identify_with_plate(
         stops,
         max_residual_mm,
         needle,
-        normal,
+        seen,
     )
-    if out.base_normal_miss_rad is not None:
-        summary["fitted_pose_miss_mrad"] = round(out.base_normal_miss_rad * 1e3, 3)
+    if out.base_plane_miss is not None:
+        summary["fitted_tilt_miss_mrad"] = round(out.base_plane_miss[0] * 1e3, 3)
+        summary["fitted_height_miss_mm"] = round(out.base_plane_miss[1], 3)
     return out, summary
 
 
-def _seen_normal(
+def _seen_plane(
     robot: RobotModel,
     steps: StepModel,
     placement_sigma_mm: float,
     free_scale: bool,
     stops: Sequence[Stop],
     plate: PlateRequest,
-) -> tuple[BaseNormal | None, dict[str, Any]]:
+) -> tuple[BasePlane | None, dict[str, Any]]:
     faces = base_plate(robot, plate.margin_mm / 1000.0)
     if faces is None:
         return None, {"read": False, "why": "the URDF fixes no box to the base"}
@@ -77,11 +81,15 @@ def _seen_normal(
         return None, {"read": False, "why": str(exc)}
     sigma = max(seen.sigma_rad, plate.sigma_floor_rad)
     guess = rot @ faces.normal
-    return BaseNormal(seen.normal, faces.normal, sigma), {
+    point_mm = np.mean(np.concatenate(faces.faces_m), axis=0) * 1000.0
+    return BasePlane(
+        seen.normal, seen.offset_mm, faces.normal, point_mm, sigma, plate.sigma_floor_mm
+    ), {
         "read": True,
         "frames": len(plate.views),
         "pixels": seen.pixels,
         "rms_mm": round(seen.rms_mm, 3),
         "sigma_mrad": round(sigma * 1e3, 3),
+        "sigma_mm": plate.sigma_floor_mm,
         "first_guess_miss_mrad": round(math.acos(min(1.0, float(guess @ seen.normal))) * 1e3, 3),
     }

@@ -47,12 +47,13 @@ class IdentifyConfig(Section):
     # The base's tilt (vision/baseplane.py): the depth images of this many frames at the
     # sweep's first stop (0: not read), the plate's pixels this far inside its faces' edges
     # and this near the plane a first guess of the camera's pose predicts (mm), and the
-    # tilt's 1-sigma floor (mrad; an estimate: the depth bias left after the camera's
-    # calibration, ~0.1 mm over the plate's 0.2 m, counted twice).
+    # 1-sigma floors of its tilt (mrad) and height (mm) (estimates: the depth bias left
+    # after the camera's calibration, ~0.1 mm, over the plate's 0.2 m, counted twice).
     plate_frames: int = Field(default=3, ge=0, le=30)
     plate_margin_mm: float = Field(default=5.0, ge=0.0, le=50.0)
     plate_gate_mm: float = Field(default=6.0, gt=0.0, le=50.0)
     plate_sigma_mrad: float = Field(default=1.0, gt=0.0, le=100.0)
+    plate_height_sigma_mm: float = Field(default=0.2, gt=0.0, le=10.0)
     # Where a new identification is written; relative to the config's folder; "" = the
     # [kinematics] identification_path (so the next start loads it), else beside the journal.
     output_path: str = ""

@@ -45,7 +45,7 @@ class DepthView:
 
 @dataclass(frozen=True)
 class PlaneSeen:
-    """The plane the pixels gave: unit normal (camera frame, on the predicted one's side),
+    """The plane the pixels gave: unit normal (camera frame, towards the camera),
     offset (``normal . p = offset_mm``), RMS of the pixels about it, how many, and the
     normal's 1-sigma from their scatter alone (rad; the bias a depth unit keeps is not in
     it)."""
@@ -85,7 +85,7 @@ def plate_plane(
         rms = math.sqrt(float(np.mean(dist * dist)))
         pts = pts[np.abs(dist) <= max(3.0 * rms, 0.5)]
     n, d = _plane_of(pts)
-    if n @ pred_n < 0:
+    if d > 0:  # the side the camera (the origin) is on: n . 0 > d
         n, d = -n, -d
     dist = pts @ n - d
     rms = math.sqrt(float(np.mean(dist * dist)))

@@ -26,7 +26,7 @@ from needled.kinematics.identified import (
     with_identified_steps,
 )
 from needled.kinematics.identify_fit import (
-    BaseNormal,
+    BasePlane,
     IdentificationFit,
     IdentificationRefused,
     Stop,
@@ -39,10 +39,13 @@ from needled.kinematics.needle_line_fit import NeedleLineFit, NeedlePose
 from needled.kinematics.service import Kinematics
 from needled.kinematics.settings import KinematicsConfig
 from needled.kinematics.steps import StepModel
+from needled.procedure.identify_plate import PlateRequest, identify_with_plate
 from needled.sim.asbuilt import AsBuilt, ChannelLayout, TrueNeedleLine, draw_as_built
 from needled.sim.needle import SimNeedle, SimNeedleConfig
 from needled.sim.optics import camera_pose
+from needled.sim.render import SimRenderer
 from needled.sim.settings import SimBuildConfig, SimCameraConfig
+from needled.vision.baseplane import DepthView
 from needled.vision.markers import MarkerModel
 
 LAYOUT = [
@@ -133,21 +136,26 @@ def test_the_fit_recovers_an_as_built_robot(seed: int) -> None:
 
 
 @pytest.mark.parametrize("seed", [1, 11, 13])
-def test_the_base_plates_normal_gives_the_base_its_tilt(seed: int) -> None:
-    """The base carries one marker: without the plate's normal the base's tilt against the
+def test_the_base_plates_plane_gives_the_base_its_tilt_and_height(seed: int) -> None:
+    """The base carries one marker: without the plate's plane the base's tilt against the
     camera is the placement prior's (3.6, 5.2, 7.2 mrad off on these robots); with it (seen
-    to 1 mrad) it is the plate's, and the markers sit nearer their true places in the
-    robot's own frame, where targets are given."""
+    to 1 mrad, 0.2 mm) it is the plate's, the base's height too, and the markers sit nearer
+    their true places in the robot's own frame, where targets are given."""
     robot, steps, stops, true_mm, _pitch = _synthetic(seed, 0.05)
     r_rc, t_rc = camera_pose(SimCameraConfig())
-    up_mm = r_rc.T @ np.array([0.0, 0.0, 1.0])  # the base's up, in the camera frame
+    up = np.array([0.0, 0.0, 1.0])
+    on_plate_m = np.array([0.0, 0.077, 0.010])  # a point of the URDF's base plate
+    normal = r_rc.T @ up  # the base's up, in the camera frame
+    offset_mm = float(normal @ (r_rc.T @ (on_plate_m - t_rc))) * 1000.0
     out = {}
     for seen in (False, True):
         fit = IdentificationFit(robot, steps, 0.4, free_scale=False)
         if seen:
-            fit.base_normal = BaseNormal(up_mm, np.array([0.0, 0.0, 1.0]), 1e-3)
+            fit.base_plane = BasePlane(normal, offset_mm, up, on_plate_m * 1000.0, 1e-3, 0.2)
         r = fit.fit(stops, max_residual_mm=0.5)
-        tilt = math.acos(min(1.0, float((r.camera_R @ [0.0, 0.0, 1.0]) @ up_mm)))
+        tilt = math.acos(min(1.0, float((r.camera_R @ up) @ normal)))
+        # The base's origin where the fit puts it, against where it is (mm, along its up).
+        height = float(up @ (r_rc @ (r.camera_t_mm / 1000.0) + t_rc)) * 1000.0
         err = [
             np.linalg.norm(
                 r.camera_R.T @ (fit.predict_mm(r.x, s)[n] - r.camera_t_mm)
@@ -156,12 +164,40 @@ def test_the_base_plates_normal_gives_the_base_its_tilt(seed: int) -> None:
             for s in stops
             for n in fit.markers
         ]
-        out[seen] = (tilt, float(np.sqrt(np.mean(np.square(err)))))
+        out[seen] = (tilt, height, float(np.sqrt(np.mean(np.square(err)))))
         if seen:
-            assert fit.base_normal_miss_rad(r.x) == pytest.approx(tilt, abs=1e-9)
+            across, off_mm = fit.base_plane_miss(r.x)
+            assert float(np.linalg.norm(across)) == pytest.approx(tilt, abs=1e-6)
+            assert abs(off_mm) < 0.3  # within ~1.5 of its sigma: Ref_0 pulls the other way
     assert out[False][0] > 1.5e-3, out  # the robots this test is for
     assert out[True][0] < 1.0e-3, out
-    assert out[True][1] < out[False][1], out
+    assert out[True][2] < out[False][2], out
+
+
+def test_identification_reads_the_plate_from_rendered_depth() -> None:
+    """The worker's job as identification runs it: the plate read from the simulated depth
+    images (the renderer's, its own geometry) where a first guess of the pose puts it,
+    and the fit's pose then tilted as the base truly is."""
+    _robot, steps, stops, _true_mm, _pitch = _synthetic(11, 0.05)
+    cam = SimCameraConfig()
+    renderer = SimRenderer(cam, MarkerModel.from_urdf(DEFAULT_URDF), seed=4)
+    views = []
+    for k in range(3):
+        f = renderer.render(k / 30.0, lambda _t: {}, seq=k)
+        assert f.depth is not None
+        views.append(DepthView(f.depth, f.intrinsics, f.depth_unit_mm))
+    plate = PlateRequest(views, 5.0, 6.0, 1e-3, 0.2)
+    out, seen = identify_with_plate(str(DEFAULT_URDF), steps, 0.4, False, stops, 0.5, None, plate)
+    assert seen["read"] and seen["pixels"] > 50_000, seen
+    assert seen["first_guess_miss_mrad"] < 30.0, seen
+    assert out.base_plane_miss is not None and out.base_plane_miss[0] < 1e-3
+    r_rc, _t = camera_pose(cam)
+    up = r_rc.T @ np.array([0.0, 0.0, 1.0])
+    tilt = math.acos(min(1.0, float((out.result.camera_R @ [0.0, 0.0, 1.0]) @ up)))
+    assert tilt < 1.0e-3, (tilt, seen)  # 5.2 mrad without the plate (the test above)
+    none, why = identify_with_plate(str(DEFAULT_URDF), steps, 0.4, False, stops, 0.5, None, None)
+    assert why == {"read": False, "why": "no depth images taken"}
+    assert none.base_plane_miss is None
 
 
 def test_data_that_do_not_fit_are_refused() -> None:

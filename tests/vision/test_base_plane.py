@@ -43,6 +43,7 @@ def test_plate_normal_is_the_true_one_from_a_rough_pose(tilt_deg: tuple[float, f
     rough = r.R_rc.T @ pin.exp3(np.array([0.006, -0.008, 0.004]))
     t_mm = -rough @ r.t_rc * 1000.0 + np.array([2.0, -2.0, 1.5])
     seen = plate_plane(_views(r, 3), _faces_mm(plate.faces_m, rough, t_mm), gate_mm=6.0)
+    # The camera looks down on the plate: its up is the normal towards the camera.
     err_rad = float(np.arccos(np.clip(seen.normal @ truth, -1.0, 1.0)))
     # One depth per face (the renderer's old way) read the plate 20 mrad or more off.
     assert err_rad < 0.5e-3, (err_rad, seen)
