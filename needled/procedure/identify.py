@@ -250,10 +250,13 @@ class IdentificationRunner:
         if self._depth is None or n == 0:
             return []
         try:
-            return await self._depth(n, self._svc.cfg.measurement_timeout_s + n / 10.0)
+            views = await self._depth(n, self._svc.cfg.measurement_timeout_s + n / 10.0)
         except TimeoutError:
+            views = []
+        if len(views) < n:
             log.warning("no depth images for the base's tilt: identified without it")
             return []
+        return views
 
     async def _measure(self) -> tuple[Stop, dict[str, float]]:
         svc, cfg = self._svc, self._svc.cfg.identify

@@ -144,8 +144,9 @@ class VisionPipeline:
         await asyncio.to_thread(thread.join, 5.0)
 
     async def depth_views(self, n: int, timeout_s: float) -> list[DepthView]:
-        """The depth images of the next ``n`` frames that carry depth (copies, with what
-        reads them). TimeoutError where they do not come in ``timeout_s``."""
+        """The depth images of the next ``n`` frames (copies, with what reads them); fewer
+        (none) where a frame comes without depth. TimeoutError where the frames do not come
+        in ``timeout_s``."""
         fut: asyncio.Future[list[DepthView]] = asyncio.get_running_loop().create_future()
         self._depth_asks.put((n, fut))
         return await asyncio.wait_for(fut, timeout_s)
@@ -213,14 +214,18 @@ class VisionPipeline:
             frame = self.camera.read_fresh(0.2)
             if asked is None and not self._depth_asks.empty():
                 asked, kept = self._depth_asks.get(), []
-            if asked is not None and frame is not None and frame.depth is not None:
-                # A copy: a camera may hand the next frame in the same buffer.
-                kept.append(
-                    DepthView(
-                        frame.depth.copy(), frame.intrinsics, frame.depth_unit_mm, frame.depth_bias
+            if asked is not None and frame is not None:
+                if frame.depth is not None:
+                    # A copy: a camera may hand the next frame in the same buffer.
+                    kept.append(
+                        DepthView(
+                            frame.depth.copy(),
+                            frame.intrinsics,
+                            frame.depth_unit_mm,
+                            frame.depth_bias,
+                        )
                     )
-                )
-                if len(kept) >= asked[0]:
+                if frame.depth is None or len(kept) >= asked[0]:  # none: a colour-only camera
                     self._hand(_fulfil, (asked[1], kept))
                     asked = None
             now = time.monotonic()

@@ -151,7 +151,7 @@ async def test_simulated_camera_end_to_end_in_real_time(markers, tmp_path) -> No
 @pytest.mark.asyncio
 async def test_depth_images_are_handed_over_as_asked(renderer_factory, markers) -> None:
     """Identification asks the vision thread for depth images (the base plate's plane): it
-    gets copies of the next ones, and a camera with no depth leaves it to its timeout."""
+    gets copies of the next ones; from a camera with no depth, none at once."""
     r = renderer_factory(seed=33, occlusion_probability=0.0)
     frames = [r.render(k / 30.0, lambda t: {}, k) for k in range(40)]
     pipe = VisionPipeline(
@@ -175,7 +175,6 @@ async def test_depth_images_are_handed_over_as_asked(renderer_factory, markers) 
     )
     await pipe.start()
     try:
-        with pytest.raises(TimeoutError):
-            await pipe.depth_views(1, timeout_s=1.0)
+        assert await pipe.depth_views(2, timeout_s=5.0) == []
     finally:
         await pipe.stop()
