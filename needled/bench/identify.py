@@ -10,12 +10,15 @@ then the identification is scored against the simulator's truth:
   first brought together by the one rigid motion that fits them best (per robot). That
   motion is the fitted camera pose's error, a gauge of the fit, not of the robot: the
   camera calibration's principal-point error shifts every measured point alike (0.4 px is
-  0.18 mm at 450 mm), and nothing measured against the robot's own base sees it. Beside it
-  the nominal model (markers, pitch and origins as the URDF and config give them) at the
-  same zeros, aligned the same way;
+  0.18 mm at 450 mm). Beside it the nominal model (markers, pitch and origins as the URDF
+  and config give them) at the same zeros, aligned the same way;
 - ``marker_error_camera_frame_mm``: the same without the alignment (the fitted camera
   pose as it is), which carries that shift;
-- ``pitch_error_pct``: identified pitch scale against the true one (a coupled pair's mean).
+- ``pitch_error_pct``: identified pitch scale against the true one (a coupled pair's mean);
+- ``base_tilt_error_mrad``: how far the fitted camera pose tilts the base's up from the
+  truth: the part of that pose every target, given in the base's frame, depends on, which
+  the base's one marker leaves to its placement prior and the base plate's plane measures
+  (each robot's ``base_plate`` says what the plate gave).
 """
 
 from __future__ import annotations
@@ -30,11 +33,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pinocchio as pin
 
 from needled.bench import asbuilt, simrun
 from needled.kinematics.identify_fit import IdentificationFit, Stop
 from needled.kinematics.model import RobotModel
 from needled.kinematics.steps import StepModel
+from needled.sim.optics import camera_pose
 
 
 def _score(cfg: Any, learned: asbuilt.LearnedRobot) -> dict[str, list[float]]:
@@ -78,11 +83,22 @@ def _score(cfg: Any, learned: asbuilt.LearnedRobot) -> dict[str, list[float]]:
         true_scale = float(np.mean(build["pitch_scale"][joint_channel[j]]))
         pitch.append((p["scale"] / true_scale - 1.0) * 100.0)
     return {
+        "base_tilt_error_mrad": [_base_tilt_error_mrad(cfg, fit, x)],
         "marker_errors_mm": _aligned_errors(np.array(pred["ours"]), t).tolist(),
         "marker_errors_camera_frame_mm": camera_frame.tolist(),
         "nominal_marker_errors_mm": _aligned_errors(np.array(pred["nominal"]), t).tolist(),
         "pitch_errors_pct": pitch,
     }
+
+
+def _base_tilt_error_mrad(cfg: Any, fit: IdentificationFit, x: np.ndarray) -> float:
+    """How far the fitted camera pose tilts the base's up from where it truly is (mrad):
+    what no marker but Ref_0 measures, and the base plate's plane does."""
+    i = fit.layout.i_pose
+    fitted = pin.exp3(x[i : i + 3]) @ np.array([0.0, 0.0, 1.0])
+    r_rc, _t = camera_pose(cfg.sim.camera)  # robot -> camera is r_rc^T
+    true = r_rc.T @ np.array([0.0, 0.0, 1.0])
+    return math.acos(min(1.0, float(fitted @ true))) * 1000.0
 
 
 def _aligned_errors(pred_mm: np.ndarray, true_mm: np.ndarray) -> np.ndarray:
@@ -136,6 +152,8 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
                         score["marker_errors_camera_frame_mm"]
                     )["rms"],
                     "residual_rms_mm": fit["residual_rms_mm"],
+                    "base_tilt_error_mrad": round(score["base_tilt_error_mrad"][0], 3),
+                    "base_plate": fit.get("base_plate"),
                     "stops": fit["stops"],
                     "unobservable": len(fit["unobservable"]),
                     "camera_rms_px": round(learned.camera["reprojection_rms_px"], 3),
@@ -176,6 +194,9 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
             [e for s in scores for e in s["marker_errors_camera_frame_mm"]]
         )
         out["pitch_error_pct"] = _rms_max([e for s in scores for e in s["pitch_errors_pct"]])
+        out["base_tilt_error_mrad"] = _rms_max(
+            [e for s in scores for e in s["base_tilt_error_mrad"]]
+        )
         out["nominal"] = {
             "marker_error_mm": _rms_max([e for s in scores for e in s["nominal_marker_errors_mm"]]),
             "pitch_error_pct": _rms_max(
