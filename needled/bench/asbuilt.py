@@ -136,6 +136,8 @@ async def learn(seed: int, folder: Path) -> LearnedRobot:
             result = await identify(d)
         finally:
             recorder.cancel()
+            # Its end retrieved: a recorder that failed must not log a stray traceback.
+            await asyncio.gather(recorder, return_exceptions=True)
         timings["identification_s"] = time.monotonic() - t0
         build = await client.request("build")
         # Each stop's truth at the racks as they were then: a step lost later in the sweep
@@ -182,9 +184,12 @@ class RackRecorder:
 
     async def run(self) -> None:
         d = self._d
-        assert d.sim is not None and d.sim.client is not None
         while True:
-            truth = await d.sim.client.truth()
+            client = d.sim.client if d.sim is not None else None
+            if client is None:  # the simulator's link is being made anew: no truth to read
+                await asyncio.sleep(0.1)
+                continue
+            truth = await client.truth()
             counts = d.service.controller.reported_steps
             if counts is not None and truth["moving_mask"] == 0:
                 racks: dict[int, list[int]] = {}
