@@ -1,6 +1,6 @@
 """Identification's worker-process job: the base plate's plane read from the depth images
 taken at the sweep's first stop (needled/vision/baseplane.py), then the fits
-(needled/kinematics/identify_worker.py) with the base's tilt it gives. Here, not in the
+(needled/kinematics/identify_worker.py) with the base's tilt and height it gives. Here, not in the
 kinematics layer, because reading the plate is vision's."""
 
 from __future__ import annotations
@@ -18,6 +18,11 @@ from needled.kinematics.identify_worker import IdentifyOutcome, NeedleRequest, i
 from needled.kinematics.model import RobotModel
 from needled.kinematics.steps import StepModel
 from needled.vision.baseplane import DepthView, PlaneNotSeen, plate_plane
+
+# A plane read this far (rad) from where the first guess of the camera pose puts the plate
+# is not the plate (something flat over it, a guess gone wrong): it is not used. The first
+# guess misses by the nominal model's error, 4-8 mrad on the synthetic robots of the tests.
+MAX_GUESS_MISS_RAD = 0.03
 
 
 @dataclass(frozen=True)
@@ -79,8 +84,15 @@ def _seen_plane(
         seen = plate_plane(plate.views, faces_mm, plate.gate_mm)
     except PlaneNotSeen as exc:
         return None, {"read": False, "why": str(exc)}
+    guess_miss_rad = math.acos(min(1.0, float((rot @ faces.normal) @ seen.normal)))
+    if guess_miss_rad > MAX_GUESS_MISS_RAD:
+        return None, {
+            "read": False,
+            "why": f"the plane read is {guess_miss_rad * 1e3:.1f} mrad from where the first"
+            f" guess of the camera pose puts the plate (at most {MAX_GUESS_MISS_RAD * 1e3:.0f}):"
+            " not taken for the plate",
+        }
     sigma = max(seen.sigma_rad, plate.sigma_floor_rad)
-    guess = rot @ faces.normal
     point_mm = np.mean(np.concatenate(faces.faces_m), axis=0) * 1000.0
     return BasePlane(
         seen.normal, seen.offset_mm, faces.normal, point_mm, sigma, plate.sigma_floor_mm
@@ -91,5 +103,5 @@ def _seen_plane(
         "rms_mm": round(seen.rms_mm, 3),
         "sigma_mrad": round(sigma * 1e3, 3),
         "sigma_mm": plate.sigma_floor_mm,
-        "first_guess_miss_mrad": round(math.acos(min(1.0, float(guess @ seen.normal))) * 1e3, 3),
+        "first_guess_miss_mrad": round(guess_miss_rad * 1e3, 3),
     }

@@ -28,6 +28,10 @@ from needled.vision.frame import Intrinsics, distort_normalised, undistort_norma
 
 # The fewest plate pixels a plane is taken from (a fifth of one side bar's at 0.45 m).
 MIN_PIXELS = 2000
+# The least share of the depth pixels inside the predicted faces that must lie on the plane
+# found: the platform's bars and posts above the plate, a cable across it, take some; a
+# plate mostly elsewhere than predicted is not read.
+MIN_ON_PLANE_FRAC = 0.5
 # How far off the optical axis (tan of the angle) a face corner may be projected: ~56 deg,
 # past a D435's colour field (~35 deg half-width).
 MAX_FIELD = 1.5
@@ -73,6 +77,7 @@ def plate_plane(
     pts = np.concatenate([_points_inside(v, faces_mm) for v in views])
     if len(pts) == 0:
         raise PlaneNotSeen("no depth pixel inside the base plate's predicted faces")
+    inside = len(pts)
     near = np.abs(pts @ pred_n - pred_d) <= gate_mm
     pts = pts[near]
     for _ in range(2):  # fit, then drop what is past 3 RMS (something lying on the plate)
@@ -84,6 +89,12 @@ def plate_plane(
         dist = pts @ n - d
         rms = math.sqrt(float(np.mean(dist * dist)))
         pts = pts[np.abs(dist) <= max(3.0 * rms, 0.5)]
+    if len(pts) < MIN_ON_PLANE_FRAC * inside:
+        raise PlaneNotSeen(
+            f"{len(pts)} of the {inside} depth pixels inside the base plate's predicted faces"
+            f" lie on one plane (at least {MIN_ON_PLANE_FRAC:.0%} needed): the plate is not"
+            " where the camera pose's first guess puts it, or something covers it"
+        )
     n, d = _plane_of(pts)
     if d > 0:  # the side the camera (the origin) is on: n . 0 > d
         n, d = -n, -d

@@ -179,7 +179,9 @@ def test_identification_reads_the_plate_from_rendered_depth() -> None:
     images (the renderer's, its own geometry) where a first guess of the pose puts it,
     and the fit's pose then tilted as the base truly is."""
     _robot, steps, stops, _true_mm, _pitch = _synthetic(11, 0.05)
-    cam = SimCameraConfig()
+    # The synthetic markers carry no depth scale error: nor may the plate's depth (a
+    # camera's calibration takes it out of both alike; here it would put them 1.8 mm apart).
+    cam = SimCameraConfig(depth_scale_error_frac=0.0)
     renderer = SimRenderer(cam, MarkerModel.from_urdf(DEFAULT_URDF), seed=4)
     views = []
     for k in range(3):
@@ -191,10 +193,23 @@ def test_identification_reads_the_plate_from_rendered_depth() -> None:
     assert seen["read"] and seen["pixels"] > 50_000, seen
     assert seen["first_guess_miss_mrad"] < 30.0, seen
     assert out.base_plane_miss is not None and out.base_plane_miss[0] < 1e-3
+    assert abs(out.base_plane_miss[1]) < 0.3, seen  # the height, within ~1.5 of its sigma
     r_rc, _t = camera_pose(cam)
     up = r_rc.T @ np.array([0.0, 0.0, 1.0])
     tilt = math.acos(min(1.0, float((out.result.camera_R @ [0.0, 0.0, 1.0]) @ up)))
     assert tilt < 1.0e-3, (tilt, seen)  # 5.2 mrad without the plate (the test above)
+    # Depth from a camera tilted 5 degrees more than the markers say: not the plate.
+    other = SimRenderer(
+        SimCameraConfig(tilt_x_deg=cam.tilt_x_deg + 5.0),
+        MarkerModel.from_urdf(DEFAULT_URDF),
+        seed=4,
+    )
+    f = other.render(0.0, lambda _t: {}, seq=0)
+    assert f.depth is not None
+    odd = PlateRequest([DepthView(f.depth, f.intrinsics, f.depth_unit_mm)], 5.0, 6.0, 1e-3, 0.2)
+    refused, why = identify_with_plate(str(DEFAULT_URDF), steps, 0.4, False, stops, 0.5, None, odd)
+    assert not why["read"] and "the plate is not where" in why["why"], why
+    assert refused.base_plane_miss is None
     none, why = identify_with_plate(str(DEFAULT_URDF), steps, 0.4, False, stops, 0.5, None, None)
     assert why == {"read": False, "why": "no depth images taken"}
     assert none.base_plane_miss is None
