@@ -36,6 +36,23 @@ class NeedleRequest:
 
 
 @dataclass(frozen=True)
+class SweepRequest:
+    """What the sweep's fit is given: the URDF (path: the fit runs in a worker process),
+    the step model, the markers' placement prior (mm, 1 sigma), whether the camera's scale
+    is free (no camera calibration), the stops, and the misfit limit (mm RMS)."""
+
+    urdf_path: str
+    steps: StepModel
+    placement_sigma_mm: float
+    free_scale: bool
+    stops: Sequence[Stop]
+    max_residual_mm: float
+
+    def new_fit(self, robot: RobotModel) -> IdentificationFit:
+        return IdentificationFit(robot, self.steps, self.placement_sigma_mm, self.free_scale)
+
+
+@dataclass(frozen=True)
 class IdentifyOutcome:
     result: FitResult
     names: list[str]  # the sweep's parameters
@@ -49,21 +66,16 @@ class IdentifyOutcome:
 
 
 def identify_in_process(
-    urdf_path: str,
-    steps: StepModel,
-    placement_sigma_mm: float,
-    free_scale: bool,
-    stops: Sequence[Stop],
-    max_residual_mm: float,
+    sweep: SweepRequest,
     needle: NeedleRequest | None = None,
     base_plane: BasePlane | None = None,
 ) -> IdentifyOutcome:
     """The sweep's fit (refused as a whole where it does not fit) and the needle line's (a
     needle line that does not fit is refused alone: the sweep's result stands).
     ``base_plane``: the base plate's plane as the depth camera saw it, if it did."""
-    fit = IdentificationFit(RobotModel.load(urdf_path), steps, placement_sigma_mm, free_scale)
+    fit = sweep.new_fit(RobotModel.load(sweep.urdf_path))
     fit.base_plane = base_plane
-    result, segmented, found = fit_segmented(fit, stops, max_residual_mm)
+    result, segmented, found = fit_segmented(fit, sweep.stops, sweep.max_residual_mm)
     names = fit.layout.names(fit.joint_of())
     miss = None
     if base_plane is not None:
@@ -76,7 +88,7 @@ def identify_in_process(
         for k, hub in sorted(needle.hub_mm.items())
     ]
     try:
-        line = NeedleLineFit(fit, result.x, needle.guide_sigma_mm, placement_sigma_mm).fit(
+        line = NeedleLineFit(fit, result.x, needle.guide_sigma_mm, sweep.placement_sigma_mm).fit(
             poses, needle.max_residual_mm
         )
     except IdentificationRefused as exc:

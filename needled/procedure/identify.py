@@ -37,7 +37,7 @@ from needled.kinematics.identified import (
     urdf_sha256,
 )
 from needled.kinematics.identify_fit import IdentificationRefused, Stop, find_lost_steps
-from needled.kinematics.identify_worker import IdentifyOutcome, NeedleRequest
+from needled.kinematics.identify_worker import IdentifyOutcome, NeedleRequest, SweepRequest
 from needled.kinematics.needle_line_fit import HUB
 from needled.motion.controller import MotionError, MoveStopped
 from needled.procedure.errors import RequestError
@@ -340,12 +340,14 @@ class IdentificationRunner:
             out, plate_seen = await loop.run_in_executor(
                 pool,
                 identify_with_plate,
-                str(model.urdf_path),
-                base,
-                setup.placement_sigma_mm,
-                not calibrated_camera,
-                stops,
-                cfg.max_residual_mm,
+                SweepRequest(
+                    str(model.urdf_path),
+                    base,
+                    setup.placement_sigma_mm,
+                    not calibrated_camera,
+                    stops,
+                    cfg.max_residual_mm,
+                ),
                 needle,
                 plate,
             )

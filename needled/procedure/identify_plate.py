@@ -13,10 +13,14 @@ from typing import Any
 import numpy as np
 
 from needled.kinematics.base_plate import base_plate
-from needled.kinematics.identify_fit import BasePlane, IdentificationFit, Stop
-from needled.kinematics.identify_worker import IdentifyOutcome, NeedleRequest, identify_in_process
+from needled.kinematics.identify_fit import BasePlane
+from needled.kinematics.identify_worker import (
+    IdentifyOutcome,
+    NeedleRequest,
+    SweepRequest,
+    identify_in_process,
+)
 from needled.kinematics.model import RobotModel
-from needled.kinematics.steps import StepModel
 from needled.vision.baseplane import DepthView, PlaneNotSeen, plate_plane
 
 # A plane read this far (rad) from where the first guess of the camera pose puts the plate
@@ -35,32 +39,14 @@ class PlateRequest:
 
 
 def identify_with_plate(
-    urdf_path: str,
-    steps: StepModel,
-    placement_sigma_mm: float,
-    free_scale: bool,
-    stops: Sequence[Stop],
-    max_residual_mm: float,
-    needle: NeedleRequest | None,
-    plate: PlateRequest | None,
+    sweep: SweepRequest, needle: NeedleRequest | None, plate: PlateRequest | None
 ) -> tuple[IdentifyOutcome, dict[str, Any]]:
     """The fits, with the plate's plane where it was seen; and what the plate gave (or why
     nothing), for the identification's file."""
     seen, summary = (None, {"read": False, "why": "no depth images taken"})
     if plate is not None:
-        seen, summary = _seen_plane(
-            RobotModel.load(urdf_path), steps, placement_sigma_mm, free_scale, stops, plate
-        )
-    out = identify_in_process(
-        urdf_path,
-        steps,
-        placement_sigma_mm,
-        free_scale,
-        stops,
-        max_residual_mm,
-        needle,
-        seen,
-    )
+        seen, summary = _seen_plane(sweep, plate)
+    out = identify_in_process(sweep, needle, seen)
     if out.base_plane_miss is not None:
         summary["fitted_tilt_miss_mrad"] = round(out.base_plane_miss[0] * 1e3, 3)
         summary["fitted_height_miss_mm"] = round(out.base_plane_miss[1], 3)
@@ -68,17 +54,13 @@ def identify_with_plate(
 
 
 def _seen_plane(
-    robot: RobotModel,
-    steps: StepModel,
-    placement_sigma_mm: float,
-    free_scale: bool,
-    stops: Sequence[Stop],
-    plate: PlateRequest,
+    sweep: SweepRequest, plate: PlateRequest
 ) -> tuple[BasePlane | None, dict[str, Any]]:
+    robot = RobotModel.load(sweep.urdf_path)
     faces = base_plate(robot, plate.margin_mm / 1000.0)
     if faces is None:
         return None, {"read": False, "why": "the URDF fixes no box to the base"}
-    rot, t_mm = IdentificationFit(robot, steps, placement_sigma_mm, free_scale).camera_guess(stops)
+    rot, t_mm = sweep.new_fit(robot).camera_guess(sweep.stops)
     faces_mm = [(rot @ (c * 1000.0).T).T + t_mm for c in faces.faces_m]
     try:
         seen = plate_plane(plate.views, faces_mm, plate.gate_mm)

@@ -32,7 +32,7 @@ from needled.kinematics.identify_fit import (
     Stop,
     find_lost_steps,
 )
-from needled.kinematics.identify_worker import identify_in_process
+from needled.kinematics.identify_worker import SweepRequest, identify_in_process
 from needled.kinematics.model import DEFAULT_URDF, RobotModel
 from needled.kinematics.needle_line import NeedleLine
 from needled.kinematics.needle_line_fit import NeedleLineFit, NeedlePose
@@ -189,7 +189,8 @@ def test_identification_reads_the_plate_from_rendered_depth() -> None:
         assert f.depth is not None
         views.append(DepthView(f.depth, f.intrinsics, f.depth_unit_mm))
     plate = PlateRequest(views, 5.0, 6.0, 1e-3, 0.2)
-    out, seen = identify_with_plate(str(DEFAULT_URDF), steps, 0.4, False, stops, 0.5, None, plate)
+    sweep = SweepRequest(str(DEFAULT_URDF), steps, 0.4, False, stops, 0.5)
+    out, seen = identify_with_plate(sweep, None, plate)
     assert seen["read"] and seen["pixels"] > 50_000, seen
     assert seen["first_guess_miss_mrad"] < 30.0, seen
     assert out.base_plane_miss is not None and out.base_plane_miss[0] < 1e-3
@@ -207,10 +208,10 @@ def test_identification_reads_the_plate_from_rendered_depth() -> None:
     f = other.render(0.0, lambda _t: {}, seq=0)
     assert f.depth is not None
     odd = PlateRequest([DepthView(f.depth, f.intrinsics, f.depth_unit_mm)], 5.0, 6.0, 1e-3, 0.2)
-    refused, why = identify_with_plate(str(DEFAULT_URDF), steps, 0.4, False, stops, 0.5, None, odd)
+    refused, why = identify_with_plate(sweep, None, odd)
     assert not why["read"] and "the plate is not where" in why["why"], why
     assert refused.base_plane_miss is None
-    none, why = identify_with_plate(str(DEFAULT_URDF), steps, 0.4, False, stops, 0.5, None, None)
+    none, why = identify_with_plate(sweep, None, None)
     assert why == {"read": False, "why": "no depth images taken"}
     assert none.base_plane_miss is None
 
@@ -493,7 +494,7 @@ def test_a_step_lost_on_the_first_move_is_found_by_the_fit() -> None:
         return float(np.sqrt(np.mean(np.square(miss))))
 
     assert stop_0_miss_mm(plain.x, lost) > 0.5
-    out = identify_in_process(str(DEFAULT_URDF), steps, 0.4, False, lost, 0.5)
+    out = identify_in_process(SweepRequest(str(DEFAULT_URDF), steps, 0.4, False, lost, 0.5))
     r, names, segmented, found = out.result, out.names, out.stops, out.losses_by_fit
     assert [(x["channel"], x["at_stop"], x["found_by"]) for x in found] == [(0, 1, "the fit")]
     assert abs(found[0]["jump_steps"]) == pytest.approx(1.0, abs=0.15)  # type: ignore[arg-type]
@@ -505,7 +506,7 @@ def test_a_step_lost_on_the_first_move_is_found_by_the_fit() -> None:
     # Where nothing was lost, the fit finds nothing.
     for seed in (1, 7):
         _robot, steps, clean, _t, _p = _synthetic(seed, 0.05)
-        out = identify_in_process(str(DEFAULT_URDF), steps, 0.4, False, clean, 0.5)
+        out = identify_in_process(SweepRequest(str(DEFAULT_URDF), steps, 0.4, False, clean, 0.5))
         assert out.losses_by_fit == []
 
 
