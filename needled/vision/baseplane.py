@@ -86,8 +86,7 @@ def plate_plane(
                 f"{len(pts)} depth pixels on the base plate, at least {MIN_PIXELS} needed"
             )
         n, d = _plane_of(pts)
-        dist = pts @ n - d
-        rms = math.sqrt(float(np.mean(dist * dist)))
+        dist, rms = _off_plane(pts, n, d)
         pts = pts[np.abs(dist) <= max(3.0 * rms, 0.5)]
     if len(pts) < MIN_ON_PLANE_FRAC * inside:
         raise PlaneNotSeen(
@@ -98,8 +97,7 @@ def plate_plane(
     n, d = _plane_of(pts)
     if d > 0:  # the side the camera (the origin) is on: n . 0 > d
         n, d = -n, -d
-    dist = pts @ n - d
-    rms = math.sqrt(float(np.mean(dist * dist)))
+    _dist, rms = _off_plane(pts, n, d)
     spread = pts - pts.mean(axis=0)
     # A tilt's standard error: the scatter over the points' lever about the centre, per axis.
     lever = np.sqrt(np.linalg.eigvalsh(spread.T @ spread / len(pts))[1:].min())
@@ -112,6 +110,14 @@ def _plane_of(pts: NDArray[np.float64]) -> tuple[NDArray[np.float64], float]:
     _u, _s, vt = np.linalg.svd(pts - c, full_matrices=False)
     n = vt[2]
     return n, float(n @ c)
+
+
+def _off_plane(
+    pts: NDArray[np.float64], n: NDArray[np.float64], d: float
+) -> tuple[NDArray[np.float64], float]:
+    """Each point's signed distance from the plane ``n . p = d``, and their RMS."""
+    dist = pts @ n - d
+    return dist, math.sqrt(float(np.mean(dist * dist)))
 
 
 def _points_inside(view: DepthView, faces_mm: Sequence[NDArray[np.float64]]) -> NDArray:
