@@ -18,7 +18,10 @@ then the identification is scored against the simulator's truth:
 - ``base_tilt_error_mrad``: how far the fitted camera pose tilts the base's up from the
   truth: the part of that pose every target, given in the base's frame, depends on, which
   the base's one marker leaves to its placement prior and the base plate's plane measures
-  (each robot's ``base_plate`` says what the plate gave).
+  (each robot's ``base_plate`` says what the plate gave);
+- ``base_yaw_error_mrad``, ``base_shift_error_mm``: the rest of that pose's error as the
+  base frame's: its turn about the base's up, and where the target grid's centre
+  (40 mm below its origin) lands (x, y, z), which Ref_0 alone measures.
 """
 
 from __future__ import annotations
@@ -84,6 +87,7 @@ def _score(cfg: Any, learned: asbuilt.LearnedRobot) -> dict[str, list[float]]:
         pitch.append((p["scale"] / true_scale - 1.0) * 100.0)
     return {
         "base_tilt_error_mrad": [_base_tilt_error_mrad(cfg, fit, x)],
+        **_base_place_error(cfg, fit, x),
         "marker_errors_mm": _aligned_errors(np.array(pred["ours"]), t).tolist(),
         "marker_errors_camera_frame_mm": camera_frame.tolist(),
         "nominal_marker_errors_mm": _aligned_errors(np.array(pred["nominal"]), t).tolist(),
@@ -99,6 +103,22 @@ def _base_tilt_error_mrad(cfg: Any, fit: IdentificationFit, x: np.ndarray) -> fl
     r_rc, _t = camera_pose(cfg.sim.camera)  # robot -> camera is r_rc^T
     true = r_rc.T @ np.array([0.0, 0.0, 1.0])
     return math.acos(min(1.0, float(fitted @ true))) * 1000.0
+
+
+def _base_place_error(cfg: Any, fit: IdentificationFit, x: np.ndarray) -> dict[str, list[float]]:
+    """The fitted camera pose's error as the base frame's: the turn about the base's up
+    (mrad) and where the target grid's centre (40 mm below the base's origin) lands, in
+    the base's x, y, z (mm). What Ref_0 alone measures of the base."""
+    i = fit.layout.i_pose
+    r_fit, t_fit_mm = pin.exp3(x[i : i + 3]), x[i + 3 : i + 6]
+    r_rc, t_rc = camera_pose(cfg.sim.camera)
+    turn = r_rc @ r_fit  # identity where the fitted pose is the true one
+    point_mm = np.array([0.0, 0.0, -40.0])  # bench targets' default grid
+    landed_mm = r_rc @ (r_fit @ point_mm + t_fit_mm) + t_rc * 1000.0
+    return {
+        "base_yaw_error_mrad": [float(pin.log3(turn)[2]) * 1000.0],
+        "base_shift_error_mm": [float(v) for v in landed_mm - point_mm],
+    }
 
 
 def _aligned_errors(pred_mm: np.ndarray, true_mm: np.ndarray) -> np.ndarray:
@@ -153,6 +173,8 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
                     )["rms"],
                     "residual_rms_mm": fit["residual_rms_mm"],
                     "base_tilt_error_mrad": round(score["base_tilt_error_mrad"][0], 3),
+                    "base_yaw_error_mrad": round(score["base_yaw_error_mrad"][0], 3),
+                    "base_shift_error_mm": [round(v, 3) for v in score["base_shift_error_mm"]],
                     "base_plate": fit.get("base_plate"),
                     "stops": fit["stops"],
                     "unobservable": len(fit["unobservable"]),
@@ -197,6 +219,8 @@ async def _main(args: argparse.Namespace) -> dict[str, Any]:
         out["base_tilt_error_mrad"] = _rms_max(
             [e for s in scores for e in s["base_tilt_error_mrad"]]
         )
+        out["base_yaw_error_mrad"] = _rms_max([e for s in scores for e in s["base_yaw_error_mrad"]])
+        out["base_shift_error_mm"] = _rms_max([e for s in scores for e in s["base_shift_error_mm"]])
         out["nominal"] = {
             "marker_error_mm": _rms_max([e for s in scores for e in s["nominal_marker_errors_mm"]]),
             "pitch_error_pct": _rms_max(
