@@ -25,6 +25,7 @@ import pinocchio as pin
 from numpy.typing import NDArray
 from scipy.optimize import least_squares
 
+from needled.kinematics.base_plate import across
 from needled.kinematics.model import RobotModel
 from needled.kinematics.steps import StepModel
 
@@ -82,6 +83,22 @@ class BasePlane:
     point_robot_mm: NDArray[np.float64]
     sigma_rad: float
     sigma_mm: float
+
+
+@dataclass(frozen=True)
+class BaseOutline:
+    """The base plate's outline as the colour camera saw it (its edges, on the plane the
+    depth gave): the plate's pose, robot -> camera (rotation; translation, mm); the plate's
+    centre and upward normal in the robot frame (mm; unit); each one's 1-sigma (its place
+    across its up, mm; its turn about it, rad). The base's one marker leaves both to its
+    placement prior (Ref_0's 0.3 mm, and the turn that over its ~0.2 m from the axis)."""
+
+    rotation: NDArray[np.float64]
+    translation_mm: NDArray[np.float64]
+    centre_robot_mm: NDArray[np.float64]
+    up_robot: NDArray[np.float64]
+    sigma_mm: float
+    sigma_rad: float
 
 
 class IdentificationRefused(ValueError):
@@ -156,6 +173,7 @@ class IdentificationFit:
         self.markers = sorted(set(robot.markers) - robot.markers_moved_by(passive))
         self.layout = _Layout(self.markers, sorted(steps.channels), free_scale)
         self.base_plane: BasePlane | None = None
+        self.base_outline: BaseOutline | None = None
 
     def use_segments(self, stops: Sequence[Stop]) -> None:
         """Lay the parameters out for the stops' segments (lost steps found in them)."""
@@ -226,7 +244,7 @@ class IdentificationFit:
             pred = self.predict_mm(x, stop)
             for name, p in pred.items():
                 res.append((p - stop.points_mm[name]) * w)
-        res.append(self._base_plane_residual(x))
+        res.append(self._base_residual(x))
         prior = [x[: 3 * len(lay.markers)] / self.sigma_place]
         prior.append((x[lay.i_pitch : lay.i_zero] - 1.0) / 0.05)
         prior.append((x[lay.i_zero : lay.i_pose] - x0[lay.i_zero : lay.i_pose]) / 5.0)
@@ -240,15 +258,33 @@ class IdentificationFit:
             prior.append(np.array([(mean_pitch - 1.0) / 1e-5]))
         return np.concatenate([np.concatenate(res), *prior])
 
-    def _base_plane_residual(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
-        """The base plate as the fitted camera pose places it, against the plane the camera
-        saw, in sigmas: its normal across the seen one (two), its point off the plane (one);
-        none where none was seen."""
-        seen = self.base_plane
-        if seen is None:
-            return np.zeros(0)
-        tilt, height = self.base_plane_miss(x)
-        return np.array([*(tilt / seen.sigma_rad), height / seen.sigma_mm])
+    def _base_residual(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The base plate as the fitted camera pose places it, against what the camera saw
+        of it, in sigmas: its normal across the plane's (two), its point off the plane
+        (one); its centre across its up, its turn about it (two, one); none of what was
+        not seen."""
+        out = []
+        if (plane := self.base_plane) is not None:
+            tilt, height = self.base_plane_miss(x)
+            out += [*(tilt / plane.sigma_rad), height / plane.sigma_mm]
+        if (outline := self.base_outline) is not None:
+            shift_mm, turn_rad = self.base_outline_miss(x)
+            out += [*(shift_mm / outline.sigma_mm), turn_rad / outline.sigma_rad]
+        return np.array(out)
+
+    def base_outline_miss(self, x: NDArray[np.float64]) -> tuple[NDArray[np.float64], float]:
+        """How the camera pose of ``x`` places the base plate against its outline seen: its
+        centre's miss across its up (two components, mm), its turn about its up (rad)."""
+        seen = self.base_outline
+        assert seen is not None
+        i = self.layout.i_pose
+        centre_mm = self.to_camera_mm(x, seen.centre_robot_mm / 1000.0)
+        # In the plate's frame as seen: components across its up.
+        miss = seen.rotation.T @ (
+            centre_mm - seen.rotation @ seen.centre_robot_mm - seen.translation_mm
+        )
+        turn = float(pin.log3(seen.rotation.T @ pin.exp3(x[i : i + 3])) @ seen.up_robot)
+        return across(seen.up_robot) @ miss, turn
 
     def base_plane_miss(self, x: NDArray[np.float64]) -> tuple[NDArray[np.float64], float]:
         """How the camera pose of ``x`` places the base plate against the plane seen: its
@@ -258,7 +294,7 @@ class IdentificationFit:
         i = self.layout.i_pose
         predicted = pin.exp3(x[i : i + 3]) @ seen.normal_robot
         point_mm = self.to_camera_mm(x, seen.point_robot_mm / 1000.0)
-        return _across(seen.normal) @ predicted, float(seen.normal @ point_mm - seen.offset_mm)
+        return across(seen.normal) @ predicted, float(seen.normal @ point_mm - seen.offset_mm)
 
     def camera_guess(self, stops: Sequence[Stop]) -> tuple[NDArray[np.float64], NDArray]:
         """The first guess of the camera's pose (rotation, translation mm: robot -> camera)
@@ -313,7 +349,7 @@ class IdentificationFit:
         rms = math.sqrt(float(np.mean(np.square(flat))))
         _refuse_a_misfit(rms, max_residual_mm)
         jac = sol.jac
-        n_data = len(flat) * 3 + len(self._base_plane_residual(x))
+        n_data = len(flat) * 3 + len(self._base_residual(x))
         unobservable = self._null_directions(jac[:n_data], self.layout.names(self.joint_of()))
         dof = max(n_data - lay.n, 1)
         chi2 = float(np.sum(sol.fun[:n_data] ** 2)) / dof
@@ -390,13 +426,6 @@ class IdentificationFit:
             top = np.argsort(-np.abs(v))[:4]
             out.append(" ~ ".join(names[i] for i in top if abs(v[i]) > 0.2))
         return out
-
-
-def _across(n: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Two unit vectors across the unit vector ``n`` (2 x 3)."""
-    e1 = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
-    e1 /= np.linalg.norm(e1)
-    return np.stack([e1, np.cross(n, e1)])
 
 
 def find_lost_steps(

@@ -12,6 +12,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from needled.kinematics.identify_fit import (
+    BaseOutline,
     BasePlane,
     FitResult,
     IdentificationFit,
@@ -63,26 +64,41 @@ class IdentifyOutcome:
     # How the fitted camera pose places the base plate against the plane the depth camera
     # saw: its tilt off it (rad), its height off it (mm); None where none was seen.
     base_plane_miss: tuple[float, float] | None = None
+    # And against its outline the colour camera saw: its centre's miss across its up (mm),
+    # its turn about it (rad).
+    base_outline_miss: tuple[float, float] | None = None
 
 
 def identify_in_process(
     sweep: SweepRequest,
     needle: NeedleRequest | None = None,
     base_plane: BasePlane | None = None,
+    base_outline: BaseOutline | None = None,
 ) -> IdentifyOutcome:
     """The sweep's fit (refused as a whole where it does not fit) and the needle line's (a
     needle line that does not fit is refused alone: the sweep's result stands).
-    ``base_plane``: the base plate's plane as the depth camera saw it, if it did."""
+    ``base_plane``, ``base_outline``: the base plate's plane as the depth camera saw it
+    and its outline as the colour camera did, where they did."""
     fit = sweep.new_fit(RobotModel.load(sweep.urdf_path))
-    fit.base_plane = base_plane
+    fit.base_plane, fit.base_outline = base_plane, base_outline
     result, segmented, found = fit_segmented(fit, sweep.stops, sweep.max_residual_mm)
     names = fit.layout.names(fit.joint_of())
-    miss = None
+    plane_miss = outline_miss = None
     if base_plane is not None:
         tilt, height = fit.base_plane_miss(result.x)
-        miss = (float(np.linalg.norm(tilt)), height)
+        plane_miss = (float(np.linalg.norm(tilt)), height)
+    if base_outline is not None:
+        shift_mm, turn_rad = fit.base_outline_miss(result.x)
+        outline_miss = (float(np.linalg.norm(shift_mm)), turn_rad)
     if needle is None:
-        return IdentifyOutcome(result, names, segmented, found, base_plane_miss=miss)
+        return IdentifyOutcome(
+            result,
+            names,
+            segmented,
+            found,
+            base_plane_miss=plane_miss,
+            base_outline_miss=outline_miss,
+        )
     poses = [
         NeedlePose(segmented[k], list(hub), needle.roll_rad.get(k, 0.0))
         for k, hub in sorted(needle.hub_mm.items())
@@ -92,5 +108,7 @@ def identify_in_process(
             poses, needle.max_residual_mm
         )
     except IdentificationRefused as exc:
-        return IdentifyOutcome(result, names, segmented, found, None, str(exc), miss)
-    return IdentifyOutcome(result, names, segmented, found, line, "", miss)
+        return IdentifyOutcome(
+            result, names, segmented, found, None, str(exc), plane_miss, outline_miss
+        )
+    return IdentifyOutcome(result, names, segmented, found, line, "", plane_miss, outline_miss)

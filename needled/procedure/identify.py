@@ -332,6 +332,9 @@ class IdentificationRunner:
                 cfg.plate_gate_mm,
                 cfg.plate_sigma_mrad / 1000.0,
                 cfg.plate_height_sigma_mm,
+                cfg.plate_edge_search_px,
+                cfg.plate_edge_sigma_mm,
+                cfg.plate_turn_sigma_mrad / 1000.0,
             )
             if views
             else None

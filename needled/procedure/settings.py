@@ -54,6 +54,14 @@ class IdentifyConfig(Section):
     plate_gate_mm: float = Field(default=6.0, gt=0.0, le=50.0)
     plate_sigma_mrad: float = Field(default=1.0, gt=0.0, le=100.0)
     plate_height_sigma_mm: float = Field(default=0.2, gt=0.0, le=10.0)
+    # The base's place across the plate and its turn (vision/plateedges.py): the plate's
+    # outline in the colour images of those frames, its edges first searched for this far
+    # (px) from where the plane and the first guess put them; 1-sigma floors of its place
+    # (mm) and turn (mrad) (estimates: the edges read 0.03-0.08 mm, 0.05-0.2 mrad off on
+    # rendered plates; a machined plate's edges are true to ~0.05 mm).
+    plate_edge_search_px: float = Field(default=16.0, ge=3.0, le=100.0)
+    plate_edge_sigma_mm: float = Field(default=0.1, gt=0.0, le=10.0)
+    plate_turn_sigma_mrad: float = Field(default=0.3, gt=0.0, le=100.0)
     # Where a new identification is written; relative to the config's folder; "" = the
     # [kinematics] identification_path (so the next start loads it), else beside the journal.
     output_path: str = ""

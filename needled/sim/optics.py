@@ -123,3 +123,54 @@ class SensorNoise:
             idx = self._rng.integers(0, h * w, n_bad)
             out.reshape(-1)[idx] = 0
         return out
+
+
+# OpenCV's anti-aliased polygon fill covers ~0.7 px past each edge (measured: a 79.7 px wide
+# rectangle fills 81.1 px of coverage): every face drawn 1.4 px too large, which an edge
+# read to a tenth of a pixel (the base plate's outline) sees as the plate 0.3 mm larger at
+# 0.45 m. Faces are drawn inset by it, so each edge's coverage ramp is centred on it.
+AA_FATTEN_PX = 0.7
+
+
+def inset_px(uv: NDArray[np.float64], by_px: float) -> NDArray[np.float64]:
+    """Convex polygon ``uv`` (K x 2 pixels, either turn) with each edge moved ``by_px``
+    inwards; unchanged where it is too small for that (under ~4 px across)."""
+    k = len(uv)
+    if k < 3:
+        return uv
+    edge = np.roll(uv, -1, axis=0) - uv
+    length = np.linalg.norm(edge, axis=1)
+    if np.any(length < 1e-6):
+        return uv
+    centre = uv.mean(axis=0)
+    # Each edge's normal towards the centre (a convex polygon's centre is inside it).
+    normal = np.stack([-edge[:, 1], edge[:, 0]], axis=1) / length[:, None]
+    depth = np.einsum("ij,ij->i", centre - uv, normal)
+    if np.min(np.abs(depth)) < 2.0 * by_px + 2.0:
+        return uv
+    inward = normal * np.sign(depth)[:, None]
+    # Vertex i is where edges i-1 and i, each moved inwards, meet.
+    out = np.empty_like(uv)
+    for i in range(k):
+        a0, da = uv[i - 1] + by_px * inward[i - 1], edge[i - 1]
+        b0, db = uv[i] + by_px * inward[i], edge[i]
+        det = da[0] * db[1] - da[1] * db[0]
+        if abs(det) < 1e-9 * length[i - 1] * length[i]:  # edges in line: move the vertex
+            out[i] = b0
+        else:
+            out[i] = a0 + ((b0[0] - a0[0]) * db[1] - (b0[1] - a0[1]) * db[0]) / det * da
+    return out
+
+
+# The longest stretch of a face's edge drawn straight in the image (m; ~10 px at 0.45 m).
+EDGE_POINT_M = 0.005
+
+
+def along_edges(corners: NDArray[np.float64], step_m: float) -> NDArray[np.float64]:
+    """A polygon's corners (K x 3) with points added along each edge, at most ``step_m``
+    apart, in order."""
+    out = []
+    for a, b in zip(corners, np.roll(corners, -1, axis=0), strict=True):
+        n = max(1, math.ceil(float(np.linalg.norm(b - a)) / step_m))
+        out.append(a + (b - a) * (np.arange(n) / n)[:, None])
+    return np.concatenate(out)

@@ -25,7 +25,15 @@ from needled.sim.board import HeldBoard
 from needled.sim.clutter import Cable, draw_cables, draw_drape_clutter, draw_gloves, paint_cable
 from needled.sim.lens import Lens, RayField
 from needled.sim.needle import NEEDLE_IN_GUIDES
-from needled.sim.optics import SensorNoise, camera_pose, smooth_field
+from needled.sim.optics import (
+    AA_FATTEN_PX,
+    EDGE_POINT_M,
+    SensorNoise,
+    along_edges,
+    camera_pose,
+    inset_px,
+    smooth_field,
+)
 from needled.sim.scene import BodyFace, body_faces, face_points_robot
 from needled.sim.settings import SimCameraConfig
 from needled.vision.frame import Frame, Intrinsics
@@ -361,7 +369,11 @@ class SimRenderer:
             if not needle_in and i in self._needle_faces:
                 continue
             pc = self.to_camera(pts)
-            items.append((float(pts[:, 2].mean()), 0, (self.lens.project(pc), pc, i)))
+            # The outline through points along each edge: the lens bends a straight edge's
+            # image (a 0.26 m plate edge by a pixel or more mid-way), a chord between the
+            # projected corners would not.
+            uv = self.lens.project(self.to_camera(along_edges(pts, EDGE_POINT_M)))
+            items.append((float(pts[:, 2].mean()), 0, (uv, pc, i)))
         for cable in self._cables:
             items.append((float(cable.points_m[0, 2]), 2, cable))
         for m in range(len(self.markers.specs)):
@@ -379,7 +391,8 @@ class SimRenderer:
                 ill = float(self._illum[cv, cu]) * 0.9 * 255.0
                 bgr = (rgb[2] * ill, rgb[1] * ill, rgb[0] * ill)
                 pts16 = np.round(uv * 16).astype(np.int32)
-                cv2.fillConvexPoly(colour, pts16, bgr, cv2.LINE_AA, shift=4)
+                aa16 = np.round(inset_px(uv, AA_FATTEN_PX) * 16).astype(np.int32)
+                cv2.fillPoly(colour, [aa16], bgr, cv2.LINE_AA, shift=4)
                 self._face_depth(depth_mm, face_index, pts16, pts_cam)
             elif kind == 2:
                 paint_cable(self, colour, depth_mm, cast(Cable, item))
@@ -401,7 +414,7 @@ class SimRenderer:
             if u1 <= u0 or v1 <= v0:
                 return
             mask = np.zeros((v1 - v0, u1 - u0), np.uint8)
-            cv2.fillConvexPoly(mask, pts16 - np.array([u0 * 16, v0 * 16]), 1, cv2.LINE_8, 4)
+            cv2.fillPoly(mask, [pts16 - np.array([u0 * 16, v0 * 16])], 1, cv2.LINE_8, 4)
             inside = mask.astype(bool)
             # The plane n . p = n . p0 through the face's corners; a ray (x, y, 1) meets it at
             # z = n . p0 / (n . (x, y, 1)).

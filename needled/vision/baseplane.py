@@ -24,7 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from needled.vision.depthbias import DepthBias
-from needled.vision.frame import Intrinsics, distort_normalised, undistort_normalised
+from needled.vision.frame import Intrinsics
 
 # The fewest plate pixels a plane is taken from (a fifth of one side bar's at 0.45 m).
 MIN_PIXELS = 2000
@@ -39,12 +39,22 @@ MAX_FIELD = 1.5
 
 @dataclass(frozen=True)
 class DepthView:
-    """One depth image and what reads it: units, intrinsics (with the lens), bias map."""
+    """One depth image and what reads it: units, intrinsics (with the lens), bias map; and
+    the colour image (BGR) it is aligned to, where it came with one."""
 
     depth: NDArray[np.uint16]
     intrinsics: Intrinsics
     depth_unit_mm: float
     depth_bias: DepthBias | None = None
+    colour: NDArray[np.uint8] | None = None
+
+    def z_mm(self, u_px: NDArray[np.intp], v_px: NDArray[np.intp]) -> NDArray[np.float64]:
+        """The depth (mm, the unit's bias removed) at pixels (u, v); NaN where none."""
+        raw = self.depth[v_px, u_px]
+        z = np.where(raw > 0, raw * float(self.depth_unit_mm), np.nan)
+        if self.depth_bias is not None:
+            z = z / (1.0 - self.depth_bias.at_px(u_px, v_px) * z)
+        return np.asarray(z, dtype=np.float64)
 
 
 @dataclass(frozen=True)
@@ -128,17 +138,11 @@ def _points_inside(view: DepthView, faces_mm: Sequence[NDArray[np.float64]]) -> 
     for face in faces_mm:
         if np.any(face[:, 2] <= 0):
             continue
-        x, y = face[:, 0] / face[:, 2], face[:, 1] / face[:, 2]
-        if np.abs(np.concatenate([x, y])).max() > MAX_FIELD:
+        if np.abs(face[:, :2] / face[:, 2:]).max() > MAX_FIELD:
             continue  # outside the lens's field, where its distortion model means nothing
-        xd, yd = distort_normalised(x, y, k.distortion, model=k.distortion_model)
-        uv = np.stack([xd * k.fx_px + k.cx_px, yd * k.fy_px + k.cy_px], axis=1)
+        uv = k.project_px(face)
         cv2.fillConvexPoly(mask, np.round(uv * 16).astype(np.int32), 1, cv2.LINE_8, 4)
     v, u = np.nonzero(mask & (view.depth > 0))
-    z = view.depth[v, u] * float(view.depth_unit_mm)
-    if view.depth_bias is not None:
-        z = z / (1.0 - view.depth_bias.at_px(u, v) * z)
-    xn, yn = undistort_normalised(
-        (u - k.cx_px) / k.fx_px, (v - k.cy_px) / k.fy_px, k.distortion, model=k.distortion_model
-    )
+    z = view.z_mm(u, v)
+    xn, yn = k.rays(u.astype(np.float64), v.astype(np.float64))
     return np.stack([xn * z, yn * z, z], axis=1)

@@ -60,6 +60,28 @@ class Intrinsics:
         )
         return float(x) * self.fx_px + self.cx_px, float(y) * self.fy_px + self.cy_px
 
+    def project_px(self, points: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Camera-frame points (N x 3, any unit, z > 0) -> their pixels (N x 2), the lens's
+        distortion applied."""
+        xd, yd = distort_normalised(
+            points[:, 0] / points[:, 2],
+            points[:, 1] / points[:, 2],
+            self.distortion,
+            model=self.distortion_model,
+        )
+        return np.stack([xd * self.fx_px + self.cx_px, yd * self.fy_px + self.cy_px], axis=1)
+
+    def rays(
+        self, u_px: NDArray[np.float64], v_px: NDArray[np.float64]
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Pixels -> the ray (x, y, 1) each one sees (the lens's distortion removed)."""
+        return undistort_normalised(
+            (u_px - self.cx_px) / self.fx_px,
+            (v_px - self.cy_px) / self.fy_px,
+            self.distortion,
+            model=self.distortion_model,
+        )
+
     def matrix(self) -> NDArray[np.float64]:
         return np.array(
             [[self.fx_px, 0.0, self.cx_px], [0.0, self.fy_px, self.cy_px], [0.0, 0.0, 1.0]]

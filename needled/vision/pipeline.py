@@ -223,6 +223,7 @@ class VisionPipeline:
                             frame.intrinsics,
                             frame.depth_unit_mm,
                             frame.depth_bias,
+                            frame.colour_bgr.copy(),
                         )
                     )
                 if frame.depth is None or len(kept) >= asked[0]:  # none: a colour-only camera

@@ -187,7 +187,7 @@ def test_identification_reads_the_plate_from_rendered_depth() -> None:
     for k in range(3):
         f = renderer.render(k / 30.0, lambda _t: {}, seq=k)
         assert f.depth is not None
-        views.append(DepthView(f.depth, f.intrinsics, f.depth_unit_mm))
+        views.append(DepthView(f.depth, f.intrinsics, f.depth_unit_mm, None, f.colour_bgr))
     plate = PlateRequest(views, 5.0, 6.0, 1e-3, 0.2)
     sweep = SweepRequest(str(DEFAULT_URDF), steps, 0.4, False, stops, 0.5)
     out, seen = identify_with_plate(sweep, None, plate)
@@ -195,10 +195,27 @@ def test_identification_reads_the_plate_from_rendered_depth() -> None:
     assert seen["first_guess_miss_mrad"] < 30.0, seen
     assert out.base_plane_miss is not None and out.base_plane_miss[0] < 1e-3
     assert abs(out.base_plane_miss[1]) < 0.3, seen  # the height, within ~1.5 of its sigma
-    r_rc, _t = camera_pose(cam)
+    r_rc, t_rc = camera_pose(cam)
     up = r_rc.T @ np.array([0.0, 0.0, 1.0])
     tilt = math.acos(min(1.0, float((out.result.camera_R @ [0.0, 0.0, 1.0]) @ up)))
     assert tilt < 1.0e-3, (tilt, seen)  # 5.2 mrad without the plate (the test above)
+    # The outline: the base's place across its plate and its turn, which Ref_0 alone left
+    # off (its placement error) by what the plane-only fit below shows.
+    assert seen["outline"]["read"] and seen["outline"]["points"] > 150, seen
+    plane_only, _seen = identify_with_plate(
+        sweep,
+        None,
+        PlateRequest([dataclasses.replace(v, colour=None) for v in views], 5.0, 6.0, 1e-3, 0.2),
+    )
+    assert not _seen["outline"]["read"], _seen
+    place_mm, turn_mrad = (
+        _base_place_miss(o.result.camera_R, o.result.camera_t_mm, r_rc, t_rc)
+        for o in (out, plane_only)
+    )
+    assert abs(turn_mrad[1]) > 1.5, turn_mrad  # 2.0 mrad off without the outline
+    assert abs(turn_mrad[0]) < 0.5, (turn_mrad, seen)
+    assert place_mm[0] < 0.15, (place_mm, seen)  # 0.18 mm without
+    assert out.base_outline_miss is not None and out.base_outline_miss[0] < 0.2, seen
     # Depth from a camera tilted 5 degrees more than the markers say: not the plate.
     other = SimRenderer(
         SimCameraConfig(tilt_x_deg=cam.tilt_x_deg + 5.0),
@@ -214,6 +231,17 @@ def test_identification_reads_the_plate_from_rendered_depth() -> None:
     none, why = identify_with_plate(sweep, None, None)
     assert why == {"read": False, "why": "no depth images taken"}
     assert none.base_plane_miss is None
+
+
+def _base_place_miss(
+    rot: np.ndarray, t_mm: np.ndarray, r_rc: np.ndarray, t_rc: np.ndarray
+) -> tuple[float, float]:
+    """How far a camera pose (robot -> camera) puts the base's origin across its up from
+    where it truly is (mm), and its turn about its up (mrad)."""
+    true_rot = r_rc.T
+    miss = true_rot.T @ (t_mm + true_rot @ t_rc * 1000.0)
+    turn = float(pin.log3(true_rot.T @ rot)[2])
+    return float(np.linalg.norm(miss[:2])), turn * 1e3
 
 
 def test_data_that_do_not_fit_are_refused() -> None:
