@@ -8,7 +8,7 @@ import numpy as np
 
 from needled.sim.render import camera_pose
 from needled.sim.settings import SimCameraConfig
-from needled.vision.detect import detect_all
+from needled.vision.detect import detect_all, detect_colour
 from needled.vision.settings import MeasureConfig, VisionConfig
 
 Q = {"Joint_0": 0.2, "Joint_1_1": 0.01, "Joint_3_1": -0.005}
@@ -85,10 +85,11 @@ def test_motion_blur_smears_a_moving_marker(renderer_factory, classes, bands) ->
     still = detect_all(
         r.render(0.0, lambda t: {"Joint_1_1": 0.0}), classes, bands, cfg.detect, MeasureConfig()
     )["Joint_1_1"]
-    blurred = detect_all(r.render(0.0, moving), classes, bands, cfg.detect, MeasureConfig()).get(
-        "Joint_1_1"
-    )
-    assert blurred is not None
+    # The red blob nearest the still disc, not the marker as named: a disc smeared 13 px
+    # reads ~13 % larger than its own radius, at the naming's tolerance (which is right to
+    # doubt it; this test is the smear's).
+    blobs = detect_colour(r.render(0.0, moving), "red", bands, cfg.detect, MeasureConfig())
+    blurred = min(blobs, key=lambda d: np.hypot(d.u_px - still.u_px, d.v_px - still.v_px))
     # Blur stretches the disc along the motion; its centroid stays at mid-exposure.
     assert blurred.major_px > still.major_px + 1.0
     assert np.hypot(blurred.u_px - still.u_px, blurred.v_px - still.v_px) < 0.3
