@@ -70,7 +70,7 @@ def _score(cfg: Any, learned: asbuilt.LearnedRobot) -> dict[str, list[float]]:
     x_nominal = x.copy()
     x_nominal[: 3 * len(lay.markers)] = 0.0
     x_nominal[lay.i_pitch : lay.i_zero] = 1.0
-    x_nominal[lay.i_tilt : lay.i_tilt + 3 * len(lay.channels)] = 0.0
+    x_nominal[lay.i_tilt : lay.i_shift + 3 * len(lay.shifted)] = 0.0
     pred: dict[str, list[np.ndarray]] = {"ours": [], "nominal": []}
     true_mm: list[np.ndarray] = []
     for stop, true in zip(stops, truth, strict=True):

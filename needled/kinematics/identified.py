@@ -53,9 +53,12 @@ class PitchFix:
 
 @dataclass(frozen=True)
 class OriginFix:
-    # Rotation vector (rad) that turns the joint's placement: placement * exp(rotation).
+    # Rotation vector (rad) and shift (mm, a revolute joint's; zero where not identified)
+    # that move the joint's placement: placement * SE3(exp(rotation), shift).
     rotation_rad: tuple[float, float, float]
     std_rad: tuple[float, float, float]
+    shift_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    shift_std_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 @dataclass(frozen=True)
@@ -94,6 +97,8 @@ class NeedleLineFix:
 # An origin rotation beyond this is not a printing or assembly error (~2.9 degrees): a file
 # that claims one describes another robot, or a failed fit.
 MAX_ORIGIN_ROTATION_RAD = 0.05
+# Nor an axis this far from its place (mm).
+MAX_ORIGIN_SHIFT_MM = 5.0
 # Nor is a guide hole this far from its place (mm), or a needle turned this far (rad).
 MAX_HOLE_SHIFT_MM = 5.0
 MAX_NEEDLE_TURN_RAD = 0.05
@@ -127,6 +132,11 @@ class Identification:
                 j: round(math.degrees(math.hypot(*o.rotation_rad)), 4)
                 for j, o in self.origins.items()
             },
+            "origin_shift_mm": {
+                j: round(math.hypot(*o.shift_mm), 3)
+                for j, o in self.origins.items()
+                if any(o.shift_mm)
+            },
             "needle_line": (
                 None
                 if self.needle_line is None
@@ -153,7 +163,12 @@ class Identification:
                 j: {"scale": p.scale, "std": p.std} for j, p in sorted(self.pitch.items())
             },
             "origin_rotations": {
-                j: {"rotation_rad": list(o.rotation_rad), "std_rad": list(o.std_rad)}
+                j: {
+                    "rotation_rad": list(o.rotation_rad),
+                    "std_rad": list(o.std_rad),
+                    "shift_mm": list(o.shift_mm),
+                    "shift_std_mm": list(o.shift_std_mm),
+                }
                 for j, o in sorted(self.origins.items())
             },
             "needle_line": None if self.needle_line is None else self.needle_line.to_dict(),
@@ -191,9 +206,15 @@ class Identification:
                 str(j): PitchFix(float(p["scale"]), float(p["std"]))
                 for j, p in data["pitch_scale"].items()
             }
-            # Files from before origins were identified have none: the URDF's origins.
+            # Files from before origins were identified have none: the URDF's origins; from
+            # before their shifts were, none shifted.
             origins = {
-                str(j): OriginFix(_three(o["rotation_rad"]), _three(o["std_rad"]))
+                str(j): OriginFix(
+                    _three(o["rotation_rad"]),
+                    _three(o["std_rad"]),
+                    _three(o.get("shift_mm", [0.0, 0.0, 0.0])),
+                    _three(o.get("shift_std_mm", [0.0, 0.0, 0.0])),
+                )
                 for j, o in data.get("origin_rotations", {}).items()
             }
             # Files from before the needle line was identified, or without a needle held.
@@ -218,6 +239,12 @@ class Identification:
             ):
                 raise IdentificationFileError(
                     f"{path}: origin rotation of {j} = {o.rotation_rad} rad is implausible"
+                )
+            if not all(math.isfinite(v) for v in o.shift_mm) or (
+                math.hypot(*o.shift_mm) > MAX_ORIGIN_SHIFT_MM
+            ):
+                raise IdentificationFileError(
+                    f"{path}: origin shift of {j} = {o.shift_mm} mm is implausible"
                 )
         if needle_line is not None:
             _check_needle_line(path, needle_line)

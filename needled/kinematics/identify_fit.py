@@ -33,6 +33,9 @@ from needled.kinematics.steps import StepModel
 # the image and along the depth axis (the D435's depth is ~5x noisier than its pixels).
 SIGMA_XY_MM = 0.08
 SIGMA_Z_MM = 0.3
+# The prior on a revolute joint's placement shift (mm, 1 sigma per axis; an estimate: a
+# bearing seat in a printed part; the simulator draws its origins 0.2 mm per axis).
+ORIGIN_SHIFT_SIGMA_MM = 0.5
 
 
 @dataclass(frozen=True)
@@ -55,6 +58,9 @@ class FitResult:
     # Each actuated joint's placement rotation (rotation vector, rad), by joint.
     origin_rotations_rad: dict[str, NDArray[np.float64]]
     origin_std_rad: dict[str, NDArray[np.float64]]
+    # A revolute joint's placement shift (mm, in its placement's frame), by joint.
+    origin_shifts_mm: dict[str, NDArray[np.float64]]
+    origin_shift_std_mm: dict[str, NDArray[np.float64]]
     zero_counts: dict[int, float]
     camera_scale: float
     residual_rms_mm: float
@@ -113,6 +119,7 @@ class _Layout:
         free_scale: bool,
         segments: Mapping[int, int] | None = None,
         coupled: frozenset[int] = frozenset(),
+        shifted: Sequence[int] = (),
     ) -> None:
         self.markers = list(markers)
         self.channels = list(channels)
@@ -126,7 +133,11 @@ class _Layout:
         # After a lost step: the channel's zero moves, and a coupled carriage (one of its two
         # motors lost it) yaws; one parameter each per segment after the first.
         self.extra: dict[tuple[int, int, str], int] = {}
-        i = self.i_tilt + 3 * c
+        # A revolute joint's placement is shifted too: where its axis is sets every point it
+        # turns (translation along a slide's axis is its zero; across it, its markers').
+        self.i_shift = self.i_tilt + 3 * c
+        self.shifted = [ch for ch in self.channels if ch in shifted]
+        i = self.i_shift + 3 * len(self.shifted)
         for ch in self.channels:
             for seg in range(1, (segments or {}).get(ch, 1)):
                 for kind in ("zero", "skew") if ch in coupled else ("zero",):
@@ -141,6 +152,7 @@ class _Layout:
         out += [f"camera {k}" for k in ("rx", "ry", "rz", "x", "y", "z")]
         out += ["camera scale"] if self.free_scale else []
         out += [f"{joint_of[c]} origin r{a}" for c in self.channels for a in "xyz"]
+        out += [f"{joint_of[c]} origin {a}" for c in self.shifted for a in "xyz"]
         return out + [f"{joint_of[c]} {kind} after loss {s}" for (c, s, kind) in self.extra]
 
 
@@ -166,12 +178,19 @@ class IdentificationFit:
         self._frames = {n: robot.model.getFrameId(m.frame) for n, m in robot.markers.items()}
         self._coupled = frozenset(c for c, s in steps.channels.items() if len(s.motors) > 1)
         self._free_scale = free_scale
+        self._shifted = [
+            c
+            for c in sorted(steps.channels)
+            if robot.joints[steps.channels[c].joint].kind == "revolute"
+        ]
         # A sweep of the motors places only the markers no passive joint moves: the needle
         # hub's rides the hand's insertion (and no needle is in the guides to identify).
         actuated = {s.joint for s in steps.channels.values()}
         passive = [j for j in robot.joints if j not in actuated]
         self.markers = sorted(set(robot.markers) - robot.markers_moved_by(passive))
-        self.layout = _Layout(self.markers, sorted(steps.channels), free_scale)
+        self.layout = _Layout(
+            self.markers, sorted(steps.channels), free_scale, shifted=self._shifted
+        )
         self.base_plane: BasePlane | None = None
         self.base_outline: BaseOutline | None = None
 
@@ -186,6 +205,7 @@ class IdentificationFit:
             self._free_scale,
             segments,
             self._coupled,
+            self._shifted,
         )
 
     # ------------------------------------------------------------------ model
@@ -210,8 +230,16 @@ class IdentificationFit:
             seg = stop.segment.get(c, 0)
             if seg and (c, seg, "skew") in lay.extra:
                 r = r @ pin.exp3(np.array([0.0, 0.0, x[lay.extra[(c, seg, "skew")]]]))
-            model.jointPlacements[jid] = self._placements[k] * pin.SE3(r, np.zeros(3))
+            model.jointPlacements[jid] = self._placements[k] * pin.SE3(r, self._shift_m(x, c))
         return np.asarray(self.robot.q_from_joints(self._joints(x, stop)), dtype=np.float64)
+
+    def _shift_m(self, x: NDArray[np.float64], channel: int) -> NDArray[np.float64]:
+        """The shift of ``channel``'s joint placement (m; zero where it is not freed)."""
+        lay = self.layout
+        if channel not in lay.shifted:
+            return np.zeros(3)
+        i = lay.i_shift + 3 * lay.shifted.index(channel)
+        return np.asarray(x[i : i + 3] / 1000.0)
 
     def to_camera_mm(self, x: NDArray[np.float64], p_m: NDArray[np.float64]) -> NDArray:
         """A point of the robot frame (m) where the fitted camera sees it (mm)."""
@@ -249,6 +277,7 @@ class IdentificationFit:
         prior.append((x[lay.i_pitch : lay.i_zero] - 1.0) / 0.05)
         prior.append((x[lay.i_zero : lay.i_pose] - x0[lay.i_zero : lay.i_pose]) / 5.0)
         prior.append(x[lay.i_tilt : lay.i_tilt + 3 * len(lay.channels)] / math.radians(0.5))
+        prior.append(x[lay.i_shift : lay.i_shift + 3 * len(lay.shifted)] / ORIGIN_SHIFT_SIGMA_MM)
         for (_c, _s, kind), i in lay.extra.items():
             # Loose: a lost step moves a zero by 0.5-1 step, a carriage's yaw by ~4 mrad.
             prior.append(np.array([x[i] / (2.0 if kind == "zero" else 0.02)]))
@@ -372,6 +401,14 @@ class IdentificationFit:
             origin_std_rad={
                 joint_of[c]: std[lay.i_tilt + 3 * k : lay.i_tilt + 3 * k + 3].copy()
                 for k, c in enumerate(lay.channels)
+            },
+            origin_shifts_mm={
+                joint_of[c]: x[lay.i_shift + 3 * k : lay.i_shift + 3 * k + 3].copy()
+                for k, c in enumerate(lay.shifted)
+            },
+            origin_shift_std_mm={
+                joint_of[c]: std[lay.i_shift + 3 * k : lay.i_shift + 3 * k + 3].copy()
+                for k, c in enumerate(lay.shifted)
             },
             zero_counts={c: float(x[lay.i_zero + k]) for k, c in enumerate(lay.channels)},
             camera_scale=float(x[lay.i_scale]) if lay.free_scale else 1.0,

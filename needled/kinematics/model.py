@@ -133,23 +133,22 @@ class RobotModel:
         return cls(path, model, collision, visual, markers)
 
     def identified(self, ident: Any) -> RobotModel:
-        """This model with an identification's marker places and origin rotations: each
-        rotated joint's placement on its parent becomes ``placement * exp(rotation)`` (what
-        the fit rotated), so everything it carries (markers, guides, collision shapes)
-        turns with it. ``design`` stays the URDF as given."""
+        """This model with an identification's marker places and origins: each identified
+        joint's placement on its parent becomes ``placement * SE3(exp(rotation), shift)``
+        (what the fit turned and, a revolute joint's, shifted), so everything it carries
+        (markers, guides, collision shapes) moves with it. ``design`` stays the URDF as
+        given."""
         out = copy.copy(self)
-        origins = {
-            j: np.asarray(o.rotation_rad, dtype=float)
-            for j, o in getattr(ident, "origins", {}).items()
-            if j in self.joints
-        }
+        fixes = {j: o for j, o in getattr(ident, "origins", {}).items() if j in self.joints}
+        origins = {j: np.asarray(o.rotation_rad, dtype=float) for j, o in fixes.items()}
         line = getattr(ident, "needle_line", None)
         if origins or line is not None:
             model = pin.Model(self.model)
-            for j, r in origins.items():
+            for j, o in fixes.items():
                 jid = model.getJointId(j)
+                shift_m = np.asarray(getattr(o, "shift_mm", (0.0, 0.0, 0.0)), dtype=float) / 1000.0
                 model.jointPlacements[jid] = model.jointPlacements[jid] * pin.SE3(
-                    pin.exp3(r), np.zeros(3)
+                    pin.exp3(origins[j]), shift_m
                 )
             if line is not None:
                 move_guide_holes(

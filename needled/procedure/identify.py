@@ -376,7 +376,12 @@ class IdentificationRunner:
             # The marker offsets were fitted with these rotations: one without the other
             # misplaces the markers by 0.2-0.3 mm RMS (two robots, seeds 3000-3001).
             origins={
-                j: OriginFix(_three(r.origin_rotations_rad[j]), _three(r.origin_std_rad[j]))
+                j: OriginFix(
+                    _three(r.origin_rotations_rad[j]),
+                    _three(r.origin_std_rad[j]),
+                    _three(r.origin_shifts_mm.get(j, np.zeros(3))),
+                    _three(r.origin_shift_std_mm.get(j, np.zeros(3))),
+                )
                 for j in r.origin_rotations_rad
             },
             needle_line=_needle_fix(out),

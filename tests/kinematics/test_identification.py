@@ -356,7 +356,10 @@ def _line_misses_mm(seed: int, poses_n: int, reversed_half: bool) -> tuple[float
         },
         pitch={j: PitchFix(r.pitch_scale[j], r.pitch_std[j]) for j in r.pitch_scale},
         length_reference="test",
-        origins={j: OriginFix(_xyz(v), (0.0, 0.0, 0.0)) for j, v in r.origin_rotations_rad.items()},
+        origins={
+            j: OriginFix(_xyz(v), (0.0, 0.0, 0.0), _xyz(r.origin_shifts_mm.get(j, np.zeros(3))))
+            for j, v in r.origin_rotations_rad.items()
+        },
     )
     fix = NeedleLineFix(
         _xyz(line.top_mm),
