@@ -214,7 +214,9 @@ def test_identification_reads_the_plate_from_rendered_depth() -> None:
     )
     assert abs(turn_mrad[1]) > 1.5, turn_mrad  # 2.0 mrad off without the outline
     assert abs(turn_mrad[0]) < 0.5, (turn_mrad, seen)
-    assert place_mm[0] < 0.15, (place_mm, seen)  # 0.18 mm without
+    # 0.18 mm without the outline; 0.10 with it but Joint_0's axis held at its design place
+    # (its as-built offset then pulls the camera pose off the plate).
+    assert place_mm[0] < 0.05, (place_mm, seen)
     assert out.base_outline_miss is not None and out.base_outline_miss[0] < 0.2, seen
     # Depth from a camera tilted 5 degrees more than the markers say: not the plate.
     other = SimRenderer(
