@@ -149,28 +149,28 @@ def inset_px(uv: NDArray[np.float64], by_px: float) -> NDArray[np.float64]:
     if np.min(np.abs(depth)) < 2.0 * by_px + 2.0:
         return uv
     inward = normal * np.sign(depth)[:, None]
-    # Vertex i is where edges i-1 and i, each moved inwards, meet.
-    out = np.empty_like(uv)
-    for i in range(k):
-        a0, da = uv[i - 1] + by_px * inward[i - 1], edge[i - 1]
-        b0, db = uv[i] + by_px * inward[i], edge[i]
-        det = da[0] * db[1] - da[1] * db[0]
-        if abs(det) < 1e-9 * length[i - 1] * length[i]:  # edges in line: move the vertex
-            out[i] = b0
-        else:
-            out[i] = a0 + ((b0[0] - a0[0]) * db[1] - (b0[1] - a0[1]) * db[0]) / det * da
-    return out
+    # Vertex i is where edges i-1 and i, each moved inwards, meet (all at once: a frame
+    # draws hundreds of faces).
+    a0 = np.roll(uv + by_px * inward, 1, axis=0)  # a point of edge i-1, moved
+    da = np.roll(edge, 1, axis=0)
+    b0 = uv + by_px * inward
+    det = da[:, 0] * edge[:, 1] - da[:, 1] * edge[:, 0]
+    gap = b0 - a0
+    in_line = np.abs(det) < 1e-9 * np.roll(length, 1) * length  # edges in line: move it
+    s = (gap[:, 0] * edge[:, 1] - gap[:, 1] * edge[:, 0]) / np.where(in_line, 1.0, det)
+    return np.where(in_line[:, None], b0, a0 + s[:, None] * da)
 
 
 # The longest stretch of a face's edge drawn straight in the image (m; ~10 px at 0.45 m).
+# 20 mm stretches left the base plate's outline 0.6 mrad turned at a 14-degree camera tilt.
 EDGE_POINT_M = 0.005
 
 
 def along_edges(corners: NDArray[np.float64], step_m: float) -> NDArray[np.float64]:
     """A polygon's corners (K x 3) with points added along each edge, at most ``step_m``
     apart, in order."""
-    out = []
-    for a, b in zip(corners, np.roll(corners, -1, axis=0), strict=True):
-        n = max(1, math.ceil(float(np.linalg.norm(b - a)) / step_m))
-        out.append(a + (b - a) * (np.arange(n) / n)[:, None])
-    return np.concatenate(out)
+    edge = np.roll(corners, -1, axis=0) - corners
+    n = np.maximum(1, np.ceil(np.linalg.norm(edge, axis=1) / step_m).astype(int))
+    which = np.repeat(np.arange(len(corners)), n)
+    frac = np.arange(len(which)) - np.repeat(np.cumsum(n) - n, n)
+    return np.asarray(corners[which] + edge[which] * (frac / n[which])[:, None])
