@@ -25,7 +25,7 @@ from needled.vision.calibration import CameraCalibration
 from needled.vision.camera import Camera
 from needled.vision.charuco import BoardPose, BoardSpec, guided_poses
 from needled.vision.depthbias import DepthBias, fit_depth_model
-from needled.vision.frame import Frame, Intrinsics, undistort_normalised
+from needled.vision.frame import Frame, Intrinsics
 
 # Pixels of a view's board that sample the depth model (a view has ~100 000).
 DEPTH_SAMPLES_PER_VIEW = 4000
@@ -177,7 +177,7 @@ class BoardViews:
             ok = counts > 0
             reported_mm = stack.sum(axis=0)[ok] / counts[ok] * v.depth_frames[0].depth_unit_mm
             u_ok, v_ok = uu[ok].astype(np.float64), vv[ok].astype(np.float64)
-            xs, ys = _normalised(intr, u_ok, v_ok)
+            xs, ys = intr.rays(u_ok, v_ok)
             # The ray (xs, ys, 1) meets the plane n . p = n . origin at depth z.
             true_mm = float(normal @ origin_mm) / (normal[0] * xs + normal[1] * ys + normal[2])
             samples.append((u_ok, v_ok, reported_mm, true_mm))
@@ -188,17 +188,6 @@ class BoardViews:
         std = float(arr.std(ddof=1) / math.sqrt(arr.size)) if arr.size > 1 else 0.0
         scale, bias, _rms_mm = fit_depth_model(samples, intr.width_px, intr.height_px)
         return scale, std, len(samples), bias
-
-
-def _normalised(
-    intr: Intrinsics, u: NDArray[np.float64], v: NDArray[np.float64]
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    return undistort_normalised(
-        (u - intr.cx_px) / intr.fx_px,
-        (v - intr.cy_px) / intr.fy_px,
-        intr.distortion,
-        model=intr.distortion_model,
-    )
 
 
 # ---------------------------------------------------------------- a calibration session
