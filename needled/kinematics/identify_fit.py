@@ -394,22 +394,10 @@ class IdentificationFit:
             pitch_std={
                 joint_of[c]: float(std[lay.i_pitch + k]) for k, c in enumerate(lay.channels)
             },
-            origin_rotations_rad={
-                joint_of[c]: x[lay.i_tilt + 3 * k : lay.i_tilt + 3 * k + 3].copy()
-                for k, c in enumerate(lay.channels)
-            },
-            origin_std_rad={
-                joint_of[c]: std[lay.i_tilt + 3 * k : lay.i_tilt + 3 * k + 3].copy()
-                for k, c in enumerate(lay.channels)
-            },
-            origin_shifts_mm={
-                joint_of[c]: x[lay.i_shift + 3 * k : lay.i_shift + 3 * k + 3].copy()
-                for k, c in enumerate(lay.shifted)
-            },
-            origin_shift_std_mm={
-                joint_of[c]: std[lay.i_shift + 3 * k : lay.i_shift + 3 * k + 3].copy()
-                for k, c in enumerate(lay.shifted)
-            },
+            origin_rotations_rad=_triples(x, lay.i_tilt, lay.channels, joint_of),
+            origin_std_rad=_triples(std, lay.i_tilt, lay.channels, joint_of),
+            origin_shifts_mm=_triples(x, lay.i_shift, lay.shifted, joint_of),
+            origin_shift_std_mm=_triples(std, lay.i_shift, lay.shifted, joint_of),
             zero_counts={c: float(x[lay.i_zero + k]) for k, c in enumerate(lay.channels)},
             camera_scale=float(x[lay.i_scale]) if lay.free_scale else 1.0,
             residual_rms_mm=rms,
@@ -463,6 +451,16 @@ class IdentificationFit:
             top = np.argsort(-np.abs(v))[:4]
             out.append(" ~ ".join(names[i] for i in top if abs(v[i]) > 0.2))
         return out
+
+
+def _triples(
+    v: NDArray[np.float64], start: int, channels: Sequence[int], joint_of: Mapping[int, str]
+) -> dict[str, NDArray[np.float64]]:
+    """Three values per channel from ``start`` in ``v`` (an origin's rotation or shift, or
+    their standard errors), by joint."""
+    return {
+        joint_of[c]: v[start + 3 * k : start + 3 * k + 3].copy() for k, c in enumerate(channels)
+    }
 
 
 def find_lost_steps(
