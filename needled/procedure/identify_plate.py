@@ -1,7 +1,8 @@
 """Identification's worker-process job: the base plate's plane read from the depth images
-taken at the sweep's first stop (needled/vision/baseplane.py), then the fits
-(needled/kinematics/identify_worker.py) with the base's tilt and height it gives. Here, not in the
-kinematics layer, because reading the plate is vision's."""
+taken at the sweep's first stop (needled/vision/baseplane.py) and its outline from their
+colour images (needled/vision/plateedges.py), then the fits
+(needled/kinematics/identify_worker.py) with the base's tilt, height, place and turn they
+give. Here, not in the kinematics layer, because reading the plate is vision's."""
 
 from __future__ import annotations
 
