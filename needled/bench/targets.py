@@ -135,6 +135,12 @@ async def _model_line(
         "model_tip_error_mm": float(np.linalg.norm(tip - np.asarray(target))),
         "top_guide_error_mm": [float(v) for v in true_top - top],
         "bottom_guide_error_mm": [float(v) for v in true_bottom - bottom],
+        # Where each joint truly is against the plan's value (mm or mrad): the zero's and the
+        # pitch's part of the guides' error; and each coupled carriage's skew (mrad).
+        "joint_error": {
+            j: round(1e3 * (float(v) - joints.get(j, 0.0)), 4)
+            for j, v in truth.get("joints_si", {}).items()
+        },
     }
 
 

@@ -115,11 +115,14 @@ class BenchOps:
     async def guides(self, req: dict[str, Any]) -> dict[str, Any]:
         """Truth for benches: where the needle's guide holes truly are now (robot frame,
         mm), the passive joints settled from ``planned_joints`` as a needle would settle
-        them: what the model's prediction of the line is scored against."""
-        top_m, bottom_m, _ = self._w.line.settle(self._w.built_joints(), planned_joints(req))
+        them: what the model's prediction of the line is scored against; and the actuated
+        joints there (each coupled carriage's skew too, SI)."""
+        joints = self._w.built_joints()
+        top_m, bottom_m, _ = self._w.line.settle(joints, planned_joints(req))
         return {
             "top_mm": [float(v * 1e3) for v in top_m],
             "bottom_mm": [float(v * 1e3) for v in bottom_m],
+            "joints_si": {j: float(v) for j, v in joints.items()},
         }
 
     async def depth_bias_at(self, req: dict[str, Any]) -> dict[str, Any]:
