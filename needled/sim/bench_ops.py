@@ -112,6 +112,14 @@ class BenchOps:
             "joints_si": joints,
         }
 
+    async def markers_now(self, req: dict[str, Any]) -> dict[str, Any]:
+        """Truth for benches: where the camera truly sees each marker drawn now (its frame,
+        mm): the robot's, and the needle-hub marker's while a needle is in the guides (where
+        the hand has it, with its play and roll)."""
+        renderer = await self._camera_geometry()
+        centres = renderer.true_camera_centres_m(self._w.rendered_truth())
+        return {"markers_camera_mm": {n: [float(v * 1e3) for v in p] for n, p in centres.items()}}
+
     async def guides(self, req: dict[str, Any]) -> dict[str, Any]:
         """Truth for benches: where the needle's guide holes truly are now (robot frame,
         mm), the passive joints settled from ``planned_joints`` as a needle would settle

@@ -199,6 +199,16 @@ class SimRenderer:
             if needle_in or i not in self._needle_markers
         }
 
+    def true_camera_centres_m(self, joints: Mapping[str, float]) -> dict[str, NDArray]:
+        """Camera-frame centres (m) of the markers drawn at ``joints`` (for benches): the
+        needle's only with a needle in the guides."""
+        robot, needle_in = _split_needle(joints)
+        return {
+            p.name: self.to_camera(p.centre_m)[0]
+            for i, p in enumerate(self.markers.poses(robot))
+            if needle_in or i not in self._needle_markers
+        }
+
     # ----- per-frame rendering -------------------------------------------------------------
     def _disc_patch(
         self, samples: list[MarkerPose], holder_frac: float

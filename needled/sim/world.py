@@ -110,7 +110,7 @@ class SimWorld:
         # (needle_joints), and the top chain's insertion joint as a linear map of the hand's
         # push (m at no push, m per m).
         self._needle_joints: tuple[dict[str, float], float, float] | None = None
-        self._truth_share = TruthShare(list(self._rendered_truth()))
+        self._truth_share = TruthShare(list(self.rendered_truth()))
         if vis.enabled:
             spec = CameraSpec(
                 sim.camera,
@@ -139,6 +139,7 @@ class SimWorld:
                 "markers_at_counts": self._ops.markers_at_counts,
                 "depth_bias_at": self._ops.depth_bias_at,
                 "guides": self._ops.guides,
+                "markers_now": self._ops.markers_now,
                 "fault": self._fault,
                 "slip": self._slip,
                 "steps_after": self._steps_after,
@@ -231,7 +232,7 @@ class SimWorld:
 
     async def _follow_truth(self) -> None:
         while True:
-            self._truth_share.write(self._rendered_truth())
+            self._truth_share.write(self.rendered_truth())
             if self.camera is not None:
                 self.camera.follow_active()
             await asyncio.sleep(TRUTH_PERIOD_S)
@@ -243,7 +244,7 @@ class SimWorld:
             **self.built.skews(self.motors.motor_positions()),
         }
 
-    def _rendered_truth(self) -> dict[str, float]:
+    def rendered_truth(self) -> dict[str, float]:
         """What the camera draws: the robot, and the needle where the hand has it now (its
         tilt and insertion joint; with no needle in the guides, none is drawn)."""
         held, joints = self.needle.held, self._needle_joints

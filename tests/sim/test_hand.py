@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from needled import config
+from needled.kinematics.needle_line_fit import HUB
 from needled.sim.control import SimError
 from needled.sim.device import SimDevice
 from needled.sim.needle import SimNeedle, SimNeedleConfig
@@ -96,6 +97,34 @@ async def test_the_simulator_reports_the_hands_push_and_answers_its_truth(
         assert truth["needle_push_mm"] is None and truth["needle_tip_mm"] is None
         with pytest.raises(SimError, match="no needle"):
             await client.request("push_needle", push_from_top_guide_m=PUSH_M)
+    finally:
+        device.started_here = True
+        await device.stop()
+
+
+@pytest.mark.asyncio
+async def test_the_simulator_answers_where_the_camera_truly_sees_the_needle_hub(
+    full_config: config.Config,
+) -> None:
+    """The markers' truth now (benches score the hub's readings with it): no hub marker
+    without a needle; with one held, the hub rides it, 20 mm back along it when held 20 mm
+    less deep. Its camera's geometry, never a frame: the camera is on for its spec."""
+    device = SimDevice(full_config, None)
+    await device.start()
+    try:
+        client = device.client
+        assert client is not None
+        before = (await client.request("markers_now"))["markers_camera_mm"]
+        assert "Ref_0" in before and HUB not in before
+        await client.request("load_needle", push_from_top_guide_m=PUSH_M, planned_joints={})
+        await client.request("push_needle", push_from_top_guide_m=PUSH_M)
+        deep = np.array((await client.request("markers_now"))["markers_camera_mm"][HUB])
+        await client.request("push_needle", push_from_top_guide_m=PUSH_M - 0.02)
+        back = np.array((await client.request("markers_now"))["markers_camera_mm"][HUB])
+        assert np.linalg.norm(back - deep) == pytest.approx(20.0, abs=0.05)
+        # The robot's markers did not move with the needle.
+        after = (await client.request("markers_now"))["markers_camera_mm"]
+        assert np.allclose(after["Ref_0"], before["Ref_0"])
     finally:
         device.started_here = True
         await device.stop()
