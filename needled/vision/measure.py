@@ -30,6 +30,9 @@ from needled.vision.markers import MarkerModel
 from needled.vision.settings import MeasureConfig
 
 TABLE_SAMPLES = 1001
+# Two fits of a joint's distances closer than this in chi-square (3 sigma) are both taken
+# as possible: the reading is ambiguous, not valid.
+AMBIGUOUS_CHI2 = 9.0
 # Pixel indices along a row or column, sliced per marker instead of built (np.arange).
 _AXIS_PX = np.arange(16384, dtype=np.float64)
 
@@ -349,90 +352,112 @@ class JointSolver:
     def solve(
         self, points: Mapping[str, MarkerPoint], coasting: frozenset[str] = frozenset()
     ) -> dict[str, JointReading]:
-        """Joint readings from marker points; ``coasting`` names the markers whose point is
-        a prediction this frame."""
+        """Joint values from marker points; ``coasting`` names the markers whose point is
+        a prediction this frame. A joint whose reading rests on a predicted point is read
+        again from the seen markers alone, and that reading is kept where it is valid: only
+        seen markers can show a step lost (a hidden Ref_2 left Joint_3_1 unmeasured for
+        3 s at 5 of 14 targets on one robot, a positioning FAULT each, while the
+        Joint_1_1 marker it also pairs with was in view)."""
         geometry = _pair_geometry(points)
         if self.cfg.scale_from_rigid_pairs and self._rigid:
             self._update_scale(points, geometry)
         k_scale = self.scale if self.cfg.scale_from_rigid_pairs else 1.0
         out: dict[str, JointReading] = {}
-        for joint, curves in self._curves.items():
-            grid = self._grid[joint]
-            cost = np.zeros_like(grid)
-            used = []
-            drift_vars = []
-            primary: tuple[float, float] | None = None
-            for c in curves:
-                pa, pb = points.get(c.a), points.get(c.b)
-                if pa is None or pb is None:
-                    continue
-                d, var = geometry(c.a, c.b)
-                var = var / k_scale**2 + 1e-12
-                d /= k_scale
-                if self.cfg.scale_from_rigid_pairs and math.isfinite(self.scale_sigma):
-                    # A scale error grows with the distance: it drifts with the joint too.
-                    var += (d * self.scale_sigma) ** 2
-                if self._drift_var:  # identified: else no drift_sigma, nothing to keep
-                    drift_vars.append(var + self._pair_drift_var(c.a, c.b))
-                var += self._pair_model_var(c.a, c.b)
-                if (c.a, c.b) == (joint, self.pairs[joint]):
-                    primary = (d, math.sqrt(var))
-                cost += (c.d_mm - d) ** 2 / var
-                used.append((c, var, d))
-            if not used:
-                out[joint] = JointReading(
-                    joint, math.nan, math.inf, self._revolute[joint], None, None, 0, False
-                )
-                continue
-            k = int(np.argmin(cost))
-            q = float(grid[k])
-            if 0 < k < len(grid) - 1:
-                c0, c1, c2 = cost[k - 1], cost[k], cost[k + 1]
-                den = c0 - 2 * c1 + c2
-                if den > 0:
-                    q += 0.5 * (c0 - c2) / den * float(grid[1] - grid[0])
-            else:
-                q = _beyond_the_edge(q, k, used)
-            slopes = [float(np.interp(q, grid, c.slope)) ** 2 for c, _, _ in used]
-            info = sum(s2 / var for s2, (_, var, _) in zip(slopes, used, strict=True))
-            sigma = 1.0 / math.sqrt(info) if info > 0 else math.inf
-            drift = math.nan
-            if self._drift_var:
-                info_drift = sum(s2 / v for s2, v in zip(slopes, drift_vars, strict=True))
-                drift = 1.0 / math.sqrt(info_drift) if info_drift > 0 else math.inf
-            lo, hi = self._range[joint]
-            margin = self.cfg.range_margin_frac * (hi - lo)
-            # Without a monotonic curve (the configured pair hidden, say) two values fit.
-            unique = any(c.monotonic for c, _, _ in used)
-            # Against the model within the travel (its margin included): a distance past
-            # it shows as the residual it leaves there, not as none (one pair alone fits
-            # exactly wherever it puts q).
-            q_in = min(max(q, lo - margin), hi + margin)
-            residuals = [d - _model_distance_mm(c, grid, q_in) for c, _, d in used]
-            floor = self.cfg.max_pair_residual_mm
-            valid = (
-                (lo - margin <= q <= hi + margin)
-                and math.isfinite(sigma)
-                and unique
-                # Every pair's measured distance agrees with the model's at q.
-                and all(
-                    _fits(r, var, floor) for r, (_, var, _) in zip(residuals, used, strict=True)
-                )
-            )
-            out[joint] = JointReading(
-                joint,
-                q,
-                sigma,
-                self._revolute[joint],
-                primary[0] if primary else None,
-                primary[1] if primary else None,
-                len(used),
-                valid,
-                any(c.a in coasting or c.b in coasting for c, _, _ in used),
-                drift,
-                max(abs(r) for r in residuals),
-            )
+        for joint in self._curves:
+            reading = self._solve_joint(joint, points, geometry, k_scale, coasting)
+            if reading.coasted:
+                seen = self._solve_joint(joint, points, geometry, k_scale, coasting, skip=True)
+                if seen.measured:
+                    reading = seen
+            out[joint] = reading
         return out
+
+    def _solve_joint(
+        self,
+        joint: str,
+        points: Mapping[str, MarkerPoint],
+        geometry: _Geometry,
+        k_scale: float,
+        coasting: frozenset[str],
+        skip: bool = False,
+    ) -> JointReading:
+        """One joint from its pairs (those with a ``coasting`` marker left out with
+        ``skip``)."""
+        grid = self._grid[joint]
+        cost = np.zeros_like(grid)
+        used = []
+        drift_vars = []
+        primary: tuple[float, float] | None = None
+        for c in self._curves[joint]:
+            if c.a not in points or c.b not in points:
+                continue
+            if skip and (c.a in coasting or c.b in coasting):
+                continue
+            d, var = geometry(c.a, c.b)
+            var = var / k_scale**2 + 1e-12
+            d /= k_scale
+            if self.cfg.scale_from_rigid_pairs and math.isfinite(self.scale_sigma):
+                # A scale error grows with the distance: it drifts with the joint too.
+                var += (d * self.scale_sigma) ** 2
+            if self._drift_var:  # identified: else no drift_sigma, nothing to keep
+                drift_vars.append(var + self._pair_drift_var(c.a, c.b))
+            var += self._pair_model_var(c.a, c.b)
+            if (c.a, c.b) == (joint, self.pairs[joint]):
+                primary = (d, math.sqrt(var))
+            cost += (c.d_mm - d) ** 2 / var
+            used.append((c, var, d))
+        if not used:
+            return JointReading(
+                joint, math.nan, math.inf, self._revolute[joint], None, None, 0, False
+            )
+        k = int(np.argmin(cost))
+        q = float(grid[k])
+        if 0 < k < len(grid) - 1:
+            c0, c1, c2 = cost[k - 1], cost[k], cost[k + 1]
+            den = c0 - 2 * c1 + c2
+            if den > 0:
+                q += 0.5 * (c0 - c2) / den * float(grid[1] - grid[0])
+        else:
+            q = _beyond_the_edge(q, k, used)
+        slopes = [float(np.interp(q, grid, c.slope)) ** 2 for c, _, _ in used]
+        info = sum(s2 / var for s2, (_, var, _) in zip(slopes, used, strict=True))
+        sigma = 1.0 / math.sqrt(info) if info > 0 else math.inf
+        drift = math.nan
+        if self._drift_var:
+            info_drift = sum(s2 / v for s2, v in zip(slopes, drift_vars, strict=True))
+            drift = 1.0 / math.sqrt(info_drift) if info_drift > 0 else math.inf
+        lo, hi = self._range[joint]
+        margin = self.cfg.range_margin_frac * (hi - lo)
+        # Without a monotonic curve (the configured pair hidden, say) two values can fit:
+        # unique still where every other fit lies past the travel (a folded pair's mirror
+        # of most of the joint's range does).
+        unique = any(c.monotonic for c, _, _ in used) or _fits_once(cost)
+        # Against the model within the travel (its margin included): a distance past
+        # it shows as the residual it leaves there, not as none (one pair alone fits
+        # exactly wherever it puts q).
+        q_in = min(max(q, lo - margin), hi + margin)
+        residuals = [d - _model_distance_mm(c, grid, q_in) for c, _, d in used]
+        floor = self.cfg.max_pair_residual_mm
+        valid = (
+            (lo - margin <= q <= hi + margin)
+            and math.isfinite(sigma)
+            and unique
+            # Every pair's measured distance agrees with the model's at q.
+            and all(_fits(r, var, floor) for r, (_, var, _) in zip(residuals, used, strict=True))
+        )
+        return JointReading(
+            joint,
+            q,
+            sigma,
+            self._revolute[joint],
+            primary[0] if primary else None,
+            primary[1] if primary else None,
+            len(used),
+            valid,
+            any(c.a in coasting or c.b in coasting for c, _, _ in used),
+            drift,
+            max(abs(r) for r in residuals),
+        )
 
 
 _Geometry = Callable[[str, str], tuple[float, float]]
@@ -488,6 +513,21 @@ def _beyond_the_edge(q_edge: float, k: int, used: list[tuple[_PairCurve, float, 
     # Only outwards: inwards the table's own samples fit worse, or the minimum were there.
     outwards = step < 0.0 if k == 0 else step > 0.0
     return q_edge + step if outwards else q_edge
+
+
+def _fits_once(cost: NDArray[np.float64]) -> bool:
+    """Whether ``cost`` (chi-square over the table, the travel) has one minimum only that
+    fits: no other local minimum, an end of the table included, within
+    ``AMBIGUOUS_CHI2`` of the best. A folded pair's two fits both lie inside the travel
+    only where the joint is within the fold's mirror of an end."""
+    inner = (cost[1:-1] < cost[:-2]) & (cost[1:-1] <= cost[2:])
+    minima = [cost[1:-1][inner]]
+    if cost[0] <= cost[1]:
+        minima.append(cost[:1])
+    if cost[-1] < cost[-2]:
+        minima.append(cost[-1:])
+    values = np.concatenate(minima)
+    return int(np.count_nonzero(values <= float(cost.min()) + AMBIGUOUS_CHI2)) == 1
 
 
 def _fits(residual_mm: float, var_mm2: float, floor_mm: float) -> bool:

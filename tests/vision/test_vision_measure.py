@@ -168,6 +168,44 @@ def test_missing_reference_marker_makes_the_joint_invalid(markers: MarkerModel) 
     assert not r.valid and r.pairs_used == 0
 
 
+def test_a_folded_pair_alone_reads_its_joint_where_its_mirror_is_past_the_travel(
+    markers: MarkerModel,
+) -> None:
+    # Ref_2 hidden: the middle slider is left its pair to the Joint_1_1 marker, whose
+    # distance folds at -23 mm. Past the fold's mirror of the travel's end (-14.75 mm, a few
+    # mm more for the markers' places known to 0.4 mm: valid from -11 mm) one value fits
+    # within the travel; between it and the end, two do.
+    solver = JointSolver(markers, VisionConfig().pairs, MeasureConfig())
+    rng = np.random.default_rng(12)
+    for q in (-0.009, -0.004, 0.0, 0.011, 0.028):
+        pts = _points(markers, {"Joint_3_1": q}, rng, 0.02)
+        del pts["Ref_2"]
+        r = solver.solve(pts)["Joint_3_1"]
+        assert r.valid and r.pairs_used == 1, q
+        assert abs(r.q - q) < 4.0 * r.q_sigma, q
+    for q in (-0.027, -0.019):
+        pts = _points(markers, {"Joint_3_1": q}, rng, 0.02)
+        del pts["Ref_2"]
+        assert not solver.solve(pts)["Joint_3_1"].valid, q
+
+
+def test_a_reading_on_a_predicted_marker_is_read_again_from_the_seen_ones(
+    markers: MarkerModel,
+) -> None:
+    # Ref_2's track coasts on a prediction 2 mm off: the middle slider read from it would
+    # be a guess, from its pair to the seen Joint_1_1 marker a measurement.
+    solver = JointSolver(markers, VisionConfig().pairs, MeasureConfig())
+    q = 0.006
+    pts = _points(markers, {"Joint_3_1": q}, np.random.default_rng(13), 0.02)
+    pts["Ref_2"] = dataclasses.replace(pts["Ref_2"], p_mm=pts["Ref_2"].p_mm + 2.0)
+    r = solver.solve(pts, frozenset({"Ref_2"}))["Joint_3_1"]
+    assert r.measured and not r.coasted and r.pairs_used == 1
+    assert abs(r.q - q) < 4.0 * r.q_sigma
+    # With nothing seen to read it from, the coasted reading stands, and says so.
+    both = solver.solve(pts, frozenset({"Ref_2", "Joint_1_1"}))["Joint_3_1"]
+    assert both.coasted and not both.measured
+
+
 def test_a_marker_just_off_the_tilt_axis_keeps_its_second_pair(markers: MarkerModel) -> None:
     # Identified, the middle slider's marker sits 0.6 mm off the passive tilt's axis: every
     # pair of it, the configured one to Ref_2 too, now moves with the tilt. The pair to the
