@@ -12,7 +12,7 @@ import asyncio
 import dataclasses
 import math
 import statistics
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 from needled.events import EventBus
@@ -54,6 +54,7 @@ class JointObserver:
         *,
         answered: Callable[[dict[str, Averaged]], bool] | None = None,
         min_frames: int | None = None,
+        near: Mapping[str, tuple[float, float]] | None = None,
     ) -> dict[str, Averaged]:
         """Mean of each joint over ``frames`` valid frames captured ``settle_s`` from now.
 
@@ -61,7 +62,11 @@ class JointObserver:
         means are handed to ``answered`` after each frame, and the reading ends as soon as
         it says they answer the caller's question (a verdict, a precision): frames beyond
         that only cost the clinician time. ``frames`` stays the most it takes, and each
-        result's ``frames + rejected`` says how many it took."""
+        result's ``frames + rejected`` says how many it took.
+
+        ``near``: per joint, where it is known to lie (value, window: the MCU's counts and
+        the steps a move could have lost); a reading that two values fit is taken at the
+        one of them there (``JointReading.near``)."""
         loop = asyncio.get_running_loop()
         first_look = frames if answered is None else max(1, min(min_frames or frames, frames))
         start_s = loop.time() + settle_s
@@ -81,6 +86,8 @@ class JointObserver:
                     hidden = m.markers_hidden
                     for j in joints:
                         r = m.reading(j)
+                        if r is not None and r.branches and near and j in near:
+                            r = r.near(*near[j])
                         # Only frames that saw the markers: a coasting track repeats
                         # its prediction, which cannot show a step lost meanwhile.
                         if r is not None and r.measured:

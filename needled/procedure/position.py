@@ -29,6 +29,10 @@ from needled.procedure.settings import ProcedureConfig
 # How far (in its own sigmas) a camera reading may be from the MCU's count and still be the
 # model's error, not a step lost: the positioning's tolerance and the following error's.
 MODEL_SIGMAS = 2.5
+# Steps a move may have lost (the window an ambiguous camera reading is resolved in: a
+# folded marker pair's two fits, one near the MCU's count). A move at the safe rate loses
+# one now and then; four in one move, on one channel, is beyond what the motors do.
+NEAR_WINDOW_STEPS = 4.0
 
 
 def lost_step_tolerance(
@@ -127,6 +131,16 @@ class Positioner:
             )
         return out
 
+    def _near(self, steps: StepModel) -> dict[str, tuple[float, float]]:
+        """Where each joint is known to lie: at its MCU count, within the steps a move
+        could have lost (``NEAR_WINDOW_STEPS``)."""
+        counts = self._ctl.reported_steps or {}
+        return {
+            spec.joint: (float(spec.to_joint(counts[c])), NEAR_WINDOW_STEPS * spec.step)
+            for c, spec in steps.channels.items()
+            if c in counts
+        }
+
     def _clear(self, steps: StepModel, targets: dict[int, int], seen: dict[str, Averaged]) -> bool:
         """Every channel's verdict lies beyond ``clear_margin_sigmas`` standard errors of its
         reading from its tolerance: the check has its answer."""
@@ -164,6 +178,7 @@ class Positioner:
                 cfg.measurement_timeout_s,
                 answered=functools.partial(self._clear, steps, targets),
                 min_frames=cfg.fine_min_frames,
+                near=self._near(steps),
             )
             check_frames.append(max(a.frames + a.rejected for a in seen.values()))
             measured = {j: a.value for j, a in seen.items()}

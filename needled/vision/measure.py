@@ -16,6 +16,7 @@ angles (Joint_0-Ref_0 and Ref_1-Ref_0) keep the sensitivity up over the whole ra
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 from collections.abc import Callable, Mapping
@@ -223,6 +224,24 @@ class JointReading:
     # joint's travel where q is past it (mm): a few tenths where the model fits, tens of
     # mm where a disc was taken for another. NaN: no pair seen.
     residual_mm: float = math.nan
+    # Where more than one value fits (a folded pair alone, the joint inside the fold's
+    # mirror of its travel) and the reading is valid in every other respect: each of them.
+    # Such a reading is not valid; a caller that knows roughly where the joint is (the
+    # MCU's counts) may take the one near that (:meth:`near`).
+    branches: tuple[float, ...] = ()
+
+    def near(self, expected: float, window: float) -> JointReading | None:
+        """This ambiguous reading's one branch within ``window`` of ``expected`` (units
+        of q), with every other more than ``2 window`` away: a measurement where the
+        joint is known to lie within ``window`` of ``expected``; None where no branch or
+        more than one could be it. (Its sigma is the best fit's: a fold mirrors the slope.)"""
+        if self.coasted or not self.branches:
+            return None
+        dist = [abs(b - expected) for b in self.branches]
+        inside = [b for b, d in zip(self.branches, dist, strict=True) if d <= window]
+        if len(inside) != 1 or sorted(dist)[1] <= 2.0 * window:
+            return None
+        return dataclasses.replace(self, q=inside[0], valid=True, branches=())
 
     @property
     def measured(self) -> bool:
@@ -411,14 +430,7 @@ class JointSolver:
                 joint, math.nan, math.inf, self._revolute[joint], None, None, 0, False
             )
         k = int(np.argmin(cost))
-        q = float(grid[k])
-        if 0 < k < len(grid) - 1:
-            c0, c1, c2 = cost[k - 1], cost[k], cost[k + 1]
-            den = c0 - 2 * c1 + c2
-            if den > 0:
-                q += 0.5 * (c0 - c2) / den * float(grid[1] - grid[0])
-        else:
-            q = _beyond_the_edge(q, k, used)
+        q = _refined(grid, cost, k, used)
         slopes = [float(np.interp(q, grid, c.slope)) ** 2 for c, _, _ in used]
         info = sum(s2 / var for s2, (_, var, _) in zip(slopes, used, strict=True))
         sigma = 1.0 / math.sqrt(info) if info > 0 else math.inf
@@ -426,25 +438,19 @@ class JointSolver:
         if self._drift_var:
             info_drift = sum(s2 / v for s2, v in zip(slopes, drift_vars, strict=True))
             drift = 1.0 / math.sqrt(info_drift) if info_drift > 0 else math.inf
-        lo, hi = self._range[joint]
-        margin = self.cfg.range_margin_frac * (hi - lo)
+        residuals = self._residuals(joint, q, used)
+        valid = math.isfinite(sigma) and self._fit(joint, q, used, residuals)
         # Without a monotonic curve (the configured pair hidden, say) two values can fit:
         # unique still where every other fit lies past the travel (a folded pair's mirror
         # of most of the joint's range does).
-        unique = any(c.monotonic for c, _, _ in used) or _fits_once(cost)
-        # Against the model within the travel (its margin included): a distance past
-        # it shows as the residual it leaves there, not as none (one pair alone fits
-        # exactly wherever it puts q).
-        q_in = min(max(q, lo - margin), hi + margin)
-        residuals = [d - _model_distance_mm(c, grid, q_in) for c, _, d in used]
-        floor = self.cfg.max_pair_residual_mm
-        valid = (
-            (lo - margin <= q <= hi + margin)
-            and math.isfinite(sigma)
-            and unique
-            # Every pair's measured distance agrees with the model's at q.
-            and all(_fits(r, var, floor) for r, (_, var, _) in zip(residuals, used, strict=True))
-        )
+        fits = [k] if any(c.monotonic for c, _, _ in used) else _good_fits(cost)
+        branches: tuple[float, ...] = ()
+        if valid and len(fits) > 1:
+            valid = False
+            at = [_refined(grid, cost, i, used) for i in fits]
+            branches = tuple(
+                b for b in at if self._fit(joint, b, used, self._residuals(joint, b, used))
+            )
         return JointReading(
             joint,
             q,
@@ -457,6 +463,34 @@ class JointSolver:
             any(c.a in coasting or c.b in coasting for c, _, _ in used),
             drift,
             max(abs(r) for r in residuals),
+            branches if len(branches) > 1 else (),
+        )
+
+    def _residuals(
+        self, joint: str, q: float, used: list[tuple[_PairCurve, float, float]]
+    ) -> list[float]:
+        """Each pair's measured minus model distance (mm) at ``q`` held within the travel
+        (its margin included): a distance past it shows as the residual it leaves there,
+        not as none (one pair alone fits exactly wherever it puts q)."""
+        lo, hi = self._range[joint]
+        margin = self.cfg.range_margin_frac * (hi - lo)
+        q_in = min(max(q, lo - margin), hi + margin)
+        return [d - _model_distance_mm(c, self._grid[joint], q_in) for c, _, d in used]
+
+    def _fit(
+        self,
+        joint: str,
+        q: float,
+        used: list[tuple[_PairCurve, float, float]],
+        residuals: list[float],
+    ) -> bool:
+        """``q`` within the travel (its margin included) and every pair's measured distance
+        agreeing with the model's there."""
+        lo, hi = self._range[joint]
+        margin = self.cfg.range_margin_frac * (hi - lo)
+        floor = self.cfg.max_pair_residual_mm
+        return (lo - margin <= q <= hi + margin) and all(
+            _fits(r, var, floor) for r, (_, var, _) in zip(residuals, used, strict=True)
         )
 
 
@@ -515,19 +549,36 @@ def _beyond_the_edge(q_edge: float, k: int, used: list[tuple[_PairCurve, float, 
     return q_edge + step if outwards else q_edge
 
 
-def _fits_once(cost: NDArray[np.float64]) -> bool:
-    """Whether ``cost`` (chi-square over the table, the travel) has one minimum only that
-    fits: no other local minimum, an end of the table included, within
-    ``AMBIGUOUS_CHI2`` of the best. A folded pair's two fits both lie inside the travel
-    only where the joint is within the fold's mirror of an end."""
-    inner = (cost[1:-1] < cost[:-2]) & (cost[1:-1] <= cost[2:])
-    minima = [cost[1:-1][inner]]
-    if cost[0] <= cost[1]:
-        minima.append(cost[:1])
-    if cost[-1] < cost[-2]:
-        minima.append(cost[-1:])
-    values = np.concatenate(minima)
-    return int(np.count_nonzero(values <= float(cost.min()) + AMBIGUOUS_CHI2)) == 1
+def _refined(
+    grid: NDArray[np.float64],
+    cost: NDArray[np.float64],
+    k: int,
+    used: list[tuple[_PairCurve, float, float]],
+) -> float:
+    """The table's minimum at index ``k`` refined: a parabola through its neighbours, or
+    at an end of the table where the fit lies past it (:func:`_beyond_the_edge`)."""
+    q = float(grid[k])
+    if 0 < k < len(grid) - 1:
+        c0, c1, c2 = cost[k - 1], cost[k], cost[k + 1]
+        den = c0 - 2 * c1 + c2
+        if den > 0:
+            q += 0.5 * (c0 - c2) / den * float(grid[1] - grid[0])
+        return q
+    return _beyond_the_edge(q, k, used)
+
+
+def _good_fits(cost: NDArray[np.float64]) -> list[int]:
+    """The table indices of ``cost``'s (chi-square over the travel) local minima, an end of
+    the table included, within ``AMBIGUOUS_CHI2`` of the best: one where the distances
+    fix the joint, two where a folded pair's both fits lie inside the travel (the joint
+    within the fold's mirror of an end)."""
+    n = len(cost)
+    inner = np.flatnonzero((cost[1:-1] < cost[:-2]) & (cost[1:-1] <= cost[2:])) + 1
+    # An end is a minimum where the cost falls towards it (the first index of a flat
+    # stretch, as argmin picks it).
+    ends = [i for i, down in ((0, cost[0] <= cost[1]), (n - 1, cost[-1] < cost[-2])) if down]
+    best = float(cost.min())
+    return sorted(int(i) for i in [*inner, *ends] if cost[i] <= best + AMBIGUOUS_CHI2)
 
 
 def _fits(residual_mm: float, var_mm2: float, floor_mm: float) -> bool:

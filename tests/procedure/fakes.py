@@ -3,7 +3,7 @@ motors truly are, and a camera that sees them (through an optional distortion)."
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 
 from needled.kinematics.steps import StepModel
 from needled.procedure.observe import Averaged, MeasurementError
@@ -31,6 +31,8 @@ class FakeRobot:
         # took (fewer than asked where a sequential reading was answered early).
         self.frame_sigma_steps = 0.001
         self.taken: list[int] = []
+        # Where each reading was told its joints lie (the observer's ``near``).
+        self.near: list[dict[str, tuple[float, float]]] = []
         # Channels whose motor powered up two phases off its valves: its first step goes
         # the other way (the motor ends 2 steps off its count), later ones follow.
         self.wrong_first_step: set[int] = set()
@@ -73,11 +75,13 @@ class FakeRobot:
         answered: Callable[[dict[str, Averaged]], bool] | None = None,
         min_frames: int | None = None,
         settle_s: float = 0.1,
+        near: Mapping[str, tuple[float, float]] | None = None,
     ) -> dict[str, Averaged]:
         """The camera's mean over ``frames`` frames, or a sequential reading's: from
         ``min_frames`` on, one frame at a time until ``answered`` (the standard error
         falling as ``frame_sigma_steps`` / sqrt(frames); the mean is the truth)."""
         self.log.append(("measure", tuple(joints), frames))
+        self.near.append(dict(near or {}))
         unread = [
             s.joint
             for s in self.steps.channels.values()

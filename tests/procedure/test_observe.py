@@ -135,3 +135,29 @@ async def test_the_model_sigma_is_the_drift_one_on_an_identified_robot() -> None
             await asyncio.sleep(0.005)
             bus.publish(VISION_JOINTS, _frame(k, now + 1.0 + 0.001 * k, 4e-3, drift_m))
         assert (await task)["Joint_3_1"].model_sigma == pytest.approx(expected_m)
+
+
+@pytest.mark.asyncio
+async def test_a_reading_two_values_fit_is_taken_at_the_one_near_where_the_joint_is() -> None:
+    # A folded marker pair alone fits the middle slider at -20 and -26 mm: not a reading on
+    # its own, one where the MCU's count says the joint is near -19.5 mm (within 2.5 mm).
+    def ambiguous(k: int, capture_s: float) -> JointMeasurement:
+        r = JointReading(
+            "Joint_3_1", -0.026, 1e-4, False, None, None, 1, False, branches=(-0.026, -0.020)
+        )
+        return JointMeasurement(k, capture_s, 30.0, 2.0, (r,), ("Joint_3_1",), (), ("Ref_2",))
+
+    for near, expected in (({"Joint_3_1": (-0.0195, 0.0025)}, -0.020), (None, None)):
+        bus = EventBus()
+        now = asyncio.get_running_loop().time()
+        task = asyncio.create_task(
+            JointObserver(bus).measure(["Joint_3_1"], 3, 0.3, settle_s=0.0, near=near)
+        )
+        for k in range(5):
+            await asyncio.sleep(0.005)
+            bus.publish(VISION_JOINTS, ambiguous(k, now + 0.001 * (k + 1)))
+        if expected is None:
+            with pytest.raises(MeasurementError, match="Joint_3_1"):
+                await task
+        else:
+            assert (await task)["Joint_3_1"].value == pytest.approx(expected)

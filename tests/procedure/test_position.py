@@ -8,6 +8,7 @@ import pytest
 
 from needled.kinematics.steps import StepModel
 from needled.motion.controller import MoveStopped
+from needled.procedure import position
 from needled.procedure.position import Positioner, PositioningError
 from needled.procedure.settings import ProcedureConfig
 
@@ -39,6 +40,21 @@ async def test_a_whole_lost_step_is_corrected_on_any_channel(steps: StepModel) -
     assert [set(d) for d in robot.declared] == [{1, 3}]
     assert result.corrections == 2  # type: ignore[attr-defined]
     assert all(abs(d) < 0.1 for d in result.final_deviation_steps.values())  # type: ignore[attr-defined]
+
+
+@pytest.mark.asyncio
+async def test_the_camera_is_told_each_joint_lies_at_its_count(steps: StepModel) -> None:
+    # A reading two values fit (a folded marker pair) is taken at the one near the MCU's
+    # count: each check says where that is, after the move (the plan's counts again after
+    # the correction: the MCU was told the true count and moved back), within a few steps.
+    robot, _ = await _run(steps, {1: -1.02})
+    assert len(robot.near) == 2
+    for near in robot.near:
+        for c, n in {0: 10, 1: -12, 2: 6, 3: 20}.items():
+            spec = steps.channels[c]
+            value, window = near[spec.joint]
+            assert value == pytest.approx(spec.to_joint(n))
+            assert window == pytest.approx(position.NEAR_WINDOW_STEPS * spec.step)
 
 
 @pytest.mark.asyncio

@@ -189,6 +189,30 @@ def test_a_folded_pair_alone_reads_its_joint_where_its_mirror_is_past_the_travel
         assert not solver.solve(pts)["Joint_3_1"].valid, q
 
 
+def test_a_reading_two_values_fit_names_both_and_is_taken_near_a_known_place(
+    markers: MarkerModel,
+) -> None:
+    # Ref_2 hidden, the slider at -20 mm: its pair to the Joint_1_1 marker fits there and at
+    # the fold's mirror, -26 mm. Told the joint lies within 2.5 mm of -18.8 mm (the MCU's
+    # count, two steps off), the reading is the branch there; told the fold itself, neither.
+    solver = JointSolver(markers, VisionConfig().pairs, MeasureConfig())
+    q = -0.020
+    pts = _points(markers, {"Joint_3_1": q}, np.random.default_rng(14), 0.02)
+    del pts["Ref_2"]
+    r = solver.solve(pts)["Joint_3_1"]
+    assert not r.valid and len(r.branches) == 2
+    assert min(abs(b - q) for b in r.branches) < 3.0 * r.q_sigma
+    assert max(abs(b - q) for b in r.branches) > 0.004
+    got = r.near(q + 0.0012, 0.0025)
+    assert got is not None and got.measured and abs(got.q - q) < 3.0 * r.q_sigma
+    assert r.near(-0.023, 0.0025) is None
+    # A reading one value fits has no branches to choose from.
+    pts = _points(markers, {"Joint_3_1": 0.005}, np.random.default_rng(15), 0.02)
+    del pts["Ref_2"]
+    one = solver.solve(pts)["Joint_3_1"]
+    assert one.valid and one.branches == () and one.near(0.005, 0.0025) is None
+
+
 def test_a_reading_on_a_predicted_marker_is_read_again_from_the_seen_ones(
     markers: MarkerModel,
 ) -> None:
