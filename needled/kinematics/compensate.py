@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -40,6 +41,11 @@ MAX_ROUNDS = 6
 NEAR_WINDOW_STEPS = 10
 # Settled by the needle (the needle slides follow from the push).
 FREE = ("Joint_2_1", "Joint_2_2", "Joint_3_2")
+# Settlings kept, by joints: a target-only plan asks for some 7, ~0.4 ms each, and a quarter
+# of them settle joints it settled before (its held line's first round is its first plan;
+# an unsettled iteration comes back to earlier plans).
+SETTLED_KEPT = 64
+_PRISMATIC = {"JointModelPX", "JointModelPY", "JointModelPZ", "JointModelPrismaticUnaligned"}
 
 Vec = NDArray[np.float64]
 
@@ -77,6 +83,26 @@ def free_joints(robot: RobotModel) -> FreeJoints:
     )
 
 
+def unseen_by_settling(robot: RobotModel) -> frozenset[str]:
+    """The needle slides (the joints carrying the tips) where :func:`settle_needle` cannot see
+    them: prismatic (they move the tips along the needle without turning them, and it reads
+    the tips' directions only) and carrying neither guide. Then their values change nothing
+    it computes, to the last bit; otherwise (another tree) none is left out."""
+    pm = robot.model
+    carry_guides: set[int] = set()
+    for f in (TOP_GUIDE, BOTTOM_GUIDE):
+        j = pm.frames[pm.getFrameId(f)].parentJoint
+        while j:
+            carry_guides.add(j)
+            j = pm.parents[j]
+    slides = robot.insertion_joints()
+    for name in slides:
+        j = pm.getJointId(name)
+        if j in carry_guides or pm.joints[j].shortname() not in _PRISMATIC:
+            return frozenset()
+    return frozenset(slides)
+
+
 def settle_needle(
     pm: pin.Model,
     d: pin.Data,
@@ -93,18 +119,32 @@ def settle_needle(
     tips' frames."""
     x0 = np.clip(q0[free_q], lo, hi)
 
-    # Called some 300 times a plan by the numerical derivatives: q is patched in place
-    # and the cross product written out (np.cross and a dict per call were 2/3 of it).
+    # Called some 60 times a plan by the numerical derivatives: q is patched in place and
+    # the cross product and the six residuals written out (np.cross and a dict per call
+    # were 2/3 of it; a copy of q, a generator and np.concatenate a quarter of the rest).
+    q = q0.copy()
+    f_top, f_bottom, f_tip1, f_tip2 = fids
+    placement = pin.updateFramePlacement
+
     def residual(x: Vec) -> Vec:
-        q = q0.copy()
         q[free_q] = x
         pin.forwardKinematics(pm, d, q)
-        top, bottom, tip1, tip2 = (pin.updateFramePlacement(pm, d, f) for f in fids)
-        d1, d2 = tip1.rotation[:, 2], tip2.rotation[:, 2]  # the needle's axis, each chain
-        gap = (bottom.translation - top.translation) * 1e3
-        (a1, a2, a3), (b1, b2, b3) = d1.tolist(), d2.tolist()
-        twist = (a2 * b3 - a3 * b2, a3 * b1 - a1 * b3, a1 * b2 - a2 * b1)
-        return np.concatenate([gap - (gap @ d1) * d1, np.multiply(twist, 10.0)])
+        top, bottom = placement(pm, d, f_top).translation, placement(pm, d, f_bottom).translation
+        # The needle's axis, each chain.
+        d1, d2 = placement(pm, d, f_tip1).rotation[:, 2], placement(pm, d, f_tip2).rotation[:, 2]
+        gap = (bottom - top) * 1e3
+        along = gap @ d1
+        (g1, g2, g3), (a1, a2, a3), (b1, b2, b3) = gap.tolist(), d1.tolist(), d2.tolist()
+        return np.array(
+            (
+                g1 - along * a1,
+                g2 - along * a2,
+                g3 - along * a3,
+                (a2 * b3 - a3 * b2) * 10.0,
+                (a3 * b1 - a1 * b3) * 10.0,
+                (a1 * b2 - a2 * b1) * 10.0,
+            )
+        )
 
     x = gauss_newton(residual, x0, lo, hi)
     if x is None:  # a limit binds, or no convergence: the bounded solver decides
@@ -122,9 +162,9 @@ class CompensatedPlanner:
         pm = actual.model
         self._fids = [pm.getFrameId(f) for f in (TOP_GUIDE, BOTTOM_GUIDE, TIP_1, TIP_2)]
         self._free = free_joints(actual)
-        # The last settling (its joints, its result): each round of a plan settles the same
-        # joints twice (the plan re-evaluated, then the line it holds).
-        self._last_closed: tuple[tuple[tuple[str, float], ...], dict[str, float]] | None = None
+        # Settled free joints by the other joints but the slides (least recently used first).
+        self._unseen = unseen_by_settling(actual)
+        self._settled: OrderedDict[tuple[tuple[str, float], ...], dict[str, float]] = OrderedDict()
 
     # ------------------------------------------------------------------ the identified model
     def _frames_mm(self, joints: dict[str, float]) -> list[Vec]:
@@ -137,12 +177,17 @@ class CompensatedPlanner:
         settles on the identified robot: through both guide holes, each chain's needle slide
         along it as far as the parts' play allows (a turned joint can leave the chains'
         planes apart by a few mrad; 1 mrad weighs as 0.01 mm)."""
-        key = tuple(sorted(joints.items()))
-        if self._last_closed is not None and self._last_closed[0] == key:
-            return dict(self._last_closed[1])
-        closed = self._settle(joints)
-        self._last_closed = (key, closed)
-        return dict(closed)
+        key = tuple(sorted((n, v) for n, v in joints.items() if n not in self._unseen))
+        free = self._settled.get(key)
+        if free is None:
+            closed = self._settle(joints)
+            free = {n: closed[n] for n in self._free.names}
+            self._settled[key] = free
+            if len(self._settled) > SETTLED_KEPT:
+                self._settled.popitem(last=False)
+        else:
+            self._settled.move_to_end(key)
+        return {**joints, **free}
 
     def _settle(self, joints: dict[str, float]) -> dict[str, float]:
         f = self._free
@@ -156,14 +201,17 @@ class CompensatedPlanner:
         top, bottom, _t1, _t2 = self._frames_mm(self._close(joints))
         return top, bottom
 
-    def _correct(self, plan: StepPlan, target: Vec, entry: Vec | None) -> StepPlan:
+    def _correct(
+        self, plan: StepPlan, guides: tuple[Vec, Vec], target: Vec, entry: Vec | None
+    ) -> StepPlan:
         """The whole-step plan re-evaluated on the identified model for the real request:
-        the needle settled through both guides, pushed from the top guide to where it
-        passes the target (the needle slides set for that push)."""
+        the needle settled through both guides (at ``guides``: :meth:`guides_mm` of the
+        plan's joints), pushed from the top guide to where it passes the target (the needle
+        slides set for that push)."""
         if not plan.reachable:
             return plan
         joints = self._close(dict(plan.joints))
-        top, bottom, _t1, _t2 = self._frames_mm(joints)
+        top, bottom = guides
         axis = (bottom - top) / np.linalg.norm(bottom - top)
         push_mm = float((target - top) @ axis)
         g = self.planner.ik.geo
@@ -209,12 +257,12 @@ class CompensatedPlanner:
             got = plan(*[_point(a) for a in asked])
             if not got.reachable:
                 break
-            corrected = self._correct(got, points[0], entry)
+            # The identified robot's line at the plan, its needle settled.
+            ours = self.guides_mm(got.joints)
+            corrected = self._correct(got, ours, points[0], entry)
             if best is None or corrected.tip_error_mm < best.tip_error_mm:
                 best = corrected
-            # The design's line at its own plan (its passive joints are its closed form's),
-            # the identified robot's with its needle settled.
-            ours = self.guides_mm(got.joints)
+            # The design's line at its own plan (its passive joints are its closed form's).
             pts = design.needle_points_m(design.q_from_joints(got.joints))
             theirs = (pts[TOP_GUIDE] * 1e3, pts[BOTTOM_GUIDE] * 1e3)
             shift = [

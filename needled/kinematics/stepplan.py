@@ -11,7 +11,10 @@ the tip can be anywhere along the held line):
   its whole range and the top side motor's two steps nearest the line through the target
   (a top step moves the line at the target least, as it pivots about the nearer bottom
   guide). Tip errors below ``step_tie_tolerance_mm`` count as equal; among those the
-  configured rule (least tilt / least motion) decides;
+  configured rule (least tilt / least motion) decides. Of the grid (~55 000 candidates)
+  only those that can rank among the verified are evaluated in full: a candidate's error
+  is at least each of its two components, across the tilt plane and within it, and those
+  are cheap on the grid's axes;
 - a target-only request a little off an earlier plan's (a compensated planner's later
   rounds, ``plan_target_near``): the same search, Joint_0 and the bottom side motor within
   a window of that plan's counts, least motion from it.
@@ -56,6 +59,9 @@ class StepPlan:
 
 #: Whole-step candidates verified by FK and collision, best first, before a plan gives up.
 VERIFY_CANDIDATES = 20
+# A target-only grid with at most this many line positions (Joint_0 and both side motors'
+# counts) is evaluated whole; a larger one only near the target (:meth:`StepPlanner._search`).
+_EVALUATED_WHOLE = 2000
 
 
 def _first_by(key: Any, count: int) -> Any:
@@ -98,14 +104,14 @@ class StepPlanner:
         s = self._spec[joint]
         return s.lower_steps, s.upper_steps
 
-    def _evaluate(self, n: Any, t: Any) -> Any:
-        """Vectorised: tip error, feasibility and full joints (m, rad). (The entry's
-        deviation is measured by FK, of the candidate kept: _finish.)
-
-        The four step counts ``n`` need only broadcast together: each quantity is computed
-        at the shape of the counts it depends on (the platform's angle on Joint_0's alone),
-        so a grid costs its size only in the few terms that need every count."""
-        g, lo, hi = self.ik.geo, self.ik.geo.lower, self.ik.geo.upper
+    def _miss(self, n: Any, t: Any) -> Any:
+        """How far the needle line at the step counts ``n`` passes the target ``t`` (m):
+        across the tilt plane (set by Joint_0's and the top middle motor's counts alone)
+        and within it. The tip error is their hypot, so neither exceeds it: the grid search
+        finds its nearest candidates from these two alone (:meth:`_search`). Each quantity at
+        the shape of the counts it depends on; returned with the line's other quantities
+        (:meth:`_evaluate`)."""
+        g = self.ik.geo
         n0, n1, n2, n3 = n
         phi, x1 = self._val("Joint_0", n0), self._val("Joint_1_1", n1)
         x2, y3 = self._val("Joint_1_2", n2), self._val("Joint_3_1", n3)
@@ -117,28 +123,37 @@ class StepPlanner:
         hgt = g.top_height_m - g.bot_height_m
         du = ub - ut
         ln = np.hypot(du, hgt)
+        rx, ry = t[0] - g.centre_xy_m[0], t[1] - g.centre_xy_m[1]
+        pu, pv = rx * c + ry * s, ry * c - rx * s
+        cross = ((pu - ut) * -hgt - (t[2] - g.top_height_m) * du) / ln
+        line = {"phi": phi, "x1": x1, "x2": x2, "y3": y3, "v": v, "ut": ut, "pu": pu, "du": du}
+        return pv - v, cross, {**line, "ln": ln, "hgt": hgt}
 
-        def dist(p: Any) -> Any:
-            rx, ry = p[0] - g.centre_xy_m[0], p[1] - g.centre_xy_m[1]
-            pu, pv = rx * c + ry * s, ry * c - rx * s
-            cross = ((pu - ut) * -hgt - (p[2] - g.top_height_m) * du) / ln
-            along = ((pu - ut) * du + (p[2] - g.top_height_m) * -hgt) / ln
-            return np.hypot(pv - v, cross), along
+    def _evaluate(self, n: Any, t: Any) -> Any:
+        """Vectorised: tip error, feasibility and full joints (m, rad). (The entry's
+        deviation is measured by FK, of the candidate kept: _finish.)
 
-        err, along = dist(t)
+        The four step counts ``n`` need only broadcast together: each quantity is computed
+        at the shape of the counts it depends on (the platform's angle on Joint_0's alone),
+        so a grid costs its size only in the few terms that need every count."""
+        g, lo, hi = self.ik.geo, self.ik.geo.lower, self.ik.geo.upper
+        across, cross, line = self._miss(n, t)
+        ut, du, ln, hgt = line["ut"], line["du"], line["ln"], line["hgt"]
+        err = np.hypot(across, cross)
+        along = ((line["pu"] - ut) * du + (t[2] - g.top_height_m) * -hgt) / ln
         alpha = np.arctan2(-du, hgt)
         depth = along - g.top_height_m * ln / hgt
         # Each joint at the shape of the counts it depends on (equal-length counts: all
         # one length); ``ok`` broadcasts them together.
         q = {
-            "Joint_0": phi,
-            "Joint_1_1": x1,
+            "Joint_0": line["phi"],
+            "Joint_1_1": line["x1"],
             "Joint_2_1": g.s_tilt_top * alpha,
-            "Joint_3_1": y3,
+            "Joint_3_1": line["y3"],
             "Joint_4_1": g.s_ins_top * (along - g.tip_dist_top_m),
-            "Joint_1_2": x2,
+            "Joint_1_2": line["x2"],
             "Joint_2_2": g.s_tilt_bot * alpha,
-            "Joint_3_2": g.s_y_bot * (v - g.bot_v0_m),
+            "Joint_3_2": g.s_y_bot * (line["v"] - g.bot_v0_m),
             "Joint_4_2": g.s_ins_bot * (along - ln - g.tip_dist_bot_m),
         }
         masks = [(depth <= self.ik.max_depth_m + 1e-12) & (along <= g.needle_length_m)]
@@ -206,7 +221,8 @@ class StepPlanner:
 
     def _naive(self, cont: IkResult, t: Any) -> float:
         n = [np.array([float(round(self._frac(j, cont.joints[j])))]) for j in _ACT]
-        return float(self._evaluate(n, t)[0][0]) * 1e3
+        across, cross, _ = self._miss(n, t)  # the tip error only (_evaluate's, less the rest)
+        return float(np.hypot(across, cross)[0]) * 1e3
 
     # ------------------------------------------------------------------ requests
     def plan_line(
@@ -251,7 +267,6 @@ class StepPlanner:
             current,
             rule,
             cont,
-            self._naive(cont, t),
         )
 
     def plan_target_near(self, target_mm: PointMm, near: StepPlan, window_steps: int) -> StepPlan:
@@ -273,7 +288,6 @@ class StepPlanner:
             near.joints,
             "least_motion",
             near.continuous,
-            near.naive_tip_error_mm,
         )
         return got if got.reachable else self.plan_target(target_mm, near.joints, "least_motion")
 
@@ -298,11 +312,11 @@ class StepPlanner:
         current: dict[str, float] | None,
         rule: str,
         cont: IkResult,
-        naive: float,
     ) -> StepPlan:
         """The target-only grid: Joint_0's counts ``n0`` and the bottom side motor's ``k2``,
         each with the two middle and the two top side counts nearest the line through the
-        target; ranked by tip error and the rule, best verified (see the module's note)."""
+        target; ranked by tip error and the rule, best verified (see the module's note). The
+        naive error reported is ``cont``'s rounding's at ``t``."""
         g = self.ik.geo
         psi = g.s_rot * self._val("Joint_0", n0)
         gam = g.u_angle0_rad + psi
@@ -324,42 +338,67 @@ class StepPlanner:
             [0.0, 1.0]
         )
         shape = np.broadcast_shapes(N0.shape, N3.shape, N1.shape, N2.shape)
-        # Evaluated on the grid's axes, not on the grid spelled out (~25 000 candidates:
-        # the spelled-out grid and the per-candidate trigonometry were most of a plan).
         grid = (N0, N1, N2, N3)
-        err, ok, q, depth, alpha = self._evaluate(grid, t)
-        for j, nj in zip(_ACT, grid, strict=True):
-            lo, hi = self._lim(j)
-            ok = ok & (nj >= lo) & (nj <= hi)
-        cand = np.flatnonzero(np.broadcast_to(ok, shape))  # in the grid's order
-        if not cand.size:
+        # A candidate misses the target by at least its miss across the tilt plane and its
+        # miss within it; both are computed on the grid's axes. Only the candidates within
+        # ``radius`` of the target by both are evaluated, and ``radius`` grows until those
+        # hold every candidate the ranking below can pick.
+        across, cross, _ = self._miss(grid, t)
+        lb_across, lb_in = np.abs(across), np.abs(cross)
+        everything = max(float(lb_across.max()), float(lb_in.max()))
+        # A small grid (a later round's, near an earlier plan) is evaluated whole at once:
+        # each evaluation costs ~0.1 ms however few its candidates.
+        radius = self.tie_m + 1e-12 if cross.size > _EVALUATED_WHOLE else everything
+        while True:
+            # The margin: hypot(a, b) >= max(|a|, |b|) holds exactly under faithful rounding.
+            r = radius * (1.0 + 1e-9)
+            cand = np.flatnonzero((lb_across <= r) & (lb_in <= r))  # in the grid's order
+            at = np.unravel_index(cand, shape)
+            n = [np.broadcast_to(x, shape)[at] for x in grid]
+            err, ok, q, depth, alpha = self._evaluate(n, t)
+            for j, nj in zip(_ACT, n, strict=True):
+                lo, hi = self._lim(j)
+                ok = ok & (nj >= lo) & (nj <= hi)
+            err_ok = err[ok]
+            fits = int(np.count_nonzero(err_ok <= radius))
+            if fits or radius >= everything:
+                best = float(err_ok.min()) if err_ok.size else np.inf
+                tie = max(best, self.tie_m) + 1e-12
+                # Every candidate tied with the best is here, and enough of the rest to rank
+                # (each within ``radius``: every candidate not here misses by more).
+                if radius >= everything or (tie <= radius and fits >= VERIFY_CANDIDATES):
+                    break
+            radius *= 4.0
+        if not err_ok.size:
             return StepPlan(False, "no whole-step combination within limits", continuous=cont)
-        at = np.unravel_index(cand, shape)
-
-        def flat(a: Any, at: tuple[Any, ...]) -> Any:
-            """``a``'s values at the grid's multi-indices ``at`` (no grid-sized copy)."""
-            return np.broadcast_to(a, shape)[at]
-
-        err_ok = flat(err, at)
-        if rule == "least_tilt":
-            pref = np.abs(flat(alpha, at))
-        else:
-            cur = current or {}
-            pref = sum(abs(flat(q[j], at) - cur.get(j, 0.0)) / self.ik.joint_range[j] for j in _ACT)
-        best = float(err_ok.min())
-        tied = err_ok <= max(best, self.tie_m) + 1e-12
+        keep = np.flatnonzero(ok)
+        tied = err_ok <= tie
         # Tied candidates by rule preference first, then the rest by tip error. Only the
         # first VERIFY_CANDIDATES are ever verified: only those are ranked (walking every
         # candidate in Python took 33 of a target-only plan's 52 ms; sorting them all, 3 of
         # the 11 left).
         k_tied = np.flatnonzero(tied)
-        first = k_tied[_first_by(pref[k_tied], VERIFY_CANDIDATES)]
+        at_tied = keep[k_tied]
+        if rule == "least_tilt":
+            pref = np.abs(alpha[at_tied])
+        else:
+            cur = current or {}
+            pref = sum(abs(q[j][at_tied] - cur.get(j, 0.0)) / self.ik.joint_range[j] for j in _ACT)
+        first = k_tied[_first_by(pref, VERIFY_CANDIDATES)]
         k_rest = np.flatnonzero(~tied)
         rest = k_rest[_first_by(err_ok[k_rest], VERIFY_CANDIDATES - len(first))]
-        # The candidates to verify, best first, as short arrays of their own.
-        at = np.unravel_index(cand[np.concatenate([first, rest])], shape)
-        picked = {name: flat(v, at) for name, v in q.items()}
-        n = [flat(x, at) for x in grid]
-        err, depth = flat(err, at), flat(depth, at)
-        order = list(range(len(err)))
-        return self._finish(order, err, picked, depth, n, t, e, cont, self._naive(cont, t))
+        # The candidates to verify, best first.
+        pick = keep[np.concatenate([first, rest])]
+        picked = {name: v[pick] for name, v in q.items()}
+        order = list(range(len(pick)))
+        return self._finish(
+            order,
+            err[pick],
+            picked,
+            depth[pick],
+            [x[pick] for x in n],
+            t,
+            e,
+            cont,
+            self._naive(cont, t),
+        )
