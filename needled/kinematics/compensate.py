@@ -297,6 +297,10 @@ class CompensatedPlanner:
             if not first:
                 first.append(self.planner.plan_target(a, current, rule))
                 return first[0]
+            if not first[0].reachable:
+                # Asked again for the reason (_iterate, its first round unreachable): the
+                # design planner's own. There is no plan to search near.
+                return first[0]
             # The rule chose where along the robot's redundancy to stand; later rounds
             # prefer staying there (least motion from that choice), and a request moved by
             # the model's error (a millimetre or two) is searched near it only.

@@ -147,6 +147,18 @@ def test_a_line_plan_keeps_both_points_on_the_identified_line(identified: Kinema
     assert not far.reachable and far.reason
 
 
+@pytest.mark.parametrize("target", [(400.0, 0.0, -80.0), (0.0, 0.0, -300.0)])
+def test_an_unreachable_target_only_request_is_answered_with_the_reason(
+    identified: Kinematics, target: tuple[float, float, float]
+) -> None:
+    # It raised (no plan to search near), and the REST request that asked answered 500.
+    planner = identified.planner
+    assert isinstance(planner, CompensatedPlanner)
+    plan = planner.plan_target(target)
+    design = planner.planner.plan_target(target)
+    assert not plan.reachable and plan.reason == design.reason != ""
+
+
 def test_an_implausible_origin_rotation_is_refused(tmp_path: Path) -> None:
     path = tmp_path / "identification.json"
     bad = _ident()
