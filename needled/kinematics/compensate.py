@@ -39,6 +39,13 @@ MAX_ROUNDS = 6
 # tip error mean 0.078 mm at 4 (the window too tight for the shifted line), 0.042 at 10,
 # 0.051 at 20 (and slower); searching the whole family, 0.096.
 NEAR_WINDOW_STEPS = 10
+# A target-only plan whose searched rounds miss by more than this (mm) is also planned
+# holding the rule's line (:meth:`CompensatedPlanner.plan_target`). Below it the held line
+# does not pay for its ~3.5 ms: on a learned robot (seed 4300, 149 target-only requests)
+# the searched plans missed by 0.020 mm at p50, 0.068 at p95, the held line was better in
+# 3 by at most 0.020 mm, and skipping it where the search reached 0.05 skipped 133 and lost
+# at most 0.007 mm (diag).
+HOLD_LINE_ABOVE_MM = 0.05
 # Settled by the needle (the needle slides follow from the push).
 FREE = ("Joint_2_1", "Joint_2_2", "Joint_3_2")
 # Settlings kept, by joints: a target-only plan asks for some 7, ~0.4 ms each, and a quarter
@@ -309,6 +316,8 @@ class CompensatedPlanner:
         searched = self._iterate(design, [t], None, level=True, rounds=3)
         if not first or not first[0].reachable:
             return searched
+        if searched.reachable and searched.tip_error_mm <= HOLD_LINE_ABOVE_MM:
+            return searched  # what the held line could still gain costs more than it buys
         # Each choice along the redundancy has its own model error, and the search can hop
         # between near-ties without settling (within the window; searching the whole family,
         # Joint_0 over 50 steps was seen). So also hold the line the rule chose and correct

@@ -131,6 +131,37 @@ def test_later_rounds_stay_where_the_rule_chose(identified: Kinematics) -> None:
     assert max(errors) < 0.3
 
 
+def test_the_rules_line_is_held_only_where_the_search_fell_short(
+    identified: Kinematics, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # The held line (line requests of the design planner) is planned only where the
+    # searched rounds missed by more than HOLD_LINE_ABOVE_MM; below, it costs ~3.5 ms for
+    # hundredths of a millimetre at best.
+    planner = identified.planner
+    assert isinstance(planner, CompensatedPlanner)
+    lines: list[object] = []
+    plan_line = planner.planner.plan_line
+
+    def counted(*args: object, **kw: object) -> object:
+        lines.append(args)
+        return plan_line(*args, **kw)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(planner.planner, "plan_line", counted)
+    rng = np.random.default_rng(4301)
+    held = skipped = 0
+    for _ in range(20):
+        target = (rng.uniform(-25, 25), rng.uniform(-25, 25), rng.uniform(-70, -20))
+        lines.clear()
+        plan = planner.plan_target(target)
+        assert plan.reachable
+        if lines:
+            held += 1
+        else:
+            skipped += 1
+            assert plan.tip_error_mm <= compensate.HOLD_LINE_ABOVE_MM
+    assert held and skipped
+
+
 def test_a_line_plan_keeps_both_points_on_the_identified_line(identified: Kinematics) -> None:
     model, planner = identified.model, identified.planner
     assert model is not None and isinstance(planner, CompensatedPlanner)
