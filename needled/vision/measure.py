@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from needled.vision.crosspairs import CrossPairs
 from needled.vision.frame import Frame, Intrinsics
 from needled.vision.markers import MarkerModel
 from needled.vision.settings import MeasureConfig
@@ -226,8 +227,9 @@ class JointReading:
     residual_mm: float = math.nan
     # Where more than one value fits (a folded pair alone, the joint inside the fold's
     # mirror of its travel) and the reading is valid in every other respect: each of them.
-    # Such a reading is not valid; a caller that knows roughly where the joint is (the
-    # MCU's counts) may take the one near that (:meth:`near`).
+    # Such a reading is not valid; the solver takes the one the other joints' markers
+    # single out where they do (:mod:`needled.vision.crosspairs`), and a caller that knows
+    # roughly where the joint is (the MCU's counts) may take the one near that (:meth:`near`).
     branches: tuple[float, ...] = ()
 
     def near(self, expected: float, window: float) -> JointReading | None:
@@ -278,10 +280,12 @@ class JointSolver:
         self._range: dict[str, tuple[float, float]] = {}
         self._revolute: dict[str, bool] = {}
         dep = _pair_dependence(markers)
+        assumed: dict[str, set[str]] = {}
         for joint, ref in self.pairs.items():
             lo, hi = markers.joint_range(joint)
             grid = np.linspace(lo, hi, TABLE_SAMPLES)
             chosen = [(joint, ref)]
+            assumed[joint] = dep.get((joint, ref), dep.get((ref, joint), set())) - {joint}
             if cfg.use_all_pairs:
                 # The pairs that move with this joint and with nothing the configured pair
                 # does not move with: no assumption beyond that pair's own. (Identified, a
@@ -306,6 +310,9 @@ class JointSolver:
             self._grid[joint], self._curves[joint] = grid, curves
             self._range[joint] = (lo, hi)
             self._revolute[joint] = markers.is_revolute(joint)
+        self._cross = CrossPairs(
+            markers, dep, {j: self.pairs_for(j) for j in self._curves}, assumed
+        )
         # Marker pairs on one rigid body (their distance depends on no joint) measure the
         # camera's scale: a depth scale error or a focal-length error scales every distance.
         c0 = markers.centres_m({})
@@ -344,6 +351,11 @@ class JointSolver:
 
     def pairs_for(self, joint: str) -> list[tuple[str, str]]:
         return [(c.a, c.b) for c in self._curves[joint]]
+
+    @property
+    def cross_pairs(self) -> CrossPairs:
+        """What tells a folded reading's branches apart (:mod:`needled.vision.crosspairs`)."""
+        return self._cross
 
     @property
     def rigid_pairs(self) -> list[tuple[str, str]]:
@@ -389,7 +401,41 @@ class JointSolver:
                 if seen.measured:
                     reading = seen
             out[joint] = reading
+        self._resolve_branches(out, points, geometry, k_scale, coasting)
         return out
+
+    def _resolve_branches(
+        self,
+        out: dict[str, JointReading],
+        points: Mapping[str, MarkerPoint],
+        geometry: _Geometry,
+        k_scale: float,
+        coasting: frozenset[str],
+    ) -> None:
+        """Each folded reading (two branches) as the branch the other joints' markers
+        single out, where they do (:mod:`needled.vision.crosspairs`)."""
+        folded = [j for j, r in out.items() if r.branches]
+        if not folded:
+            return
+        measured = {j: (r.q, r.q_sigma) for j, r in out.items() if r.measured}
+        seen = frozenset(points) - coasting
+
+        def scaled(a: str, b: str) -> tuple[float, float]:
+            d, var = geometry(a, b)
+            d /= k_scale
+            var = var / k_scale**2 + 1e-12
+            if self.cfg.scale_from_rigid_pairs and math.isfinite(self.scale_sigma):
+                var += (d * self.scale_sigma) ** 2
+            return d, var
+
+        def fits(residual_mm: float, var_mm2: float) -> bool:
+            return _fits(residual_mm, var_mm2, self.cfg.max_pair_residual_mm)
+
+        for j in folded:
+            others = {k: v for k, v in measured.items() if k != j}
+            resolved = self._cross.resolve(out[j], others, seen, scaled, self._pair_model_var, fits)
+            if resolved is not None:
+                out[j] = resolved
 
     def _solve_joint(
         self,

@@ -4,15 +4,21 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import pinocchio as pin
 import pytest
 
+from needled.kinematics.model import DEFAULT_URDF
+from needled.sim.asbuilt import SKEW_SUFFIX, ChannelLayout, draw_as_built
+from needled.sim.settings import SimBuildConfig, SimCameraConfig
 from needled.vision.depthbias import DepthBias
 from needled.vision.frame import Frame, Intrinsics
 from needled.vision.markers import MarkerModel
 from needled.vision.measure import (
+    JointReading,
     JointSolver,
     MarkerPoint,
     _plane,
@@ -168,6 +174,15 @@ def test_missing_reference_marker_makes_the_joint_invalid(markers: MarkerModel) 
     assert not r.valid and r.pairs_used == 0
 
 
+NOMINAL = DEFAULT_URDF.read_text()
+
+
+def _pair_alone(pts: dict[str, MarkerPoint]) -> dict[str, MarkerPoint]:
+    """Only the middle slider's marker and the Joint_1_1 marker seen: its folded pair, and
+    no other joint measured to tell its branches apart by."""
+    return {n: p for n, p in pts.items() if n in ("Joint_3_1", "Joint_1_1")}
+
+
 def test_a_folded_pair_alone_reads_its_joint_where_its_mirror_is_past_the_travel(
     markers: MarkerModel,
 ) -> None:
@@ -185,8 +200,7 @@ def test_a_folded_pair_alone_reads_its_joint_where_its_mirror_is_past_the_travel
         assert abs(r.q - q) < 4.0 * r.q_sigma, q
     for q in (-0.027, -0.019):
         pts = _points(markers, {"Joint_3_1": q}, rng, 0.02)
-        del pts["Ref_2"]
-        assert not solver.solve(pts)["Joint_3_1"].valid, q
+        assert not solver.solve(_pair_alone(pts))["Joint_3_1"].valid, q
 
 
 def test_a_reading_two_values_fit_names_both_and_is_taken_near_a_known_place(
@@ -198,8 +212,7 @@ def test_a_reading_two_values_fit_names_both_and_is_taken_near_a_known_place(
     solver = JointSolver(markers, VisionConfig().pairs, MeasureConfig())
     q = -0.020
     pts = _points(markers, {"Joint_3_1": q}, np.random.default_rng(14), 0.02)
-    del pts["Ref_2"]
-    r = solver.solve(pts)["Joint_3_1"]
+    r = solver.solve(_pair_alone(pts))["Joint_3_1"]
     assert not r.valid and len(r.branches) == 2
     assert min(abs(b - q) for b in r.branches) < 3.0 * r.q_sigma
     assert max(abs(b - q) for b in r.branches) > 0.004
@@ -211,6 +224,109 @@ def test_a_reading_two_values_fit_names_both_and_is_taken_near_a_known_place(
     del pts["Ref_2"]
     one = solver.solve(pts)["Joint_3_1"]
     assert one.valid and one.branches == () and one.near(0.005, 0.0025) is None
+
+
+def test_a_folded_reading_is_told_apart_by_the_other_joints_markers(
+    markers: MarkerModel,
+) -> None:
+    # Ref_2 hidden, the slider inside the fold's mirror of its travel, the other joints
+    # anywhere: the Joint_3_1 marker's distances to the markers of the measured joints fit
+    # one branch only. Closer to the fold than the pairs can tell, it stays unread.
+    solver = JointSolver(markers, VisionConfig().pairs, MeasureConfig())
+    rng = np.random.default_rng(16)
+    read = 0
+    for q in (-0.0295, -0.027, -0.025, -0.021, -0.019, -0.016, -0.023):
+        others = {j: float(rng.uniform(*markers.joint_range(j))) for j in solver.pairs}
+        del others["Joint_3_1"]
+        pts = _points(markers, {**others, "Joint_3_1": q}, rng, 0.02)
+        del pts["Ref_2"]
+        folded = solver.solve(_pair_alone(pts))["Joint_3_1"]
+        r = solver.solve(pts)["Joint_3_1"]
+        if r.valid:
+            read += 1
+            assert folded.branches and r.branches == () and r.measured, q
+            assert abs(r.q - q) < 3.0 * r.q_sigma and abs(r.q - q) < 0.001, q
+        else:
+            assert abs(q + 0.023) < 0.0015, q
+    assert read >= 6
+
+
+def test_on_as_built_robots_a_told_apart_reading_is_on_its_true_branch(
+    markers: MarkerModel,
+) -> None:
+    # Robots as built (markers, origins, axes off; each coupled carriage skewed up to
+    # 8 mrad), read with the URDF's markers, Ref_2 hidden, the slider inside the mirror
+    # band: a reading the cross pairs resolve is as near as a reading with Ref_2 seen (diag
+    # over 20 robots: max 1.86 mm, against 2.52 seen), never the mirror's.
+    layout = [ChannelLayout("Joint_0", 1), ChannelLayout("Joint_1_1", 2)]
+    layout += [ChannelLayout("Joint_1_2", 2), ChannelLayout("Joint_3_1", 1)]
+    solver = JointSolver(markers, VisionConfig().pairs, MeasureConfig())
+    rng = np.random.default_rng(18)
+    errors = []
+    for seed in range(4):
+        built = draw_as_built(
+            SimBuildConfig(), SimCameraConfig(), NOMINAL, layout, np.random.default_rng(seed)
+        )
+        truth = MarkerModel(pin.buildModelFromXML(built.urdf_text), built.urdf_text)
+        for _ in range(20):
+            q = {
+                "Joint_0": rng.uniform(-0.5, 0.5),
+                "Joint_1_1": rng.uniform(-0.025, 0.025),
+                "Joint_1_2": rng.uniform(-0.025, 0.025),
+                "Joint_3_1": rng.uniform(-0.031, -0.015),
+            }
+            for j in ("Joint_1_1", "Joint_1_2"):
+                q[j + SKEW_SUFFIX] = rng.uniform(-0.008, 0.008)
+            pts = {
+                n: MarkerPoint(n, c * 1000.0 + rng.normal(0, 0.1, 3), np.eye(3) * 0.01)
+                for n, c in truth.centres_m(q).items()
+                if n not in ("Ref_2", "Joint_4_1")
+            }
+            solver.reset()
+            r = solver.solve(pts)["Joint_3_1"]
+            folded = solver.solve(_pair_alone(pts))["Joint_3_1"]
+            if not (r.valid and folded.branches):
+                continue
+            error = abs(r.q - q["Joint_3_1"])
+            # Near the truth, not at the mirror, and within a few of its own sigmas.
+            assert error < 0.0025 and error < 4.0 * r.q_sigma, (seed, q)
+            errors.append(error)
+    assert len(errors) >= 30 and float(np.median(errors)) < 0.001
+
+
+def test_cross_pairs_take_a_branch_only_where_it_alone_fits(markers: MarkerModel) -> None:
+    # The rule itself, on distances made to order: the true ones single out the true
+    # branch; 6 mm off on every cross pair (a disc taken for another) fit neither branch;
+    # distances half way between the branches' own, which fit both about equally, leave
+    # neither taken even where every distance would be allowed to fit.
+    solver = JointSolver(markers, VisionConfig().pairs, MeasureConfig())
+    q, others = -0.026, {"Joint_0": 0.1, "Joint_1_1": 0.01, "Joint_1_2": -0.012}
+    pts = _points(markers, {**others, "Joint_3_1": q}, np.random.default_rng(17), 0.0)
+    folded = solver.solve(_pair_alone(pts))["Joint_3_1"]
+    assert len(folded.branches) == 2
+    seen = frozenset(pts) - {"Ref_2"}
+
+    def at(config: dict[str, float], off_mm: float = 0.0) -> Callable[[str, str], Any]:
+        c = markers.centres_m(config)
+        return lambda a, b: (float(np.linalg.norm(c[a] - c[b])) * 1e3 + off_mm, 0.02**2)
+
+    def resolve(geometry: Callable[[str, str], Any], lenient: bool = False) -> JointReading | None:
+        return solver.cross_pairs.resolve(
+            folded,
+            {j: (v, 1e-5) for j, v in others.items()},
+            seen,
+            geometry,
+            lambda a, b: 2 * 0.4**2,
+            lambda r, v: lenient or abs(r) <= max(1.0, 5.0 * math.sqrt(v)),
+        )
+
+    got = resolve(at({**others, "Joint_3_1": q}))
+    assert got is not None and got.measured and abs(got.q - q) < 1e-4
+    assert resolve(at({**others, "Joint_3_1": q}, 6.0)) is None
+    mirror = max(folded.branches, key=lambda b: abs(b - q))
+    halfway = {**others, "Joint_3_1": 0.5 * (q + mirror)}
+    assert resolve(at(halfway), lenient=True) is None
+    assert resolve(at({**others, "Joint_3_1": q}), lenient=True) is not None
 
 
 def test_a_reading_on_a_predicted_marker_is_read_again_from_the_seen_ones(
