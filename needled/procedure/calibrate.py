@@ -165,6 +165,10 @@ class Calibrator:
             cfg.measurement_timeout_s,
             answered=precise if frames == cfg.fine_frames else None,
             min_frames=cfg.fine_min_frames,
+            max_sigma={
+                j: cfg.zero_reading_max_sigma_steps * self._steps.channels[self._channel[j]].step
+                for j in joints
+            },
         )
         counts = self._counts()
         out = {}

@@ -55,6 +55,7 @@ class JointObserver:
         answered: Callable[[dict[str, Averaged]], bool] | None = None,
         min_frames: int | None = None,
         near: Mapping[str, tuple[float, float]] | None = None,
+        max_sigma: Mapping[str, float] | None = None,
     ) -> dict[str, Averaged]:
         """Mean of each joint over ``frames`` valid frames captured ``settle_s`` from now.
 
@@ -66,7 +67,11 @@ class JointObserver:
 
         ``near``: per joint, where it is known to lie (value, window: the MCU's counts and
         the steps a move could have lost); a reading that two values fit is taken at the
-        one of them there (``JointReading.near``)."""
+        one of them there (``JointReading.near``).
+
+        ``max_sigma``: per joint, the most model sigma (``JointReading.check_sigma``) a frame
+        may carry and count: a joint left a lone oblique pair while a marker hides reads a
+        few mm off its usual pairs, and a mean over both kinds is neither."""
         loop = asyncio.get_running_loop()
         first_look = frames if answered is None else max(1, min(min_frames or frames, frames))
         start_s = loop.time() + settle_s
@@ -74,6 +79,7 @@ class JointObserver:
         samples: dict[str, list[float]] = {j: [] for j in joints}
         sigmas: dict[str, list[float]] = {j: [] for j in joints}
         missing: dict[str, int] = dict.fromkeys(joints, 0)
+        uncertain: dict[str, int] = dict.fromkeys(joints, 0)
         hidden: tuple[str, ...] = ()
         self.measuring += 1
         try:
@@ -90,7 +96,16 @@ class JointObserver:
                             r = r.near(*near[j])
                         # Only frames that saw the markers: a coasting track repeats
                         # its prediction, which cannot show a step lost meanwhile.
-                        if r is not None and r.measured:
+                        if (
+                            r is not None
+                            and r.measured
+                            and max_sigma
+                            and j in max_sigma
+                            and r.check_sigma > max_sigma[j]
+                        ):
+                            uncertain[j] += 1
+                            missing[j] += 1
+                        elif r is not None and r.measured:
                             if len(samples[j]) < frames:
                                 samples[j].append(r.q)
                                 sigmas[j].append(r.check_sigma)
@@ -107,9 +122,12 @@ class JointObserver:
         except TimeoutError:
             short = sorted(j for j, v in samples.items() if len(v) < frames)
             seen_none = f"; markers not seen: {', '.join(hidden)}" if hidden else ""
+            vague = max(uncertain[j] for j in short)
+            too_uncertain = f", {vague} of them too uncertain" if vague else ""
             raise MeasurementError(
                 f"camera did not measure {', '.join(short)} in {timeout_s:.1f} s "
-                f"(missing in {max(missing[j] for j in short)} frames{seen_none})"
+                f"(missing in {max(missing[j] for j in short)} frames{too_uncertain}"
+                f"{seen_none})"
             ) from None
         finally:
             self.measuring -= 1

@@ -94,6 +94,14 @@ class ProcedureConfig(Section):
     # tolerance; a zero estimate whose standard error is below zero_precision_steps.
     clear_margin_sigmas: float = Field(default=4.0, ge=1.0, le=20.0)
     zero_precision_steps: float = Field(default=0.05, gt=0.0, le=1.0)
+    # Calibration reads a joint only from frames whose model sigma (the reading's
+    # check_sigma) is at most this many steps. A joint left one oblique pair while a marker
+    # hides reads millimetres off its usual pairs: seen, Joint_1_2 from its pair to the
+    # Joint_0 marker alone (Ref_1 hidden), 3.2 steps sigma and 4.7 mm off, which failed the
+    # camera's step check (bench calibration, seed 1000, nominal row, 1 run in 3-5) and
+    # would have set a zero that far off. At calibration's poses its usual readings carry
+    # 0.3-1.6 steps on this robot (diag traces, nominal and identified).
+    zero_reading_max_sigma_steps: float = Field(default=2.0, gt=0.0, le=50.0)
     max_coarse_iterations: int = Field(default=4, ge=1, le=20)
     # Verification: move this many steps away and back; the camera must see the same zero
     # within this many steps each time, or calibration fails.

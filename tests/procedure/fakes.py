@@ -33,6 +33,7 @@ class FakeRobot:
         self.taken: list[int] = []
         # Where each reading was told its joints lie (the observer's ``near``).
         self.near: list[dict[str, tuple[float, float]]] = []
+        self.max_sigma: list[dict[str, float]] = []
         # Channels whose motor powered up two phases off its valves: its first step goes
         # the other way (the motor ends 2 steps off its count), later ones follow.
         self.wrong_first_step: set[int] = set()
@@ -76,12 +77,14 @@ class FakeRobot:
         min_frames: int | None = None,
         settle_s: float = 0.1,
         near: Mapping[str, tuple[float, float]] | None = None,
+        max_sigma: Mapping[str, float] | None = None,
     ) -> dict[str, Averaged]:
         """The camera's mean over ``frames`` frames, or a sequential reading's: from
         ``min_frames`` on, one frame at a time until ``answered`` (the standard error
         falling as ``frame_sigma_steps`` / sqrt(frames); the mean is the truth)."""
         self.log.append(("measure", tuple(joints), frames))
         self.near.append(dict(near or {}))
+        self.max_sigma.append(dict(max_sigma or {}))
         unread = [
             s.joint
             for s in self.steps.channels.values()

@@ -27,6 +27,11 @@ async def test_zeros_are_found_to_a_fraction_of_a_step(steps: StepModel) -> None
         joint = steps.channels[c].joint
         assert math.isclose(result.zeros[joint].zero_steps, z, abs_tol=1e-6)
     assert len(robot.declared) == 1
+    # Every zero is read only from frames the model knows to 2 steps (the one-frame looks
+    # for a marker in view are not readings).
+    measures = [e for e in robot.log if e[0] == "measure"]
+    bounds = [(e[1], b) for e, b in zip(measures, robot.max_sigma, strict=True) if e[2] > 1]
+    assert bounds and all(b == {j: 2.0 * steps.step_size(j) for j in js} for js, b in bounds)
     # The declared count less the kept fraction is where the motor truly is.
     for c in zero_counts:
         assert math.isclose(

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import math
+from typing import Any
 
 import pytest
 
@@ -161,3 +163,35 @@ async def test_a_reading_two_values_fit_is_taken_at_the_one_near_where_the_joint
                 await task
         else:
             assert (await task)["Joint_3_1"].value == pytest.approx(expected)
+
+
+async def _measured_over(
+    frames: list[JointMeasurement], timeout_s: float, **kw: Any
+) -> dict[str, Averaged]:
+    """Joint_1_2 measured over 3 of ``frames``, published one at a time from now."""
+    bus = EventBus()
+    now = asyncio.get_running_loop().time()
+    task = asyncio.create_task(
+        JointObserver(bus).measure(["Joint_1_2"], 3, timeout_s, settle_s=0.0, **kw)
+    )
+    for k, m in enumerate(frames):
+        await asyncio.sleep(0.005)
+        bus.publish(VISION_JOINTS, dataclasses.replace(m, seq=k, capture_s=now + 0.001 * (k + 1)))
+    return await task
+
+
+@pytest.mark.asyncio
+async def test_frames_less_sure_than_the_callers_bound_do_not_count() -> None:
+    # Two-pair readings of 0.6 mm sigma at 2.0 mm, lone-pair ones of 2 mm sigma at 6.7 mm
+    # in between (a marker hidden): bounded at 1.25 mm, the mean is the two-pair one; with
+    # only the lone-pair frames, a clear failure that says why.
+    def frame(q: float, sigma: float) -> JointMeasurement:
+        r = JointReading("Joint_1_2", q, sigma, False, None, None, 1, True)
+        return JointMeasurement(0, 0.0, 30.0, 2.0, (r,), ("Joint_1_2",), (), ())
+
+    bound = {"Joint_1_2": 1.25e-3}
+    two, lone = frame(2e-3, 6e-4), frame(6.7e-3, 2e-3)
+    got = (await _measured_over([two, lone, two, two], 0.3, max_sigma=bound))["Joint_1_2"]
+    assert got.frames == 3 and got.value == pytest.approx(2e-3)
+    with pytest.raises(MeasurementError, match="5 of them too uncertain"):
+        await _measured_over([lone] * 5, 0.2, max_sigma=bound)
