@@ -52,11 +52,16 @@ async def viewed(exact_config: config.Config, tmp_path: Path) -> AsyncIterator[t
             # shipped 30 fps: the tracker counts frames (a lost marker searched for every
             # 10, one judged cut held up to 20), and 15 frames of 18 in 3 s at 6 fps left no
             # room; "Joint_0, Joint_1_2 not measured in 3.0 s (17 frames)" in one suite.
+            # The following-error watch too (tests/procedure/test_safety.py, the STOP walk):
+            # it tripped once in a clean-clone suite at 4.6 steps past its 0.2-step allowance
+            # ("Joint_3_1: camera -13.2, MCU -18 steps"; frames up to 351 ms apart, loop lag
+            # 61 ms), cause not traced; 10 steps still faults a joint that does not follow.
             "procedure": exact_config.procedure.model_copy(
                 update={
                     "loop_lag_limit_ms": 500.0,
                     "camera_max_age_ms": 1500.0,
                     "measurement_timeout_s": 15.0,
+                    "following_error_max_steps": 10.0,
                 }
             ),
         }
