@@ -96,21 +96,14 @@ class JointObserver:
                             r = r.near(*near[j])
                         # Only frames that saw the markers: a coasting track repeats
                         # its prediction, which cannot show a step lost meanwhile.
-                        if (
-                            r is not None
-                            and r.measured
-                            and max_sigma
-                            and j in max_sigma
-                            and r.check_sigma > max_sigma[j]
-                        ):
+                        if r is None or not r.measured:
+                            missing[j] += 1
+                        elif max_sigma and r.check_sigma > max_sigma.get(j, math.inf):
                             uncertain[j] += 1
                             missing[j] += 1
-                        elif r is not None and r.measured:
-                            if len(samples[j]) < frames:
-                                samples[j].append(r.q)
-                                sigmas[j].append(r.check_sigma)
-                        else:
-                            missing[j] += 1
+                        elif len(samples[j]) < frames:
+                            samples[j].append(r.q)
+                            sigmas[j].append(r.check_sigma)
                     taken = min(len(v) for v in samples.values())
                     if answered is not None and first_look <= taken < frames:
                         means = _averages(samples, sigmas)

@@ -100,8 +100,9 @@ class CrossPairs:
         if not usable or not reading.branches:
             return None
         values = {j: v for j, (v, _) in measured.items()}
-        d = np.array([geometry(a, b)[0] for a, b in usable])
-        var = np.array([geometry(a, b)[1] + model_var(a, b) for a, b in usable])
+        dist = [(*geometry(a, b), model_var(a, b)) for a, b in usable]
+        d = np.array([m for m, _, _ in dist])
+        var = np.array([v + model for _, v, model in dist])
         scores: list[tuple[float, bool, float]] = []
         for q in reading.branches:
             r = d - self._distances(usable, {**values, joint: q})

@@ -421,12 +421,7 @@ class JointSolver:
         seen = frozenset(points) - coasting
 
         def scaled(a: str, b: str) -> tuple[float, float]:
-            d, var = geometry(a, b)
-            d /= k_scale
-            var = var / k_scale**2 + 1e-12
-            if self.cfg.scale_from_rigid_pairs and math.isfinite(self.scale_sigma):
-                var += (d * self.scale_sigma) ** 2
-            return d, var
+            return self._scaled(geometry, a, b, k_scale)
 
         def fits(residual_mm: float, var_mm2: float) -> bool:
             return _fits(residual_mm, var_mm2, self.cfg.max_pair_residual_mm)
@@ -458,12 +453,7 @@ class JointSolver:
                 continue
             if skip and (c.a in coasting or c.b in coasting):
                 continue
-            d, var = geometry(c.a, c.b)
-            var = var / k_scale**2 + 1e-12
-            d /= k_scale
-            if self.cfg.scale_from_rigid_pairs and math.isfinite(self.scale_sigma):
-                # A scale error grows with the distance: it drifts with the joint too.
-                var += (d * self.scale_sigma) ** 2
+            d, var = self._scaled(geometry, c.a, c.b, k_scale)
             if self._drift_var:  # identified: else no drift_sigma, nothing to keep
                 drift_vars.append(var + self._pair_drift_var(c.a, c.b))
             var += self._pair_model_var(c.a, c.b)
@@ -511,6 +501,17 @@ class JointSolver:
             max(abs(r) for r in residuals),
             branches if len(branches) > 1 else (),
         )
+
+    def _scaled(self, geometry: _Geometry, a: str, b: str, k_scale: float) -> tuple[float, float]:
+        """A pair's measured distance and its variance (mm, mm^2), the camera's learned
+        scale taken out, its uncertainty kept in."""
+        d, var = geometry(a, b)
+        var = var / k_scale**2 + 1e-12
+        d /= k_scale
+        if self.cfg.scale_from_rigid_pairs and math.isfinite(self.scale_sigma):
+            # A scale error grows with the distance: it drifts with the joint too.
+            var += (d * self.scale_sigma) ** 2
+        return d, var
 
     def _residuals(
         self, joint: str, q: float, used: list[tuple[_PairCurve, float, float]]
